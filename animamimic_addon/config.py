@@ -1,0 +1,129 @@
+"""The one configuration tree: dataclasses, shown in the panel, loadable from TOML.
+
+Each stage owns its section (``rig/config.py``, ``render/config.py`` ...); this module
+composes them and validates user input: an unknown key is an error that names the
+closest valid key.
+"""
+from __future__ import annotations
+
+import dataclasses
+import difflib
+import tomllib
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from .errors import InputError
+from .fit.config import LossWeights, Stage1Config
+from .perceive.config import PerceiveConfig
+from .physics.config import Stage2Config
+from .render.config import RenderConfig
+from .rig.config import RigConfig
+
+__all__ = ["Config", "LossWeights", "Stage1Config", "Stage2Config", "PerceiveConfig", "RenderConfig",
+           "RigConfig", "load_toml", "from_dict", "to_dict", "preset"]
+
+
+@dataclass
+class Config:
+    """Everything the pipeline needs besides its inputs."""
+
+    device: str = "auto"  # auto | cpu | cuda
+    threads: int = 0  # torch CPU threads, 0 = torch's default
+    seed: int = 0
+    fps: float = 0.0  # 0 = the frames' own fps (or 24)
+    cache_dir: str = ""  # "" = a folder next to the output
+    rig: RigConfig = field(default_factory=RigConfig)
+    render: RenderConfig = field(default_factory=RenderConfig)
+    perceive: PerceiveConfig = field(default_factory=PerceiveConfig)
+    stage1: Stage1Config = field(default_factory=Stage1Config)
+    stage2: Stage2Config = field(default_factory=Stage2Config)
+
+
+def to_dict(cfg) -> dict:
+    """Plain nested dict of a config dataclass."""
+    return dataclasses.asdict(cfg)
+
+
+def _coerce(value, typ, where: str):
+    origin = typing.get_origin(typ)
+    if typ is bool:
+        if isinstance(value, bool):
+            return value
+        raise InputError(where, f"expected true/false, got {value!r}")
+    if typ is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise InputError(where, f"expected an integer, got {value!r}")
+        return value
+    if typ is float:
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise InputError(where, f"expected a number, got {value!r}")
+        return float(value)
+    if typ is str:
+        if not isinstance(value, str):
+            raise InputError(where, f"expected a string, got {value!r}")
+        return value
+    if origin in (list, tuple):
+        if not isinstance(value, (list, tuple)):
+            raise InputError(where, f"expected a list, got {value!r}")
+        return list(value)
+    return value
+
+
+def _fill(cls, data: dict, where: str):
+    if not isinstance(data, dict):
+        raise InputError(where or "config", f"expected a table, got {data!r}")
+    hints = typing.get_type_hints(cls)
+    names = [f.name for f in dataclasses.fields(cls)]
+    kwargs = {}
+    for key, value in data.items():
+        path = f"{where}.{key}" if where else key
+        if key not in names:
+            close = difflib.get_close_matches(key, names, n=1, cutoff=0.5)
+            hint = f"; did you mean {close[0]!r}?" if close else f"; valid keys: {', '.join(names)}"
+            raise InputError(f"config key {path!r}", f"unknown key{hint}")
+        typ = hints[key]
+        if dataclasses.is_dataclass(typ):
+            kwargs[key] = _fill(typ, value, path)
+        else:
+            kwargs[key] = _coerce(value, typ, f"config key {path!r}")
+    return cls(**kwargs)
+
+
+def from_dict(data: dict) -> Config:
+    """Config from a nested dict; unknown keys raise InputError naming the closest key."""
+    return _fill(Config, data, "")
+
+
+def load_toml(path) -> Config:
+    """Config from a TOML file (missing keys keep their defaults)."""
+    p = Path(path)
+    try:
+        text = p.read_text(encoding="utf-8")
+    except OSError as e:
+        raise InputError(str(p), f"cannot read config ({e.strerror or e})") from None
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as e:
+        raise InputError(str(p), f"invalid TOML ({e})") from None
+    return from_dict(data)
+
+
+def preset(name: str) -> Config:
+    """Named quality presets: 'quick' (CPU, minutes), 'default', 'high'."""
+    cfg = Config()
+    if name == "quick":
+        cfg.render.resolution = 160
+        cfg.stage1.iterations = 120
+        cfg.perceive.n_tracks = 300
+        cfg.stage2.fit_iterations = 4
+        cfg.stage2.levels = 1
+    elif name == "high":
+        cfg.render.resolution = 512
+        cfg.stage1.iterations = 1000
+        cfg.perceive.n_tracks = 1500
+        cfg.stage2.fit_iterations = 40
+        cfg.stage2.levels = 3
+    elif name != "default":
+        raise InputError(f"preset {name!r}", "unknown preset; use quick, default or high")
+    return cfg

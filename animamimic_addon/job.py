@@ -1,0 +1,162 @@
+"""Background jobs with progress and cooperative cancel, shared by Blender operators and batch.
+
+A job function takes a :class:`JobContext` as its first argument, calls
+``ctx.progress(...)`` now and then (which raises :class:`Cancelled` once cancel was
+asked) and returns its result.  ``Job.start()`` runs it in a daemon-free worker thread;
+``Job.run()`` runs it synchronously on the caller's thread (batch).  Nothing here
+touches bpy: the caller applies the result on its main thread.
+"""
+from __future__ import annotations
+
+import threading
+import time
+import traceback
+from dataclasses import dataclass, field
+from typing import Any, Callable, Optional
+
+from .errors import Cancelled
+
+
+@dataclass
+class Progress:
+    stage: str = ""
+    iteration: int = 0
+    total: int = 0
+    loss: Optional[float] = None
+    message: str = ""
+    fraction: float = 0.0  # overall 0..1
+    losses: dict = field(default_factory=dict)  # latest named loss terms
+
+
+class JobContext:
+    """Handed to the job function: report progress, check for cancel."""
+
+    def __init__(self, job: "Job"):
+        self._job = job
+
+    @property
+    def cancelled(self) -> bool:
+        return self._job._cancel.is_set()
+
+    def check_cancel(self) -> None:
+        if self._job._cancel.is_set():
+            raise Cancelled("cancelled by the user")
+
+    def progress(self, stage: str, iteration: int = 0, total: int = 0, loss: float | None = None,
+                 message: str = "", fraction: float | None = None, losses: dict | None = None) -> None:
+        with self._job._lock:
+            p = self._job._progress
+            p.stage, p.iteration, p.total, p.loss, p.message = stage, iteration, total, loss, message
+            if fraction is not None:
+                p.fraction = float(fraction)
+            if losses is not None:
+                p.losses = dict(losses)
+        if self._job.on_progress is not None:
+            self._job.on_progress(self._job.progress)
+        self.check_cancel()
+
+    def warn(self, message: str) -> None:
+        with self._job._lock:
+            self._job.warnings.append(message)
+
+
+class Job:
+    """One unit of long work: start / progress / cancel / result."""
+
+    def __init__(self, fn: Callable[..., Any], *args, name: str = "job", **kwargs):
+        self.fn, self.args, self.kwargs, self.name = fn, args, kwargs, name
+        self._cancel = threading.Event()
+        self._done = threading.Event()
+        self._lock = threading.Lock()
+        self._progress = Progress()
+        self._thread: Optional[threading.Thread] = None
+        self._result: Any = None
+        self.error: Optional[BaseException] = None
+        self.error_traceback: str = ""
+        self.warnings: list = []
+        self.on_progress: Optional[Callable[[Progress], None]] = None
+        self.started_at = 0.0
+        self.finished_at = 0.0
+
+    # -- lifecycle -------------------------------------------------------------------------
+    def _body(self):
+        self.started_at = time.time()
+        try:
+            self._result = self.fn(JobContext(self), *self.args, **self.kwargs)
+        except BaseException as e:  # noqa: BLE001 - stored and re-raised by result()
+            self.error = e
+            self.error_traceback = traceback.format_exc()
+        finally:
+            self.finished_at = time.time()
+            self._done.set()
+
+    def start(self) -> "Job":
+        if self._thread is not None:
+            raise RuntimeError("job already started")
+        self._thread = threading.Thread(target=self._body, name=f"animamimic-{self.name}")
+        self._thread.start()
+        return self
+
+    def run(self) -> Any:
+        """Run synchronously on this thread and return the result (raises the job's error)."""
+        self._body()
+        return self.result()
+
+    def cancel(self) -> None:
+        self._cancel.set()
+
+    def join(self, timeout: float | None = None) -> bool:
+        if self._thread is not None:
+            self._thread.join(timeout)
+        return self._done.is_set()
+
+    # -- state ---------------------------------------------------------------------------
+    @property
+    def done(self) -> bool:
+        return self._done.is_set()
+
+    @property
+    def cancelled(self) -> bool:
+        return isinstance(self.error, Cancelled)
+
+    @property
+    def progress(self) -> Progress:
+        with self._lock:
+            p = self._progress
+            return Progress(p.stage, p.iteration, p.total, p.loss, p.message, p.fraction, dict(p.losses))
+
+    @property
+    def seconds(self) -> float:
+        end = self.finished_at or time.time()
+        return end - self.started_at if self.started_at else 0.0
+
+    def result(self) -> Any:
+        if not self._done.is_set():
+            raise RuntimeError("job has not finished")
+        if self.error is not None:
+            raise self.error
+        return self._result
+
+
+_ACTIVE: list = []
+_ACTIVE_LOCK = threading.Lock()
+
+
+def track(job: Job) -> Job:
+    """Remember a started job so :func:`stop_all` can cancel and join it (add-on unregister, exit)."""
+    with _ACTIVE_LOCK:
+        _ACTIVE[:] = [j for j in _ACTIVE if not j.done]
+        _ACTIVE.append(job)
+    return job
+
+
+def stop_all(timeout: float = 30.0) -> bool:
+    """Cancel and join every tracked job; True when none is left running."""
+    with _ACTIVE_LOCK:
+        jobs = list(_ACTIVE)
+    for j in jobs:
+        j.cancel()
+    ok = all(j.join(timeout) for j in jobs)
+    with _ACTIVE_LOCK:
+        _ACTIVE[:] = [j for j in _ACTIVE if not j.done]
+    return ok

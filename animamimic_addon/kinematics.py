@@ -1,0 +1,110 @@
+"""Rotations, forward kinematics and linear blend skinning: pure batched torch functions.
+
+Conventions match :mod:`animamimic_addon.records`: a pose is, per joint, a rotation R and
+translation t in the joint's rest-local frame, ``local = rest_local @ [R | t]``.
+"""
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+
+def rotation_6d_to_matrix(d6: torch.Tensor) -> torch.Tensor:
+    """(..., 6) -> (..., 3, 3) by Gram-Schmidt on two columns (Zhou et al. 2019)."""
+    a1, a2 = d6[..., 0:3], d6[..., 3:6]
+    b1 = torch.nn.functional.normalize(a1, dim=-1, eps=1e-8)
+    b2 = torch.nn.functional.normalize(a2 - (b1 * a2).sum(-1, keepdim=True) * b1, dim=-1, eps=1e-8)
+    b3 = torch.cross(b1, b2, dim=-1)
+    return torch.stack((b1, b2, b3), dim=-1)
+
+
+def matrix_to_rotation_6d(R: torch.Tensor) -> torch.Tensor:
+    """(..., 3, 3) -> (..., 6): the first two columns."""
+    return torch.cat((R[..., :, 0], R[..., :, 1]), dim=-1)
+
+
+def axis_angle_to_matrix(aa: torch.Tensor) -> torch.Tensor:
+    """(..., 3) axis * angle -> (..., 3, 3) by Rodrigues' formula."""
+    theta = aa.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+    k = aa / theta
+    K = skew(k)
+    s, c = torch.sin(theta)[..., None], torch.cos(theta)[..., None]
+    eye = torch.eye(3, dtype=aa.dtype, device=aa.device).expand(K.shape)
+    return eye + s * K + (1 - c) * (K @ K)
+
+
+def skew(v: torch.Tensor) -> torch.Tensor:
+    """(..., 3) -> (..., 3, 3) cross-product matrix."""
+    z = torch.zeros_like(v[..., 0])
+    return torch.stack((z, -v[..., 2], v[..., 1], v[..., 2], z, -v[..., 0], -v[..., 1], v[..., 0], z),
+                       dim=-1).reshape(v.shape[:-1] + (3, 3))
+
+
+def rotation_angle(R: torch.Tensor) -> torch.Tensor:
+    """(..., 3, 3) -> (...) rotation angle in radians."""
+    cos = ((R.diagonal(dim1=-2, dim2=-1).sum(-1) - 1) / 2).clamp(-1 + 1e-7, 1 - 1e-7)
+    return torch.arccos(cos)
+
+
+def compose(R: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
+    """(..., 3, 3), (..., 3) -> (..., 4, 4) rigid transform."""
+    top = torch.cat((R, t[..., None]), dim=-1)
+    bottom = torch.zeros(top.shape[:-2] + (1, 4), dtype=R.dtype, device=R.device)
+    bottom[..., 0, 3] = 1
+    return torch.cat((top, bottom), dim=-2)
+
+
+def forward_kinematics(parents, rest_local: torch.Tensor, R: torch.Tensor, t: torch.Tensor,
+                       root: torch.Tensor | None = None) -> torch.Tensor:
+    """Global joint transforms (..., J, 4, 4) from rest-local frames and per-joint [R | t].
+
+    ``parents`` is a sequence with parents[j] < j; ``root`` optionally pre-multiplies roots.
+    """
+    local = rest_local @ compose(R, t)
+    out = []
+    for j, p in enumerate(parents):
+        p = int(p)
+        if p < 0:
+            out.append(local[..., j, :, :] if root is None else root @ local[..., j, :, :])
+        else:
+            out.append(out[p] @ local[..., j, :, :])
+    return torch.stack(out, dim=-3)
+
+
+def skinning_matrices(global_posed: torch.Tensor, rest_global: torch.Tensor) -> torch.Tensor:
+    """(..., J, 4, 4): global_posed @ inverse(rest_global)."""
+    return global_posed @ torch.linalg.inv(rest_global)
+
+
+def linear_blend_skinning(vertices: torch.Tensor, skin_index: torch.Tensor, skin_weight: torch.Tensor,
+                          mats: torch.Tensor) -> torch.Tensor:
+    """Posed vertices (..., V, 3) from rest vertices (V, 3), top-k weights (V, K) and (..., J, 4, 4)."""
+    A = mats[..., :3, :3][..., skin_index, :, :]  # (..., V, K, 3, 3)
+    b = mats[..., :3, 3][..., skin_index, :]  # (..., V, K, 3)
+    w = skin_weight[..., None]
+    Ab = (w[..., None] * A).sum(-3)  # (..., V, 3, 3)
+    bb = (w * b).sum(-2)  # (..., V, 3)
+    return (Ab @ vertices[..., None])[..., 0] + bb
+
+
+def pose_vertices(rig, R: torch.Tensor, t: torch.Tensor, vertices: torch.Tensor | None = None) -> torch.Tensor:
+    """Posed vertices (..., V, 3) of a records.Rig for per-joint R (..., J, 3, 3) and t (..., J, 3)."""
+    dev, dt = R.device, R.dtype
+    rest = torch.as_tensor(rig.rest, device=dev, dtype=dt)
+    rest_local = torch.as_tensor(rig.rest_local(), device=dev, dtype=dt)
+    G = forward_kinematics(rig.parents, rest_local, R, t)
+    M = skinning_matrices(G, rest)
+    if vertices is None:
+        raise ValueError("pose_vertices needs the rest vertices")
+    idx = torch.as_tensor(rig.skin_index, device=dev)
+    w = torch.as_tensor(rig.skin_weight, device=dev, dtype=dt)
+    return linear_blend_skinning(vertices.to(dev, dt), idx, w, M)
+
+
+def motion_vertices(rig, motion, vertices: np.ndarray, device="cpu") -> np.ndarray:
+    """(T, V, 3) numpy posed vertices for a records.Motion on a records.Rig."""
+    R = torch.as_tensor(motion.rotations, device=device)
+    t = torch.as_tensor(motion.translations, device=device)
+    with torch.no_grad():
+        v = pose_vertices(rig, R, t, torch.as_tensor(vertices, device=device))
+    return v.cpu().numpy()

@@ -1,0 +1,65 @@
+import numpy as np
+import pytest
+import torch
+
+from animamimic_addon import config, kinematics as kin
+from animamimic_addon.errors import Cancelled, InputError
+from animamimic_addon.job import Job
+from animamimic_addon.records import Rig
+
+
+def test_6d_roundtrip():
+    R = kin.axis_angle_to_matrix(torch.randn(10, 3))
+    assert torch.allclose(kin.rotation_6d_to_matrix(kin.matrix_to_rotation_6d(R)), R, atol=1e-5)
+    assert torch.allclose(R @ R.transpose(-1, -2), torch.eye(3).expand(10, 3, 3), atol=1e-5)
+
+
+def _chain_rig():
+    rest = np.tile(np.eye(4, dtype=np.float32), (2, 1, 1))
+    rest[1, :3, 3] = [0, 0, 1]
+    verts = np.array([[0, 0, 0.5], [0, 0, 1.5]], np.float32)
+    rig = Rig(["a", "b"], [-1, 0], rest, np.array([[0, 1], [1, 0]]), np.array([[1, 0], [1, 0]], np.float32))
+    return rig, verts
+
+
+def test_fk_lbs_rotates_child_about_its_joint():
+    rig, verts = _chain_rig()
+    rig.validate(2)
+    R = torch.eye(3).repeat(1, 2, 1, 1)
+    R[0, 1] = kin.axis_angle_to_matrix(torch.tensor([np.pi / 2, 0, 0]))
+    out = kin.pose_vertices(rig, R, torch.zeros(1, 2, 3), torch.as_tensor(verts))[0]
+    assert torch.allclose(out[0], torch.tensor([0, 0, 0.5]), atol=1e-6)
+    assert torch.allclose(out[1], torch.tensor([0, -0.5, 1.0]), atol=1e-6)
+
+
+def test_config_unknown_key_suggests():
+    with pytest.raises(InputError, match="did you mean 'iterations'"):
+        config.from_dict({"stage1": {"iteratons": 5}})
+    cfg = config.from_dict({"stage1": {"iterations": 5, "weights": {"rgb": 0.5}}, "device": "cpu"})
+    assert cfg.stage1.iterations == 5 and cfg.stage1.weights.rgb == 0.5
+    with pytest.raises(InputError, match="expected an integer"):
+        config.from_dict({"stage1": {"iterations": "many"}})
+
+
+def test_job_cancel_and_result():
+    def work(ctx, n):
+        for i in range(n):
+            ctx.progress("loop", i, n)
+        return n
+
+    assert Job(work, 3).run() == 3
+    import threading
+
+    gate = threading.Event()
+
+    def slow(ctx):
+        gate.wait(5)
+        for i in range(1000000):
+            ctx.progress("spin", i)
+
+    j = Job(slow).start()
+    j.cancel()
+    gate.set()
+    assert j.join(10) and j.cancelled
+    with pytest.raises(Cancelled):
+        j.result()
