@@ -1,0 +1,168 @@
+"""The whole pipeline on engine records: rig -> perceive -> stage 1 -> stage 2.
+
+Used synchronously by batch.py and the benchmark, and inside a background Job by the
+Blender operators.  No bpy here: inputs are records, outputs are records + reports.
+"""
+from __future__ import annotations
+
+import os
+import time
+from dataclasses import dataclass, field
+from typing import Optional
+
+import numpy as np
+
+from .config import Config
+from .errors import InputError
+from .records import Camera, Frames, Mesh, Motion, Reference, Rig, VertexMotion
+
+STAGES = ("rig", "perceive", "stage1", "stage2")
+
+
+@dataclass
+class PipelineResult:
+    rig: Rig
+    reference: Reference
+    motion: Motion
+    vertex_motion: Optional[VertexMotion]
+    camera: Camera
+    reports: dict = field(default_factory=dict)
+    seconds: dict = field(default_factory=dict)
+    warnings: list = field(default_factory=list)
+
+
+def resolve_device(name: str) -> str:
+    """'auto' -> 'cuda' when torch sees a GPU, else 'cpu'; validates explicit names."""
+    import torch
+
+    if name in ("", "auto"):
+        return "cuda" if torch.cuda.is_available() else "cpu"
+    if name.startswith("cuda") and not torch.cuda.is_available():
+        raise InputError(f"device {name!r}", "CUDA is not available to torch on this machine; use cpu")
+    if name != "cpu" and not name.startswith("cuda"):
+        raise InputError(f"device {name!r}", "unknown device; use auto, cpu or cuda")
+    return name
+
+
+def setup_torch(cfg: Config) -> str:
+    """Apply seed/threads from the config and return the resolved device."""
+    import torch
+
+    if cfg.threads > 0:
+        torch.set_num_threads(cfg.threads)
+    torch.manual_seed(cfg.seed)
+    np.random.seed(cfg.seed % (2 ** 32))
+    return resolve_device(cfg.device)
+
+
+def default_camera(mesh: Mesh, cfg: Config, frames: Frames | None = None) -> Camera:
+    """The canonical camera used when none is given: auto-framed, image size from the frames."""
+    from .render import camera as cam_mod
+
+    if frames is not None:
+        h, w = frames.images.shape[1:3]
+    else:
+        w = h = cfg.render.resolution
+    return cam_mod.frame_object(mesh.vertices, int(w), int(h))
+
+
+def fit_camera(cam: Camera, width: int, height: int) -> Camera:
+    """The same camera at another image size (intrinsics scaled)."""
+    sx, sy = width / cam.width, height / cam.height
+    K = cam.K.copy()
+    K[0] *= sx
+    K[1] *= sy
+    return Camera(K, cam.world_to_cam.copy(), width, height, cam.near, cam.far)
+
+
+def working_frames(frames: Frames, cam: Camera, resolution: int) -> tuple[Frames, Camera]:
+    """Downscale frames (and the camera) so the longest side is at most ``resolution``."""
+    import cv2
+
+    h, w = frames.images.shape[1:3]
+    if (w, h) != (cam.width, cam.height):
+        if abs(w / h - cam.width / cam.height) > 0.02:
+            raise InputError("reference frames", f"aspect ratio {w}x{h} differs from the camera's "
+                             f"{cam.width}x{cam.height}; render the canonical view at the video's aspect")
+        cam = fit_camera(cam, w, h)
+    scale = min(1.0, resolution / max(w, h))
+    if scale >= 1.0:
+        return frames, cam
+    nw, nh = max(8, int(round(w * scale))), max(8, int(round(h * scale)))
+    imgs = np.stack([cv2.resize(im, (nw, nh), interpolation=cv2.INTER_AREA) for im in frames.images])
+    return Frames(imgs.astype(np.float32), frames.fps, list(frames.paths)), fit_camera(cam, nw, nh)
+
+
+def run_pipeline(mesh: Mesh, frames: Frames, cfg: Config, *, camera: Camera | None = None,
+                 rig: Rig | None = None, reference: Reference | None = None,
+                 cache_dir: str | None = None, ctx=None,
+                 stages=STAGES, stage2_policy: str = "if_better") -> PipelineResult:
+    """Run the stages in order; a given ``rig``/``reference`` skips that stage.
+
+    stage2_policy: 'if_better' keeps stage 2 only when it lowers the loss, 'always', or 'never'.
+    """
+    from .fit import stage1 as stage1_mod
+    from .perceive import reference as reference_mod
+
+    device = setup_torch(cfg)
+    seconds: dict = {}
+    reports: dict = {"device": device}
+    warnings: list = []
+
+    def step(name, frac):
+        if ctx is not None:
+            ctx.progress(name, 0, 0, message=f"{name}...", fraction=frac)
+
+    if camera is None:
+        camera = default_camera(mesh, cfg, frames)
+    frames, camera = working_frames(frames, camera, cfg.render.resolution)
+
+    t0 = time.perf_counter()
+    if rig is None:
+        if "rig" not in stages:
+            raise InputError("rig", "no rig given and the rig stage is off")
+        from .rig import make_rig
+
+        step("rig", 0.0)
+        rig = make_rig(mesh, cfg.rig, ctx)
+    rig.validate(mesh.n_vertices)
+    seconds["rig"] = time.perf_counter() - t0
+
+    t0 = time.perf_counter()
+    if reference is None:
+        step("perceive", 0.1)
+        reference = reference_mod.process(frames, mesh, camera, cfg.perceive, cache_dir, ctx)
+    warnings += list(reference.warnings)
+    seconds["perceive"] = time.perf_counter() - t0
+
+    t0 = time.perf_counter()
+    step("stage1", 0.25)
+    motion, rep1 = stage1_mod.fit_motion(mesh, rig, reference, cfg, ctx)
+    reports["stage1"] = rep1
+    warnings += list(rep1.get("warnings", []))
+    seconds["stage1"] = time.perf_counter() - t0
+
+    vmotion = None
+    seconds["stage2"] = 0.0
+    if "stage2" in stages and cfg.stage2.enabled and stage2_policy != "never":
+        t0 = time.perf_counter()
+        step("stage2", 0.7)
+        from .fit.losses import VertexLoss
+        from .physics import stage2 as stage2_mod
+
+        loss_fn = VertexLoss(mesh, reference, reference.camera, cfg)
+        vm, rep2 = stage2_mod.refine(mesh, rig, motion, loss_fn, cfg.stage2, ctx, device)
+        reports["stage2"] = rep2
+        warnings += list(rep2.get("warnings", []))
+        better = rep2.get("improved", True)
+        if stage2_policy == "always" or better:
+            vmotion = vm
+        else:
+            warnings.append("stage 2 did not lower the loss; keeping the stage 1 result")
+        seconds["stage2"] = time.perf_counter() - t0
+    seconds["total"] = sum(seconds.values())
+    return PipelineResult(rig, reference, motion, vmotion, reference.camera, reports, seconds, warnings)
+
+
+def default_cache_dir(out_dir: str) -> str:
+    return os.path.join(out_dir, ".animamimic-cache")
