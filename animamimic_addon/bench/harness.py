@@ -1,0 +1,355 @@
+"""Benchmark against ground truth: render an artist clip, strip the rig, recover, compare.
+
+For each skinned, animated glTF: pick a clip, sample it (the first frames ease in from
+the rest pose, as an image-to-video model starts from the canonical image), render it
+from a fixed auto-framed camera to a frames folder, run the pipeline exactly as a user
+would (heuristic rig, default perception, stage 1, stage 2), then compare.
+"""
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import platform
+import resource
+import time
+import traceback
+from pathlib import Path
+
+import numpy as np
+
+from . import metrics as M
+from ..config import Config, preset
+from ..records import Camera, Frames, Mesh, Motion
+
+VARIANTS = ("rest", "full", "no_track", "no_mask", "no_rgb", "no_depth", "stage1", "stage1+2")
+LOCOMOTION_WORDS = ("walk", "run", "gallop", "trot", "fly", "attack", "jump", "dance", "wave", "swim", "punch")
+IDLE_WORDS = ("idle", "tpose", "t-pose", "pose", "death", "sit", "survey")
+
+
+def ease_in_from_rest(motion: Motion, n_ease: int) -> Motion:
+    """Blend the first ``n_ease`` frames from the rest pose into the clip (frame 0 = rest)."""
+    from scipy.spatial.transform import Rotation, Slerp
+
+    R, t = motion.rotations.copy(), motion.translations.copy()
+    T, J = R.shape[:2]
+    n = min(n_ease, T)
+    for f in range(n):
+        s = (f / max(n, 1)) ** 2 * (3 - 2 * f / max(n, 1))  # smoothstep, 0 at frame 0
+        rv = Rotation.from_matrix(R[f].reshape(-1, 3, 3).astype(np.float64)).as_rotvec()
+        R[f] = Rotation.from_rotvec(rv * s).as_matrix().reshape(J, 3, 3)
+        t[f] = t[f] * s
+    return Motion(motion.fps, R, t, names=motion.names, name=motion.name)
+
+
+def pick_clip(asset, fps: float, requested: str = "auto") -> str:
+    """The clip that moves most, preferring locomotion/action clips over idles."""
+    from ..io import gltf
+
+    names = [c.name for c in asset.clips]
+    if not names:
+        raise ValueError("asset has no animation clips")
+    if requested not in ("", "auto"):
+        if requested not in names:
+            raise ValueError(f"clip {requested!r} not found; clips: {', '.join(names)}")
+        return requested
+    scored = []
+    for n in names:
+        amt = gltf.clip_motion_amount(asset, n, fps)
+        low = n.lower()
+        bonus = 2.0 if any(w in low for w in LOCOMOTION_WORDS) else (0.3 if any(w in low for w in IDLE_WORDS) else 1.0)
+        scored.append((amt * bonus, n))
+    return max(scored)[1]
+
+
+def render_frames(vertices_T: np.ndarray, mesh: Mesh, cam: Camera, device: str = "cpu",
+                  background: float = 1.0, batch: int = 8) -> tuple[np.ndarray, np.ndarray]:
+    """(T,H,W,3) RGB and (T,H,W) alpha of a vertex trajectory, no grad, in batches."""
+    import torch
+
+    from .. import render as R
+
+    faces = torch.as_tensor(mesh.faces, device=device)
+    kw = {}
+    if mesh.color is not None:
+        kw["color"] = torch.as_tensor(mesh.color, device=device)
+    if mesh.uv is not None and mesh.texture is not None:
+        kw["uv"] = torch.as_tensor(mesh.uv, device=device)
+        kw["texture"] = torch.as_tensor(mesh.texture, device=device)
+    rgbs, alphas = [], []
+    with torch.no_grad():
+        for s in range(0, vertices_T.shape[0], batch):
+            v = torch.as_tensor(vertices_T[s:s + batch], device=device)
+            out = R.render(v, faces, cam, outputs=("alpha", "rgb"), background=background, **kw)
+            rgbs.append(out["rgb"].clamp(0, 1).cpu().numpy())
+            alphas.append(out["alpha"].clamp(0, 1).cpu().numpy())
+    return np.concatenate(rgbs), np.concatenate(alphas)
+
+
+def novel_cameras(cam: Camera, center: np.ndarray, degrees: float) -> list:
+    from ..render import camera as C
+
+    return [C.orbit(cam, -degrees, center), C.orbit(cam, degrees, center)]
+
+
+def contact_sheet(path: str, ref: np.ndarray, ours: np.ndarray, left: np.ndarray, right: np.ndarray,
+                  n_rows: int = 4) -> None:
+    """PNG: rows = a few frames; columns = reference | ours (input view) | ours -45 | ours +45."""
+    import cv2
+
+    from ..io.atomic import atomic_path
+
+    T = ref.shape[0]
+    idx = np.unique(np.linspace(0, T - 1, min(n_rows, T)).round().astype(int))
+    rows = [np.concatenate([ref[i], ours[i], left[i], right[i]], axis=1) for i in idx]
+    img = (np.clip(np.concatenate(rows, axis=0), 0, 1) * 255).astype(np.uint8)
+    with atomic_path(path) as tmp:
+        if not cv2.imwrite(tmp + ".png", cv2.cvtColor(img, cv2.COLOR_RGB2BGR)):
+            raise OSError(f"could not write {path}")
+        os.replace(tmp + ".png", tmp)
+
+
+def variant_config(base: Config, variant: str) -> Config:
+    cfg = dataclasses.replace(base)
+    cfg.stage1 = dataclasses.replace(base.stage1, weights=dataclasses.replace(base.stage1.weights))
+    cfg.stage2 = dataclasses.replace(base.stage2)
+    w = cfg.stage1.weights
+    if variant == "no_track":
+        w.track = 0.0
+    elif variant == "no_mask":
+        w.mask = 0.0
+    elif variant == "no_rgb":
+        w.rgb = 0.0
+    elif variant == "no_depth":
+        w.depth = 0.0
+    if variant in ("stage1", "no_track", "no_mask", "no_rgb", "no_depth"):
+        cfg.stage2.enabled = False
+    return cfg
+
+
+def _peak_mem_mb(device: str) -> int:
+    rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+    if device.startswith("cuda"):
+        import torch
+
+        rss = max(rss, torch.cuda.max_memory_allocated() / 2 ** 20)
+    return int(rss)
+
+
+def evaluate(pred_T: np.ndarray, true_T: np.ndarray, mesh: Mesh, cam: Camera, ref_rgb: np.ndarray,
+             ref_alpha: np.ndarray, reference, novel: list, device: str, fps: float, truth_novel: list):
+    """All metrics of one prediction; returns (metrics dict, renders for the contact sheet)."""
+    diag = mesh.diagonal()
+    rgb, alpha = render_frames(pred_T, mesh, cam, device)
+    out = {"vertex_err_pct_diag": M.vertex_error_pct(pred_T, true_T, diag),
+           "input_ssim": M.ssim(rgb, ref_rgb), "input_psnr": M.psnr(rgb, ref_rgb),
+           "input_mask_iou": M.mask_iou(alpha, ref_alpha)}
+    ious, ssims, views = [], [], []
+    for c, (t_rgb, t_alpha) in zip(novel, truth_novel):
+        n_rgb, n_alpha = render_frames(pred_T, mesh, c, device)
+        ious.append(M.mask_iou(n_alpha, t_alpha))
+        ssims.append(M.ssim(n_rgb, t_rgb))
+        views.append(n_rgb)
+    out["novel_mask_iou"] = float(np.mean(ious))
+    out["novel_ssim"] = float(np.mean(ssims))
+    out["jitter"] = M.jitter_pct(pred_T, diag, fps)
+    out["accel_err_pct_diag"] = M.acceleration_error_pct(pred_T, true_T, diag)
+    if reference is not None and len(reference.track_face):
+        import torch
+
+        from .. import render as R
+
+        pts_p = M.surface_points(pred_T, mesh.faces, reference.track_face, reference.track_bary)
+        pts_t = M.surface_points(true_T, mesh.faces, reference.track_face, reference.track_bary)
+        xp, _ = R.project(torch.as_tensor(pts_p, dtype=torch.float64), cam)
+        xt, _ = R.project(torch.as_tensor(pts_t, dtype=torch.float64), cam)
+        out["track_err_px"] = float((xp - xt).norm(dim=-1).mean())
+    else:
+        out["track_err_px"] = None
+    return out, (rgb, views)
+
+
+def run_asset(path: Path, out_dir: Path, cfg: Config, args) -> list:
+    """All requested variants for one asset; returns result rows (errors become status rows)."""
+    import torch
+
+    from .. import kinematics
+    from ..fit import stage1 as stage1_mod
+    from ..io import frames as frames_io
+    from ..io import gltf
+    from ..perceive import reference as reference_mod
+    from ..pipeline import setup_torch
+    from ..rig import make_rig
+
+    device = setup_torch(cfg)
+    rows = []
+    base = {"asset": path.stem, "clip": None, "frames": args.frames, "res": args.res, "device": device}
+    t_all = time.perf_counter()
+    try:
+        asset = gltf.load_asset(str(path))
+        if asset.rig is None or not asset.clips:
+            raise ValueError("not a skinned, animated glTF")
+        clip = pick_clip(asset, args.fps, args.clip)
+        base["clip"] = clip
+        motion = gltf.sample_clip(asset, clip, args.fps, args.frames)
+        motion = ease_in_from_rest(motion, max(2, min(8, motion.n_frames // 4)))
+        mesh = asset.mesh
+        true_T = kinematics.motion_vertices(asset.rig, motion, mesh.vertices)
+        T = true_T.shape[0]
+        base["frames"] = T
+        from ..render import camera as C
+
+        cam = C.frame_object(true_T.reshape(-1, 3), args.res, args.res)
+        center = true_T[0].mean(0)
+        ref_rgb, ref_alpha = render_frames(true_T, mesh, cam, device)
+        asset_dir = out_dir / path.stem
+        frames_dir = asset_dir / "frames"
+        frames_io.save_frames(ref_rgb, str(frames_dir))
+        (asset_dir / "camera.json").write_text(json.dumps(cam.to_dict()))
+        novel = novel_cameras(cam, center, cfg.render.novel_view_deg)
+        truth_novel = [render_frames(true_T, mesh, c, device) for c in novel]
+        # --- as a user would: a static mesh + the frames folder + the canonical camera ------
+        t0 = time.perf_counter()
+        frames = frames_io.load_frames(str(frames_dir), fps=args.fps)
+        rig = make_rig(mesh, cfg.rig)
+        t_rig = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        reference = reference_mod.process(frames, mesh, cam, cfg.perceive, str(asset_dir / "cache"))
+        t_perc = time.perf_counter() - t0
+    except Exception as e:  # noqa: BLE001 - a failing asset is a row, the run goes on
+        msg = f"{type(e).__name__}: {e}"
+        if args.debug:
+            traceback.print_exc()
+        return [dict(base, variant=v, metrics={}, seconds={}, peak_mem_mb=_peak_mem_mb(device), status="error",
+                     error=msg) for v in args.variants]
+
+    stage1_cache = {}
+    for variant in args.variants:
+        row = dict(base, variant=variant, status="ok", error=None)
+        secs = {"rig": t_rig, "perceive": t_perc, "stage1": 0.0, "stage2": 0.0, "export": 0.0}
+        try:
+            vcfg = variant_config(cfg, variant)
+            if variant == "rest":
+                pred = np.broadcast_to(mesh.vertices, true_T.shape).copy()
+            else:
+                key = (vcfg.stage1.weights.rgb, vcfg.stage1.weights.mask, vcfg.stage1.weights.track,
+                       vcfg.stage1.weights.depth)
+                if key not in stage1_cache:
+                    t0 = time.perf_counter()
+                    m, rep = stage1_mod.fit_motion(mesh, rig, reference, vcfg)
+                    stage1_cache[key] = (m, rep, time.perf_counter() - t0)
+                m, rep, secs["stage1"] = stage1_cache[key]
+                pred = kinematics.motion_vertices(rig, m, mesh.vertices)
+                if vcfg.stage2.enabled and variant in ("full", "stage1+2"):
+                    from ..fit.losses import VertexLoss
+                    from ..physics import stage2 as stage2_mod
+
+                    t0 = time.perf_counter()
+                    loss_fn = VertexLoss(mesh, reference, reference.camera, vcfg)
+                    vm, rep2 = stage2_mod.refine(mesh, rig, m, loss_fn, vcfg.stage2, None, device)
+                    secs["stage2"] = time.perf_counter() - t0
+                    if variant == "stage1+2" or rep2.get("improved", True):
+                        pred = vm.positions
+            metrics, (rgb, views) = evaluate(pred, true_T, mesh, cam, ref_rgb, ref_alpha, reference, novel,
+                                             device, args.fps, truth_novel)
+            row["metrics"] = metrics
+            if variant == "full" or (variant == args.variants[0] and "full" not in args.variants):
+                contact_sheet(str(out_dir / f"{path.stem}_contact.png"), ref_rgb, rgb, views[0], views[1])
+        except Exception as e:  # noqa: BLE001
+            if args.debug:
+                traceback.print_exc()
+            row.update(status="error", error=f"{type(e).__name__}: {e}", metrics={})
+        secs["total"] = sum(secs.values())
+        row["seconds"] = secs
+        row["peak_mem_mb"] = _peak_mem_mb(device)
+        rows.append(row)
+        torch.cuda.empty_cache() if torch.cuda.is_available() else None
+    print(f"[bench] {path.stem}: {time.perf_counter() - t_all:.1f} s", flush=True)
+    return rows
+
+
+def results_markdown(runs: list, machine: dict) -> str:
+    keys = ["vertex_err_pct_diag", "input_mask_iou", "novel_mask_iou", "input_ssim", "input_psnr",
+            "novel_ssim", "jitter", "track_err_px"]
+    lines = [f"# AnimaMimic benchmark ({machine['date']}, {machine['machine']})", "",
+             "| asset | clip | variant | " + " | ".join(keys) + " | s total | status |",
+             "|" + "---|" * (len(keys) + 5)]
+    for r in runs:
+        m = r.get("metrics") or {}
+        vals = [("" if m.get(k) is None else f"{m[k]:.3f}") for k in keys]
+        lines.append(f"| {r['asset']} | {r.get('clip') or ''} | {r['variant']} | " + " | ".join(vals) +
+                     f" | {r.get('seconds', {}).get('total', 0):.1f} | {r['status']}"
+                     + (f": {r['error']}" if r.get("error") else "") + " |")
+    ok = [r for r in runs if r["status"] == "ok" and r["variant"] == "full"]
+    if ok:
+        lines += ["", f"Mean over {len(ok)} assets (full): vertex error "
+                      f"{np.mean([r['metrics']['vertex_err_pct_diag'] for r in ok]):.2f} % of diagonal, "
+                      f"novel-view mask IoU {np.mean([r['metrics']['novel_mask_iou'] for r in ok]):.3f}."]
+    return "\n".join(lines) + "\n"
+
+
+def machine_info(device: str) -> dict:
+    import torch
+
+    info = {"date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()), "platform": platform.platform(),
+            "cpu_count": os.cpu_count(), "torch": torch.__version__, "device": device,
+            "machine": f"{os.cpu_count()}-core {platform.machine()} CPU"}
+    if device.startswith("cuda"):
+        info["gpu"] = torch.cuda.get_device_name(0)
+        info["machine"] = info["gpu"]
+    return info
+
+
+def main(argv=None) -> int:
+    import argparse
+
+    p = argparse.ArgumentParser(prog="python -m animamimic_addon.bench",
+                                description="Benchmark AnimaMimic against rigged, animated glTF ground truth.")
+    p.add_argument("--assets", required=True, help="folder of skinned, animated .glb/.gltf files")
+    p.add_argument("--out", required=True, help="output folder (results.json, results.md, contact sheets)")
+    p.add_argument("--clip", default="auto", help="clip name, or auto (the one that moves most)")
+    p.add_argument("--frames", type=int, default=49)
+    p.add_argument("--fps", type=float, default=24.0)
+    p.add_argument("--res", type=int, default=256)
+    p.add_argument("--quick", action="store_true", help="small settings that finish on CPU in minutes per asset")
+    p.add_argument("--variants", nargs="+", default=["rest", "full"], choices=VARIANTS)
+    p.add_argument("--only", nargs="*", default=None, help="asset file stems to run (default: all)")
+    p.add_argument("--config", default=None, help="TOML config to start from")
+    p.add_argument("--device", default=None, help="auto | cpu | cuda (overrides the config)")
+    p.add_argument("--debug", action="store_true")
+    args = p.parse_args(argv)
+
+    from ..config import load_toml
+
+    cfg = load_toml(args.config) if args.config else (preset("quick") if args.quick else Config())
+    if args.device:
+        cfg.device = args.device
+    if args.quick:
+        args.frames = min(args.frames, 24)
+        args.res = min(args.res, 160)
+    cfg.render.resolution = args.res
+    assets = sorted(Path(args.assets).glob("*.gl[bt]*"))
+    if args.only:
+        assets = [a for a in assets if a.stem in args.only]
+    if not assets:
+        print(f"error: no .glb/.gltf files in {args.assets}")
+        return 2
+    out_dir = Path(args.out)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    runs = []
+    from ..pipeline import resolve_device
+
+    device = resolve_device(cfg.device)
+    for a in assets:
+        runs += run_asset(a, out_dir, cfg, args)
+        _write(out_dir, runs, machine_info(device))
+    _write(out_dir, runs, machine_info(device))
+    print((out_dir / "results.md").read_text())
+    return 0
+
+
+def _write(out_dir: Path, runs: list, machine: dict) -> None:
+    from ..io.atomic import atomic_write_json, atomic_write_text
+
+    atomic_write_json(str(out_dir / "results.json"), {"version": 1, "machine": machine, "runs": runs})
+    atomic_write_text(str(out_dir / "results.md"), results_markdown(runs, machine))
