@@ -1,0 +1,371 @@
+"""AnimaMimic headless batch: mesh + reference frames -> rigged, animated .blend / .glb / .fbx.
+
+Runs both ways:
+    blender -b [SCENE.blend] --python batch.py -- ARGS
+    python batch.py ARGS                      (with the bpy module installed)
+
+ARGS (see --help): --mesh FILE | --object NAME, --frames DIR|VIDEO, --out DIR, plus rig source,
+stages and settings.  --demo runs the bundled CC0 demo.  Writes OUT/result.blend, OUT/result.glb,
+OUT/result.fbx, OUT/report.json and OUT/preview/ (reference | result); exit code 0 on success, 2 on
+bad input with a one-line message, 1 on an internal error; nothing partial is left in OUT.
+"""
+from __future__ import annotations
+
+import argparse
+import importlib.util
+import json
+import os
+import shutil
+import sys
+import time
+import traceback
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent
+DEMO = ROOT / "demo"
+
+
+def load_extension_package(name: str = "animamimic"):
+    """Import this folder (the Blender extension) as package ``name`` so relative imports work."""
+    if name in sys.modules:
+        return sys.modules[name]
+    spec = importlib.util.spec_from_file_location(name, ROOT / "__init__.py", submodule_search_locations=[str(ROOT)])
+    mod = importlib.util.module_from_spec(spec)
+    sys.modules[name] = mod
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def parse_args(argv):
+    p = argparse.ArgumentParser(prog="batch.py", description=__doc__.split("\n\n")[0])
+    src = p.add_mutually_exclusive_group()
+    src.add_argument("--mesh", help="mesh file to import (GLB/glTF/OBJ/PLY)")
+    src.add_argument("--object", help="name of a mesh object in the opened scene")
+    p.add_argument("--frames", help="folder of reference frames (PNG/JPG/EXR) or a video file")
+    p.add_argument("--out", required=True, help="output folder")
+    p.add_argument("--demo", action="store_true", help="run the bundled demo (CC0 horse, walk clip)")
+    p.add_argument("--rig", default=None, help="rig source: heuristic | armature | file | unirig | rignet")
+    p.add_argument("--rig-file", default=None, help="rig file or learned-rigger checkpoint (with --rig file/unirig/rignet)")
+    p.add_argument("--camera", default=None, help="camera.json written by 'Render canonical view'")
+    p.add_argument("--camera-object", default=None, help="camera object in the scene (default: the scene camera)")
+    p.add_argument("--config", default=None, help="TOML config file")
+    p.add_argument("--preset", default=None, choices=["quick", "default", "high"])
+    p.add_argument("--stage2", default="auto", choices=["auto", "on", "off"],
+                   help="auto: keep stage 2 when it lowers the loss (default); on: always; off: skip")
+    p.add_argument("--shape-keys", default="add", choices=["add", "replace"],
+                   help="shape-key cache plays on top of the Armature (add) or instead of it (replace)")
+    p.add_argument("--device", default=None, help="auto | cpu | cuda")
+    p.add_argument("--fps", type=float, default=None, help="resample the frames to this fps")
+    p.add_argument("--iterations", type=int, default=None, help="stage 1 iterations")
+    p.add_argument("--action-name", default="AnimaMimic")
+    p.add_argument("--no-export", action="store_true", help="skip the FBX/glTF exports")
+    p.add_argument("--debug", action="store_true", help="show tracebacks")
+    args = p.parse_args(argv)
+    if args.demo:
+        args.mesh = args.mesh or str(DEMO / "horse.glb")
+        args.frames = args.frames or str(DEMO / "frames")
+        args.camera = args.camera or str(DEMO / "camera.json")
+        args.preset = args.preset or "quick"
+    if not args.frames:
+        p.error("--frames is required (or --demo)")
+    if not args.mesh and not args.object:
+        p.error("give --mesh FILE or --object NAME (or --demo)")
+    return args
+
+
+def build_config(am, args):
+    cfgmod = am.animamimic_addon.config
+    if args.config:
+        cfg = cfgmod.load_toml(args.config)
+    else:
+        cfg = cfgmod.preset(args.preset or "default")
+    if args.preset and args.config:
+        base = cfgmod.preset(args.preset)
+        cfg.stage1.iterations = base.stage1.iterations
+    if args.device:
+        cfg.device = args.device
+    if args.rig:
+        cfg.rig.source = args.rig
+    if args.rig_file:
+        cfg.rig.path = args.rig_file
+    if args.iterations:
+        cfg.stage1.iterations = args.iterations
+    if args.stage2 == "off":
+        cfg.stage2.enabled = False
+    return cfg
+
+
+def import_mesh(bpy, path: str, keep_armature: bool, InputError):
+    """Import a mesh file into an empty scene and return (mesh object, armature object or None)."""
+    p = Path(path)
+    if not p.is_file():
+        raise InputError(path, "mesh file not found")
+    ext = p.suffix.lower()
+    bpy.ops.wm.read_factory_settings(use_empty=True)
+    try:
+        if ext in (".glb", ".gltf"):
+            # validate with the engine's reader first: one-line errors instead of importer tracebacks
+            from animamimic.animamimic_addon.io import gltf as gltf_io
+
+            gltf_io.load_asset(str(p))
+            res = bpy.ops.import_scene.gltf(filepath=str(p))
+        elif ext == ".obj":
+            res = bpy.ops.wm.obj_import(filepath=str(p))
+        elif ext == ".ply":
+            res = bpy.ops.wm.ply_import(filepath=str(p))
+        else:
+            raise InputError(path, f"unsupported mesh format {ext!r}; use .glb, .gltf, .obj or .ply")
+    except RuntimeError as e:
+        raise InputError(path, f"Blender could not import it ({str(e).strip().splitlines()[-1]})") from None
+    if "FINISHED" not in res:
+        raise InputError(path, "Blender could not import it")
+    return prepare_imported(bpy, keep_armature=keep_armature)
+
+
+def prepare_imported(bpy, keep_armature: bool):
+    """One mesh object (imported pieces joined) and, if kept, its Armature; else rig and actions removed."""
+    meshes = [o for o in bpy.context.scene.objects if o.type == "MESH"]
+    if not meshes:
+        from animamimic.animamimic_addon.errors import InputError
+
+        raise InputError("mesh file", "no mesh object in the imported file")
+    arms = [o for o in bpy.context.scene.objects if o.type == "ARMATURE"]
+    if not keep_armature:
+        for o in meshes:
+            mw = o.matrix_world.copy()
+            for m in [m for m in o.modifiers if m.type == "ARMATURE"]:
+                o.modifiers.remove(m)
+            o.parent = None
+            o.matrix_world = mw
+            o.vertex_groups.clear()
+            if o.data.shape_keys is not None:
+                o.shape_key_clear()
+        for a in arms:
+            bpy.data.objects.remove(a, do_unlink=True)
+        for act in list(bpy.data.actions):
+            bpy.data.actions.remove(act)
+        arms = []
+    if len(meshes) > 1:
+        with bpy.context.temp_override(active_object=meshes[0], selected_editable_objects=meshes,
+                                       selected_objects=meshes, object=meshes[0]):
+            bpy.ops.object.join()
+    mesh_obj = [o for o in bpy.context.scene.objects if o.type == "MESH"][0]
+    bpy.context.view_layer.objects.active = mesh_obj
+    return mesh_obj, (arms[0] if arms else None)
+
+
+def remove_armature(bpy, mesh_obj, arm_obj):
+    """Detach and delete an Armature (keeping the mesh where it is)."""
+    mw = mesh_obj.matrix_world.copy()
+    for m in [m for m in mesh_obj.modifiers if m.type == "ARMATURE"]:
+        mesh_obj.modifiers.remove(m)
+    mesh_obj.parent = None
+    mesh_obj.matrix_world = mw
+    bpy.data.objects.remove(arm_obj, do_unlink=True)
+
+
+def export_all(bpy, glb_path: str, fbx_path: str) -> dict:
+    """Blender's glTF and FBX exporters with settings that keep the Armature, Actions and shape keys."""
+    t0 = time.perf_counter()
+    bpy.ops.export_scene.gltf(filepath=glb_path, export_format="GLB", export_animations=True, export_skins=True,
+                              export_morph=True, export_morph_animation=True, export_yup=True)
+    t1 = time.perf_counter()
+    bpy.ops.export_scene.fbx(filepath=fbx_path, bake_anim=True, add_leaf_bones=False, use_armature_deform_only=True,
+                             object_types={"ARMATURE", "MESH", "CAMERA"})
+    t2 = time.perf_counter()
+    return {"glb": os.path.basename(glb_path), "fbx": os.path.basename(fbx_path), "glb_s": t1 - t0, "fbx_s": t2 - t1}
+
+
+def write_preview(out: Path, reference_rgb, result_rgb):
+    """OUT/preview/preview_####.png: reference | result side by side."""
+    import cv2
+    import numpy as np
+
+    d = out / "preview"
+    d.mkdir(parents=True, exist_ok=True)
+    for i, (a, b) in enumerate(zip(reference_rgb, result_rgb)):
+        img = (np.clip(np.concatenate([a, b], axis=1), 0, 1) * 255).astype(np.uint8)
+        cv2.imwrite(str(d / f"preview_{i + 1:04d}.png"), cv2.cvtColor(img, cv2.COLOR_RGB2BGR))
+
+
+def finalize_out(tmp: Path, out: Path):
+    """Move the finished temp folder's files into OUT (replacing earlier results of ours)."""
+    out.mkdir(parents=True, exist_ok=True)
+    for item in tmp.iterdir():
+        dest = out / item.name
+        if dest.is_dir() and not dest.is_symlink():
+            shutil.rmtree(dest)
+        elif dest.exists():
+            dest.unlink()
+        os.replace(item, dest)
+    tmp.rmdir()
+
+
+def run(args) -> int:
+    am = load_extension_package()
+    import bpy
+
+    from animamimic.animamimic_addon import job as job_mod
+    from animamimic.animamimic_addon import pipeline
+    from animamimic.animamimic_addon.errors import InputError
+    from animamimic.animamimic_addon.io import frames as frames_io
+    from animamimic.animamimic_addon.records import Camera
+    from animamimic.ops import bridge
+
+    t_start = time.time()
+    out = Path(args.out).resolve()
+    try:
+        out.parent.mkdir(parents=True, exist_ok=True)
+        probe = out.parent / f".animamimic-write-test-{os.getpid()}"
+        probe.write_text("x")
+        probe.unlink()
+    except OSError as e:
+        raise InputError(str(out), f"output folder is not writable ({e.strerror or e})") from None
+    tmp = out.parent / f".{out.name}.partial-{os.getpid()}"
+    if tmp.exists():
+        shutil.rmtree(tmp)
+    tmp.mkdir(parents=True)
+    try:
+        cfg = build_config(am, args)
+        if args.mesh:
+            mesh_obj, arm_obj = import_mesh(bpy, args.mesh, cfg.rig.source == "armature", InputError)
+        else:
+            mesh_obj = bpy.data.objects.get(args.object)
+            if mesh_obj is None:
+                raise InputError(f"object {args.object!r}", "not found in the scene")
+            arm_obj = mesh_obj.find_armature() if mesh_obj.type == "MESH" else None
+        mesh = bridge.mesh_from_object(mesh_obj)
+        frames = frames_io.load_frames(args.frames, fps=args.fps)
+        scene = bpy.context.scene
+        if args.camera:
+            try:
+                cam = Camera.from_dict(json.loads(Path(args.camera).read_text()))
+            except (OSError, ValueError, KeyError) as e:
+                raise InputError(args.camera, f"not a camera.json ({e})") from None
+        else:
+            cam_obj = bpy.data.objects.get(args.camera_object) if args.camera_object else scene.camera
+            cam = bridge.camera_from_blender(cam_obj, scene) if cam_obj is not None else None
+        rig = None
+        if cfg.rig.source == "armature":
+            if arm_obj is None:
+                raise InputError(mesh_obj.name, "rig source 'armature' but the mesh has no Armature")
+            rig = bridge.armature_to_rig(arm_obj, mesh_obj)
+        policy = {"auto": "if_better", "on": "always", "off": "never"}[args.stage2]
+
+        def work(ctx):
+            return pipeline.run_pipeline(mesh, frames, cfg, camera=cam, rig=rig, cache_dir=str(out / ".cache"),
+                                         ctx=ctx, stage2_policy=policy)
+
+        job = job_mod.Job(work, name="batch")
+        last = [0.0, ""]
+
+        def on_progress(p):
+            now = time.time()
+            if p.stage != last[1] or now - last[0] > 5:
+                loss = "" if p.loss is None else f" loss {p.loss:.4g}"
+                print(f"[animamimic] {p.stage} {p.iteration}/{p.total}{loss} {p.message}", flush=True)
+                last[:] = [now, p.stage]
+
+        job.on_progress = on_progress
+        result = job.run()
+
+        # --- write back on the main thread --------------------------------------------------
+        t0 = time.perf_counter()
+        if arm_obj is not None and cfg.rig.source != "armature":
+            remove_armature(bpy, mesh_obj, arm_obj)
+            arm_obj = None
+        if arm_obj is None:
+            arm_obj = bridge.rig_to_armature(result.rig, mesh_obj, name=f"{mesh_obj.name}_rig")
+        bridge.motion_to_action(result.rig, result.motion, arm_obj, args.action_name, frame_start=1)
+        if result.vertex_motion is not None:
+            bridge.vertex_motion_to_shape_keys(mesh_obj, result.vertex_motion, f"{args.action_name}_cache",
+                                               frame_start=1, mode=args.shape_keys)
+        bridge.camera_to_blender(result.camera, "AnimaMimic_Camera")
+        scene.frame_start, scene.frame_end = 1, result.motion.n_frames
+        scene.render.fps = max(1, int(round(result.motion.fps)))
+        bpy.ops.wm.save_as_mainfile(filepath=str(tmp / "result.blend"), check_existing=False)
+        exports = {}
+        if not args.no_export:
+            exports = export_all(bpy, str(tmp / "result.glb"), str(tmp / "result.fbx"))
+        t_export = time.perf_counter() - t0
+
+        # --- preview + report -----------------------------------------------------------------
+        import numpy as np
+
+        from animamimic.animamimic_addon import kinematics
+        from animamimic.animamimic_addon.bench.harness import render_frames
+
+        if result.vertex_motion is not None:
+            verts = result.vertex_motion.positions
+        else:
+            verts = kinematics.motion_vertices(result.rig, result.motion, mesh.vertices)
+        ref = result.reference.frames.images
+        ours, _ = render_frames(verts, mesh, result.camera, "cpu")
+        write_preview(tmp, ref, ours)
+        report = {"version": 1, "status": "ok", "mesh": args.mesh or args.object, "frames": args.frames,
+                  "n_frames": int(result.motion.n_frames), "fps": float(result.motion.fps),
+                  "joints": result.rig.n_joints, "stage2_used": result.vertex_motion is not None,
+                  "seconds": dict(result.seconds, export=t_export, wall=time.time() - t_start),
+                  "reports": _jsonable(result.reports), "warnings": result.warnings, "exports": exports,
+                  "config": am.animamimic_addon.config.to_dict(cfg)}
+        (tmp / "report.json").write_text(json.dumps(report, indent=2))
+        finalize_out(tmp, out)
+        for w in result.warnings:
+            print(f"warning: {w}")
+        print(f"[animamimic] done in {time.time() - t_start:.1f} s -> {out}")
+        return 0
+    finally:
+        if tmp.exists():
+            shutil.rmtree(tmp, ignore_errors=True)
+
+
+def _jsonable(obj):
+    import numpy as np
+
+    if isinstance(obj, dict):
+        return {str(k): _jsonable(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_jsonable(v) for v in obj]
+    if isinstance(obj, np.ndarray):
+        return obj.tolist()
+    if isinstance(obj, (np.floating, np.integer)):
+        return obj.item()
+    if isinstance(obj, (str, int, float, bool)) or obj is None:
+        return obj
+    return str(obj)
+
+
+def main(argv=None) -> int:
+    if argv is None:
+        argv = sys.argv[sys.argv.index("--") + 1:] if "--" in sys.argv else sys.argv[1:]
+    args = parse_args(argv)
+    try:
+        rc = run(args)
+    except Exception as e:  # noqa: BLE001
+        from animamimic.animamimic_addon.errors import Cancelled, InputError
+
+        if isinstance(e, InputError):
+            print(f"error: {e}", file=sys.stderr)
+            rc = 2
+        elif isinstance(e, Cancelled):
+            print("cancelled", file=sys.stderr)
+            rc = 3
+        else:
+            if args.debug:
+                traceback.print_exc()
+            print(f"error: internal error: {type(e).__name__}: {e} (run with --debug for a traceback)", file=sys.stderr)
+            rc = 1
+    return rc
+
+
+if __name__ == "__main__":
+    code = main()
+    try:
+        from animamimic.animamimic_addon import job as _job
+
+        _job.stop_all(timeout=30)
+    except Exception:  # noqa: BLE001
+        pass
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(code)
