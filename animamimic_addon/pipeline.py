@@ -8,10 +8,12 @@ from __future__ import annotations
 import os
 import time
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Optional
 
 import numpy as np
 
+from . import checkpoint
 from .config import Config
 from .errors import InputError
 from .records import Camera, Frames, Mesh, Motion, Reference, Rig, VertexMotion
@@ -117,14 +119,24 @@ def run_pipeline(mesh: Mesh, frames: Frames, cfg: Config, *, camera: Camera | No
         camera = default_camera(mesh, cfg, frames)
     frames, camera = working_frames(frames, camera, cfg.render.resolution)
 
+    ck = Path(cache_dir) / "checkpoints" if cache_dir else None
+    mesh_key = checkpoint.content_key(mesh.vertices, mesh.faces)
+
     t0 = time.perf_counter()
     if rig is None:
         if "rig" not in stages:
             raise InputError("rig", "no rig given and the rig stage is off")
         from .rig import make_rig
 
-        step("rig", 0.0)
-        rig = make_rig(mesh, cfg.rig, ctx)
+        path = ck / f"rig-{checkpoint.content_key(mesh_key, cfg.rig, cfg.seed)}.npz" if ck else None
+        if path is not None and path.is_file():
+            rig = checkpoint.load_rig(path)
+            reports["resumed"] = reports.get("resumed", []) + ["rig"]
+        else:
+            step("rig", 0.0)
+            rig = make_rig(mesh, cfg.rig, ctx)
+            if path is not None:
+                checkpoint.save_rig(path, rig)
     rig.validate(mesh.n_vertices)
     seconds["rig"] = time.perf_counter() - t0
 
@@ -136,8 +148,18 @@ def run_pipeline(mesh: Mesh, frames: Frames, cfg: Config, *, camera: Camera | No
     seconds["perceive"] = time.perf_counter() - t0
 
     t0 = time.perf_counter()
-    step("stage1", 0.25)
-    motion, rep1 = stage1_mod.fit_motion(mesh, rig, reference, cfg, ctx)
+    s1_key = checkpoint.content_key(mesh_key, rig.rest, rig.skin_weight, rig.skin_index, reference.tracks,
+                                    reference.masks, camera.K, camera.world_to_cam, cfg.stage1, cfg.render,
+                                    cfg.seed, device)
+    path = ck / f"stage1-{s1_key}.npz" if ck else None
+    if path is not None and path.is_file():
+        motion, rep1 = checkpoint.load_motion(path)
+        reports["resumed"] = reports.get("resumed", []) + ["stage1"]
+    else:
+        step("stage1", 0.25)
+        motion, rep1 = stage1_mod.fit_motion(mesh, rig, reference, cfg, ctx)
+        if path is not None:
+            checkpoint.save_motion(path, motion, rep1)
     reports["stage1"] = rep1
     warnings += list(rep1.get("warnings", []))
     seconds["stage1"] = time.perf_counter() - t0
