@@ -63,3 +63,23 @@ def test_job_cancel_and_result():
     assert j.join(10) and j.cancelled
     with pytest.raises(Cancelled):
         j.result()
+
+
+def test_checkpoint_roundtrip_and_keys(tmp_path):
+    from animamimic_addon import checkpoint
+    from animamimic_addon.records import Motion
+
+    rig, _ = _chain_rig()
+    checkpoint.save_rig(tmp_path / "r.npz", rig)
+    back = checkpoint.load_rig(tmp_path / "r.npz")
+    assert back.names == rig.names and np.array_equal(back.rest, rig.rest) and np.array_equal(back.parents, rig.parents)
+    m = Motion.rest_pose(3, 2, 12.0, names=rig.names)
+    m.translations[1, 1] = [0.1, 0.2, 0.3]
+    checkpoint.save_motion(tmp_path / "m.npz", m, {"loss": [1.0, 0.5]})
+    m2, rep = checkpoint.load_motion(tmp_path / "m.npz")
+    assert np.array_equal(m2.translations, m.translations) and m2.fps == 12.0 and rep["loss"] == [1.0, 0.5]
+    cfg = config.Config()
+    k1 = checkpoint.content_key(rig.rest, cfg.stage1)
+    cfg.stage1.iterations += 1
+    assert checkpoint.content_key(rig.rest, cfg.stage1) != k1
+    assert not list(tmp_path.glob(".*tmp"))
