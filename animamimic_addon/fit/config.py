@@ -17,8 +17,13 @@ class Stage1Config:
     """Joint-motion fit (Adam on per-frame 6D rotations and translations)."""
 
     iterations: int = 300
-    lr: float = 1e-3
+    lr: float = 1e-2  # the paper uses 1e-3; too slow for 300 iterations (benchmarks/RESULTS.md)
     lr_decay: float = 0.1  # final lr = lr * lr_decay (cosine)
     batch_frames: int = 16  # frames per optimisation batch (bounded memory)
     theta_hat_deg: float = 90.0  # joint rotation clip for L_reg
     weights: LossWeights = field(default_factory=LossWeights)
+    warmup: int = 10  # iterations of linear lr warm-up
+    trans_lr_scale: float = 1.0  # translation lr = lr * this * bbox diagonal
+    child_trans_scale: float = 0.0  # extra factor on non-root translations (0 = fixed bone lengths)
+    max_rejects: int = 20  # stop after this many non-finite steps
+    time_budget_s: float = 0.0  # stop early after this many seconds (0 = no limit)

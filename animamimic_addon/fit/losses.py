@@ -1,0 +1,344 @@
+"""Stage-1/2 loss terms: pure tensor functions plus :class:`VertexLoss`, the full weighted loss.
+
+Every data term is defined on per-frame surface vertex positions so stage 2 (FEM) reuses
+exactly the same object as stage 1 (FK + LBS).  Conventions:
+
+* Each pure function returns the mean over frames (``reduction="mean"``) or the per-frame
+  values (``reduction="none"``, shape (T,)); stage 1 sums per-frame values over batches and
+  divides by the clip length, so batched and one-batch losses are identical.
+* Pixel quantities (tracks) are normalised by the longest image side, so a track loss of
+  0.01 is one percent of the image size, independent of resolution.
+* Depth: :func:`normalise_depth` maps depth inside a mask to zero median and unit mean
+  absolute deviation, per frame.  Both the rendered camera-space depth and the reference
+  depth go through it inside :func:`depth_loss`, so the reference may be any per-frame
+  positive affine transform of depth (larger = farther).  A depth plug-in producing
+  disparity must flip its sign (``-disparity`` is close to an affine map of depth over
+  one object's depth range); ``Reference.depth`` should hold ``normalise_depth`` output.
+* ``reg_loss`` works on the per-joint rotation angle theta = |log R| in [0, pi]:
+  ``|| theta - clip(theta, -theta_hat, theta_hat) ||_2`` over the non-root joints of a
+  frame, averaged over frames.  It is exactly zero while every joint stays within theta_hat.
+"""
+from __future__ import annotations
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from ..errors import InputError
+
+
+# --------------------------------------------------------------------------------------------
+# pure terms
+
+
+def _reduce(per_frame: torch.Tensor, reduction: str) -> torch.Tensor:
+    if reduction == "none":
+        return per_frame
+    if reduction == "sum":
+        return per_frame.sum()
+    return per_frame.mean()
+
+
+def rgb_loss(pred_rgb, ref_rgb, mask, reduction="mean"):
+    """Masked mean squared colour error per frame: (T,H,W,3), (T,H,W,3), (T,H,W) weights."""
+    w = mask.to(pred_rgb.dtype)
+    err = ((pred_rgb - ref_rgb) ** 2).mean(-1)
+    per = (w * err).flatten(1).sum(1) / w.flatten(1).sum(1).clamp_min(1e-6)
+    return _reduce(per, reduction)
+
+
+def mask_loss(pred_alpha, ref_mask, reduction="mean"):
+    """Soft-IoU silhouette loss per frame, 1 - sum(a m) / sum(a + m - a m): (T,H,W), (T,H,W)."""
+    a, m = pred_alpha.flatten(1), ref_mask.to(pred_alpha.dtype).flatten(1)
+    inter = (a * m).sum(1)
+    union = (a + m - a * m).sum(1)
+    per = 1.0 - (inter + 1e-6) / (union + 1e-6)
+    return _reduce(per, reduction)
+
+
+def track_loss(pred_xy, ref_xy, vis, image_size: float = 1.0, reduction="mean"):
+    """Visibility-weighted mean Euclidean track error per frame, in units of ``image_size`` px.
+
+    pred_xy, ref_xy: (T, N, 2) pixels; vis: (T, N) weights in [0, 1].  Frames with no
+    visible track contribute zero.
+    """
+    d2 = ((pred_xy - ref_xy) ** 2).sum(-1) / float(image_size) ** 2
+    dist = torch.sqrt(d2 + 1e-12) - 1e-6  # zero (to 1e-6) at the truth, smooth gradient
+    w = vis.to(pred_xy.dtype)
+    per = (w * dist).sum(1) / w.sum(1).clamp_min(1e-6)
+    return _reduce(per, reduction)
+
+
+def normalise_depth(depth, mask, eps: float = 1e-6):
+    """Per-frame depth with zero median and unit mean absolute deviation inside ``mask`` (>0.5)."""
+    m = mask > 0.5
+    d = torch.where(m, depth, torch.full_like(depth, float("nan"))).flatten(1)
+    med = torch.nanmedian(d, dim=1).values
+    med = torch.nan_to_num(med, nan=0.0)
+    shape = (-1,) + (1,) * (depth.dim() - 1)
+    dev = (depth - med.view(shape)).abs() * m
+    scale = dev.flatten(1).sum(1) / m.flatten(1).sum(1).clamp_min(1)
+    return (depth - med.view(shape)) / (scale.view(shape) + eps)
+
+
+def depth_loss(pred_depth, ref_depth, mask, reduction="mean"):
+    """Mean squared error of :func:`normalise_depth`-ed rendered vs reference depth within ``mask``."""
+    m = (mask > 0.5)
+    p = normalise_depth(pred_depth, m.to(pred_depth.dtype))
+    r = normalise_depth(ref_depth.to(pred_depth.dtype), m.to(pred_depth.dtype))
+    w = m.to(pred_depth.dtype)
+    diff = torch.where(m, p - r, torch.zeros_like(p))
+    per = (w * diff ** 2).flatten(1).sum(1) / w.flatten(1).sum(1).clamp_min(1)
+    return _reduce(per, reduction)
+
+
+def smooth_loss(vertices, order: int = 1, scale: float = 1.0, reduction="mean"):
+    """Mean squared ``order``-th finite difference across frames of (T, V, 3) vertices / scale^2.
+
+    ``reduction="none"`` gives one value per difference (T - order values).
+    """
+    d = vertices
+    for _ in range(order):
+        d = d[1:] - d[:-1]
+    if d.shape[0] == 0:
+        return vertices.sum() * 0.0 if reduction != "none" else vertices.new_zeros(0)
+    per = (d ** 2).sum(-1).mean(-1) / float(scale) ** 2
+    return _reduce(per, reduction)
+
+
+def rotation_angle(R: torch.Tensor) -> torch.Tensor:
+    """(..., 3, 3) -> (...) angle in [0, pi] by atan2 (finite gradient away from the identity)."""
+    skew = torch.stack((R[..., 2, 1] - R[..., 1, 2], R[..., 0, 2] - R[..., 2, 0], R[..., 1, 0] - R[..., 0, 1]), -1)
+    s = torch.sqrt((skew ** 2).sum(-1) + 1e-12) / 2
+    c = (R.diagonal(dim1=-2, dim2=-1).sum(-1) - 1) / 2
+    return torch.atan2(s, c)
+
+
+def reg_loss(theta, theta_hat, joint_mask=None, reduction="mean"):
+    """Per frame || theta - clip(theta, -theta_hat, theta_hat) ||_2 over joints: theta (T, J) radians.
+
+    ``joint_mask`` (J,) selects the regularised joints (stage 1: every non-root joint);
+    ``theta_hat`` is a scalar or (J,) limit in radians.
+    """
+    th = torch.as_tensor(theta_hat, dtype=theta.dtype, device=theta.device)
+    excess = theta - torch.maximum(torch.minimum(theta, th), -th)
+    if joint_mask is not None:
+        excess = excess * joint_mask.to(theta.dtype)
+    per = torch.sqrt((excess ** 2).sum(-1) + 1e-12) - 1e-6
+    return _reduce(per.clamp_min(0), reduction)
+
+
+def reg_from_rotations(R, theta_hat, parents, reduction="mean"):
+    """:func:`reg_loss` of (T, J, 3, 3) joint rotations, non-root joints only."""
+    mask = torch.as_tensor(np.asarray(parents) >= 0, device=R.device)
+    return reg_loss(rotation_angle(R), theta_hat, mask, reduction)
+
+
+# --------------------------------------------------------------------------------------------
+# projection
+
+
+def project_pinhole(points, K, world_to_cam):
+    """(..., 3) world points -> pixel xy (..., 2) and camera depth z (...), OpenCV pinhole."""
+    Rw, tw = world_to_cam[:3, :3], world_to_cam[:3, 3]
+    pc = points @ Rw.T + tw
+    z = pc[..., 2]
+    zs = torch.where(z.abs() < 1e-6, torch.full_like(z, 1e-6), z)
+    uv = pc[..., :2] / zs[..., None]
+    xy = uv @ K[:2, :2].T + K[:2, 2]
+    return xy, z
+
+
+def scaled_camera(cam, max_side: int):
+    """The same camera at a longest image side of at most ``max_side`` (intrinsics scaled)."""
+    from ..records import Camera
+
+    s = min(1.0, max_side / max(cam.width, cam.height))
+    if s >= 1.0:
+        return cam
+    w, h = max(8, int(round(cam.width * s))), max(8, int(round(cam.height * s)))
+    K = cam.K.copy()
+    K[0] *= w / cam.width
+    K[1] *= h / cam.height
+    return Camera(K, cam.world_to_cam.copy(), w, h, cam.near, cam.far)
+
+
+def _resize_stack(a: np.ndarray, w: int, h: int) -> np.ndarray:
+    import cv2
+
+    if a.shape[1:3] == (h, w):
+        return np.ascontiguousarray(a, np.float32)
+    return np.stack([cv2.resize(np.asarray(x, np.float32), (w, h), interpolation=cv2.INTER_AREA) for x in a])
+
+
+# --------------------------------------------------------------------------------------------
+# the full loss
+
+
+class VertexLoss:
+    """Full weighted data + smoothness loss on per-frame surface vertices, for stages 1 and 2.
+
+    ``loss(vertices (T', V, 3), frame_index (T',)) -> (total, terms)``: ``frame_index`` are
+    consecutive reference frame indices; ``terms`` holds the unweighted, detached terms
+    (rgb, mask, track, depth, smooth1, smooth2: those with a non-zero weight) and
+    ``total = sum(weight * term)``.  ``context`` leading frames only feed the smoothness
+    terms (batch overlap); ``n_total`` turns the per-call means into this batch's share of
+    the whole-clip mean (data terms / n_total, first differences / (n_total - 1), ...), so
+    summing over batches gives exactly the one-batch loss.
+    """
+
+    def __init__(self, mesh, reference, cam=None, cfg=None, device=None, dtype=torch.float32):
+        from ..config import Config
+
+        self.cfg = cfg if cfg is not None else Config()
+        s1, rcfg = self.cfg.stage1, self.cfg.render
+        self.weights = s1.weights
+        if device is None:
+            from ..pipeline import resolve_device
+
+            device = resolve_device(self.cfg.device)
+        self.device, self.dtype = torch.device(device), dtype
+        self.cam = cam if cam is not None else reference.camera
+        self.diag = max(float(mesh.diagonal()), 1e-9)
+        self.warnings: list = []
+        T = int(reference.masks.shape[0])
+        self.n_frames = T
+        dev, dt = self.device, dtype
+
+        def tt(a, dtype_=dt):
+            return torch.as_tensor(np.asarray(a), device=dev, dtype=dtype_)
+
+        self.faces = tt(mesh.faces, torch.long)
+        self.cam_K, self.cam_w2c = tt(self.cam.K), tt(self.cam.world_to_cam)
+        self.image_size = float(max(self.cam.width, self.cam.height))
+
+        # tracks: sanitise non-finite entries (invisible), reject malformed indices
+        tracks = np.asarray(reference.tracks, np.float32)
+        vis = np.asarray(reference.track_vis, np.float32)
+        self.use_track = self.weights.track > 0 and tracks.size > 0
+        if self.use_track:
+            if tracks.shape[0] != T or vis.shape != tracks.shape[:2]:
+                raise InputError("reference tracks", f"shape {tracks.shape} / visibility {vis.shape} "
+                                 f"does not match {T} frames")
+            face = np.asarray(reference.track_face, np.int64)
+            if face.size and (face.min() < 0 or face.max() >= mesh.n_faces):
+                raise InputError("reference tracks", "track face index out of range of the mesh")
+            bad = ~np.isfinite(tracks).all(-1) | ~np.isfinite(vis)
+            if bad.any():
+                self.warnings.append(f"{int(bad.sum())} non-finite track samples ignored")
+                tracks = np.where(bad[..., None], 0.0, tracks)
+                vis = np.where(bad, 0.0, vis)
+            self.track_face = tt(face, torch.long)
+            self.track_bary = tt(reference.track_bary)
+            self.tracks, self.track_vis = tt(tracks), tt(np.clip(vis, 0, 1))
+
+        # rendered terms at the render resolution
+        self.use_mask = self.weights.mask > 0
+        self.use_depth = self.weights.depth > 0 and reference.depth is not None
+        appearance = mesh.color is not None or (mesh.uv is not None and mesh.texture is not None)
+        self.use_rgb = self.weights.rgb > 0 and appearance
+        if self.weights.rgb > 0 and not appearance:
+            self.warnings.append("the mesh has no colours or texture: the rgb loss is off")
+        self.render_cam = scaled_camera(self.cam, int(rcfg.resolution))
+        if self.use_mask or self.use_rgb or self.use_depth:
+            masks = np.asarray(reference.masks, np.float32)
+            if not np.isfinite(masks).all():
+                raise InputError("reference masks", "contain NaN or infinite values")
+            rw, rh = self.render_cam.width, self.render_cam.height
+            self.masks = tt(np.clip(_resize_stack(masks, rw, rh), 0, 1))
+            if self.use_rgb:
+                imgs = np.asarray(reference.frames.images, np.float32)
+                if imgs.shape[0] != T:
+                    raise InputError("reference frames", f"{imgs.shape[0]} images for {T} masks")
+                self.images = tt(np.clip(np.nan_to_num(_resize_stack(imgs, rw, rh)), 0, 1))
+                self.ref_rgb = self.images * self.masks[..., None]  # object on black
+            if self.use_depth:
+                depth = np.nan_to_num(np.asarray(reference.depth, np.float32))
+                self.ref_depth = tt(_resize_stack(depth, rw, rh))
+            self.color = tt(mesh.color) if mesh.color is not None else None
+            self.uv = tt(mesh.uv) if mesh.uv is not None and mesh.texture is not None else None
+            self.texture = tt(mesh.texture) if self.uv is not None else None
+
+    # ---------------------------------------------------------------------------------------
+    @property
+    def needs_render(self) -> bool:
+        return self.use_mask or self.use_rgb or self.use_depth
+
+    def track_points(self, vertices: torch.Tensor) -> torch.Tensor:
+        """(T, N, 3) tracked surface points: barycentric combinations on the posed mesh."""
+        tri = vertices[:, self.faces[self.track_face]]  # (T, N, 3, 3)
+        return (self.track_bary[None, :, :, None] * tri).sum(-2)
+
+    def project(self, points: torch.Tensor):
+        """World points -> (pixel xy, camera depth) in the reference camera."""
+        try:
+            from ..render import project as render_project
+        except ImportError:
+            render_project = None
+        if render_project is not None:
+            return render_project(points, self.cam)
+        return project_pinhole(points, self.cam_K, self.cam_w2c)
+
+    def render(self, vertices: torch.Tensor) -> dict:
+        """alpha / rgb / depth of posed vertices at the render resolution (only what is needed)."""
+        from ..render import render
+
+        outputs = ["alpha"]
+        if self.use_rgb:
+            outputs.append("rgb")
+        if self.use_depth:
+            outputs.append("depth")
+        kw = {}
+        if self.use_rgb:
+            if self.uv is not None:
+                kw.update(uv=self.uv, texture=self.texture)
+            else:
+                kw.update(color=self.color)
+        return render(vertices, self.faces, self.render_cam, outputs=tuple(outputs), cfg=self.cfg.render, **kw)
+
+    def __call__(self, vertices: torch.Tensor, frame_index, context: int = 0, n_total: int | None = None,
+                 render_terms: bool = True):
+        """(total, terms) for vertices (T', V, 3) of consecutive frames ``frame_index`` (T',)."""
+        w = self.weights
+        idx = torch.as_tensor(frame_index, device=self.device, dtype=torch.long).reshape(-1)
+        Tb = int(vertices.shape[0])
+        if idx.numel() != Tb:
+            raise ValueError(f"{Tb} vertex frames but {idx.numel()} frame indices")
+        context = int(context)
+        data_v, data_i = vertices[context:], idx[context:]
+        nd = int(data_i.numel())
+        total = vertices.new_zeros(())
+        terms: dict = {}
+
+        def add(name, weight, per_frame, k=0):
+            nonlocal total
+            n = (int(n_total) - k) if n_total is not None else int(per_frame.numel())
+            value = per_frame.sum() / float(max(1, n))
+            terms[name] = value.detach()
+            total = total + weight * value
+
+        if nd > 0 and self.use_track:
+            xy, _ = self.project(self.track_points(data_v))
+            add("track", w.track, track_loss(xy, self.tracks[data_i], self.track_vis[data_i], self.image_size,
+                                             reduction="none"))
+        if nd > 0 and self.needs_render and render_terms:
+            out = self.render(data_v)
+            m = self.masks[data_i]
+            if self.use_mask:
+                add("mask", w.mask, mask_loss(out["alpha"], m, reduction="none"))
+            if self.use_rgb:
+                union = torch.maximum(m, out["alpha"].detach())
+                add("rgb", w.rgb, rgb_loss(out["rgb"], self.ref_rgb[data_i], union, reduction="none"))
+            if self.use_depth:
+                both = m * (out["alpha"].detach() > 0.5)
+                add("depth", w.depth, depth_loss(out["depth"], self.ref_depth[data_i], both, reduction="none"))
+        # smoothness: differences whose last frame is a data frame (each counted once over batches)
+        for k, wk, name in ((1, w.smooth1, "smooth1"), (2, w.smooth2, "smooth2")):
+            if wk <= 0:
+                continue
+            per = smooth_loss(vertices, k, self.diag, reduction="none")  # per difference ending at frame j+k
+            start = max(0, context - k)
+            add(name, wk, per[start:], k)
+        if not terms:
+            total = vertices.sum() * 0.0
+        return total, terms

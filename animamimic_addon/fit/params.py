@@ -1,0 +1,129 @@
+"""Stage-1 parameters: per frame t and joint j a 6D rotation and a translation (rest-local frame).
+
+The pose convention is the one of :mod:`animamimic_addon.records`: joint j's posed local
+transform is ``rest_local[j] @ [R[t, j] | T[t, j]]`` (a Blender pose bone's matrix_basis),
+so identity rotations and zero translations give the rest pose.  The root's translation is
+expressed in the root's rest frame, which for a root is the world frame rotated by its rest
+orientation: root motion is therefore part of the same parameter set.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from .. import kinematics as kin
+from ..records import Motion, Rig
+
+
+@dataclass
+class JointParams:
+    """Optimisable motion: ``rot6d`` (T, J, 6) and ``trans`` (T, J, 3) torch Parameters."""
+
+    rot6d: torch.nn.Parameter
+    trans: torch.nn.Parameter
+
+    @property
+    def n_frames(self) -> int:
+        return int(self.rot6d.shape[0])
+
+    @property
+    def n_joints(self) -> int:
+        return int(self.rot6d.shape[1])
+
+    def rotations(self, frames=None) -> torch.Tensor:
+        """(T', J, 3, 3) rotation matrices, optionally for a slice/index of frames."""
+        d6 = self.rot6d if frames is None else self.rot6d[frames]
+        return kin.rotation_6d_to_matrix(d6)
+
+    def translations(self, frames=None) -> torch.Tensor:
+        """(T', J, 3) translations, optionally for a slice/index of frames."""
+        return self.trans if frames is None else self.trans[frames]
+
+    def parameters(self) -> list:
+        return [self.rot6d, self.trans]
+
+    def state(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """Detached copies (for best-so-far snapshots)."""
+        return self.rot6d.detach().clone(), self.trans.detach().clone()
+
+    def load_state(self, state) -> None:
+        with torch.no_grad():
+            self.rot6d.copy_(state[0])
+            self.trans.copy_(state[1])
+
+
+def init_params(n_frames: int, n_joints: int, device="cpu", dtype=torch.float32) -> JointParams:
+    """Rest pose for every frame: identity 6D rotations, zero translations."""
+    if n_frames < 1 or n_joints < 1:
+        raise ValueError(f"need at least one frame and one joint, got T={n_frames}, J={n_joints}")
+    eye6 = torch.tensor([1.0, 0.0, 0.0, 0.0, 1.0, 0.0], dtype=dtype, device=device)
+    rot6d = eye6.expand(n_frames, n_joints, 6).clone()
+    trans = torch.zeros(n_frames, n_joints, 3, dtype=dtype, device=device)
+    return JointParams(torch.nn.Parameter(rot6d), torch.nn.Parameter(trans))
+
+
+def params_from_motion(motion: Motion, device="cpu", dtype=torch.float32, rig: Rig | None = None,
+                       n_frames: int | None = None) -> JointParams:
+    """Parameters that reproduce ``motion`` (warm start); joint order mapped onto ``rig`` by name.
+
+    With ``n_frames`` the motion is resampled by nearest frame (or padded with its last frame).
+    Joints of ``rig`` that the motion does not name start at the rest pose.
+    """
+    R = np.asarray(motion.rotations, np.float32)
+    T = np.asarray(motion.translations, np.float32)
+    if rig is not None and motion.names is not None and list(motion.names) != list(rig.names):
+        idx = {n: i for i, n in enumerate(motion.names)}
+        R2 = np.broadcast_to(np.eye(3, dtype=np.float32), (R.shape[0], rig.n_joints, 3, 3)).copy()
+        T2 = np.zeros((R.shape[0], rig.n_joints, 3), np.float32)
+        for j, n in enumerate(rig.names):
+            if n in idx:
+                R2[:, j], T2[:, j] = R[:, idx[n]], T[:, idx[n]]
+        R, T = R2, T2
+    elif rig is not None and R.shape[1] != rig.n_joints:
+        raise ValueError(f"motion has {R.shape[1]} joints, rig has {rig.n_joints} and no names to map them")
+    if n_frames is not None and n_frames != R.shape[0]:
+        src = np.minimum(np.arange(n_frames), R.shape[0] - 1)
+        R, T = R[src], T[src]
+    Rt = torch.as_tensor(R, dtype=dtype, device=device)
+    d6 = kin.matrix_to_rotation_6d(Rt)
+    return JointParams(torch.nn.Parameter(d6.clone()),
+                       torch.nn.Parameter(torch.as_tensor(T, dtype=dtype, device=device).clone()))
+
+
+def motion_from_params(params: JointParams, fps: float, names=None, name: str = "AnimaMimic") -> Motion:
+    """records.Motion (numpy float32, orthonormal rotations) from the current parameters."""
+    with torch.no_grad():
+        R = params.rotations().detach().cpu().numpy()
+        t = params.trans.detach().cpu().numpy()
+    return Motion(float(fps), R, t, names=None if names is None else list(names), name=name)
+
+
+class RigModel:
+    """A rig's constant tensors on one device: ``vertices(R, t)`` = FK + LBS of the rest mesh."""
+
+    def __init__(self, rig: Rig, rest_vertices: np.ndarray, device="cpu", dtype=torch.float32):
+        self.parents = [int(p) for p in rig.parents]
+        self.rest = torch.as_tensor(rig.rest, device=device, dtype=dtype)
+        self.rest_local = torch.as_tensor(rig.rest_local(), device=device, dtype=dtype)
+        self.rest_inv = torch.linalg.inv(self.rest)
+        self.verts = torch.as_tensor(rest_vertices, device=device, dtype=dtype)
+        self.weights = torch.as_tensor(rig.dense_weights(len(rest_vertices)), device=device, dtype=dtype)  # (V, J)
+        self.n_joints = rig.n_joints
+
+    def globals(self, R: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
+        """(..., J, 4, 4) posed global joint frames."""
+        return kin.forward_kinematics(self.parents, self.rest_local, R, t)
+
+    def vertices(self, R: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
+        """(..., V, 3) posed vertices for (..., J, 3, 3) rotations and (..., J, 3) translations."""
+        M = self.globals(R, t) @ self.rest_inv  # (..., J, 4, 4) skinning matrices
+        return blend_vertices(self.verts, self.weights, M)
+
+
+def blend_vertices(verts: torch.Tensor, weights: torch.Tensor, mats: torch.Tensor) -> torch.Tensor:
+    """LBS with dense weights: (V, 3), (V, J), (..., J, 4, 4) -> (..., V, 3) (one matmul)."""
+    A = mats[..., :3, :].flatten(-2)  # (..., J, 12)
+    blended = (weights @ A).unflatten(-1, (3, 4))  # (..., V, 3, 4)
+    return (blended[..., :3] @ verts[..., None])[..., 0] + blended[..., 3]

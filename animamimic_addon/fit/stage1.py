@@ -1,0 +1,186 @@
+"""Stage 1: fit per-frame joint motion (6D rotation + translation per joint) to the reference.
+
+One Adam step per iteration over every frame: frames are processed in batches of
+``cfg.stage1.batch_frames`` whose gradients accumulate (bounded memory, any clip length).
+Each batch also evaluates the two frames before it ("context"), which feed only the
+smoothness terms, so every first/second difference is counted exactly once and the
+batched loss and gradient equal the one-batch ones.
+
+Schedule (see Stage1Config): linear warm-up over ``warmup`` iterations, then cosine decay
+to ``lr * lr_decay``.  Rotations use ``lr``; translations ``lr * trans_lr_scale * d`` with
+d the rest mesh's bbox diagonal (so the schedule is unit-free), non-root translations a
+further ``child_trans_scale`` (0 freezes bone lengths).  A step whose loss or gradient is
+not finite is rejected, the learning rate halved and a warning reported.  The best
+parameters seen (lowest total loss) are returned.
+"""
+from __future__ import annotations
+
+import math
+import time
+
+import numpy as np
+import torch
+
+from ..errors import InputError
+from ..records import Mesh, Motion, Reference, Rig
+from .losses import VertexLoss, reg_from_rotations
+from .params import JointParams, RigModel, init_params, motion_from_params, params_from_motion
+
+
+def lr_factor(it: int, total: int, warmup: int, decay: float) -> float:
+    """Multiplier of the base lr at iteration ``it``: linear warm-up then cosine to ``decay``."""
+    if warmup > 0 and it < warmup:
+        return (it + 1) / (warmup + 1)
+    span = max(1, total - warmup - 1)
+    p = min(1.0, max(0.0, (it - warmup) / span))
+    return decay + (1.0 - decay) * 0.5 * (1.0 + math.cos(math.pi * p))
+
+
+def frame_batches(n_frames: int, batch: int, overlap: int = 2) -> list:
+    """[(start, end, context)]: data frames [start, end), ``context`` frames before start."""
+    batch = max(1, int(batch)) if batch > 0 else n_frames
+    return [(s, min(n_frames, s + batch), min(overlap, s)) for s in range(0, n_frames, batch)]
+
+
+def _grads_finite(params) -> bool:
+    return all(p.grad is None or bool(torch.isfinite(p.grad).all()) for p in params)
+
+
+def _check_inputs(mesh: Mesh, rig: Rig, reference: Reference):
+    try:
+        rig.validate(mesh.n_vertices)
+    except ValueError as e:
+        raise InputError("rig", str(e)) from None
+    if not np.isfinite(mesh.vertices).all():
+        raise InputError("mesh", "vertex positions contain NaN or infinite values")
+    T = int(reference.masks.shape[0])
+    if T < 1:
+        raise InputError("reference", "no frames")
+    return T
+
+
+def evaluate(model: RigModel, params: JointParams, loss_fn: VertexLoss, parents, theta_hat: float,
+             w_reg: float, batches, n_frames: int, backward: bool, ctx=None):
+    """Total loss and unweighted terms over all batches; accumulates gradients when ``backward``."""
+    total, terms = 0.0, {}
+    for s, e, c in batches:
+        if ctx is not None and hasattr(ctx, "check_cancel"):
+            ctx.check_cancel()
+        sl = slice(s - c, e)
+        with torch.set_grad_enabled(backward):
+            R, t = params.rotations(sl), params.translations(sl)
+            verts = model.vertices(R, t)
+            loss, bt = loss_fn(verts, torch.arange(s - c, e), context=c, n_total=n_frames)
+            if w_reg > 0:
+                reg = reg_from_rotations(R[c:], theta_hat, parents, reduction="sum") / n_frames
+                bt["reg"] = reg.detach()
+                loss = loss + w_reg * reg
+        if backward:
+            loss.backward()
+        total += float(loss.detach())
+        for k, v in bt.items():
+            terms[k] = terms.get(k, 0.0) + float(v)
+    return total, terms
+
+
+def fit_motion(mesh: Mesh, rig: Rig, reference: Reference, cfg=None, ctx=None, init: Motion | None = None,
+               loss_fn: VertexLoss | None = None):
+    """Fit a records.Motion driving ``rig`` so the skinned ``mesh`` matches ``reference`` in its camera.
+
+    Returns (motion, report) with report keys: iterations, seconds, seconds_per_iteration,
+    device, final (unweighted terms of the returned motion), loss (its total), loss_curve,
+    best_iteration, batches, warnings.
+    """
+    from ..config import Config
+    from ..pipeline import resolve_device
+
+    cfg = cfg if cfg is not None else Config()
+    s1 = cfg.stage1
+    T = _check_inputs(mesh, rig, reference)
+    device = resolve_device(cfg.device)
+    torch.manual_seed(cfg.seed)
+    t_start = time.perf_counter()
+    warnings: list = []
+    if loss_fn is None:
+        loss_fn = VertexLoss(mesh, reference, reference.camera, cfg, device=device)
+    warnings += list(loss_fn.warnings)
+    model = RigModel(rig, mesh.vertices, device)
+    if init is not None:
+        params = params_from_motion(init, device, rig=rig, n_frames=T)
+    else:
+        params = init_params(T, rig.n_joints, device)
+
+    diag = max(mesh.diagonal(), 1e-9)
+    lr = float(s1.lr)
+    root = torch.as_tensor(rig.parents < 0, device=device)
+    child_scale = torch.where(root, 1.0, float(s1.child_trans_scale)).to(params.trans.dtype)[None, :, None]
+    groups = [{"params": [params.rot6d], "lr": lr, "base": lr},
+              {"params": [params.trans], "lr": lr * s1.trans_lr_scale * diag, "base": lr * s1.trans_lr_scale * diag}]
+    opt = torch.optim.Adam(groups, betas=(0.9, 0.99))
+    batches = frame_batches(T, s1.batch_frames)
+    theta_hat = math.radians(s1.theta_hat_deg)
+    w_reg = float(s1.weights.reg)
+    n_it = max(0, int(s1.iterations))
+    curve, best = [], (math.inf, params.state(), -1, {})
+    lr_scale, rejects = 1.0, 0
+    it = 0
+    for it in range(n_it):
+        if s1.time_budget_s > 0 and time.perf_counter() - t_start > s1.time_budget_s:
+            warnings.append(f"stage 1 stopped at iteration {it}/{n_it}: time budget of {s1.time_budget_s:g} s spent")
+            break
+        f = lr_factor(it, n_it, s1.warmup, s1.lr_decay) * lr_scale
+        for g in opt.param_groups:
+            g["lr"] = g["base"] * f
+        opt.zero_grad(set_to_none=True)
+        total, terms = evaluate(model, params, loss_fn, rig.parents, theta_hat, w_reg, batches, T, True, ctx)
+        if params.trans.grad is not None:
+            params.trans.grad.mul_(child_scale)
+        ok = math.isfinite(total) and _grads_finite(params.parameters())
+        if not ok:
+            rejects += 1
+            lr_scale *= 0.5
+            warnings.append(f"stage 1 iteration {it}: non-finite loss or gradient, step rejected, lr halved")
+            opt.zero_grad(set_to_none=True)
+            params.load_state(best[1])  # back to the last good parameters
+            if rejects >= s1.max_rejects:
+                warnings.append(f"stage 1 stopped after {rejects} rejected steps")
+                break
+        else:
+            if total < best[0]:
+                best = (total, params.state(), it, terms)
+            opt.step()
+        curve.append(total if math.isfinite(total) else None)
+        if ctx is not None:
+            ctx.progress("stage1", it + 1, n_it, loss=total if math.isfinite(total) else None,
+                         losses={k: float(v) for k, v in terms.items()})
+    iterations = len(curve)
+    # the parameters after the last step have not been evaluated yet
+    final_total, final_terms = evaluate(model, params, loss_fn, rig.parents, theta_hat, w_reg, batches, T, False, ctx)
+    if not (math.isfinite(final_total) and final_total <= best[0]):
+        if math.isfinite(best[0]):
+            params.load_state(best[1])
+            final_total, final_terms = best[0], best[3]
+    else:
+        best = (final_total, None, iterations, final_terms)
+    motion = motion_from_params(params, reference.frames.fps or cfg.fps or 24.0, names=rig.names)
+    seconds = time.perf_counter() - t_start
+    report = {
+        "iterations": iterations,
+        "seconds": seconds,
+        "seconds_per_iteration": seconds / max(1, iterations + 1),
+        "device": str(device),
+        "n_frames": T,
+        "batches": len(batches),
+        "loss": float(final_total),
+        "final": {k: float(v) for k, v in final_terms.items()},
+        "loss_curve": curve,
+        "best_iteration": int(best[2]),
+        "rejected_steps": rejects,
+        "warnings": warnings,
+    }
+    return motion, report
+
+
+def fit_job(ctx, mesh, rig, reference, cfg=None, init=None):
+    """Job-function form (``Job(fit_job, mesh, rig, reference, cfg).start()``)."""
+    return fit_motion(mesh, rig, reference, cfg, ctx=ctx, init=init)

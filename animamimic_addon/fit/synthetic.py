@@ -1,0 +1,155 @@
+"""Synthetic ground truth for stage-1 tests and benchmarks: a bent, skinned cylinder.
+
+``cylinder_scene`` builds a coloured cylinder along +Z with a chain of joints, a known
+motion that bends it (and moves the root), a camera looking at it and the Reference a
+perfect perception front-end would give: tracks = projections of surface points of the
+true posed mesh (visible when facing the camera), masks/images/depth rendered with the
+engine renderer when it is available (``render=True``).
+"""
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from .. import kinematics as kin
+from ..records import Camera, Frames, Mesh, Motion, Reference, Rig
+
+
+def look_at(eye, target, width: int, height: int, fov_deg: float = 40.0, up=(0.0, 0.0, 1.0)) -> Camera:
+    """OpenCV camera at ``eye`` looking at ``target`` (world Z up), square pixels, centred."""
+    eye, target, up = (np.asarray(v, np.float64) for v in (eye, target, up))
+    f = target - eye
+    f /= np.linalg.norm(f)
+    r = np.cross(f, up)
+    r /= np.linalg.norm(r)
+    d = np.cross(f, r)
+    w2c = np.eye(4)
+    w2c[:3, :3] = np.stack([r, d, f])
+    w2c[:3, 3] = -w2c[:3, :3] @ eye
+    fpx = 0.5 * max(width, height) / np.tan(np.radians(fov_deg) / 2)
+    K = np.array([[fpx, 0, width / 2], [0, fpx, height / 2], [0, 0, 1]])
+    return Camera(K, w2c, width, height, 0.01, 100.0)
+
+
+def cylinder_mesh(length=1.0, radius=0.12, rings=17, segments=16) -> Mesh:
+    """Capped cylinder along +Z from 0 to ``length`` with per-corner colours (bands x sectors)."""
+    z = np.linspace(0, length, rings)
+    a = np.linspace(0, 2 * np.pi, segments, endpoint=False)
+    ring = np.stack([radius * np.cos(a), radius * np.sin(a)], 1)
+    verts = [np.concatenate([ring, np.full((segments, 1), zi)], 1) for zi in z]
+    verts = np.concatenate(verts + [np.array([[0, 0, 0.0], [0, 0, length]])], 0)
+    faces = []
+    for i in range(rings - 1):
+        for k in range(segments):
+            a0, a1 = i * segments + k, i * segments + (k + 1) % segments
+            b0, b1 = a0 + segments, a1 + segments
+            faces += [[a0, a1, b1], [a0, b1, b0]]
+    bottom, top = rings * segments, rings * segments + 1
+    for k in range(segments):
+        faces.append([bottom, (k + 1) % segments, k])
+        t0 = (rings - 1) * segments
+        faces.append([top, t0 + k, t0 + (k + 1) % segments])
+    faces = np.array(faces, np.int64)
+    # colour per face: checker of height bands and angular sectors, shared by its corners
+    cent = verts[faces].mean(1)
+    band = np.floor(cent[:, 2] / length * 6).astype(int)
+    sector = np.floor((np.arctan2(cent[:, 1], cent[:, 0]) + np.pi) / (2 * np.pi) * 6).astype(int)
+    palette = np.array([[0.9, 0.2, 0.2], [0.2, 0.8, 0.3], [0.2, 0.3, 0.9], [0.9, 0.8, 0.2], [0.8, 0.3, 0.8],
+                        [0.2, 0.8, 0.8]], np.float32)
+    col = palette[(band + 2 * sector) % 6] * (0.6 + 0.4 * ((band + sector) % 2))[:, None]
+    color = np.repeat(col[:, None], 3, 1)
+    return Mesh(verts.astype(np.float32), faces, color=color, name="cylinder")
+
+
+def chain_rig(mesh: Mesh, n_joints=4, length=1.0) -> Rig:
+    """A chain of joints along +Z with smooth (Gaussian-blended) skin weights, top 4."""
+    zj = np.linspace(0, length, n_joints + 1)[:-1]
+    rest = np.tile(np.eye(4, dtype=np.float32), (n_joints, 1, 1))
+    rest[:, 2, 3] = zj
+    seg = length / n_joints
+    centre = zj + seg / 2
+    d = mesh.vertices[:, 2:3] - centre[None]
+    w = np.exp(-0.5 * (d / (0.45 * seg)) ** 2)
+    k = min(4, n_joints)
+    idx = np.argsort(-w, 1)[:, :k]
+    ww = np.take_along_axis(w, idx, 1)
+    ww /= ww.sum(1, keepdims=True)
+    tails = rest[:, :3, 3] + np.array([0, 0, seg], np.float32)
+    return Rig([f"j{i}" for i in range(n_joints)], np.arange(n_joints) - 1, rest, idx, ww.astype(np.float32),
+               tails=tails, meta={"source": "synthetic"})
+
+
+def bend_motion(n_frames: int, n_joints: int, amplitude_deg=35.0, root_shift=0.15, fps=24.0, seed=0) -> Motion:
+    """Smooth bending (each joint about X/Y with phase offsets) plus a root translation and twist."""
+    rng = np.random.default_rng(seed)
+    t = np.linspace(0, 1, n_frames)[:, None]
+    phase = rng.uniform(0, 2 * np.pi, (1, n_joints, 3))
+    amp = np.radians(amplitude_deg) * np.array([1.0, 0.7, 0.3])[None, None]
+    aa = amp * np.sin(2 * np.pi * t[..., None] + phase) * np.minimum(1, 4 * t[..., None])  # starts near rest
+    aa[:, 0] *= 0.5
+    R = kin.axis_angle_to_matrix(torch.as_tensor(aa, dtype=torch.float32)).numpy()
+    T = np.zeros((n_frames, n_joints, 3), np.float32)
+    T[:, 0, 0] = root_shift * np.sin(np.pi * t[:, 0])
+    T[:, 0, 1] = 0.5 * root_shift * (1 - np.cos(np.pi * t[:, 0]))
+    return Motion(fps, R, T, names=[f"j{i}" for i in range(n_joints)], name="truth")
+
+
+def sample_surface(mesh: Mesh, n: int, seed=0):
+    """(face (n,), bary (n, 3)): area-weighted random surface points."""
+    rng = np.random.default_rng(seed)
+    tri = mesh.vertices[mesh.faces]
+    area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
+    face = rng.choice(len(area), size=n, p=area / area.sum())
+    u, v = rng.random(n), rng.random(n)
+    flip = u + v > 1
+    u[flip], v[flip] = 1 - u[flip], 1 - v[flip]
+    return face.astype(np.int64), np.stack([1 - u - v, u, v], 1).astype(np.float32)
+
+
+def project_np(points: np.ndarray, cam: Camera):
+    """numpy pinhole projection: (..., 3) -> xy (..., 2), depth (...)."""
+    pc = points @ cam.world_to_cam[:3, :3].T + cam.world_to_cam[:3, 3]
+    xy = pc[..., :2] / pc[..., 2:3] @ cam.K[:2, :2].T + cam.K[:2, 2]
+    return xy.astype(np.float32), pc[..., 2].astype(np.float32)
+
+
+def reference_from_vertices(mesh: Mesh, verts: np.ndarray, cam: Camera, n_tracks=200, fps=24.0, render=True,
+                            render_cfg=None, seed=0, with_depth=False) -> Reference:
+    """Perfect-perception Reference for posed vertices (T, V, 3) seen by ``cam``."""
+    T = verts.shape[0]
+    face, bary = sample_surface(mesh, n_tracks, seed)
+    tri = verts[:, mesh.faces[face]]  # (T, N, 3, 3)
+    pts = (bary[None, :, :, None] * tri).sum(2)
+    xy, _ = project_np(pts, cam)
+    n = np.cross(tri[:, :, 1] - tri[:, :, 0], tri[:, :, 2] - tri[:, :, 0])
+    view = pts - cam.position[None, None]
+    vis = ((n * view).sum(-1) < 0).astype(np.float32)  # front-facing (convex-ish shapes)
+    H, W = cam.height, cam.width
+    images = np.zeros((T, H, W, 3), np.float32)
+    masks = np.zeros((T, H, W), np.float32)
+    depth = None
+    if render:
+        from ..render import render as render_fn
+        from ..render.config import RenderConfig
+
+        out = render_fn(torch.as_tensor(verts), torch.as_tensor(mesh.faces), cam,
+                        color=torch.as_tensor(mesh.color), outputs=("alpha", "rgb", "depth"),
+                        cfg=render_cfg or RenderConfig())
+        masks = out["alpha"].detach().numpy().astype(np.float32)
+        images = out["rgb"].detach().numpy().astype(np.float32)
+        if with_depth:
+            depth = out["depth"].detach().numpy().astype(np.float32)
+    frames = Frames(images, fps, [])
+    return Reference(frames, cam, masks, face, bary, xy, vis, depth)
+
+
+def cylinder_scene(n_frames=12, n_joints=4, size=64, n_tracks=200, render=True, seed=0, amplitude_deg=35.0,
+                   render_cfg=None, with_depth=False):
+    """(mesh, rig, true motion, true vertices (T,V,3), reference) of a bending cylinder."""
+    mesh = cylinder_mesh()
+    rig = chain_rig(mesh, n_joints)
+    motion = bend_motion(n_frames, n_joints, amplitude_deg, seed=seed)
+    verts = kin.motion_vertices(rig, motion, mesh.vertices)
+    cam = look_at((0.3, -3.2, 0.9), (0, 0, 0.45), size, size, fov_deg=35.0)
+    ref = reference_from_vertices(mesh, verts, cam, n_tracks, motion.fps, render, render_cfg, seed, with_depth)
+    return mesh, rig, motion, verts, ref

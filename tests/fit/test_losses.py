@@ -1,0 +1,128 @@
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from animamimic_addon import kinematics as kin
+from animamimic_addon.config import Config
+from animamimic_addon.fit import losses as L
+from animamimic_addon.fit import synthetic as syn
+from animamimic_addon.fit.params import (RigModel, blend_vertices, init_params, motion_from_params,
+                                         params_from_motion)
+
+
+def test_params_roundtrip_and_rest():
+    mesh = syn.cylinder_mesh()
+    rig = syn.chain_rig(mesh, 4)
+    motion = syn.bend_motion(5, 4)
+    p = params_from_motion(motion)
+    m2 = motion_from_params(p, motion.fps, rig.names)
+    assert np.allclose(m2.rotations, motion.rotations, atol=1e-5)
+    assert np.allclose(m2.translations, motion.translations)
+    assert m2.names == rig.names and m2.fps == motion.fps
+    rest = init_params(3, 4)
+    model = RigModel(rig, mesh.vertices)
+    v = model.vertices(rest.rotations(), rest.translations())
+    assert torch.allclose(v, torch.as_tensor(mesh.vertices).expand(3, -1, -1), atol=1e-5)
+    # dense-weight LBS agrees with the shared top-k kinematics
+    ref = kin.pose_vertices(rig, p.rotations().detach(), p.trans.detach(), torch.as_tensor(mesh.vertices))
+    assert torch.allclose(model.vertices(p.rotations(), p.trans).detach(), ref, atol=1e-5)
+
+
+def test_params_map_joints_by_name():
+    mesh = syn.cylinder_mesh()
+    rig = syn.chain_rig(mesh, 3)
+    motion = syn.bend_motion(4, 3)
+    shuffled = type(motion)(motion.fps, motion.rotations[:, ::-1], motion.translations[:, ::-1],
+                            names=motion.names[::-1])
+    p = params_from_motion(shuffled, rig=rig, n_frames=6)
+    assert p.n_frames == 6
+    assert np.allclose(p.rotations()[:4].detach().numpy(), motion.rotations, atol=1e-5)
+    assert np.allclose(p.rotations()[5].detach().numpy(), motion.rotations[3], atol=1e-5)  # padded
+
+
+def test_blend_vertices_identity():
+    v = torch.randn(7, 3)
+    w = torch.softmax(torch.randn(7, 2), -1)
+    M = torch.eye(4).expand(3, 2, 4, 4)
+    assert torch.allclose(blend_vertices(v, w, M), v.expand(3, -1, -1), atol=1e-6)
+
+
+def test_pure_terms_zero_at_truth_positive_elsewhere():
+    g = torch.Generator().manual_seed(0)
+    mask = (torch.rand(2, 8, 8, generator=g) > 0.5).float()
+    rgb = torch.rand(2, 8, 8, 3, generator=g)
+    depth = torch.rand(2, 8, 8, generator=g) + 2
+    xy = torch.rand(2, 5, 2, generator=g) * 64
+    vis = torch.ones(2, 5)
+    assert L.rgb_loss(rgb, rgb, mask) < 1e-9 and L.rgb_loss(rgb + 0.1, rgb, mask) > 1e-3
+    assert L.mask_loss(mask, mask) < 1e-6 and L.mask_loss(mask.roll(2, -1), mask) > 0.1
+    assert L.track_loss(xy, xy, vis, 64) < 1e-5 and L.track_loss(xy + 1, xy, vis, 64) > 1e-2
+    assert math.isclose(float(L.track_loss(xy + torch.tensor([3.0, 4.0]), xy, vis, 100)), 0.05, rel_tol=1e-3)
+    # invisible tracks do not count
+    assert L.track_loss(xy + 5, xy, torch.zeros(2, 5), 64) < 1e-6
+    assert L.depth_loss(depth, depth, mask) < 1e-9 and L.depth_loss(depth ** 3, depth, mask) > 1e-4
+    # depth is compared after per-frame normalisation: positive affine maps of the reference are free
+    assert L.depth_loss(depth, 3 * depth + 1, mask) < 1e-8
+    assert L.depth_loss(depth, -depth, mask) > 1.0
+
+
+def test_smooth_and_reg():
+    v = torch.randn(1, 10, 3).expand(5, -1, -1)
+    assert L.smooth_loss(v, 1) == 0 and L.smooth_loss(v, 2) == 0
+    lin = v + torch.arange(5.0)[:, None, None] * torch.tensor([0.1, 0, 0])
+    assert L.smooth_loss(lin, 1) > 0 and L.smooth_loss(lin, 2) < 1e-10
+    assert math.isclose(float(L.smooth_loss(lin, 1, scale=0.1)), 1.0, rel_tol=1e-5)
+    parents = np.array([-1, 0, 1])
+    aa = torch.zeros(4, 3, 3)
+    aa[:, 0, 2] = 3.0  # root beyond the clip: not regularised
+    aa[:, 1, 0] = 1.2  # within 90 degrees
+    R = kin.axis_angle_to_matrix(aa)
+    R.requires_grad_(True)
+    reg = L.reg_from_rotations(R, math.radians(90), parents)
+    assert reg < 1e-5
+    reg.backward()
+    assert torch.isfinite(R.grad).all()
+    aa[:, 2, 1] = 2.0
+    reg2 = L.reg_from_rotations(kin.axis_angle_to_matrix(aa), math.radians(90), parents)
+    assert math.isclose(float(reg2), 2.0 - math.pi / 2, rel_tol=1e-3)
+    ang = L.rotation_angle(kin.axis_angle_to_matrix(torch.tensor([[0.3, 0, 0], [0, 2.5, 0]])))
+    assert torch.allclose(ang, torch.tensor([0.3, 2.5]), atol=1e-5)
+
+
+def _track_cfg():
+    cfg = Config(device="cpu")
+    cfg.stage1.weights.rgb = 0.0
+    cfg.stage1.weights.mask = 0.0
+    return cfg
+
+
+def test_vertex_loss_batches_sum_to_one_batch():
+    mesh, rig, motion, verts, ref = syn.cylinder_scene(9, 4, 48, n_tracks=60, render=False)
+    loss = L.VertexLoss(mesh, ref, None, _track_cfg(), device="cpu")
+    v = torch.as_tensor(verts) + 0.01 * torch.randn(verts.shape, generator=torch.Generator().manual_seed(1))
+    v.requires_grad_(True)
+    full, terms = loss(v, torch.arange(9), n_total=9)
+    assert terms["track"] > 0 and terms["smooth1"] > 0 and terms["smooth2"] > 0
+    (gfull,) = torch.autograd.grad(full, v)
+    parts, grad = 0.0, torch.zeros_like(v)
+    for s, e in ((0, 4), (4, 8), (8, 9)):
+        c = min(2, s)
+        part, _ = loss(v[s - c:e], torch.arange(s - c, e), context=c, n_total=9)
+        (g,) = torch.autograd.grad(part, v)
+        parts, grad = parts + part, grad + g
+    assert torch.allclose(parts, full, rtol=1e-5)
+    assert torch.allclose(grad, gfull, atol=1e-7, rtol=1e-4)
+    # the track term is zero at the true vertices
+    _, t0 = loss(torch.as_tensor(verts), torch.arange(9))
+    assert t0["track"] < 1e-5
+
+
+def test_vertex_loss_sanitises_nan_tracks():
+    mesh, rig, motion, verts, ref = syn.cylinder_scene(4, 3, 32, n_tracks=20, render=False)
+    ref.tracks[1, 3] = np.nan
+    loss = L.VertexLoss(mesh, ref, None, _track_cfg(), device="cpu")
+    assert loss.warnings and "non-finite" in loss.warnings[0]
+    total, _ = loss(torch.as_tensor(verts), torch.arange(4))
+    assert torch.isfinite(total)

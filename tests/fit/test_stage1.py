@@ -1,0 +1,155 @@
+import threading
+import time
+
+import numpy as np
+import pytest
+import torch
+
+from animamimic_addon import kinematics as kin
+from animamimic_addon.config import Config
+from animamimic_addon.errors import Cancelled, InputError
+from animamimic_addon.fit import stage1 as S
+from animamimic_addon.fit import synthetic as syn
+from animamimic_addon.fit.losses import VertexLoss
+from animamimic_addon.job import Job
+
+
+def _have_render():
+    try:
+        from animamimic_addon.render import render  # noqa: F401
+    except ImportError:
+        return False
+    return True
+
+
+def _cfg(iterations=150, **weights):
+    cfg = Config(device="cpu", seed=0)
+    cfg.stage1.iterations = iterations
+    w = cfg.stage1.weights
+    w.rgb, w.mask, w.track = 0.0, 0.0, 1.0
+    for k, v in weights.items():
+        setattr(w, k, v)
+    return cfg
+
+
+def _err(mesh, rig, motion, verts):
+    v = kin.motion_vertices(rig, motion, mesh.vertices)
+    return float(np.linalg.norm(v - verts, axis=-1).mean() / mesh.diagonal())
+
+
+@pytest.fixture(scope="module")
+def scene():
+    return syn.cylinder_scene(10, 4, 64, n_tracks=150, render=False)
+
+
+def test_lr_schedule_and_batches():
+    assert S.lr_factor(0, 100, 10, 0.1) < 0.2
+    assert abs(S.lr_factor(10, 100, 10, 0.1) - 1.0) < 1e-9
+    assert abs(S.lr_factor(99, 100, 10, 0.1) - 0.1) < 1e-9
+    assert S.frame_batches(10, 4) == [(0, 4, 0), (4, 8, 2), (8, 10, 2)]
+    assert S.frame_batches(3, 16) == [(0, 3, 0)]
+
+
+def test_tracks_only_recovers_motion(scene):
+    mesh, rig, motion, verts, ref = scene
+    cfg = _cfg(200)
+    m, rep = S.fit_motion(mesh, rig, ref, cfg)
+    rest_err = _err(mesh, rig, type(motion).rest_pose(10, 4), verts)
+    err = _err(mesh, rig, m, verts)
+    assert err < 0.03 and err < 0.25 * rest_err, (err, rest_err)
+    assert rep["final"]["track"] < 0.01
+    assert rep["iterations"] == 200 and len(rep["loss_curve"]) == 200 and rep["device"] == "cpu"
+    assert rep["loss"] < rep["loss_curve"][0]
+    assert m.names == rig.names and m.rotations.shape == (10, 4, 3, 3)
+    assert np.allclose(m.rotations @ np.swapaxes(m.rotations, -1, -2), np.eye(3), atol=1e-5)
+
+
+def test_batching_matches_one_batch(scene):
+    mesh, rig, motion, verts, ref = scene
+    a_cfg, b_cfg = _cfg(40), _cfg(40)
+    a_cfg.stage1.batch_frames = 16
+    b_cfg.stage1.batch_frames = 3
+    a, ra = S.fit_motion(mesh, rig, ref, a_cfg)
+    b, rb = S.fit_motion(mesh, rig, ref, b_cfg)
+    assert rb["batches"] == 4 and ra["batches"] == 1
+    assert np.allclose(a.rotations, b.rotations, atol=1e-4)
+    assert np.allclose(a.translations, b.translations, atol=1e-5)
+    assert abs(ra["loss"] - rb["loss"]) < 1e-4 * max(1.0, ra["loss"])
+
+
+def test_cpu_determinism(scene):
+    mesh, rig, motion, verts, ref = scene
+    a, _ = S.fit_motion(mesh, rig, ref, _cfg(15))
+    b, _ = S.fit_motion(mesh, rig, ref, _cfg(15))
+    assert np.array_equal(a.rotations, b.rotations) and np.array_equal(a.translations, b.translations)
+
+
+def test_warm_start_from_truth_stays(scene):
+    mesh, rig, motion, verts, ref = scene
+    cfg = _cfg(5, smooth1=0.0, smooth2=0.0)
+    m, rep = S.fit_motion(mesh, rig, ref, cfg, init=motion)
+    assert _err(mesh, rig, m, verts) < 2e-3
+    assert rep["loss_curve"][0] < 1e-4
+
+
+def test_nan_guard_rejects_step(scene, monkeypatch):
+    mesh, rig, motion, verts, ref = scene
+    calls = {"n": 0}
+    orig = VertexLoss.__call__
+
+    def poisoned(self, vertices, frame_index, **kw):
+        calls["n"] += 1
+        total, terms = orig(self, vertices, frame_index, **kw)
+        if calls["n"] in (3, 4):
+            total = total + vertices.sum() * float("nan")
+        return total, terms
+
+    monkeypatch.setattr(VertexLoss, "__call__", poisoned)
+    m, rep = S.fit_motion(mesh, rig, ref, _cfg(8))
+    assert rep["rejected_steps"] == 2
+    assert any("non-finite" in w for w in rep["warnings"])
+    assert np.isfinite(m.rotations).all() and np.isfinite(m.translations).all()
+    assert rep["loss_curve"][2] is None and rep["loss_curve"][4] is not None
+
+
+def test_cancel_is_prompt(scene):
+    mesh, rig, motion, verts, ref = scene
+    job = Job(S.fit_job, mesh, rig, ref, _cfg(100000), name="stage1")
+    seen = threading.Event()
+    job.on_progress = lambda p: seen.set()
+    job.start()
+    assert seen.wait(30)
+    t0 = time.time()
+    job.cancel()
+    assert job.join(10)
+    assert time.time() - t0 < 5 and job.cancelled
+    with pytest.raises(Cancelled):
+        job.result()
+    p = job.progress
+    assert p.stage == "stage1" and p.total == 100000 and "track" in p.losses and p.loss is not None
+
+
+def test_time_budget_and_bad_input(scene):
+    mesh, rig, motion, verts, ref = scene
+    cfg = _cfg(100000)
+    cfg.stage1.time_budget_s = 0.5
+    t0 = time.time()
+    m, rep = S.fit_motion(mesh, rig, ref, cfg)
+    assert time.time() - t0 < 10 and any("time budget" in w for w in rep["warnings"])
+    bad = mesh.with_vertices(np.where(np.arange(mesh.n_vertices)[:, None] == 3, np.nan, mesh.vertices))
+    with pytest.raises(InputError, match="mesh"):
+        S.fit_motion(bad, rig, ref, cfg)
+    with pytest.raises(InputError, match="rig"):
+        S.fit_motion(syn.cylinder_mesh(rings=5), rig, ref, cfg)
+
+
+@pytest.mark.skipif(not _have_render(), reason="renderer not available yet")
+def test_mask_rgb_only_recovers_motion():
+    mesh, rig, motion, verts, ref = syn.cylinder_scene(6, 3, 48, n_tracks=50, render=True, amplitude_deg=25)
+    cfg = _cfg(120, track=0.0, rgb=1.0, mask=1.0)
+    cfg.render.resolution = 48
+    m, rep = S.fit_motion(mesh, rig, ref, cfg)
+    rest_err = _err(mesh, rig, type(motion).rest_pose(6, 3), verts)
+    err = _err(mesh, rig, m, verts)
+    assert err < 0.04 and err < 0.35 * rest_err, (err, rest_err)
+    assert rep["final"]["mask"] < 0.05
