@@ -1,0 +1,319 @@
+"""Backward-Euler elastodynamics by Newton's method on the incremental potential.
+
+One step from (x_n, v_n) with time step h solves
+
+    x_{n+1} = argmin_x  Phi(x) = 1/(2 h^2) ||x - x_tilde||_M^2 + Psi(x),
+    x_tilde = x_n + h v_n (+ h^2 g),       v_{n+1} = (x_{n+1} - x_n) / h,
+
+over the free vertices, with the Dirichlet (boundary) vertices set to their prescribed
+positions.  Newton uses the SPD-projected fixed-corotated Hessian (fem.py), a
+block-Jacobi preconditioned CG on a torch CSR matrix built from zero-copy Warp buffers
+(one code path for CPU and CUDA; warp.optim.linear.cg is avoided, it is ~30x slow on
+CPU), and Armijo backtracking on Phi.  Convergence: the relative residual
+``||grad Phi||_inf / f_ref`` falls below ``newton_tol``, with ``f_ref = mean(m) L / h^2``
+(the force that moves an average vertex by one mean edge length L in one step).
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+
+from . import fem
+
+GRAVITY = (0.0, 0.0, -9.81)  # world Z up
+
+
+@dataclass
+class SolverOptions:
+    newton_iters: int = 10
+    newton_tol: float = 1e-4
+    cg_tol: float = 1e-6
+    cg_max_iter: int = 400
+    line_search_max: int = 12
+    gravity: bool = False
+
+    @staticmethod
+    def from_config(cfg) -> "SolverOptions":
+        return SolverOptions(int(cfg.newton_iters), float(cfg.newton_tol), float(getattr(cfg, "cg_tol", 1e-6)),
+                             int(getattr(cfg, "cg_max_iter", 400)), int(getattr(cfg, "line_search_max", 12)),
+                             bool(cfg.gravity))
+
+
+class System:
+    """A tet mesh with lumped masses, a fixed Dirichlet vertex set and its free-dof CSR pattern."""
+
+    def __init__(self, rest: np.ndarray, tets: np.ndarray, boundary: np.ndarray, density: float = 1000.0,
+                 nu: float = 0.4, device="cpu"):
+        self.el = fem.Elements(rest, tets, nu, device)
+        self.device = self.el.torch_device
+        dev = self.device
+        self.rest = torch.as_tensor(np.asarray(rest, np.float64), device=dev)
+        self.tets = self.el.tets
+        self.n_verts, self.n_tets = self.el.n_verts, self.el.n_tets
+        self.mass = self.el.lumped_mass(float(density))
+        bmask = np.zeros(self.n_verts, bool)
+        bmask[np.asarray(boundary, np.int64)] = True
+        self.boundary_np = np.nonzero(bmask)[0]
+        self.free_np = np.nonzero(~bmask)[0]
+        self.boundary = torch.as_tensor(self.boundary_np, device=dev)
+        self.free = torch.as_tensor(self.free_np, device=dev)
+        self.n_free = len(self.free_np)
+        p = np.asarray(rest, np.float64)[np.asarray(tets)]
+        self.edge_length = float(np.mean([np.linalg.norm(p[:, a] - p[:, b], axis=1).mean()
+                                          for a, b in ((0, 1), (0, 2), (0, 3), (1, 2), (1, 3), (2, 3))]))
+        self._build_pattern(np.asarray(tets, np.int64), bmask)
+
+    def _build_pattern(self, tets: np.ndarray, bmask: np.ndarray) -> None:
+        nf = self.n_free
+        free_of = -np.ones(self.n_verts, np.int64)
+        free_of[self.free_np] = np.arange(nf)
+        fo = free_of[tets]  # (M, 4)
+        ra = np.repeat(fo, 4, axis=1)  # block (a, b) -> k = 4a + b
+        cb = np.tile(fo, (1, 4))
+        valid = ((ra >= 0) & (cb >= 0)).reshape(-1)
+        keys = (ra * max(nf, 1) + cb).reshape(-1)[valid]
+        diag_keys = np.arange(nf, dtype=np.int64) * (nf + 1)
+        ukeys, inv = np.unique(np.concatenate([keys, diag_keys]), return_inverse=True)
+        nb = len(ukeys)
+        br, bc = ukeys // max(nf, 1), ukeys % max(nf, 1)
+        counts = np.bincount(br, minlength=nf)
+        bptr = np.concatenate([[0], np.cumsum(counts)])
+        rank = np.arange(nb) - bptr[br]
+        # scalar CSR position of entry (block b, i, j): 9 bptr[r] + 3 i n_r + 3 rank + j
+        i = np.arange(3)[None, :, None]
+        j = np.arange(3)[None, None, :]
+        pos = 9 * bptr[br][:, None, None] + 3 * i * counts[br][:, None, None] + 3 * rank[:, None, None] + j
+        perm = np.empty(9 * nb, np.int64)
+        perm[pos.reshape(-1)] = np.arange(9 * nb)  # csr_vals = block_vals.flat[perm]
+        crow = np.zeros(3 * nf + 1, np.int64)
+        starts = (9 * bptr[:-1][:, None] + 3 * np.arange(3)[None, :] * counts[:, None]).reshape(-1)
+        crow[:-1] = starts
+        crow[-1] = 9 * nb
+        col = np.empty(9 * nb, np.int64)
+        col[pos.reshape(-1)] = (3 * bc[:, None, None] + j + 0 * i).reshape(-1)
+        dev = self.device
+        self._valid = torch.as_tensor(np.nonzero(valid)[0], device=dev)
+        self._block_of = torch.as_tensor(inv[:len(keys)], device=dev)
+        self._diag_block = torch.as_tensor(inv[len(keys):], device=dev)
+        self._perm = torch.as_tensor(perm, device=dev)
+        self._crow = torch.as_tensor(crow, device=dev)
+        self._col = torch.as_tensor(col, device=dev)
+        self.n_blocks = nb
+
+    # -- potential ------------------------------------------------------------------------
+    def x_tilde(self, x: torch.Tensor, v: torch.Tensor, h: float, gravity: bool) -> torch.Tensor:
+        """Inertial prediction x + h v (+ h^2 g)."""
+        xt = x + h * v
+        if gravity:
+            xt = xt + h * h * torch.tensor(GRAVITY, dtype=x.dtype, device=x.device)
+        return xt
+
+    def potential(self, x, x_tilde, youngs, h, hess_mode=fem.HESS_NONE):
+        """(Phi, grad Phi (N, 3) zero on boundary, per-tet grads (M,4,3), Hessian blocks or None)."""
+        e, ge, He = self.el.evaluate(x, youngs, hess_mode)
+        d = (x - x_tilde)[self.free]
+        mf = self.mass[self.free]
+        phi = 0.5 / (h * h) * (mf[:, None] * d * d).sum() + e.sum()
+        g = self.el.scatter_grad(ge)
+        g[self.boundary] = 0
+        g[self.free] += (mf / (h * h))[:, None] * d
+        return phi, g, ge, He
+
+    def matrix(self, He: torch.Tensor, h: float):
+        """(CSR free-dof Hessian incl. M/h^2, (Nf, 3, 3) inverse diagonal blocks) from tet blocks."""
+        blocks = torch.zeros(self.n_blocks, 9, dtype=torch.float64, device=self.device)
+        src = He.reshape(-1, 9).index_select(0, self._valid)
+        blocks.index_add_(0, self._block_of, src)
+        mh = (self.mass[self.free] / (h * h))
+        diag = blocks.index_select(0, self._diag_block)  # (Nf, 9)
+        diag[:, [0, 4, 8]] += mh[:, None]
+        blocks[self._diag_block] = diag
+        vals = blocks.reshape(-1).index_select(0, self._perm)
+        Dinv = torch.linalg.inv(diag.reshape(-1, 3, 3))
+        return CSR(self._crow, self._col, vals, 3 * self.n_free), Dinv
+
+
+class CSR:
+    """Symmetric CSR matrix on torch tensors; ``A @ p`` runs scipy on CPU (zero-copy numpy views;
+    torch's CPU sparse matvec costs ~0.2-0.6 ms per call even for tiny matrices) and torch
+    sparse CSR on CUDA."""
+
+    def __init__(self, crow: torch.Tensor, col: torch.Tensor, vals: torch.Tensor, n: int):
+        self.n, self.vals = n, vals
+        if vals.device.type == "cpu":
+            import scipy.sparse as sp
+
+            self._sp = sp.csr_matrix((vals.numpy(), col.numpy(), crow.numpy()), shape=(n, n))
+            self._t = None
+        else:
+            self._sp = None
+            self._t = torch.sparse_csr_tensor(crow, col, vals, (n, n), check_invariants=False)
+
+    def __matmul__(self, p: torch.Tensor) -> torch.Tensor:
+        if self._sp is not None:
+            return torch.from_numpy(self._sp @ p.detach().numpy())
+        return (self._t @ p[:, None])[:, 0]
+
+    def dense(self) -> torch.Tensor:
+        """Dense copy (tests, small systems only)."""
+        if self._sp is not None:
+            return torch.from_numpy(self._sp.toarray())
+        return self._t.to_dense()
+
+
+def pcg(A, Dinv: torch.Tensor, b: torch.Tensor, tol: float, max_iter: int):
+    """Block-Jacobi PCG for A x = b (b: (Nf, 3)); returns (x, iterations, relative residual, ok)."""
+    n = b.shape[0]
+    bf = b.reshape(-1)
+    bnorm = float(torch.linalg.vector_norm(bf))
+    x = torch.zeros_like(bf)
+    if bnorm == 0.0 or n == 0:
+        return x.reshape(n, 3), 0, 0.0, True
+
+    def prec(r):
+        return (Dinv @ r.reshape(n, 3, 1)).reshape(-1)
+
+    r = bf.clone()
+    z = prec(r)
+    p = z.clone()
+    rz = torch.dot(r, z)
+    it, rel, ok = 0, 1.0, True
+    for it in range(1, max_iter + 1):
+        Ap = A @ p
+        pAp = torch.dot(p, Ap)
+        if not float(pAp) > 0:
+            ok = it > 1
+            if it == 1:
+                x = z  # no curvature information: preconditioned residual direction
+            break
+        alpha = rz / pAp
+        x = x + alpha * p
+        r = r - alpha * Ap
+        rel = float(torch.linalg.vector_norm(r)) / bnorm
+        if rel <= tol:
+            break
+        z = prec(r)
+        rz_new = torch.dot(r, z)
+        p = z + (rz_new / rz) * p
+        rz = rz_new
+    return x.reshape(n, 3), it, rel, ok
+
+
+@dataclass
+class StepInfo:
+    newton_iters: int = 0
+    cg_iters: int = 0
+    residual: float = 0.0
+    converged: bool = False
+    line_search_fail: int = 0
+
+
+def newton_step(sys: System, x_n, v_n, b_next, youngs, h: float, opt: SolverOptions, guess=None):
+    """One backward-Euler step: (x_{n+1} (N, 3), StepInfo).  ``b_next``: boundary positions (Nb, 3)."""
+    xt = sys.x_tilde(x_n, v_n, h, opt.gravity)
+    f_ref = float(sys.mass.mean()) * sys.edge_length / (h * h)
+    cands = [xt] if guess is None else [xt, guess]
+    best, best_phi = None, None
+    for c in cands:
+        c = c.clone()
+        c[sys.boundary] = b_next
+        phi = float(sys.potential(c, xt, youngs, h)[0])
+        if best is None or phi < best_phi:
+            best, best_phi = c, phi
+    x = best
+    info = StepInfo()
+    if sys.n_free == 0:
+        info.converged = True
+        return x, info
+    for it in range(opt.newton_iters + 1):
+        phi, g, _, He = sys.potential(x, xt, youngs, h, fem.HESS_PROJECTED if it < opt.newton_iters else fem.HESS_NONE)
+        gf = g[sys.free]
+        info.residual = float(gf.abs().max()) / f_ref
+        if not np.isfinite(info.residual):
+            raise FloatingPointError("non-finite residual in the Newton solve")
+        if info.residual <= opt.newton_tol:
+            info.converged = True
+            break
+        if it == opt.newton_iters:
+            break
+        A, Dinv = sys.matrix(He, h)
+        dx, cg_it, _, _ = pcg(A, Dinv, -gf, opt.cg_tol, opt.cg_max_iter)
+        info.cg_iters += cg_it
+        slope = float((gf * dx).sum())
+        if not slope < 0:  # not a descent direction (inexact solve): preconditioned gradient
+            dx = -(Dinv @ gf[..., None])[..., 0]
+            slope = float((gf * dx).sum())
+        phi0, alpha = float(phi), 1.0
+        for _ in range(opt.line_search_max):
+            xn = x.clone()
+            xn[sys.free] += alpha * dx
+            phin = float(sys.potential(xn, xt, youngs, h)[0])
+            if phin <= phi0 + 1e-4 * alpha * slope or phin - phi0 <= 1e-13 * abs(phi0):
+                break
+            alpha *= 0.5
+        else:
+            info.line_search_fail += 1
+        x = xn
+        info.newton_iters += 1
+    return x, info
+
+
+@dataclass
+class SimResult:
+    frames: torch.Tensor  # (T, N, 3) positions at each frame
+    steps: list = field(default_factory=list)  # x_{n+1} after every step
+    step_frame: list = field(default_factory=list)  # frame index a step ends, or -1
+    h: float = 0.0
+    stats: dict = field(default_factory=dict)
+
+
+def simulate(sys: System, state0, boundary_traj, youngs, opt: SolverOptions, dt: float, substeps: int = 1,
+             guess_traj=None, keep_steps: bool = False, ctx=None) -> SimResult:
+    """Roll out frames from state0 = (x0 (N,3), v0 (N,3)) with boundary_traj (T, Nb, 3) per frame.
+
+    Frame 0 is x0; substep boundaries interpolate linearly between frames, as do guesses
+    from ``guess_traj`` (T, N, 3, e.g. the skinned tet vertices).  Returns SimResult.
+    """
+    t0 = time.perf_counter()
+    dev = sys.device
+    x = torch.as_tensor(state0[0], dtype=torch.float64, device=dev).clone()
+    v = torch.as_tensor(state0[1], dtype=torch.float64, device=dev).clone()
+    B = torch.as_tensor(boundary_traj, dtype=torch.float64, device=dev)
+    G = None if guess_traj is None else torch.as_tensor(guess_traj, dtype=torch.float64, device=dev)
+    E = torch.as_tensor(youngs, dtype=torch.float64, device=dev)
+    T = int(B.shape[0])
+    S = max(1, int(substeps))
+    h = dt / S
+    x[sys.boundary] = B[0]
+    frames = [x.clone()]
+    res = SimResult(frames=None, h=h)
+    newton, cg, worst, unconv, lsf = 0, 0, 0.0, 0, 0
+    check = getattr(ctx, "check_cancel", None)
+    for f in range(1, T):
+        if check is not None:
+            check()
+        for s in range(1, S + 1):
+            a = s / S
+            b = (1 - a) * B[f - 1] + a * B[f]
+            guess = None if G is None else (1 - a) * G[f - 1] + a * G[f]
+            xn, info = newton_step(sys, x, v, b, E, h, opt, guess)
+            v = (xn - x) / h
+            x = xn
+            newton += info.newton_iters
+            cg += info.cg_iters
+            worst = max(worst, info.residual)
+            unconv += int(not info.converged)
+            lsf += info.line_search_fail
+            if keep_steps:
+                res.steps.append(x)
+                res.step_frame.append(f if s == S else -1)
+        frames.append(x.clone())
+    res.frames = torch.stack(frames)
+    n_steps = max(1, (T - 1) * S)
+    res.stats = {"steps": (T - 1) * S, "newton_iters": newton, "cg_iters": cg,
+                 "newton_per_step": newton / n_steps, "max_residual": worst, "unconverged_steps": unconv,
+                 "line_search_failures": lsf, "seconds": time.perf_counter() - t0}
+    return res
