@@ -153,3 +153,36 @@ def cylinder_scene(n_frames=12, n_joints=4, size=64, n_tracks=200, render=True, 
     cam = look_at((0.3, -3.2, 0.9), (0, 0, 0.45), size, size, fov_deg=35.0)
     ref = reference_from_vertices(mesh, verts, cam, n_tracks, motion.fps, render, render_cfg, seed, with_depth)
     return mesh, rig, motion, verts, ref
+
+
+def frame_camera(vertices: np.ndarray, width: int, height: int, azimuth_deg=0.0, elevation_deg=15.0,
+                 fov_deg=35.0, margin=1.15) -> Camera:
+    """Camera looking at the bbox centre of (..., V, 3) points from the front (-Y), framing them all."""
+    pts = np.asarray(vertices, np.float64).reshape(-1, 3)
+    lo, hi = pts.min(0), pts.max(0)
+    c = (lo + hi) / 2
+    r = 0.5 * np.linalg.norm(hi - lo) * margin
+    dist = r / np.sin(np.radians(fov_deg) / 2)
+    az, el = np.radians(azimuth_deg), np.radians(elevation_deg)
+    eye = c + dist * np.array([np.sin(az) * np.cos(el), -np.cos(az) * np.cos(el), np.sin(el)])
+    cam = look_at(eye, c, width, height, fov_deg)
+    cam.near, cam.far = max(1e-4, 0.05 * (dist - r)), 2 * (dist + r)
+    return cam
+
+
+def asset_scene(path, clip=None, n_frames=16, fps=12.0, size=96, n_tracks=300, render=True, render_cfg=None,
+                seed=0, with_depth=False, azimuth_deg=0.0):
+    """(mesh, rig, true motion, true vertices, reference) from a rigged, animated glTF clip."""
+    from ..io.gltf import load_asset, sample_clip
+
+    asset = load_asset(path)
+    if clip is None:
+        names = [c.name for c in asset.clips]
+        pick = [n for n in names if any(k in n.lower() for k in ("walk", "run", "gallop"))]
+        clip = pick[0] if pick else 0
+    motion = sample_clip(asset, clip, fps, n_frames)
+    mesh, rig = asset.mesh, asset.rig
+    verts = kin.motion_vertices(rig, motion, mesh.vertices)
+    cam = frame_camera(np.concatenate([verts.reshape(-1, 3), mesh.vertices]), size, size, azimuth_deg)
+    ref = reference_from_vertices(mesh, verts, cam, n_tracks, fps, render, render_cfg, seed, with_depth)
+    return mesh, rig, motion, verts, ref
