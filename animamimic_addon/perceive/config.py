@@ -6,8 +6,37 @@ class PerceiveConfig:
     """Masks, tracks and depth extracted from the reference frames."""
 
     mask: str = "key"  # key (background keying + GrabCut) | sam2
-    tracks: str = "lk"  # lk (pyramidal Lucas-Kanade, fwd-bwd check) | flow | cotracker3
+    tracks: str = "lk"  # lk (pyramidal Lucas-Kanade, fwd-bwd check) | flow (DIS dense flow) | cotracker3 | alltracker
     n_tracks: int = 600
     depth: str = "none"  # none | depth_anything_v2 | vggt
     weights_dir: str = ""  # local folder of learned plug-in checkpoints (never downloaded)
     misalign_warn_px: float = 4.0
+    # -- frames ------------------------------------------------------------------------------
+    max_size: int = 640  # longest working side; larger cameras/frames are scaled down (camera K too)
+    aspect: str = "auto"  # auto | letterbox | crop | stretch: how frames unlike the camera's aspect are fitted
+    aspect_tol: float = 0.01  # relative aspect-ratio difference tolerated silently
+    background: str = "auto"  # auto (frame border median) | canonical (the render's background colour)
+    # -- keying masks ------------------------------------------------------------------------
+    key_threshold: float = 14.0  # CIE Lab distance to the background colour at which alpha is 0.5
+    key_softness: float = 6.0  # Lab distance over which the key alpha ramps from 0 to 1
+    grabcut_iters: int = 3  # 0 disables GrabCut refinement
+    grabcut_band_px: int = 6  # width of the "probable" band around the keyed boundary
+    mask_temporal: str = "flow"  # flow (neighbours warped by DIS flow) | median | none
+    mask_window: int = 1  # temporal half-window in frames
+    min_component_frac: float = 0.02  # drop blobs smaller than this fraction of the largest
+    sam2_checkpoint: str = ""  # sam2.1_hiera_*.pt (absolute, or relative to weights_dir)
+    sam2_config: str = "configs/sam2.1/sam2.1_hiera_t.yaml"
+    # -- tracks ------------------------------------------------------------------------------
+    track_fb_px: float = 1.0  # forward-backward error above which a point is lost in that frame
+    lk_window: int = 15  # Lucas-Kanade window side (pixels)
+    lk_levels: int = 3  # pyramid levels
+    track_anchor: bool = True  # refine each chained position against frame 0 (limits drift)
+    track_reacquire: bool = True  # lost points may be re-found from frame 0 near their neighbours' motion
+    track_mask_margin_px: int = 3  # a tracked point must lie within the mask dilated by this
+    flow_preset: str = "medium"  # DIS preset for tracks="flow": ultrafast | fast | medium
+    cotracker_checkpoint: str = ""  # scaled_offline.pth
+    alltracker_checkpoint: str = ""  # alltracker.pth
+    alltracker_code: str = ""  # local clone of aharley/alltracker (not pip-installable)
+    # -- depth -------------------------------------------------------------------------------
+    depth_checkpoint: str = ""  # depth_anything_v2_vits.pth or the VGGT model.pt
+    seed: int = 0

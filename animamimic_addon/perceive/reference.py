@@ -1,0 +1,262 @@
+"""Reference processing: frames + rest mesh + camera -> masks, surface tracks, depth (cached).
+
+``process`` validates its inputs (bad input -> one-line InputError), fits the frames to the
+camera (aspect policy in :mod:`.align`; cameras larger than ``cfg.max_size`` are scaled
+down, K included, and the returned ``Reference.camera`` is that working camera), compares
+frame 0 with the canonical render, computes masks (:mod:`.masks`), samples surface points
+on the rest mesh's visible surface and tracks them (:mod:`.tracks`), optionally estimates
+normalised depth (:mod:`.depth`), and collects warnings that name the frames concerned.
+
+Cache: ``<cache_dir>/perceive-<key>.npz`` with key = BLAKE2b of the frames' pixels and fps,
+the mesh's vertices and faces, the camera, every perception setting and a format version;
+written atomically (temporary file + ``os.replace``) and reused when the key matches.
+"""
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import os
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from ..errors import InputError
+from ..records import Camera, Frames, Mesh, Reference
+from . import align
+from .depth import estimate_depth
+from .masks import make_masker
+from .tracks import make_tracker, project_points, queries_from_fragments, surface_points
+
+CACHE_VERSION = 1
+
+
+# -- validation ----------------------------------------------------------------------------------
+def validate_inputs(frames, mesh, cam) -> None:
+    """Raise a one-line InputError for unusable frames, mesh or camera."""
+    if not isinstance(frames, Frames):
+        raise InputError("reference frames", f"expected a Frames record, got {type(frames).__name__}")
+    im = frames.images
+    if not isinstance(im, np.ndarray) or im.ndim != 4 or im.shape[-1] != 3:
+        shape = getattr(im, "shape", None)
+        raise InputError("reference frames", f"expected images of shape (T, H, W, 3), got {shape}")
+    if im.shape[0] < 1:
+        raise InputError("reference frames", "no frames")
+    if im.shape[1] < 8 or im.shape[2] < 8:
+        raise InputError("reference frames", f"frames are too small ({im.shape[2]}x{im.shape[1]} px)")
+    bad = np.nonzero(~np.isfinite(im).reshape(im.shape[0], -1).all(1))[0]
+    if len(bad):
+        raise InputError("reference frames", f"non-finite pixel values in frame(s) {_frame_list(bad, frames)}")
+    if not isinstance(mesh, Mesh) or mesh.n_faces == 0 or mesh.n_vertices < 3:
+        raise InputError("mesh", "expected a Mesh with at least one triangle")
+    if not np.isfinite(mesh.vertices).all():
+        raise InputError("mesh", "vertex positions are not finite")
+    if mesh.faces.min() < 0 or mesh.faces.max() >= mesh.n_vertices:
+        raise InputError("mesh", "face indices out of range")
+    if not isinstance(cam, Camera):
+        raise InputError("camera", f"expected a Camera record, got {type(cam).__name__}")
+    if cam.width < 8 or cam.height < 8 or not np.isfinite(cam.K).all() or not np.isfinite(cam.world_to_cam).all() \
+            or cam.K[0, 0] <= 0 or cam.K[1, 1] <= 0:
+        raise InputError("camera", "needs a positive image size (>= 8 px), finite matrices and positive focal lengths")
+
+
+def _frame_list(idx, frames: Frames | None = None, limit: int = 8) -> str:
+    """'3, 4, 9 (+2 more)' naming frames (by file name when known)."""
+    idx = [int(i) for i in idx]
+    names = []
+    for i in idx[:limit]:
+        p = frames.paths[i] if frames is not None and len(frames.paths) == frames.n_frames else None
+        names.append(f"{i} ({Path(p).name})" if p else str(i))
+    more = f" (+{len(idx) - limit} more)" if len(idx) > limit else ""
+    return ", ".join(names) + more
+
+
+# -- cache ---------------------------------------------------------------------------------------
+def cache_key(frames: Frames, mesh: Mesh, cam: Camera, cfg, extra=None) -> str:
+    """Content hash of everything the processed reference depends on."""
+    h = hashlib.blake2b(digest_size=16)
+    h.update(f"perceive-v{CACHE_VERSION}".encode())
+    im = np.ascontiguousarray(frames.images, dtype=np.float32)
+    h.update(repr(im.shape).encode())
+    h.update(im.tobytes())
+    h.update(repr(float(frames.fps)).encode())
+    h.update(np.ascontiguousarray(mesh.vertices, np.float32).tobytes())
+    h.update(np.ascontiguousarray(mesh.faces, np.int64).tobytes())
+    h.update(json.dumps(cam.to_dict(), sort_keys=True).encode())
+    h.update(json.dumps(dataclasses.asdict(cfg), sort_keys=True, default=str).encode())
+    h.update(json.dumps(extra, sort_keys=True, default=str).encode())
+    return h.hexdigest()
+
+
+def _atomic_savez(path: Path, **arrays) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=str(path.parent))
+    try:
+        with os.fdopen(fd, "wb") as f:
+            np.savez(f, **arrays)
+        os.replace(tmp, path)
+    except BaseException:
+        try:
+            os.unlink(tmp)
+        except OSError:
+            pass
+        raise
+
+
+def save_reference(path, ref: Reference) -> None:
+    """Write a Reference's derived arrays (not the frames) to an npz atomically."""
+    arrays = dict(masks=ref.masks.astype(np.float32), track_face=ref.track_face.astype(np.int64),
+                  track_bary=ref.track_bary.astype(np.float32), tracks=ref.tracks.astype(np.float32),
+                  track_vis=ref.track_vis.astype(np.float32), images=ref.frames.images.astype(np.float32),
+                  camera=np.array(json.dumps(ref.camera.to_dict())), warnings=np.array(json.dumps(ref.warnings)))
+    if ref.depth is not None:
+        arrays["depth"] = ref.depth.astype(np.float32)
+    _atomic_savez(Path(path), **arrays)
+
+
+def load_reference(path, frames: Frames) -> Reference:
+    """Reference from an npz written by :func:`save_reference` (frames' fps/paths from ``frames``)."""
+    with np.load(str(path), allow_pickle=False) as z:
+        images = z["images"]
+        return Reference(frames=Frames(images, frames.fps, list(frames.paths)),
+                         camera=Camera.from_dict(json.loads(str(z["camera"]))), masks=z["masks"],
+                         track_face=z["track_face"], track_bary=z["track_bary"], tracks=z["tracks"],
+                         track_vis=z["track_vis"], depth=z["depth"] if "depth" in z.files else None,
+                         warnings=list(json.loads(str(z["warnings"]))))
+
+
+# -- geometry helpers ------------------------------------------------------------------------------
+def scale_camera(cam: Camera, width: int, height: int) -> Camera:
+    """The same camera at another image size (intrinsics scaled)."""
+    K = cam.K.copy()
+    K[0] *= width / cam.width
+    K[1] *= height / cam.height
+    return Camera(K, cam.world_to_cam.copy(), int(width), int(height), cam.near, cam.far)
+
+
+def working_camera(cam: Camera, max_size: int) -> Camera:
+    """``cam`` scaled down so its longest side is at most ``max_size`` (unchanged when smaller)."""
+    s = max_size / max(cam.width, cam.height)
+    if max_size <= 0 or s >= 1.0:
+        return cam
+    return scale_camera(cam, max(8, int(round(cam.width * s))), max(8, int(round(cam.height * s))))
+
+
+def rasterize_rest(mesh: Mesh, cam: Camera, device: str = "cpu"):
+    """(face_id (H, W) int, bary (H, W, 3), alpha (H, W)) of the rest mesh seen by ``cam`` (no grad)."""
+    import torch  # noqa: PLC0415
+
+    from ..render import rasterize  # noqa: PLC0415
+
+    v = torch.as_tensor(mesh.vertices, dtype=torch.float32, device=device)[None]
+    f = torch.as_tensor(mesh.faces, dtype=torch.int64, device=device)
+    with torch.no_grad():
+        fr = rasterize(v, f, cam)
+    face_id = fr.face_id[0].cpu().numpy().astype(np.int64)
+    bary = fr.bary[0].cpu().numpy().astype(np.float32)
+    return face_id, bary, (face_id >= 0).astype(np.float32)
+
+
+def _touches_border(mask: np.ndarray, min_px: int = 3) -> bool:
+    m = mask > 0.5
+    ring = np.concatenate([m[0], m[-1], m[:, 0], m[:, -1]])
+    return int(ring.sum()) >= min_px
+
+
+# -- main entry ----------------------------------------------------------------------------------
+def process(frames: Frames, mesh: Mesh, cam: Camera, cfg, cache_dir: str | None = None, ctx=None,
+            device: str = "cpu", background=None) -> Reference:
+    """Masks, surface-point tracks and (optional) depth of the reference frames; cached on disk.
+
+    ``background``: the canonical render's background colour when known (else estimated
+    from each frame's border).  ``device`` is used by learned plug-ins and the rasteriser.
+    """
+    validate_inputs(frames, mesh, cam)
+    key = cache_key(frames, mesh, cam, cfg, {"background": background})
+    path = Path(cache_dir) / f"perceive-{key}.npz" if cache_dir else None
+    if path is not None and path.is_file():
+        try:
+            return load_reference(path, frames)
+        except (OSError, ValueError, KeyError):
+            pass  # unreadable cache entry: recompute and overwrite
+    t_start = time.perf_counter()
+    warnings: list = []
+
+    def progress(msg, frac):
+        if ctx is not None:
+            ctx.progress("perceive", 0, 0, message=msg, fraction=frac)
+
+    T = frames.n_frames
+    if T == 1:
+        warnings.append("reference has only 1 frame: there is no motion to fit")
+    wcam = working_camera(cam, cfg.max_size)
+
+    # Frames fitted to the (working) camera.
+    progress("rasterising the rest mesh", 0.0)
+    face_id, bary, canon_alpha = rasterize_rest(mesh, wcam, device)
+    if canon_alpha.sum() == 0:
+        raise InputError("camera", "the mesh is not visible from the camera (empty canonical render)")
+    images, policy, msg = align.conform_frames(frames.images, wcam, cfg.aspect, canon_alpha, background,
+                                               cfg.aspect_tol)
+    if msg:
+        warnings.append(msg)
+    images = np.clip(images, 0.0, 1.0).astype(np.float32)
+    ref_frames = Frames(images, frames.fps, list(frames.paths))
+
+    black = np.nonzero(images.reshape(T, -1).max(1) < 0.02)[0]
+    if len(black):
+        warnings.append(f"all-black frame(s) {_frame_list(black, frames)}: no object can be seen there")
+
+    # Masks.
+    progress("masks", 0.05)
+    masker = make_masker(cfg, device)
+    init = align.silhouette(images[0], background, cfg.key_threshold, cfg.key_softness)
+    masks = masker(images, background=background, init_mask=init.astype(np.float32), ctx=ctx)
+    masks = np.clip(np.nan_to_num(masks), 0, 1).astype(np.float32)
+    masks[black] = 0.0
+
+    # Frame 0 against the canonical render.
+    al = align.compare_to_canonical(images[0], canon_alpha, frame0_mask=masks[0], background=background,
+                                    warn_px=cfg.misalign_warn_px)
+    if al["message"]:
+        warnings.append(al["message"])
+    empty = [t for t in range(T) if (masks[t] > 0.5).sum() == 0 and t not in set(black.tolist())]
+    if empty:
+        warnings.append(f"no object found in frame(s) {_frame_list(empty, frames)}: it may have left the view")
+    if not _touches_border(canon_alpha):
+        border = [t for t in range(T) if _touches_border(masks[t])]
+        if border:
+            warnings.append(f"the object touches the image border in frame(s) {_frame_list(border, frames)}: "
+                            "it may be leaving the view")
+
+    # Query points on the rest mesh's visible surface, then tracks.
+    progress("tracks", 0.4)
+    qmask = masks[0] if al["iou"] > 0.5 else None
+    track_face, track_bary = queries_from_fragments(face_id, bary, qmask, cfg.n_tracks, images[0], cfg.seed)
+    p3 = surface_points(mesh.vertices, mesh.faces, track_face, track_bary)
+    pts0, _z = project_points(p3, wcam)
+    if al["message"] and np.isfinite(al["misalign_px"]):
+        # Start where the content really is in frame 0: similarity about the canonical centroid.
+        cc, _, _ = align.mask_moments(canon_alpha > 0.5)
+        pts0 = cc + al["scale"] * (pts0 - cc) + np.asarray(al["shift_px"])
+    tracker = make_tracker(cfg, device)
+    tracks, vis = tracker(images, pts0, masks, ctx)
+    tracks = np.nan_to_num(tracks.astype(np.float32))
+    vis = np.clip(np.nan_to_num(vis.astype(np.float32)), 0, 1)
+    if T > 1 and len(pts0):
+        surv = float((vis[-1] > 0).mean())
+        if surv < 0.3:
+            warnings.append(f"only {100 * surv:.0f}% of the tracked points survive to the last frame")
+
+    # Depth (plug-in, off by default).
+    progress("depth", 0.8)
+    depth = estimate_depth(images, masks, cfg, device, ctx)
+
+    ref = Reference(frames=ref_frames, camera=wcam, masks=masks, track_face=track_face, track_bary=track_bary,
+                    tracks=tracks, track_vis=vis, depth=depth, warnings=warnings)
+    if path is not None:
+        save_reference(path, ref)
+    progress(f"perceive done in {time.perf_counter() - t_start:.1f} s", 1.0)
+    return ref
