@@ -1,0 +1,245 @@
+"""Operator "Animate": stage 1 on every enabled reference clip, one named Action per clip."""
+from __future__ import annotations
+
+import json
+import os
+
+import bpy
+
+from . import state
+from .motion_post import make_loop, root_in_place, root_travel
+from .properties import config_from_props
+from .runner import JobOperator, Plan
+
+
+class SubContext:
+    """A JobContext seen by one of several sub-jobs: maps its 0..1 fraction into [lo, hi]."""
+
+    def __init__(self, ctx, lo: float, hi: float, prefix: str = ""):
+        self._ctx, self.lo, self.hi, self.prefix = ctx, lo, hi, prefix
+
+    @property
+    def cancelled(self) -> bool:
+        return self._ctx.cancelled
+
+    def check_cancel(self) -> None:
+        self._ctx.check_cancel()
+
+    def warn(self, message: str) -> None:
+        self._ctx.warn(f"{self.prefix}{message}")
+
+    def progress(self, stage, iteration=0, total=0, loss=None, message="", fraction=None, losses=None):
+        if fraction is None and total:
+            fraction = 0.25 + 0.75 * iteration / total if stage == "stage1" else None
+        f = None if fraction is None else self.lo + (self.hi - self.lo) * max(0.0, min(1.0, fraction))
+        self._ctx.progress(f"{self.prefix}{stage}", iteration, total, loss=loss, message=message,
+                           fraction=f, losses=losses)
+
+
+def json_safe(x):
+    """Report -> JSON-able (numpy scalars/arrays to lists, NaN/inf to None)."""
+    import math
+
+    import numpy as np
+
+    if isinstance(x, dict):
+        return {str(k): json_safe(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [json_safe(v) for v in x]
+    if isinstance(x, np.ndarray):
+        return json_safe(x.tolist())
+    if isinstance(x, (np.floating, float)):
+        v = float(x)
+        return v if math.isfinite(v) else None
+    if isinstance(x, (np.integer,)):
+        return int(x)
+    if isinstance(x, (int, str, bool)) or x is None:
+        return x
+    return str(x)
+
+
+def report_path(out_dir: str, action_name: str) -> str:
+    return os.path.join(out_dir, f"{bpy.path.clean_name(action_name)}_report.json")
+
+
+def _animate_job(ctx, mesh, rig, cam, clips, cfg, cache_dir, fps, post):
+    """Worker: perceive + stage 1 per clip, then loop / in-place edits. No bpy."""
+    from ..animamimic_addon import pipeline
+    from ..animamimic_addon.io.frames import load_frames
+
+    out = []
+    n = len(clips)
+    for i, (name, path) in enumerate(clips):
+        sub = SubContext(ctx, i / n, (i + 1) / n, prefix=f"{name}: " if n > 1 else "")
+        sub.progress("frames", 0, 0, message=f"loading {path}", fraction=0.0)
+        frames = load_frames(path, fps=fps)
+        res = pipeline.run_pipeline(mesh, frames, cfg, camera=cam, rig=rig, cache_dir=cache_dir, ctx=sub,
+                                    stages=("perceive", "stage1"), stage2_policy="never")
+        motion = res.motion
+        warnings = list(res.warnings)
+        if post["in_place"]:
+            travel = root_travel(motion, rig)
+            motion = root_in_place(motion, rig)
+            if travel > 0.05 * mesh.diagonal():
+                warnings.append(f"{name}: root motion removed (in place; it travelled {travel:.3g} m)")
+        if post["loop"]:
+            motion = make_loop(motion, post["loop_frames"])
+        motion.name = name
+        out.append(dict(name=name, path=path, motion=motion, report=res.reports, seconds=res.seconds,
+                        warnings=warnings))
+    return out
+
+
+def _set_active_action(arm, action) -> None:
+    ad = arm.animation_data or arm.animation_data_create()
+    ad.action = action
+    if hasattr(ad, "action_slot") and ad.action_slot is None and len(getattr(action, "slots", ())):
+        ad.action_slot = action.slots[0]
+
+
+def stash_action(arm, action, frame_start: int) -> None:
+    """Keep an Action on a muted NLA track (like Blender's Stash) so exporters and the artist find it."""
+    ad = arm.animation_data or arm.animation_data_create()
+    for tr in ad.nla_tracks:
+        if any(s.action == action for s in tr.strips):
+            return
+    track = ad.nla_tracks.new()
+    track.name = action.name
+    strip = track.strips.new(action.name, int(frame_start), action)
+    if hasattr(strip, "action_slot") and strip.action_slot is None and len(getattr(action, "slots", ())):
+        strip.action_slot = action.slots[0]
+    track.mute = True
+
+
+class AMM_OT_animate(JobOperator, bpy.types.Operator):
+    """Fit the rig's motion to each enabled reference clip (stage 1) and write one Action per clip"""
+
+    bl_idname = "animamimic.animate"
+    bl_label = "Animate"
+
+    @classmethod
+    def reason(cls, context):
+        mesh_obj = state.active_mesh(context)
+        if mesh_obj is None:
+            return "select a mesh object"
+        if state.find_armature(mesh_obj) is None:
+            return "no rig yet: press Rig first"
+        props = state.settings(context)
+        clips = state.enabled_clips(props)
+        if not clips:
+            return "no frames folder: add a reference clip"
+        for _, clip in clips:
+            why = state.clip_problem(clip)
+            if why:
+                return why
+        if state.camera_for(context, mesh_obj) is None:
+            return "no camera: render the canonical view first (or pick a camera)"
+        return None
+
+    @classmethod
+    def build_plan(cls, context) -> Plan:
+        from . import bridge
+
+        scene = context.scene
+        props = state.settings(context)
+        mesh_obj = state.active_mesh(context)
+        arm = state.find_armature(mesh_obj)
+        cam_obj = state.camera_for(context, mesh_obj)
+        cfg = config_from_props(props)
+        mesh = bridge.mesh_from_object(mesh_obj)
+        rig = bridge.armature_to_rig(arm, mesh_obj)
+        rig.validate(mesh.n_vertices)
+        cam = bridge.camera_from_blender(cam_obj, scene)
+        clips = [(state.clip_action_name(props, c, i), os.path.abspath(bpy.path.abspath(c.path)))
+                 for i, c in state.enabled_clips(props)]
+        names = [n for n, _ in clips]
+        if len(set(names)) != len(names):
+            from ..animamimic_addon.errors import InputError
+
+            raise InputError("reference clips", "two clips give the same Action name; rename one")
+        fps = scene.render.fps / scene.render.fps_base
+        post = dict(in_place=props.root_motion == "in_place", loop=bool(props.loop), loop_frames=int(props.loop_frames))
+        out_dir = state.output_dir(context, mesh_obj)
+        cache = state.cache_dir(context, mesh_obj)
+        mesh_name, arm_name = mesh_obj.name, arm.name
+        frame_start = int(scene.frame_start)
+
+        def apply(context, results):
+            arm_obj = bpy.data.objects[arm_name]
+            actions = []
+            for r in results:
+                act = bridge.motion_to_action(rig, r["motion"], arm_obj, r["name"], frame_start=frame_start)
+                act.animamimic_source = r["path"]
+                act.use_fake_user = True
+                actions.append(act)
+            first = actions[0]
+            for act in actions[1:]:
+                stash_action(arm_obj, act, frame_start)
+            _set_active_action(arm_obj, first)
+            sc = context.scene
+            sc.frame_start = frame_start
+            sc.frame_end = frame_start + results[0]["motion"].n_frames - 1
+            os.makedirs(out_dir, exist_ok=True)
+            parts = []
+            for r, act in zip(results, actions):
+                rep = dict(action=act.name, frames=r["path"], reports=r["report"], seconds=r["seconds"],
+                           warnings=r["warnings"])
+                with open(report_path(out_dir, act.name), "w", encoding="utf-8") as f:
+                    json.dump(json_safe(rep), f, indent=1)
+                s1 = r["report"].get("stage1", {})
+                parts.append(f"{act.name} ({r['motion'].n_frames} frames, loss {s1.get('loss', float('nan')):.4g})")
+                plan.info.setdefault("warnings", []).extend(r["warnings"])
+            return "Actions " + ", ".join(parts)
+
+        plan = Plan("Animate", _animate_job, (mesh, rig, cam, clips, cfg, cache, fps, post), apply,
+                    targets=(mesh_name, arm_name), info={"out_dir": out_dir})
+        return plan
+
+
+class AMM_OT_clip_add(bpy.types.Operator):
+    """Add a reference clip (a frames folder that becomes one named Action)"""
+
+    bl_idname = "animamimic.clip_add"
+    bl_label = "Add clip"
+    bl_options = {'REGISTER', 'UNDO'}
+
+    path: bpy.props.StringProperty(name="Frames", subtype='FILE_PATH', default="")
+    name: bpy.props.StringProperty(name="Action name", default="")
+
+    def execute(self, context):
+        props = state.settings(context)
+        clip = props.clips.add()
+        clip.path = self.path
+        clip.name = self.name or (props.action_name if len(props.clips) == 1 else f"{props.action_name}.{len(props.clips) - 1:03d}")
+        props.clip_index = len(props.clips) - 1
+        return {'FINISHED'}
+
+
+class AMM_OT_clip_remove(bpy.types.Operator):
+    """Remove the reference clip"""
+
+    bl_idname = "animamimic.clip_remove"
+    bl_label = "Remove clip"
+    bl_options = {'REGISTER', 'UNDO'}
+
+    index: bpy.props.IntProperty(default=-1)
+
+    @classmethod
+    def poll(cls, context):
+        if not len(state.settings(context).clips):
+            cls.poll_message_set("no reference clip to remove")
+            return False
+        return True
+
+    def execute(self, context):
+        props = state.settings(context)
+        i = self.index if self.index >= 0 else props.clip_index
+        if not 0 <= i < len(props.clips):
+            self.report({'ERROR'}, f"no reference clip number {i}")
+            return {'CANCELLED'}
+        props.clips.remove(i)
+        props.clip_index = max(0, min(props.clip_index, len(props.clips) - 1))
+        return {'FINISHED'}
+
+
+CLASSES = (AMM_OT_animate, AMM_OT_clip_add, AMM_OT_clip_remove)

@@ -1,0 +1,118 @@
+"""Artist-facing motion edits applied after the fit: loop blending and in-place root motion.
+
+Pure numpy on :class:`~animamimic_addon.records.Motion` (no bpy), so they are the same
+in the operator, in batch and in tests.
+"""
+from __future__ import annotations
+
+from dataclasses import replace
+
+import numpy as np
+
+
+def matrix_to_quat(R: np.ndarray) -> np.ndarray:
+    """(..., 3, 3) rotation matrices -> (..., 4) unit quaternions (w, x, y, z), w >= 0."""
+    R = np.asarray(R, np.float64)
+    m = R.reshape(-1, 3, 3)
+    tr = m[:, 0, 0] + m[:, 1, 1] + m[:, 2, 2]
+    cand = np.stack([1 + tr, 1 + m[:, 0, 0] - m[:, 1, 1] - m[:, 2, 2],
+                     1 - m[:, 0, 0] + m[:, 1, 1] - m[:, 2, 2], 1 - m[:, 0, 0] - m[:, 1, 1] + m[:, 2, 2]], 1)
+    k = cand.argmax(1)
+    q = np.empty((m.shape[0], 4))
+    s = np.sqrt(np.maximum(cand[np.arange(len(k)), k], 1e-12)) * 2  # s = 4 * |component|
+    w = (m[:, 2, 1] - m[:, 1, 2], m[:, 0, 2] - m[:, 2, 0], m[:, 1, 0] - m[:, 0, 1])
+    xyz = (m[:, 0, 1] + m[:, 1, 0], m[:, 0, 2] + m[:, 2, 0], m[:, 1, 2] + m[:, 2, 1])
+    for i in range(len(k)):
+        c = k[i]
+        if c == 0:
+            q[i] = (s[i] / 4, w[0][i] / s[i], w[1][i] / s[i], w[2][i] / s[i])
+        elif c == 1:
+            q[i] = (w[0][i] / s[i], s[i] / 4, xyz[0][i] / s[i], xyz[1][i] / s[i])
+        elif c == 2:
+            q[i] = (w[1][i] / s[i], xyz[0][i] / s[i], s[i] / 4, xyz[2][i] / s[i])
+        else:
+            q[i] = (w[2][i] / s[i], xyz[1][i] / s[i], xyz[2][i] / s[i], s[i] / 4)
+    q /= np.linalg.norm(q, axis=1, keepdims=True)
+    q *= np.where(q[:, :1] < 0, -1.0, 1.0)
+    return q.reshape(R.shape[:-2] + (4,))
+
+
+def quat_to_matrix(q: np.ndarray) -> np.ndarray:
+    """(..., 4) quaternions (w, x, y, z) -> (..., 3, 3) rotation matrices."""
+    q = np.asarray(q, np.float64)
+    q = q / np.linalg.norm(q, axis=-1, keepdims=True)
+    w, x, y, z = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
+    return np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y),
+                     2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x),
+                     2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], -1).reshape(q.shape[:-1] + (3, 3))
+
+
+def slerp(q0: np.ndarray, q1: np.ndarray, t) -> np.ndarray:
+    """Spherical interpolation of (..., 4) unit quaternions by t in [0, 1] (shortest arc)."""
+    q0, q1 = np.asarray(q0, np.float64), np.asarray(q1, np.float64)
+    t = np.asarray(t, np.float64)[..., None]
+    d = (q0 * q1).sum(-1, keepdims=True)
+    q1 = np.where(d < 0, -q1, q1)
+    d = np.abs(d).clip(-1, 1)
+    theta = np.arccos(d)
+    s = np.sin(theta)
+    small = s < 1e-6
+    a = np.where(small, 1 - t, np.sin((1 - t) * theta) / np.where(small, 1, s))
+    b = np.where(small, t, np.sin(t * theta) / np.where(small, 1, s))
+    out = a * q0 + b * q1
+    return out / np.linalg.norm(out, axis=-1, keepdims=True)
+
+
+def loop_weights(n_frames: int, blend: int) -> np.ndarray:
+    """(T,) weight towards the first frame: 0 before the last ``blend`` frames, smoothstep up to 1 at the end."""
+    w = np.zeros(n_frames)
+    blend = int(min(max(blend, 0), n_frames - 1))
+    if blend <= 0:
+        return w
+    u = np.arange(1, blend + 1) / blend
+    w[n_frames - blend:] = u * u * (3 - 2 * u)
+    return w
+
+
+def make_loop(motion, blend: int):
+    """Motion whose last ``blend`` frames ease into the first frame's pose, so it plays as a loop."""
+    T = motion.n_frames
+    w = loop_weights(T, blend)
+    if T < 2 or not (w > 0).any():
+        return motion
+    q = matrix_to_quat(motion.rotations)  # (T, J, 4)
+    q_first = np.broadcast_to(q[:1], q.shape)
+    wj = np.broadcast_to(w[:, None], q.shape[:2])
+    R = quat_to_matrix(slerp(q, q_first, wj)).astype(np.float32)
+    t = motion.translations.astype(np.float64)
+    t = (1 - w[:, None, None]) * t + w[:, None, None] * t[:1]
+    return replace(motion, rotations=R, translations=t.astype(np.float32))
+
+
+def root_in_place(motion, rig, up_axis: int = 2):
+    """Motion with the roots' horizontal travel removed (each root stays at its first frame's ground position).
+
+    A root's translation ``t`` is in its rest frame; its world displacement is ``rest[:3,:3] @ t``.
+    The horizontal components (world X and Y, Z up) are pinned to frame 0; height is kept.
+    """
+    t = motion.translations.astype(np.float64).copy()
+    roots = [j for j, p in enumerate(rig.parents) if p < 0]
+    for j in roots:
+        A = rig.rest[j, :3, :3].astype(np.float64)
+        d = t[:, j] @ A.T  # world displacement per frame
+        keep = [a for a in range(3) if a != up_axis]
+        d[:, keep] = d[:1, keep]
+        t[:, j] = np.linalg.solve(A, d.T).T
+    return replace(motion, translations=t.astype(np.float32))
+
+
+def root_travel(motion, rig, up_axis: int = 2) -> float:
+    """Largest horizontal distance any root travels from its first-frame position (metres)."""
+    best = 0.0
+    for j, p in enumerate(rig.parents):
+        if p >= 0:
+            continue
+        d = motion.translations[:, j].astype(np.float64) @ rig.rest[j, :3, :3].astype(np.float64).T
+        h = np.delete(d - d[:1], up_axis, axis=1)
+        best = max(best, float(np.linalg.norm(h, axis=1).max()))
+    return best

@@ -1,0 +1,113 @@
+"""Operator "Refine physics": stage 2 (Warp FEM soft tissue) on the active Action -> shape-key cache."""
+from __future__ import annotations
+
+import os
+
+import bpy
+
+from . import state
+from .properties import config_from_props
+from .runner import JobOperator, Plan
+
+
+def _physics_job(ctx, mesh, rig, motion, cam, frames_path, cfg, cache_dir, fps):
+    """Worker: reference (cached by perceive), VertexLoss, stage 2 refine. No bpy."""
+    from ..animamimic_addon import pipeline
+    from ..animamimic_addon.errors import InputError
+    from ..animamimic_addon.fit.losses import VertexLoss
+    from ..animamimic_addon.io.frames import load_frames
+    from ..animamimic_addon.perceive import reference as reference_mod
+    from ..animamimic_addon.physics import stage2
+
+    device = pipeline.setup_torch(cfg)
+    ctx.progress("frames", 0, 0, message=f"loading {frames_path}", fraction=0.0)
+    frames = load_frames(frames_path, fps=fps)
+    frames, cam = pipeline.working_frames(frames, cam, cfg.render.resolution)
+    if frames.n_frames != motion.n_frames:
+        raise InputError("Action", f"has {motion.n_frames} frames but its reference {frames_path} has "
+                         f"{frames.n_frames}; animate again before refining")
+    ctx.progress("perceive", 0, 0, message="reference (cached)", fraction=0.05)
+    reference = reference_mod.process(frames, mesh, cam, cfg.perceive, cache_dir, ctx)
+    loss_fn = VertexLoss(mesh, reference, reference.camera, cfg)
+    vm, report = stage2.refine(mesh, rig, motion, loss_fn, cfg.stage2, ctx, device)
+    return vm, report, list(reference.warnings)
+
+
+def action_clip_path(context, action) -> str:
+    """The frames folder an Action was fitted to (stored on it), else the clip of the same name."""
+    src = getattr(action, "animamimic_source", "")
+    if src:
+        return bpy.path.abspath(src)
+    props = state.settings(context)
+    for i, c in enumerate(props.clips):
+        if state.clip_action_name(props, c, i) == action.name and c.path:
+            return bpy.path.abspath(c.path)
+    return ""
+
+
+class AMM_OT_refine_physics(JobOperator, bpy.types.Operator):
+    """Refine the active Action with soft-tissue physics (stage 2) and write it as a shape-key cache"""
+
+    bl_idname = "animamimic.refine_physics"
+    bl_label = "Refine physics"
+
+    @classmethod
+    def reason(cls, context):
+        mesh_obj = state.active_mesh(context)
+        if mesh_obj is None:
+            return "select a mesh object"
+        props = state.settings(context)
+        if not props.stage2_enabled:
+            return "physics refinement is switched off"
+        arm = state.find_armature(mesh_obj)
+        if arm is None:
+            return "no rig yet: press Rig first"
+        action = state.active_action(arm)
+        if action is None:
+            return "not animated yet: press Animate first"
+        path = action_clip_path(context, action)
+        if not path:
+            return f"Action {action.name!r} has no reference frames: animate it from a clip"
+        if not os.path.exists(path):
+            return f"frames not found: {path}"
+        if state.camera_for(context, mesh_obj) is None:
+            return "no camera: render the canonical view first (or pick a camera)"
+        return None
+
+    @classmethod
+    def build_plan(cls, context) -> Plan:
+        from . import bridge
+
+        scene = context.scene
+        props = state.settings(context)
+        mesh_obj = state.active_mesh(context)
+        arm = state.find_armature(mesh_obj)
+        action = state.active_action(arm)
+        cfg = config_from_props(props)
+        fps = scene.render.fps / scene.render.fps_base
+        f0, f1 = (int(round(v)) for v in action.frame_range)
+        mesh = bridge.mesh_from_object(mesh_obj)
+        rig = bridge.armature_to_rig(arm, mesh_obj)
+        motion = bridge.action_to_motion(arm, action, fps, (f0, f1))
+        cam = bridge.camera_from_blender(state.camera_for(context, mesh_obj), scene)
+        path = action_clip_path(context, action)
+        cache = state.cache_dir(context, mesh_obj)
+        mesh_name, act_name, mode = mesh_obj.name, action.name, props.shape_mode
+
+        def apply(context, result):
+            vm, report, warnings = result
+            obj = bpy.data.objects[mesh_name]
+            bridge.vertex_motion_to_shape_keys(obj, vm, f"{act_name}_physics", frame_start=f0, mode=mode)
+            plan.info.setdefault("warnings", []).extend(list(warnings) + list(report.get("warnings", [])))
+            loss = report.get("loss", report.get("final_loss"))
+            tail = f", loss {loss:.4g}" if isinstance(loss, (int, float)) else ""
+            if report.get("improved") is False:
+                plan.info["warnings"].append("stage 2 did not lower the loss")
+            return f"{vm.n_frames} frames of shape keys ({mode}) on {mesh_name!r}{tail}"
+
+        plan = Plan("Refine physics", _physics_job, (mesh, rig, motion, cam, path, cfg, cache, fps), apply,
+                    targets=(mesh_name,))
+        return plan
+
+
+CLASSES = (AMM_OT_refine_physics,)

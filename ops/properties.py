@@ -1,0 +1,189 @@
+"""Artist settings stored on the Scene / Object (saved with the .blend) and live job status.
+
+* ``Scene.animamimic`` (:class:`AMM_Settings`): reference clips, camera, rig source,
+  quality, loss weights, device, stage 2, loop / root motion, output folders, last result.
+* ``Object.animamimic`` (:class:`AMM_ObjectState`): what the pipeline made for this mesh
+  (its canonical camera, its armature, where its files went).
+* ``WindowManager.animamimic_status`` (:class:`AMM_Status`): live progress (not saved).
+* ``Action.animamimic_source``: the frames folder an Action was fitted to.
+
+Values are read by attribute only (Blender 5.0 removed ``id["prop"]`` access to
+``bpy.props`` values).
+"""
+from __future__ import annotations
+
+import bpy
+from bpy.props import (BoolProperty, CollectionProperty, EnumProperty, FloatProperty, IntProperty,
+                       PointerProperty, StringProperty)
+
+from ..animamimic_addon.fit.config import LossWeights
+
+_LW = LossWeights()
+WEIGHT_NAMES = ("rgb", "mask", "track", "depth", "smooth1", "smooth2", "reg")
+
+RIG_SOURCES = (
+    ("heuristic", "Automatic", "Build a skeleton and skin weights from the mesh (no model weights needed)"),
+    ("armature", "Existing Armature", "Use the Armature already on the mesh (modifier or parent)"),
+    ("file", "Rig file", "Take the rig from a rigged glTF/FBX file"),
+    ("unirig", "UniRig output", "Take the rig from UniRig's output file, or run UniRig from a local checkpoint"),
+    ("rignet", "RigNet output", "Take the rig from RigNet's output file"),
+)
+PRESETS = (
+    ("quick", "Quick", "Low resolution, few iterations (CPU, minutes)"),
+    ("default", "Default", "Balanced"),
+    ("high", "High", "High resolution, many iterations (GPU recommended)"),
+)
+DEVICES = (
+    ("auto", "Auto", "CUDA when torch sees a GPU, else CPU"),
+    ("cpu", "CPU", "Run on the CPU"),
+    ("cuda", "CUDA", "Run on the NVIDIA GPU"),
+)
+
+
+def _is_camera(self, obj):
+    return obj.type == 'CAMERA'
+
+
+def _is_armature(self, obj):
+    return obj.type == 'ARMATURE'
+
+
+class AMM_LossWeights(bpy.types.PropertyGroup):
+    """Stage 1 loss weights (mirrors animamimic_addon.fit.config.LossWeights)."""
+
+    rgb: FloatProperty(name="RGB", default=_LW.rgb, min=0.0, soft_max=10.0, description="Rendered colour vs frame")
+    mask: FloatProperty(name="Mask", default=_LW.mask, min=0.0, soft_max=10.0, description="Silhouette vs mask")
+    track: FloatProperty(name="Tracks", default=_LW.track, min=0.0, soft_max=10.0,
+                         description="Projected surface points vs 2D tracks")
+    depth: FloatProperty(name="Depth", default=_LW.depth, min=0.0, soft_max=10.0,
+                         description="Point depth vs estimated depth (needs a depth plug-in)")
+    smooth1: FloatProperty(name="Smooth (velocity)", default=_LW.smooth1, min=0.0, soft_max=10.0,
+                           description="First-order vertex differences across frames")
+    smooth2: FloatProperty(name="Smooth (acceleration)", default=_LW.smooth2, min=0.0, soft_max=10.0,
+                           description="Second-order vertex differences across frames")
+    reg: FloatProperty(name="Joint limit", default=_LW.reg, min=0.0, soft_max=10.0,
+                       description="Penalty on joint rotations beyond the clip angle")
+
+
+class AMM_Clip(bpy.types.PropertyGroup):
+    """One reference clip: a frames folder (or video) and the Action it becomes (``name``)."""
+
+    path: StringProperty(name="Frames", subtype='FILE_PATH',
+                         description="Folder of reference frames (PNG/JPG/EXR) or a video file")
+    enabled: BoolProperty(name="Use", default=True, description="Fit this clip when animating")
+
+
+class AMM_Settings(bpy.types.PropertyGroup):
+    """Pipeline settings of one scene."""
+
+    clips: CollectionProperty(type=AMM_Clip, name="Reference clips")
+    clip_index: IntProperty(name="Active clip", default=0, min=0)
+    camera: PointerProperty(type=bpy.types.Object, poll=_is_camera, name="Camera",
+                            description="Camera for the canonical view (empty: the scene camera, else auto-framed)")
+    canonical_size: IntProperty(name="Image size", default=512, min=64, max=4096,
+                                description="Longest side of the canonical image in pixels")
+    prompt_motion: StringProperty(name="Motion", default="walks forward",
+                                  description="Motion asked for in the suggested image-to-video prompt")
+    rig_source: EnumProperty(name="Rig source", items=RIG_SOURCES, default="heuristic")
+    rig_path: StringProperty(name="Rig file", subtype='FILE_PATH',
+                             description="Rig file or checkpoint for the file / UniRig / RigNet sources")
+    preset: EnumProperty(name="Quality", items=PRESETS, default="quick")
+    iterations: IntProperty(name="Iterations", default=0, min=0, soft_max=5000,
+                            description="Stage 1 iterations (0 = the quality preset's)")
+    weights: PointerProperty(type=AMM_LossWeights)
+    device: EnumProperty(name="Device", items=DEVICES, default="auto")
+    stage2_enabled: BoolProperty(name="Physics refinement", default=True,
+                                 description="Allow Refine physics (stage 2, soft tissue FEM)")
+    stage2_iterations: IntProperty(name="Material fit iterations", default=0, min=0, soft_max=200,
+                                   description="Stage 2 material-fit iterations (0 = the quality preset's)")
+    shape_mode: EnumProperty(name="Shape keys", default="add", items=(
+        ("add", "On top of Armature", "Shape keys hold the physics offsets; the Armature still deforms"),
+        ("replace", "Instead of Armature", "Shape keys hold the whole motion; the Armature modifier is off"),
+    ))
+    loop: BoolProperty(name="Loop", default=False, description="Blend the end of the motion into its start")
+    loop_frames: IntProperty(name="Blend frames", default=6, min=1, soft_max=60,
+                             description="Frames at the end blended towards the first frame")
+    root_motion: EnumProperty(name="Root motion", default="keep", items=(
+        ("keep", "Keep", "Keep the root's travel"),
+        ("in_place", "In place", "Remove horizontal root travel (game-engine locomotion)"),
+    ))
+    action_name: StringProperty(name="Action name", default="AnimaMimic",
+                                description="Name of the Action when a clip has no name")
+    output_dir: StringProperty(name="Output folder", subtype='DIR_PATH',
+                               description="Canonical view, previews, reports (empty: next to the .blend)")
+    cache_dir: StringProperty(name="Cache folder", subtype='DIR_PATH',
+                              description="Processed reference cache (empty: inside the output folder)")
+    show_advanced: BoolProperty(name="Advanced", default=False, description="Show loss weights")
+    last_result: StringProperty(name="Last result", default="")
+    last_warnings: StringProperty(name="Warnings", default="")
+
+
+class AMM_ObjectState(bpy.types.PropertyGroup):
+    """What the pipeline produced for one mesh object."""
+
+    camera: PointerProperty(type=bpy.types.Object, poll=_is_camera, name="Canonical camera")
+    armature: PointerProperty(type=bpy.types.Object, poll=_is_armature, name="Armature")
+    canonical_dir: StringProperty(name="Canonical files", subtype='DIR_PATH')
+
+
+class AMM_Status(bpy.types.PropertyGroup):
+    """Live progress of the running job (window manager, not saved)."""
+
+    running: BoolProperty(default=False)
+    operator: StringProperty(default="")
+    stage: StringProperty(default="")
+    iteration: IntProperty(default=0)
+    total: IntProperty(default=0)
+    loss: FloatProperty(default=0.0)
+    has_loss: BoolProperty(default=False)
+    fraction: FloatProperty(default=0.0, min=0.0, max=1.0, subtype='FACTOR')
+    message: StringProperty(default="")
+
+
+CLASSES = (AMM_LossWeights, AMM_Clip, AMM_Settings, AMM_ObjectState, AMM_Status)
+
+
+def register():
+    bpy.types.Scene.animamimic = PointerProperty(type=AMM_Settings)
+    bpy.types.Object.animamimic = PointerProperty(type=AMM_ObjectState)
+    bpy.types.WindowManager.animamimic_status = PointerProperty(type=AMM_Status)
+    bpy.types.Action.animamimic_source = StringProperty(name="AnimaMimic frames", subtype='FILE_PATH')
+
+
+def unregister():
+    for owner, name in ((bpy.types.Action, "animamimic_source"), (bpy.types.WindowManager, "animamimic_status"),
+                        (bpy.types.Object, "animamimic"), (bpy.types.Scene, "animamimic")):
+        if hasattr(owner, name):
+            delattr(owner, name)
+
+
+# -- settings -> engine config ---------------------------------------------------------------------
+
+def _abspath(p: str) -> str:
+    return bpy.path.abspath(p) if p else ""
+
+
+def config_dict_from_props(props) -> dict:
+    """Nested config dict (``animamimic_addon.config`` layout) from the scene settings."""
+    from ..animamimic_addon.config import preset, to_dict
+
+    d = to_dict(preset(props.preset))
+    d["device"] = props.device
+    d["cache_dir"] = _abspath(props.cache_dir)
+    d["rig"]["source"] = props.rig_source
+    d["rig"]["path"] = _abspath(props.rig_path)
+    if props.iterations > 0:
+        d["stage1"]["iterations"] = int(props.iterations)
+    for n in WEIGHT_NAMES:
+        d["stage1"]["weights"][n] = float(f"{getattr(props.weights, n):.6g}")  # float32 -> tidy
+    d["stage2"]["enabled"] = bool(props.stage2_enabled)
+    if props.stage2_iterations > 0:
+        d["stage2"]["fit_iterations"] = int(props.stage2_iterations)
+    return d
+
+
+def config_from_props(props):
+    """Engine :class:`Config` from the scene settings (validated by ``config.from_dict``)."""
+    from ..animamimic_addon.config import from_dict
+
+    return from_dict(config_dict_from_props(props))

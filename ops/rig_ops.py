@@ -1,0 +1,114 @@
+"""Operator "Rig": skeleton + skin weights on the selected mesh, as a native, editable Armature."""
+from __future__ import annotations
+
+import os
+
+import bpy
+
+from . import state
+from .properties import config_from_props
+from .runner import JobOperator, Plan
+
+OURS = "animamimic_rig"  # custom property on Armature data we built (user custom props survive 5.0)
+
+
+def _make_rig_job(ctx, mesh, rig_cfg):
+    from ..animamimic_addon.rig import make_rig
+
+    ctx.progress("rig", 0, 0, message="building the skeleton", fraction=0.0)
+    rig = make_rig(mesh, rig_cfg, ctx)
+    rig.validate(mesh.n_vertices)
+    ctx.progress("rig", 1, 1, message="rig done", fraction=1.0)
+    return rig
+
+
+def _check_rig_job(ctx, rig, n_vertices):
+    rig.validate(n_vertices)
+    return rig
+
+
+def remove_our_armature(mesh_obj) -> list:
+    """Remove an Armature AnimaMimic built earlier for ``mesh_obj`` (modifier, groups, object); returns warnings."""
+    warnings = []
+    arm = state.find_armature(mesh_obj)
+    while arm is not None and arm.data.get(OURS):
+        bones = {b.name for b in arm.data.bones}
+        for m in [m for m in mesh_obj.modifiers if m.type == 'ARMATURE' and m.object == arm]:
+            mesh_obj.modifiers.remove(m)
+        for g in [g for g in mesh_obj.vertex_groups if g.name in bones]:
+            mesh_obj.vertex_groups.remove(g)
+        if mesh_obj.parent == arm:
+            mw = mesh_obj.matrix_world.copy()
+            mesh_obj.parent = None
+            mesh_obj.matrix_world = mw
+        data = arm.data
+        bpy.data.objects.remove(arm, do_unlink=True)
+        if data.users == 0:
+            bpy.data.armatures.remove(data)
+        mesh_obj.animamimic.armature = None
+        arm = state.find_armature(mesh_obj)
+    for m in mesh_obj.modifiers:
+        if m.type == 'ARMATURE' and m.object is not None and m.show_viewport:
+            m.show_viewport = m.show_render = False
+            warnings.append(f"disabled the existing Armature modifier {m.name!r} (a new rig replaces it)")
+    return warnings
+
+
+class AMM_OT_rig(JobOperator, bpy.types.Operator):
+    """Build a skeleton and skin weights for the selected mesh as a native Armature (editable before animating)"""
+
+    bl_idname = "animamimic.rig"
+    bl_label = "Rig"
+
+    @classmethod
+    def reason(cls, context):
+        mesh_obj = state.active_mesh(context)
+        if mesh_obj is None:
+            return "select a mesh object"
+        props = state.settings(context)
+        if props.rig_source == "armature" and state.find_armature(mesh_obj) is None:
+            return "rig source 'Existing Armature': the mesh has no Armature modifier or parent"
+        if props.rig_source == "file" and not props.rig_path.strip():
+            return "rig source 'Rig file': set the rig file"
+        if props.rig_source in ("file", "unirig", "rignet") and props.rig_path.strip() \
+                and not os.path.exists(bpy.path.abspath(props.rig_path)):
+            return f"rig file not found: {bpy.path.abspath(props.rig_path)}"
+        return None
+
+    @classmethod
+    def build_plan(cls, context) -> Plan:
+        from . import bridge
+
+        mesh_obj = state.active_mesh(context)
+        props = state.settings(context)
+        cfg = config_from_props(props)
+        mesh = bridge.mesh_from_object(mesh_obj)
+        mesh_name = mesh_obj.name
+        if props.rig_source == "armature":
+            arm = state.find_armature(mesh_obj)
+            rig = bridge.armature_to_rig(arm, mesh_obj)
+            arm_name = arm.name
+
+            def apply(context, rig):
+                obj = bpy.data.objects[mesh_name]
+                obj.animamimic.armature = bpy.data.objects[arm_name]
+                return f"using Armature {arm_name!r} ({rig.n_joints} bones)"
+
+            return Plan("Rig", _check_rig_job, (rig, mesh.n_vertices), apply, targets=(mesh_name,))
+
+        def apply(context, rig):
+            obj = bpy.data.objects[mesh_name]
+            warnings = remove_our_armature(obj)
+            arm = bridge.rig_to_armature(rig, obj, f"{mesh_name}_rig")
+            arm.data[OURS] = True
+            obj.animamimic.armature = arm
+            context.view_layer.objects.active = obj
+            src = rig.meta.get("source", props.rig_source) if isinstance(rig.meta, dict) else props.rig_source
+            plan.info.setdefault("warnings", []).extend(warnings)
+            return f"{rig.n_joints} bones from {src} on {mesh_name!r}"
+
+        plan = Plan("Rig", _make_rig_job, (mesh, cfg.rig), apply, targets=(mesh_name,))
+        return plan
+
+
+CLASSES = (AMM_OT_rig,)
