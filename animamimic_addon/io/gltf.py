@@ -1,0 +1,1211 @@
+"""glTF 2.0 reader (GLB and .gltf + external .bin/images) without Blender or pygltflib.
+
+``load_asset(path)`` returns the asset in the engine's world (Blender's: metres, +Z up):
+
+* **Axes**: glTF is +Y up; every point is mapped by ``p_b = C @ p_g`` with
+  ``C = [[1,0,0],[0,0,-1],[0,1,0]]`` and every joint frame by ``G_b = C @ G_g``, so
+  rest-local frames and Motion deltas are the same numbers as in glTF's own frame.
+* **Mesh** = the bind pose, all primitives of all mesh nodes of the scene merged:
+  skinned primitives go through their skin at bind (``sum_j w_j B_j IBM_j v`` where the
+  joint's bind frame ``B_j = inverse(IBM_j)``, which is the mesh as authored, also when the
+  IBMs do not match the nodes' rest TRS); unskinned ones through their node's world matrix.
+  When a skinned mesh node carries a non-identity world matrix, both readings in the wild
+  (the spec's "ignore the mesh node" and three.js's "apply it before the IBMs") are tried and
+  the one that puts vertices next to their joints wins (a warning says which).
+  Unreferenced vertices are dropped; non-finite positions on referenced vertices are an
+  InputError, on unreferenced ones they are dropped with a warning.
+* **Appearance**: per-corner ``color`` = baseColorFactor * COLOR_0, converted from glTF's
+  linear values to display sRGB (the same space as the base-colour texture and video
+  frames); final albedo = ``color * texture(uv)``.  One base-colour texture: the one used by
+  the most faces; faces of other materials point at a white strip appended below it (or,
+  when the textured UVs leave [0, 1], keep UV (0,0) with a warning).  UVs are flipped to
+  Blender's convention (v up); texture row 0 = top of the image.
+* **Rig**: the skins' joints plus animated nodes that carry rigid (unskinned) meshes,
+  topologically ordered.  ``rest`` = rigid part (scale removed by polar decomposition) of
+  each joint's bind frame; the removed constant scale is folded into the skinning exactly.
+  Weights: top 4 over all JOINTS_n/WEIGHTS_n sets, NaN/negative entries zeroed, rows with
+  no weight copy their nearest valid vertex's weights, then renormalised (warnings say so).
+* ``sample_clip`` evaluates the whole node hierarchy (nodes above the skeleton included,
+  folded into the roots), LINEAR/STEP/CUBICSPLINE with quaternion slerp, and expresses it as
+  records.Motion deltas.  Animated scale that cannot be represented is dropped with a warning.
+  Morph-target weights are not sampled (warning at load).
+"""
+from __future__ import annotations
+
+import base64
+import json
+import math
+import os
+import re
+import struct
+import urllib.parse
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Optional
+
+import numpy as np
+
+from ..errors import InputError
+from ..records import Mesh, Motion, Rig
+
+__all__ = ["Asset", "ClipInfo", "load_asset", "sample_clip", "clip_motion_amount", "clip_index",
+           "GLTF_TO_BLENDER", "MAX_DATA_URI_BYTES", "MAX_FILE_BYTES"]
+
+GLTF_TO_BLENDER = np.array([[1, 0, 0], [0, 0, -1], [0, 1, 0]], np.float64)
+_C4 = np.eye(4)
+_C4[:3, :3] = GLTF_TO_BLENDER
+
+MAX_DATA_URI_BYTES = 256 << 20  # decoded size of one data: URI
+MAX_FILE_BYTES = 2 << 30  # any single file (GLB, .gltf, .bin, image)
+MAX_TEXTURE_SIDE = 8192
+
+_GLB_MAGIC = b"glTF"
+_CHUNK_JSON = 0x4E4F534A
+_CHUNK_BIN = 0x004E4942
+_COMPONENT = {5120: "<i1", 5121: "<u1", 5122: "<i2", 5123: "<u2", 5125: "<u4", 5126: "<f4"}
+_NCOMP = {"SCALAR": 1, "VEC2": 2, "VEC3": 3, "VEC4": 4, "MAT2": 4, "MAT3": 9, "MAT4": 16}
+_UNSUPPORTED_REQUIRED = {"KHR_draco_mesh_compression", "EXT_meshopt_compression", "KHR_meshopt_compression",
+                         "KHR_texture_basisu"}
+
+
+@dataclass
+class ClipInfo:
+    """One animation clip: name, duration in seconds, number of node TRS channels it drives."""
+
+    name: str
+    duration_s: float
+    n_channels: int
+
+
+@dataclass
+class _Channel:
+    node: int
+    path: str  # translation | rotation | scale
+    times: np.ndarray  # (K,) float64
+    values: np.ndarray  # (K, C) or (K, 3, C) for CUBICSPLINE (in-tangent, value, out-tangent)
+    interp: str
+
+
+@dataclass
+class _Clip:
+    name: str
+    start: float
+    end: float
+    channels: list
+
+
+@dataclass
+class _Scene:
+    """What sample_clip needs: static node TRS, hierarchy, joints and their bind frames (glTF space)."""
+
+    parents: np.ndarray  # (N,) node parent, -1 for roots
+    order: list  # node indices, parents first
+    trs: list  # per node (t(3), q(4) xyzw, s(3)) or None when given as a matrix
+    local: np.ndarray  # (N, 4, 4) static local matrices
+    joint_nodes: list  # rig joint j -> node index
+    rig_parents: np.ndarray  # (J,)
+    bind_rigid: np.ndarray  # (J, 4, 4) rigid bind frames (glTF space)
+    scale_inv: np.ndarray  # (J, 4, 4) inverse of the scale part removed from each bind frame
+    clips: list  # of _Clip
+
+
+@dataclass
+class Asset:
+    """A loaded glTF: bind-pose mesh, rig (None when nothing is skinned or animated), clips."""
+
+    mesh: Mesh
+    rig: Optional[Rig]
+    clips: list
+    warnings: list
+    source: str
+    _scene: Optional[_Scene] = field(default=None, repr=False, compare=False)
+    # provenance of every mesh vertex: (node, mesh, primitive, vertex index in that primitive)
+    vertex_source: Optional[np.ndarray] = field(default=None, repr=False, compare=False)
+
+
+# ----------------------------------------------------------------------------------------------
+# small math
+# ----------------------------------------------------------------------------------------------
+
+def quat_to_matrix(q: np.ndarray) -> np.ndarray:
+    """(..., 4) xyzw quaternions (normalised here) -> (..., 3, 3) rotation matrices."""
+    q = np.asarray(q, np.float64)
+    n = np.linalg.norm(q, axis=-1, keepdims=True)
+    q = np.where(n > 1e-12, q / np.maximum(n, 1e-12), np.array([0, 0, 0, 1.0]))
+    x, y, z, w = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
+    return np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w),
+                     2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w),
+                     2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
+                    axis=-1).reshape(q.shape[:-1] + (3, 3))
+
+
+def trs_matrix(t: np.ndarray, q: np.ndarray, s: np.ndarray) -> np.ndarray:
+    """(..., 3), (..., 4), (..., 3) -> (..., 4, 4) = T @ R @ S."""
+    R = quat_to_matrix(q)
+    shape = R.shape[:-2]
+    M = np.zeros(shape + (4, 4))
+    M[..., :3, :3] = R * np.asarray(s, np.float64)[..., None, :]
+    M[..., :3, 3] = t
+    M[..., 3, 3] = 1
+    return M
+
+
+def slerp(q0: np.ndarray, q1: np.ndarray, u: np.ndarray) -> np.ndarray:
+    """(..., 4) x2, (...) -> (..., 4) shortest-path spherical interpolation, normalised."""
+    q0 = q0 / np.maximum(np.linalg.norm(q0, axis=-1, keepdims=True), 1e-12)
+    q1 = q1 / np.maximum(np.linalg.norm(q1, axis=-1, keepdims=True), 1e-12)
+    d = (q0 * q1).sum(-1)
+    q1 = np.where(d[..., None] < 0, -q1, q1)
+    d = np.abs(d).clip(0, 1)
+    theta = np.arccos(d)
+    s = np.sin(theta)
+    small = s < 1e-6
+    s_safe = np.where(small, 1.0, s)
+    a = np.where(small, 1 - u, np.sin((1 - u) * theta) / s_safe)
+    b = np.where(small, u, np.sin(u * theta) / s_safe)
+    q = a[..., None] * q0 + b[..., None] * q1
+    return q / np.maximum(np.linalg.norm(q, axis=-1, keepdims=True), 1e-12)
+
+
+def polar_rotation(M: np.ndarray) -> np.ndarray:
+    """(..., 3, 3) -> nearest rotation (..., 3, 3) (polar decomposition by SVD, det +1)."""
+    U, _, Vt = np.linalg.svd(M)
+    d = np.sign(np.linalg.det(U @ Vt))
+    d = np.where(d == 0, 1.0, d)
+    U = U.copy()
+    U[..., :, 2] *= d[..., None]
+    return U @ Vt
+
+
+def rigid_inverse(M: np.ndarray) -> np.ndarray:
+    """(..., 4, 4) inverse of a rigid (rotation + translation) transform."""
+    R = np.swapaxes(M[..., :3, :3], -1, -2)
+    out = np.zeros_like(M)
+    out[..., :3, :3] = R
+    out[..., :3, 3] = -(R @ M[..., :3, 3:4])[..., 0]
+    out[..., 3, 3] = 1
+    return out
+
+
+def linear_to_srgb(c: np.ndarray) -> np.ndarray:
+    """Linear [0, 1] colour -> display sRGB [0, 1]."""
+    c = np.clip(c, 0, 1)
+    return np.where(c <= 0.0031308, 12.92 * c, 1.055 * np.power(c, 1 / 2.4) - 0.055)
+
+
+def vertex_normals(v: np.ndarray, f: np.ndarray) -> np.ndarray:
+    """(V, 3), (F, 3) -> (V, 3) area-weighted unit vertex normals (zero-area -> +Z)."""
+    fn = np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])
+    n = np.zeros_like(v, dtype=np.float64)
+    for k in range(3):
+        np.add.at(n, f[:, k], fn)
+    ln = np.linalg.norm(n, axis=1, keepdims=True)
+    return np.where(ln > 1e-20, n / np.maximum(ln, 1e-30), np.array([0, 0, 1.0]))
+
+
+# ----------------------------------------------------------------------------------------------
+# container, buffers, accessors
+# ----------------------------------------------------------------------------------------------
+
+class _Reader:
+    def __init__(self, path: str):
+        self.path = str(path)
+        self.name = self.path
+        self.folder = os.path.dirname(os.path.realpath(self.path))
+        self.warnings: list = []
+        self._buffers: dict = {}
+        self._accessors: dict = {}
+        self.glb_bin: Optional[bytes] = None
+        self.doc = self._read()
+
+    def fail(self, problem: str):
+        raise InputError(self.name, problem)
+
+    # -- file ------------------------------------------------------------------------------
+    def _read(self) -> dict:
+        p = self.path
+        if not os.path.exists(p):
+            self.fail("file not found")
+        if os.path.isdir(p):
+            self.fail("is a folder, expected a .glb or .gltf file")
+        size = os.path.getsize(p)
+        if size > MAX_FILE_BYTES:
+            self.fail(f"file is {size / 2**20:.0f} MiB, larger than the {MAX_FILE_BYTES >> 20} MiB limit")
+        with open(p, "rb") as fh:
+            data = fh.read()
+        if data[:4] == _GLB_MAGIC:
+            return self._read_glb(data)
+        if p.lower().endswith(".glb"):
+            self.fail(f"not a GLB file (magic {data[:4]!r}, expected b'glTF')")
+        return self._parse_json(data)
+
+    def _parse_json(self, data: bytes) -> dict:
+        try:
+            doc = json.loads(data.decode("utf-8-sig"))
+        except (UnicodeDecodeError, ValueError) as e:
+            self.fail(f"bad JSON ({str(e).splitlines()[0][:120]})")
+        if not isinstance(doc, dict):
+            self.fail("bad JSON (top level is not an object)")
+        ver = str((doc.get("asset") or {}).get("version", ""))
+        if not ver:
+            self.warnings.append("asset.version missing; reading as glTF 2.0")
+        elif not ver.startswith("2"):
+            self.fail(f"glTF version {ver} is not supported (only 2.x)")
+        req = set(doc.get("extensionsRequired") or []) & _UNSUPPORTED_REQUIRED
+        if req:
+            self.fail(f"requires unsupported extension(s) {', '.join(sorted(req))}; "
+                      "decompress it first (e.g. gltf-transform copy)")
+        return doc
+
+    def _read_glb(self, data: bytes) -> dict:
+        if len(data) < 20:
+            self.fail(f"truncated GLB ({len(data)} bytes)")
+        _, version, length = struct.unpack_from("<4sII", data, 0)
+        if version != 2:
+            self.fail(f"GLB version {version} is not supported (only 2)")
+        if length > len(data):
+            self.fail(f"truncated GLB (header says {length} bytes, file has {len(data)})")
+        off, doc = 12, None
+        while off + 8 <= length:
+            clen, ctype = struct.unpack_from("<II", data, off)
+            start, end = off + 8, off + 8 + clen
+            if end > length:
+                self.fail(f"truncated GLB (chunk at byte {off} needs {clen} bytes, {length - start} left)")
+            if doc is None:
+                if ctype != _CHUNK_JSON:
+                    self.fail("GLB's first chunk is not JSON")
+                doc = self._parse_json(data[start:end])
+            elif ctype == _CHUNK_BIN and self.glb_bin is None:
+                self.glb_bin = data[start:end]
+            off = (end + 3) & ~3  # chunks are 4-byte aligned
+        if doc is None:
+            self.fail("GLB has no JSON chunk")
+        return doc
+
+    # -- uris ------------------------------------------------------------------------------
+    def _uri_bytes(self, uri: str, what: str) -> bytes:
+        if not isinstance(uri, str):
+            self.fail(f"{what}: uri is not a string")
+        if uri.startswith("data:"):
+            head, _, payload = uri.partition(",")
+            if ";base64" not in head:
+                return urllib.parse.unquote_to_bytes(payload)
+            if len(payload) * 3 // 4 > MAX_DATA_URI_BYTES:
+                self.fail(f"{what}: data URI of {len(payload) * 3 // 4 >> 20} MiB exceeds the "
+                          f"{MAX_DATA_URI_BYTES >> 20} MiB limit")
+            try:
+                return base64.b64decode(payload, validate=False)
+            except (ValueError, TypeError):
+                self.fail(f"{what}: data URI is not valid base64")
+        rel = urllib.parse.unquote(uri)
+        if re.match(r"^[A-Za-z][A-Za-z0-9+.-]*:", rel) and not re.match(r"^[A-Za-z]:[\\/]", rel):
+            self.fail(f"{what}: refusing URI {uri!r} (only relative file paths and data: URIs)")
+        if rel.startswith(("/", "\\")) or re.match(r"^[A-Za-z]:", rel) or os.path.isabs(rel):
+            self.fail(f"{what}: refusing absolute path {uri!r}")
+        full = os.path.realpath(os.path.join(self.folder, rel))
+        if os.path.commonpath([full, self.folder]) != self.folder:
+            self.fail(f"{what}: refusing path {uri!r} that leaves the file's folder")
+        if not os.path.isfile(full):
+            self.fail(f"{what}: file {rel!r} not found next to the glTF")
+        if os.path.getsize(full) > MAX_FILE_BYTES:
+            self.fail(f"{what}: file {rel!r} exceeds the {MAX_FILE_BYTES >> 20} MiB limit")
+        with open(full, "rb") as fh:
+            return fh.read()
+
+    def buffer(self, i: int) -> bytes:
+        if i in self._buffers:
+            return self._buffers[i]
+        bufs = self.doc.get("buffers") or []
+        if not isinstance(i, int) or not 0 <= i < len(bufs):
+            self.fail(f"buffer {i} does not exist")
+        b = bufs[i]
+        if "uri" in b:
+            data = self._uri_bytes(b["uri"], f"buffer {i}")
+        else:
+            if i != 0 or self.glb_bin is None:
+                self.fail(f"buffer {i} has no uri and there is no GLB binary chunk")
+            data = self.glb_bin
+        n = int(b.get("byteLength", len(data)))
+        if n > len(data):
+            self.fail(f"buffer {i} is truncated ({len(data)} bytes, byteLength says {n})")
+        self._buffers[i] = data
+        return data
+
+    def buffer_view(self, i: int) -> tuple:
+        views = self.doc.get("bufferViews") or []
+        if not isinstance(i, int) or not 0 <= i < len(views):
+            self.fail(f"bufferView {i} does not exist")
+        v = views[i]
+        data = self.buffer(v.get("buffer", -1))
+        off, n = int(v.get("byteOffset", 0)), int(v.get("byteLength", -1))
+        if off < 0 or n < 0 or off + n > len(data):
+            self.fail(f"bufferView {i} (bytes {off}..{off + n}) is out of range of buffer "
+                      f"{v.get('buffer')} ({len(data)} bytes)")
+        return data, off, n, v.get("byteStride")
+
+    def accessor(self, i: int) -> np.ndarray:
+        """(count, ncomp) array (float32 for float/normalised, else int64); cached."""
+        if i in self._accessors:
+            return self._accessors[i]
+        accs = self.doc.get("accessors") or []
+        if not isinstance(i, int) or not 0 <= i < len(accs):
+            self.fail(f"accessor {i} does not exist")
+        a = accs[i]
+        ct = a.get("componentType")
+        if ct not in _COMPONENT:
+            self.fail(f"accessor {i}: unknown componentType {ct!r}")
+        typ = a.get("type")
+        if typ not in _NCOMP:
+            self.fail(f"accessor {i}: unknown type {typ!r}")
+        count = a.get("count")
+        if not isinstance(count, int) or count < 0:
+            self.fail(f"accessor {i}: bad count {count!r}")
+        dt = np.dtype(_COMPONENT[ct])
+        nc = _NCOMP[typ]
+        if "bufferView" in a:
+            out = self._read_elements(i, a, dt, typ, count)
+        else:
+            out = np.zeros((count, nc), dt)
+        sp = a.get("sparse")
+        if sp:
+            n = int(sp.get("count", 0))
+            ia, va = sp.get("indices", {}), sp.get("values", {})
+            ict = ia.get("componentType")
+            if ict not in (5121, 5123, 5125):
+                self.fail(f"accessor {i}: bad sparse index componentType {ict!r}")
+            idx = self._read_raw(i, ia.get("bufferView"), int(ia.get("byteOffset", 0)),
+                                 np.dtype(_COMPONENT[ict]), 1, n).reshape(-1).astype(np.int64)
+            vals = self._read_raw(i, va.get("bufferView"), int(va.get("byteOffset", 0)), dt, nc, n)
+            if n and (idx.min() < 0 or idx.max() >= count):
+                self.fail(f"accessor {i}: sparse index out of range")
+            out = out.copy()
+            out[idx] = vals
+        if a.get("normalized") and ct != 5126:
+            maxv = float(np.iinfo(dt).max)
+            out = np.maximum(out.astype(np.float32) / maxv, -1.0)
+        elif ct == 5126:
+            out = out.astype(np.float32, copy=False)
+        else:
+            out = out.astype(np.int64)
+        self._accessors[i] = out
+        return out
+
+    def _read_raw(self, i, view, extra_off, dt, nc, count, stride=None) -> np.ndarray:
+        data, voff, vlen, vstride = self.buffer_view(view)
+        esize = dt.itemsize * nc
+        stride = int(stride or vstride or esize)
+        if stride < esize:
+            self.fail(f"accessor {i}: byteStride {stride} smaller than its element ({esize} bytes)")
+        start = voff + int(extra_off)
+        need = 0 if count == 0 else stride * (count - 1) + esize
+        if extra_off < 0 or start + need > voff + vlen:
+            self.fail(f"accessor {i} is out of range of bufferView {view} "
+                      f"(needs {int(extra_off) + need} bytes, view has {vlen})")
+        if count == 0:
+            return np.zeros((0, nc), dt)
+        if stride == esize:
+            return np.frombuffer(data, dt, count * nc, start).reshape(count, nc)
+        raw = np.frombuffer(data, np.uint8, need, start)
+        rows = np.lib.stride_tricks.as_strided(raw, (count, esize), (stride, 1))
+        return np.ascontiguousarray(rows).view(dt).reshape(count, nc)
+
+    def _read_elements(self, i, a, dt, typ, count) -> np.ndarray:
+        nc = _NCOMP[typ]
+        off = int(a.get("byteOffset", 0))
+        if typ in ("MAT2", "MAT3") and dt.itemsize < 4:  # columns padded to 4 bytes
+            rows = 2 if typ == "MAT2" else 3
+            col = (rows * dt.itemsize + 3) & ~3
+            raw = self._read_raw(i, a["bufferView"], off, np.dtype(np.uint8), col * rows, count,
+                                 self.doc["bufferViews"][a["bufferView"]].get("byteStride"))
+            raw = raw.reshape(count, rows, col)[:, :, :rows * dt.itemsize]
+            return np.ascontiguousarray(raw).view(dt).reshape(count, nc)
+        return self._read_raw(i, a["bufferView"], off, dt, nc, count)
+
+    def image_bytes(self, i: int) -> bytes:
+        imgs = self.doc.get("images") or []
+        if not 0 <= i < len(imgs):
+            self.fail(f"image {i} does not exist")
+        im = imgs[i]
+        if "uri" in im:
+            return self._uri_bytes(im["uri"], f"image {i}")
+        if "bufferView" in im:
+            data, off, n, _ = self.buffer_view(im["bufferView"])
+            return bytes(data[off:off + n])
+        self.fail(f"image {i} has neither uri nor bufferView")
+
+
+# ----------------------------------------------------------------------------------------------
+# nodes
+# ----------------------------------------------------------------------------------------------
+
+def _node_locals(r: _Reader):
+    nodes = r.doc.get("nodes") or []
+    N = len(nodes)
+    local = np.zeros((N, 4, 4))
+    trs = []
+    for n, nd in enumerate(nodes):
+        if "matrix" in nd:
+            m = np.asarray(nd["matrix"], np.float64)
+            if m.shape != (16,):
+                r.fail(f"node {n}: matrix must have 16 numbers")
+            local[n] = m.reshape(4, 4).T
+            trs.append(None)
+        else:
+            t = np.asarray(nd.get("translation", [0, 0, 0]), np.float64)
+            q = np.asarray(nd.get("rotation", [0, 0, 0, 1]), np.float64)
+            s = np.asarray(nd.get("scale", [1, 1, 1]), np.float64)
+            if t.shape != (3,) or q.shape != (4,) or s.shape != (3,):
+                r.fail(f"node {n}: bad translation/rotation/scale")
+            local[n] = trs_matrix(t, q, s)
+            trs.append((t, q, s))
+        if not np.all(np.isfinite(local[n])):
+            r.fail(f"node {n} ({nd.get('name', '')!r}): non-finite transform")
+    parents = np.full(N, -1, np.int64)
+    for n, nd in enumerate(nodes):
+        for c in nd.get("children") or []:
+            if not isinstance(c, int) or not 0 <= c < N:
+                r.fail(f"node {n}: child {c!r} does not exist")
+            if parents[c] >= 0:
+                r.fail(f"node {c} has two parents ({parents[c]} and {n})")
+            parents[c] = n
+    order, seen = [], np.zeros(N, bool)
+    kids = [list(nd.get("children") or []) for nd in nodes]
+    for root in [n for n in range(N) if parents[n] < 0]:
+        stack = [root]
+        while stack:
+            n = stack.pop()
+            seen[n] = True
+            order.append(n)
+            stack.extend(reversed(kids[n]))
+    if not seen.all():
+        r.fail("node hierarchy has a cycle")
+    world = np.zeros_like(local)
+    for n in order:
+        world[n] = local[n] if parents[n] < 0 else world[parents[n]] @ local[n]
+    return parents, order, trs, local, world
+
+
+def _scene_nodes(r: _Reader, parents, order) -> list:
+    scenes = r.doc.get("scenes") or []
+    if scenes:
+        si = r.doc.get("scene", 0)
+        if not isinstance(si, int) or not 0 <= si < len(scenes):
+            r.fail(f"default scene {si!r} does not exist")
+        roots = set(scenes[si].get("nodes") or [])
+        inscene, keep = set(), []
+        for n in order:
+            if n in roots or parents[n] in inscene:
+                inscene.add(n)
+                keep.append(n)
+        return keep
+    return list(order)
+
+
+# ----------------------------------------------------------------------------------------------
+# animation
+# ----------------------------------------------------------------------------------------------
+
+def _read_clips(r: _Reader, n_nodes: int) -> tuple:
+    clips, names, morph = [], set(), False
+    for ai, an in enumerate(r.doc.get("animations") or []):
+        samplers = an.get("samplers") or []
+        chans, t0, t1 = [], math.inf, -math.inf
+        for ch in an.get("channels") or []:
+            tgt = ch.get("target") or {}
+            node, path = tgt.get("node"), tgt.get("path")
+            if path == "weights":
+                morph = True
+                continue
+            if path not in ("translation", "rotation", "scale") or not isinstance(node, int) \
+                    or not 0 <= node < n_nodes:
+                continue
+            si = ch.get("sampler")
+            if not isinstance(si, int) or not 0 <= si < len(samplers):
+                r.fail(f"animation {ai}: channel sampler {si!r} does not exist")
+            s = samplers[si]
+            interp = s.get("interpolation", "LINEAR")
+            if interp not in ("LINEAR", "STEP", "CUBICSPLINE"):
+                r.fail(f"animation {ai}: unknown interpolation {interp!r}")
+            times = r.accessor(s.get("input")).reshape(-1).astype(np.float64)
+            vals = r.accessor(s.get("output")).astype(np.float64)
+            C = 4 if path == "rotation" else 3
+            K = times.shape[0]
+            if K == 0:
+                continue
+            if vals.shape[1] != C:
+                r.fail(f"animation {ai}: {path} output has {vals.shape[1]} components, expected {C}")
+            if not np.all(np.isfinite(times)) or not np.all(np.isfinite(vals)):
+                r.fail(f"animation {ai}: non-finite keyframe times or values")
+            if np.any(np.diff(times) < 0):
+                r.fail(f"animation {ai}: keyframe times are not increasing")
+            need = 3 * K if interp == "CUBICSPLINE" else K
+            if vals.shape[0] < need:
+                r.fail(f"animation {ai}: sampler output has {vals.shape[0]} values, needs {need}")
+            vals = vals[:need].reshape(K, 3, C) if interp == "CUBICSPLINE" else vals[:K]
+            chans.append(_Channel(node, path, times, vals, interp))
+            t0, t1 = min(t0, times[0]), max(t1, times[-1])
+        name = str(an.get("name") or f"clip{ai}")
+        base, k = name, 1
+        while name in names:
+            name, k = f"{base}.{k:03d}", k + 1
+        names.add(name)
+        if not chans:
+            t0 = t1 = 0.0
+        clips.append(_Clip(name, float(t0), float(t1), chans))
+    if morph:
+        r.warnings.append("morph-target (shape key) animation is not sampled; only node motion is")
+    return clips
+
+
+def _sample_channel(ch: _Channel, t: np.ndarray) -> np.ndarray:
+    """(T,) times -> (T, C) values of one channel."""
+    times, K = ch.times, ch.times.shape[0]
+    vals = ch.values[:, 1] if ch.interp == "CUBICSPLINE" else ch.values
+    if K == 1:
+        out = np.repeat(vals[:1], t.shape[0], 0)
+    else:
+        tc = np.clip(t, times[0], times[-1])
+        i = np.clip(np.searchsorted(times, tc, side="right") - 1, 0, K - 2)
+        dt = times[i + 1] - times[i]
+        u = np.where(dt > 0, (tc - times[i]) / np.where(dt > 0, dt, 1), 0.0)
+        if ch.interp == "STEP":
+            out = np.where((u >= 1)[:, None], vals[i + 1], vals[i])
+        elif ch.interp == "LINEAR":
+            if ch.path == "rotation":
+                out = slerp(vals[i], vals[i + 1], u)
+            else:
+                out = vals[i] + u[:, None] * (vals[i + 1] - vals[i])
+        else:
+            p0, p1 = vals[i], vals[i + 1]
+            m0 = ch.values[i, 2] * dt[:, None]
+            m1 = ch.values[i + 1, 0] * dt[:, None]
+            u2, u3 = u * u, u * u * u
+            out = ((2 * u3 - 3 * u2 + 1)[:, None] * p0 + (u3 - 2 * u2 + u)[:, None] * m0
+                   + (-2 * u3 + 3 * u2)[:, None] * p1 + (u3 - u2)[:, None] * m1)
+    if ch.path == "rotation":
+        out = out / np.maximum(np.linalg.norm(out, axis=-1, keepdims=True), 1e-12)
+    return out
+
+
+def _node_worlds(sc: _Scene, clip: Optional[_Clip], t: np.ndarray, needed: list) -> dict:
+    """Node world matrices (T, 4, 4) at times t for the nodes in ``needed`` (parents first)."""
+    T = t.shape[0]
+    anim: dict = {}
+    if clip is not None:
+        for ch in clip.channels:
+            anim.setdefault(ch.node, {})[ch.path] = _sample_channel(ch, t)
+    world: dict = {}
+    for n in needed:
+        a = anim.get(n)
+        if a and sc.trs[n] is not None:
+            t0, q0, s0 = sc.trs[n]
+            L = trs_matrix(a.get("translation", np.broadcast_to(t0, (T, 3))),
+                           a.get("rotation", np.broadcast_to(q0, (T, 4))),
+                           a.get("scale", np.broadcast_to(s0, (T, 3))))
+        else:
+            L = np.broadcast_to(sc.local[n], (T, 4, 4))
+        p = sc.parents[n]
+        world[n] = L if p < 0 else world[p] @ L
+    return world
+
+
+def _ancestors_first(sc: _Scene, nodes) -> list:
+    need = set()
+    for n in nodes:
+        while n >= 0 and n not in need:
+            need.add(n)
+            n = int(sc.parents[n])
+    return [n for n in sc.order if n in need]
+
+
+def clip_index(asset: Asset, clip) -> int:
+    """Index of a clip given by name or index (InputError when unknown)."""
+    names = [c.name for c in asset.clips]
+    if isinstance(clip, (int, np.integer)) and not isinstance(clip, bool):
+        if 0 <= int(clip) < len(names):
+            return int(clip)
+    elif clip in names:
+        return names.index(clip)
+    raise InputError(asset.source, f"no clip {clip!r}; clips: {', '.join(names) or 'none'}")
+
+
+def sample_clip(asset: Asset, clip, fps: float, n_frames: Optional[int] = None, start_s: float = 0.0) -> Motion:
+    """records.Motion of a clip (name or index) sampled at fps from start_s (seconds into the clip)."""
+    if asset.rig is None or asset._scene is None:
+        raise InputError(asset.source, "has no rig (nothing skinned or animated), so no clip to sample")
+    if not fps or not math.isfinite(fps) or fps <= 0:
+        raise InputError("fps", f"must be a positive number, got {fps!r}")
+    ci = clip_index(asset, clip)
+    sc = asset._scene
+    c = sc.clips[ci]
+    if n_frames is None:
+        n_frames = int(math.floor(max(0.0, c.end - c.start - start_s) * fps + 1e-6)) + 1
+    n_frames = int(n_frames)
+    if n_frames < 1:
+        raise InputError("n_frames", f"must be at least 1, got {n_frames}")
+    t = c.start + float(start_s) + np.arange(n_frames) / float(fps)
+    R, T, warn = _joint_deltas(sc, c, t)
+    for w in warn:
+        if w not in asset.warnings:
+            asset.warnings.append(w)
+    return Motion(float(fps), R, T, names=list(asset.rig.names), name=c.name)
+
+
+def _joint_deltas(sc: _Scene, c: Optional[_Clip], t: np.ndarray):
+    needed = _ancestors_first(sc, sc.joint_nodes)
+    W = _node_worlds(sc, c, t, needed)
+    J = len(sc.joint_nodes)
+    A = np.stack([W[n] for n in sc.joint_nodes], 1) @ sc.scale_inv  # (T, J, 4, 4), rigid if scale static
+    rest = sc.bind_rigid
+    warn = []
+    dev = np.abs(np.swapaxes(A[..., :3, :3], -1, -2) @ A[..., :3, :3] - np.eye(3)).max(axis=(0, 2, 3))
+    bad = np.nonzero(dev > 1e-3)[0]
+    if bad.size:
+        cname = c.name if c is not None else "rest"
+        warn.append(f"clip {cname!r}: animated scale on {bad.size} joint(s) (e.g. joint {int(bad[0])}, "
+                    f"max deviation {dev.max():.3g}) cannot be represented and was dropped")
+        A = A.copy()
+        A[..., :3, :3] = polar_rotation(A[..., :3, :3])
+    D = np.empty_like(A)
+    for j in range(J):
+        p = int(sc.rig_parents[j])
+        if p < 0:
+            D[:, j] = rigid_inverse(rest[j]) @ A[:, j]
+        else:
+            rl = rigid_inverse(rest[p]) @ rest[j]
+            D[:, j] = rigid_inverse(rl) @ (rigid_inverse(A[:, p]) @ A[:, j])
+    Rm = polar_rotation(D[..., :3, :3])
+    return Rm.astype(np.float32), D[..., :3, 3].astype(np.float32), warn
+
+
+def clip_motion_amount(asset: Asset, clip, fps: float) -> float:
+    """Mean vertex displacement from the bind pose over the clip, as a fraction of the bbox diagonal."""
+    from ..kinematics import motion_vertices
+
+    m = sample_clip(asset, clip, fps)
+    v = asset.mesh.vertices
+    posed = motion_vertices(asset.rig, m, v)
+    diag = max(asset.mesh.diagonal(), 1e-12)
+    return float(np.linalg.norm(posed - v[None], axis=-1).mean() / diag)
+
+
+# ----------------------------------------------------------------------------------------------
+# mesh + rig assembly
+# ----------------------------------------------------------------------------------------------
+
+def _triangles(r: _Reader, prim: dict, n_verts: int, where: str) -> Optional[np.ndarray]:
+    mode = prim.get("mode", 4)
+    if "indices" in prim:
+        idx = r.accessor(prim["indices"]).reshape(-1)
+    else:
+        idx = np.arange(n_verts, dtype=np.int64)
+    if idx.size and (idx.min() < 0 or idx.max() >= n_verts):
+        r.fail(f"{where}: index {int(idx.max())} out of range of its {n_verts} vertices")
+    if mode == 4:
+        f = idx[: idx.size // 3 * 3].reshape(-1, 3)
+    elif mode == 5:
+        if idx.size < 3:
+            return np.zeros((0, 3), np.int64)
+        k = np.arange(idx.size - 2)
+        f = np.stack([idx[k], idx[k + 1 + (k % 2)], idx[k + 2 - (k % 2)]], 1)
+    elif mode == 6:
+        if idx.size < 3:
+            return np.zeros((0, 3), np.int64)
+        k = np.arange(1, idx.size - 1)
+        f = np.stack([np.full_like(k, idx[0]), idx[k], idx[k + 1]], 1)
+    else:
+        return None
+    return f.astype(np.int64)
+
+
+def _material_info(r: _Reader, mi) -> tuple:
+    mats = r.doc.get("materials") or []
+    if mi is None or not isinstance(mi, int) or not 0 <= mi < len(mats):
+        return np.ones(4), None, 0, None
+    m = mats[mi]
+    pbr = m.get("pbrMetallicRoughness") or {}
+    factor = np.asarray(pbr.get("baseColorFactor", [1, 1, 1, 1]), np.float64)
+    tex = pbr.get("baseColorTexture")
+    sg = (m.get("extensions") or {}).get("KHR_materials_pbrSpecularGlossiness")
+    if sg:
+        factor = np.asarray(sg.get("diffuseFactor", factor), np.float64)
+        tex = sg.get("diffuseTexture", tex)
+    if factor.shape != (4,) or not np.all(np.isfinite(factor)):
+        factor = np.ones(4)
+    if not tex:
+        return factor, None, 0, None
+    ti = tex.get("index")
+    texs = r.doc.get("textures") or []
+    if not isinstance(ti, int) or not 0 <= ti < len(texs):
+        return factor, None, 0, None
+    tx = texs[ti]
+    src = tx.get("source")
+    ext = tx.get("extensions") or {}
+    for k in ("EXT_texture_webp", "KHR_texture_basisu", "MSFT_texture_dds"):
+        if src is None and k in ext:
+            src = ext[k].get("source")
+    return factor, src, int(tex.get("texCoord", 0)), (tex.get("extensions") or {}).get("KHR_texture_transform")
+
+
+def _uv_transform(uv: np.ndarray, tt: Optional[dict]) -> np.ndarray:
+    if not tt:
+        return uv
+    off = np.asarray(tt.get("offset", [0, 0]), np.float64)
+    rot = float(tt.get("rotation", 0))
+    sc = np.asarray(tt.get("scale", [1, 1]), np.float64)
+    c, s = math.cos(rot), math.sin(rot)
+    M = np.array([[c, s], [-s, c]]) @ np.diag(sc)
+    return uv @ M.T + off
+
+
+def _decode_image(r: _Reader, src: int) -> Optional[np.ndarray]:
+    import cv2
+
+    try:
+        data = r.image_bytes(src)
+    except InputError:
+        raise
+    img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
+    if img is None:
+        r.warnings.append(f"image {src}: could not decode ({len(data)} bytes); texture ignored")
+        return None
+    maxv = 65535.0 if img.dtype == np.uint16 else (1.0 if img.dtype.kind == "f" else 255.0)
+    img = img.astype(np.float32) / maxv
+    if img.ndim == 2:
+        img = np.repeat(img[..., None], 3, 2)
+    elif img.shape[2] == 2:
+        img = np.repeat(img[..., :1], 3, 2)
+    else:
+        img = img[..., :3][..., ::-1]
+    h, w = img.shape[:2]
+    if max(h, w) > MAX_TEXTURE_SIDE:
+        s = MAX_TEXTURE_SIDE / max(h, w)
+        img = cv2.resize(img, (max(1, int(w * s)), max(1, int(h * s))), interpolation=cv2.INTER_AREA)
+        r.warnings.append(f"image {src}: {w}x{h} texture downscaled to at most {MAX_TEXTURE_SIDE} px")
+    return np.ascontiguousarray(np.clip(img, 0, 1))
+
+
+def _weights_sets(r: _Reader, attrs: dict, n: int, where: str):
+    """(n, 4k) joint indices and weights over all JOINTS_i/WEIGHTS_i sets."""
+    js, ws, k = [], [], 0
+    while f"JOINTS_{k}" in attrs and f"WEIGHTS_{k}" in attrs:
+        j = r.accessor(attrs[f"JOINTS_{k}"])
+        w = r.accessor(attrs[f"WEIGHTS_{k}"]).astype(np.float64)
+        if j.shape != (n, 4) or w.shape != (n, 4):
+            r.fail(f"{where}: JOINTS_{k}/WEIGHTS_{k} must be VEC4 with one per vertex")
+        if j.dtype.kind == "f":
+            j = np.nan_to_num(j).round().astype(np.int64)
+        js.append(j)
+        ws.append(w)
+        k += 1
+    if not js:
+        return None, None
+    return np.concatenate(js, 1), np.concatenate(ws, 1)
+
+
+def load_asset(path) -> Asset:
+    """Load a .glb/.gltf into an Asset (bind-pose Mesh, Rig or None, clips) in Blender's world."""
+    path = str(path)
+    r = _Reader(path)
+    try:
+        return _build(r)
+    except InputError:
+        raise
+    except (KeyError, IndexError, TypeError, ValueError, AttributeError, struct.error) as e:
+        raise InputError(path, f"malformed glTF ({type(e).__name__}: {str(e)[:120]})") from None
+
+
+def _build(r: _Reader) -> Asset:
+    doc = r.doc
+    nodes = doc.get("nodes") or []
+    meshes = doc.get("meshes") or []
+    if not meshes:
+        r.fail("contains no meshes")
+    parents, order, trs, local, world = _node_locals(r)
+    scene_nodes = _scene_nodes(r, parents, order)
+    mesh_nodes = [n for n in scene_nodes if isinstance(nodes[n].get("mesh"), int)]
+    if not mesh_nodes:
+        r.fail("no node of the scene instances a mesh")
+    skins = doc.get("skins") or []
+    clips = _read_clips(r, len(nodes))
+    animated = {ch.node for c in clips for ch in c.channels}
+
+    def under_animated(n):
+        while n >= 0:
+            if n in animated:
+                return True
+            n = int(parents[n])
+        return False
+
+    # --- skins: IBMs and the bind frame of every joint -----------------------------------------
+    skin_of = {}
+    for n in mesh_nodes:
+        s = nodes[n].get("skin")
+        if s is not None:
+            if not isinstance(s, int) or not 0 <= s < len(skins):
+                r.fail(f"node {n}: skin {s!r} does not exist")
+            skin_of[n] = s
+    skin_joints, skin_ibm = {}, {}
+    for si in sorted(set(skin_of.values())):
+        sk = skins[si]
+        jl = sk.get("joints") or []
+        if not jl or any(not isinstance(j, int) or not 0 <= j < len(nodes) for j in jl):
+            r.fail(f"skin {si}: joints missing or not nodes")
+        if len(set(jl)) != len(jl):
+            r.fail(f"skin {si}: a joint is listed twice")
+        if "inverseBindMatrices" in sk:
+            ibm = r.accessor(sk["inverseBindMatrices"]).astype(np.float64)
+            if ibm.shape[1] != 16 or ibm.shape[0] < len(jl):
+                r.fail(f"skin {si}: inverseBindMatrices must be MAT4 with one per joint")
+            ibm = ibm[: len(jl)].reshape(-1, 4, 4).transpose(0, 2, 1)
+            if not np.all(np.isfinite(ibm)) or np.any(np.abs(np.linalg.det(ibm[:, :3, :3])) < 1e-30):
+                r.fail(f"skin {si}: inverseBindMatrices are not finite and invertible")
+        else:
+            ibm = np.broadcast_to(np.eye(4), (len(jl), 4, 4)).copy()  # spec default: identity
+        skin_joints[si] = list(jl)
+        skin_ibm[si] = ibm
+    # bind frame B_j = M @ inv(IBM_j): M = the common N_j @ IBM_j when the nodes' rest TRS is a
+    # bind pose (then B_j = N_j, and the bind mesh is what a spec viewer shows unanimated),
+    # otherwise M = the mesh node's world matrix (the IBMs alone define the bind pose).
+    bind_of_node: dict = {}
+    conflict = False
+    for n in mesh_nodes:
+        if n not in skin_of:
+            continue
+        si = skin_of[n]
+        jl, ibm = skin_joints[si], skin_ibm[si]
+        Mj = world[jl] @ ibm
+        scale = 1.0 + np.abs(Mj[0]).max()
+        if np.abs(Mj - Mj[:1]).max() < 1e-3 * scale:
+            M = Mj[0]
+        else:
+            M = world[n]
+            r.warnings.append(f"skin {si}: the nodes' rest pose is not the bind pose; using the bind pose "
+                              "of the inverse bind matrices (placed by the mesh node)")
+        for k, jn in enumerate(jl):
+            B = M @ np.linalg.inv(ibm[k])
+            if jn in bind_of_node:
+                if np.abs(bind_of_node[jn] - B).max() > 1e-4 * (1 + np.abs(B).max()):
+                    conflict = True
+            else:
+                bind_of_node[jn] = B
+    if conflict:
+        r.warnings.append("skins disagree on a joint's bind frame; the first one is used")
+    joint_set = set(bind_of_node)
+    # unskinned meshes below an animated node or a joint move rigidly with the nearest one
+    rigid_target = {}
+    for n in mesh_nodes:
+        if n in skin_of:
+            continue
+        a = n
+        while a >= 0 and a not in joint_set and a not in animated:
+            a = int(parents[a])
+        if a >= 0:
+            rigid_target[n] = a
+            if a not in joint_set:
+                joint_set.add(a)
+                bind_of_node[a] = world[a]
+    has_rig = bool(joint_set)
+    joint_nodes = [n for n in order if n in joint_set]
+    jindex = {n: j for j, n in enumerate(joint_nodes)}
+    rig_parents = np.full(len(joint_nodes), -1, np.int64)
+    for j, n in enumerate(joint_nodes):
+        a = int(parents[n])
+        while a >= 0 and a not in jindex:
+            a = int(parents[a])
+        rig_parents[j] = jindex[a] if a >= 0 else -1
+    Bfull = np.stack([bind_of_node[n] for n in joint_nodes]) if has_rig else np.zeros((0, 4, 4))
+    M3 = Bfull[:, :3, :3]
+    if has_rig and np.any(np.abs(np.linalg.det(M3)) < 1e-30):
+        r.fail("a joint's bind frame is singular (zero scale)")
+    Rb = polar_rotation(M3) if has_rig else M3
+    if has_rig and np.any(np.linalg.det(M3) < 0):
+        r.warnings.append("a joint's bind frame is mirrored (negative scale); its rest frame is not exact")
+    S = np.swapaxes(Rb, -1, -2) @ M3  # B = [Rb S | t]
+    S_inv = np.tile(np.eye(4), (len(joint_nodes), 1, 1))
+    if has_rig:
+        S_inv[:, :3, :3] = np.linalg.inv(S)
+    bind_rigid = Bfull.copy()
+    bind_rigid[:, :3, :3] = Rb
+
+    # --- primitives ----------------------------------------------------------------------------
+    acc = _Prims()
+    wstats = {"bad": 0, "zero": 0, "sum": [], "orphan": 0}
+    for n in mesh_nodes:
+        mi = nodes[n]["mesh"]
+        if not 0 <= mi < len(meshes):
+            r.fail(f"node {n}: mesh {mi} does not exist")
+        for pi, prim in enumerate(meshes[mi].get("primitives") or []):
+            where = f"mesh {mi} ({meshes[mi].get('name', '')!r}) primitive {pi}"
+            attrs = prim.get("attributes") or {}
+            if "POSITION" not in attrs:
+                r.warnings.append(f"{where}: no POSITION; skipped")
+                continue
+            P = r.accessor(attrs["POSITION"]).astype(np.float64)
+            if P.shape[1] != 3:
+                r.fail(f"{where}: POSITION must be VEC3")
+            nv = P.shape[0]
+            f = _triangles(r, prim, nv, where)
+            if f is None:
+                r.warnings.append(f"{where}: mode {prim.get('mode')} (points/lines) skipped")
+                continue
+            Nrm = r.accessor(attrs["NORMAL"]).astype(np.float64) if "NORMAL" in attrs else None
+            if Nrm is not None and Nrm.shape != (nv, 3):
+                Nrm = None
+            factor, src, tc, tt = _material_info(r, prim.get("material"))
+            uv = None
+            if src is not None and f"TEXCOORD_{tc}" in attrs:
+                uv = r.accessor(attrs[f"TEXCOORD_{tc}"]).astype(np.float64)
+                uv = _uv_transform(uv, tt) if uv.shape == (nv, 2) else None
+            col = np.broadcast_to(factor[:3], (nv, 3)).copy()
+            if "COLOR_0" in attrs:
+                c0 = r.accessor(attrs["COLOR_0"]).astype(np.float64)
+                if c0.shape[0] == nv and c0.shape[1] in (3, 4):
+                    col = col * c0[:, :3]
+            sj = sw = None
+            if n in skin_of:
+                si = skin_of[n]
+                jl = skin_joints[si]
+                jj, ww = _weights_sets(r, attrs, nv, where)
+                if jj is None:
+                    r.warnings.append(f"{where}: skinned without JOINTS_0/WEIGHTS_0; bound to the skin's first joint")
+                    jj, ww = np.zeros((nv, 1), np.int64), np.ones((nv, 1))
+                jj, ww = _clean_weights(r, P, jj, ww, len(jl), where, wstats)
+                rj = np.array([jindex[x] for x in jl], np.int64)[jj]
+                K = np.stack([bind_of_node[x] for x in jl]) @ skin_ibm[si]  # bind skin matrices
+                Mv = np.einsum("vk,vkab->vab", ww, K[jj])
+                sj, sw = rj, ww
+            else:
+                if n in rigid_target:
+                    a = rigid_target[n]
+                    # keep the part's offset to its joint: bind = B_a @ inv(rest node a) @ world[n]
+                    Mn = bind_of_node[a] @ np.linalg.inv(world[a]) @ world[n]
+                    sj, sw = np.full((nv, 1), jindex[a], np.int64), np.ones((nv, 1))
+                else:
+                    Mn = world[n]
+                    if has_rig:
+                        sj, sw = np.zeros((nv, 1), np.int64), np.ones((nv, 1))
+                Mv = np.broadcast_to(Mn, (nv, 4, 4))
+            A3 = Mv[:, :3, :3]
+            Pw = np.einsum("vab,vb->va", A3, P) + Mv[:, :3, 3]
+            det = np.linalg.det(A3)
+            if Nrm is not None:
+                okd = np.abs(det) > 1e-30
+                Nw = np.full_like(Nrm, np.nan)
+                if okd.any():
+                    Nw[okd] = np.einsum("vab,vb->va", np.linalg.inv(A3[okd]).swapaxes(-1, -2), Nrm[okd])
+                Nrm = Nw / np.maximum(np.linalg.norm(Nw, axis=1, keepdims=True), 1e-20)
+            if f.shape[0] and np.median(det) < 0:
+                f = f[:, [0, 2, 1]]
+            acc.add(Pw, f, Nrm, uv, col, src, sj, sw)
+            acc.origin.append((n, mi, pi))
+    if wstats["bad"]:
+        r.warnings.append(f"{wstats['bad']} vertex/vertices had NaN/Inf/negative skin weights; zeroed")
+    if wstats["zero"]:
+        r.warnings.append(f"{wstats['zero']} vertex/vertices had no usable skin weight; copied from the "
+                          "nearest weighted vertex")
+    if wstats["orphan"]:
+        r.warnings.append(f"{wstats['orphan']} vertex/vertices had no weighted neighbour; bound to the skin's first joint")
+    if wstats["sum"]:
+        s = np.concatenate(wstats["sum"])
+        r.warnings.append(f"{s.size} vertex/vertices had skin weights summing to "
+                          f"{float(s.min()):.3g}..{float(s.max()):.3g}; renormalised")
+    if not acc.V:
+        r.fail("contains no triangle primitives")
+    V = np.concatenate(acc.V)
+    F = np.concatenate(acc.F)
+    prim_of_face = np.concatenate(acc.prim_face)
+    if F.shape[0] == 0:
+        r.fail("meshes have 0 faces")
+    good = (F[:, 0] != F[:, 1]) & (F[:, 1] != F[:, 2]) & (F[:, 0] != F[:, 2])
+    if not good.all():
+        r.warnings.append(f"dropped {int((~good).sum())} degenerate face(s) with a repeated vertex")
+        F, prim_of_face = F[good], prim_of_face[good]
+        if F.shape[0] == 0:
+            r.fail("meshes have 0 non-degenerate faces")
+    used = np.zeros(V.shape[0], bool)
+    used[F.reshape(-1)] = True
+    finite = np.all(np.isfinite(V), 1)
+    if not finite[used].all():
+        r.fail(f"{int((~finite[used]).sum())} vertex position(s) used by faces are NaN/Inf")
+    n_unused = int((~used).sum())
+    if n_unused:
+        nf = int((~finite).sum())
+        r.warnings.append(f"dropped {n_unused} vertex/vertices not used by any face"
+                          + (f" ({nf} with NaN/Inf positions)" if nf else ""))
+    remap = np.cumsum(used) - 1
+    F = remap[F]
+    keep = np.nonzero(used)[0]
+    Vk = V[keep]
+    diag = float(np.linalg.norm(Vk.max(0) - Vk.min(0)))
+    if not diag > 0:
+        r.fail("mesh has zero size (all vertices coincide)")
+
+    normals = np.concatenate([x if x is not None else np.full((len(v), 3), np.nan)
+                              for x, v in zip(acc.N, acc.V)])[keep]
+    ok = np.all(np.isfinite(normals), 1)
+    if not ok.all():
+        vn = vertex_normals(Vk, F)
+        normals[~ok] = vn[~ok]
+
+    color = linear_to_srgb(np.concatenate(acc.C)[keep][F])  # (F, 3, 3)
+    mesh_uv, texture = _assemble_texture(r, F, keep, prim_of_face, acc.UV, acc.V, acc.src)
+
+    Cm = GLTF_TO_BLENDER
+    Vb = Vk @ Cm.T
+    Nb = normals @ Cm.T
+    mesh = Mesh(Vb, F, normals=Nb, uv=mesh_uv, texture=texture, color=color, part_ids=_part_ids(Vb, F),
+                name=Path(r.path).stem)
+
+    rig = sc = None
+    if has_rig:
+        SJ = np.zeros((len(V), 4), np.int64)
+        SW = np.zeros((len(V), 4))
+        off = 0
+        for sj, sw, v in zip(acc.SJ, acc.SW, acc.V):
+            k = sj.shape[1]
+            SJ[off:off + len(v), :k], SW[off:off + len(v), :k] = sj, sw
+            off += len(v)
+        SJ, SW = SJ[keep], SW[keep]
+        SW = SW / SW.sum(1, keepdims=True)
+        SJ = np.where(SW > 0, SJ, 0)
+        names = _unique_names([nodes[n].get("name") or f"node{n}" for n in joint_nodes])
+        rest_b = np.einsum("ab,jbc->jac", _C4, bind_rigid)
+        rig = Rig(names, rig_parents, rest_b, SJ, SW, meta={"source": "gltf", "nodes": list(joint_nodes)})
+        sc = _Scene(parents, order, trs, local, joint_nodes, rig_parents, bind_rigid, S_inv, clips)
+        static = [n for n in mesh_nodes if n not in skin_of and n not in rigid_target]
+        root_chain = set(_ancestors_first(sc, [joint_nodes[0]]))
+        if static and any(ch.node in root_chain for c in clips for ch in c.channels):
+            r.warnings.append(f"{len(static)} static mesh node(s) bound to root joint {names[0]!r}, "
+                              "which a clip animates")
+    elif clips:
+        r.warnings.append("animations ignored: nothing skinned or animated carries a mesh")
+    infos = [ClipInfo(c.name, float(c.end - c.start), len(c.channels)) for c in clips] if has_rig else []
+    src = np.concatenate([np.column_stack([np.broadcast_to(np.array(o), (len(v), 3)), np.arange(len(v))])
+                          for o, v in zip(acc.origin, acc.V)])[keep].astype(np.int64)
+    return Asset(mesh, rig, infos, r.warnings, r.path, sc, src)
+
+
+class _Prims:
+    """Per-primitive arrays collected before merging."""
+
+    def __init__(self):
+        self.V, self.F, self.N, self.UV, self.C, self.src, self.SJ, self.SW, self.prim_face = ([] for _ in range(9))
+        self.origin = []  # (node, mesh, primitive) of each entry
+        self.off = 0
+
+    def add(self, P, f, N, uv, col, src, sj, sw):
+        self.prim_face.append(np.full(f.shape[0], len(self.V)))
+        self.V.append(P)
+        self.F.append(f + self.off)
+        self.N.append(N)
+        self.UV.append(uv)
+        self.C.append(col)
+        self.src.append(src if uv is not None else None)
+        self.SJ.append(sj if sj is not None else np.zeros((len(P), 1), np.int64))
+        self.SW.append(sw if sw is not None else np.ones((len(P), 1)))
+        self.off += len(P)
+
+
+def _clean_weights(r, P, jj, ww, n_joints, where, stats):
+    """Top-4 joints/weights per vertex, NaN/negative zeroed, empty rows from nearest neighbour, sum 1."""
+    ww = np.asarray(ww, np.float64)
+    bad = ~np.isfinite(ww) | (ww < 0)
+    stats["bad"] += int(bad.any(1).sum())
+    ww = np.where(bad, 0.0, ww)
+    oor = (jj < 0) | (jj >= n_joints)
+    if np.any(ww[oor] > 0):
+        r.fail(f"{where}: joint index {int(jj[oor & (ww > 0)].max())} out of range of its skin's {n_joints} joints")
+    jj = np.where(oor, 0, jj)
+    if jj.shape[1] > 4:  # merge duplicate joints, then keep the 4 largest
+        dense = np.zeros((len(jj), n_joints))
+        np.add.at(dense, (np.repeat(np.arange(len(jj)), jj.shape[1]), jj.reshape(-1)), ww.reshape(-1))
+        jj = np.argsort(-dense, 1)[:, :4]
+        ww = np.take_along_axis(dense, jj, 1)
+    s = ww.sum(1)
+    zero = s <= 1e-12
+    if zero.any():
+        stats["zero"] += int(zero.sum())
+        good = np.nonzero(~zero & np.all(np.isfinite(P), 1))[0]
+        if good.size:
+            from scipy.spatial import cKDTree
+
+            q = np.nan_to_num(P[zero])
+            _, nn = cKDTree(P[good]).query(q)
+            jj[zero], ww[zero] = jj[good[nn]], ww[good[nn]]
+        else:
+            stats["orphan"] += int(zero.sum())
+            jj[zero], ww[zero] = 0, 0
+            ww[zero, 0] = 1
+        s = ww.sum(1)
+    off = np.abs(s - 1) > 1e-3
+    if off.any():
+        stats["sum"].append(s[off])
+    ww = ww / s[:, None]
+    return jj, ww
+
+
+def _assemble_texture(r, F, keep, prim_of_face, UV_list, V_list, texinfo_of):
+    """Per-corner UV (Blender v-up) and one texture (H, W, 3) or (None, None)."""
+    face_counts: dict = {}
+    for p, src in enumerate(texinfo_of):
+        if src is not None and UV_list[p] is not None:
+            face_counts[src] = face_counts.get(src, 0) + int((prim_of_face == p).sum())
+    if not face_counts:
+        return None, None
+    src = max(face_counts, key=face_counts.get)
+    tex = _decode_image(r, src)
+    if tex is None:
+        return None, None
+    if len(face_counts) > 1:
+        r.warnings.append(f"{len(face_counts)} base-colour textures; only image {src} (most faces) is kept")
+    UV = np.concatenate([u if u is not None else np.zeros((len(v), 2)) for u, v in zip(UV_list, V_list)])[keep]
+    uvc = UV[F]  # (F, 3, 2), glTF convention (v down)
+    textured = np.array([texinfo_of[p] == src and UV_list[p] is not None for p in range(len(texinfo_of))])[prim_of_face]
+    if not textured.all():
+        inside = uvc[textured].min() >= -1e-4 and uvc[textured].max() <= 1 + 1e-4
+        if inside:
+            H, W = tex.shape[:2]
+            strip = max(2, H // 64)
+            tex = np.concatenate([tex, np.ones((strip, W, 3), np.float32)], 0)
+            Hn = H + strip
+            uvc = uvc.copy()
+            uvc[..., 1] = uvc[..., 1] * (H / Hn)
+            uvc[~textured] = np.array([0.5, (H + strip * 0.5) / Hn])
+        else:
+            r.warnings.append("untextured faces share the texture (textured UVs leave [0, 1]); they sample it at (0, 0)")
+            uvc = uvc.copy()
+            uvc[~textured] = 0
+    out = uvc.copy()
+    out[..., 1] = 1 - uvc[..., 1]
+    return out, tex
+
+
+def _part_ids(V: np.ndarray, F: np.ndarray) -> np.ndarray:
+    """(V,) connected-component id after welding coincident positions."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    diag = float(np.linalg.norm(V.max(0) - V.min(0))) if len(V) else 1.0
+    q = np.round(V / max(diag * 1e-6, 1e-12)).astype(np.int64)
+    _, weld = np.unique(q, axis=0, return_inverse=True)
+    weld = weld.reshape(-1)
+    nw = int(weld.max()) + 1 if len(weld) else 0
+    e = weld[F]
+    rows = np.concatenate([e[:, 0], e[:, 1]])
+    cols = np.concatenate([e[:, 1], e[:, 2]])
+    g = coo_matrix((np.ones(len(rows)), (rows, cols)), shape=(nw, nw))
+    _, lab = connected_components(g, directed=False)
+    return lab[weld].astype(np.int32)
+
+
+def _unique_names(names: list) -> list:
+    out, seen = [], set()
+    for n in names:
+        n = str(n) or "joint"
+        base, k = n, 1
+        while n in seen:
+            n, k = f"{base}.{k:03d}", k + 1
+        seen.add(n)
+        out.append(n)
+    return out
