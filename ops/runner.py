@@ -134,6 +134,7 @@ class Snapshot:
                     coll.remove(idb)
                 except (RuntimeError, ReferenceError):
                     pass
+        bpy.context.view_layer.update()
 
 
 # -- status ----------------------------------------------------------------------------------------
