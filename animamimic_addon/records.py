@@ -211,6 +211,7 @@ class Frames:
     images: np.ndarray  # (T, H, W, 3) float32 in [0, 1]
     fps: float
     paths: list = field(default_factory=list)  # source file per frame (or the video path)
+    warnings: list = field(default_factory=list)  # loader warnings (one line each)
 
     @property
     def n_frames(self) -> int:
