@@ -12,9 +12,17 @@ class Stage2Config:
     density: float = 1000.0
     substeps: int = 1
     newton_iters: int = 10
-    newton_tol: float = 1e-4
+    newton_tol: float = 1e-4  # relative residual |grad|_inf / (mean mass * edge / h^2)
     gravity: bool = False
-    fit_iterations: int = 20
+    fit_iterations: int = 20  # Adam iterations per level
     fit_lr: float = 0.1  # Adam lr on log E
-    levels: int = 2  # coarse-to-fine cluster subdivisions
+    levels: int = 2  # coarse-to-fine levels: 1 = one cluster per bone, each further level halves clusters
     boundary_frac: float = 0.15  # share of tets nearest each joint that follow it
+    cg_tol: float = 1e-6  # relative PCG residual of each Newton linear solve
+    cg_max_iter: int = 400
+    line_search_max: int = 12
+    youngs_min: float = 1e2  # log E is clamped to [log youngs_min, log youngs_max]
+    youngs_max: float = 1e8
+    max_faces: int = 20000  # surfaces above this are decimated before tetrahedralisation
+    min_cluster_tets: int = 8  # clusters smaller than 2x this are not split further
+    time_budget_s: float = 0.0  # stop fitting after this many seconds (0 = no limit)

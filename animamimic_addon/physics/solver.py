@@ -34,12 +34,13 @@ class SolverOptions:
     cg_max_iter: int = 400
     line_search_max: int = 12
     gravity: bool = False
+    exact_first: bool = True  # try the exact Hessian, fall back to the SPD projection when CG meets negative curvature
 
     @staticmethod
     def from_config(cfg) -> "SolverOptions":
         return SolverOptions(int(cfg.newton_iters), float(cfg.newton_tol), float(getattr(cfg, "cg_tol", 1e-6)),
                              int(getattr(cfg, "cg_max_iter", 400)), int(getattr(cfg, "line_search_max", 12)),
-                             bool(cfg.gravity))
+                             bool(cfg.gravity), bool(getattr(cfg, "exact_hessian_first", True)))
 
 
 class System:
@@ -132,7 +133,7 @@ class System:
         diag[:, [0, 4, 8]] += mh[:, None]
         blocks[self._diag_block] = diag
         vals = blocks.reshape(-1).index_select(0, self._perm)
-        Dinv = torch.linalg.inv(diag.reshape(-1, 3, 3))
+        Dinv = inv3(diag.reshape(-1, 3, 3))
         return CSR(self._crow, self._col, vals, 3 * self.n_free), Dinv
 
 
@@ -164,6 +165,18 @@ class CSR:
         return self._t.to_dense()
 
 
+def inv3(A: torch.Tensor) -> torch.Tensor:
+    """Batched 3x3 inverse by the adjugate (torch.linalg.inv is ~100x slower for small CPU batches)."""
+    a, b, c = A[:, 0, 0], A[:, 0, 1], A[:, 0, 2]
+    d, e, f = A[:, 1, 0], A[:, 1, 1], A[:, 1, 2]
+    g, h, i = A[:, 2, 0], A[:, 2, 1], A[:, 2, 2]
+    co = torch.stack([e * i - f * h, c * h - b * i, b * f - c * e,
+                      f * g - d * i, a * i - c * g, c * d - a * f,
+                      d * h - e * g, b * g - a * h, a * e - b * d], -1).reshape(-1, 3, 3)
+    det = a * co[:, 0, 0] + b * co[:, 1, 0] + c * co[:, 2, 0]
+    return co / det[:, None, None]
+
+
 def pcg(A, Dinv: torch.Tensor, b: torch.Tensor, tol: float, max_iter: int):
     """Block-Jacobi PCG for A x = b (b: (Nf, 3)); returns (x, iterations, relative residual, ok)."""
     n = b.shape[0]
@@ -184,8 +197,8 @@ def pcg(A, Dinv: torch.Tensor, b: torch.Tensor, tol: float, max_iter: int):
     for it in range(1, max_iter + 1):
         Ap = A @ p
         pAp = torch.dot(p, Ap)
-        if not float(pAp) > 0:
-            ok = it > 1
+        if not float(pAp) > 0:  # negative curvature: indefinite matrix
+            ok = False
             if it == 1:
                 x = z  # no curvature information: preconditioned residual direction
             break
@@ -209,6 +222,7 @@ class StepInfo:
     residual: float = 0.0
     converged: bool = False
     line_search_fail: int = 0
+    projected: int = 0
 
 
 def newton_step(sys: System, x_n, v_n, b_next, youngs, h: float, opt: SolverOptions, guess=None):
@@ -229,7 +243,8 @@ def newton_step(sys: System, x_n, v_n, b_next, youngs, h: float, opt: SolverOpti
         info.converged = True
         return x, info
     for it in range(opt.newton_iters + 1):
-        phi, g, _, He = sys.potential(x, xt, youngs, h, fem.HESS_PROJECTED if it < opt.newton_iters else fem.HESS_NONE)
+        mode = (fem.HESS_EXACT if opt.exact_first else fem.HESS_PROJECTED) if it < opt.newton_iters else fem.HESS_NONE
+        phi, g, _, He = sys.potential(x, xt, youngs, h, mode)
         gf = g[sys.free]
         info.residual = float(gf.abs().max()) / f_ref
         if not np.isfinite(info.residual):
@@ -240,9 +255,16 @@ def newton_step(sys: System, x_n, v_n, b_next, youngs, h: float, opt: SolverOpti
         if it == opt.newton_iters:
             break
         A, Dinv = sys.matrix(He, h)
-        dx, cg_it, _, _ = pcg(A, Dinv, -gf, opt.cg_tol, opt.cg_max_iter)
+        dx, cg_it, _, ok = pcg(A, Dinv, -gf, opt.cg_tol, opt.cg_max_iter)
         info.cg_iters += cg_it
         slope = float((gf * dx).sum())
+        if opt.exact_first and (not ok or not slope < 0):  # indefinite: projected Hessian
+            He = sys.el.evaluate(x, youngs, fem.HESS_PROJECTED)[2]
+            A, Dinv = sys.matrix(He, h)
+            dx, cg_it, _, _ = pcg(A, Dinv, -gf, opt.cg_tol, opt.cg_max_iter)
+            info.cg_iters += cg_it
+            info.projected += 1
+            slope = float((gf * dx).sum())
         if not slope < 0:  # not a descent direction (inexact solve): preconditioned gradient
             dx = -(Dinv @ gf[..., None])[..., 0]
             slope = float((gf * dx).sum())

@@ -159,3 +159,13 @@ def embedded_positions(x, tets, tet_index, bary):
     """Surface points (..., V, 3) from tet vertex positions (..., N, 3): sum_c bary_c x[tets[tet_index, c]]."""
     corners = tets[tet_index]  # (V, 4)
     return (x[..., corners, :] * bary[..., None]).sum(-2)
+
+
+def boundary_faces(tets: np.ndarray) -> np.ndarray:
+    """(F, 3) outward-oriented boundary triangles of a positively oriented tet mesh."""
+    t = np.asarray(tets, np.int64)
+    # faces opposite each corner, ordered so the normal points away from that corner
+    f = np.concatenate([t[:, [1, 2, 3]], t[:, [0, 3, 2]], t[:, [0, 1, 3]], t[:, [0, 2, 1]]], 0)
+    key = np.sort(f, 1)
+    _, inv, cnt = np.unique(key, axis=0, return_inverse=True, return_counts=True)
+    return f[cnt[inv.reshape(-1)] == 1]

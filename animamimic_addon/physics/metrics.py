@@ -1,0 +1,99 @@
+"""Skinning-artifact measures for the benchmark: triangle-area distortion and self-intersections.
+
+* Area distortion: mean over frames and selected faces of ``|log(A_t / A_rest)|`` (0 for
+  an area-preserving motion; log so shrinking and stretching count alike).  Linear blend
+  skinning loses area/volume where weights blend (candy wrapper, collapsing elbows), so
+  ``blend_faces`` selects faces whose vertices are all shared between bones (max weight
+  below a threshold) as the region "near joints".
+* Self-intersections: the number of pairs of triangles, sharing no vertex, that cross.
+  Broad phase: bounding spheres (centroid, farthest corner) via a KD-tree; narrow phase:
+  every edge of one triangle against the other triangle (Moller-Trumbore, both ways,
+  vectorised).  Approximate: coplanar overlaps and touching contacts are not counted.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+
+def triangle_areas(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """(..., F) triangle areas of vertices (..., V, 3)."""
+    t = vertices[..., faces, :]
+    return 0.5 * np.linalg.norm(np.cross(t[..., 1, :] - t[..., 0, :], t[..., 2, :] - t[..., 0, :]), axis=-1)
+
+
+def blend_faces(rig, faces: np.ndarray, threshold: float = 0.9) -> np.ndarray:
+    """(F,) bool: faces whose three vertices all have max skin weight below ``threshold``."""
+    W = rig.dense_weights()
+    blended = np.nan_to_num(W).max(1) < threshold
+    return blended[faces].all(1)
+
+
+def area_distortion(vertices: np.ndarray, rest: np.ndarray, faces: np.ndarray, face_mask=None) -> float:
+    """Mean |log(A_t / A_rest)| over frames (T, V, 3) and the faces in ``face_mask`` (all if None)."""
+    a0 = triangle_areas(np.asarray(rest, np.float64), faces)
+    at = triangle_areas(np.asarray(vertices, np.float64), faces)
+    ok = a0 > 1e-12 * max(a0.max(), 1e-30)
+    if face_mask is not None:
+        ok &= np.asarray(face_mask, bool)
+    if not ok.any():
+        return 0.0
+    r = np.maximum(at[..., ok], 1e-30) / a0[ok]
+    return float(np.abs(np.log(r)).mean())
+
+
+def _segment_hits(p0, p1, tri, eps=1e-12):
+    """(K,) bool: segments p0 -> p1 (K, 3) cross triangles tri (K, 3, 3) (Moller-Trumbore)."""
+    d = p1 - p0
+    e1, e2 = tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]
+    pv = np.cross(d, e2)
+    det = (e1 * pv).sum(-1)
+    good = np.abs(det) > eps * np.linalg.norm(e1, axis=-1) * np.linalg.norm(e2, axis=-1) * np.linalg.norm(d, axis=-1)
+    inv = 1.0 / np.where(good, det, 1.0)
+    tv = p0 - tri[:, 0]
+    u = (tv * pv).sum(-1) * inv
+    q = np.cross(tv, e1)
+    v = (d * q).sum(-1) * inv
+    t = (e2 * q).sum(-1) * inv
+    return good & (u >= 0) & (v >= 0) & (u + v <= 1) & (t >= 0) & (t <= 1)
+
+
+def candidate_pairs(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """(P, 2) face pairs i < j with overlapping bounding spheres and no shared vertex."""
+    from scipy.spatial import cKDTree
+
+    tri = vertices[faces]
+    c = tri.mean(1)
+    r = np.linalg.norm(tri - c[:, None], axis=-1).max(1)
+    tree = cKDTree(c)
+    lists = tree.query_ball_point(c, r + r.max())
+    counts = np.fromiter((len(x) for x in lists), np.int64, len(lists))
+    i = np.repeat(np.arange(len(faces)), counts)
+    j = np.fromiter((k for x in lists for k in x), np.int64, int(counts.sum()))
+    keep = (i < j)
+    i, j = i[keep], j[keep]
+    keep = np.linalg.norm(c[i] - c[j], axis=-1) <= r[i] + r[j]
+    i, j = i[keep], j[keep]
+    shared = (faces[i][:, :, None] == faces[j][:, None, :]).any((1, 2))
+    return np.stack([i[~shared], j[~shared]], 1)
+
+
+def self_intersections(vertices: np.ndarray, faces: np.ndarray, chunk: int = 200000) -> int:
+    """Number of crossing triangle pairs (sharing no vertex) of one mesh (V, 3)."""
+    v = np.asarray(vertices, np.float64)
+    f = np.asarray(faces, np.int64)
+    pairs = candidate_pairs(v, f)
+    hits = 0
+    for s in range(0, len(pairs), chunk):
+        i, j = pairs[s:s + chunk, 0], pairs[s:s + chunk, 1]
+        A, B = v[f[i]], v[f[j]]
+        hit = np.zeros(len(i), bool)
+        for a, b in ((0, 1), (1, 2), (2, 0)):
+            hit |= _segment_hits(A[:, a], A[:, b], B)
+            hit |= _segment_hits(B[:, a], B[:, b], A)
+        hits += int(hit.sum())
+    return hits
+
+
+def self_intersections_per_frame(vertices: np.ndarray, faces: np.ndarray) -> list:
+    """Self-intersection count of every frame of (T, V, 3)."""
+    return [self_intersections(x, faces) for x in np.asarray(vertices)]

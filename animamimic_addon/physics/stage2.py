@@ -1,0 +1,279 @@
+"""Stage 2: FEM soft-tissue refinement of a stage-1 motion, with per-cluster material fitting.
+
+``refine`` tetrahedralises the mesh, embeds the surface, pins the tet vertices nearest each
+bone to that joint's stage-1 transform, simulates the rest by backward Euler (solver.py)
+and fits one log Young's modulus per cluster (tets by nearest bone) with Adam on the
+caller's loss of the embedded surface trajectory, using adjoint gradients (adjoint.py).
+Coarse to fine: level 0 has one cluster per bone; every further level splits each
+cluster in two by the plane through its centroid normal to its principal axis
+(clusters under ``2 * min_cluster_tets`` tets stay whole), children inheriting log E.
+
+The loss is any callable ``loss(vertices (T, V, 3) torch, frame_index (T,) long)``
+returning a scalar tensor or a tuple whose first item is that scalar (fit.losses.VertexLoss).
+The report says whether the best physics trajectory beats pure skinning (``improved``);
+when it does not, the caller keeps stage 1 (pipeline's 'if_better' policy).
+"""
+from __future__ import annotations
+
+import math
+import time
+
+import numpy as np
+import torch
+
+from .. import kinematics as kin
+from ..errors import InputError
+from ..records import VertexMotion
+from . import boundary as bnd
+from . import tets as tetmod
+from .adjoint import rollout
+from .solver import SolverOptions, System
+
+
+def loss_value(loss_fn, vertices: torch.Tensor, frame_index: torch.Tensor) -> torch.Tensor:
+    """Scalar loss from a callable returning a scalar or (scalar, terms)."""
+    out = loss_fn(vertices, frame_index)
+    if isinstance(out, (tuple, list)):
+        out = out[0]
+    return out
+
+
+def split_clusters(labels: np.ndarray, centroids: np.ndarray, min_tets: int) -> tuple[np.ndarray, np.ndarray]:
+    """(new labels (M,), parent of each new cluster): each cluster split in two along its principal axis."""
+    new = np.empty_like(labels)
+    parent = []
+    for c in np.unique(labels):
+        idx = np.nonzero(labels == c)[0]
+        if len(idx) < 2 * max(1, min_tets):
+            new[idx] = len(parent)
+            parent.append(c)
+            continue
+        p = centroids[idx] - centroids[idx].mean(0)
+        axis = np.linalg.svd(p, full_matrices=False)[2][0]
+        side = (p @ axis) > np.median(p @ axis)
+        for s in (False, True):
+            new[idx[side == s]] = len(parent)
+            parent.append(c)
+    return new, np.asarray(parent, np.int64)
+
+
+def _resolve_device(device) -> torch.device:
+    d = str(device)
+    if d == "auto":
+        d = "cuda" if torch.cuda.is_available() else "cpu"
+    return torch.device(d)
+
+
+def _validate(mesh, rig, motion, cfg):
+    if motion.n_frames < 2:
+        raise InputError("motion", f"stage 2 needs at least 2 frames, got {motion.n_frames}")
+    if motion.rotations.shape[1] != rig.n_joints:
+        raise InputError("motion", f"has {motion.rotations.shape[1]} joints, the rig has {rig.n_joints}")
+    if rig.skin_index.shape[0] != mesh.n_vertices:
+        raise InputError("rig", f"weights cover {rig.skin_index.shape[0]} vertices, the mesh has {mesh.n_vertices}")
+    if not (motion.fps > 0 and math.isfinite(motion.fps)):
+        raise InputError("motion", f"fps must be positive, got {motion.fps}")
+    if not (0.0 <= cfg.poisson < 0.5):
+        raise InputError("stage2.poisson", f"must be in [0, 0.5), got {cfg.poisson}")
+    if not (cfg.youngs > 0 and cfg.density > 0):
+        raise InputError("stage2", "youngs and density must be positive")
+    if cfg.fit_iterations < 0 or cfg.levels < 1:
+        raise InputError("stage2", "fit_iterations must be >= 0 and levels >= 1")
+    if not (np.all(np.isfinite(motion.rotations)) and np.all(np.isfinite(motion.translations))):
+        raise InputError("motion", "has non-finite rotations or translations")
+
+
+class Scene:
+    """Everything stage 2 simulates: tet mesh, embedding, clusters, boundary and skinned targets."""
+
+    def __init__(self, mesh, rig, motion, cfg, device="cpu", tet_mesh=None):
+        dev = _resolve_device(device)
+        self.device = dev
+        if tet_mesh is None:
+            tv, tt = tetmod.tetrahedralize(mesh, cfg.edge_length_fac, max_faces=cfg.max_faces)
+        else:
+            tv, tt = (np.asarray(a) for a in tet_mesh)
+        self.tet_verts, self.tets = tv.astype(np.float64), tt.astype(np.int64)
+        self.tet_index, self.bary = tetmod.embed(mesh.vertices, tv, tt)
+        self.skin_index, self.skin_weight = bnd.tet_skin_weights(tv, mesh.vertices, rig)
+        self.mats = bnd.skinning_mats(rig, motion, dev)  # (T, J, 4, 4)
+        self.x_skin = bnd.skinned(tv, self.skin_index, self.skin_weight, self.mats)  # (T, N, 3)
+        self.tet_joint = bnd.tet_clusters(tv, tt, rig)
+        self.b_idx, self.b_joint = bnd.boundary_vertices(tv, tt, rig, self.tet_joint, cfg.boundary_frac)
+        self.b_traj = bnd.rigid_follow(tv[self.b_idx], self.b_joint, self.mats)  # (T, Nb, 3)
+        self.system = System(tv, tt, self.b_idx, cfg.density, cfg.poisson, dev)
+        self.dt = 1.0 / float(motion.fps)
+        xs = self.x_skin
+        self.x0 = xs[0].clone()
+        self.v0 = (xs[1] - xs[0]) / self.dt
+        self._emb_tets = torch.as_tensor(tt, device=dev)
+        self._emb_index = torch.as_tensor(self.tet_index, device=dev)
+        self._emb_bary = torch.as_tensor(self.bary, dtype=torch.float64, device=dev)
+
+    def surface(self, X: torch.Tensor) -> torch.Tensor:
+        """(T, V, 3) embedded surface from tet trajectories (T, N, 3) (differentiable)."""
+        return tetmod.embedded_positions(X, self._emb_tets, self._emb_index, self._emb_bary)
+
+    def simulate(self, log_youngs_tet: torch.Tensor, opt: SolverOptions, substeps=1, stats=None, ctx=None):
+        """(T, N, 3) differentiable tet trajectory for per-tet log E."""
+        return rollout(self.system, log_youngs_tet, self.x0, self.v0, self.b_traj, opt, self.dt, substeps,
+                       self.x_skin, stats, ctx)
+
+
+def refine(mesh, rig, motion, loss_fn, cfg, ctx=None, device="cpu", tet_mesh=None):
+    """(records.VertexMotion of the refined surface, report dict); see the module docstring.
+
+    ``tet_mesh`` optionally gives (tet_verts, tets) instead of tetrahedralising ``mesh``.
+    """
+    t_start = time.perf_counter()
+    _validate(mesh, rig, motion, cfg)
+    if ctx is not None:
+        ctx.progress("stage2", 0, 0, message="tetrahedralising")
+    scene = Scene(mesh, rig, motion, cfg, device, tet_mesh)
+    dev = scene.device
+    opt = SolverOptions.from_config(cfg)
+    T = motion.n_frames
+    frame_index = torch.arange(T, device=dev)
+    warnings: list = []
+    t_setup = time.perf_counter() - t_start
+
+    with torch.no_grad():
+        y_skin = torch.as_tensor(kin.motion_vertices(rig, motion, mesh.vertices, device=str(dev)), device=dev)
+        loss_skin = float(loss_value(loss_fn, y_skin.float(), frame_index))
+
+    labels = np.unique(scene.tet_joint, return_inverse=True)[1].reshape(-1)
+    cluster_joint = np.unique(scene.tet_joint)
+    cent = scene.tet_verts[scene.tets].mean(1)
+    lo, hi = math.log(cfg.youngs_min), math.log(cfg.youngs_max)
+    logc = torch.full((labels.max() + 1,), math.log(cfg.youngs), dtype=torch.float64, device=dev)
+
+    history, rejected = [], 0
+    best = {"loss": math.inf, "Y": None, "logc": None, "labels": None}
+    sim_stats = {"newton_iters": 0, "steps": 0, "max_residual": 0.0, "unconverged_steps": 0, "adjoint_cg_iters": 0,
+                 "sim_seconds": 0.0, "adjoint_projected_steps": 0}
+    total = cfg.levels * cfg.fit_iterations + 1
+    it_global = 0
+    lr = float(cfg.fit_lr)
+    budget_hit = False
+
+    def evaluate(logc_, labels_, with_grad):
+        lab = torch.as_tensor(labels_, device=dev)
+        st = {}
+        t0 = time.perf_counter()
+        try:
+            X = scene.simulate(logc_[lab], opt, cfg.substeps, st, ctx)
+            Y = scene.surface(X).to(torch.float32)
+            L = loss_value(loss_fn, Y, frame_index)
+            if with_grad and torch.isfinite(L):
+                L.backward()
+        except FloatingPointError as e:
+            warnings.append(f"stage 2 solve failed ({e}); step rejected")
+            return None, None
+        sim_stats["newton_iters"] += st.get("newton_iters", 0)
+        sim_stats["steps"] += st.get("steps", 0)
+        sim_stats["max_residual"] = max(sim_stats["max_residual"], st.get("max_residual", 0.0))
+        sim_stats["unconverged_steps"] += st.get("unconverged_steps", 0)
+        sim_stats["adjoint_cg_iters"] += st.get("adjoint_cg_iters", 0)
+        sim_stats["adjoint_projected_steps"] += st.get("adjoint_projected_steps", 0)
+        sim_stats["sim_seconds"] += time.perf_counter() - t0
+        return L, Y
+
+    for level in range(cfg.levels):
+        if level > 0:
+            labels, parent = split_clusters(labels, cent, cfg.min_cluster_tets)
+            logc = logc[torch.as_tensor(parent, device=dev)].clone()
+            cluster_joint = cluster_joint[parent]
+        param = logc.clone().requires_grad_(True)
+        adam = torch.optim.Adam([param], lr=lr)
+        for it in range(cfg.fit_iterations):
+            if cfg.time_budget_s > 0 and time.perf_counter() - t_start > cfg.time_budget_s:
+                budget_hit = True
+                break
+            adam.zero_grad()
+            prev = param.detach().clone()
+            L, Y = evaluate(param, labels, True)
+            ok = L is not None and bool(torch.isfinite(L)) and param.grad is not None \
+                and bool(torch.isfinite(param.grad).all())
+            it_global += 1
+            if not ok:
+                rejected += 1
+                lr *= 0.5
+                for g in adam.param_groups:
+                    g["lr"] = lr
+                with torch.no_grad():
+                    param.copy_(prev)
+                warnings.append(f"stage 2 iteration {it_global}: non-finite loss or gradient; step rejected, lr -> {lr:g}")
+                history.append(None)
+                if ctx is not None:
+                    ctx.progress("stage2", it_global, total, None, message=f"level {level + 1}: step rejected")
+                continue
+            lv = float(L)
+            history.append(lv)
+            if lv < best["loss"]:
+                best.update(loss=lv, Y=Y.detach(), logc=prev, labels=labels.copy())
+            if ctx is not None:
+                ctx.progress("stage2", it_global, total, lv, message=f"level {level + 1}/{cfg.levels}, "
+                             f"{len(prev)} clusters", losses={"stage2": lv, "skinning": loss_skin})
+            adam.step()
+            with torch.no_grad():
+                param.clamp_(lo, hi)
+        logc = param.detach().clone()
+        if budget_hit:
+            warnings.append(f"stage 2 stopped at its time budget ({cfg.time_budget_s:g} s)")
+            break
+
+    # final parameters (after the last Adam step) are evaluated too
+    with torch.no_grad():
+        L, Y = evaluate(logc, labels, False)
+    if L is not None and torch.isfinite(L):
+        lv = float(L)
+        history.append(lv)
+        if lv < best["loss"]:
+            best.update(loss=lv, Y=Y.detach(), logc=logc.clone(), labels=labels.copy())
+    if ctx is not None:
+        ctx.progress("stage2", total, total, best["loss"], message="done")
+    if best["Y"] is None:
+        raise InputError("stage 2", "every simulation failed (non-finite); check the mesh scale and stage2 settings")
+
+    names = list(rig.names)
+    logc_best = best["logc"].cpu().numpy()
+    lab_best = best["labels"]
+    # joint of each best cluster
+    joint_of = np.zeros(len(logc_best), np.int64)
+    for c in range(len(logc_best)):
+        joint_of[c] = np.bincount(scene.tet_joint[lab_best == c]).argmax()
+    improved = best["loss"] < loss_skin
+    if not improved:
+        warnings.append(f"stage 2 does not beat pure skinning (loss {best['loss']:.6g} vs {loss_skin:.6g})")
+    steps = max(1, sim_stats["steps"])
+    report = {
+        "loss_skinning": loss_skin,
+        "loss_initial": next((h for h in history if h is not None), None),
+        "loss_final": best["loss"],
+        "loss_per_iteration": history,
+        "improved": bool(improved),
+        "worse_than_skinning": bool(not improved),
+        "youngs_per_cluster": np.exp(logc_best).tolist(),
+        "cluster_joint": [names[j] for j in joint_of],
+        "cluster_tets": np.bincount(lab_best, minlength=len(logc_best)).tolist(),
+        "levels_run": level + 1,
+        "iterations": it_global,
+        "rejected_steps": rejected,
+        "lr_final": lr,
+        "n_tets": int(scene.system.n_tets),
+        "n_tet_verts": int(scene.system.n_verts),
+        "n_boundary": int(len(scene.b_idx)),
+        "newton_iters": int(sim_stats["newton_iters"]),
+        "newton_per_step": sim_stats["newton_iters"] / steps,
+        "max_residual": sim_stats["max_residual"],
+        "unconverged_steps": int(sim_stats["unconverged_steps"]),
+        "adjoint_cg_iters": int(sim_stats["adjoint_cg_iters"]),
+        "adjoint_projected_steps": int(sim_stats["adjoint_projected_steps"]),
+        "seconds_setup": t_setup,
+        "seconds_sim": sim_stats["sim_seconds"],
+        "seconds": time.perf_counter() - t_start,
+        "device": str(dev),
+        "warnings": warnings,
+    }
+    vm = VertexMotion(motion.fps, best["Y"].cpu().numpy(), name=f"{getattr(motion, 'name', 'AnimaMimic')}Physics")
+    return vm, report
