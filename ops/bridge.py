@@ -17,7 +17,7 @@ from ..animamimic_addon import records
 from ..animamimic_addon.errors import InputError
 from ..animamimic_addon.io import blender_math as bm
 
-__all__ = ["mesh_from_object", "rig_to_armature", "motion_to_action", "vertex_motion_to_shape_keys",
+__all__ = ["mesh_from_object", "mesh_to_object", "rig_to_armature", "motion_to_action", "vertex_motion_to_shape_keys",
            "armature_to_rig", "action_to_motion", "camera_from_blender", "camera_to_blender",
            "keyframe_container", "write_keys", "armature_of", "deforming_armature"]
 
@@ -215,6 +215,39 @@ def _mesh_record(obj, ev, me) -> records.Mesh:
     parts = bm.connected_components(nv, edges)
     return records.Mesh(verts, tri, normals=normals, uv=uv, texture=texture, color=color, part_ids=parts,
                         name=obj.name)
+
+
+def mesh_to_object(mesh: records.Mesh, name: str | None = None, collection=None):
+    """A new mesh object (at the world origin) holding mesh's triangles, per-corner UVs and colours."""
+    V, F = mesh.n_vertices, mesh.n_faces
+    if F == 0:
+        raise InputError(f"mesh {mesh.name!r}", "has no faces")
+    if not np.isfinite(mesh.vertices).all() or mesh.faces.min(initial=0) < 0 or mesh.faces.max(initial=0) >= V:
+        raise InputError(f"mesh {mesh.name!r}", "has non-finite vertices or face indices out of range")
+    name = name or mesh.name
+    me = bpy.data.meshes.new(name)
+    try:
+        me.vertices.add(V)
+        me.vertices.foreach_set("co", mesh.vertices.astype(np.float32).ravel())
+        me.loops.add(3 * F)
+        me.loops.foreach_set("vertex_index", mesh.faces.astype(np.int32).ravel())
+        me.polygons.add(F)
+        me.polygons.foreach_set("loop_start", np.arange(0, 3 * F, 3, dtype=np.int32))
+        me.polygons.foreach_set("loop_total", np.full(F, 3, np.int32))
+        if mesh.uv is not None:
+            me.uv_layers.new(name="UVMap").uv.foreach_set("vector", mesh.uv.astype(np.float32).ravel())
+        if mesh.color is not None:
+            ca = me.color_attributes.new("Color", "FLOAT_COLOR", "CORNER")
+            rgba = np.concatenate([mesh.color.reshape(-1, 3), np.ones((3 * F, 1), np.float32)], 1)
+            ca.data.foreach_set("color_srgb", rgba.astype(np.float32).ravel())
+        me.update(calc_edges=True)
+        me.validate(verbose=False)  # drops degenerate/duplicate faces; vertices (and so skin weights) stay
+        obj = bpy.data.objects.new(name, me)
+    except BaseException:
+        bpy.data.meshes.remove(me)
+        raise
+    (collection or bpy.context.scene.collection).objects.link(obj)
+    return obj
 
 
 # ----------------------------------------------------------------------------- armature / rig
