@@ -11,3 +11,17 @@ class RigConfig:
     max_faces: int = 30000  # decimate larger meshes for skinning, then transfer weights
     max_influences: int = 4
     time_budget_s: float = 120.0
+    # heuristic rigger (rigging.md §1.3, §2)
+    max_voxels: int = 3_000_000  # the pitch grows until the grid fits
+    ball_scale: float = 2.5  # TEASAR: cover a ball of ball_scale x radius + ball_const voxels per path voxel
+    ball_const: float = 2.0
+    prune_factor: float = 2.0  # drop leaf chains shorter than this x the junction radius
+    min_chain_frac: float = 0.04  # ... or shorter than this fraction of the bbox diagonal
+    rdp_factor: float = 0.6  # bend tolerance (RDP) in median chain radii
+    split_factor: float = 6.0  # split bones longer than this many local radii
+    min_bone_frac: float = 0.05  # ... but never shorter than this fraction of the diagonal
+    socket_factor: float = 1.0  # socket joint this many junction radii down each limb
+    min_weight: float = 0.025  # weights below this are dropped (Blender's threshold)
+    rigid_piece_frac: float = 0.1  # loose pieces smaller than this x diagonal move rigidly
+    visibility: bool = True  # bone heat: only bones a vertex can see heat it
+    unirig_python: str = ""  # python of the UniRig environment ("" = this interpreter)

@@ -1,0 +1,105 @@
+"""Inside/outside voxel grid by generalised winding number, plus the distance-to-boundary field.
+
+Robust to polygon soups, holes, self-intersections and flipped pieces (``|w| > 0.5``).
+Open shells (single-sided cloth, cards, a lone triangle) have no interior: the voxels the
+surface touches are added only where they are not next to a closed part, so thin open
+parts still get a 1-voxel volume without bridging nearby closed limbs.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy import ndimage
+
+_N26 = np.ones((3, 3, 3), bool)
+
+
+@dataclass
+class VoxelGrid:
+    """Boolean volume on a regular grid: voxel (i, j, k) has centre origin + pitch * (i, j, k)."""
+
+    inside: np.ndarray  # (X, Y, Z) bool
+    dist: np.ndarray  # (X, Y, Z) float32 distance to the nearest outside voxel, in voxels (0 outside)
+    origin: np.ndarray  # (3,) float64 world centre of voxel (0, 0, 0)
+    pitch: float
+    n_shell: int = 0  # voxels added from open surface parts (no winding-number interior)
+
+    def to_world(self, ijk: np.ndarray) -> np.ndarray:
+        """Voxel indices (..., 3) -> world positions (..., 3)."""
+        return self.origin + self.pitch * np.asarray(ijk, np.float64)
+
+    def to_index(self, points: np.ndarray) -> np.ndarray:
+        """World positions (..., 3) -> nearest voxel indices (..., 3), clipped to the grid."""
+        ijk = np.rint((np.asarray(points, np.float64) - self.origin) / self.pitch).astype(np.int64)
+        return np.clip(ijk, 0, np.array(self.inside.shape) - 1)
+
+    def contains(self, points: np.ndarray) -> np.ndarray:
+        """(N,) bool: the voxel of each point is inside."""
+        ijk = self.to_index(points).reshape(-1, 3)
+        return self.inside[ijk[:, 0], ijk[:, 1], ijk[:, 2]]
+
+
+def surface_samples(vertices: np.ndarray, faces: np.ndarray, spacing: float, max_points: int = 4_000_000
+                    ) -> np.ndarray:
+    """Points on every triangle no farther than ``spacing`` apart (vertices, edges and interior)."""
+    tri = vertices[faces]  # (F, 3, 3)
+    e = np.linalg.norm(tri[:, [1, 2, 0]] - tri, axis=2).max(1)
+    n = np.clip(np.ceil(e / max(spacing, 1e-30)).astype(np.int64), 1, 64)
+    total = int(((n + 1) * (n + 2) // 2).sum())
+    if total > max_points:  # coarsen uniformly so memory stays bounded
+        n = np.maximum(1, (n * np.sqrt(max_points / total)).astype(np.int64))
+    out = [tri.reshape(-1, 3)]
+    for k in np.unique(n):
+        if k <= 1:
+            continue
+        sel = tri[n == k]
+        a, b = np.meshgrid(np.arange(k + 1), np.arange(k + 1), indexing="ij")
+        m = (a + b) <= k
+        u, v = a[m] / k, b[m] / k
+        w = 1 - u - v
+        pts = (w[None, :, None] * sel[:, None, 0] + u[None, :, None] * sel[:, None, 1]
+               + v[None, :, None] * sel[:, None, 2])
+        out.append(pts.reshape(-1, 3))
+    return np.concatenate(out)
+
+
+def voxelize(vertices: np.ndarray, faces: np.ndarray, pitch_frac: float = 1 / 150,
+             max_voxels: int = 3_000_000) -> VoxelGrid:
+    """Winding-number voxel grid of a triangle soup at pitch ``pitch_frac`` x bbox diagonal."""
+    import igl
+
+    V = np.ascontiguousarray(vertices, np.float64)
+    F = np.ascontiguousarray(faces, np.int64)
+    lo, hi = V.min(0), V.max(0)
+    diag = float(np.linalg.norm(hi - lo))
+    pitch = diag * pitch_frac
+    ext = hi - lo
+    while True:
+        shape = np.ceil(ext / pitch).astype(np.int64) + 5  # 2 voxels of padding each side
+        if int(np.prod(shape)) <= max_voxels:
+            break
+        pitch *= 1.1
+    origin = lo - 2 * pitch
+    # Normalise coordinates for the winding-number query (scale-free numerics).
+    c = (lo + hi) / 2
+    s = 1.0 / max(diag, 1e-300)
+    Vn = (V - c) * s
+    ax = [np.arange(n) for n in shape]
+    grid = np.stack(np.meshgrid(*ax, indexing="ij"), -1).reshape(-1, 3)
+    Q = ((origin + pitch * grid) - c) * s
+    w = igl.fast_winding_number(Vn, F, Q).reshape(tuple(shape))
+    closed = np.abs(w) > 0.5
+    # Voxels touched by the surface.
+    pts = surface_samples(V, F, 0.5 * pitch)
+    ijk = np.clip(np.rint((pts - origin) / pitch).astype(np.int64), 0, shape - 1)
+    touched = np.zeros(tuple(shape), bool)
+    touched[ijk[:, 0], ijk[:, 1], ijk[:, 2]] = True
+    near_closed = ndimage.binary_dilation(closed, _N26, iterations=1)
+    shell = touched & ~near_closed
+    if shell.any():
+        # reconnect open parts to the closed volume through the touched ring between them
+        shell |= touched & ndimage.binary_dilation(shell, _N26, iterations=1)
+    inside = closed | shell
+    dist = ndimage.distance_transform_edt(inside).astype(np.float32)
+    return VoxelGrid(inside=inside, dist=dist, origin=origin, pitch=float(pitch), n_shell=int(shell.sum()))
