@@ -146,7 +146,7 @@ class AMM_OT_animate(JobOperator, bpy.types.Operator):
         arm = state.find_armature(mesh_obj)
         cam_obj = state.camera_for(context, mesh_obj)
         cfg = config_from_props(props)
-        mesh = bridge.mesh_from_object(mesh_obj)
+        mesh = bridge.mesh_from_object(mesh_obj, rest=True)
         rig = bridge.armature_to_rig(arm, mesh_obj)
         rig.validate(mesh.n_vertices)
         cam = bridge.camera_from_blender(cam_obj, scene)

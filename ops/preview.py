@@ -57,7 +57,7 @@ def render_mesh(vertices, faces, K, world_to_cam, width: int, height: int, color
     """(H, W, 3) float image of a flat-shaded mesh, faces drawn far to near (painter's algorithm)."""
     import cv2
 
-    ss = 2  # supersampling for smooth edges
+    ss = 3  # 3x3 supersampling, then area-averaged: anti-aliased edges with exact coverage
     img = np.empty((height * ss, width * ss, 3), np.uint8)
     img[:] = (np.array(background) * 255).astype(np.uint8)
     uv, z = project(np.asarray(vertices, np.float64), np.asarray(K, np.float64), np.asarray(world_to_cam, np.float64))
@@ -67,10 +67,11 @@ def render_mesh(vertices, faces, K, world_to_cam, width: int, height: int, color
     f, depth = f[ok], zf[ok].mean(1)
     shade = face_shade(np.asarray(vertices, np.float64), f, np.asarray(world_to_cam, np.float64))
     order = np.argsort(-depth)
-    pts = np.round(uv[f[order]] * ss * 16).astype(np.int32)  # 4 bits of sub-pixel precision
+    # pixel centres sit at integer + 0.5 in the camera model and at integers in cv2 (4 bits of sub-pixel precision)
+    pts = np.round((uv[f[order]] * ss - 0.5) * 16).astype(np.int32)
     col = (np.clip(shade[order, None] * np.array(color)[None], 0, 1) * 255).astype(np.uint8)
     for p, c in zip(pts, col):
-        cv2.fillConvexPoly(img, p, (int(c[0]), int(c[1]), int(c[2])), lineType=cv2.LINE_AA, shift=4)
+        cv2.fillConvexPoly(img, p, (int(c[0]), int(c[1]), int(c[2])), lineType=cv2.LINE_8, shift=4)
     img = cv2.resize(img, (width, height), interpolation=cv2.INTER_AREA)
     return img.astype(np.float32) / 255.0
 

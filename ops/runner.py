@@ -94,12 +94,16 @@ class Snapshot:
         sc = bpy.context.scene
         self.frame_range = (sc.frame_start, sc.frame_end)
         self.scene_camera = sc.camera.name if sc.camera is not None else None
+        r = sc.render
+        self.render = (r.resolution_x, r.resolution_y, r.resolution_percentage, r.pixel_aspect_x, r.pixel_aspect_y)
 
     def restore(self) -> None:
         """Remove what was added since the snapshot and put back what was changed."""
         sc = bpy.context.scene
         sc.frame_start, sc.frame_end = self.frame_range
         sc.camera = bpy.data.objects.get(self.scene_camera) if self.scene_camera else None
+        r = sc.render
+        r.resolution_x, r.resolution_y, r.resolution_percentage, r.pixel_aspect_x, r.pixel_aspect_y = self.render
         for rec in self.objects:
             obj = bpy.data.objects.get(rec["name"])
             if obj is None:

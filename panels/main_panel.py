@@ -92,6 +92,7 @@ class VIEW3D_PT_animamimic_canonical(_Base, bpy.types.Panel):
         mesh = state.active_mesh(context)
         layout.prop(props, "camera")
         layout.prop(props, "canonical_size")
+        layout.prop(props, "prompt_motion")
         op_button(layout, context, "animamimic.render_canonical", text="Render canonical view", icon='RENDER_STILL')
         if mesh is not None and mesh.animamimic.camera is not None:
             layout.label(text=f"Camera: {mesh.animamimic.camera.name}", icon='CAMERA_DATA')
