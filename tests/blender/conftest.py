@@ -40,6 +40,14 @@ def load_package(root: Path = ROOT, name: str = ALIAS):
 
 if bpy is not None:
     load_package()
+    import numpy as np
+    import torch
+
+    from animamimic.animamimic_addon import kinematics, records
+    from animamimic.animamimic_addon.io import blender_math as bm
+
+# test modules import the helpers below from this stable name (pytest runs with --import-mode=importlib)
+sys.modules.setdefault("animamimic_blender_testkit", sys.modules[__name__])
 
 
 @pytest.fixture(scope="session")
@@ -62,3 +70,84 @@ def gltf_validator():
     if not exe.is_file() or not os.access(exe, os.X_OK):
         pytest.skip("gltf-transform not installed (npm @gltf-transform/cli)")
     return exe
+
+
+def gltf_errors(exe, path) -> list:
+    """Errors (severity 0) the Khronos validator reports for a glTF/GLB file, as 'CODE message pointer'."""
+    import csv
+    import io
+    import subprocess
+
+    r = subprocess.run([str(exe), "validate", str(path), "--format", "csv"], capture_output=True, text=True,
+                       timeout=120)
+    rows = [row for row in csv.reader(io.StringIO(r.stdout)) if len(row) == 4 and row[0] != "code"]
+    errors = [f"{c} {m} {p}" for c, m, s, p in rows if s.strip() == "0"]
+    if "Validation detected errors" in (r.stdout + r.stderr) and not errors:
+        errors.append("validator reported errors that could not be parsed: " + (r.stdout + r.stderr)[-300:])
+    return errors
+
+
+# ----------------------------------------------------------------------------- shared scene helpers
+
+def lbs(rig, motion, rest_vertices, idx=None):
+    """Engine posed vertices (float64) for the frames idx of motion."""
+    R, t = motion.rotations, motion.translations
+    if idx is not None:
+        R, t = R[idx], t[idx]
+    return kinematics.pose_vertices(rig, torch.as_tensor(R, dtype=torch.float64),
+                                    torch.as_tensor(t, dtype=torch.float64),
+                                    torch.as_tensor(rest_vertices, dtype=torch.float64)).numpy()
+
+
+def cylinder(scene, rings=12, seg=10, height=3.0, radius=0.3):
+    z = np.linspace(0, height, rings)
+    a = np.linspace(0, 2 * np.pi, seg, endpoint=False)
+    v = np.stack(np.broadcast_arrays(radius * np.cos(a)[None], radius * np.sin(a)[None], z[:, None]), -1).reshape(-1, 3)
+    f = []
+    for r in range(rings - 1):
+        for s in range(seg):
+            i0, i1 = r * seg + s, r * seg + (s + 1) % seg
+            f += [(i0, i1, i1 + seg), (i0, i1 + seg, i0 + seg)]
+    me = bpy.data.meshes.new("cyl")
+    me.vertices.add(len(v))
+    me.vertices.foreach_set("co", v.astype(np.float32).ravel())
+    F = len(f)
+    me.loops.add(3 * F)
+    me.loops.foreach_set("vertex_index", np.array(f, np.int32).ravel())
+    me.polygons.add(F)
+    me.polygons.foreach_set("loop_start", np.arange(0, 3 * F, 3, dtype=np.int32))
+    me.polygons.foreach_set("loop_total", np.full(F, 3, np.int32))
+    me.update(calc_edges=True)
+    obj = bpy.data.objects.new("cyl", me)
+    scene.collection.objects.link(obj)
+    obj.location = (0.5, -1.0, 0.2)
+    obj.rotation_euler = (0.4, 0.1, -0.7)
+    bpy.context.view_layer.update()
+    return obj
+
+
+def random_rotation(rng, n):
+    return bm.quaternion_to_matrix(rng.normal(size=(n, 4)))
+
+
+def cylinder_rig(obj, rng, odd_frames=True):
+    """A 3-joint chain along the cylinder's axis (world space), rest frames in arbitrary orientations."""
+    M = np.array(obj.matrix_world)
+    axis_pts = bm.transform_points(M, np.array([[0, 0, 0], [0, 0, 1.0], [0, 0, 2.0], [0, 0, 3.0]]))
+    rest = np.tile(np.eye(4), (3, 1, 1))
+    rest[:, :3, :3] = random_rotation(rng, 3) if odd_frames else M[:3, :3]
+    rest[:, :3, 3] = axis_pts[:3]
+    V = len(obj.data.vertices)
+    h = np.array([v.co.z for v in obj.data.vertices])
+    w = np.stack([np.clip(1.0 - np.abs(h - c), 0, None) for c in (0.0, 1.5, 3.0)], 1) + 1e-3
+    k = np.argsort(-w, 1)[:, :2]
+    ww = np.take_along_axis(w, k, 1)
+    ww /= ww.sum(1, keepdims=True)
+    return records.Rig(["root", "mid", "tip"], [-1, 0, 1], rest, k, ww, tails=axis_pts[1:])
+
+
+def random_motion(rng, T, J, fps=24.0, names=None, amount=0.6):
+    aa = rng.normal(size=(T, J, 3)) * amount
+    R = kinematics.axis_angle_to_matrix(torch.as_tensor(aa)).numpy()
+    t = rng.normal(size=(T, J, 3)) * 0.1
+    return records.Motion(fps, R, t, names=names)

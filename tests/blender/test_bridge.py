@@ -12,19 +12,10 @@ from animamimic.animamimic_addon import kinematics, records
 from animamimic.animamimic_addon.errors import InputError
 from animamimic.animamimic_addon.io import blender_math as bm
 from animamimic.ops import bridge
+from animamimic_blender_testkit import cylinder, cylinder_rig, lbs, random_motion
 
 ASSETS = ["khronos_CesiumMan", "khronos_Fox", "khronos_RiggedSimple", "quaternius_Horse", "quaternius_Snake",
           "quaternius_Trex", "quaternius_Wasp", "threejs_RobotExpressive"]
-
-
-def lbs(rig, motion, rest_vertices, idx=None):
-    """Engine posed vertices (float64) for the frames idx of motion."""
-    R, t = motion.rotations, motion.translations
-    if idx is not None:
-        R, t = R[idx], t[idx]
-    return kinematics.pose_vertices(rig, torch.as_tensor(R, dtype=torch.float64),
-                                    torch.as_tensor(t, dtype=torch.float64),
-                                    torch.as_tensor(rest_vertices, dtype=torch.float64)).numpy()
 
 
 # ----------------------------------------------------------------------------- Blender as the reference
@@ -165,60 +156,6 @@ def test_bad_input_one_line_errors(empty_scene):
 
 # ----------------------------------------------------------------------------- writing rigs and actions
 
-def _cylinder(scene, rings=12, seg=10, height=3.0, radius=0.3):
-    z = np.linspace(0, height, rings)
-    a = np.linspace(0, 2 * np.pi, seg, endpoint=False)
-    v = np.stack(np.broadcast_arrays(radius * np.cos(a)[None], radius * np.sin(a)[None], z[:, None]), -1).reshape(-1, 3)
-    f = []
-    for r in range(rings - 1):
-        for s in range(seg):
-            i0, i1 = r * seg + s, r * seg + (s + 1) % seg
-            f += [(i0, i1, i1 + seg), (i0, i1 + seg, i0 + seg)]
-    me = bpy.data.meshes.new("cyl")
-    me.vertices.add(len(v))
-    me.vertices.foreach_set("co", v.astype(np.float32).ravel())
-    F = len(f)
-    me.loops.add(3 * F)
-    me.loops.foreach_set("vertex_index", np.array(f, np.int32).ravel())
-    me.polygons.add(F)
-    me.polygons.foreach_set("loop_start", np.arange(0, 3 * F, 3, dtype=np.int32))
-    me.polygons.foreach_set("loop_total", np.full(F, 3, np.int32))
-    me.update(calc_edges=True)
-    obj = bpy.data.objects.new("cyl", me)
-    scene.collection.objects.link(obj)
-    obj.location = (0.5, -1.0, 0.2)
-    obj.rotation_euler = (0.4, 0.1, -0.7)
-    bpy.context.view_layer.update()
-    return obj
-
-
-def _random_rotation(rng, n):
-    return bm.quaternion_to_matrix(rng.normal(size=(n, 4)))
-
-
-def cylinder_rig(obj, rng, odd_frames=True):
-    """A 3-joint chain along the cylinder's axis (world space), rest frames in arbitrary orientations."""
-    M = np.array(obj.matrix_world)
-    axis_pts = bm.transform_points(M, np.array([[0, 0, 0], [0, 0, 1.0], [0, 0, 2.0], [0, 0, 3.0]]))
-    rest = np.tile(np.eye(4), (3, 1, 1))
-    rest[:, :3, :3] = _random_rotation(rng, 3) if odd_frames else M[:3, :3]
-    rest[:, :3, 3] = axis_pts[:3]
-    V = len(obj.data.vertices)
-    h = np.array([v.co.z for v in obj.data.vertices])
-    w = np.stack([np.clip(1.0 - np.abs(h - c), 0, None) for c in (0.0, 1.5, 3.0)], 1) + 1e-3
-    k = np.argsort(-w, 1)[:, :2]
-    ww = np.take_along_axis(w, k, 1)
-    ww /= ww.sum(1, keepdims=True)
-    return records.Rig(["root", "mid", "tip"], [-1, 0, 1], rest, k, ww, tails=axis_pts[1:])
-
-
-def random_motion(rng, T, J, fps=24.0, names=None, amount=0.6):
-    aa = rng.normal(size=(T, J, 3)) * amount
-    R = kinematics.axis_angle_to_matrix(torch.as_tensor(aa)).numpy()
-    t = rng.normal(size=(T, J, 3)) * 0.1
-    return records.Motion(fps, R, t, names=names)
-
-
 def test_bone_matrix_math_matches_blender(empty_scene):
     """blender_math.bone_matrix (numpy) reproduces Bone.matrix_local, including bones along -Y."""
     rng = np.random.default_rng(3)
@@ -251,7 +188,7 @@ def test_rig_and_motion_to_blender_match_engine(empty_scene):
     """Engine Rig + Motion -> Armature + Action: Blender's deformed mesh equals the engine's LBS, and
     reading the armature and action back reproduces the same posed vertices."""
     rng = np.random.default_rng(0)
-    obj = _cylinder(empty_scene)
+    obj = cylinder(empty_scene)
     rig = cylinder_rig(obj, rng)
     motion = random_motion(rng, 4, 3)
     rest = bridge.mesh_from_object(obj).vertices
@@ -285,7 +222,7 @@ def test_rig_and_motion_to_blender_match_engine(empty_scene):
 
 def test_motion_to_action_scales_frames_to_scene_fps(empty_scene):
     rng = np.random.default_rng(1)
-    obj = _cylinder(empty_scene)
+    obj = cylinder(empty_scene)
     rig = cylinder_rig(obj, rng)
     arm = bridge.rig_to_armature(rig, obj)
     motion = random_motion(rng, 3, 3, fps=12.0, names=["tip", "mid", "root"])  # other joint order
@@ -299,7 +236,7 @@ def test_motion_to_action_scales_frames_to_scene_fps(empty_scene):
 
 def test_writers_leave_nothing_on_failure(empty_scene):
     rng = np.random.default_rng(2)
-    obj = _cylinder(empty_scene)
+    obj = cylinder(empty_scene)
     rig = cylinder_rig(obj, rng)
     before = (len(bpy.data.objects), len(bpy.data.armatures), len(obj.vertex_groups), len(obj.modifiers))
     bad = records.Rig(rig.names, rig.parents, rig.rest, rig.skin_index[:-1], rig.skin_weight[:-1])
@@ -327,7 +264,7 @@ def test_shape_key_cache_plays_target(empty_scene, mode):
     """VertexMotion -> one keyed shape key per frame; the evaluated mesh equals the target on every frame,
     on top of the Armature ('add') or instead of it ('replace'); writing again replaces the cache."""
     rng = np.random.default_rng(4)
-    obj = _cylinder(empty_scene)
+    obj = cylinder(empty_scene)
     rig = cylinder_rig(obj, rng)
     arm = bridge.rig_to_armature(rig, obj)
     motion = random_motion(rng, 4, 3)
@@ -352,7 +289,7 @@ def test_shape_key_cache_plays_target(empty_scene, mode):
 
 
 def test_shape_key_cache_bad_input(empty_scene):
-    obj = _cylinder(empty_scene)
+    obj = cylinder(empty_scene)
     V = len(obj.data.vertices)
     with pytest.raises(InputError, match="needs"):
         bridge.vertex_motion_to_shape_keys(obj, records.VertexMotion(24, np.zeros((2, V + 1, 3))), "C")
