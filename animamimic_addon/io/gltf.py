@@ -828,6 +828,11 @@ def _build(r: _Reader) -> Asset:
         r.fail("no node of the scene instances a mesh")
     skins = doc.get("skins") or []
     clips = _read_clips(r, len(nodes))
+    for c in clips:
+        bad = [ch for ch in c.channels if trs[ch.node] is None]
+        if bad:
+            r.warnings.append(f"clip {c.name!r}: {len(bad)} channel(s) target nodes given by a matrix; ignored (glTF spec)")
+            c.channels = [ch for ch in c.channels if trs[ch.node] is not None]
     animated = {ch.node for c in clips for ch in c.channels}
 
     def under_animated(n):
@@ -905,6 +910,26 @@ def _build(r: _Reader) -> Asset:
             if a not in joint_set:
                 joint_set.add(a)
                 bind_of_node[a] = world[a]
+    # static meshes: bound to the first joint when nothing moves it, else to their own (static)
+    # top-level node, added as a joint, so they stay put in every clip
+    static = [n for n in mesh_nodes if n not in skin_of and n not in rigid_target]
+    if static and joint_set:
+        pos = {n: i for i, n in enumerate(order)}
+        first = min(joint_set, key=pos.get)
+        if not under_animated(first):
+            for n in static:
+                rigid_target[n] = first
+        else:
+            for n in static:
+                top = n
+                while parents[top] >= 0:
+                    top = int(parents[top])
+                rigid_target[n] = top
+                if top not in joint_set:
+                    joint_set.add(top)
+                    bind_of_node[top] = world[top]
+            r.warnings.append(f"{len(static)} static mesh node(s) bound to their own static top-level "
+                              "node (added as a joint) because the skeleton root is animated")
     has_rig = bool(joint_set)
     joint_nodes = [n for n in order if n in joint_set]
     jindex = {n: j for j, n in enumerate(joint_nodes)}
@@ -982,9 +1007,7 @@ def _build(r: _Reader) -> Asset:
                     Mn = bind_of_node[a] @ np.linalg.inv(world[a]) @ world[n]
                     sj, sw = np.full((nv, 1), jindex[a], np.int64), np.ones((nv, 1))
                 else:
-                    Mn = world[n]
-                    if has_rig:
-                        sj, sw = np.zeros((nv, 1), np.int64), np.ones((nv, 1))
+                    Mn = world[n]  # no rig at all
                 Mv = np.broadcast_to(Mn, (nv, 4, 4))
             A3 = Mv[:, :3, :3]
             Pw = np.einsum("vab,vb->va", A3, P) + Mv[:, :3, 3]
@@ -1073,11 +1096,6 @@ def _build(r: _Reader) -> Asset:
         rest_b = np.einsum("ab,jbc->jac", _C4, bind_rigid)
         rig = Rig(names, rig_parents, rest_b, SJ, SW, meta={"source": "gltf", "nodes": list(joint_nodes)})
         sc = _Scene(parents, order, trs, local, joint_nodes, rig_parents, bind_rigid, S_inv, clips)
-        static = [n for n in mesh_nodes if n not in skin_of and n not in rigid_target]
-        root_chain = set(_ancestors_first(sc, [joint_nodes[0]]))
-        if static and any(ch.node in root_chain for c in clips for ch in c.channels):
-            r.warnings.append(f"{len(static)} static mesh node(s) bound to root joint {names[0]!r}, "
-                              "which a clip animates")
     elif clips:
         r.warnings.append("animations ignored: nothing skinned or animated carries a mesh")
     infos = [ClipInfo(c.name, float(c.end - c.start), len(c.channels)) for c in clips] if has_rig else []

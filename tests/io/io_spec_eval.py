@@ -54,8 +54,11 @@ class Doc:
             buf = self.bufs[bv["buffer"]]
             start = bv.get("byteOffset", 0) + a.get("byteOffset", 0)
             stride = bv.get("byteStride", dt.itemsize * nc)
-            for k in range(a["count"]):
-                out[k] = np.frombuffer(buf, dt, nc, start + k * stride)
+            if stride == dt.itemsize * nc:
+                out[:] = np.frombuffer(buf, dt, a["count"] * nc, start).reshape(-1, nc)
+            else:
+                for k in range(a["count"]):
+                    out[k] = np.frombuffer(buf, dt, nc, start + k * stride)
         if "sparse" in a:
             sp = a["sparse"]
             ii = sp["indices"]

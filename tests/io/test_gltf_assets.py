@@ -12,6 +12,7 @@ import io_spec_eval as spec  # noqa: E402
 
 from animamimic_addon import kinematics  # noqa: E402
 from animamimic_addon.io import gltf  # noqa: E402
+from animamimic_addon.records import Motion  # noqa: E402
 
 ASSETS = ["khronos_CesiumMan", "khronos_Fox", "khronos_RiggedSimple", "quaternius_Horse", "quaternius_Snake",
           "quaternius_Trex", "quaternius_Wasp", "threejs_RobotExpressive"]
@@ -118,12 +119,13 @@ def test_delta_convention_matches_spec(assets_dir, name):
         times = [0.0, round(c.duration_s * 0.5 * 24) / 24]
         mo = gltf.sample_clip(a, ci, 24.0)
         frames = [int(round(t * 24)) for t in times]
-        posed = kinematics.motion_vertices(a.rig, mo, a.mesh.vertices)
-        for t, f in zip(times, frames):
+        sub = Motion(mo.fps, mo.rotations[frames], mo.translations[frames], names=mo.names)
+        posed = kinematics.motion_vertices(a.rig, sub, a.mesh.vertices)
+        for k, (t, f) in enumerate(zip(times, frames)):
             ref = spec.skinned_positions(doc, a.vertex_source, chans, t0 + f / 24.0)
             ok = np.isfinite(ref).all(1)
             assert ok.mean() > 0.99
-            err = np.linalg.norm(posed[f][ok] - ref[ok], axis=1).max() / diag
+            err = np.linalg.norm(posed[k][ok] - ref[ok], axis=1).max() / diag
             assert err < 1e-4, (c.name, t, err)
 
 
