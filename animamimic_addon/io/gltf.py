@@ -362,6 +362,8 @@ class _Reader:
             self.fail(f"accessor {i}: bad count {count!r}")
         dt = np.dtype(_COMPONENT[ct])
         nc = _NCOMP[typ]
+        if count * nc * 8 > MAX_FILE_BYTES:
+            self.fail(f"accessor {i}: count {count} is too large")
         if "bufferView" in a:
             out = self._read_elements(i, a, dt, typ, count)
         else:
@@ -369,6 +371,8 @@ class _Reader:
         sp = a.get("sparse")
         if sp:
             n = int(sp.get("count", 0))
+            if not 0 <= n <= count:
+                self.fail(f"accessor {i}: sparse count {n} outside 0..{count}")
             ia, va = sp.get("indices", {}), sp.get("values", {})
             ict = ia.get("componentType")
             if ict not in (5121, 5123, 5125):
