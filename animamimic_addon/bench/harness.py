@@ -199,7 +199,7 @@ def run_asset(path: Path, out_dir: Path, cfg: Config, args) -> list:
         base["frames"] = T
         from ..render import camera as C
 
-        cam = C.frame_object(true_T.reshape(-1, 3), args.res, args.res)
+        cam = C.frame_object(true_T.reshape(-1, 3), args.res, args.res, azimuth_deg=args.azimuth)
         center = true_T[0].mean(0)
         ref_rgb, ref_alpha = render_frames(true_T, mesh, cam, device)
         asset_dir = out_dir / path.stem
@@ -311,6 +311,7 @@ def main(argv=None) -> int:
     p.add_argument("--frames", type=int, default=49)
     p.add_argument("--fps", type=float, default=24.0)
     p.add_argument("--res", type=int, default=256)
+    p.add_argument("--azimuth", type=float, default=30.0, help="input-view azimuth about +Z in degrees (0 = front)")
     p.add_argument("--quick", action="store_true", help="small settings that finish on CPU in minutes per asset")
     p.add_argument("--variants", nargs="+", default=["rest", "full"], choices=VARIANTS)
     p.add_argument("--only", nargs="*", default=None, help="asset file stems to run (default: all)")
