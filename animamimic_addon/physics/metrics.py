@@ -54,7 +54,8 @@ def _segment_hits(p0, p1, tri, eps=1e-12):
     q = np.cross(tv, e1)
     v = (d * q).sum(-1) * inv
     t = (e2 * q).sum(-1) * inv
-    return good & (u >= 0) & (v >= 0) & (u + v <= 1) & (t >= 0) & (t <= 1)
+    tol = 1e-9  # strict: touching at a vertex / along an edge is not a crossing
+    return good & (u > tol) & (v > tol) & (u + v < 1 - tol) & (t > tol) & (t < 1 - tol)
 
 
 def candidate_pairs(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:

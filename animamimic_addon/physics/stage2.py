@@ -207,7 +207,7 @@ def refine(mesh, rig, motion, loss_fn, cfg, ctx=None, device="cpu", tet_mesh=Non
                 if ctx is not None:
                     ctx.progress("stage2", it_global, total, None, message=f"level {level + 1}: step rejected")
                 continue
-            lv = float(L)
+            lv = float(L.detach())
             history.append(lv)
             if lv < best["loss"]:
                 best.update(loss=lv, Y=Y.detach(), logc=prev, labels=labels.copy())

@@ -1,0 +1,49 @@
+import numpy as np
+import torch
+
+from animamimic_addon.physics import adjoint, solver as S, tets as tetmod
+
+
+def _problem():
+    v, t = tetmod.box_tets((1, 1, 3), (0, 0, 0), (0.1, 0.1, 0.3))
+    b = np.nonzero(v[:, 2] < 1e-9)[0]
+    sysm = S.System(v, t, b, 1000.0, 0.4)
+    cluster = torch.tensor((v[t].mean(1)[:, 2] > 0.15).astype(np.int64))
+    B = []
+    for a in np.linspace(0, 0.5, 4):
+        R = np.array([[1, 0, 0], [0, np.cos(a), -np.sin(a)], [0, np.sin(a), np.cos(a)]])
+        B.append(v[b] @ R.T + np.array([0.05 * a, 0, 0]))
+    rng = np.random.default_rng(1)
+    W = torch.tensor(rng.standard_normal((4, len(v), 3)))
+    x0 = torch.tensor(v) + 0.01 * torch.tensor(rng.standard_normal(v.shape))
+    x0[b] = torch.tensor(v[b])
+    v0 = 0.1 * torch.tensor(rng.standard_normal(v.shape))
+    opt = S.SolverOptions(newton_iters=30, newton_tol=1e-11, cg_tol=1e-12, cg_max_iter=2000)
+
+    def loss(logc, x0, v0):
+        X = adjoint.rollout(sysm, logc[cluster], x0, v0, np.array(B), opt, 1 / 24, substeps=2)
+        return (W * X).sum() + (X[-1] ** 2).sum()
+
+    return sysm, loss, x0, v0
+
+
+def test_adjoint_gradients_match_finite_differences():
+    sysm, loss, x0, v0 = _problem()
+    logc = torch.tensor([np.log(2e4), np.log(5e4)], requires_grad=True)
+    x0r, v0r = x0.clone().requires_grad_(), v0.clone().requires_grad_()
+    loss(logc, x0r, v0r).backward()
+    with torch.no_grad():
+        for k in range(2):
+            d = torch.zeros(2, dtype=torch.float64)
+            d[k] = 1e-5
+            fd = (loss(logc + d, x0, v0) - loss(logc - d, x0, v0)) / 2e-5
+            assert abs(fd - logc.grad[k]) < 1e-5 * abs(fd) + 1e-8, (k, fd, logc.grad[k])
+        free = sysm.free_np
+        for i, c in [(free[0], 0), (free[3], 2), (free[-1], 1)]:
+            d = torch.zeros_like(x0)
+            d[i, c] = 1e-6
+            fdx = (loss(logc, x0 + d, v0) - loss(logc, x0 - d, v0)) / 2e-6
+            fdv = (loss(logc, x0, v0 + d) - loss(logc, x0, v0 - d)) / 2e-6
+            assert abs(fdx - x0r.grad[i, c]) < 1e-5 * abs(fdx) + 1e-7
+            assert abs(fdv - v0r.grad[i, c]) < 1e-5 * abs(fdv) + 1e-7
+        assert float(x0r.grad[sysm.boundary].abs().max()) == 0.0

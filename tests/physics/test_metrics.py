@@ -1,0 +1,44 @@
+import numpy as np
+import torch
+import trimesh
+
+from animamimic_addon import kinematics as kin
+from animamimic_addon.physics import metrics
+
+
+def test_area_distortion_zero_for_rigid_motion_positive_for_scaling():
+    s = trimesh.creation.icosphere(2)
+    v, f = np.asarray(s.vertices), np.asarray(s.faces)
+    a = 0.5
+    R = np.array([[np.cos(a), -np.sin(a), 0], [np.sin(a), np.cos(a), 0], [0, 0, 1]])
+    assert metrics.area_distortion((v @ R.T + 1)[None], v, f) < 1e-12
+    d = metrics.area_distortion((v * np.array([1, 1, 2.0]))[None], v, f)
+    assert 0.1 < d < np.log(2) + 1e-9
+
+
+def test_lbs_twist_distorts_blend_region():
+    from animamimic_addon.fit.synthetic import chain_rig, cylinder_mesh
+
+    mesh = cylinder_mesh()
+    rig = chain_rig(mesh, 2)
+    R = np.tile(np.eye(3, dtype=np.float32), (1, 2, 1, 1))
+    R[0, 1] = kin.axis_angle_to_matrix(torch.tensor([0.0, 0.0, 2.5])).numpy()  # candy-wrapper twist
+    from animamimic_addon.records import Motion
+
+    y = kin.motion_vertices(rig, Motion(24.0, R, np.zeros((1, 2, 3), np.float32)), mesh.vertices)
+    mask = metrics.blend_faces(rig, mesh.faces)
+    assert 0 < mask.sum() < len(mask)
+    d_blend = metrics.area_distortion(y, mesh.vertices, mesh.faces, mask)
+    d_all = metrics.area_distortion(y, mesh.vertices, mesh.faces)
+    assert d_blend > 0.1 and d_blend > d_all
+
+
+def test_self_intersections_zero_on_sphere_positive_on_overlap():
+    s = trimesh.creation.icosphere(2)
+    v, f = np.asarray(s.vertices), np.asarray(s.faces)
+    assert metrics.self_intersections(v, f) == 0
+    v2 = np.concatenate([v, v + np.array([0.93, 0.11, 0.07])])
+    f2 = np.concatenate([f, f + len(v)])
+    n = metrics.self_intersections(v2, f2)
+    assert n > 20
+    assert metrics.self_intersections_per_frame(np.stack([v2, v2 @ np.array([[0.0, -1, 0], [1, 0, 0], [0, 0, 1]]).T + 3]), f2) == [n, n]

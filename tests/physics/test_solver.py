@@ -1,0 +1,95 @@
+import numpy as np
+import torch
+
+from animamimic_addon.physics import fem, solver as S, tets as tetmod
+
+
+def _bar(shape=(2, 2, 6)):
+    return tetmod.box_tets(shape, (0, 0, 0), (0.1, 0.1, 0.3))
+
+
+def test_static_equilibrium_at_rest_stays_at_rest():
+    v, t = _bar()
+    b = np.nonzero(v[:, 2] < 1e-9)[0]
+    sysm = S.System(v, t, b, 1000.0, 0.4)
+    E = torch.full((len(t),), 2e4, dtype=torch.float64)
+    x0 = torch.tensor(v)
+    res = S.simulate(sysm, (x0, torch.zeros_like(x0)), np.repeat(v[b][None], 6, 0), E, S.SolverOptions(), 1 / 24)
+    assert (res.frames - x0).abs().max() < 1e-12
+    assert res.stats["unconverged_steps"] == 0
+
+
+def test_stretched_bar_relaxes_and_conserves_momentum_without_boundary():
+    v, t = _bar()
+    sysm = S.System(v, t, np.zeros(0, np.int64), 1000.0, 0.4)
+    E = torch.full((len(t),), 2e4, dtype=torch.float64)
+    x0 = torch.tensor(v * np.array([1.0, 1.0, 1.3]))
+    v0 = torch.zeros_like(x0)
+    v0[:, 0] = 0.2  # a uniform drift: momentum to conserve
+    opt = S.SolverOptions(newton_iters=20, newton_tol=1e-9)
+    res = S.simulate(sysm, (x0, v0), np.zeros((25, 0, 3)), E, opt, 1 / 24)
+    X, m = res.frames, sysm.mass
+    p0 = (m[:, None] * v0).sum(0)
+    mom = torch.stack([(m[:, None] * (X[i + 1] - X[i])).sum(0) * 24 for i in range(len(X) - 1)])
+    assert (mom - p0).abs().max() < 1e-9 * float(m.sum())
+    length = X[:, :, 2].max(1).values - X[:, :, 2].min(1).values
+    assert abs(float(length[0]) - 0.39) < 1e-12 and abs(float(length[-1]) - 0.3) < 0.01
+    # backward Euler is dissipative: elastic energy at the end is far below the start
+    e0 = float(sysm.el.evaluate(X[0], E)[0].sum())
+    e1 = float(sysm.el.evaluate(X[-1], E)[0].sum())
+    assert e1 < 0.05 * e0
+
+
+def test_newton_converges_below_tolerance():
+    v, t = _bar()
+    b = np.nonzero(v[:, 2] < 1e-9)[0]
+    sysm = S.System(v, t, b, 1000.0, 0.4)
+    E = torch.full((len(t),), 1e4, dtype=torch.float64)
+    x = torch.tensor(v)
+    a = 0.4  # boundary jumps by a rotation: a large first step
+    R = torch.tensor([[1, 0, 0], [0, np.cos(a), -np.sin(a)], [0, np.sin(a), np.cos(a)]])
+    opt = S.SolverOptions(newton_iters=30, newton_tol=1e-8)
+    xn, info = S.newton_step(sysm, x, torch.zeros_like(x), x[b] @ R.T, E, 1 / 24, opt)
+    assert info.converged and info.residual < 1e-8 and info.newton_iters >= 2
+    xt = sysm.x_tilde(x, torch.zeros_like(x), 1 / 24, False)
+    _, g, _, _ = sysm.potential(xn, xt, E, 1 / 24)
+    f_ref = float(sysm.mass.mean()) * sysm.edge_length * 24 ** 2
+    assert float(g[sysm.free].abs().max()) < 1e-8 * f_ref
+    assert torch.allclose(xn[sysm.boundary], x[b] @ R.T)
+
+
+def test_gravity_makes_a_cantilever_sag():
+    v, t = tetmod.box_tets((6, 2, 2), (0, 0, 0), (0.3, 0.1, 0.1))
+    b = np.nonzero(v[:, 0] < 1e-9)[0]
+    sysm = S.System(v, t, b, 1000.0, 0.4)
+    E = torch.full((len(t),), 5e4, dtype=torch.float64)
+    x0 = torch.tensor(v)
+    B = np.repeat(v[b][None], 8, 0)
+    off = S.simulate(sysm, (x0, torch.zeros_like(x0)), B, E, S.SolverOptions(gravity=False), 1 / 24)
+    on = S.simulate(sysm, (x0, torch.zeros_like(x0)), B, E, S.SolverOptions(gravity=True), 1 / 24)
+    tip = v[:, 0] > 0.29
+    assert (off.frames - x0).abs().max() < 1e-12
+    assert float((on.frames[-1, tip, 2] - x0[tip, 2]).mean()) < -1e-3
+
+
+def test_csr_matrix_matches_dense_assembly():
+    v, t = _bar((1, 1, 2))
+    b = np.array([0, 1])
+    sysm = S.System(v, t, b, 1000.0, 0.4)
+    E = torch.full((len(t),), 2e4, dtype=torch.float64)
+    x = torch.tensor(v + 0.01 * np.random.default_rng(0).standard_normal(v.shape))
+    He = sysm.el.evaluate(x, E, fem.HESS_EXACT)[2].clone()
+    A, Dinv = sysm.matrix(He, 0.1)
+    N = len(v)
+    Hd = torch.zeros(3 * N, 3 * N, dtype=torch.float64)
+    for e, tet in enumerate(t):
+        for a in range(4):
+            for c in range(4):
+                Hd[3 * tet[a]:3 * tet[a] + 3, 3 * tet[c]:3 * tet[c] + 3] += He[e, 4 * a + c]
+    Hd += torch.diag((sysm.mass / 0.01).repeat_interleave(3))
+    f = torch.as_tensor(np.concatenate([3 * sysm.free_np[:, None] + k for k in range(3)], 1).reshape(-1))
+    assert torch.allclose(A.dense(), Hd[f][:, f], atol=1e-9)
+    rhs = torch.randn(sysm.n_free, 3, dtype=torch.float64)
+    sol, it, rel, ok = S.pcg(A, Dinv, rhs, 1e-12, 500)
+    assert ok and rel < 1e-12
+    assert torch.allclose(A @ sol.reshape(-1), rhs.reshape(-1), atol=1e-9)

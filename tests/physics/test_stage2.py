@@ -1,0 +1,125 @@
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from animamimic_addon import kinematics as kin
+from animamimic_addon.errors import Cancelled, InputError
+from animamimic_addon.job import Job
+from animamimic_addon.physics import stage2
+from animamimic_addon.physics.config import Stage2Config
+from animamimic_addon.physics.solver import SolverOptions
+from animamimic_addon.records import Motion, VertexMotion
+
+from .conftest import bar_scene
+
+
+def _target(mesh, rig, motion, tet, cfg, youngs_per_joint):
+    sc = stage2.Scene(mesh, rig, motion, cfg, tet_mesh=tet)
+    logE = torch.log(torch.tensor(youngs_per_joint, dtype=torch.float64))[torch.as_tensor(sc.tet_joint)]
+    with torch.no_grad():
+        return sc.surface(sc.simulate(logE, SolverOptions.from_config(cfg))).float()
+
+
+def test_material_fit_recovers_a_known_stiffness_ratio():
+    mesh, rig, motion, tet = bar_scene(n_frames=8)
+    cfg = Stage2Config(levels=1, fit_iterations=16, fit_lr=0.3, youngs=1e4)
+    Y = _target(mesh, rig, motion, tet, cfg, [5e3, 2e4])
+
+    def loss(verts, fi):
+        return 1e4 * ((verts - Y[fi]) ** 2).sum(-1).mean()
+
+    vm, rep = stage2.refine(mesh, rig, motion, loss, cfg, tet_mesh=tet)
+    E = rep["youngs_per_cluster"]
+    assert rep["cluster_joint"] == ["a", "b"]
+    ratio = E[1] / E[0]
+    assert 3.0 < ratio < 5.5, E  # truth 4, start 1
+    assert 3.5e3 < E[0] < 7e3, E
+    assert rep["loss_final"] < 0.05 * rep["loss_initial"]
+    assert rep["improved"] and not rep["worse_than_skinning"]
+    assert isinstance(vm, VertexMotion) and vm.positions.shape == (motion.n_frames, mesh.n_vertices, 3)
+    assert rep["unconverged_steps"] == 0 and rep["rejected_steps"] == 0
+    assert len(rep["loss_per_iteration"]) == 17
+
+
+def test_report_flags_when_physics_is_worse_than_skinning():
+    mesh, rig, motion, tet = bar_scene(n_frames=6)
+    cfg = Stage2Config(levels=1, fit_iterations=1)
+    y_skin = torch.as_tensor(kin.motion_vertices(rig, motion, mesh.vertices))
+
+    def loss(verts, fi):  # pure skinning is the optimum of this loss
+        return ((verts - y_skin[fi]) ** 2).sum(-1).mean(), {}
+
+    vm, rep = stage2.refine(mesh, rig, motion, loss, cfg, tet_mesh=tet)
+    assert rep["loss_skinning"] < 1e-12
+    assert not rep["improved"] and rep["worse_than_skinning"]
+    assert any("skinning" in w for w in rep["warnings"])
+
+
+def test_coarse_to_fine_splits_clusters():
+    mesh, rig, motion, tet = bar_scene(n_frames=4)
+    cfg = Stage2Config(levels=2, fit_iterations=1)
+    vm, rep = stage2.refine(mesh, rig, motion, lambda v, f: (v ** 2).mean(), cfg, tet_mesh=tet)
+    assert len(rep["youngs_per_cluster"]) == 4 and sorted(set(rep["cluster_joint"])) == ["a", "b"]
+    assert sum(rep["cluster_tets"]) == rep["n_tets"]
+
+
+def test_nan_loss_rejects_the_step_and_halves_lr():
+    mesh, rig, motion, tet = bar_scene(n_frames=4)
+    cfg = Stage2Config(levels=1, fit_iterations=3, fit_lr=0.2)
+    calls = {"n": 0}
+
+    def loss(verts, fi):
+        calls["n"] += 1
+        out = (verts ** 2).mean()
+        return out * float("nan") if calls["n"] == 2 else out  # call 1 = skinning baseline
+
+    vm, rep = stage2.refine(mesh, rig, motion, loss, cfg, tet_mesh=tet)
+    assert rep["rejected_steps"] == 1 and math.isclose(rep["lr_final"], 0.1)
+    assert rep["loss_per_iteration"][0] is None
+    assert np.isfinite(vm.positions).all()
+
+
+def test_cancel_propagates_from_progress():
+    mesh, rig, motion, tet = bar_scene(n_frames=4)
+    cfg = Stage2Config(levels=1, fit_iterations=50)
+    job = Job(stage2.refine, mesh, rig, motion, lambda v, f: (v ** 2).mean(), cfg, tet_mesh=tet)
+    job.kwargs = {"tet_mesh": tet}
+    job.fn = lambda ctx, *a, **k: stage2.refine(*a, ctx=ctx, **k)
+
+    def on_progress(p):
+        if p.iteration >= 2:
+            job.cancel()
+
+    job.on_progress = on_progress
+    job.start()
+    assert job.join(60)
+    assert job.cancelled and isinstance(job.error, Cancelled)
+
+
+def test_bad_inputs_raise_input_error():
+    mesh, rig, motion, tet = bar_scene(n_frames=4)
+    one = Motion(24.0, motion.rotations[:1], motion.translations[:1])
+    with pytest.raises(InputError, match="at least 2 frames"):
+        stage2.refine(mesh, rig, one, lambda v, f: v.sum(), Stage2Config(), tet_mesh=tet)
+    with pytest.raises(InputError, match="poisson"):
+        stage2.refine(mesh, rig, motion, lambda v, f: v.sum(), Stage2Config(poisson=0.5), tet_mesh=tet)
+
+
+def test_refine_tetrahedralises_a_skinned_cylinder():
+    from animamimic_addon.fit.synthetic import bend_motion, chain_rig, cylinder_mesh
+
+    mesh = cylinder_mesh(length=0.6, radius=0.08, rings=9, segments=10)
+    rig = chain_rig(mesh, 2, length=0.6)
+    motion = bend_motion(5, 2, amplitude_deg=30.0)
+    y_skin = torch.as_tensor(kin.motion_vertices(rig, motion, mesh.vertices))
+    cfg = Stage2Config(edge_length_fac=0.2, levels=1, fit_iterations=2)
+    vm, rep = stage2.refine(mesh, rig, motion, lambda v, f: ((v - y_skin[f]) ** 2).mean(), cfg)
+    assert vm.positions.shape == (5, mesh.n_vertices, 3) and np.isfinite(vm.positions).all()
+    # frame 0 starts from the skinned pose; the embedding reproduces it
+    assert np.abs(vm.positions[0] - y_skin[0].numpy()).max() < 1e-4
+    assert rep["n_tets"] > 20 and rep["n_boundary"] > 0 and rep["unconverged_steps"] == 0
+    # the simulated surface stays close to the skinned one (no blow-up), yet is not identical
+    err = np.abs(vm.positions - y_skin.numpy()).max()
+    assert 1e-6 < err < 0.1
