@@ -45,6 +45,28 @@ def action_clip_path(context, action) -> str:
     return ""
 
 
+def _save_physics_report(out_dir: str, action_name: str, report: dict) -> None:
+    """Add the stage 2 report to the Action's report file (the preview plots its loss curve)."""
+    import json
+
+    from .animate_ops import json_safe, report_path
+
+    path = report_path(out_dir, action_name)
+    data = {}
+    if os.path.isfile(path):
+        try:
+            with open(path, encoding="utf-8") as f:
+                data = json.load(f)
+        except (OSError, ValueError):
+            data = {}
+    data.setdefault("reports", {})["stage2"] = json_safe(report)
+    os.makedirs(out_dir, exist_ok=True)
+    tmp = f"{path}.partial-{os.getpid()}"
+    with open(tmp, "w", encoding="utf-8") as f:
+        json.dump(data, f, indent=1)
+    os.replace(tmp, path)
+
+
 class AMM_OT_refine_physics(JobOperator, bpy.types.Operator):
     """Refine the active Action with soft-tissue physics (stage 2) and write it as a shape-key cache"""
 
@@ -93,14 +115,18 @@ class AMM_OT_refine_physics(JobOperator, bpy.types.Operator):
         path = action_clip_path(context, action)
         cache = state.cache_dir(context, mesh_obj)
         mesh_name, act_name, mode = mesh_obj.name, action.name, props.shape_mode
+        out_dir = state.output_dir(context, mesh_obj)
 
         def apply(context, result):
             vm, report, warnings = result
+            _save_physics_report(out_dir, act_name, report)
             obj = bpy.data.objects[mesh_name]
             bridge.vertex_motion_to_shape_keys(obj, vm, f"{act_name}_physics", frame_start=f0, mode=mode)
             plan.info.setdefault("warnings", []).extend(list(warnings) + list(report.get("warnings", [])))
-            loss = report.get("loss", report.get("final_loss"))
+            loss, skin = report.get("loss_final"), report.get("loss_skinning")
             tail = f", loss {loss:.4g}" if isinstance(loss, (int, float)) else ""
+            if isinstance(skin, (int, float)) and tail:
+                tail += f" (skinning alone {skin:.4g})"
             if report.get("improved") is False:
                 plan.info["warnings"].append("stage 2 did not lower the loss")
             return f"{vm.n_frames} frames of shape keys ({mode}) on {mesh_name!r}{tail}"

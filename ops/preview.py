@@ -147,7 +147,7 @@ def curves_from_report(report: dict) -> dict:
         r = reps.get(stage) if isinstance(reps, dict) else None
         if not isinstance(r, dict):
             continue
-        c = r.get("loss_curve")
+        c = r.get("loss_curve") or r.get("loss_per_iteration")
         if isinstance(c, list) and c:
             out[f"{stage} loss"] = c
         for k, v in (r.get("loss_curves") or {}).items():

@@ -163,13 +163,36 @@ def _abspath(p: str) -> str:
     return bpy.path.abspath(p) if p else ""
 
 
-def config_dict_from_props(props) -> dict:
-    """Nested config dict (``animamimic_addon.config`` layout) from the scene settings."""
+def addon_preferences():
+    """The add-on preferences (device, threads, cache folder), or None when not enabled as an add-on."""
+    try:
+        from .. import preferences
+    except ImportError:
+        return None
+    try:
+        return preferences()
+    except Exception:  # noqa: BLE001 - no preferences outside an enabled add-on
+        return None
+
+
+def config_dict_from_props(props, prefs=None) -> dict:
+    """Nested config dict (``animamimic_addon.config`` layout) from the scene settings.
+
+    The add-on preferences fill in what the scene leaves open: the device when the scene
+    says 'auto', torch CPU threads, and the cache folder when the scene has none.
+    """
     from ..animamimic_addon.config import preset, to_dict
 
     d = to_dict(preset(props.preset))
     d["device"] = props.device
     d["cache_dir"] = _abspath(props.cache_dir)
+    if prefs is not None:
+        if props.device == "auto" and getattr(prefs, "device", "auto") != "auto":
+            d["device"] = prefs.device
+        if int(getattr(prefs, "threads", 0)) > 0:
+            d["threads"] = int(prefs.threads)
+        if not d["cache_dir"] and getattr(prefs, "cache_dir", ""):
+            d["cache_dir"] = _abspath(prefs.cache_dir)
     d["rig"]["source"] = props.rig_source
     d["rig"]["path"] = _abspath(props.rig_path)
     if props.iterations > 0:
@@ -182,8 +205,8 @@ def config_dict_from_props(props) -> dict:
     return d
 
 
-def config_from_props(props):
+def config_from_props(props, prefs=None):
     """Engine :class:`Config` from the scene settings (validated by ``config.from_dict``)."""
     from ..animamimic_addon.config import from_dict
 
-    return from_dict(config_dict_from_props(props))
+    return from_dict(config_dict_from_props(props, prefs if prefs is not None else addon_preferences()))

@@ -96,9 +96,15 @@ def output_dir(context, mesh_obj=None) -> str:
 
 
 def cache_dir(context, mesh_obj=None) -> str:
+    """Processed-reference cache: the scene's cache folder, else the preferences', else inside the output folder."""
+    from .properties import addon_preferences
+
     props = settings(context)
     if props.cache_dir.strip():
         return os.path.abspath(bpy.path.abspath(props.cache_dir))
+    prefs = addon_preferences()
+    if prefs is not None and getattr(prefs, "cache_dir", "").strip():
+        return os.path.abspath(bpy.path.abspath(prefs.cache_dir))
     return os.path.join(output_dir(context, mesh_obj), "cache")
 
 

@@ -97,6 +97,15 @@ def test_config_from_props_maps_every_setting(scene):
     assert cfg.rig.source == "file" and cfg.rig.path == "/tmp/some_rig.glb"
     # saved with the file: the values are RNA properties of the scene, read back by attribute
     assert scene.animamimic.weights.mask == pytest.approx(2.5)
+    # add-on preferences fill what the scene leaves open
+    prefs = SimpleNamespace(device="cuda", threads=3, cache_dir="/tmp/amm-cache")
+    props.device = "auto"
+    d = P.config_dict_from_props(props, prefs)
+    assert d["device"] == "cuda" and d["threads"] == 3 and d["cache_dir"] == "/tmp/amm-cache"
+    props.device = "cpu"
+    props.cache_dir = "/tmp/scene-cache"
+    d = P.config_dict_from_props(props, prefs)
+    assert d["device"] == "cpu" and d["cache_dir"] == "/tmp/scene-cache"
 
 
 # -- runner ------------------------------------------------------------------------------------------

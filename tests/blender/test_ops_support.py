@@ -116,9 +116,10 @@ def clean_scene():
     props = sc.animamimic
     props.clips.clear()
     props.last_result = props.last_warnings = ""
-    for name in ("camera", "rig_source", "preset", "iterations", "loop", "root_motion", "stage2_enabled",
-                 "shape_mode", "output_dir", "cache_dir", "show_advanced", "device"):
-        props.property_unset(name)
+    for group in (props, props.weights):
+        for p in group.bl_rna.properties:
+            if p.identifier not in ("rna_type", "clips", "weights") and not p.is_readonly:
+                group.property_unset(p.identifier)
     sc.camera = None
     sc.frame_start, sc.frame_end = 1, 250
     bpy.context.view_layer.update()

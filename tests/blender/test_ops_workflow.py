@@ -262,8 +262,9 @@ def test_animate_two_clips_two_actions_loop_in_place(scene, tmp_path):
     bpy.ops.animamimic.clip_add(path=str(frames), name="Bend2")
     props.loop, props.loop_frames, props.root_motion = True, 2, "in_place"
     assert bpy.ops.animamimic.animate.poll(), S.ops("animate_ops").AMM_OT_animate.disabled_reason(bpy.context)
+    bpy.ops.ed.undo_push(message="before animate")
     t0 = time.time()
-    assert bpy.ops.animamimic.animate() == {'FINISHED'}, props.last_result
+    assert bpy.ops.animamimic.animate('EXEC_DEFAULT', True) == {'FINISHED'}, props.last_result
     print(f"animate 2 clips: {time.time() - t0:.1f} s")
     arm = S.ops("state").find_armature(obj)
     assert "Bend" in bpy.data.actions and "Bend2" in bpy.data.actions
@@ -281,6 +282,13 @@ def test_animate_two_clips_two_actions_loop_in_place(scene, tmp_path):
     assert rep["reports"]["stage1"]["iterations"] == 4 and len(rep["reports"]["stage1"]["loss_curve"]) == 4
     assert "Animate: Actions Bend" in props.last_result
     assert S.ops("state").stage(bpy.context) == "animated"
+    # undo takes the whole operator back: no Actions, no NLA tracks, the frame range as before
+    bpy.ops.ed.undo()
+    scene = bpy.context.scene
+    arm = S.ops("state").find_armature(bpy.data.objects["Bar"])
+    assert "Bend" not in bpy.data.actions and "Bend2" not in bpy.data.actions
+    assert arm.animation_data is None or (arm.animation_data.action is None and not len(arm.animation_data.nla_tracks))
+    assert scene.frame_end == 250 and S.ops("state").stage(bpy.context) == "rigged"
 
 
 def test_animate_cancel_mid_run_leaves_scene_unchanged(scene, tmp_path):
@@ -364,9 +372,8 @@ def test_preview_rasteriser_covers_the_projected_area():
     assert plot.shape == (360, 640, 3) and plot.min() < 0.5
 
 
+@pytest.mark.slow  # tetrahedralise + Warp FEM kernel compile (~20 s on 2 cores when the kernel cache is cold)
 def test_refine_physics_writes_shape_keys(scene, tmp_path):
-    if os.environ.get("ANIMAMIMIC_SLOW") != "1":
-        pytest.skip("slow: set ANIMAMIMIC_SLOW=1 to run (tetrahedralise + Warp FEM)")
     need_engine("physics.stage2", "refine")
     need_engine("fit.losses", "VertexLoss")
     need_bridge("vertex_motion_to_shape_keys", "action_to_motion")
@@ -380,3 +387,6 @@ def test_refine_physics_writes_shape_keys(scene, tmp_path):
     assert bpy.ops.animamimic.refine_physics() == {'FINISHED'}, props.last_result
     keys = obj.data.shape_keys
     assert keys is not None and len([k for k in keys.key_blocks if k.name.startswith("Bend_physics_")]) == 4
+    rep = json.loads((Path(props.output_dir) / "Bar" / "Bend_report.json").read_text())
+    assert "stage1" in rep["reports"] and "loss_final" in rep["reports"]["stage2"]
+    assert "loss" in props.last_result
