@@ -6,7 +6,7 @@ class PerceiveConfig:
     """Masks, tracks and depth extracted from the reference frames."""
 
     mask: str = "key"  # key (background keying + GrabCut) | sam2
-    tracks: str = "lk"  # lk (pyramidal Lucas-Kanade, fwd-bwd check) | flow (DIS dense flow) | cotracker3 | alltracker
+    tracks: str = "flow"  # flow (chained DIS dense flow) | lk (pyramidal Lucas-Kanade); both fwd-bwd checked | cotracker3 | alltracker
     n_tracks: int = 600
     depth: str = "none"  # none | depth_anything_v2 | vggt
     weights_dir: str = ""  # local folder of learned plug-in checkpoints (never downloaded)
@@ -20,14 +20,15 @@ class PerceiveConfig:
     key_threshold: float = 14.0  # CIE Lab distance to the background colour at which alpha is 0.5
     key_softness: float = 6.0  # Lab distance over which the key alpha ramps from 0 to 1
     grabcut_iters: int = 3  # 0 disables GrabCut refinement
-    grabcut_band_px: int = 6  # width of the "probable" band around the keyed boundary
+    grabcut_band_px: int = 6  # width of the "probable background" ring outside the keyed mask
     mask_temporal: str = "flow"  # flow (neighbours warped by DIS flow) | median | none
     mask_window: int = 1  # temporal half-window in frames
+    matte: bool = True  # soft alpha on the mask edge from the compositing equation (else a blurred edge)
     min_component_frac: float = 0.02  # drop blobs smaller than this fraction of the largest
     sam2_checkpoint: str = ""  # sam2.1_hiera_*.pt (absolute, or relative to weights_dir)
     sam2_config: str = "configs/sam2.1/sam2.1_hiera_t.yaml"
     # -- tracks ------------------------------------------------------------------------------
-    track_fb_px: float = 1.0  # forward-backward error above which a point is lost in that frame
+    track_fb_px: float = 2.0  # forward-backward error above which a point is lost in that frame
     lk_window: int = 15  # Lucas-Kanade window side (pixels)
     lk_levels: int = 3  # pyramid levels
     track_anchor: bool = True  # refine each chained position against frame 0 (limits drift)

@@ -63,6 +63,22 @@ def key_alpha(image: np.ndarray, background, threshold: float = 14.0, softness: 
     return np.clip((d - (threshold - s / 2)) / s, 0.0, 1.0).astype(np.float32)
 
 
+BACKGROUND_CANDIDATES = {"white": (1.0, 1.0, 1.0), "black": (0.0, 0.0, 0.0), "grey": (0.5, 0.5, 0.5),
+                         "green": (0.1, 0.6, 0.25), "blue": (0.15, 0.3, 0.85), "magenta": (0.85, 0.2, 0.7)}
+
+
+def suggest_background(image: np.ndarray, alpha: np.ndarray, candidates=None) -> tuple[str, tuple]:
+    """(name, colour) of the flat background farthest (5th percentile Lab distance) from the object's colours."""
+    cands = candidates or BACKGROUND_CANDIDATES
+    obj = image[alpha > 0.5]
+    if len(obj) == 0:
+        return "white", cands.get("white", (1.0, 1.0, 1.0))
+    lab = rgb_to_lab(obj[:: max(1, len(obj) // 20000)])
+    best = max(cands.items(), key=lambda kv: np.percentile(
+        np.linalg.norm(lab - rgb_to_lab(np.asarray(kv[1], np.float32)[None])[0], axis=-1), 5))
+    return best[0], tuple(float(c) for c in best[1])
+
+
 # -- binary mask cleanup -----------------------------------------------------------------------
 def keep_large_components(binary: np.ndarray, min_frac: float = 0.02) -> np.ndarray:
     """Drop 8-connected blobs smaller than ``min_frac`` of the largest blob."""
@@ -105,16 +121,63 @@ def soften(binary: np.ndarray, sigma: float = 0.6) -> np.ndarray:
     return np.clip(cv2.GaussianBlur(f, (0, 0), sigma), 0, 1) if sigma > 0 else f
 
 
+def matte_edges(image: np.ndarray, binary: np.ndarray, background, band_px: int = 1, window: int = 11,
+                min_contrast: float = 0.08, uncertain: np.ndarray | None = None) -> np.ndarray:
+    """Soft alpha on a thin band around a binary mask's edge from the compositing equation.
+
+    A pixel c = a f + (1 - a) b mixes the background colour b with a foreground colour f,
+    estimated as the mean of nearby sure-foreground pixels; a = <c - b, f - b> / |f - b|^2.
+    Where f is too close to b (e.g. white fur on white) the binary value is kept.  The band
+    is the edge ring of ``band_px`` plus the ``uncertain`` pixels (e.g. where GrabCut and the
+    key disagree).
+    """
+    b = binary.astype(bool)
+    r = max(1, int(band_px))
+    k = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1))
+    sure_fg = cv2.erode(b.astype(np.uint8), k).astype(bool)
+    sure_bg = ~cv2.dilate(b.astype(np.uint8), k).astype(bool)
+    if uncertain is not None:
+        u = cv2.dilate(uncertain.astype(np.uint8), k).astype(bool)
+        sure_fg &= ~u
+        sure_bg &= ~u
+    out = b.astype(np.float32)
+    band = ~sure_fg & ~sure_bg
+    if not band.any() or not sure_fg.any():
+        return soften(b)
+    img = np.ascontiguousarray(image, np.float32)
+    w = sure_fg.astype(np.float32)
+    num = cv2.boxFilter(img * w[..., None], -1, (window, window), normalize=False)
+    den = cv2.boxFilter(w, -1, (window, window), normalize=False)
+    fg = num / np.maximum(den, 1e-6)[..., None]
+    bg = np.asarray(background, np.float32).reshape(1, 1, 3)
+    d = fg - bg
+    n2 = (d * d).sum(-1)
+    a = ((img - bg) * d).sum(-1) / np.maximum(n2, 1e-8)
+    ok = band & (den > 0.5) & (n2 > min_contrast ** 2)
+    out[ok] = np.clip(a[ok], 0.0, 1.0)
+    out[sure_bg] = 0.0
+    out[sure_fg] = 1.0
+    return out
+
+
 # -- GrabCut refinement ------------------------------------------------------------------------
-def grabcut_refine(image: np.ndarray, key: np.ndarray, band_px: int = 6, iters: int = 3) -> np.ndarray:
-    """Binary mask from cv2.grabCut seeded by a binary key mask (trimap: eroded/dilated key)."""
+def grabcut_refine(image: np.ndarray, key: np.ndarray, band_px: int = 6, iters: int = 3,
+                   fg_erode_px: int = 1, bg_like: np.ndarray | None = None) -> np.ndarray:
+    """Binary mask from cv2.grabCut seeded by a binary key mask.
+
+    Trimap: sure foreground = the key eroded by ``fg_erode_px`` (a pixel far from a uniform
+    background colour cannot be background), probable foreground = the rest of the key,
+    probable background = a ``band_px`` ring outside the key, sure background beyond and
+    wherever ``bg_like`` (pixels that look exactly like the background colour) is set.
+    """
     key = key.astype(bool)
     if iters <= 0 or key.sum() < 16:
         return key
     H, W = key.shape
     r = max(1, int(band_px))
     k = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1))
-    fg = cv2.erode(key.astype(np.uint8), k).astype(bool)
+    k1 = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * fg_erode_px + 1, 2 * fg_erode_px + 1))
+    fg = cv2.erode(key.astype(np.uint8), k1).astype(bool) if fg_erode_px > 0 else key.copy()
     dil = cv2.dilate(key.astype(np.uint8), k).astype(bool)
     ys, xs = np.nonzero(dil)
     m = 3 * r
@@ -122,7 +185,7 @@ def grabcut_refine(image: np.ndarray, key: np.ndarray, band_px: int = 6, iters: 
     x0, x1 = max(0, xs.min() - m), min(W, xs.max() + m + 1)
     gc = np.full((y1 - y0, x1 - x0), cv2.GC_BGD, np.uint8)
     sub = (slice(y0, y1), slice(x0, x1))
-    gc[dil[sub]] = cv2.GC_PR_BGD
+    gc[dil[sub] & (True if bg_like is None else ~bg_like[sub])] = cv2.GC_PR_BGD
     gc[key[sub]] = cv2.GC_PR_FGD
     gc[fg[sub]] = cv2.GC_FGD
     if not (gc == cv2.GC_BGD).any() or not ((gc == cv2.GC_FGD) | (gc == cv2.GC_PR_FGD)).any():
@@ -165,7 +228,7 @@ def warp_by_flow(values: np.ndarray, flow: np.ndarray) -> np.ndarray:
 
 def temporal_consistency(images: np.ndarray, masks: np.ndarray, mode: str = "flow", window: int = 1,
                          min_frac: float = 0.02, ctx=None) -> np.ndarray:
-    """Average each soft mask with its neighbours' (flow-warped, or median for 'median') and re-clean."""
+    """Majority vote of each mask with its neighbours' (flow-warped, or plain median) -> cleaned 0/1 masks."""
     T = masks.shape[0]
     if mode == "none" or T < 2 or window < 1:
         return masks
@@ -173,7 +236,7 @@ def temporal_consistency(images: np.ndarray, masks: np.ndarray, mode: str = "flo
     if mode == "median":
         for t in range(T):
             lo, hi = max(0, t - window), min(T, t + window + 1)
-            out[t] = soften(cleanup_mask(np.median(masks[lo:hi], axis=0) > 0.5, min_frac))
+            out[t] = cleanup_mask(np.median(masks[lo:hi], axis=0) > 0.5, min_frac)
         return out
     if mode != "flow":
         raise InputError("perceive.mask_temporal", f"unknown mode {mode!r}; use flow, median or none")
@@ -185,7 +248,7 @@ def temporal_consistency(images: np.ndarray, masks: np.ndarray, mode: str = "flo
                 if 0 <= s < T:
                     acc = acc + warp_by_flow(masks[s], dis_flow(gray[t], gray[s]))
                     wsum += 1.0
-        out[t] = soften(cleanup_mask(acc / wsum > 0.5, min_frac))
+        out[t] = cleanup_mask(acc / wsum > 0.5, min_frac)
         if ctx is not None:
             ctx.progress("perceive", t + 1, T, message="masks: temporal consistency")
     return out
@@ -203,26 +266,35 @@ class KeyMasker:
     def available(self) -> tuple[bool, str]:
         return True, "built in (OpenCV)"
 
-    def frame_mask(self, image: np.ndarray, background) -> np.ndarray:
-        """(H, W) soft mask of one frame, no temporal filtering."""
+    def frame_binary(self, image: np.ndarray, background) -> np.ndarray:
+        """(H, W) bool mask of one frame: key, cleanup, GrabCut, cleanup."""
         c = self.cfg
         alpha = key_alpha(image, background, c.key_threshold, c.key_softness)
         key = cleanup_mask(alpha > 0.5, c.min_component_frac)
-        ref = grabcut_refine(image, key, c.grabcut_band_px, c.grabcut_iters)
-        return soften(cleanup_mask(ref, c.min_component_frac))
+        bg_like = key_alpha(image, background, 0.5 * c.key_threshold, 1e-3) <= 0
+        ref = cleanup_mask(grabcut_refine(image, key, c.grabcut_band_px, c.grabcut_iters, 1, bg_like),
+                           c.min_component_frac)
+        self._uncertain = key ^ ref
+        return ref
 
     def __call__(self, images: np.ndarray, background=None, init_mask=None, ctx=None) -> np.ndarray:
         """(T, H, W) soft masks; ``background`` is the known render background colour (or None)."""
         c = self.cfg
         T = images.shape[0]
-        out = np.zeros(images.shape[:3], np.float32)
+        binary = np.zeros(images.shape[:3], np.float32)
+        bgs, unc = [], []
         for t in range(T):
             bg = background if (c.background == "canonical" and background is not None) else \
                 estimate_background(images[t], fallback=background)
-            out[t] = self.frame_mask(images[t], bg)
+            bgs.append(np.asarray(bg, np.float32))
+            binary[t] = self.frame_binary(images[t], bg)
+            unc.append(self._uncertain)
             if ctx is not None:
                 ctx.progress("perceive", t + 1, T, message="masks: keying + GrabCut")
-        return temporal_consistency(images, out, c.mask_temporal, c.mask_window, c.min_component_frac, ctx)
+        voted = temporal_consistency(images, binary, c.mask_temporal, c.mask_window, c.min_component_frac, ctx)
+        return np.stack([matte_edges(images[t], voted[t] > 0.5, bgs[t], uncertain=unc[t] | ((voted[t] > 0.5) ^
+                                                                                       (binary[t] > 0.5)))
+                         if c.matte else soften(voted[t] > 0.5) for t in range(T)]).astype(np.float32)
 
 
 def resolve_weights(path: str, weights_dir: str = "") -> Path:

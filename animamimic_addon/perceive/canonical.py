@@ -1,0 +1,152 @@
+"""Canonical view: the image the user gives an image-to-video model, and its camera.
+
+The fit must use the very camera that rendered this image, so the camera is saved next to
+it (``camera.json``, :meth:`records.Camera.to_dict`).  The background is a flat colour
+(white by default) that the video model is asked to keep; the keying masks rely on it.
+"""
+from __future__ import annotations
+
+import json
+import os
+import re
+import tempfile
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from ..errors import InputError
+from ..records import Camera, Mesh
+from .masks import BACKGROUND_CANDIDATES, suggest_background
+
+DEFAULT_TEMPLATE = ("A {name} {action}. Static camera, the camera does not move, no cuts, no zoom. "
+                    "Plain flat {background} background, even soft lighting, the whole {name} stays in frame.")
+
+
+
+def canonical_view(mesh: Mesh, cam: Camera | None = None, res: int = 512, background=(1.0, 1.0, 1.0),
+                   device: str = "cpu", margin: float = 1.15) -> tuple[np.ndarray, Camera]:
+    """(image (H, W, 3) float in [0, 1], camera): the rest mesh rendered (no grad) on a flat background.
+
+    ``cam``: the scene camera when set; otherwise the object is framed automatically at
+    ``res`` x ``res`` from the front (azimuth 0, elevation 10 degrees).  ``background="auto"``
+    picks the flat colour farthest from the object's colours (:func:`masks.suggest_background`),
+    which makes keying reliable (white objects on white are not).
+    """
+    import torch  # noqa: PLC0415
+
+    from ..render import frame_object, render_preview  # noqa: PLC0415
+
+    if not isinstance(mesh, Mesh) or mesh.n_faces == 0:
+        raise InputError("mesh", "expected a Mesh with at least one triangle")
+    if not np.isfinite(mesh.vertices).all():
+        raise InputError("mesh", "vertex positions are not finite")
+    if isinstance(background, str):
+        if background != "auto":
+            raise InputError("background", f"expected an RGB colour or 'auto', got {background!r}")
+        img, cam = canonical_view(mesh, cam, res, (1.0, 1.0, 1.0), device, margin)
+        alpha = _alpha(mesh, cam, device)
+        background = suggest_background(img, alpha)[1]
+    bg = np.asarray(background, np.float32).reshape(-1)
+    if bg.shape != (3,) or not np.all((bg >= 0) & (bg <= 1)):
+        raise InputError("background", f"expected an RGB colour in [0, 1], got {background!r}")
+    if cam is None:
+        if int(res) < 16:
+            raise InputError("canonical resolution", f"must be at least 16 px, got {res}")
+        cam = frame_object(mesh.vertices, int(res), int(res), margin=margin)
+    dev = torch.device(device)
+    kw = {}
+    if mesh.color is not None:
+        kw["color"] = torch.as_tensor(mesh.color, device=dev)
+    if mesh.uv is not None and mesh.texture is not None:
+        kw["uv"] = torch.as_tensor(mesh.uv, device=dev)
+        kw["texture"] = torch.as_tensor(mesh.texture, device=dev)
+    v = torch.as_tensor(mesh.vertices, dtype=torch.float32, device=dev)[None]
+    f = torch.as_tensor(mesh.faces, dtype=torch.int64, device=dev)
+    out = render_preview(v, f, cam, outputs=("alpha", "rgb"), background=torch.as_tensor(bg, device=dev), **kw)
+    img = out["rgb"][0].clamp(0, 1).cpu().numpy().astype(np.float32)
+    if float(out["alpha"][0].max()) <= 0:
+        raise InputError("camera", "the object is not visible from this camera (empty canonical render)")
+    return img, cam
+
+
+def _alpha(mesh: Mesh, cam: Camera, device: str = "cpu") -> np.ndarray:
+    """(H, W) coverage of the rest mesh (hard z-buffer mask)."""
+    import torch  # noqa: PLC0415
+
+    from ..render import rasterize  # noqa: PLC0415
+
+    fr = rasterize(torch.as_tensor(mesh.vertices, dtype=torch.float32, device=device)[None],
+                   torch.as_tensor(mesh.faces, dtype=torch.int64, device=device), cam)
+    return fr.mask[0].float().cpu().numpy()
+
+
+def _colour_name(background) -> str:
+    key = tuple(round(float(c), 2) for c in np.asarray(background, np.float64).reshape(3))
+    names = {tuple(round(c, 2) for c in v): k for k, v in BACKGROUND_CANDIDATES.items()}
+    return names.get(key, "uniform")
+
+
+def motion_prompt(mesh_name: str, template: str = DEFAULT_TEMPLATE, action: str = "moves naturally",
+                  background=(1.0, 1.0, 1.0)) -> str:
+    """A suggested motion prompt: ``template`` with {name}, {action}, {background} filled in."""
+    name = re.sub(r"[_\-.]+", " ", str(mesh_name or "object"))
+    name = re.sub(r"\s+", " ", re.sub(r"\b(mesh|geo|obj|lod\d*|\d+)\b", " ", name, flags=re.I)).strip().lower()
+    try:
+        return template.format(name=name or "object", action=action, background=_colour_name(background))
+    except (KeyError, IndexError, ValueError) as e:
+        raise InputError("prompt template", f"bad placeholder ({e}); use {{name}}, {{action}}, {{background}}") from None
+
+
+def _atomic_write(path: Path, data: bytes) -> None:
+    fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=str(path.parent))
+    try:
+        with os.fdopen(fd, "wb") as fh:
+            fh.write(data)
+        os.replace(tmp, path)
+    except BaseException:
+        try:
+            os.unlink(tmp)
+        except OSError:
+            pass
+        raise
+
+
+def save_canonical(folder, image: np.ndarray, cam: Camera, prompt: str) -> dict:
+    """Write canonical.png (8-bit sRGB), camera.json and prompt.txt atomically; returns their paths."""
+    d = Path(folder)
+    try:
+        d.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise InputError(str(d), f"cannot create the folder ({e.strerror or e})") from None
+    img = np.asarray(image, np.float32)
+    if img.ndim != 3 or img.shape[2] != 3 or not np.isfinite(img).all():
+        raise InputError("canonical image", f"expected a finite (H, W, 3) image, got {img.shape}")
+    if (img.shape[0], img.shape[1]) != (cam.height, cam.width):
+        raise InputError("canonical image", f"is {img.shape[1]}x{img.shape[0]} but the camera is {cam.width}x{cam.height}")
+    bgr = (np.clip(img[..., ::-1], 0, 1) * 255 + 0.5).astype(np.uint8)
+    ok, png = cv2.imencode(".png", bgr)
+    if not ok:
+        raise InputError("canonical image", "PNG encoding failed")
+    paths = {"image": d / "canonical.png", "camera": d / "camera.json", "prompt": d / "prompt.txt"}
+    _atomic_write(paths["image"], png.tobytes())
+    _atomic_write(paths["camera"], json.dumps(cam.to_dict(), indent=1).encode())
+    _atomic_write(paths["prompt"], (str(prompt).strip() + "\n").encode())
+    return {k: str(v) for k, v in paths.items()}
+
+
+def load_canonical(folder) -> tuple[np.ndarray, Camera, str]:
+    """(image, camera, prompt) written by :func:`save_canonical`."""
+    d = Path(folder)
+    for n in ("canonical.png", "camera.json"):
+        if not (d / n).is_file():
+            raise InputError(str(d), f"no {n} here; render the canonical view first")
+    bgr = cv2.imread(str(d / "canonical.png"), cv2.IMREAD_COLOR)
+    if bgr is None:
+        raise InputError(str(d / "canonical.png"), "unreadable image")
+    try:
+        cam = Camera.from_dict(json.loads((d / "camera.json").read_text()))
+    except (ValueError, KeyError, TypeError) as e:
+        raise InputError(str(d / "camera.json"), f"not a camera record ({e})") from None
+    p = d / "prompt.txt"
+    return bgr[..., ::-1].astype(np.float32) / 255.0, cam, p.read_text().strip() if p.is_file() else ""
