@@ -193,6 +193,11 @@ def _warn_black(frames: Frames, labels: list, what: str) -> None:
         frames.warnings.append(f"{what}: {len(black)} all-black frame(s): {_name_list(black)}")
 
 
+def _nearest(x: float) -> int:
+    """Round half up (Python's round() goes to even, which skips frames when upsampling)."""
+    return int(np.floor(x + 0.5 + 1e-9))
+
+
 def _load_video(path, fps, max_frames, size, max_bytes) -> Frames:
     cv2 = _cv2()
     cap = cv2.VideoCapture(path)
@@ -213,7 +218,7 @@ def _load_video(path, fps, max_frames, size, max_bytes) -> Frames:
             ok, img = cap.read()
             if not ok or img is None:
                 break
-            target = int(round(k * src_fps / out_fps))
+            target = _nearest(k * src_fps / out_fps)
             while target == i and (limit is None or len(frames) < limit):
                 if wh is None:
                     wh = _target_size(img.shape[1], img.shape[0], size) or (img.shape[1], img.shape[0])
@@ -224,7 +229,7 @@ def _load_video(path, fps, max_frames, size, max_bytes) -> Frames:
                 frames.append(_resize(_to_float_rgb(img, False), wh))
                 idx_out.append(i)
                 k += 1
-                target = int(round(k * src_fps / out_fps))
+                target = _nearest(k * src_fps / out_fps)
                 if len(frames) * wh[0] * wh[1] * 12 > max_bytes:
                     _check_bytes(path, len(frames) + 1, wh[0], wh[1], max_bytes)
             i += 1
