@@ -32,8 +32,14 @@ import threading
 import time
 from pathlib import Path
 
-import bpy
-from bpy.props import BoolProperty, EnumProperty, IntProperty, StringProperty
+try:
+    import bpy
+    from bpy.props import BoolProperty, EnumProperty, IntProperty, StringProperty
+    _Preferences, _Operator = bpy.types.AddonPreferences, bpy.types.Operator
+except ImportError:  # plain Python (engine-only machine; pytest importing the repo root): nothing to register
+    bpy = None
+    BoolProperty = EnumProperty = IntProperty = StringProperty = (lambda **kw: None)
+    _Preferences = _Operator = object
 
 ROOT = Path(__file__).resolve().parent
 PACKAGE = __package__ or __name__
@@ -161,7 +167,7 @@ def _deps_dir_changed(self, context):
     add_dependency_paths(self)
 
 
-class AnimaMimicPreferences(bpy.types.AddonPreferences):
+class AnimaMimicPreferences(_Preferences):
     bl_idname = PACKAGE
 
     device: EnumProperty(
@@ -203,7 +209,7 @@ class AnimaMimicPreferences(bpy.types.AddonPreferences):
                 sub.label(text=line[:160])
 
 
-class ANIMAMIMIC_OT_install_dependencies(bpy.types.Operator):
+class ANIMAMIMIC_OT_install_dependencies(_Operator):
     """Download and install AnimaMimic's Python dependencies into the extension's own folder with pip"""
 
     bl_idname = "animamimic.install_dependencies"
@@ -268,6 +274,8 @@ _state = {"classes": [], "ops": False, "panels": False}
 
 def register():
     """Preferences first, then the dependency paths, then ops and panels."""
+    if bpy is None:
+        raise ImportError("AnimaMimic's add-on part needs Blender (bpy); the engine animamimic_addon/ does not")
     if _state["classes"]:
         return
     try:
@@ -288,6 +296,8 @@ def register():
 
 def unregister():
     """Reverse of register(); safe to call twice."""
+    if bpy is None:
+        return
     if _state["panels"]:
         from . import panels
 

@@ -19,7 +19,8 @@ ALIAS = "animamimic"
 try:
     import bpy  # noqa: F401
 except ImportError:  # no Blender module: nothing here can run
-    collect_ignore_glob = ["test_*.py"]
+    # only the pure-numpy math tests can run
+    collect_ignore = [p.name for p in Path(__file__).parent.glob("test_*.py") if p.name != "test_bridge_math.py"]
     bpy = None
 
 
