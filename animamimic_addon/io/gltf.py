@@ -5,30 +5,46 @@
 * **Axes**: glTF is +Y up; every point is mapped by ``p_b = C @ p_g`` with
   ``C = [[1,0,0],[0,0,-1],[0,1,0]]`` and every joint frame by ``G_b = C @ G_g``, so
   rest-local frames and Motion deltas are the same numbers as in glTF's own frame.
-* **Mesh** = the bind pose, all primitives of all mesh nodes of the scene merged:
-  skinned primitives go through their skin at bind (``sum_j w_j B_j IBM_j v`` where the
-  joint's bind frame ``B_j = inverse(IBM_j)``, which is the mesh as authored, also when the
-  IBMs do not match the nodes' rest TRS); unskinned ones through their node's world matrix.
-  When a skinned mesh node carries a non-identity world matrix, both readings in the wild
-  (the spec's "ignore the mesh node" and three.js's "apply it before the IBMs") are tried and
-  the one that puts vertices next to their joints wins (a warning says which).
-  Unreferenced vertices are dropped; non-finite positions on referenced vertices are an
-  InputError, on unreferenced ones they are dropped with a warning.
+* **Mesh** = the bind pose, all triangle primitives of all mesh nodes of the default scene
+  merged.  Skinned vertices at a pose are (spec) ``sum_j w_j N_j(t) IBM_j v`` (N_j = joint node
+  world, the mesh node's own transform ignored).  The bind pose gives every joint the frame
+  ``B_j = M @ inverse(IBM_j)`` so that the bind mesh is ``M v``: ``M`` is the common value of
+  ``N_j @ IBM_j`` when the nodes' rest TRS is a bind pose (then ``B_j = N_j`` and the mesh is
+  what a spec viewer shows unanimated: Khronos samples), otherwise (FBX2glTF files, whose rest
+  TRS is some other pose) ``M`` = the mesh node's world matrix, i.e. the IBMs define the bind
+  pose (a warning says so).  Posed vertices stay exactly the spec's either way.
+  Unskinned meshes: their node's world matrix; below a joint or an animated node they are
+  rigidly bound (weight 1) to the nearest such node (animated non-joint nodes become joints);
+  static ones are bound to the first joint if nothing animates it, else to their own top-level
+  node added as a never-animated joint (so they stay put).
+  Dropped with a warning: faces with a repeated corner, vertices used by no face (also when
+  their position is NaN/Inf).  NaN/Inf positions on vertices that faces use: InputError.
+  Points/lines primitives are skipped with a warning; morph targets are ignored (base mesh).
 * **Appearance**: per-corner ``color`` = baseColorFactor * COLOR_0, converted from glTF's
   linear values to display sRGB (the same space as the base-colour texture and video
   frames); final albedo = ``color * texture(uv)``.  One base-colour texture: the one used by
   the most faces; faces of other materials point at a white strip appended below it (or,
   when the textured UVs leave [0, 1], keep UV (0,0) with a warning).  UVs are flipped to
   Blender's convention (v up); texture row 0 = top of the image.
-* **Rig**: the skins' joints plus animated nodes that carry rigid (unskinned) meshes,
-  topologically ordered.  ``rest`` = rigid part (scale removed by polar decomposition) of
-  each joint's bind frame; the removed constant scale is folded into the skinning exactly.
+* **Rig**: the skins' joints plus the extra joints above, topologically ordered (parents
+  before children; a joint's parent is its nearest joint ancestor node); names = node names
+  made unique; ``meta["nodes"]`` = the glTF node of each joint.  ``rest`` = rigid part of each
+  joint's bind frame (scale removed by polar decomposition, ``B = rest @ S``); posed frames
+  are taken as ``N_j(t) @ inverse(S)``, so a constant node scale (FBX2glTF's 100) is folded
+  into the skinning exactly and Motion translations are in world units.
+  ``Asset.vertex_source`` (V, 4) = (node, mesh, primitive, vertex) each mesh vertex came from.
   Weights: top 4 over all JOINTS_n/WEIGHTS_n sets, NaN/negative entries zeroed, rows with
   no weight copy their nearest valid vertex's weights, then renormalised (warnings say so).
 * ``sample_clip`` evaluates the whole node hierarchy (nodes above the skeleton included,
-  folded into the roots), LINEAR/STEP/CUBICSPLINE with quaternion slerp, and expresses it as
-  records.Motion deltas.  Animated scale that cannot be represented is dropped with a warning.
-  Morph-target weights are not sampled (warning at load).
+  folded into the roots; non-joint nodes between joints folded into the child), LINEAR/STEP/
+  CUBICSPLINE with quaternion slerp, times clamped to the clip's key range, and expresses it
+  as records.Motion deltas ``inverse(rest_local) @ inverse(G_parent(t)) @ G_joint(t)``.  A clip
+  spans [first key, last key] over its channels; frame k is at first key + start_s + k / fps.
+  Animated scale that cannot be represented is dropped (rotation = polar part) with a warning;
+  joint positions stay exact.  Morph-target weights are not sampled (warning at load).
+* Limits: files up to MAX_FILE_BYTES, data: URIs up to MAX_DATA_URI_BYTES decoded, textures
+  down-scaled to MAX_TEXTURE_SIDE.  External URIs must be relative paths inside the file's
+  folder (no absolute paths, no ``..`` escape, symlinks resolved, no URL schemes).
 """
 from __future__ import annotations
 

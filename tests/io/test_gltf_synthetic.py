@@ -56,7 +56,7 @@ def _world_chain(rot1=0.0):
     return np.stack([J0, J1, J2])
 
 
-def build_chain(tmp_path, bind_differs=False, scale_anim=False, name="chain.glb"):
+def build_chain(tmp_path, bind_differs=False, scale_anim=False, name="chain.glb", prop=True):
     b = Builder()
     mover = b.node(root=True, name="Mover", translation=[0.5, 0, 0])
     j0 = b.node(parent=mover, name="J0")
@@ -85,9 +85,9 @@ def build_chain(tmp_path, bind_differs=False, scale_anim=False, name="chain.glb"
     sk = b.skin([j0, j1, j2], ibm)
     b.node(root=True, name="Skinned", mesh=mesh, skin=sk)
     # a rigid prop under the animated (non-joint) Mover node
-    pv = np.array([[0, 0, 1], [0.2, 0, 1], [0, 0.2, 1]], np.float32)
-    prop = b.mesh(pv, [[0, 1, 2]])
-    b.node(parent=mover, name="Prop", mesh=prop, translation=[0, 0, 0.5])
+    if prop:
+        pv = np.array([[0, 0, 1], [0.2, 0, 1], [0, 0.2, 1]], np.float32)
+        b.node(parent=mover, name="Prop", mesh=b.mesh(pv, [[0, 1, 2]]), translation=[0, 0, 0.5])
     t = np.array([0, 0.5, 1.0])
     chans = [
         (mover, "translation", t, [[0.5, 0, 0], [1.0, 0.2, 0], [0.5, 0.4, 0.1]], "LINEAR"),
@@ -140,6 +140,15 @@ def test_chain_all_interpolations_match_spec(tmp_path, bind_differs):
         # the joint J2's rest frame follows the bent bind pose (rotated 0.5 rad about the glTF z axis)
         R = a.rig.rest[3, :3, :3]
         assert np.allclose(spec.C.T @ R, _world_chain(0.5)[2, :3, :3], atol=1e-5)  # G_b = C @ G_g
+
+
+def test_animated_node_above_skeleton_folded_into_root(tmp_path):
+    p = build_chain(tmp_path, prop=False, name="noprop.glb")
+    a = gltf.load_asset(p)
+    assert a.rig.names == ["J0", "J1", "J2"]  # Mover is no joint: its motion goes into J0's delta
+    assert _check_against_spec(p, a, 0, None) < 1e-5
+    mo = gltf.sample_clip(a, "Move", 10.0)
+    assert np.abs(mo.translations[:, 0]).max() > 0.3  # Mover's translation shows up on the root
 
 
 def test_unanimated_joints_identity_delta(tmp_path):
