@@ -9,10 +9,11 @@ second opinion.
 Aspect-ratio policy (``cfg.aspect``) when the frames' aspect differs from the camera's by
 more than ``cfg.aspect_tol``:
 
-* ``stretch``: resize to the camera size (the video model squeezed the image);
-* ``letterbox``: fit inside the camera image keeping the aspect, centred, padded with the
-  background colour (the model padded the image);
-* ``crop``: cover the camera image keeping the aspect, centred crop (the model cropped);
+* ``stretch``: resize the frames to the camera size (undoes a video model that squeezed the image);
+* ``letterbox``: fit the frames inside the camera image keeping their aspect, centred, padded
+  with the background colour (undoes a model that cropped the canonical image);
+* ``crop``: make the frames cover the camera image keeping their aspect, centred crop (undoes a
+  model that padded the canonical image, e.g. to its native 16:9);
 * ``auto`` (default): try all three and keep the one whose frame-0 silhouette best overlaps
   the canonical silhouette (IoU); letterbox when no canonical silhouette is known.
 

@@ -23,10 +23,10 @@ from pathlib import Path
 
 import numpy as np
 
-from ..errors import InputError
+from ..errors import InputError, MissingWeights
 from ..records import Camera, Frames, Mesh, Reference
 from . import align
-from .depth import estimate_depth
+from .depth import make_depth, normalise_depth_np
 from .masks import make_masker
 from .tracks import make_tracker, project_points, queries_from_fragments, surface_points
 
@@ -183,6 +183,14 @@ def process(frames: Frames, mesh: Mesh, cam: Camera, cfg, cache_dir: str | None 
             pass  # unreadable cache entry: recompute and overwrite
     t_start = time.perf_counter()
     warnings: list = []
+    masker, tracker, depth_est = make_masker(cfg, device), make_tracker(cfg, device), make_depth(cfg, device)
+    for plug in (masker, tracker, depth_est):  # fail before any work when a plug-in cannot run
+        if plug is not None:
+            ok, why = plug.available()
+            if not ok:
+                what = f"perception plug-in {plug.name!r}"
+                ck = getattr(plug, "checkpoint", None)
+                raise (MissingWeights(what, why) if ck is not None and not ck.is_file() else InputError(what, why))
 
     def progress(msg, frac):
         if ctx is not None:
@@ -211,7 +219,6 @@ def process(frames: Frames, mesh: Mesh, cam: Camera, cfg, cache_dir: str | None 
 
     # Masks.
     progress("masks", 0.05)
-    masker = make_masker(cfg, device)
     init = align.silhouette(images[0], background, cfg.key_threshold, cfg.key_softness)
     masks = masker(images, background=background, init_mask=init.astype(np.float32), ctx=ctx)
     masks = np.clip(np.nan_to_num(masks), 0, 1).astype(np.float32)
@@ -241,7 +248,6 @@ def process(frames: Frames, mesh: Mesh, cam: Camera, cfg, cache_dir: str | None 
         # Start where the content really is in frame 0: similarity about the canonical centroid.
         cc, _, _ = align.mask_moments(canon_alpha > 0.5)
         pts0 = cc + al["scale"] * (pts0 - cc) + np.asarray(al["shift_px"])
-    tracker = make_tracker(cfg, device)
     tracks, vis = tracker(images, pts0, masks, ctx)
     tracks = np.nan_to_num(tracks.astype(np.float32))
     vis = np.clip(np.nan_to_num(vis.astype(np.float32)), 0, 1)
@@ -252,7 +258,7 @@ def process(frames: Frames, mesh: Mesh, cam: Camera, cfg, cache_dir: str | None 
 
     # Depth (plug-in, off by default).
     progress("depth", 0.8)
-    depth = estimate_depth(images, masks, cfg, device, ctx)
+    depth = None if depth_est is None else normalise_depth_np(depth_est(images, ctx), masks)
 
     ref = Reference(frames=ref_frames, camera=wcam, masks=masks, track_face=track_face, track_bary=track_bary,
                     tracks=tracks, track_vis=vis, depth=depth, warnings=warnings)
