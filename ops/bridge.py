@@ -697,6 +697,8 @@ def vertex_motion_to_shape_keys(mesh_obj, vmotion: records.VertexMotion, name: s
     matrix at that frame), so each key stores ``inv(A_v) (target - deformed)`` with
     ``deformed = A_v basis + b_v`` from Blender's evaluated pose and the mesh's weights.
     ``mode='replace'`` stores the targets directly and switches the Armature modifier off.
+    Meshes without an Armature modifier (static, object-animated or bone-parented) store
+    ``inv(matrix_world(t)) target - basis``, the same in both modes.
     Any previous keys named ``<name>_*`` are replaced; the Key's action is replaced.
     Returns the new ShapeKey names.
     """
@@ -715,8 +717,9 @@ def vertex_motion_to_shape_keys(mesh_obj, vmotion: records.VertexMotion, name: s
     basis_local = _get(me.vertices, "co", V, 3).astype(np.float64)
     if me.shape_keys is not None and len(me.shape_keys.key_blocks):
         basis_local = _get(me.shape_keys.key_blocks[0].data, "co", V, 3).astype(np.float64)
-    arm, _ = deforming_armature(mesh_obj)
-    rig = armature_to_rig(arm, mesh_obj) if (arm is not None and mode == "add") else None
+    arm, kind = deforming_armature(mesh_obj)
+    # a bone-parented rigid mesh moves through its own world matrix, which the generic path below handles
+    rig = armature_to_rig(arm, mesh_obj) if (kind == "MODIFIER" and mode == "add") else None
 
     # offsets in mesh-local rest space, one frame at a time on Blender's own evaluated pose
     offsets = np.empty((T, V, 3), np.float32)

@@ -288,6 +288,28 @@ def test_shape_key_cache_plays_target(empty_scene, mode):
     assert all(m.show_viewport == (mode == "add") for m in arm_mods)
 
 
+def test_shape_key_cache_on_bone_parented_part(empty_scene, assets_dir):
+    """A rigid part parented to a bone (RobotExpressive's foot) follows its world matrix; the cache
+    still lands exactly on the target."""
+    bpy.ops.import_scene.gltf(filepath=str(assets_dir / "threejs_RobotExpressive.glb"), disable_bone_shape=True)
+    arm = next(o for o in bpy.data.objects if o.type == "ARMATURE")
+    arm.animation_data.use_nla = False
+    foot = bpy.data.objects["Foot.L"]
+    assert bridge.deforming_armature(foot) == (arm, "BONE")
+    frames = [5, 6, 7]
+    ref = []
+    for f in frames:
+        empty_scene.frame_set(f)
+        ref.append(bridge.mesh_from_object(foot).vertices)
+    ref = np.stack(ref)
+    diag = float(np.linalg.norm(np.ptp(ref[0], 0)))
+    target = ref + 0.05 * diag * np.sin(ref * 10.0 / diag)
+    bridge.vertex_motion_to_shape_keys(foot, records.VertexMotion(24.0, target), "Cache", frame_start=5)
+    for i, f in enumerate(frames):
+        empty_scene.frame_set(f)
+        assert np.abs(bridge.mesh_from_object(foot).vertices - target[i]).max() / diag < 1e-5
+
+
 def test_shape_key_cache_bad_input(empty_scene):
     obj = cylinder(empty_scene)
     V = len(obj.data.vertices)

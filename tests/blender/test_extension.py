@@ -44,6 +44,9 @@ def _make_wheel(folder: Path, name="am_probe_pkg", version="0.1") -> Path:
 @pytest.fixture()
 def installed(tmp_path):
     """Build the zip with Blender's tool and install + enable it into the user_default repository."""
+    alias = sys.modules.get("animamimic")  # the same classes registered through the test alias would clash
+    if alias is not None:
+        alias.unregister()
     bpy.ops.wm.read_factory_settings(use_empty=True)
     zpath = tmp_path / "animamimic.zip"
     r = _cli("build", "--source-dir", str(ROOT), "--output-filepath", str(zpath))
