@@ -17,6 +17,7 @@ class RigConfig:
     ball_const: float = 2.0
     prune_factor: float = 2.0  # drop leaf chains shorter than this x the junction radius
     min_chain_frac: float = 0.04  # ... or shorter than this fraction of the bbox diagonal
+    merge_factor: float = 1.5  # merge branch nodes closer than this x their radius into one junction
     rdp_factor: float = 0.6  # bend tolerance (RDP) in median chain radii
     split_factor: float = 6.0  # split bones longer than this many local radii
     min_bone_frac: float = 0.05  # ... but never shorter than this fraction of the diagonal

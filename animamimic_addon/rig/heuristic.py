@@ -84,7 +84,8 @@ def skeleton_tree(mesh: Mesh, cfg: RigConfig, deadline: Deadline) -> tuple[Joint
     deadline.step(2, "joints")
     jt = build_joint_tree(sk, grid, V, prune_factor=cfg.prune_factor, min_chain_frac=cfg.min_chain_frac,
                           rdp_factor=cfg.rdp_factor, split_factor=cfg.split_factor,
-                          socket_factor=cfg.socket_factor, min_bone_frac=cfg.min_bone_frac)
+                          socket_factor=cfg.socket_factor, min_bone_frac=cfg.min_bone_frac,
+                          merge_factor=cfg.merge_factor)
     jt.meta = {"voxels": n_in, "shell_voxels": grid.n_shell, "volume_components": sk.n_components,
                "pitch": grid.pitch}
     return jt, ""

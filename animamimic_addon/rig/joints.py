@@ -84,6 +84,41 @@ def prune(points: np.ndarray, radius: np.ndarray, edges: np.ndarray, prune_facto
     return alive
 
 
+def merge_junctions(points: np.ndarray, radius: np.ndarray, adj: list, alive: np.ndarray,
+                    merge_factor: float = 1.5) -> None:
+    """Contract chains joining two branch nodes closer than ``merge_factor`` x their larger radius (in place)."""
+    changed = True
+    while changed:
+        changed = False
+        for a in np.nonzero(alive)[0]:
+            if len(adj[a]) < 3:
+                continue
+            for nb in list(adj[a]):
+                chain = _walk(adj, a, nb)
+                b = chain[-1]
+                if b == a or len(adj[b]) < 3:
+                    continue
+                if _length(points, chain) >= merge_factor * max(radius[a], radius[b]):
+                    continue
+                keep, drop = (a, b) if radius[a] >= radius[b] else (b, a)
+                for u, v in zip(chain[:-1], chain[1:]):
+                    adj[u].discard(v)
+                    adj[v].discard(u)
+                for u in chain[1:-1]:
+                    alive[u] = False
+                for u in list(adj[drop]):
+                    adj[u].discard(drop)
+                    if u != keep:
+                        adj[u].add(keep)
+                        adj[keep].add(u)
+                adj[drop] = set()
+                alive[drop] = False
+                changed = True
+                break
+            if changed:
+                break
+
+
 def rdp(P: np.ndarray, tol: float) -> list:
     """Ramer-Douglas-Peucker: indices of the polyline points kept at tolerance ``tol``."""
     keep = {0, len(P) - 1}
@@ -189,13 +224,15 @@ def _snap_inside(p: np.ndarray, r: float, grid: VoxelGrid) -> np.ndarray:
 
 def build_joint_tree(sk: CurveSkeleton, grid: VoxelGrid, vertices: np.ndarray, prune_factor: float = 2.0,
                      min_chain_frac: float = 0.04, rdp_factor: float = 0.6, split_factor: float = 6.0,
-                     socket_factor: float = 1.0, min_bone_frac: float = 0.05) -> JointTree:
+                     socket_factor: float = 1.0, min_bone_frac: float = 0.05,
+                     merge_factor: float = 1.5) -> JointTree:
     """Joint tree (topologically ordered, named, with tails) from a bridged curve skeleton."""
     P, R = sk.points, np.maximum(sk.radius, 0.5 * grid.pitch)
     diag = float(np.linalg.norm(np.ptp(np.asarray(vertices, np.float64), axis=0)))
     alive = prune(P, R, sk.edges, prune_factor, min_chain_frac * diag)
     E = sk.edges[alive[sk.edges[:, 0]] & alive[sk.edges[:, 1]]]
     adj = _adjacency(len(P), E)
+    merge_junctions(P, R, adj, alive, merge_factor)
     deg = np.array([len(a) for a in adj])
     nodes = np.nonzero(alive)[0]
     w = R[nodes] ** 2

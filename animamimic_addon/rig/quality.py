@@ -6,17 +6,25 @@ import numpy as np
 from ..records import Rig
 
 
-def related_joints(parents: np.ndarray) -> np.ndarray:
-    """(J, J) bool: j and k lie on one root path (ancestor/descendant) or are siblings (same parent)."""
+def related_joints(parents: np.ndarray, max_hops: int = 3) -> np.ndarray:
+    """(J, J) bool: j, k on one root path (ancestor/descendant) or at most ``max_hops`` tree edges apart.
+
+    Three hops reach a neighbouring limb's socket and first bone across a shared junction
+    (e.g. thigh <-> hip socket of the other leg, body <-> upper leg) but not the other limb
+    proper (left thigh <-> right thigh is 4 hops: unrelated).
+    """
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import shortest_path
+
     par = np.asarray(parents)
     J = len(par)
     anc = np.eye(J, dtype=bool)  # anc[j, a]: a is j or an ancestor of j
     for j in range(J):
         if par[j] >= 0:
             anc[j] |= anc[par[j]]
-    rel = anc | anc.T
-    sib = (par[:, None] == par[None, :]) & (par[:, None] >= 0)
-    return rel | sib
+    c = np.nonzero(par >= 0)[0]
+    hops = shortest_path(coo_matrix((np.ones(len(c)), (c, par[c])), shape=(J, J)), directed=False, unweighted=True)
+    return anc | anc.T | (hops <= max_hops)
 
 
 def crosstalk(rig: Rig, threshold: float = 0.05) -> float:

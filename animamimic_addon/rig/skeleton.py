@@ -75,6 +75,7 @@ def teasar_component(coords: np.ndarray, dbf: np.ndarray, P: sparse.csr_matrix, 
     _, pred = csgraph.dijkstra(P, directed=False, indices=root, return_predecessors=True)
     daf = np.where(np.isfinite(daf), daf, -1)
     tree = cKDTree(coords)
+    join_limit = 3.0 * (ball_scale * float(dbf.max()) + ball_const)
     covered = np.zeros(n, bool)
     in_skel = np.zeros(n, bool)
     in_skel[root] = True
@@ -97,8 +98,12 @@ def teasar_component(coords: np.ndarray, dbf: np.ndarray, P: sparse.csr_matrix, 
                 break
             path.append(p)
         if not in_skel[path[-1]]:
-            sk_ids = np.nonzero(in_skel)[0]
-            path.append(int(sk_ids[np.argmin(np.linalg.norm(coords[sk_ids] - coords[path[-1]], axis=1))]))
+            hit = _join(P, G, in_skel, path[-1], join_limit)
+            if hit is None:  # nothing near: follow the centred path to the skeleton
+                while not in_skel[path[-1]] and pred[path[-1]] >= 0:
+                    path.append(int(pred[path[-1]]))
+            else:
+                path += hit
         path = np.array(path)
         for a, b in zip(path[:-1], path[1:]):
             edges.append((a, b))
@@ -111,6 +116,30 @@ def teasar_component(coords: np.ndarray, dbf: np.ndarray, P: sparse.csr_matrix, 
     remap[nodes] = np.arange(len(nodes))
     E = remap[np.array(edges, np.int64).reshape(-1, 2)]
     return nodes, E
+
+
+def _nearest_skeleton_path(M: sparse.csr_matrix, in_skel: np.ndarray, v: int, limit: float):
+    """(cost, path excluding v) to the cheapest skeleton voxel under graph M within ``limit``, or None."""
+    d, pred = csgraph.dijkstra(M, directed=False, indices=v, return_predecessors=True, limit=limit)
+    cand = np.nonzero(in_skel & np.isfinite(d))[0]
+    if len(cand) == 0:
+        return None
+    t = int(cand[np.argmin(d[cand])])
+    path = [t]
+    while path[-1] != v:
+        path.append(int(pred[path[-1]]))
+    return float(d[t]), path[::-1][1:]
+
+
+def _join(P: sparse.csr_matrix, G: sparse.csr_matrix, in_skel: np.ndarray, v: int, limit: float) -> list | None:
+    """Centred voxel path from v to the skeleton: a geodesic search bounds a penalised one."""
+    g = _nearest_skeleton_path(G, in_skel, v, limit)
+    if g is None:
+        return None
+    seq = [v] + g[1]
+    cost = float(sum(P[a, b] for a, b in zip(seq[:-1], seq[1:])))
+    p = _nearest_skeleton_path(P, in_skel, v, cost * (1 + 1e-9) + 1e-9)
+    return g[1] if p is None else p[1]
 
 
 def bridge_components(points: np.ndarray, edges: np.ndarray) -> np.ndarray:

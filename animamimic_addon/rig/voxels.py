@@ -64,6 +64,18 @@ def surface_samples(vertices: np.ndarray, faces: np.ndarray, spacing: float, max
     return np.concatenate(out)
 
 
+def split_long_edges(V: np.ndarray, F: np.ndarray, max_edge: float, max_faces: int = 2_000_000
+                     ) -> tuple[np.ndarray, np.ndarray]:
+    """Subdivide triangles until no edge is longer than ``max_edge`` (bounded face count)."""
+    import trimesh
+
+    e = np.linalg.norm(V[F[:, [1, 2, 0]]] - V[F], axis=2).max(1)
+    est = float(((e / max_edge) ** 2).clip(1, None).sum())
+    if est <= len(F) * 1.05 or est > max_faces:
+        return V, F
+    return trimesh.remesh.subdivide_to_size(V, F, max_edge, max_iter=20)
+
+
 def voxelize(vertices: np.ndarray, faces: np.ndarray, pitch_frac: float = 1 / 150,
              max_voxels: int = 3_000_000) -> VoxelGrid:
     """Winding-number voxel grid of a triangle soup at pitch ``pitch_frac`` x bbox diagonal."""
@@ -88,7 +100,9 @@ def voxelize(vertices: np.ndarray, faces: np.ndarray, pitch_frac: float = 1 / 15
     ax = [np.arange(n) for n in shape]
     grid = np.stack(np.meshgrid(*ax, indexing="ij"), -1).reshape(-1, 3)
     Q = ((origin + pitch * grid) - c) * s
-    w = igl.fast_winding_number(Vn, F, Q).reshape(tuple(shape))
+    # Long thin triangles put most queries in the exact near field: split edges above 4 voxels first.
+    Vs, Fs = split_long_edges(Vn, F, 4 * pitch * s)
+    w = igl.fast_winding_number(Vs, Fs, Q).reshape(tuple(shape))
     closed = np.abs(w) > 0.5
     # Voxels touched by the surface.
     pts = surface_samples(V, F, 0.5 * pitch)
