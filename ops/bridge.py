@@ -151,9 +151,7 @@ def _material_colours(materials) -> tuple[np.ndarray, np.ndarray | None]:
             cols.append(tuple(mat.diffuse_color[:3]))
         else:
             cols.append((0.8, 0.8, 0.8))
-    lin = np.array(cols, np.float64).reshape(-1, 3)
-    srgb = np.where(np.all(lin == 1.0, axis=1, keepdims=True), 1.0, bm.linear_to_srgb(lin))
-    return srgb, tex
+    return bm.linear_to_srgb(np.array(cols, np.float64).reshape(-1, 3)), tex
 
 
 def mesh_from_object(obj, depsgraph=None, rest: bool = False) -> records.Mesh:

@@ -136,6 +136,22 @@ def test_mesh_from_object_mirrored_keeps_winding(empty_scene):
     assert ((fn * (a - centre)).sum(1) > 0).all()
 
 
+def test_mesh_to_object_round_trip(empty_scene):
+    rng = np.random.default_rng(5)
+    v = rng.normal(size=(30, 3)).astype(np.float32)
+    f = np.array([[i, (i + 1 + k) % 30, (i + 2 + 2 * k) % 30] for k in (0, 4) for i in range(20)])  # distinct
+    uv = rng.random((40, 3, 2)).astype(np.float32)
+    col = rng.random((40, 3, 3)).astype(np.float32)
+    obj = bridge.mesh_to_object(records.Mesh(v, f, uv=uv, color=col, name="soup"))
+    back = bridge.mesh_from_object(obj)
+    assert np.allclose(back.vertices, v, atol=1e-6) and (back.faces == f).all()
+    assert np.allclose(back.uv, uv, atol=1e-6) and np.allclose(back.color, col, atol=2e-4)  # Blender converts sRGB through its colour pipeline
+    with pytest.raises(InputError, match="out of range"):
+        bridge.mesh_to_object(records.Mesh(v, f + 30))
+    with pytest.raises(InputError, match="no faces"):
+        bridge.mesh_to_object(records.Mesh(v, np.zeros((0, 3))))
+
+
 def test_bad_input_one_line_errors(empty_scene):
     cam = bpy.data.objects.new("Cam", bpy.data.cameras.new("Cam"))
     empty_scene.collection.objects.link(cam)
