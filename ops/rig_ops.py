@@ -12,11 +12,42 @@ from .runner import JobOperator, Plan
 OURS = "animamimic_rig"  # custom property on Armature data we built (user custom props survive 5.0)
 
 
+def depth_first_order(parents) -> list:
+    """Joint indices in depth-first pre-order (children by index), the order Blender lists an armature's bones."""
+    parents = [int(p) for p in parents]
+    children = {j: [] for j in range(-1, len(parents))}
+    for j, p in enumerate(parents):
+        children[p].append(j)
+    out, stack = [], list(reversed(children[-1]))
+    while stack:
+        j = stack.pop()
+        out.append(j)
+        stack.extend(reversed(children[j]))
+    return out
+
+
+def reorder_rig(rig, order):
+    """The same rig with joints renumbered to ``order`` (new joint i = old joint order[i]); skinning unchanged."""
+    from dataclasses import replace
+
+    import numpy as np
+
+    order = np.asarray(order, np.int64)
+    new_of_old = np.empty_like(order)
+    new_of_old[order] = np.arange(len(order))
+    parents = np.where(rig.parents[order] >= 0, new_of_old[np.maximum(rig.parents[order], 0)], -1)
+    return replace(rig, names=[rig.names[i] for i in order], parents=parents, rest=rig.rest[order],
+                   tails=None if rig.tails is None else rig.tails[order], skin_index=new_of_old[rig.skin_index])
+
+
 def _make_rig_job(ctx, mesh, rig_cfg):
     from ..animamimic_addon.rig import make_rig
 
     ctx.progress("rig", 0, 0, message="building the skeleton", fraction=0.0)
     rig = make_rig(mesh, rig_cfg, ctx)
+    rig.validate(mesh.n_vertices)
+    # Blender stores bones depth first: number the joints that way so bone i is joint i
+    rig = reorder_rig(rig, depth_first_order(rig.parents))
     rig.validate(mesh.n_vertices)
     ctx.progress("rig", 1, 1, message="rig done", fraction=1.0)
     return rig

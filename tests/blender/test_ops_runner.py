@@ -315,3 +315,33 @@ def test_root_in_place_removes_horizontal_travel_only():
     np.testing.assert_allclose(world_z(out), world_z(m), atol=1e-6)  # the bob is kept
     np.testing.assert_allclose(out.translations[:, 1], m.translations[:, 1])  # children untouched
     np.testing.assert_allclose(out.rotations, m.rotations)
+
+
+def test_rig_reordered_depth_first_like_blender_bones():
+    from animamimic.animamimic_addon import kinematics
+    from animamimic.animamimic_addon.records import Motion, Rig
+
+    RO = S.ops("rig_ops")
+    parents = [-1, 0, 1, 0, 3, 1, 0]
+    assert RO.depth_first_order(parents) == [0, 1, 2, 5, 3, 4, 6]
+    J, V = len(parents), 30
+    rng = np.random.default_rng(1)
+    rest = np.tile(np.eye(4), (J, 1, 1))
+    rest[:, :3, 3] = rng.normal(size=(J, 3))
+    idx = rng.integers(0, J, (V, 2))
+    w = rng.random((V, 2))
+    w /= w.sum(1, keepdims=True)
+    rig = Rig([f"j{i}" for i in range(J)], parents, rest, idx, w)
+    new = RO.reorder_rig(rig, RO.depth_first_order(parents))
+    new.validate(V)
+    assert new.names == ["j0", "j1", "j2", "j5", "j3", "j4", "j6"]
+    assert [new.names[p] if p >= 0 else None for p in new.parents] == \
+        [rig.names[p] if p >= 0 else None for p in (rig.parents[[0, 1, 2, 5, 3, 4, 6]])]
+    # the same pose (by joint name) deforms the mesh identically
+    verts = rng.normal(size=(V, 3)).astype(np.float32)
+    m = _random_motion(T=2, J=J)
+    order = [rig.names.index(n) for n in new.names]
+    m_new = Motion(m.fps, m.rotations[:, order], m.translations[:, order])
+    a = kinematics.motion_vertices(rig, m, verts)
+    b = kinematics.motion_vertices(new, m_new, verts)
+    np.testing.assert_allclose(a, b, atol=1e-5)

@@ -390,3 +390,73 @@ def test_refine_physics_writes_shape_keys(scene, tmp_path):
     rep = json.loads((Path(props.output_dir) / "Bar" / "Bend_report.json").read_text())
     assert "stage1" in rep["reports"] and "loss_final" in rep["reports"]["stage2"]
     assert "loss" in props.last_result
+
+
+# -- the artist's whole workflow on the bundled demo (real CC0 asset, real frames) -------------------
+
+DEMO = S.ROOT / "demo"
+
+
+def _import_static_mesh(path):
+    """Import a glTF and strip its rig and animation, as an artist's static mesh would come in."""
+    bpy.ops.import_scene.gltf(filepath=str(path))
+    meshes = [o for o in bpy.context.scene.objects if o.type == 'MESH']
+    for o in meshes:
+        mw = o.matrix_world.copy()
+        for m in [m for m in o.modifiers if m.type == 'ARMATURE']:
+            o.modifiers.remove(m)
+        o.parent = None
+        o.matrix_world = mw
+        o.vertex_groups.clear()
+        if o.data.shape_keys is not None:
+            o.shape_key_clear()
+    for o in [o for o in bpy.context.scene.objects if o.type != 'MESH']:
+        bpy.data.objects.remove(o, do_unlink=True)
+    for a in list(bpy.data.actions):
+        bpy.data.actions.remove(a)
+    if len(meshes) > 1:
+        with bpy.context.temp_override(active_object=meshes[0], selected_editable_objects=meshes,
+                                       selected_objects=meshes, object=meshes[0]):
+            bpy.ops.object.join()
+    obj = [o for o in bpy.context.scene.objects if o.type == 'MESH'][0]
+    S.select_only(obj)
+    return obj
+
+
+@pytest.mark.slow  # heuristic rig + perceive + stage 1 on 24 real frames (~1 min on 2 contended cores)
+def test_demo_workflow_canonical_rig_animate_preview_export(scene, tmp_path):
+    if not (DEMO / "horse.glb").is_file() or not (DEMO / "frames").is_dir():
+        pytest.skip("bundled demo not found")
+    for mod, name in ANIMATE_NEEDS + (("rig", "make_rig"), ("perceive.canonical", "canonical_view")):
+        need_engine(mod, name)
+    from animamimic.animamimic_addon.records import Camera
+
+    obj = _import_static_mesh(DEMO / "horse.glb")
+    cam = Camera.from_dict(json.loads((DEMO / "camera.json").read_text()))
+    cam_obj = S.ops("bridge").camera_to_blender(cam, "DemoCamera")
+    props = scene.animamimic
+    props.camera = cam_obj
+    props.canonical_size = 256
+    props.iterations = 8
+    timings = {}
+    for op in ("render_canonical", "rig"):
+        t0 = time.time()
+        assert getattr(bpy.ops.animamimic, op)() == {'FINISHED'}, props.last_result
+        timings[op] = time.time() - t0
+    assert obj.animamimic.camera == cam_obj
+    bpy.ops.animamimic.clip_add(path=str(DEMO / "frames"), name="Walk")
+    t0 = time.time()
+    assert bpy.ops.animamimic.animate() == {'FINISHED'}, props.last_result
+    timings["animate"] = time.time() - t0
+    arm = S.ops("state").find_armature(obj)
+    act = arm.animation_data.action
+    assert act.name == "Walk" and (scene.frame_start, scene.frame_end) == (1, 24)
+    assert bpy.ops.animamimic.write_preview(max_frames=2, height=96) == {'FINISHED'}, props.last_result
+    out = Path(props.output_dir) / bpy.path.clean_name(obj.name)
+    assert (out / "preview" / "Walk_0002.png").is_file() and (out / "preview" / "Walk_loss.png").is_file()
+    glb = tmp_path / "horse.glb"
+    assert bpy.ops.animamimic.export_gltf(filepath=str(glb)) == {'FINISHED'}
+    assert "0 errors" in props.last_result or "structural check passed" in props.last_result, props.last_result
+    doc = _glb_json(glb)
+    assert [a["name"] for a in doc["animations"]] == ["Walk"]
+    print("demo workflow seconds:", {k: round(v, 1) for k, v in timings.items()})
