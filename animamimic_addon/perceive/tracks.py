@@ -37,6 +37,7 @@ Plug-ins with local weights (never downloaded): :class:`CoTracker3Tracker` (CC-B
 from __future__ import annotations
 
 import importlib.util
+import inspect
 import os
 import sys
 from pathlib import Path
@@ -356,7 +357,12 @@ class CoTracker3Tracker:
         os.environ.setdefault("HF_HUB_OFFLINE", "1")
         from cotracker.predictor import CoTrackerPredictor  # noqa: PLC0415 - optional plug-in
 
-        self._model = CoTrackerPredictor(checkpoint=str(self.checkpoint), offline=True, window_len=60)
+        # CoTracker3's predictor takes (checkpoint, offline, v2, window_len); CoTracker2's (checkpoint, window_len).
+        params = inspect.signature(CoTrackerPredictor.__init__).parameters
+        kw = {"checkpoint": str(self.checkpoint)}
+        if "offline" in params:
+            kw.update(offline=True, window_len=60)
+        self._model = CoTrackerPredictor(**kw)
         self._model = self._model.to(_torch_device(self.device)).eval()
         return self._model
 

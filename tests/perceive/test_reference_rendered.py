@@ -159,3 +159,21 @@ def test_missing_plugin_weights_raise_before_any_work(fox_gt, tmp_path):
         with pytest.raises(MissingWeights) as e:
             R.process(_small(fox_gt, 2), fox_gt.mesh, fox_gt.cam, cfg, None)
         assert name in str(e.value) and str(tmp_path) in str(e.value) and "\n" not in str(e.value)
+
+
+def test_progress_and_cancel_through_a_job(fox_gt):
+    from animamimic_addon.job import Job
+
+    seen = []
+    job = Job(lambda ctx: R.process(_small(fox_gt, 3), fox_gt.mesh, fox_gt.cam, PerceiveConfig(n_tracks=40), None,
+                                    ctx=ctx, background=fox_gt.background))
+    job.on_progress = lambda p: seen.append(p.stage)
+    ref = job.run()
+    assert ref.tracks.shape[0] == 3 and seen and set(seen) == {"perceive"}
+    from animamimic_addon.errors import Cancelled
+
+    job2 = Job(lambda ctx: R.process(_small(fox_gt, 3), fox_gt.mesh, fox_gt.cam, PerceiveConfig(n_tracks=40), None,
+                                     ctx=ctx))
+    job2.cancel()
+    with pytest.raises(Cancelled):
+        job2.run()
