@@ -378,13 +378,27 @@ class AMM_OT_cancel(bpy.types.Operator):
 CLASSES = (AMM_OT_cancel,)
 
 
+@bpy.app.handlers.persistent
+def _stop_before_load(*_args):
+    """A file is about to be loaded: cancel and join the running job so it never writes into the new file."""
+    run = current_run()
+    if run is not None:
+        run.job.cancel()
+        run.job.join(30.0)
+        run.finished = True
+        _CURRENT["run"] = None
+
+
 def register():
-    pass
+    if _stop_before_load not in bpy.app.handlers.load_pre:
+        bpy.app.handlers.load_pre.append(_stop_before_load)
 
 
 def unregister():
     from ..animamimic_addon.job import stop_all
 
+    if _stop_before_load in bpy.app.handlers.load_pre:
+        bpy.app.handlers.load_pre.remove(_stop_before_load)
     cancel_current()
     stop_all(timeout=30.0)
     _CURRENT["run"] = None

@@ -143,6 +143,20 @@ def test_cancel_mid_run_leaves_no_thread_and_no_change(scene):
     assert R.current_run() is None and not bpy.ops.animamimic.cancel.poll()
 
 
+def test_loading_a_file_stops_the_running_job(scene, tmp_path):
+    R = S.ops("runner")
+    path = tmp_path / "other.blend"
+    bpy.ops.wm.save_as_mainfile(filepath=str(path), copy=True)
+    applied = []
+    run = R.Run(R.Plan("Long job", _slow_job, (100000, 0.002), apply=lambda c, r: applied.append(r))).start()
+    while run.job.progress.iteration < 2:
+        time.sleep(0.01)
+    bpy.ops.wm.open_mainfile(filepath=str(path))
+    assert run.job.done and run.job.cancelled and not _worker_threads()
+    assert R.current_run() is None and applied == []
+    S.ensure_registered()
+
+
 def test_modal_polls_progress_then_applies(scene):
     """Drive JobOperator.modal with fake TIMER events (headless Blender never sends them)."""
     R = S.ops("runner")
