@@ -135,6 +135,7 @@ class Asset:
     warnings: list
     source: str
     _scene: Optional[_Scene] = field(default=None, repr=False, compare=False)
+    morphs: list = field(default_factory=list)  # morph target (shape key) names found (not applied)
     # provenance of every mesh vertex: (node, mesh, primitive, vertex index in that primitive)
     vertex_source: Optional[np.ndarray] = field(default=None, repr=False, compare=False)
 
@@ -671,12 +672,11 @@ def sample_clip(asset: Asset, clip, fps: float, n_frames: Optional[int] = None, 
     return Motion(float(fps), R, T, names=list(asset.rig.names), name=c.name)
 
 
-def _joint_deltas(sc: _Scene, c: Optional[_Clip], t: np.ndarray):
+def _joint_globals(sc: _Scene, c: Optional[_Clip], t: np.ndarray):
+    """(T, J, 4, 4) rigid joint frames at times t (glTF space) and warnings."""
     needed = _ancestors_first(sc, sc.joint_nodes)
     W = _node_worlds(sc, c, t, needed)
-    J = len(sc.joint_nodes)
-    A = np.stack([W[n] for n in sc.joint_nodes], 1) @ sc.scale_inv  # (T, J, 4, 4), rigid if scale static
-    rest = sc.bind_rigid
+    A = np.stack([W[n] for n in sc.joint_nodes], 1) @ sc.scale_inv  # rigid while scale is static
     warn = []
     dev = np.abs(np.swapaxes(A[..., :3, :3], -1, -2) @ A[..., :3, :3] - np.eye(3)).max(axis=(0, 2, 3))
     bad = np.nonzero(dev > 1e-3)[0]
@@ -686,25 +686,53 @@ def _joint_deltas(sc: _Scene, c: Optional[_Clip], t: np.ndarray):
                     f"max deviation {dev.max():.3g}) cannot be represented and was dropped")
         A = A.copy()
         A[..., :3, :3] = polar_rotation(A[..., :3, :3])
+    return A, warn
+
+
+def _joint_deltas(sc: _Scene, c: Optional[_Clip], t: np.ndarray):
+    """Per-joint rest-local deltas R (T, J, 3, 3), t (T, J, 3) and warnings."""
+    A, warn = _joint_globals(sc, c, t)
+    rest = sc.bind_rigid
     D = np.empty_like(A)
-    for j in range(J):
+    for j in range(len(sc.joint_nodes)):
         p = int(sc.rig_parents[j])
         if p < 0:
             D[:, j] = rigid_inverse(rest[j]) @ A[:, j]
         else:
             rl = rigid_inverse(rest[p]) @ rest[j]
             D[:, j] = rigid_inverse(rl) @ (rigid_inverse(A[:, p]) @ A[:, j])
-    Rm = polar_rotation(D[..., :3, :3])
+    Rm = D[..., :3, :3]
+    if np.abs(np.swapaxes(Rm, -1, -2) @ Rm - np.eye(3)).max() > 1e-9:
+        Rm = polar_rotation(Rm)  # only round-off is left here: clean it
     return Rm.astype(np.float32), D[..., :3, 3].astype(np.float32), warn
 
 
-def clip_motion_amount(asset: Asset, clip, fps: float) -> float:
-    """Mean vertex displacement from the bind pose over the clip, as a fraction of the bbox diagonal."""
-    from ..kinematics import motion_vertices
+MOTION_AMOUNT_MAX_VERTICES = 2000
 
-    m = sample_clip(asset, clip, fps)
-    v = asset.mesh.vertices
-    posed = motion_vertices(asset.rig, m, v)
+
+def clip_motion_amount(asset: Asset, clip, fps: float, max_vertices: int = MOTION_AMOUNT_MAX_VERTICES) -> float:
+    """Mean vertex displacement from the bind pose over the clip, as a fraction of the bbox diagonal.
+
+    Evaluated in numpy on an evenly strided subset of at most ``max_vertices`` vertices.
+    """
+    if asset.rig is None or asset._scene is None:
+        raise InputError(asset.source, "has no rig (nothing skinned or animated), so no clip to measure")
+    sc = asset._scene
+    c = sc.clips[clip_index(asset, clip)]
+    n = int(math.floor(max(0.0, c.end - c.start) * float(fps) + 1e-6)) + 1
+    t = c.start + np.arange(n) / float(fps)
+    A, _ = _joint_globals(sc, c, t)
+    M = (_C4 @ A @ rigid_inverse(sc.bind_rigid) @ _C4.T)[..., :3, :].astype(np.float32)  # Blender world
+    V = asset.mesh.n_vertices
+    sel = np.arange(0, V, max(1, -(-V // max(1, max_vertices))))
+    v = asset.mesh.vertices[sel]
+    vh = np.concatenate([v, np.ones((len(v), 1), np.float32)], 1)
+    idx, w = asset.rig.skin_index[sel], asset.rig.skin_weight[sel]
+    posed = np.zeros((len(t), len(v), 3), np.float32)
+    for k in range(idx.shape[1]):
+        m = w[:, k] > 0
+        if m.any():
+            posed[:, m] += w[m, k, None] * np.einsum("tvab,vb->tva", M[:, idx[m, k]], vh[m], optimize=False)
     diag = max(asset.mesh.diagonal(), 1e-12)
     return float(np.linalg.norm(posed - v[None], axis=-1).mean() / diag)
 
@@ -1121,7 +1149,15 @@ def _build(r: _Reader) -> Asset:
     infos = [ClipInfo(c.name, float(c.end - c.start), len(c.channels)) for c in clips] if has_rig else []
     src = np.concatenate([np.column_stack([np.broadcast_to(np.array(o), (len(v), 3)), np.arange(len(v))])
                           for o, v in zip(acc.origin, acc.V)])[keep].astype(np.int64)
-    return Asset(mesh, rig, infos, r.warnings, r.path, sc, src)
+    morphs = []
+    for mi in sorted({int(nodes[n]["mesh"]) for n in mesh_nodes}):
+        me = meshes[mi]
+        nt = max((len(p.get("targets") or []) for p in me.get("primitives") or []), default=0)
+        tn = (me.get("extras") or {}).get("targetNames") or []
+        morphs += [str(tn[k]) if k < len(tn) else f"{me.get('name') or f'mesh{mi}'}.target{k}" for k in range(nt)]
+    if morphs:
+        r.warnings.append(f"{len(morphs)} morph target(s) ignored: the mesh is the base shape")
+    return Asset(mesh, rig, infos, r.warnings, r.path, sc, morphs, src)
 
 
 class _Prims:

@@ -143,6 +143,13 @@ def test_clip_motion_amount(assets_dir):
     idle = gltf.clip_motion_amount(horse, "AnimalArmature|Idle", 12)
     gallop = gltf.clip_motion_amount(horse, "AnimalArmature|Gallop", 12)
     assert 0 <= idle < 0.1 and gallop > idle
+    # equals the mean displacement of a full LBS with the sampled Motion (all vertices)
+    mo = gltf.sample_clip(horse, "AnimalArmature|Gallop", 12)
+    P = kinematics.motion_vertices(horse.rig, mo, horse.mesh.vertices)
+    full = np.linalg.norm(P - horse.mesh.vertices[None], axis=-1).mean() / horse.mesh.diagonal()
+    exact = gltf.clip_motion_amount(horse, "AnimalArmature|Gallop", 12, max_vertices=10 ** 9)
+    assert exact == pytest.approx(full, rel=1e-4)
+    assert gallop == pytest.approx(full, rel=0.05)
 
 
 def test_load_speed(assets_dir):
