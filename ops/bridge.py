@@ -382,6 +382,8 @@ def rig_to_armature(rig: records.Rig, mesh_obj, name: str = "AnimaMimicRig"):
     """
     _require_mesh(mesh_obj, "mesh")
     _rig_matrix_check(rig)
+    if bpy.context.object is not None and bpy.context.object.mode != "OBJECT":
+        bpy.ops.object.mode_set(mode="OBJECT")  # flush edit-mode changes before reading the mesh
     V = len(mesh_obj.data.vertices)
     if rig.skin_index.shape[0] != V:
         raise InputError("rig", f"weights cover {rig.skin_index.shape[0]} vertices, mesh {mesh_obj.name!r} "
@@ -405,8 +407,6 @@ def rig_to_armature(rig: records.Rig, mesh_obj, name: str = "AnimaMimicRig"):
     ctx = bpy.context
     prev_active = ctx.view_layer.objects.active
     try:
-        if ctx.object is not None and ctx.object.mode != "OBJECT":
-            bpy.ops.object.mode_set(mode="OBJECT")
         arm_data = bpy.data.armatures.new(name)
         arm_obj = bpy.data.objects.new(name, arm_data)
         _link_like(arm_obj, mesh_obj)
