@@ -306,6 +306,8 @@ class _Reader:
         if uri.startswith("data:"):
             head, _, payload = uri.partition(",")
             if ";base64" not in head:
+                if len(payload) > MAX_DATA_URI_BYTES:
+                    self.fail(f"{what}: data URI exceeds the {MAX_DATA_URI_BYTES >> 20} MiB limit")
                 return urllib.parse.unquote_to_bytes(payload)
             if len(payload) * 3 // 4 > MAX_DATA_URI_BYTES:
                 self.fail(f"{what}: data URI of {len(payload) * 3 // 4 >> 20} MiB exceeds the "
@@ -806,14 +808,43 @@ def _uv_transform(uv: np.ndarray, tt: Optional[dict]) -> np.ndarray:
     return uv @ M.T + off
 
 
+def image_size(data: bytes) -> Optional[tuple]:
+    """(width, height) from a PNG or JPEG header without decoding, else None."""
+    if data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) >= 24:
+        return struct.unpack(">II", data[16:24])
+    if data[:2] == b"\xff\xd8":
+        i = 2
+        while i + 9 < len(data):
+            if data[i] != 0xFF:
+                i += 1
+                continue
+            marker = data[i + 1]
+            if marker in (0xD8, 0x01) or 0xD0 <= marker <= 0xD7:
+                i += 2
+                continue
+            seg = struct.unpack(">H", data[i + 2:i + 4])[0]
+            if 0xC0 <= marker <= 0xCF and marker not in (0xC4, 0xC8, 0xCC):
+                h, w = struct.unpack(">HH", data[i + 5:i + 9])
+                return w, h
+            i += 2 + seg
+    return None
+
+
 def _decode_image(r: _Reader, src: int) -> Optional[np.ndarray]:
+    """Base-colour image -> (H, W, 3) float32 RGB in [0, 1] (sRGB as stored), or None + warning."""
     import cv2
 
-    try:
-        data = r.image_bytes(src)
-    except InputError:
-        raise
-    img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
+    data = r.image_bytes(src)
+    flag = cv2.IMREAD_UNCHANGED
+    wh = image_size(data)
+    if wh is not None and max(wh) > MAX_TEXTURE_SIDE:  # decode big images reduced (memory)
+        red = max(wh) / MAX_TEXTURE_SIDE
+        flag = (cv2.IMREAD_REDUCED_COLOR_2 if red <= 2 else cv2.IMREAD_REDUCED_COLOR_4 if red <= 4
+                else cv2.IMREAD_REDUCED_COLOR_8)
+        if max(wh) > 8 * 8 * MAX_TEXTURE_SIDE:
+            r.warnings.append(f"image {src}: {wh[0]}x{wh[1]} is too large to decode; texture ignored")
+            return None
+    img = cv2.imdecode(np.frombuffer(data, np.uint8), flag)
     if img is None:
         r.warnings.append(f"image {src}: could not decode ({len(data)} bytes); texture ignored")
         return None
@@ -826,11 +857,12 @@ def _decode_image(r: _Reader, src: int) -> Optional[np.ndarray]:
     else:
         img = img[..., :3][..., ::-1]
     h, w = img.shape[:2]
-    if max(h, w) > MAX_TEXTURE_SIDE:
-        s = MAX_TEXTURE_SIDE / max(h, w)
-        img = cv2.resize(img, (max(1, int(w * s)), max(1, int(h * s))), interpolation=cv2.INTER_AREA)
-        r.warnings.append(f"image {src}: {w}x{h} texture downscaled to at most {MAX_TEXTURE_SIDE} px")
-    return np.ascontiguousarray(np.clip(img, 0, 1))
+    if max(h, w) > MAX_TEXTURE_SIDE or (wh is not None and max(wh) > MAX_TEXTURE_SIDE):
+        s_ = MAX_TEXTURE_SIDE / max(h, w)
+        if s_ < 1:
+            img = cv2.resize(img, (max(1, int(w * s_)), max(1, int(h * s_))), interpolation=cv2.INTER_AREA)
+        r.warnings.append(f"image {src}: {wh or (w, h)} texture downscaled to at most {MAX_TEXTURE_SIDE} px")
+    return np.ascontiguousarray(np.clip(np.nan_to_num(img), 0, 1))
 
 
 def _weights_sets(r: _Reader, attrs: dict, n: int, where: str):
@@ -1029,12 +1061,12 @@ def _build(r: _Reader) -> Asset:
             uv = None
             if src is not None and f"TEXCOORD_{tc}" in attrs:
                 uv = r.accessor(attrs[f"TEXCOORD_{tc}"]).astype(np.float64)
-                uv = _uv_transform(uv, tt) if uv.shape == (nv, 2) else None
+                uv = np.nan_to_num(_uv_transform(uv, tt), nan=0.0, posinf=0.0, neginf=0.0) if uv.shape == (nv, 2) else None
             col = np.broadcast_to(factor[:3], (nv, 3)).copy()
             if "COLOR_0" in attrs:
                 c0 = r.accessor(attrs["COLOR_0"]).astype(np.float64)
                 if c0.shape[0] == nv and c0.shape[1] in (3, 4):
-                    col = col * c0[:, :3]
+                    col = col * np.clip(np.nan_to_num(c0[:, :3], nan=1.0), 0, None)
             sj = sw = None
             if n in skin_of:
                 si = skin_of[n]

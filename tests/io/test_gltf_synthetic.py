@@ -397,3 +397,17 @@ def test_motion_convention_records(tmp_path):
             assert np.allclose(G[k, j, :3, 3], pos, atol=1e-5)
     sub = Motion(10.0, mo.rotations[:1], mo.translations[:1])
     assert kinematics.motion_vertices(a.rig, sub, a.mesh.vertices).shape == (1, a.mesh.n_vertices, 3)
+
+
+def test_texture_limits_and_undecodable(tmp_path, monkeypatch):
+    img = np.zeros((16, 32, 3), np.uint8)
+    img[:, :16] = [255, 255, 255]
+    monkeypatch.setattr(gltf, "MAX_TEXTURE_SIDE", 8)
+    b = Builder()
+    _textured_doc(b, _png(img))
+    a = gltf.load_asset(b.write_glb(tmp_path / "big.glb"))
+    assert max(a.mesh.texture.shape[:2]) <= 8 + 2 and any("downscaled" in w for w in a.warnings)
+    b = Builder()
+    _textured_doc(b, b"\x89PNG not really")
+    a = gltf.load_asset(b.write_glb(tmp_path / "junk.glb"))
+    assert a.mesh.texture is None and a.mesh.uv is None and any("could not decode" in w for w in a.warnings)
