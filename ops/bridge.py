@@ -96,7 +96,9 @@ def _update():
 # ----------------------------------------------------------------------------- mesh
 
 def _principled(mat):
-    if mat is None or not mat.use_nodes or mat.node_tree is None:
+    if mat is None or mat.node_tree is None:
+        return None
+    if bpy.app.version < (5, 0, 0) and not mat.use_nodes:  # 5.0: always nodes, use_nodes deprecated
         return None
     for n in mat.node_tree.nodes:
         if n.type == "BSDF_PRINCIPLED":

@@ -85,14 +85,19 @@ def _two_cubes(scene):
     return obj, uvs
 
 
+def _use_nodes(mat):
+    if bpy.app.version < (5, 0, 0):  # 5.0: materials always use nodes (use_nodes is deprecated)
+        mat.use_nodes = True
+
+
 def test_mesh_from_object_world_uv_parts_and_colour(empty_scene):
     obj, uvs = _two_cubes(empty_scene)
     red = bpy.data.materials.new("red")
-    red.use_nodes = True
+    _use_nodes(red)
     bsdf = red.node_tree.nodes["Principled BSDF"]
     bsdf.inputs["Base Color"].default_value = (0.2, 0.05, 0.01, 1)
     tex = bpy.data.materials.new("tex")
-    tex.use_nodes = True
+    _use_nodes(tex)
     img = bpy.data.images.new("img", 2, 3)  # width 2, height 3; Blender stores the bottom row first
     px = np.zeros((3, 2, 4), np.float32)
     px[..., 3] = 1
