@@ -22,6 +22,7 @@ class Stage1Config:
     batch_frames: int = 16  # frames per optimisation batch (bounded memory)
     theta_hat_deg: float = 90.0  # joint rotation clip for L_reg
     weights: LossWeights = field(default_factory=LossWeights)
+    pre_iterations: int = 100  # cheap tracks-only iterations before the rendered ones (skipped without tracks)
     warmup: int = 10  # iterations of linear lr warm-up
     trans_lr_scale: float = 1.0  # translation lr = lr * this * bbox diagonal
     child_trans_scale: float = 0.0  # extra factor on non-root translations (0 = fixed bone lengths)

@@ -48,10 +48,10 @@ def rgb_loss(pred_rgb, ref_rgb, mask, reduction="mean"):
 
 
 def mask_loss(pred_alpha, ref_mask, reduction="mean"):
-    """Soft-IoU silhouette loss per frame, 1 - sum(a m) / sum(a + m - a m): (T,H,W), (T,H,W)."""
+    """Soft-IoU silhouette loss per frame, 1 - sum(min(a, m)) / sum(max(a, m)): zero iff a == m."""
     a, m = pred_alpha.flatten(1), ref_mask.to(pred_alpha.dtype).flatten(1)
-    inter = (a * m).sum(1)
-    union = (a + m - a * m).sum(1)
+    inter = torch.minimum(a, m).sum(1)
+    union = torch.maximum(a, m).sum(1)
     per = 1.0 - (inter + 1e-6) / (union + 1e-6)
     return _reduce(per, reduction)
 

@@ -60,7 +60,7 @@ def _check_inputs(mesh: Mesh, rig: Rig, reference: Reference):
 
 
 def evaluate(model: RigModel, params: JointParams, loss_fn: VertexLoss, parents, theta_hat: float,
-             w_reg: float, batches, n_frames: int, backward: bool, ctx=None):
+             w_reg: float, batches, n_frames: int, backward: bool, ctx=None, render_terms: bool = True):
     """Total loss and unweighted terms over all batches; accumulates gradients when ``backward``."""
     total, terms = 0.0, {}
     for s, e, c in batches:
@@ -70,7 +70,7 @@ def evaluate(model: RigModel, params: JointParams, loss_fn: VertexLoss, parents,
         with torch.set_grad_enabled(backward):
             R, t = params.rotations(sl), params.translations(sl)
             verts = model.vertices(R, t)
-            loss, bt = loss_fn(verts, torch.arange(s - c, e), context=c, n_total=n_frames)
+            loss, bt = loss_fn(verts, torch.arange(s - c, e), context=c, n_total=n_frames, render_terms=render_terms)
             if w_reg > 0:
                 reg = reg_from_rotations(R[c:], theta_hat, parents, reduction="sum") / n_frames
                 bt["reg"] = reg.detach()
@@ -111,57 +111,72 @@ def fit_motion(mesh: Mesh, rig: Rig, reference: Reference, cfg=None, ctx=None, i
         params = init_params(T, rig.n_joints, device)
 
     diag = max(mesh.diagonal(), 1e-9)
-    lr = float(s1.lr)
     root = torch.as_tensor(rig.parents < 0, device=device)
     child_scale = torch.where(root, 1.0, float(s1.child_trans_scale)).to(params.trans.dtype)[None, :, None]
-    groups = [{"params": [params.rot6d], "lr": lr, "base": lr},
-              {"params": [params.trans], "lr": lr * s1.trans_lr_scale * diag, "base": lr * s1.trans_lr_scale * diag}]
-    opt = torch.optim.Adam(groups, betas=(0.9, 0.99))
     batches = frame_batches(T, s1.batch_frames)
     theta_hat = math.radians(s1.theta_hat_deg)
     w_reg = float(s1.weights.reg)
-    n_it = max(0, int(s1.iterations))
-    curve, best = [], (math.inf, params.state(), -1, {})
-    lr_scale, rejects = 1.0, 0
-    it = 0
-    for it in range(n_it):
-        if s1.time_budget_s > 0 and time.perf_counter() - t_start > s1.time_budget_s:
-            warnings.append(f"stage 1 stopped at iteration {it}/{n_it}: time budget of {s1.time_budget_s:g} s spent")
-            break
-        f = lr_factor(it, n_it, s1.warmup, s1.lr_decay) * lr_scale
-        for g in opt.param_groups:
-            g["lr"] = g["base"] * f
-        opt.zero_grad(set_to_none=True)
-        total, terms = evaluate(model, params, loss_fn, rig.parents, theta_hat, w_reg, batches, T, True, ctx)
-        if params.trans.grad is not None:
-            params.trans.grad.mul_(child_scale)
-        ok = math.isfinite(total) and _grads_finite(params.parameters())
-        if not ok:
-            rejects += 1
-            lr_scale *= 0.5
-            warnings.append(f"stage 1 iteration {it}: non-finite loss or gradient, step rejected, lr halved")
-            opt.zero_grad(set_to_none=True)
-            params.load_state(best[1])  # back to the last good parameters
-            if rejects >= s1.max_rejects:
-                warnings.append(f"stage 1 stopped after {rejects} rejected steps")
+    n_main = max(0, int(s1.iterations))
+    # phase 1 (cheap, no rendering): tracks + smoothness + reg, only when the main loss renders
+    n_pre = max(0, int(s1.pre_iterations)) if (loss_fn.use_track and loss_fn.needs_render) else 0
+    n_all = n_pre + n_main
+    curve: list = []
+    state = {"rejects": 0, "lr_scale": 1.0, "stop": False}
+
+    def run_phase(n_it: int, offset: int, render_terms: bool):
+        lr = float(s1.lr)
+        tlr = lr * s1.trans_lr_scale * diag
+        opt = torch.optim.Adam([{"params": [params.rot6d], "base": lr}, {"params": [params.trans], "base": tlr}],
+                               lr=lr, betas=(0.9, 0.99))
+        best = (math.inf, params.state(), offset - 1, {})
+        for i in range(n_it):
+            it = offset + i
+            if s1.time_budget_s > 0 and time.perf_counter() - t_start > s1.time_budget_s:
+                warnings.append(f"stage 1 stopped at iteration {it}/{n_all}: time budget of "
+                                f"{s1.time_budget_s:g} s spent")
+                state["stop"] = True
                 break
-        else:
-            if total < best[0]:
-                best = (total, params.state(), it, terms)
-            opt.step()
-        curve.append(total if math.isfinite(total) else None)
-        if ctx is not None:
-            ctx.progress("stage1", it + 1, n_it, loss=total if math.isfinite(total) else None,
-                         losses={k: float(v) for k, v in terms.items()})
-    iterations = len(curve)
-    # the parameters after the last step have not been evaluated yet
-    final_total, final_terms = evaluate(model, params, loss_fn, rig.parents, theta_hat, w_reg, batches, T, False, ctx)
-    if not (math.isfinite(final_total) and final_total <= best[0]):
-        if math.isfinite(best[0]):
+            f = lr_factor(i, n_it, s1.warmup, s1.lr_decay) * state["lr_scale"]
+            for g in opt.param_groups:
+                g["lr"] = g["base"] * f
+            opt.zero_grad(set_to_none=True)
+            total, terms = evaluate(model, params, loss_fn, rig.parents, theta_hat, w_reg, batches, T, True, ctx,
+                                    render_terms)
+            if params.trans.grad is not None:
+                params.trans.grad.mul_(child_scale)
+            if math.isfinite(total) and _grads_finite(params.parameters()):
+                if total < best[0]:
+                    best = (total, params.state(), it, terms)
+                opt.step()
+            else:
+                state["rejects"] += 1
+                state["lr_scale"] *= 0.5
+                warnings.append(f"stage 1 iteration {it}: non-finite loss or gradient, step rejected, lr halved")
+                opt.zero_grad(set_to_none=True)
+                params.load_state(best[1])  # back to the last good parameters
+                if state["rejects"] >= s1.max_rejects:
+                    warnings.append(f"stage 1 stopped after {state['rejects']} rejected steps")
+                    state["stop"] = True
+                    break
+            curve.append(total if math.isfinite(total) else None)
+            if ctx is not None:
+                ctx.progress("stage1", it + 1, n_all, loss=total if math.isfinite(total) else None,
+                             message="tracks pre-fit" if not render_terms and n_pre else "",
+                             losses={k: float(v) for k, v in terms.items()})
+        # the parameters after the last step have not been evaluated yet
+        final = evaluate(model, params, loss_fn, rig.parents, theta_hat, w_reg, batches, T, False, ctx, render_terms)
+        if not (math.isfinite(final[0]) and final[0] <= best[0]) and math.isfinite(best[0]):
             params.load_state(best[1])
-            final_total, final_terms = best[0], best[3]
-    else:
-        best = (final_total, None, iterations, final_terms)
+            return best[0], best[3], best[2]
+        return final[0], final[1], offset + n_it
+
+    final_total, final_terms, best_it = math.nan, {}, -1
+    if n_pre:
+        final_total, final_terms, best_it = run_phase(n_pre, 0, False)
+    if not state["stop"] or not n_pre:
+        final_total, final_terms, best_it = run_phase(n_main, n_pre, True)
+    rejects = state["rejects"]
+    iterations = len(curve)
     motion = motion_from_params(params, reference.frames.fps or cfg.fps or 24.0, names=rig.names)
     seconds = time.perf_counter() - t_start
     report = {
@@ -174,7 +189,8 @@ def fit_motion(mesh: Mesh, rig: Rig, reference: Reference, cfg=None, ctx=None, i
         "loss": float(final_total),
         "final": {k: float(v) for k, v in final_terms.items()},
         "loss_curve": curve,
-        "best_iteration": int(best[2]),
+        "best_iteration": int(best_it),
+        "pre_iterations": n_pre,
         "rejected_steps": rejects,
         "warnings": warnings,
     }

@@ -120,10 +120,20 @@ def reference_from_vertices(mesh: Mesh, verts: np.ndarray, cam: Camera, n_tracks
     face, bary = sample_surface(mesh, n_tracks, seed)
     tri = verts[:, mesh.faces[face]]  # (T, N, 3, 3)
     pts = (bary[None, :, :, None] * tri).sum(2)
-    xy, _ = project_np(pts, cam)
+    xy, z = project_np(pts, cam)
     n = np.cross(tri[:, :, 1] - tri[:, :, 0], tri[:, :, 2] - tri[:, :, 0])
     view = pts - cam.position[None, None]
-    vis = ((n * view).sum(-1) < 0).astype(np.float32)  # front-facing (convex-ish shapes)
+    vis = ((n * view).sum(-1) < 0).astype(np.float32)  # front-facing
+    if render:  # and not occluded: the z-buffer at the track's pixel is (about) the point's depth
+        from ..render import rasterize
+
+        zb = rasterize(torch.as_tensor(verts), torch.as_tensor(mesh.faces), cam).depth.numpy()
+        col = np.clip(np.floor(xy[..., 0]).astype(int), 0, cam.width - 1)
+        row = np.clip(np.floor(xy[..., 1]).astype(int), 0, cam.height - 1)
+        inside = (xy[..., 0] >= 0) & (xy[..., 0] < cam.width) & (xy[..., 1] >= 0) & (xy[..., 1] < cam.height)
+        zt = zb[np.arange(len(verts))[:, None], row, col]
+        tol = 0.02 * float(np.linalg.norm(verts.max((0, 1)) - verts.min((0, 1))))
+        vis = vis * (inside & (np.abs(zt - z) < tol)).astype(np.float32)
     H, W = cam.height, cam.width
     images = np.zeros((T, H, W, 3), np.float32)
     masks = np.zeros((T, H, W), np.float32)
