@@ -28,13 +28,10 @@ def test_missing_weights_are_named_and_never_downloaded(tmp_path, plug, fname):
     p = plug(str(tmp_path))
     ok, why = p.available()
     assert not ok and fname in why and str(tmp_path) in why
-    ims = np.zeros((2, 32, 32, 3), np.float32)
     with pytest.raises(MissingWeights) as e:
-        if hasattr(p, "_load"):
-            p._load()
+        p._load()
     assert fname in str(e.value) and "\n" not in str(e.value)
     assert list(tmp_path.iterdir()) == []  # nothing was fetched or written
-    del ims
 
 
 def test_present_checkpoint_without_package_is_a_plain_input_error(tmp_path):

@@ -177,3 +177,19 @@ def test_progress_and_cancel_through_a_job(fox_gt):
     job2.cancel()
     with pytest.raises(Cancelled):
         job2.run()
+
+
+def test_frames_and_camera_are_brought_to_one_working_size(fox_gt):
+    import cv2
+
+    big = Frames(np.stack([cv2.resize(im, (288, 288), interpolation=cv2.INTER_LINEAR) for im in fox_gt.images[:3]]),
+                 24.0)
+    ref = R.process(big, fox_gt.mesh, fox_gt.cam, PerceiveConfig(n_tracks=60), None, background=fox_gt.background)
+    assert ref.masks.shape == (3, 144, 144) and ref.camera.width == 144 and not ref.warnings
+    assert E.mask_ious(ref.masks, fox_gt.alpha[:3]).min() > 0.88
+    small = R.process(_small(fox_gt, 3), fox_gt.mesh, fox_gt.cam, PerceiveConfig(n_tracks=60, max_size=100), None,
+                      background=fox_gt.background)
+    assert small.masks.shape == (3, 100, 100) and (small.camera.width, small.camera.height) == (100, 100)
+    assert np.isclose(small.camera.K[0, 0], fox_gt.cam.K[0, 0] * 100 / 144)
+    xy, _ = E.true_tracks(fox_gt, small.track_face, small.track_bary, cam=small.camera)
+    assert np.abs(small.tracks[0] - xy[0]).max() < 1e-3
