@@ -9,7 +9,7 @@ import bpy
 from . import state
 from .motion_post import make_loop, root_in_place, root_travel
 from .properties import config_from_props
-from .runner import JobOperator, Plan
+from .runner import JobOperator, Plan, format_losses
 
 
 class SubContext:
@@ -187,7 +187,9 @@ class AMM_OT_animate(JobOperator, bpy.types.Operator):
                 with open(report_path(out_dir, act.name), "w", encoding="utf-8") as f:
                     json.dump(json_safe(rep), f, indent=1)
                 s1 = r["report"].get("stage1", {})
-                parts.append(f"{act.name} ({r['motion'].n_frames} frames, loss {s1.get('loss', float('nan')):.4g})")
+                terms = format_losses(s1.get("final") or {})
+                parts.append(f"{act.name} ({r['motion'].n_frames} frames, loss {s1.get('loss', float('nan')):.4g}"
+                             + (f": {terms})" if terms else ")"))
                 plan.info.setdefault("warnings", []).extend(r["warnings"])
             return "Actions " + ", ".join(parts)
 

@@ -138,6 +138,7 @@ class AMM_Status(bpy.types.PropertyGroup):
     has_loss: BoolProperty(default=False)
     fraction: FloatProperty(default=0.0, min=0.0, max=1.0, subtype='FACTOR')
     message: StringProperty(default="")
+    terms: StringProperty(default="", description="Latest named loss terms")
 
 
 CLASSES = (AMM_LossWeights, AMM_Clip, AMM_Settings, AMM_ObjectState, AMM_Status)

@@ -159,6 +159,7 @@ def publish(context, label: str, prog, running: bool = True) -> None:
     st.loss = float(prog.loss) if prog.loss is not None else 0.0
     st.fraction = max(0.0, min(1.0, float(prog.fraction)))
     st.message = prog.message
+    st.terms = format_losses(prog.losses or {})
 
 
 def clear_status(context) -> None:
@@ -176,9 +177,12 @@ def _redraw(context) -> None:
             area.tag_redraw()
 
 
-def _format_losses(losses: dict) -> str:
-    return ", ".join(f"{k} {v:.4g}" for k, v in list(losses.items())[:6]
-                     if isinstance(v, (int, float)))
+def format_losses(losses: dict, n: int = 7) -> str:
+    """'rgb 0.012, mask 0.034, ...' for the first n finite named loss terms."""
+    import math
+
+    items = [(k, float(v)) for k, v in losses.items() if isinstance(v, (int, float)) and math.isfinite(float(v))]
+    return ", ".join(f"{k} {v:.3g}" for k, v in items[:n])
 
 
 # -- one run ---------------------------------------------------------------------------------------

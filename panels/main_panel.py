@@ -67,6 +67,8 @@ class VIEW3D_PT_animamimic(_Base, bpy.types.Panel):
             if st.has_loss:
                 line += f"  loss {st.loss:.4g}"
             box.label(text=line)
+            if st.terms:
+                box.label(text=st.terms)
             box.prop(st, "fraction", text="Progress", slider=True)
             op_cancel = box.row()
             op_cancel.enabled = run is not None

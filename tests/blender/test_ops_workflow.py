@@ -279,8 +279,10 @@ def test_animate_two_clips_two_actions_loop_in_place(scene, tmp_path):
     np.testing.assert_allclose(m.rotations[-1], m.rotations[0], atol=2e-3)
     out = Path(props.output_dir) / "Bar"
     rep = json.loads((out / "Bend_report.json").read_text())
-    assert rep["reports"]["stage1"]["iterations"] == 4 and len(rep["reports"]["stage1"]["loss_curve"]) == 4
-    assert "Animate: Actions Bend" in props.last_result
+    s1 = rep["reports"]["stage1"]
+    n_it = 4 + int(s1.get("pre_iterations", 0))  # the Iterations setting + stage 1's own track-only warm start
+    assert s1["iterations"] == n_it and len(s1["loss_curve"]) == n_it
+    assert "Animate: Actions Bend" in props.last_result and "mask" in props.last_result  # final loss terms
     assert S.ops("state").stage(bpy.context) == "animated"
     # undo takes the whole operator back: no Actions, no NLA tracks, the frame range as before
     bpy.ops.ed.undo()

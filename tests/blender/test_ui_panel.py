@@ -233,7 +233,7 @@ def test_running_job_shows_progress_and_cancel_and_disables_buttons(scene):
     def job(ctx):
         for i in range(100000):
             time.sleep(0.002)
-            ctx.progress("stage1", i + 1, 100000, loss=0.5, fraction=0.3)
+            ctx.progress("stage1", i + 1, 100000, loss=0.5, fraction=0.3, losses={"mask": 0.25, "track": 0.125})
 
     run = R.Run(R.Plan("Animate", job, ())).start()
     try:
@@ -248,6 +248,7 @@ def test_running_job_shows_progress_and_cancel_and_disables_buttons(scene):
         assert b["animamimic.cancel"] == (True, None)
         text = " | ".join(labels(log))
         assert "Animate: stage1" in text and "loss 0.5" in text and "iteration" in text
+        assert "mask 0.25, track 0.125" in text
         assert any(e.kind == "prop" and e.prop == "fraction" for e in log)
     finally:
         R.cancel_current()
