@@ -6,9 +6,8 @@ import math
 import bpy
 import numpy as np
 import pytest
-import torch
 
-from animamimic.animamimic_addon import kinematics, records
+from animamimic.animamimic_addon import records
 from animamimic.animamimic_addon.errors import InputError
 from animamimic.animamimic_addon.io import blender_math as bm
 from animamimic.ops import bridge

@@ -2,7 +2,6 @@
 from __future__ import annotations
 
 import numpy as np
-import pytest
 
 try:  # inside the Blender test package the engine is reached through the alias
     from animamimic.animamimic_addon.io import blender_math as bm

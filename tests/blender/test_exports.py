@@ -2,17 +2,15 @@
 Khronos validator on every glTF file."""
 from __future__ import annotations
 
-import struct
 import json
+import struct
 
 import bpy
 import numpy as np
-import pytest
 
 from animamimic.animamimic_addon import records
 from animamimic.animamimic_addon.io import gltf
 from animamimic.ops import bridge
-
 from animamimic_blender_testkit import cylinder, cylinder_rig, gltf_errors, lbs, random_motion
 
 
