@@ -1,31 +1,36 @@
 """Sparse differentiable rasteriser in plain torch (one code path for CPU and CUDA).
 
-Method ("contour-aware SoftRas"):
+Method (soft silhouette edges + hard visibility):
 
 * Faces are projected with the OpenCV pinhole camera.  Faces with a corner nearer than
-  ``cam.near`` or beyond ``cam.far``, non-finite or zero screen area, and (by default)
-  back faces are not drawn: no clipping, so no NaN/inf from points behind the camera.
-* Candidate (pixel, face) pairs are enumerated only inside each face's screen bbox
-  (``repeat_interleave`` over per-face counts, chunked to ``cfg.max_pairs``); nothing of
-  size pixels x faces is ever allocated.  All frames of the batch go through the same launches.
-* Coverage / visibility (no grad): a pixel centre is inside a face when its three
-  screen barycentrics are >= 0; a hard z-buffer keeps the nearest covering face
-  (``scatter_reduce(amin)`` on a packed (float32 depth bits, face) int64 key).
-* Soft silhouette (differentiable): SoftRas' ``D = sigmoid(+-d^2 / sigma)`` (+ inside,
-  - outside, d = distance to the triangle's edges) and ``alpha = 1 - prod(1 - D)``, but d
-  is measured only to *contour* edges: edges whose neighbour face is missing, not drawn
-  or facing the other way.  Interior edges of the surface therefore leave no seams
-  (alpha is exactly 1 inside), and only faces with a contour edge need soft pairs (in their
-  bbox grown by ``sqrt(sigma ln(1/eps))`` px); pixels covered by a face farther than that
-  from its contour are "solid" (alpha 1, no pairs needed).  Occluded contours do not
-  soften the surface in front because that surface's coverage is solid.
+  ``cam.near`` or beyond ``cam.far``, with zero screen area, and (``cfg.cull_backfaces``,
+  default) back faces are not drawn: no clipping, so no NaN/inf from points behind the camera.
+* Coverage / visibility (no grad): a vectorised scanline pass.  Per (face, pixel row) the
+  triangle's span at the row centre is found from its edges and only the pixel centres
+  inside it are enumerated (``repeat_interleave`` over per-face counts, chunked to
+  ``cfg.max_pairs``); a hard z-buffer keeps the nearest face per pixel with
+  ``scatter_reduce(amin)`` on a packed (float32 depth bits << 32 | face) int64 key.  All
+  frames of the batch go through the same launches; nothing of size pixels x faces exists.
+* Soft silhouette (differentiable): ``alpha = sigmoid(+-d^2 / sigma)`` where d is the
+  screen distance from the pixel centre to the nearest *visible silhouette edge* and the
+  sign is + on covered pixels, - elsewhere (SoftRas' edge function, but measured to the
+  silhouette rather than to every triangle, so the interior is exactly 1 and there are no
+  seams along interior edges).  Silhouette edges are contour edges (neighbour face missing,
+  not drawn, or facing the other way) enumerated with their bbox grown by
+  ``r = sqrt(sigma ln(1/eps))`` px; an edge counts at a covered pixel only if the probe
+  point ``r + 0.5`` px outside the edge is background, so contours in front of other
+  surfaces (an arm over the body) do not soften the surface behind them.  The 0.5
+  iso-line is exactly the hard silhouette, and alpha is continuous in the vertices; when
+  the edge crosses a pixel centre both sides give 0.5.  Gradients reach vertices on the
+  silhouette through d.
 * RGB and depth (differentiable): per pixel, the z-buffer face (or, in the soft band just
-  outside the silhouette, the face with the nearest contour edge) is interpolated with
-  perspective-correct barycentrics (clamped to the triangle outside it): colour
-  (per-corner, per-vertex or bilinear UV texture), Lambert shading with face normals under
-  a headlight + ambient, composited over the background with the soft alpha, so RGB gets
-  real silhouette-edge gradients.  Visibility between overlapping surfaces is hard (no
-  depth softmax): occlusion boundaries inside the silhouette carry no position gradient.
+  outside the silhouette, the face of the nearest silhouette edge) is interpolated with
+  perspective-correct barycentrics (screen barycentrics clamped to the triangle outside it):
+  colour (per-corner, per-vertex or bilinear UV texture), Lambert shading with face normals
+  under a headlight + ambient (two-sided |n.l|), composited over the background with the
+  soft alpha, so RGB gets the silhouette-edge gradients too.  Visibility between
+  overlapping surfaces is hard (no depth softmax): occlusion boundaries inside the
+  silhouette carry no position gradient.
 * ``depth`` is the camera z of that face at the pixel (NOT alpha-weighted), 0 where no face
   is within the soft radius; multiply by ``alpha`` for an alpha-weighted depth.
 """
@@ -186,7 +191,7 @@ def _enumerate(itab: torch.Tensor, a: int, b: int, n_pairs: int, W: int):
 
 
 class _Setup:
-    """No-grad per-face screen data for one batch."""
+    """Per-batch screen data: differentiable projected vertices / face corners and no-grad per-face tables."""
 
     def __init__(self, verts, faces, cam, cfg: RenderConfig, soft: bool):
         B, V, _ = verts.shape
@@ -194,66 +199,73 @@ class _Setup:
         dt, dev = verts.dtype, verts.device
         K, R, t, near, far, W, H = _cams(cam, B, dt, dev)
         self.B, self.V, self.F, self.W, self.H = B, V, F, W, H
-        self.K, self.near = K, near
+        self.faces = faces
         self.r = soft_radius(cfg) if soft else 0.0
         self.cam_pts = torch.einsum("bij,bvj->bvi", R, verts) + t[:, None]  # (B,V,3), differentiable
-        zc = torch.maximum(self.cam_pts[..., 2], 0.5 * near[:, None])
-        self.zc = zc
-        X = self.cam_pts[..., 0] / zc
-        Y = self.cam_pts[..., 1] / zc
+        zc = torch.maximum(self.cam_pts[..., 2], 0.5 * near[:, None])  # only undrawn faces are clamped
+        self.iz = 1.0 / zc  # (B,V)
+        X = self.cam_pts[..., 0] * self.iz
+        Y = self.cam_pts[..., 1] * self.iz
         sx = K[:, None, 0, 0] * X + K[:, None, 0, 1] * Y + K[:, None, 0, 2]
         sy = K[:, None, 1, 1] * Y + K[:, None, 1, 2]
         self.scr = torch.stack([sx, sy], -1)  # (B,V,2) differentiable
+        self.vid = (faces[None] + torch.arange(B, device=dev)[:, None, None] * V).reshape(-1)  # (B*F*3,)
+        self.corners = self.scr.reshape(-1, 2).index_select(0, self.vid).reshape(B * F, 6)  # differentiable
         with torch.no_grad():
-            P = self.scr.detach()[:, faces]  # (B,F,3,2)
-            Zr = self.cam_pts.detach()[..., 2][:, faces]  # (B,F,3) raw z
-            Zc = zc.detach()[:, faces]
+            P = self.corners.detach().reshape(B, F, 3, 2)
+            Zr = self.cam_pts.detach()[..., 2].reshape(-1).index_select(0, self.vid).reshape(B, F, 3)
+            izc = self.iz.detach().reshape(-1).index_select(0, self.vid).reshape(B, F, 3)
             x, y = P[..., 0], P[..., 1]
             x0, x1, x2 = x.unbind(-1)
             y0, y1, y2 = y.unbind(-1)
             area = (x1 - x0) * (y2 - y0) - (y1 - y0) * (x2 - x0)
             valid = ((Zr > near[:, None, None]).all(-1) & (Zr < far[:, None, None]).all(-1)
-                     & torch.isfinite(P).all(-1).all(-1) & (area.abs() > 1e-10))
+                     & torch.isfinite(area) & (area.abs() > 1e-10))
             front = area < 0  # counter-clockwise in Blender's view = clockwise with y down
             drawn = valid & front if cfg.cull_backfaces else valid
+            lim = float(max(W, H) + 2)
+            xmin = x.amin(-1).clamp(-2, lim)
+            xmax = x.amax(-1).clamp(-2, lim)
+            ymin = y.amin(-1).clamp(-2, lim)
+            ymax = y.amax(-1).clamp(-2, lim)
+            i0 = torch.ceil(xmin - 0.5).long().clamp(0, W)
+            i1 = torch.floor(xmax - 0.5).long().clamp(-1, W - 1)
+            j0 = torch.ceil(ymin - 0.5).long().clamp(0, H)
+            j1 = torch.floor(ymax - 0.5).long().clamp(-1, H - 1)
+            ok = drawn & (i1 >= i0)
+            self.j0 = j0
+            self.ny = (j1 - j0 + 1).clamp_min(0) * ok
+            # 1/z plane iz(p) = a px + b py + c of each face (perspective-correct depth at pixel centres)
+            inv_a = 1.0 / torch.where(area.abs() > 1e-10, area, torch.ones_like(area))
+            ys1, ys2 = y.roll(-1, -1), y.roll(-2, -1)
+            xs1, xs2 = x.roll(-1, -1), x.roll(-2, -1)
+            self.plane = torch.stack([((ys1 - ys2) * izc).sum(-1) * inv_a, ((xs2 - xs1) * izc).sum(-1) * inv_a,
+                                      ((xs1 * ys2 - xs2 * ys1) * izc).sum(-1) * inv_a], -1)  # (B,F,3)
+            self.P = P
             # contour edges: neighbour missing, not drawn or facing the other way
             if soft and F > 0 and self.r > 0:
                 adj, flip = face_adjacency(faces)
                 nb = adj.clamp_min(0)
                 nb_drawn = drawn[:, nb] & (adj >= 0)
                 same = (front[:, nb] ^ flip) == front[..., None]
-                contour = drawn[..., None] & ~(nb_drawn & same)
+                self.contour = drawn[..., None] & ~(nb_drawn & same)
             else:
-                contour = torch.zeros(B, F, 3, dtype=torch.bool, device=dev)
-            has_c = contour.any(-1)
-            grow = 0.0
-            lim = float(max(W, H) + 2)
-            xmin = (x.min(-1).values - grow).clamp(-2, lim)
-            xmax = (x.max(-1).values + grow).clamp(-2, lim)
-            ymin = (y.min(-1).values - grow).clamp(-2, lim)
-            ymax = (y.max(-1).values + grow).clamp(-2, lim)
-            i0 = torch.ceil(xmin - 0.5).long().clamp(0, W)
-            i1 = torch.floor(xmax - 0.5).long().clamp(-1, W - 1)
-            j0 = torch.ceil(ymin - 0.5).long().clamp(0, H)
-            j1 = torch.floor(ymax - 0.5).long().clamp(-1, H - 1)
-            nx = (i1 - i0 + 1).clamp_min(0) * drawn
-            ny = (j1 - j0 + 1).clamp_min(0) * drawn
-            # barycentric planes b_k(p) = A_k px + B_k py + C_k, and 1/z plane
-            inv_a = 1.0 / torch.where(area.abs() > 1e-10, area, torch.ones_like(area))
-            xs1, xs2 = x.roll(-1, -1), x.roll(-2, -1)
-            ys1, ys2 = y.roll(-1, -1), y.roll(-2, -1)
-            A = (ys1 - ys2) * inv_a[..., None]
-            Bc = (xs2 - xs1) * inv_a[..., None]
-            C = (xs1 * ys2 - xs2 * ys1) * inv_a[..., None]
-            iz = 1.0 / Zc
-            plane = torch.stack([(A * iz).sum(-1), (Bc * iz).sum(-1), (C * iz).sum(-1)], -1)  # (B,F,3) 1/z plane
-            self.P, self.plane, self.contour, self.has_c, self.drawn = P, plane, contour, has_c, drawn
-            bidx = torch.arange(B, device=dev)[:, None].expand(B, F)
-            self.i0, self.j0, self.nx, self.ny, self.bidx = i0, j0, nx, ny, bidx
+                self.contour = torch.zeros(B, F, 3, dtype=torch.bool, device=dev)
+
+    def face_shade(self, lights, cfg: RenderConfig):
+        """(B*F,) Lambert shade of each face: ambient + sum_i I_i |n . d_i| (two-sided, camera space)."""
+        pc = self.cam_pts.reshape(-1, 3).index_select(0, self.vid).reshape(-1, 3, 3)
+        n = torch.cross(pc[:, 1] - pc[:, 0], pc[:, 2] - pc[:, 0], dim=-1)
+        n = n * torch.rsqrt((n * n).sum(-1, keepdim=True) + 1e-30)
+        amb, dirs = _lights(lights, cfg, n.dtype, n.device)
+        shade = torch.full(n.shape[:1], amb, dtype=n.dtype, device=n.device)
+        for d, inten in dirs:
+            shade = shade + inten * (n @ d).abs()
+        return shade
 
 
 def _coverage(S: _Setup, cfg: RenderConfig, need_z: bool):
-    """No-grad scanline pass over drawn faces: (B*H*W,) packed z-buffer key (or None) and hard coverage.
+    """No-grad scanline pass over drawn faces: (B*H*W,) packed z-buffer key (-1 = empty; or None) and coverage.
 
     Per (face, pixel row) the triangle's span at the row centre is intersected with its three
     edges, then only the pixel centres inside the span are enumerated (inclusive, +-1e-5 px,
@@ -262,10 +274,10 @@ def _coverage(S: _Setup, cfg: RenderConfig, need_z: bool):
     B, F, W, H = S.B, S.F, S.W, S.H
     dev = S.P.device
     n_pix = B * H * W
-    zbuf = torch.full((n_pix,), _SENT, dtype=torch.long, device=dev) if need_z else None
+    zbuf = torch.full((n_pix,), -1, dtype=torch.long, device=dev) if need_z else None
     covered = torch.zeros(n_pix, dtype=torch.bool, device=dev)
     with torch.no_grad():
-        ny_all = (S.ny * (S.nx > 0)).reshape(-1)
+        ny_all = S.ny.reshape(-1)
         ids = (ny_all > 0).nonzero().squeeze(1)  # global bf
         if ids.numel() == 0:
             return zbuf, covered
@@ -274,7 +286,7 @@ def _coverage(S: _Setup, cfg: RenderConfig, need_z: bool):
         pf = torch.repeat_interleave(torch.arange(ids.numel(), device=dev), ny, output_size=nrow)
         excl = torch.cumsum(ny, 0) - ny
         row = S.j0.reshape(-1)[ids][pf] + torch.arange(nrow, device=dev) - excl[pf]
-        P = S.P.reshape(-1, 6)[ids][pf]  # (R, 6) float
+        P = S.P.reshape(-1, 6).index_select(0, ids[pf])  # (R, 6) float
         yc = row.to(P.dtype) + 0.5
         xl = torch.full_like(yc, float("inf"))
         xr = torch.full_like(yc, -float("inf"))
@@ -291,21 +303,26 @@ def _coverage(S: _Setup, cfg: RenderConfig, need_z: bool):
         c0 = torch.ceil(xl.clamp(-2, lim) - 0.5 - 1e-5).long().clamp(0, W)
         c1 = torch.floor(xr.clamp(-2, lim) - 0.5 + 1e-5).long().clamp(-1, W - 1)
         nx = ((c1 - c0 + 1).clamp_min(0)) * good
-        # batch-stacked row index for the pixel id
         bf_row = ids[pf]
-        brow = row + torch.div(bf_row, F, rounding_mode="floor") * H
-        cnt_ex = torch.cumsum(nx, 0) - nx
-        itab = torch.stack([cnt_ex, nx, torch.ones_like(nx), c0, brow], 1)
-        ztab = S.plane.reshape(-1, 3)[bf_row] if need_z else None
+        brow = row + torch.div(bf_row, F, rounding_mode="floor") * H  # batch-stacked row
+        excl = torch.cumsum(nx, 0) - nx
+        itab = torch.stack([brow * W + c0 - excl, c0 - excl, bf_row], 1)  # pixel = k + [0], column = k + [1]
+        if need_z:
+            pl = S.plane.reshape(-1, 3).index_select(0, bf_row)
+            ztab = torch.stack([pl[:, 0], pl[:, 1] * yc + pl[:, 2]], 1)  # iz = a * (col + 0.5) + zrow
         for a, b, n in _chunks(nx, cfg.max_pairs):
-            pr, px, py = _enumerate(itab, a, b, n, W)
-            pix = py * W + px
+            pr = torch.repeat_interleave(torch.arange(a, b, device=dev), nx[a:b], output_size=n)
+            k = torch.arange(n, device=dev) + int(excl[a]) if a else torch.arange(n, device=dev)
+            t = itab.index_select(0, pr)
+            pix = k + t[:, 0]
             if need_z:
-                zt = ztab[pr]
-                izv = zt[:, 0] * (px.to(zt.dtype) + 0.5) + zt[:, 1] * yc[pr] + zt[:, 2]
-                zkey = (_bits(1.0 / izv.clamp_min(1e-30)) << 32) | bf_row[pr]
-                zbuf.scatter_reduce_(0, pix, zkey, "amin")
-            covered.index_fill_(0, pix, True)
+                zt = ztab.index_select(0, pr)
+                izv = zt[:, 0] * ((k + t[:, 1]).to(zt.dtype) + 0.5) + zt[:, 1]
+                zbuf.scatter_reduce_(0, pix, (_bits(izv) << 32) | t[:, 2], "amax")
+            else:
+                covered.index_fill_(0, pix, True)
+    if need_z:
+        covered = zbuf >= 0
     return zbuf, covered
 
 
@@ -380,7 +397,7 @@ def _silhouette_edges(S: _Setup, covered: torch.Tensor, cfg: RenderConfig):
     return win, e_bf, e_k
 
 
-def _soft_alpha(S: _Setup, faces, covered, win, e_bf, e_k, cfg: RenderConfig):
+def _soft_alpha(S: _Setup, covered, win, e_bf, e_k, cfg: RenderConfig):
     """Differentiable alpha (B*H*W,): sigmoid(+-d^2/sigma) to the nearest visible silhouette edge, else hard coverage."""
     dt = S.scr.dtype
     alpha = covered.to(dt)
@@ -388,41 +405,31 @@ def _soft_alpha(S: _Setup, faces, covered, win, e_bf, e_k, cfg: RenderConfig):
     if pix.numel() == 0:
         return alpha
     e = win[pix]
-    bf, k = e_bf[e], e_k[e]
-    b = torch.div(bf, S.F, rounding_mode="floor")
-    fv = faces[bf - b * S.F]
-    va = fv.gather(1, k[:, None]).squeeze(1) + b * S.V
-    vb = fv.gather(1, ((k + 1) % 3)[:, None]).squeeze(1) + b * S.V
-    scr = S.scr.reshape(-1, 2)
-    pa, pb = scr[va], scr[vb]
+    k = e_k[e]
+    k1 = (k + 1) % 3
+    g = S.corners.index_select(0, e_bf[e])  # (N,6) differentiable
+    ab = torch.gather(g, 1, torch.stack([2 * k, 2 * k + 1, 2 * k1, 2 * k1 + 1], 1))
     fx = (pix % S.W).to(dt) + 0.5
     fy = (torch.div(pix, S.W, rounding_mode="floor") % S.H).to(dt) + 0.5
-    d2, _, _ = _seg_d2(pa[:, 0], pa[:, 1], pb[:, 0], pb[:, 1], fx, fy)
+    d2, _, _ = _seg_d2(ab[:, 0], ab[:, 1], ab[:, 2], ab[:, 3], fx, fy)
     s = torch.where(covered[pix], d2, -d2) / cfg.sigma
-    return alpha.index_copy(0, pix, torch.sigmoid(s))
+    return alpha.index_copy_(0, pix, torch.sigmoid(s))
 
 
-def _edge_faces(win, e_bf):
-    """(B*H*W,) global face (bf) of each pixel's winning silhouette edge, -1 where none."""
-    out = torch.full_like(win, -1)
-    m = win >= 0
-    out[m] = e_bf[win[m]]
-    return out
-
-
-def _colour_table(color, B, V, F, faces, dt, dev):
-    """Normalise a colour argument to ('corner', (F,3,3)) / ('bcorner', (B*F,3,3)) / ('vertex', (B*V,3))."""
+def _colour_table(color, S: _Setup, dt, dev):
+    """Per-face corner colours (B*F, 9) from (F,3,3), (B,F,3,3), (B,V,3) or (V,3) input, or None."""
     if color is None:
         return None
+    B, V, F = S.B, S.V, S.F
     c = torch.as_tensor(color, dtype=dt, device=dev)
     if c.dim() == 3 and tuple(c.shape) == (F, 3, 3):
-        return ("corner", c)
+        return c.reshape(1, F, 9).expand(B, F, 9).reshape(B * F, 9)
     if c.dim() == 4 and tuple(c.shape) == (B, F, 3, 3):
-        return ("bcorner", c.reshape(B * F, 3, 3))
+        return c.reshape(B * F, 9)
     if c.dim() == 3 and tuple(c.shape) == (B, V, 3):
-        return ("vertex", c.reshape(B * V, 3))
+        return c.reshape(B * V, 3).index_select(0, S.vid).reshape(B * F, 9)
     if c.dim() == 2 and tuple(c.shape) == (V, 3):
-        return ("vertex", c.expand(B, V, 3).reshape(B * V, 3))
+        return c.expand(B, V, 3).reshape(B * V, 3).index_select(0, S.vid).reshape(B * F, 9)
     raise InputError("color", f"expected (F,3,3), (B,F,3,3), (B,V,3) or (V,3), got {tuple(c.shape)}")
 
 
@@ -473,90 +480,87 @@ def _render(verts, faces, cam, color, uv, texture, outputs, cfg, background, lig
     unknown = set(outputs) - {"alpha", "rgb", "depth", "face_id", "mask", "bary"}
     if unknown:
         raise InputError("outputs", f"unknown output(s) {sorted(unknown)}")
+    if texture is not None and uv is None:
+        raise InputError("uv", "a texture needs per-corner uv (F,3,2)")
     S = _Setup(verts, faces, cam, cfg, soft)
     W, H = S.W, S.H
+    n_pix = B * H * W
     need_sel = any(o in outputs for o in ("rgb", "depth", "face_id", "bary"))
     zbuf, covered = _coverage(S, cfg, need_sel)
-    keep_graph = verts.sum() * 0.0 if verts.requires_grad else None  # keeps backward valid on empty images
     out = {}
-    n_pix = B * H * W
     if soft:
         win, e_bf, e_k = _silhouette_edges(S, covered, cfg)
-        alpha = _soft_alpha(S, faces, covered, win, e_bf, e_k, cfg)
+        alpha = _soft_alpha(S, covered, win, e_bf, e_k, cfg)
     else:
         win = None
         alpha = covered.to(dt)
-    if keep_graph is not None:
-        alpha = alpha + keep_graph
     if "mask" in outputs:
         out["mask"] = covered.reshape(B, H, W)
     if "alpha" in outputs:
         out["alpha"] = alpha.reshape(B, H, W)
-    if not need_sel:
-        return out
-    sel = torch.where(covered, zbuf & _LOW32, torch.full_like(zbuf, -1))
-    if win is not None:
-        sel = torch.where(covered, sel, _edge_faces(win, e_bf))
-    pa = (sel >= 0).nonzero().squeeze(1)
-    bf = sel[pa]
-    b = torch.div(bf, F, rounding_mode="floor") if F else bf
-    fl = bf - b * F
-    if "face_id" in outputs:
-        fid = torch.full((n_pix,), -1, dtype=torch.long, device=dev)
-        fid[pa] = fl
-        out["face_id"] = fid.reshape(B, H, W)
-    vid = faces[fl] + b[:, None] * V  # (A,3)
-    cor = S.scr.reshape(-1, 2)[vid]  # (A,3,2)
-    zc = S.zc.reshape(-1)[vid]  # (A,3)
-    px = (pa % W).to(dt) + 0.5
-    py = (torch.div(pa, W, rounding_mode="floor") % H).to(dt) + 0.5
-    bary, depth = _persp_bary(cor, zc, px, py)
-    if "bary" in outputs:
-        bimg = torch.zeros(n_pix, 3, dtype=dt, device=dev).index_copy(0, pa, bary)
-        out["bary"] = bimg.reshape(B, H, W, 3)
-    if "depth" in outputs:
-        dimg = torch.zeros(n_pix, dtype=dt, device=dev).index_copy(0, pa, depth)
-        if keep_graph is not None:
-            dimg = dimg + keep_graph
-        out["depth"] = dimg.reshape(B, H, W)
-    if "rgb" in outputs:
-        albedo = torch.ones(pa.numel(), 3, dtype=dt, device=dev)
-        ct = _colour_table(color, B, V, F, faces, dt, dev)
-        if ct is not None:
-            kind, tab = ct
-            cc = tab[fl] if kind == "corner" else tab[bf] if kind == "bcorner" else tab[vid]
-            albedo = (bary[..., None] * cc).sum(1)
-        if texture is not None:
-            if uv is None:
-                raise InputError("uv", "a texture needs per-corner uv (F,3,2)")
-            albedo = albedo * _sample_texture(texture, uv, fl, bary, dt, dev)
-        pc = S.cam_pts.reshape(-1, 3)[vid]  # (A,3,3)
-        n = torch.cross(pc[:, 1] - pc[:, 0], pc[:, 2] - pc[:, 0], dim=-1)
-        n = n / torch.sqrt((n * n).sum(-1, keepdim=True) + 1e-30)
-        amb, dirs = _lights(lights, cfg, dt, dev)
-        shade = torch.full((pa.numel(),), amb, dtype=dt, device=dev)
-        for d, inten in dirs:
-            shade = shade + inten * (n @ d).abs()
-        fg = torch.zeros(n_pix, 3, dtype=dt, device=dev).index_copy(0, pa, albedo * shade[:, None])
-        bg = _background(background, B, H, W, dt, dev).reshape(n_pix, 3)
-        a = alpha[:, None]
-        out["rgb"] = (a * fg + (1 - a) * bg).reshape(B, H, W, 3)
+    if need_sel:
+        pc = covered.nonzero().squeeze(1)
+        pa, bf = pc, zbuf.index_select(0, pc) & _LOW32  # amax of (1/z bits, face): the nearest face
+        if win is not None:  # soft band just outside the silhouette: the face of the nearest silhouette edge
+            ps = ((win >= 0) & ~covered).nonzero().squeeze(1)
+            pa, bf = torch.cat([pa, ps]), torch.cat([bf, e_bf.index_select(0, win.index_select(0, ps))])
+        b = torch.div(bf, F, rounding_mode="floor") if F else bf
+        fl = bf - b * F
+        if "face_id" in outputs:
+            fid = torch.full((n_pix,), -1, dtype=torch.long, device=dev).index_copy_(0, pa, fl)
+            out["face_id"] = fid.reshape(B, H, W)
+        parts = [S.corners, S.iz.reshape(-1).index_select(0, S.vid).reshape(B * F, 3)]
+        want_rgb = "rgb" in outputs
+        ctab = _colour_table(color, S, dt, dev) if want_rgb else None
+        if want_rgb:
+            parts.append(S.face_shade(lights, cfg)[:, None])
+            if ctab is not None:
+                parts.append(ctab)
+        g = torch.cat(parts, 1).index_select(0, bf).t().contiguous().unbind(0)  # K x (A,): one gather, SoA rows
+        px = (pa % W).to(dt) + 0.5
+        py = (torch.div(pa, W, rounding_mode="floor") % H).to(dt) + 0.5
+        bary, depth = _persp_bary(g[0:6], g[6:9], px, py)
+        if "bary" in outputs:
+            bimg = torch.zeros(n_pix, 3, dtype=dt, device=dev).index_copy_(0, pa, torch.stack(bary, 1))
+            out["bary"] = bimg.reshape(B, H, W, 3)
+        if "depth" in outputs:
+            out["depth"] = torch.zeros(n_pix, dtype=dt, device=dev).index_copy_(0, pa, depth).reshape(B, H, W)
+        if want_rgb:
+            shade = g[9]
+            if ctab is not None:
+                c = g[10:19]
+                albedo = torch.stack([bary[0] * c[i] + bary[1] * c[3 + i] + bary[2] * c[6 + i] for i in range(3)], 1)
+            else:
+                albedo = torch.ones(pa.numel(), 3, dtype=dt, device=dev)
+            if texture is not None:
+                albedo = albedo * _sample_texture(texture, uv, fl, bary, dt, dev)
+            fg = albedo * shade[:, None]
+            bg = _background(background, B, H, W, dt, dev).reshape(n_pix, 3)
+            a = alpha.index_select(0, pa)[:, None]
+            bga = bg.index_select(0, pa)
+            img = bg.clone()  # contiguous (bg may be an expanded constant)
+            out["rgb"] = img.index_copy_(0, pa, bga + a * (fg - bga)).reshape(B, H, W, 3)
+    if verts.requires_grad and torch.is_grad_enabled():  # keep backward valid when nothing is visible
+        zero = verts.sum() * 0.0
+        for k in ("alpha", "rgb", "depth"):
+            if k in out and not out[k].requires_grad:
+                out[k] = out[k] + zero
     return out
 
 
-def _persp_bary(cor, zc, px, py):
-    """Perspective-correct barycentrics (A,3) (screen ones clamped to the triangle) and depth (A,) of pixel centres."""
-    x, y = cor[..., 0], cor[..., 1]
-    x1, x2 = x.roll(-1, -1), x.roll(-2, -1)
-    y1, y2 = y.roll(-1, -1), y.roll(-2, -1)
-    e = (x1 - px[:, None]) * (y2 - py[:, None]) - (y1 - py[:, None]) * (x2 - px[:, None])
-    area = e.sum(-1, keepdim=True)
-    area = torch.where(area.abs() > 1e-12, area, torch.full_like(area, 1e-12))
-    bs = (e / area).clamp_min(0)
-    bs = bs / bs.sum(-1, keepdim=True).clamp_min(1e-12)
-    w = bs / zc
-    s = w.sum(-1, keepdim=True)
-    return w / s, 1.0 / s.squeeze(-1)
+def _persp_bary(cor, iz, px, py):
+    """Perspective-correct barycentrics (3 x (A,)), screen ones clamped to the triangle, and depth (A,) at pixel centres."""
+    dx0, dy0 = cor[0] - px, cor[1] - py
+    dx1, dy1 = cor[2] - px, cor[3] - py
+    dx2, dy2 = cor[4] - px, cor[5] - py
+    e0 = dx1 * dy2 - dy1 * dx2
+    e1 = dx2 * dy0 - dy2 * dx0
+    e2 = dx0 * dy1 - dy0 * dx1
+    sgn = torch.where((e0 + e1 + e2).detach() < 0, -1.0, 1.0).to(e0.dtype)
+    e0, e1, e2 = (e0 * sgn).clamp_min(0), (e1 * sgn).clamp_min(0), (e2 * sgn).clamp_min(0)
+    w0, w1, w2 = e0 * iz[0], e1 * iz[1], e2 * iz[2]
+    inv = 1.0 / (w0 + w1 + w2).clamp_min(1e-30)
+    return (w0 * inv, w1 * inv, w2 * inv), (e0 + e1 + e2) * inv
 
 
 def _sample_texture(texture, uv, fl, bary, dt, dev):
@@ -565,9 +569,10 @@ def _sample_texture(texture, uv, fl, bary, dt, dev):
     uvt = torch.as_tensor(uv, dtype=dt, device=dev)
     if tex.dim() != 3 or tex.shape[-1] != 3:
         raise InputError("texture", f"expected (H, W, 3), got {tuple(tex.shape)}")
-    if uvt.dim() != 3 or uvt.shape[1:] != (3, 2):
+    if uvt.dim() != 3 or tuple(uvt.shape[1:]) != (3, 2):
         raise InputError("uv", f"expected (F, 3, 2), got {tuple(uvt.shape)}")
-    st = (bary[..., None] * uvt[fl]).sum(1)
+    u = uvt.reshape(-1, 6).index_select(0, fl).t()
+    st = torch.stack([bary[0] * u[0] + bary[1] * u[2] + bary[2] * u[4], bary[0] * u[1] + bary[1] * u[3] + bary[2] * u[5]], 1)
     st = st - torch.floor(st.detach())
     grid = torch.stack([2 * st[:, 0] - 1, 1 - 2 * st[:, 1]], -1).reshape(1, -1, 1, 2)
     s = Fn.grid_sample(tex.permute(2, 0, 1)[None], grid, mode="bilinear", padding_mode="border", align_corners=False)
