@@ -111,6 +111,19 @@ def stash_action(arm, action, frame_start: int) -> None:
     track.mute = True
 
 
+def replace_action(arm, old) -> None:
+    """Take an earlier Action out of the armature's NLA tracks and the file (it is being replaced)."""
+    ad = arm.animation_data
+    if ad is not None:
+        for tr in list(ad.nla_tracks):
+            if any(st.action == old for st in tr.strips):
+                ad.nla_tracks.remove(tr)
+        if ad.action == old:
+            ad.action = None
+    old.use_fake_user = False
+    bpy.data.actions.remove(old)
+
+
 class AMM_OT_animate(JobOperator, bpy.types.Operator):
     """Fit the rig's motion to each enabled reference clip (stage 1) and write one Action per clip"""
 
@@ -146,7 +159,7 @@ class AMM_OT_animate(JobOperator, bpy.types.Operator):
         arm = state.find_armature(mesh_obj)
         cam_obj = state.camera_for(context, mesh_obj)
         cfg = config_from_props(props)
-        mesh = bridge.mesh_from_object(mesh_obj, rest=True)
+        mesh = state.rest_mesh(mesh_obj)
         rig = bridge.armature_to_rig(arm, mesh_obj)
         rig.validate(mesh.n_vertices)
         cam = bridge.camera_from_blender(cam_obj, scene)
@@ -172,6 +185,19 @@ class AMM_OT_animate(JobOperator, bpy.types.Operator):
                 act.animamimic_source = r["path"]
                 act.use_fake_user = True
                 actions.append(act)
+            # commit: the new Actions take over the names of earlier ones (re-animating replaces, not .001)
+            for r, act in zip(results, actions):
+                old = bpy.data.actions.get(r["name"])
+                if old is not None and old != act:
+                    replace_action(arm_obj, old)
+                    act.name = r["name"]
+                stale = [k.name for k in (bpy.data.objects[mesh_name].data.shape_keys.key_blocks
+                                          if bpy.data.objects[mesh_name].data.shape_keys else ())
+                         if k.name.startswith(f"{act.name}_physics_")]
+                if stale:
+                    plan.info.setdefault("warnings", []).append(
+                        f"the shape-key cache {act.name}_physics was made for the previous motion: "
+                        "run Refine physics again")
             first = actions[0]
             for act in actions[1:]:
                 stash_action(arm_obj, act, frame_start)

@@ -51,7 +51,7 @@ class AMM_OT_render_canonical(JobOperator, bpy.types.Operator):
         mesh_obj = state.active_mesh(context)
         from ..animamimic_addon.perceive.canonical import motion_prompt
 
-        mesh = bridge.mesh_from_object(mesh_obj, rest=True)
+        mesh = state.rest_mesh(mesh_obj)
         cam_obj = props.camera or scene.camera
         size = int(props.canonical_size)
         cam = scaled_camera(bridge.camera_from_blender(cam_obj, scene), size) if cam_obj is not None else None

@@ -108,7 +108,7 @@ class AMM_OT_refine_physics(JobOperator, bpy.types.Operator):
         cfg = config_from_props(props)
         fps = scene.render.fps / scene.render.fps_base
         f0, f1 = (int(round(v)) for v in action.frame_range)
-        mesh = bridge.mesh_from_object(mesh_obj, rest=True)
+        mesh = state.rest_mesh(mesh_obj)
         rig = bridge.armature_to_rig(arm, mesh_obj)
         motion = bridge.action_to_motion(arm, action, fps, (f0, f1))
         cam = bridge.camera_from_blender(state.camera_for(context, mesh_obj), scene)

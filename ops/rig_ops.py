@@ -113,7 +113,7 @@ class AMM_OT_rig(JobOperator, bpy.types.Operator):
         mesh_obj = state.active_mesh(context)
         props = state.settings(context)
         cfg = config_from_props(props)
-        mesh = bridge.mesh_from_object(mesh_obj, rest=True)
+        mesh = state.rest_mesh(mesh_obj)
         mesh_name = mesh_obj.name
         if props.rig_source == "armature":
             arm = state.find_armature(mesh_obj)

@@ -10,6 +10,35 @@ import os
 import bpy
 
 
+class basis_shape:
+    """Context manager: show only the Basis shape key while reading the rest mesh (a physics cache is ignored)."""
+
+    def __init__(self, obj):
+        self.obj = obj
+        self.saved = None
+
+    def __enter__(self):
+        keys = self.obj.data.shape_keys if self.obj is not None and self.obj.type == 'MESH' else None
+        if keys is not None and len(keys.key_blocks):
+            self.saved = (self.obj.show_only_shape_key, self.obj.active_shape_key_index)
+            self.obj.show_only_shape_key = True
+            self.obj.active_shape_key_index = 0
+        return self.obj
+
+    def __exit__(self, *exc):
+        if self.saved is not None:
+            self.obj.show_only_shape_key, self.obj.active_shape_key_index = self.saved
+        return False
+
+
+def rest_mesh(obj):
+    """Engine Mesh of ``obj`` at rest: Armature in rest position, Basis shape only (via the bridge)."""
+    from . import bridge
+
+    with basis_shape(obj):
+        return bridge.mesh_from_object(obj, rest=True)
+
+
 def settings(context):
     return context.scene.animamimic
 

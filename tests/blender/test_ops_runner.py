@@ -359,3 +359,24 @@ def test_rig_reordered_depth_first_like_blender_bones():
     a = kinematics.motion_vertices(rig, m, verts)
     b = kinematics.motion_vertices(new, m_new, verts)
     np.testing.assert_allclose(a, b, atol=1e-5)
+
+
+def test_rest_mesh_ignores_armature_pose_and_shape_keys(scene):
+    if not S.bridge_has("mesh_from_object"):
+        pytest.skip("ops/bridge.py lacks mesh_from_object")
+    st = S.ops("state")
+    obj = S.column_mesh("Soft")
+    basis = np.array([v.co[:] for v in obj.data.vertices])
+    arm = S.rig_by_hand(obj)
+    S.animate_by_hand(arm)
+    bpy.context.scene.frame_set(10)  # bent pose
+    obj.shape_key_add(name="Basis")
+    kb = obj.shape_key_add(name="Soft_physics_0000")
+    for d in kb.data:
+        d.co.x += 0.3
+    kb.value = 1.0
+    posed = S.ops("bridge").mesh_from_object(obj).vertices
+    assert np.abs(posed - basis).max() > 0.2
+    rest = st.rest_mesh(obj).vertices
+    np.testing.assert_allclose(rest, basis, atol=1e-5)
+    assert obj.show_only_shape_key is False and kb.value == 1.0  # settings put back
