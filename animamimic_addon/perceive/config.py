@@ -24,6 +24,7 @@ class PerceiveConfig:
     mask_temporal: str = "flow"  # flow (neighbours warped by DIS flow) | median | none
     mask_window: int = 1  # temporal half-window in frames
     matte: bool = True  # soft alpha on the mask edge from the compositing equation (else a blurred edge)
+    matte_window: int = 25  # window (px) of sure-foreground pixels whose mean colour is the edge's foreground
     min_component_frac: float = 0.02  # drop blobs smaller than this fraction of the largest
     sam2_checkpoint: str = ""  # sam2.1_hiera_*.pt (absolute, or relative to weights_dir)
     sam2_config: str = "configs/sam2.1/sam2.1_hiera_t.yaml"

@@ -121,7 +121,7 @@ def soften(binary: np.ndarray, sigma: float = 0.6) -> np.ndarray:
     return np.clip(cv2.GaussianBlur(f, (0, 0), sigma), 0, 1) if sigma > 0 else f
 
 
-def matte_edges(image: np.ndarray, binary: np.ndarray, background, band_px: int = 1, window: int = 11,
+def matte_edges(image: np.ndarray, binary: np.ndarray, background, band_px: int = 1, window: int = 25,
                 min_contrast: float = 0.08, uncertain: np.ndarray | None = None) -> np.ndarray:
     """Soft alpha on a thin band around a binary mask's edge from the compositing equation.
 
@@ -266,16 +266,15 @@ class KeyMasker:
     def available(self) -> tuple[bool, str]:
         return True, "built in (OpenCV)"
 
-    def frame_binary(self, image: np.ndarray, background) -> np.ndarray:
-        """(H, W) bool mask of one frame: key, cleanup, GrabCut, cleanup."""
+    def frame_binary(self, image: np.ndarray, background) -> tuple[np.ndarray, np.ndarray]:
+        """(H, W) bool mask of one frame (key, cleanup, GrabCut, cleanup) and where GrabCut changed the key."""
         c = self.cfg
         alpha = key_alpha(image, background, c.key_threshold, c.key_softness)
         key = cleanup_mask(alpha > 0.5, c.min_component_frac)
         bg_like = key_alpha(image, background, 0.5 * c.key_threshold, 1e-3) <= 0
         ref = cleanup_mask(grabcut_refine(image, key, c.grabcut_band_px, c.grabcut_iters, 1, bg_like),
                            c.min_component_frac)
-        self._uncertain = key ^ ref
-        return ref
+        return ref, key ^ ref
 
     def __call__(self, images: np.ndarray, background=None, init_mask=None, ctx=None) -> np.ndarray:
         """(T, H, W) soft masks; ``background`` is the known render background colour (or None)."""
@@ -287,14 +286,20 @@ class KeyMasker:
             bg = background if (c.background == "canonical" and background is not None) else \
                 estimate_background(images[t], fallback=background)
             bgs.append(np.asarray(bg, np.float32))
-            binary[t] = self.frame_binary(images[t], bg)
-            unc.append(self._uncertain)
+            binary[t], u = self.frame_binary(images[t], bg)
+            unc.append(u)
             if ctx is not None:
                 ctx.progress("perceive", t + 1, T, message="masks: keying + GrabCut")
         voted = temporal_consistency(images, binary, c.mask_temporal, c.mask_window, c.min_component_frac, ctx)
-        return np.stack([matte_edges(images[t], voted[t] > 0.5, bgs[t], uncertain=unc[t] | ((voted[t] > 0.5) ^
-                                                                                       (binary[t] > 0.5)))
-                         if c.matte else soften(voted[t] > 0.5) for t in range(T)]).astype(np.float32)
+        out = []
+        for t in range(T):
+            v = voted[t] > 0.5
+            if c.matte:
+                out.append(matte_edges(images[t], v, bgs[t], window=c.matte_window,
+                                       uncertain=unc[t] | (v ^ (binary[t] > 0.5))))
+            else:
+                out.append(soften(v))
+        return np.stack(out).astype(np.float32)
 
 
 def resolve_weights(path: str, weights_dir: str = "") -> Path:
