@@ -24,7 +24,8 @@ WEIGHT_NAMES = ("rgb", "mask", "track", "depth", "smooth1", "smooth2", "reg")
 RIG_SOURCES = (
     ("heuristic", "Automatic", "Build a skeleton and skin weights from the mesh (no model weights needed)"),
     ("armature", "Existing Armature", "Use the Armature already on the mesh (modifier or parent)"),
-    ("file", "Rig file", "Take the rig from a rigged glTF/FBX file"),
+    ("file", "Rig file", "Take the rig from a rigged .glb/.gltf, a UniRig .npz or a RigNet .txt "
+                         "(an FBX rig: import it and use Existing Armature)"),
     ("unirig", "UniRig output", "Take the rig from UniRig's output file, or run UniRig from a local checkpoint"),
     ("rignet", "RigNet output", "Take the rig from RigNet's output file"),
 )
@@ -86,7 +87,7 @@ class AMM_Settings(bpy.types.PropertyGroup):
                                   description="Motion asked for in the suggested image-to-video prompt")
     rig_source: EnumProperty(name="Rig source", items=RIG_SOURCES, default="heuristic")
     rig_path: StringProperty(name="Rig file", subtype='FILE_PATH',
-                             description="Rig file or checkpoint for the file / UniRig / RigNet sources")
+                             description="Rig file (.glb/.gltf, UniRig .npz, RigNet .txt) or a local UniRig checkpoint")
     preset: EnumProperty(name="Quality", items=PRESETS, default="quick")
     iterations: IntProperty(name="Iterations", default=0, min=0, soft_max=5000,
                             description="Stage 1 iterations (0 = the quality preset's)")

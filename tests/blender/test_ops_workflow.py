@@ -233,6 +233,22 @@ def test_rig_from_existing_armature(scene):
     assert "2 bones" in scene.animamimic.last_result
 
 
+def test_rig_from_a_rigged_gltf_file(scene, assets_dir):
+    need_engine("rig", "make_rig")
+    need_bridge("mesh_from_object", "rig_to_armature")
+    path = assets_dir / "khronos_RiggedSimple.glb"
+    obj = _import_static_mesh(path)
+    props = scene.animamimic
+    props.rig_source = "file"
+    props.rig_path = str(path)
+    assert bpy.ops.animamimic.rig() == {'FINISHED'}, props.last_result
+    arm = obj.animamimic.armature
+    assert arm is not None and len(arm.data.bones) == 2  # the file's own two joints
+    assert len(obj.vertex_groups) == 2 and "2 bones" in props.last_result
+    props.rig_path = str(path.with_suffix(".fbx"))
+    assert "rig file not found" in S.ops("rig_ops").AMM_OT_rig.disabled_reason(bpy.context)
+
+
 # -- animate / physics / preview ---------------------------------------------------------------------
 
 ANIMATE_NEEDS = (("pipeline", "run_pipeline"), ("io.frames", "load_frames"), ("perceive.reference", "process"),
