@@ -148,37 +148,79 @@ def _load_folder(folder, fps, max_frames, size, max_bytes) -> Frames:
     return _load_files(folder, [os.path.join(folder, n) for n in names], fps, size, max_bytes)
 
 
-def _load_files(what, files, fps, size, max_bytes) -> Frames:
-    cv2 = _cv2()
+def _header_size(p: str) -> Optional[tuple]:
+    """(w, h) of a PNG/JPEG from its first bytes, without decoding; None for other formats."""
+    from .gltf import image_size
 
-    def read(p):
-        try:
-            img = cv2.imread(p, cv2.IMREAD_UNCHANGED)
-        except cv2.error:
-            img = None
-        return img
+    try:
+        with open(p, "rb") as fh:
+            head = fh.read(1 << 16)
+    except OSError:
+        return None
+    return image_size(head)
 
-    with ThreadPoolExecutor(max_workers=min(4, os.cpu_count() or 1)) as ex:
-        # read headers first (sizes) so a bad folder fails before decoding everything in float
-        raw = list(ex.map(read, files))
-    bad = [os.path.basename(p) for p, im in zip(files, raw) if im is None or im.size == 0]
-    if bad:
-        raise InputError(what, f"cannot read {len(bad)} image file(s): {_name_list(bad)}")
-    sizes = [(im.shape[1], im.shape[0]) for im in raw]
+
+def _check_sizes(what: str, files: list, sizes: list) -> None:
     uniq, counts = np.unique(np.array(sizes), axis=0, return_counts=True)
     if len(uniq) > 1:
         common = tuple(int(x) for x in uniq[np.argmax(counts)])
         odd = [f"{os.path.basename(p)} ({s[0]}x{s[1]})" for p, s in zip(files, sizes) if tuple(s) != common]
         raise InputError(what, f"frames have different sizes; most are {common[0]}x{common[1]}, "
                                f"but: {_name_list(odd)}")
-    w, h = sizes[0]
-    wh = _target_size(w, h, size)
-    ow, oh = wh if wh else (w, h)
-    _check_bytes(what, len(files), ow, oh, max_bytes)
-    images = np.empty((len(files), oh, ow, 3), np.float32)
-    for i, (p, im) in enumerate(zip(files, raw)):
-        images[i] = _resize(_to_float_rgb(im, p.lower().endswith(".exr")), wh)
-        raw[i] = None
+
+
+def _load_files(what, files, fps, size, max_bytes) -> Frames:
+    cv2 = _cv2()
+    # 1) sizes from headers (PNG/JPEG) so a mixed or huge folder fails before anything is decoded
+    heads = [_header_size(p) for p in files]
+    known = [(p, s) for p, s in zip(files, heads) if s is not None]
+    if known:
+        _check_sizes(what, [p for p, _ in known], [s for _, s in known])
+        w, h = known[0][1]
+        wh = _target_size(w, h, size)
+        _check_bytes(what, len(files), *(wh or (w, h)), max_bytes)
+
+    # 2) decode in a few threads (OpenCV releases the GIL), each straight into float
+    def read(p):
+        try:
+            img = cv2.imread(p, cv2.IMREAD_UNCHANGED)
+        except cv2.error:
+            img = None
+        if img is None or img.size == 0:
+            return None
+        return img
+
+    shapes: list = [None] * len(files)
+    images = None
+    first = None
+    for i, p in enumerate(files):  # the first readable frame fixes the size; allocate once
+        img = read(p)
+        if img is not None:
+            first = i
+            shapes[i] = (img.shape[1], img.shape[0])
+            wh = _target_size(shapes[i][0], shapes[i][1], size)
+            ow, oh = wh or shapes[i]
+            _check_bytes(what, len(files), ow, oh, max_bytes)
+            images = np.empty((len(files), oh, ow, 3), np.float32)
+            images[i] = _resize(_to_float_rgb(img, p.lower().endswith(".exr")), wh)
+            break
+    if first is not None:
+        ref = shapes[first]
+
+        def work(i):
+            img = read(files[i])
+            if img is None:
+                return
+            shapes[i] = (img.shape[1], img.shape[0])
+            if shapes[i] == ref:
+                images[i] = _resize(_to_float_rgb(img, files[i].lower().endswith(".exr")), wh)
+
+        with ThreadPoolExecutor(max_workers=min(4, os.cpu_count() or 1)) as ex:
+            list(ex.map(work, range(first + 1, len(files))))
+    bad = [os.path.basename(p) for p, sh in zip(files, shapes) if sh is None]
+    if bad:
+        raise InputError(what, f"cannot read {len(bad)} image file(s): {_name_list(bad)}")
+    _check_sizes(what, files, shapes)
     frames = Frames(images, float(fps) if fps else DEFAULT_FPS, list(files))
     _warn_black(frames, [os.path.basename(p) for p in files], what)
     return frames
