@@ -26,6 +26,31 @@ def _support():
 S = _support()
 
 
+ICONS = {i.identifier for i in bpy.types.UILayout.bl_rna.functions["prop"].parameters["icon"].enum_items}
+
+
+def _check_icon(icon):
+    assert icon in ICONS, f"unknown icon {icon!r}"
+
+
+def _check_args(fn: str, kw: dict):
+    """The keyword arguments exist on the real UILayout function (catches draw errors only the GUI would hit)."""
+    params = {p.identifier for p in bpy.types.UILayout.bl_rna.functions[fn].parameters}
+    assert set(kw) <= params, f"UILayout.{fn} has no argument(s) {sorted(set(kw) - params)}"
+
+
+class OpProps:
+    """What layout.operator() returns: only the operator's real properties can be set."""
+
+    def __init__(self, idname):
+        group, name = idname.split(".")
+        object.__setattr__(self, "_names", set(getattr(getattr(bpy.ops, group), name).get_rna_type().properties.keys()))
+
+    def __setattr__(self, key, value):
+        assert key in self._names, f"operator has no property {key!r}"
+        object.__setattr__(self, key, value)
+
+
 class FakeLayout:
     """Records label / prop / operator calls; ``enabled`` is inherited from the parent layouts."""
 
@@ -49,31 +74,40 @@ class FakeLayout:
         return FakeLayout(self.log, self, kind)
 
     def row(self, **kw):
+        _check_args("row", kw)
         return self._child("row")
 
     def column(self, **kw):
+        _check_args("column", kw)
         return self._child("column")
 
     def box(self):
         return self._child("box")
 
     def split(self, **kw):
+        _check_args("split", kw)
         return self._child("split")
 
     def separator(self, **kw):
         pass
 
     def label(self, text="", icon='NONE', **kw):
+        _check_icon(icon)
+        _check_args("label", kw)
         self.log.append(SimpleNamespace(kind="label", text=text, icon=icon, layout=self))
 
     def prop(self, data, prop, **kw):
         assert hasattr(data, prop), f"panel draws unknown property {prop!r}"
+        _check_icon(kw.get("icon", 'NONE'))
+        _check_args("prop", kw)
         self.log.append(SimpleNamespace(kind="prop", prop=prop, data=data, layout=self, text=kw.get("text")))
 
     def operator(self, idname, text="", icon='NONE', **kw):
+        _check_icon(icon)
+        _check_args("operator", kw)
         group, name = idname.split(".")
         assert hasattr(getattr(bpy.ops, group), name), f"panel draws unknown operator {idname}"
-        props = SimpleNamespace()
+        props = OpProps(idname)
         self.log.append(SimpleNamespace(kind="operator", idname=idname, text=text, layout=self, props=props))
         return props
 
