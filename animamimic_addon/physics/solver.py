@@ -55,9 +55,12 @@ class System:
         self.tets = self.el.tets
         self.n_verts, self.n_tets = self.el.n_verts, self.el.n_tets
         self.mass = self.el.lumped_mass(float(density))
+        bidx = np.asarray(boundary, np.int64).reshape(-1)
+        if len(np.unique(bidx)) != len(bidx) or (len(bidx) and (bidx.min() < 0 or bidx.max() >= self.n_verts)):
+            raise ValueError("boundary vertex indices must be unique and in range")
         bmask = np.zeros(self.n_verts, bool)
-        bmask[np.asarray(boundary, np.int64)] = True
-        self.boundary_np = np.nonzero(bmask)[0]
+        bmask[bidx] = True
+        self.boundary_np = bidx  # in the caller's order: boundary trajectories follow it
         self.free_np = np.nonzero(~bmask)[0]
         self.boundary = torch.as_tensor(self.boundary_np, device=dev)
         self.free = torch.as_tensor(self.free_np, device=dev)
@@ -177,6 +180,11 @@ def inv3(A: torch.Tensor) -> torch.Tensor:
     return co / det[:, None, None]
 
 
+def _dot(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """Inner product as mul + sum: torch.dot goes to threaded BLAS, 10^3-10^4x slower on a loaded CPU."""
+    return (a * b).sum()
+
+
 def pcg(A, Dinv: torch.Tensor, b: torch.Tensor, tol: float, max_iter: int):
     """Block-Jacobi PCG for A x = b (b: (Nf, 3)); returns (x, iterations, relative residual, ok)."""
     n = b.shape[0]
@@ -192,11 +200,11 @@ def pcg(A, Dinv: torch.Tensor, b: torch.Tensor, tol: float, max_iter: int):
     r = bf.clone()
     z = prec(r)
     p = z.clone()
-    rz = torch.dot(r, z)
+    rz = _dot(r, z)
     it, rel, ok = 0, 1.0, True
     for it in range(1, max_iter + 1):
         Ap = A @ p
-        pAp = torch.dot(p, Ap)
+        pAp = _dot(p, Ap)
         if not float(pAp) > 0:  # negative curvature: indefinite matrix
             ok = False
             if it == 1:
@@ -209,7 +217,7 @@ def pcg(A, Dinv: torch.Tensor, b: torch.Tensor, tol: float, max_iter: int):
         if rel <= tol:
             break
         z = prec(r)
-        rz_new = torch.dot(r, z)
+        rz_new = _dot(r, z)
         p = z + (rz_new / rz) * p
         rz = rz_new
     return x.reshape(n, 3), it, rel, ok
@@ -242,8 +250,9 @@ def newton_step(sys: System, x_n, v_n, b_next, youngs, h: float, opt: SolverOpti
     if sys.n_free == 0:
         info.converged = True
         return x, info
+    exact, fallback_at = opt.exact_first, 0.0
     for it in range(opt.newton_iters + 1):
-        mode = (fem.HESS_EXACT if opt.exact_first else fem.HESS_PROJECTED) if it < opt.newton_iters else fem.HESS_NONE
+        mode = (fem.HESS_EXACT if exact else fem.HESS_PROJECTED) if it < opt.newton_iters else fem.HESS_NONE
         phi, g, _, He = sys.potential(x, xt, youngs, h, mode)
         gf = g[sys.free]
         info.residual = float(gf.abs().max()) / f_ref
@@ -252,13 +261,18 @@ def newton_step(sys: System, x_n, v_n, b_next, youngs, h: float, opt: SolverOpti
         if info.residual <= opt.newton_tol:
             info.converged = True
             break
+        if opt.exact_first and not exact and info.residual < 1e-2 * fallback_at:
+            exact = True  # near the solution the exact Hessian is usually SPD again: quadratic convergence
+            phi, g, _, He = sys.potential(x, xt, youngs, h, fem.HESS_EXACT)
+            gf = g[sys.free]
         if it == opt.newton_iters:
             break
         A, Dinv = sys.matrix(He, h)
         dx, cg_it, _, ok = pcg(A, Dinv, -gf, opt.cg_tol, opt.cg_max_iter)
         info.cg_iters += cg_it
         slope = float((gf * dx).sum())
-        if opt.exact_first and (not ok or not slope < 0):  # indefinite: projected Hessian
+        if exact and (not ok or not slope < 0):  # indefinite: projected Hessian for the rest of the step
+            exact, fallback_at = False, info.residual
             He = sys.el.evaluate(x, youngs, fem.HESS_PROJECTED)[2]
             A, Dinv = sys.matrix(He, h)
             dx, cg_it, _, _ = pcg(A, Dinv, -gf, opt.cg_tol, opt.cg_max_iter)

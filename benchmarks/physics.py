@@ -1,0 +1,152 @@
+"""Stage-2 FEM benchmark: seconds per Newton iteration and per simulated frame against tet count.
+
+A soft bar (regular tet grid, Kuhn split) with its bottom layer fixed and its top layer
+bent and shifted by a prescribed motion is simulated by backward Euler (Newton + block-
+Jacobi PCG, physics/solver.py), then the adjoint pass (physics/adjoint.py) is timed on a
+loss of the final positions.  Per size it also times the element kernel (energy +
+gradient, + projected Hessian), the CSR assembly and one PCG iteration.
+
+    python benchmarks/physics.py --device cpu --out physics_cpu.json
+    python benchmarks/physics.py --device cuda --sizes 1000,10000,50000,200000 --out physics_cuda.json
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from animamimic_addon.physics import adjoint, fem, solver as S, tets as tetmod  # noqa: E402
+
+SHAPES = {1000: (4, 4, 10), 10000: (8, 8, 26), 50000: (14, 14, 43), 200000: (22, 22, 69)}
+
+
+def shape_for(n: int):
+    if n in SHAPES:
+        return SHAPES[n]
+    k = max(1, round((n / 6 / 3) ** (1 / 3)))
+    return (k, k, max(1, round(n / 6 / k / k)))
+
+
+def machine(device: str) -> dict:
+    import warp as wp
+
+    info = {"platform": platform.platform(), "python": platform.python_version(), "cpu_count": os.cpu_count(),
+            "torch": torch.__version__, "torch_threads": torch.get_num_threads(), "warp": wp.__version__,
+            "device": device}
+    if device.startswith("cuda") and torch.cuda.is_available():
+        info["gpu"] = torch.cuda.get_device_name(torch.device(device))
+    return info
+
+
+def sync(device):
+    if str(device).startswith("cuda"):
+        torch.cuda.synchronize()
+
+
+def timeit(fn, device, reps=5):
+    fn()
+    sync(device)
+    t0 = time.perf_counter()
+    for _ in range(reps):
+        fn()
+    sync(device)
+    return (time.perf_counter() - t0) / reps
+
+
+def bench_size(n_target: int, device: str, frames: int, youngs: float, adjoint_pass: bool) -> dict:
+    shape = shape_for(n_target)
+    nx, ny, nz = shape
+    v, t = tetmod.box_tets(shape, (0, 0, 0), (0.1, 0.1 * ny / nx, 0.1 * nz / nx))
+    L = v[:, 2].max()
+    bottom = np.nonzero(v[:, 2] < 1e-9)[0]
+    top = np.nonzero(v[:, 2] > L - 1e-9)[0]
+    b = np.concatenate([bottom, top])
+    t0 = time.perf_counter()
+    sysm = S.System(v, t, b, 1000.0, 0.4, device)
+    setup = time.perf_counter() - t0
+    E = torch.full((len(t),), youngs, dtype=torch.float64, device=sysm.device)
+    B, G = [], []
+    w = (v[:, 2] / L)[:, None]  # skinning-like guess: blend of the fixed bottom and the moving top
+    for f in range(frames):
+        a = 0.5 * np.sin(np.pi * f / max(1, frames - 1))
+        R = np.array([[1, 0, 0], [0, np.cos(a), -np.sin(a)], [0, np.sin(a), np.cos(a)]])
+        c = np.array([0.05, 0.05, L])
+        moved = (v - c) @ R.T + c + np.array([0.02 * a, 0, 0])
+        B.append(np.concatenate([v[bottom], moved[top]]))
+        G.append((1 - w) * v + w * moved)
+    B, G = np.array(B), np.array(G)
+    x0 = torch.tensor(v, device=sysm.device)
+    v0 = torch.zeros_like(x0)
+    # element kernel, assembly and PCG iteration timings (after warm-up)
+    t_el = timeit(lambda: sysm.el.evaluate(x0, E, fem.HESS_NONE), device)
+    t_el_h = timeit(lambda: sysm.el.evaluate(x0, E, fem.HESS_PROJECTED), device)
+    xp = x0 + 0.01 * torch.randn_like(x0)
+    He = sysm.el.evaluate(xp, E, fem.HESS_PROJECTED)[2].clone()
+    t_asm = timeit(lambda: sysm.matrix(He, 1 / 24), device)
+    A, Dinv = sysm.matrix(He, 1 / 24)
+    rhs = torch.randn(sysm.n_free, 3, dtype=torch.float64, device=sysm.device)
+    t_cg = timeit(lambda: S.pcg(A, Dinv, rhs, 0.0, 20), device, reps=3) / 20
+    opt = S.SolverOptions()
+    st: dict = {}
+    logE = torch.log(E).clone().requires_grad_(adjoint_pass)
+    sync(device)
+    t0 = time.perf_counter()
+    X = adjoint.rollout(sysm, logE, x0, v0, B, opt, 1 / 24, 1, G, st)
+    sync(device)
+    t_fwd = time.perf_counter() - t0
+    out = {"tets": int(len(t)), "verts": int(len(v)), "dofs_free": 3 * sysm.n_free, "grid": list(shape),
+           "setup_s": setup, "element_energy_grad_s": t_el, "element_with_hessian_s": t_el_h,
+           "assembly_s": t_asm, "pcg_iteration_s": t_cg, "frames": frames - 1,
+           "newton_iters": st["newton_iters"], "newton_per_frame": st["newton_iters"] / (frames - 1),
+           "cg_iters": st["cg_iters"], "max_residual": st["max_residual"],
+           "unconverged_steps": st["unconverged_steps"],
+           "seconds_forward": t_fwd, "seconds_per_frame": t_fwd / (frames - 1),
+           "seconds_per_newton_iter": t_fwd / max(1, st["newton_iters"])}
+    if adjoint_pass:
+        t0 = time.perf_counter()
+        (X[-1] ** 2).sum().backward()
+        sync(device)
+        t_bwd = time.perf_counter() - t0
+        out.update({"seconds_adjoint": t_bwd, "seconds_adjoint_per_frame": t_bwd / (frames - 1),
+                    "adjoint_cg_iters": st.get("adjoint_cg_iters", 0),
+                    "grad_finite": bool(torch.isfinite(logE.grad).all())})
+    return out
+
+
+def main(argv=None) -> dict:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--device", default="cpu", help="cpu | cuda | cuda:N")
+    ap.add_argument("--sizes", default="1000,10000,50000", help="target tet counts, comma separated")
+    ap.add_argument("--frames", type=int, default=6, help="frames per rollout (first is the initial state)")
+    ap.add_argument("--youngs", type=float, default=2e4)
+    ap.add_argument("--no-adjoint", action="store_true")
+    ap.add_argument("--out", default="")
+    a = ap.parse_args(argv)
+    if a.device.startswith("cuda") and not torch.cuda.is_available():
+        raise SystemExit("--device cuda asked for, but torch sees no CUDA device")
+    fem.init_warp()
+    res = {"benchmark": "physics", "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
+           "machine": machine(a.device), "config": vars(a), "results": []}
+    for n in [int(s) for s in a.sizes.split(",") if s.strip()]:
+        r = bench_size(n, a.device, a.frames, a.youngs, not a.no_adjoint)
+        res["results"].append(r)
+        print(f"# {r['tets']} tets: {r['seconds_per_frame']:.3f} s/frame, {r['seconds_per_newton_iter']:.4f} s/newton",
+              file=sys.stderr, flush=True)
+    text = json.dumps(res, indent=2)
+    print(text)
+    if a.out:
+        Path(a.out).write_text(text)
+    return res
+
+
+if __name__ == "__main__":
+    main()
