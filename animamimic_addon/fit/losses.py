@@ -163,6 +163,16 @@ def scaled_camera(cam, max_side: int):
     return Camera(K, cam.world_to_cam.copy(), w, h, cam.near, cam.far)
 
 
+def background_colours(images: np.ndarray, masks: np.ndarray, thresh: float = 0.05) -> np.ndarray:
+    """(T, 3) per-frame median colour of the pixels outside the mask (black when there are none)."""
+    out = np.zeros((images.shape[0], 3), np.float32)
+    for t in range(images.shape[0]):
+        bg = images[t][masks[t] < thresh]
+        if bg.shape[0]:
+            out[t] = np.median(bg, axis=0)
+    return out
+
+
 def _resize_stack(a: np.ndarray, w: int, h: int) -> np.ndarray:
     import cv2
 
@@ -250,8 +260,9 @@ class VertexLoss:
                 imgs = np.asarray(reference.frames.images, np.float32)
                 if imgs.shape[0] != T:
                     raise InputError("reference frames", f"{imgs.shape[0]} images for {T} masks")
-                self.images = tt(np.clip(np.nan_to_num(_resize_stack(imgs, rw, rh)), 0, 1))
-                self.ref_rgb = self.images * self.masks[..., None]  # object on black
+                imgs = np.clip(np.nan_to_num(_resize_stack(imgs, rw, rh)), 0, 1)
+                self.images = tt(imgs)
+                self.background = tt(background_colours(imgs, masks=self.masks.cpu().numpy()))  # (T, 3)
             if self.use_depth:
                 depth = np.nan_to_num(np.asarray(reference.depth, np.float32))
                 self.ref_depth = tt(_resize_stack(depth, rw, rh))
@@ -279,8 +290,12 @@ class VertexLoss:
             return render_project(points, self.cam)
         return project_pinhole(points, self.cam_K, self.cam_w2c)
 
-    def render(self, vertices: torch.Tensor) -> dict:
-        """alpha / rgb / depth of posed vertices at the render resolution (only what is needed)."""
+    def render(self, vertices: torch.Tensor, frame_index=None) -> dict:
+        """alpha / rgb / depth of posed vertices at the render resolution (only what is needed).
+
+        RGB is composited over each reference frame's background colour, so it compares
+        directly with the frame (exactly, at soft edges too, on a plain background).
+        """
         from ..render import render
 
         outputs = ["alpha"]
@@ -294,6 +309,8 @@ class VertexLoss:
                 kw.update(uv=self.uv, texture=self.texture)
             else:
                 kw.update(color=self.color)
+            if frame_index is not None:
+                kw["background"] = self.background[frame_index][:, None, None, :]
         return render(vertices, self.faces, self.render_cam, outputs=tuple(outputs), cfg=self.cfg.render, **kw)
 
     def __call__(self, vertices: torch.Tensor, frame_index, context: int = 0, n_total: int | None = None,
@@ -322,13 +339,13 @@ class VertexLoss:
             add("track", w.track, track_loss(xy, self.tracks[data_i], self.track_vis[data_i], self.image_size,
                                              reduction="none"))
         if nd > 0 and self.needs_render and render_terms:
-            out = self.render(data_v)
+            out = self.render(data_v, data_i)
             m = self.masks[data_i]
             if self.use_mask:
                 add("mask", w.mask, mask_loss(out["alpha"], m, reduction="none"))
             if self.use_rgb:
                 union = torch.maximum(m, out["alpha"].detach())
-                add("rgb", w.rgb, rgb_loss(out["rgb"], self.ref_rgb[data_i], union, reduction="none"))
+                add("rgb", w.rgb, rgb_loss(out["rgb"], self.images[data_i], union, reduction="none"))
             if self.use_depth:
                 both = m * (out["alpha"].detach() > 0.5)
                 add("depth", w.depth, depth_loss(out["depth"], self.ref_depth[data_i], both, reduction="none"))

@@ -143,13 +143,53 @@ def test_time_budget_and_bad_input(scene):
         S.fit_motion(syn.cylinder_mesh(rings=5), rig, ref, cfg)
 
 
-@pytest.mark.skipif(not _have_render(), reason="renderer not available yet")
+needs_render = pytest.mark.skipif(not _have_render(), reason="renderer not available")
+
+
+@needs_render
+def test_mask_rgb_only_improves_fast():
+    mesh, rig, motion, verts, ref = syn.cylinder_scene(4, 3, 40, n_tracks=30, render=True, amplitude_deg=25)
+    cfg = _cfg(40, track=0.0, rgb=1.0, mask=1.0)
+    cfg.render.resolution = 40
+    m, rep = S.fit_motion(mesh, rig, ref, cfg)
+    rest_err = _err(mesh, rig, type(motion).rest_pose(4, 3), verts)
+    err = _err(mesh, rig, m, verts)
+    assert rep["pre_iterations"] == 0 and "track" not in rep["final"]
+    assert err < 0.6 * rest_err, (err, rest_err)
+    assert rep["final"]["mask"] < 0.5 * rep["loss_curve"][0]
+
+
+@needs_render
+def test_rendered_terms_zero_at_truth():
+    mesh, rig, motion, verts, ref = syn.cylinder_scene(3, 3, 40, n_tracks=40, render=True, with_depth=True)
+    cfg = _cfg(1, rgb=1.0, mask=1.0, depth=1.0)
+    cfg.render.resolution = 40
+    loss = VertexLoss(mesh, ref, None, cfg, device="cpu")
+    _, t0 = loss(torch.as_tensor(verts), torch.arange(3))
+    _, t1 = loss(torch.as_tensor(verts) + torch.tensor([0.05, 0.0, 0.02]), torch.arange(3))
+    for k in ("mask", "rgb", "depth", "track"):
+        assert t0[k] < 1e-4 and t1[k] > 10 * t0[k] + 1e-4, (k, t0[k], t1[k])
+
+
+@pytest.mark.slow
+@needs_render
 def test_mask_rgb_only_recovers_motion():
     mesh, rig, motion, verts, ref = syn.cylinder_scene(6, 3, 48, n_tracks=50, render=True, amplitude_deg=25)
-    cfg = _cfg(120, track=0.0, rgb=1.0, mask=1.0)
+    cfg = _cfg(150, track=0.0, rgb=1.0, mask=1.0)
     cfg.render.resolution = 48
     m, rep = S.fit_motion(mesh, rig, ref, cfg)
     rest_err = _err(mesh, rig, type(motion).rest_pose(6, 3), verts)
     err = _err(mesh, rig, m, verts)
     assert err < 0.04 and err < 0.35 * rest_err, (err, rest_err)
     assert rep["final"]["mask"] < 0.05
+
+
+@pytest.mark.slow
+@needs_render
+def test_full_loss_recovers_motion():
+    mesh, rig, motion, verts, ref = syn.cylinder_scene(6, 3, 48, n_tracks=50, render=True, amplitude_deg=25)
+    cfg = _cfg(60, rgb=1.0, mask=1.0)
+    cfg.render.resolution = 48
+    m, rep = S.fit_motion(mesh, rig, ref, cfg)
+    assert rep["pre_iterations"] == 100 and rep["iterations"] == 160
+    assert _err(mesh, rig, m, verts) < 0.025
