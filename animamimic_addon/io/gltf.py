@@ -848,21 +848,27 @@ def _decode_image(r: _Reader, src: int) -> Optional[np.ndarray]:
     if img is None:
         r.warnings.append(f"image {src}: could not decode ({len(data)} bytes); texture ignored")
         return None
-    maxv = 65535.0 if img.dtype == np.uint16 else (1.0 if img.dtype.kind == "f" else 255.0)
-    img = img.astype(np.float32) / maxv
     if img.ndim == 2:
-        img = np.repeat(img[..., None], 3, 2)
+        img = cv2.cvtColor(img, cv2.COLOR_GRAY2RGB)
     elif img.shape[2] == 2:
-        img = np.repeat(img[..., :1], 3, 2)
+        img = cv2.cvtColor(np.ascontiguousarray(img[..., 0]), cv2.COLOR_GRAY2RGB)
+    elif img.shape[2] == 4:
+        img = cv2.cvtColor(img, cv2.COLOR_BGRA2RGB)
     else:
-        img = img[..., :3][..., ::-1]
+        img = cv2.cvtColor(np.ascontiguousarray(img[..., :3]), cv2.COLOR_BGR2RGB)
+    if img.dtype == np.uint8:
+        img = img.astype(np.float32) * np.float32(1 / 255)
+    elif img.dtype == np.uint16:
+        img = img.astype(np.float32) * np.float32(1 / 65535)
+    else:
+        img = np.clip(np.nan_to_num(img.astype(np.float32)), 0, 1)
     h, w = img.shape[:2]
     if max(h, w) > MAX_TEXTURE_SIDE or (wh is not None and max(wh) > MAX_TEXTURE_SIDE):
         s_ = MAX_TEXTURE_SIDE / max(h, w)
         if s_ < 1:
             img = cv2.resize(img, (max(1, int(w * s_)), max(1, int(h * s_))), interpolation=cv2.INTER_AREA)
         r.warnings.append(f"image {src}: {wh or (w, h)} texture downscaled to at most {MAX_TEXTURE_SIDE} px")
-    return np.ascontiguousarray(np.clip(np.nan_to_num(img), 0, 1))
+    return np.ascontiguousarray(img, dtype=np.float32)
 
 
 def _weights_sets(r: _Reader, attrs: dict, n: int, where: str):
@@ -1089,13 +1095,18 @@ def _build(r: _Reader) -> Asset:
                 else:
                     Mn = world[n]  # no rig at all
                 Mv = np.broadcast_to(Mn, (nv, 4, 4))
+            if nv and np.abs(Mv - Mv[:1]).max() <= 1e-12 * (1 + np.abs(Mv[0]).max()):
+                Mv = Mv[:1]  # one matrix for the whole primitive (rigid, or a skin at its bind)
             A3 = Mv[:, :3, :3]
-            Pw = np.einsum("vab,vb->va", A3, P) + Mv[:, :3, 3]
+            Pw = P @ A3[0].T + Mv[0, :3, 3] if len(Mv) == 1 else np.einsum("vab,vb->va", A3, P) + Mv[:, :3, 3]
             det = np.linalg.det(A3)
             if Nrm is not None:
                 okd = np.abs(det) > 1e-30
                 Nw = np.full_like(Nrm, np.nan)
-                if okd.any():
+                if len(Mv) == 1:
+                    if okd[0]:
+                        Nw = Nrm @ np.linalg.inv(A3[0])  # inverse transpose, applied to row vectors
+                elif okd.any():
                     Nw[okd] = np.einsum("vab,vb->va", np.linalg.inv(A3[okd]).swapaxes(-1, -2), Nrm[okd])
                 Nrm = Nw / np.maximum(np.linalg.norm(Nw, axis=1, keepdims=True), 1e-20)
             if f.shape[0] and np.median(det) < 0:
