@@ -39,6 +39,11 @@ class Plan:
     info: dict = field(default_factory=dict)
 
 
+def headless(context) -> bool:
+    """True when no modal timer will ever fire (background mode, or no window): run synchronously."""
+    return bool(bpy.app.background) or getattr(context, "window", None) is None
+
+
 def current_run() -> Optional["Run"]:
     run = _CURRENT["run"]
     return run if run is not None and not run.finished else None
@@ -304,7 +309,7 @@ class JobOperator:
         return run.run_sync().finish(context, self.report)
 
     def invoke(self, context, event):
-        if bpy.app.background or context.window is None:
+        if headless(context):
             return self.execute(context)
         plan = self._plan_or_report(context)
         if plan is None:

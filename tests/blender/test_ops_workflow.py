@@ -184,6 +184,70 @@ def test_render_canonical_auto_framed_stores_camera(scene, tmp_path):
     assert S.ops("state").camera_for(bpy.context, obj) == cam_obj
 
 
+class FakeWindowManager:
+    """Records the WindowManager calls of the UI path; arguments are checked against the real RNA functions."""
+
+    def __init__(self, real):
+        object.__setattr__(self, "_real", real)
+        object.__setattr__(self, "calls", [])
+
+    def _record(self, name, args, kw):
+        params = [p.identifier for p in bpy.types.WindowManager.bl_rna.functions[name].parameters if not p.is_output]
+        assert len(args) + len(kw) <= len(params) and set(kw) <= set(params), (name, args, kw, params)
+        self.calls.append((name, args, kw))
+
+    def __getattr__(self, name):
+        if name in ("event_timer_add", "event_timer_remove", "modal_handler_add", "progress_begin",
+                    "progress_update", "progress_end"):
+            return lambda *a, **k: self._record(name, a, k) or ("timer" if name == "event_timer_add" else None)
+        return getattr(self._real, name)
+
+
+def test_invoke_and_modal_ui_path(scene, monkeypatch):
+    """invoke() then modal() as the UI runs them (bpy.ops never calls invoke in the bpy module, so
+    they are called directly with a recording window manager): timer, modal handler, progress
+    widget, status text, the job in a worker thread, the result applied on the last TIMER event."""
+    need_engine("perceive.canonical", "canonical_view", "save_canonical")
+    need_bridge("mesh_from_object", "camera_to_blender")
+    from types import SimpleNamespace
+
+    R = S.ops("runner")
+    CO = S.ops("canonical_ops").AMM_OT_render_canonical
+    S.column_mesh("Bar")
+    scene.animamimic.canonical_size = 64
+    monkeypatch.setattr(R, "headless", lambda context: False)  # as in the UI
+    C = bpy.context
+    wm = FakeWindowManager(C.window_manager)
+    status_texts = []
+    ctx = SimpleNamespace(scene=C.scene, view_layer=C.view_layer, active_object=C.active_object, window=C.window,
+                          window_manager=wm, screen=None,
+                          workspace=SimpleNamespace(status_text_set=status_texts.append),
+                          evaluated_depsgraph_get=C.evaluated_depsgraph_get)
+    reports = []
+    op = SimpleNamespace(bl_label=CO.bl_label, report=lambda k, m: reports.append((k, m)))
+    op.plan_for = lambda c: CO.build_plan(c)
+    op._plan_or_report = lambda c: R.JobOperator._plan_or_report(op, c)
+    op.execute = lambda c: R.JobOperator.execute(op, c)
+    op._end_modal = lambda c: R.JobOperator._end_modal(op, c)
+    assert R.JobOperator.invoke(op, ctx, SimpleNamespace(type='LEFTMOUSE', value='PRESS')) == {'RUNNING_MODAL'}
+    names = [c[0] for c in wm.calls]
+    assert names == ["event_timer_add", "modal_handler_add", "progress_begin"]
+    assert wm.calls[0][2].get("window") == C.window and wm.calls[1][1] == (op,)
+    run = R.current_run()
+    assert run is not None and C.window_manager.animamimic_status.running
+    timer = SimpleNamespace(type='TIMER', value='NOTHING')
+    state, t0 = {'RUNNING_MODAL'}, time.time()
+    while state == {'RUNNING_MODAL'} and time.time() - t0 < 60:
+        time.sleep(0.05)
+        state = R.JobOperator.modal(op, ctx, timer)
+    assert state == {'FINISHED'}, reports
+    names = [c[0] for c in wm.calls]
+    assert "progress_update" in names and names[-2:] == ["event_timer_remove", "progress_end"]
+    assert status_texts[-1] is None and any("Render canonical view" in t for t in status_texts[:-1])
+    assert bpy.data.objects["Bar"].animamimic.camera is not None and not _threads()
+    assert reports[-1][0] == {'INFO'} and not C.window_manager.animamimic_status.running
+
+
 def test_render_canonical_uses_scene_camera(scene):
     need_engine("perceive.canonical", "canonical_view", "save_canonical")
     need_bridge("mesh_from_object", "camera_from_blender")
