@@ -137,6 +137,7 @@ class AMM_OT_export_gltf(bpy.types.Operator):
     bl_options = {'REGISTER'}
 
     filepath: bpy.props.StringProperty(subtype='FILE_PATH', default="")
+    filter_glob: bpy.props.StringProperty(default="*.glb;*.gltf", options={'HIDDEN'})
     validate: bpy.props.BoolProperty(name="Validate", default=True)
 
     @classmethod
@@ -197,6 +198,7 @@ class AMM_OT_export_fbx(bpy.types.Operator):
     bl_options = {'REGISTER'}
 
     filepath: bpy.props.StringProperty(subtype='FILE_PATH', default="")
+    filter_glob: bpy.props.StringProperty(default="*.fbx", options={'HIDDEN'})
 
     @classmethod
     def disabled_reason(cls, context):

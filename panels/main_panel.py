@@ -75,7 +75,8 @@ class VIEW3D_PT_animamimic(_Base, bpy.types.Panel):
             op_cancel.operator("animamimic.cancel", text="Cancel", icon='CANCEL')
         if props.last_result:
             box = layout.box()
-            box.label(text=props.last_result, icon='CHECKMARK' if "failed" not in props.last_result else 'ERROR')
+            res = props.last_result
+            box.label(text=res, icon='ERROR' if "failed" in res else ('CANCEL' if "cancelled" in res else 'CHECKMARK'))
             if props.last_warnings:
                 for w in props.last_warnings.split("; ")[:3]:
                     box.label(text=w, icon='ERROR')
