@@ -535,9 +535,14 @@ def _render(verts, faces, cam, color, uv, texture, outputs, cfg, background, lig
             if texture is not None:
                 albedo = albedo * _sample_texture(texture, uv, fl, bary, dt, dev)
             fg = albedo * shade[:, None]
-            bg = _background(background, B, H, W, dt, dev).reshape(n_pix, 3)
             a = alpha.index_select(0, pa)[:, None]
-            bga = bg.index_select(0, pa)
+            bgt = torch.as_tensor(background, dtype=dt, device=dev)
+            if bgt.dim() <= 1:  # constant colour: no per-pixel gather
+                bga = bgt.reshape(1, -1).expand(1, 3)
+                bg = bga.expand(n_pix, 3)
+            else:
+                bg = _background(bgt, B, H, W, dt, dev).reshape(n_pix, 3)
+                bga = bg.index_select(0, pa)
             img = bg.clone()  # contiguous (bg may be an expanded constant)
             out["rgb"] = img.index_copy_(0, pa, bga + a * (fg - bga)).reshape(B, H, W, 3)
     if verts.requires_grad and torch.is_grad_enabled():  # keep backward valid when nothing is visible

@@ -345,3 +345,34 @@ def test_two_sided_open_mesh():
     assert torch.allclose(a2.sum(), a_front.sum(), rtol=1e-6)
     # no seam along the diagonal shared edge: inside is exactly 1
     assert (a_front[0, 12:20, 12:20] == 1).all()
+
+
+def test_background_image_gets_gradient():
+    v, f = _blob(1)
+    cam = frame_object(v.numpy(), 24, 20)
+    bg = torch.rand(1, 20, 24, 3, dtype=v.dtype, requires_grad=True)
+    o = render(v[None], f, cam, background=bg, outputs=("alpha", "rgb"))
+    far = o["alpha"][0] == 0
+    assert torch.allclose(o["rgb"][0][far], bg[0][far])
+    o["rgb"].sum().backward()
+    assert torch.allclose(bg.grad[0], (1 - o["alpha"][0].detach())[..., None].expand(20, 24, 3))
+
+
+@pytest.mark.parametrize("name", ["khronos_Fox.glb", "quaternius_Horse.glb"])
+def test_real_asset(assets_dir, name):
+    """Artist meshes (open parts, duplicated seam vertices, several primitives): sane images and gradients."""
+    m = trimesh.load(assets_dir / name, force="mesh")
+    v = torch.tensor(np.asarray(m.vertices), dtype=torch.float32)
+    f = torch.tensor(np.asarray(m.faces), dtype=torch.long)
+    cam = frame_object(v.numpy(), 96, 80, azimuth_deg=60)
+    vv = v[None].clone().requires_grad_(True)
+    o = render(vv, f, cam, outputs=("alpha", "rgb", "depth", "mask"))
+    mask, a = o["mask"][0], o["alpha"][0].detach()
+    assert mask.sum() > 500
+    iou = ((a > 0.5) & mask).sum() / ((a > 0.5) | mask).sum()
+    assert float(iou) > 0.97
+    (o["alpha"].sum() + o["rgb"].sum() + o["depth"].sum()).backward()
+    assert torch.isfinite(vv.grad).all() and (vv.grad.abs().sum(-1) > 0).sum() > 20
+    # float32 and float64 agree
+    o64 = render(v[None].double(), f, cam, outputs=("alpha",))
+    assert float((o64["alpha"][0].float() - a).abs().max()) < 1e-3
