@@ -423,7 +423,8 @@ def rig_to_armature(rig: records.Rig, mesh_obj, name: str = "AnimaMimicRig"):
                 eb.parent = ebs[rig.parents[j]]
             ebs.append(eb)
         bpy.ops.object.mode_set(mode="OBJECT")
-        if [b.name for b in arm_data.bones] != list(rig.names):
+        # Blender stores bones depth-first, not in creation order: compare names as sets
+        if sorted(b.name for b in arm_data.bones) != sorted(rig.names):
             raise InputError("rig", "joint names were changed by Blender (too long or invalid)")
         for pb in arm_obj.pose.bones:
             pb.rotation_mode = "QUATERNION"

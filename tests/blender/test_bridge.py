@@ -363,3 +363,32 @@ def test_camera_round_trip_and_projection(empty_scene):
         assert abs(ndc.x * 640 - u) < 1e-3 and abs((1 - ndc.y) * 480 - v) < 1e-3
     with pytest.raises(InputError, match="not a camera"):
         bridge.camera_from_blender(None, empty_scene)
+
+
+def test_branching_rig_in_breadth_first_order(empty_scene):
+    """Blender stores bones depth-first; a rig listed breadth-first (as the heuristic rigger does) must
+    still build, and its Action must deform the mesh exactly like the engine's LBS."""
+    rng = np.random.default_rng(3)
+    obj = cylinder(empty_scene)
+    M = np.array(obj.matrix_world)
+    pts = bm.transform_points(M, np.array([[0, 0, 0.0], [0.3, 0, 1.0], [-0.3, 0, 1.0], [0.3, 0, 2.0], [-0.3, 0, 2.0]]))
+    rest = np.tile(np.eye(4), (5, 1, 1))
+    rest[:, :3, 3] = pts
+    names = ["root", "a_00", "b_00", "a_01", "b_01"]  # breadth-first: depth-first would be root a_00 a_01 b_00 b_01
+    parents = [-1, 0, 0, 1, 2]
+    V = len(obj.data.vertices)
+    verts = bridge.mesh_from_object(obj).vertices
+    d = np.linalg.norm(verts[:, None] - pts[None], axis=-1)
+    k = np.argsort(d, 1)[:, :2]
+    w = np.take_along_axis(1.0 / (d + 1e-3), k, 1)
+    rig = records.Rig(names, parents, rest, k, w / w.sum(1, keepdims=True))
+    arm = bridge.rig_to_armature(rig, obj, "BranchRig")
+    assert [b.name for b in arm.data.bones] != names  # Blender did reorder them
+    motion = random_motion(rng, 3, 5)
+    bridge.motion_to_action(rig, motion, arm, "BranchAct", frame_start=1)
+    posed = lbs(rig, motion, verts)
+    diag = float(np.linalg.norm(np.ptp(verts, 0)))
+    for t in range(3):
+        empty_scene.frame_set(1 + t)
+        assert np.abs(bridge.mesh_from_object(obj).vertices - posed[t]).max() / diag < 1e-5
+    assert V == len(verts)
