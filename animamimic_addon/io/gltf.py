@@ -19,7 +19,8 @@
   node added as a never-animated joint (so they stay put).
   Dropped with a warning: faces with a repeated corner, vertices used by no face (also when
   their position is NaN/Inf).  NaN/Inf positions on vertices that faces use: InputError.
-  Points/lines primitives are skipped with a warning; morph targets are ignored (base mesh).
+  Points/lines primitives are skipped with a warning.  Morph targets: the Mesh is the base shape;
+  ``Asset.morphs`` names them (one per mesh node and target).
 * **Appearance**: per-corner ``color`` = baseColorFactor * COLOR_0, converted from glTF's
   linear values to display sRGB (the same space as the base-colour texture and video
   frames); final albedo = ``color * texture(uv)``.  One base-colour texture: the one used by
@@ -41,7 +42,10 @@
   as records.Motion deltas ``inverse(rest_local) @ inverse(G_parent(t)) @ G_joint(t)``.  A clip
   spans [first key, last key] over its channels; frame k is at first key + start_s + k / fps.
   Animated scale that cannot be represented is dropped (rotation = polar part) with a warning;
-  joint positions stay exact.  Morph-target weights are not sampled (warning at load).
+  joint positions stay exact.  Motion carries joints only; ``sample_morph_weights`` gives the
+  (T, K) morph weights and ``sample_vertices`` the full evaluation (morph deltas, then
+  skinning, as glTF orders them) as records.VertexMotion.  Files whose clips only animate morph
+  weights (no skin, no node motion) load with ``rig=None`` and their clips listed.
 * Limits: files up to MAX_FILE_BYTES, data: URIs up to MAX_DATA_URI_BYTES decoded, textures
   down-scaled to MAX_TEXTURE_SIDE.  External URIs must be relative paths inside the file's
   folder (no absolute paths, no ``..`` escape, symlinks resolved, no URL schemes).
@@ -62,9 +66,10 @@ from typing import Optional
 import numpy as np
 
 from ..errors import InputError
-from ..records import Mesh, Motion, Rig
+from ..records import Mesh, Motion, Rig, VertexMotion
 
-__all__ = ["Asset", "ClipInfo", "load_asset", "sample_clip", "clip_motion_amount", "clip_index",
+__all__ = ["Asset", "ClipInfo", "load_asset", "sample_clip", "sample_vertices", "sample_morph_weights",
+           "clip_motion_amount", "clip_index",
            "GLTF_TO_BLENDER", "MAX_DATA_URI_BYTES", "MAX_FILE_BYTES"]
 
 GLTF_TO_BLENDER = np.array([[1, 0, 0], [0, 0, -1], [0, 1, 0]], np.float64)
@@ -107,7 +112,8 @@ class _Clip:
     name: str
     start: float
     end: float
-    channels: list
+    channels: list  # node TRS channels
+    morph: list = field(default_factory=list)  # "weights" channels, values (K, n_targets)
 
 
 @dataclass
@@ -123,6 +129,8 @@ class _Scene:
     bind_rigid: np.ndarray  # (J, 4, 4) rigid bind frames (glTF space)
     scale_inv: np.ndarray  # (J, 4, 4) inverse of the scale part removed from each bind frame
     clips: list  # of _Clip
+    morph_nodes: dict = field(default_factory=dict)  # mesh node -> (first target, n targets, default weights)
+    morph_deltas: Optional[np.ndarray] = None  # (K, V, 3) float32 position deltas in the bind (Blender world)
 
 
 @dataclass
@@ -528,20 +536,21 @@ def _scene_nodes(r: _Reader, parents, order) -> list:
 # animation
 # ----------------------------------------------------------------------------------------------
 
-def _read_clips(r: _Reader, n_nodes: int) -> tuple:
-    clips, names, morph = [], set(), False
+def _read_clips(r: _Reader, n_nodes: int, n_targets_of) -> list:
+    """Animations -> _Clip list (TRS channels and morph-weight channels)."""
+    clips, names = [], set()
     for ai, an in enumerate(r.doc.get("animations") or []):
         samplers = an.get("samplers") or []
-        chans, t0, t1 = [], math.inf, -math.inf
+        chans, morph, t0, t1 = [], [], math.inf, -math.inf
         for ch in an.get("channels") or []:
             tgt = ch.get("target") or {}
             node, path = tgt.get("node"), tgt.get("path")
-            if path == "weights":
-                morph = True
-                continue
-            if path not in ("translation", "rotation", "scale") or not isinstance(node, int) \
+            if path not in ("translation", "rotation", "scale", "weights") or not isinstance(node, int) \
                     or not 0 <= node < n_nodes:
                 continue
+            C = 4 if path == "rotation" else 3 if path != "weights" else n_targets_of(node)
+            if C == 0:
+                continue  # weights of a node without morph targets
             si = ch.get("sampler")
             if not isinstance(si, int) or not 0 <= si < len(samplers):
                 r.fail(f"animation {ai}: channel sampler {si!r} does not exist")
@@ -551,32 +560,36 @@ def _read_clips(r: _Reader, n_nodes: int) -> tuple:
                 r.fail(f"animation {ai}: unknown interpolation {interp!r}")
             times = r.accessor(s.get("input")).reshape(-1).astype(np.float64)
             vals = r.accessor(s.get("output")).astype(np.float64)
-            C = 4 if path == "rotation" else 3
             K = times.shape[0]
             if K == 0:
                 continue
-            if vals.shape[1] != C:
-                r.fail(f"animation {ai}: {path} output has {vals.shape[1]} components, expected {C}")
+            if path == "weights":
+                vals = vals.reshape(-1, 1)
+                per = 3 * C if interp == "CUBICSPLINE" else C
+                if vals.shape[0] < K * per:
+                    r.fail(f"animation {ai}: weights output has {vals.shape[0]} values, needs {K * per}")
+                vals = vals[:K * per].reshape(K, 3, C) if interp == "CUBICSPLINE" else vals[:K * C].reshape(K, C)
+            else:
+                if vals.shape[1] != C:
+                    r.fail(f"animation {ai}: {path} output has {vals.shape[1]} components, expected {C}")
+                need = 3 * K if interp == "CUBICSPLINE" else K
+                if vals.shape[0] < need:
+                    r.fail(f"animation {ai}: sampler output has {vals.shape[0]} values, needs {need}")
+                vals = vals[:need].reshape(K, 3, C) if interp == "CUBICSPLINE" else vals[:K]
             if not np.all(np.isfinite(times)) or not np.all(np.isfinite(vals)):
                 r.fail(f"animation {ai}: non-finite keyframe times or values")
             if np.any(np.diff(times) < 0):
                 r.fail(f"animation {ai}: keyframe times are not increasing")
-            need = 3 * K if interp == "CUBICSPLINE" else K
-            if vals.shape[0] < need:
-                r.fail(f"animation {ai}: sampler output has {vals.shape[0]} values, needs {need}")
-            vals = vals[:need].reshape(K, 3, C) if interp == "CUBICSPLINE" else vals[:K]
-            chans.append(_Channel(node, path, times, vals, interp))
+            (morph if path == "weights" else chans).append(_Channel(node, path, times, vals, interp))
             t0, t1 = min(t0, times[0]), max(t1, times[-1])
         name = str(an.get("name") or f"clip{ai}")
         base, k = name, 1
         while name in names:
             name, k = f"{base}.{k:03d}", k + 1
         names.add(name)
-        if not chans:
+        if not chans and not morph:
             t0 = t1 = 0.0
-        clips.append(_Clip(name, float(t0), float(t1), chans))
-    if morph:
-        r.warnings.append("morph-target (shape key) animation is not sampled; only node motion is")
+        clips.append(_Clip(name, float(t0), float(t1), chans, morph))
     return clips
 
 
@@ -652,26 +665,87 @@ def clip_index(asset: Asset, clip) -> int:
     raise InputError(asset.source, f"no clip {clip!r}; clips: {', '.join(names) or 'none'}")
 
 
-def sample_clip(asset: Asset, clip, fps: float, n_frames: Optional[int] = None, start_s: float = 0.0) -> Motion:
-    """records.Motion of a clip (name or index) sampled at fps from start_s (seconds into the clip)."""
-    if asset.rig is None or asset._scene is None:
-        raise InputError(asset.source, "has no rig (nothing skinned or animated), so no clip to sample")
+def _clip_times(asset: Asset, clip, fps: float, n_frames: Optional[int], start_s: float):
+    """(_Clip, (T,) sample times in seconds) for a clip given by name or index."""
     if not fps or not math.isfinite(fps) or fps <= 0:
         raise InputError("fps", f"must be a positive number, got {fps!r}")
-    ci = clip_index(asset, clip)
-    sc = asset._scene
-    c = sc.clips[ci]
+    if asset._scene is None:
+        raise InputError(asset.source, "has no animation data")
+    c = asset._scene.clips[clip_index(asset, clip)]
     if n_frames is None:
         n_frames = int(math.floor(max(0.0, c.end - c.start - start_s) * fps + 1e-6)) + 1
     n_frames = int(n_frames)
     if n_frames < 1:
         raise InputError("n_frames", f"must be at least 1, got {n_frames}")
-    t = c.start + float(start_s) + np.arange(n_frames) / float(fps)
-    R, T, warn = _joint_deltas(sc, c, t)
+    return c, c.start + float(start_s) + np.arange(n_frames) / float(fps)
+
+
+def sample_clip(asset: Asset, clip, fps: float, n_frames: Optional[int] = None, start_s: float = 0.0) -> Motion:
+    """records.Motion of a clip (name or index) sampled at fps from start_s (seconds into the clip)."""
+    if asset.rig is None or asset._scene is None:
+        raise InputError(asset.source, "has no rig (nothing skinned or animated), so no clip to sample")
+    c, t = _clip_times(asset, clip, fps, n_frames, start_s)
+    R, T, warn = _joint_deltas(asset._scene, c, t)
     for w in warn:
         if w not in asset.warnings:
             asset.warnings.append(w)
     return Motion(float(fps), R, T, names=list(asset.rig.names), name=c.name)
+
+
+def sample_morph_weights(asset: Asset, clip, fps: float, n_frames: Optional[int] = None,
+                         start_s: float = 0.0) -> np.ndarray:
+    """(T, K) morph-target weights of a clip, K = len(asset.morphs); defaults where not animated."""
+    c, t = _clip_times(asset, clip, fps, n_frames, start_s)
+    sc = asset._scene
+    K = len(asset.morphs)
+    W = np.zeros((len(t), K), np.float32)
+    for n, (k0, nt, dw) in sc.morph_nodes.items():
+        W[:, k0:k0 + nt] = dw
+    for ch in c.morph:
+        if ch.node in sc.morph_nodes:
+            k0, nt, _ = sc.morph_nodes[ch.node]
+            W[:, k0:k0 + nt] = _sample_channel(ch, t)[:, :nt]
+    return W
+
+
+def sample_vertices(asset: Asset, clip, fps: float, n_frames: Optional[int] = None,
+                    start_s: float = 0.0) -> VertexMotion:
+    """records.VertexMotion of the whole mesh: morph targets first, then skinning (glTF order)."""
+    c, t = _clip_times(asset, clip, fps, n_frames, start_s)
+    sc = asset._scene
+    base = np.broadcast_to(asset.mesh.vertices, (len(t),) + asset.mesh.vertices.shape)
+    if sc.morph_deltas is not None and len(asset.morphs):
+        W = sample_morph_weights(asset, clip, fps, len(t), start_s)
+        base = base + np.einsum("tk,kvc->tvc", W, sc.morph_deltas)
+    if asset.rig is None:
+        return VertexMotion(float(fps), np.array(base, np.float32), name=c.name)
+    A, warn = _joint_globals(sc, c, t)
+    for w in warn:
+        if w not in asset.warnings:
+            asset.warnings.append(w)
+    posed = _skin(asset.rig, _blender_skin_matrices(sc, A), base)
+    return VertexMotion(float(fps), posed, name=c.name)
+
+
+def _blender_skin_matrices(sc: _Scene, A: np.ndarray) -> np.ndarray:
+    """(T, J, 3, 4) float32 skinning matrices in the Blender world from rigid joint frames A (glTF)."""
+    return (_C4 @ A @ rigid_inverse(sc.bind_rigid) @ _C4.T)[..., :3, :].astype(np.float32)
+
+
+def _skin(rig: Rig, M: np.ndarray, v: np.ndarray, sel: Optional[np.ndarray] = None) -> np.ndarray:
+    """(T, V', 3) linear blend skinning of vertices v ((V', 3) or (T, V', 3)) with (T, J, 3, 4) matrices."""
+    idx, w = rig.skin_index, rig.skin_weight
+    if sel is not None:
+        idx, w = idx[sel], w[sel]
+    T = M.shape[0]
+    v = np.broadcast_to(v, (T,) + v.shape[-2:]).astype(np.float32)
+    posed = np.zeros(v.shape, np.float32)
+    for k in range(idx.shape[1]):
+        m = w[:, k] > 0
+        if m.any():
+            Mk = M[:, idx[m, k]]  # (T, v, 3, 4)
+            posed[:, m] += w[m, k, None] * ((Mk[..., :3] @ v[:, m, :, None])[..., 0] + Mk[..., 3])
+    return posed
 
 
 def _joint_globals(sc: _Scene, c: Optional[_Clip], t: np.ndarray):
@@ -720,21 +794,12 @@ def clip_motion_amount(asset: Asset, clip, fps: float, max_vertices: int = MOTIO
     if asset.rig is None or asset._scene is None:
         raise InputError(asset.source, "has no rig (nothing skinned or animated), so no clip to measure")
     sc = asset._scene
-    c = sc.clips[clip_index(asset, clip)]
-    n = int(math.floor(max(0.0, c.end - c.start) * float(fps) + 1e-6)) + 1
-    t = c.start + np.arange(n) / float(fps)
+    c, t = _clip_times(asset, clip, fps, None, 0.0)
     A, _ = _joint_globals(sc, c, t)
-    M = (_C4 @ A @ rigid_inverse(sc.bind_rigid) @ _C4.T)[..., :3, :].astype(np.float32)  # Blender world
     V = asset.mesh.n_vertices
     sel = np.arange(0, V, max(1, -(-V // max(1, max_vertices))))
     v = asset.mesh.vertices[sel]
-    vh = np.concatenate([v, np.ones((len(v), 1), np.float32)], 1)
-    idx, w = asset.rig.skin_index[sel], asset.rig.skin_weight[sel]
-    posed = np.zeros((len(t), len(v), 3), np.float32)
-    for k in range(idx.shape[1]):
-        m = w[:, k] > 0
-        if m.any():
-            posed[:, m] += w[m, k, None] * np.einsum("tvab,vb->tva", M[:, idx[m, k]], vh[m], optimize=False)
+    posed = _skin(asset.rig, _blender_skin_matrices(sc, A), v, sel)
     diag = max(asset.mesh.diagonal(), 1e-12)
     return float(np.linalg.norm(posed - v[None], axis=-1).mean() / diag)
 
@@ -913,7 +978,13 @@ def _build(r: _Reader) -> Asset:
     if not mesh_nodes:
         r.fail("no node of the scene instances a mesh")
     skins = doc.get("skins") or []
-    clips = _read_clips(r, len(nodes))
+    def n_targets_of(n):
+        mi = nodes[n].get("mesh")
+        if not isinstance(mi, int) or not 0 <= mi < len(meshes):
+            return 0
+        return max((len(p.get("targets") or []) for p in meshes[mi].get("primitives") or []), default=0)
+
+    clips = _read_clips(r, len(nodes), n_targets_of)
     for c in clips:
         bad = [ch for ch in c.channels if trs[ch.node] is None]
         if bad:
@@ -1113,6 +1184,18 @@ def _build(r: _Reader) -> Asset:
                 f = f[:, [0, 2, 1]]
             acc.add(Pw, f, Nrm, uv, col, src, sj, sw)
             acc.origin.append((n, mi, pi))
+            nt = n_targets_of(n)
+            if nt:
+                D = np.zeros((nt, nv, 3))
+                for k, tg in enumerate((prim.get("targets") or [])[:nt]):
+                    if isinstance(tg, dict) and "POSITION" in tg:
+                        d = r.accessor(tg["POSITION"]).astype(np.float64)
+                        if d.shape != (nv, 3):
+                            r.fail(f"{where}: morph target {k} POSITION must be VEC3 with one per vertex")
+                        D[k] = np.nan_to_num(d @ A3[0].T if len(Mv) == 1 else np.einsum("vab,vb->va", A3, d))
+                acc.morph.append(D)
+            else:
+                acc.morph.append(None)
     if wstats["bad"]:
         r.warnings.append(f"{wstats['bad']} vertex/vertices had NaN/Inf/negative skin weights; zeroed")
     if wstats["zero"]:
@@ -1171,7 +1254,7 @@ def _build(r: _Reader) -> Asset:
     mesh = Mesh(Vb, F, normals=Nb, uv=mesh_uv, texture=texture, color=color, part_ids=_part_ids(Vb, F),
                 name=Path(r.path).stem)
 
-    rig = sc = None
+    rig = None
     if has_rig:
         SJ = np.zeros((len(V), 4), np.int64)
         SW = np.zeros((len(V), 4))
@@ -1186,20 +1269,41 @@ def _build(r: _Reader) -> Asset:
         names = _unique_names([nodes[n].get("name") or f"node{n}" for n in joint_nodes])
         rest_b = np.einsum("ab,jbc->jac", _C4, bind_rigid)
         rig = Rig(names, rig_parents, rest_b, SJ, SW, meta={"source": "gltf", "nodes": list(joint_nodes)})
-        sc = _Scene(parents, order, trs, local, joint_nodes, rig_parents, bind_rigid, S_inv, clips)
-    elif clips:
+    # morph targets: one global target per (mesh node, target); deltas in the bind, Blender world
+    morphs, morph_nodes, K = [], {}, 0
+    for n in mesh_nodes:
+        nt = n_targets_of(n)
+        if not nt:
+            continue
+        me = meshes[nodes[n]["mesh"]]
+        tn = (me.get("extras") or {}).get("targetNames") or []
+        dw = np.asarray(nodes[n].get("weights", me.get("weights", [0.0] * nt)), np.float64).reshape(-1)
+        dw = np.nan_to_num(np.resize(dw, nt) if dw.size else np.zeros(nt))
+        morph_nodes[n] = (K, nt, dw)
+        morphs += [str(tn[k]) if k < len(tn) else f"{me.get('name') or f'node{n}'}.target{k}" for k in range(nt)]
+        K += nt
+    morph_deltas = None
+    if K:
+        Dall = np.zeros((K, len(V), 3), np.float32)
+        off = 0
+        for (n, _, _), D, v in zip(acc.origin, acc.morph, acc.V):
+            if D is not None:
+                k0, nt, _ = morph_nodes[n]
+                Dall[k0:k0 + nt, off:off + len(v)] = D
+            off += len(v)
+        morph_deltas = np.ascontiguousarray((Dall[:, keep] @ GLTF_TO_BLENDER.T).astype(np.float32))
+    sc = _Scene(parents, order, trs, local, joint_nodes, rig_parents, bind_rigid, S_inv, clips,
+                morph_nodes, morph_deltas)
+    keep_clips = [c for c in clips if has_rig or (c.morph and morph_nodes)]
+    if clips and not keep_clips:
         r.warnings.append("animations ignored: nothing skinned or animated carries a mesh")
-    infos = [ClipInfo(c.name, float(c.end - c.start), len(c.channels)) for c in clips] if has_rig else []
+    sc.clips = keep_clips
+    infos = [ClipInfo(c.name, float(c.end - c.start), len(c.channels) + len(c.morph)) for c in keep_clips]
+    if any(c.morph for c in keep_clips):
+        r.warnings.append("clips animate morph targets: sample_clip gives joint motion only; "
+                          "sample_vertices applies both")
     src = np.concatenate([np.column_stack([np.broadcast_to(np.array(o), (len(v), 3)), np.arange(len(v))])
                           for o, v in zip(acc.origin, acc.V)])[keep].astype(np.int64)
-    morphs = []
-    for mi in sorted({int(nodes[n]["mesh"]) for n in mesh_nodes}):
-        me = meshes[mi]
-        nt = max((len(p.get("targets") or []) for p in me.get("primitives") or []), default=0)
-        tn = (me.get("extras") or {}).get("targetNames") or []
-        morphs += [str(tn[k]) if k < len(tn) else f"{me.get('name') or f'mesh{mi}'}.target{k}" for k in range(nt)]
-    if morphs:
-        r.warnings.append(f"{len(morphs)} morph target(s) ignored: the mesh is the base shape")
     return Asset(mesh, rig, infos, r.warnings, r.path, sc, morphs, src)
 
 
@@ -1209,6 +1313,7 @@ class _Prims:
     def __init__(self):
         self.V, self.F, self.N, self.UV, self.C, self.src, self.SJ, self.SW, self.prim_face = ([] for _ in range(9))
         self.origin = []  # (node, mesh, primitive) of each entry
+        self.morph = []  # (n targets of the node, nv, 3) bind-space deltas or None
         self.off = 0
 
     def add(self, P, f, N, uv, col, src, sj, sw):

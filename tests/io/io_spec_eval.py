@@ -79,8 +79,6 @@ class Doc:
         out = {}
         for ch in an["channels"]:
             tg = ch["target"]
-            if tg["path"] == "weights":
-                continue
             s = an["samplers"][ch["sampler"]]
             out.setdefault(tg["node"], {})[tg["path"]] = (
                 self.acc(s["input"])[:, 0], self.acc(s["output"]), s.get("interpolation", "LINEAR"))
@@ -88,6 +86,21 @@ class Doc:
 
     def clip_start(self, anim_index):
         return min(v[0][0] for d in self.channels(anim_index).values() for v in d.values())
+
+
+def morph_weights(doc, n, chans, t):
+    """Morph weights of mesh node n at time t: animated, else node/mesh defaults, else zeros."""
+    nd = doc.j["nodes"][n]
+    me = doc.j["meshes"][nd["mesh"]]
+    nt = max(len(p.get("targets", [])) for p in me["primitives"])
+    w = np.array(nd.get("weights", me.get("weights", [0.0] * nt)), float)
+    ch = (chans.get(n) or {}).get("weights")
+    if ch is not None:
+        times, vals, interp = ch
+        K = len(times)
+        vals = vals.reshape(K, 3, nt) if interp == "CUBICSPLINE" else vals.reshape(K, nt)
+        w = _interp("weights", times, vals.reshape(K, -1), interp, t)
+    return w
 
 
 def _interp(path, times, vals, interp, t):
@@ -121,6 +134,8 @@ def node_local(nd, chans, t):
     q = np.array(nd.get("rotation", [0, 0, 0, 1]), float)
     s = np.array(nd.get("scale", [1, 1, 1]), float)
     for path, (times, vals, interp) in (chans or {}).items():
+        if path == "weights":
+            continue
         v = _interp(path, times, vals, interp, t)
         if path == "translation":
             tr = v
@@ -160,8 +175,14 @@ def skinned_positions(doc, vertex_source, chans, t):
     for n, mi, pi in keys:
         sel = np.all(vertex_source[:, :3] == [n, mi, pi], 1)
         idx = vertex_source[sel, 3]
-        at = doc.j["meshes"][mi]["primitives"][pi]["attributes"]
+        prim = doc.j["meshes"][mi]["primitives"][pi]
+        at = prim["attributes"]
         v = doc.acc(at["POSITION"])[idx]
+        if prim.get("targets"):
+            w = morph_weights(doc, n, chans, t)
+            for k, tg in enumerate(prim["targets"]):
+                if "POSITION" in tg:
+                    v = v + w[k] * doc.acc(tg["POSITION"])[idx]
         if "skin" in nodes[n]:
             sk = doc.j["skins"][nodes[n]["skin"]]
             jl = sk["joints"]

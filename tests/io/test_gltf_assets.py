@@ -57,6 +57,14 @@ def test_asset_loads_sane(assets_dir, name):
     assert len({c.name for c in a.clips}) == len(a.clips)
 
 
+def test_robot_morph_targets(assets_dir):
+    robot = _load(assets_dir, "threejs_RobotExpressive")
+    assert robot.morphs == ["Angry", "Surprised", "Sad"]
+    W = gltf.sample_morph_weights(robot, "Wave", 24.0)
+    assert W.shape[1] == 3 and np.isfinite(W).all()
+    assert W.max() == 0  # the file's clips key the face weights at 0 (three.js drives them live)
+
+
 def test_known_asset_facts(assets_dir):
     wasp = _load(assets_dir, "quaternius_Wasp")
     assert any("NaN" in w for w in wasp.warnings)
@@ -114,7 +122,8 @@ def test_delta_convention_matches_spec(assets_dir, name):
     doc = spec.Doc(str(assets_dir / f"{name}.glb"))
     diag = a.mesh.diagonal()
     for ci, c in enumerate(a.clips[:4]):
-        chans = doc.channels(ci)
+        full = doc.channels(ci)
+        chans = {n: {k: v for k, v in d.items() if k != "weights"} for n, d in full.items()}  # joints only
         t0 = doc.clip_start(ci)
         times = [0.0, round(c.duration_s * 0.5 * 24) / 24]
         mo = gltf.sample_clip(a, ci, 24.0)
@@ -127,6 +136,13 @@ def test_delta_convention_matches_spec(assets_dir, name):
             assert ok.mean() > 0.99
             err = np.linalg.norm(posed[k][ok] - ref[ok], axis=1).max() / diag
             assert err < 1e-4, (c.name, t, err)
+        # the full evaluation (morph targets + skinning) against the spec formula with morphs
+        vm = gltf.sample_vertices(a, ci, 24.0)
+        assert vm.positions.shape == (mo.n_frames, a.mesh.n_vertices, 3)
+        for f in frames:
+            ref = spec.skinned_positions(doc, a.vertex_source, full, t0 + f / 24.0)
+            ok = np.isfinite(ref).all(1)
+            assert np.linalg.norm(vm.positions[f][ok] - ref[ok], axis=1).max() / diag < 1e-4, (c.name, f)
 
 
 def test_bind_pose_is_spec_pose_when_nodes_rest_at_bind(assets_dir):

@@ -411,3 +411,66 @@ def test_texture_limits_and_undecodable(tmp_path, monkeypatch):
     _textured_doc(b, b"\x89PNG not really")
     a = gltf.load_asset(b.write_glb(tmp_path / "junk.glb"))
     assert a.mesh.texture is None and a.mesh.uv is None and any("could not decode" in w for w in a.warnings)
+
+
+@pytest.mark.parametrize("interp", ["LINEAR", "STEP", "CUBICSPLINE"])
+def test_morph_targets(tmp_path, interp):
+    """Morph-only animation (no skin): clips listed, sample_vertices applies the weights; with a skin
+    the morphs go before skinning."""
+    b = Builder()
+    v, f = _strip(6, 1.0)
+    d0 = np.zeros_like(v)
+    d0[:, 2] = 0.5  # target 0 lifts glTF z (Blender -y)
+    d1 = np.zeros_like(v)
+    d1[:, 0] = v[:, 1]  # target 1 shears
+    mi = b.mesh(v, f)
+    b.j["meshes"][mi]["primitives"][0]["targets"] = [{"POSITION": b.accessor(d0)}, {"POSITION": b.accessor(d1)}]
+    b.j["meshes"][mi]["weights"] = [0.25, 0.0]
+    b.j["meshes"][mi]["extras"] = {"targetNames": ["lift", "shear"]}
+    n = b.node(root=True, name="M", mesh=mi, translation=[0, 1, 0])
+    t = np.array([0.0, 0.5, 1.0])
+    w = np.array([[0, 0], [1, 0.5], [0.2, 1]], np.float32)
+    if interp == "CUBICSPLINE":
+        vals = np.stack([np.zeros_like(w), w, np.zeros_like(w)], 1).reshape(-1)
+    else:
+        vals = w.reshape(-1)
+    b.animation([(n, "weights", t, vals, interp)], name="Morph")
+    p = b.write_glb(tmp_path / "morph.glb")
+    a = gltf.load_asset(p)
+    assert a.rig is None and [c.name for c in a.clips] == ["Morph"] and a.morphs == ["lift", "shear"]
+    vm = gltf.sample_vertices(a, "Morph", 10.0)
+    W = gltf.sample_morph_weights(a, "Morph", 10.0)
+    assert vm.positions.shape == (11, a.mesh.n_vertices, 3) and W.shape == (11, 2)
+    doc = spec.Doc(p)
+    ch = doc.channels(0)
+    for k in range(11):
+        ref = spec.skinned_positions(doc, a.vertex_source, ch, k / 10.0)
+        assert np.abs(vm.positions[k] - ref).max() < 1e-5, k
+    with pytest.raises(gltf.InputError, match="no rig"):
+        gltf.sample_clip(a, 0, 10)
+
+
+def test_morph_before_skinning(tmp_path):
+    p = build_chain(tmp_path, name="chain_m.glb", prop=False)
+    from io_builder import join_glb, split_glb
+
+    j, bn = split_glb(open(p, "rb").read())
+    nv = j["accessors"][j["meshes"][0]["primitives"][0]["attributes"]["POSITION"]]["count"]
+    d = np.zeros((nv, 3), np.float32)
+    d[:, 2] = 0.3
+    off = len(bn) + (-len(bn) % 4)
+    bn = bn + b"\0" * (off - len(bn)) + d.tobytes()
+    j["buffers"][0]["byteLength"] = len(bn)
+    j["bufferViews"].append({"buffer": 0, "byteOffset": off, "byteLength": d.nbytes})
+    j["accessors"].append({"bufferView": len(j["bufferViews"]) - 1, "componentType": 5126, "count": nv, "type": "VEC3"})
+    j["meshes"][0]["primitives"][0]["targets"] = [{"POSITION": len(j["accessors"]) - 1}]
+    j["meshes"][0]["weights"] = [0.7]
+    q = tmp_path / "chain_morph.glb"
+    q.write_bytes(join_glb(j, bn))
+    a = gltf.load_asset(str(q))
+    doc = spec.Doc(str(q))
+    ch = doc.channels(0)
+    vm = gltf.sample_vertices(a, "Move", 10.0)
+    for k in range(0, 11, 2):
+        ref = spec.skinned_positions(doc, a.vertex_source, ch, k / 10.0)
+        assert np.abs(vm.positions[k] - ref).max() < 1e-5, k
