@@ -131,7 +131,10 @@ def main(argv=None):
     ap.add_argument("--clip", default=None)
     ap.add_argument("--iterations", type=int, default=300)
     ap.add_argument("--quick", action="store_true", help="small sweep (CPU smoke run)")
+    ap.add_argument("--threads", type=int, default=0, help="torch CPU threads (0 = torch default)")
     args = ap.parse_args(argv)
+    if args.threads > 0:
+        torch.set_num_threads(args.threads)
     if args.device == "cuda" and not torch.cuda.is_available():
         ap.error("--device cuda: CUDA is not available")
     torch.manual_seed(0)
