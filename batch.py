@@ -124,12 +124,17 @@ def import_mesh(bpy, path: str, keep_armature: bool, InputError):
 
 def prepare_imported(bpy, keep_armature: bool):
     """One mesh object (imported pieces joined) and, if kept, its Armature; else rig and actions removed."""
+    arms = [o for o in bpy.context.scene.objects if o.type == "ARMATURE"]
+    # the glTF importer adds bone-display shapes (an Icosphere in 'glTF_not_exported'): not part of the mesh
+    shapes = {pb.custom_shape for a in arms for pb in a.pose.bones if pb.custom_shape is not None}
+    for o in list(bpy.context.scene.objects):
+        if o.type == "MESH" and (o in shapes or any(c.name.startswith("glTF_not_exported") for c in o.users_collection)):
+            bpy.data.objects.remove(o, do_unlink=True)
     meshes = [o for o in bpy.context.scene.objects if o.type == "MESH"]
     if not meshes:
         from animamimic.animamimic_addon.errors import InputError
 
         raise InputError("mesh file", "no mesh object in the imported file")
-    arms = [o for o in bpy.context.scene.objects if o.type == "ARMATURE"]
     if not keep_armature:
         for o in meshes:
             mw = o.matrix_world.copy()
