@@ -48,9 +48,9 @@ from ..errors import InputError
 from ..records import Camera
 from .config import RenderConfig
 
-__all__ = ["project", "render", "render_preview", "rasterize", "Fragments", "face_adjacency", "soft_radius"]
+__all__ = ["project", "render", "render_preview", "rasterize", "Fragments", "face_adjacency", "soft_radius",
+           "surface_points"]
 
-_SENT = torch.iinfo(torch.int64).max
 _LOW32 = (1 << 32) - 1
 
 
@@ -153,6 +153,30 @@ def face_adjacency(faces: torch.Tensor):
 def _bits(x: torch.Tensor) -> torch.Tensor:
     """Monotonic int64 key of non-negative floats (their float32 bit pattern)."""
     return x.float().clamp_min(0).contiguous().view(torch.int32).long()
+
+
+def _scatter_amax_(buf: torch.Tensor, idx: torch.Tensor, key: torch.Tensor) -> None:
+    """buf[idx] = max(buf[idx], key) for int64 keys (sort-based fallback where scatter_reduce lacks int64)."""
+    try:
+        buf.scatter_reduce_(0, idx, key, "amax")
+        return
+    except (RuntimeError, NotImplementedError):
+        pass
+    _scatter_amax_sorted_(buf, idx, key)
+
+
+def _scatter_amax_sorted_(buf: torch.Tensor, idx: torch.Tensor, key: torch.Tensor) -> None:
+    """Sort-based int64 scatter-max: the last key of each index after a (index, key) lexicographic sort."""
+    if idx.numel() == 0:
+        return
+    o = torch.argsort(key, stable=True)
+    i1 = idx[o]
+    o2 = torch.argsort(i1, stable=True)
+    i2, k2 = i1[o2], key[o][o2]
+    last = torch.ones_like(i2, dtype=torch.bool)
+    last[:-1] = i2[1:] != i2[:-1]
+    i3, k3 = i2[last], k2[last]
+    buf[i3] = torch.maximum(buf[i3], k3)
 
 
 def _chunks(cnt: torch.Tensor, max_pairs: int):
@@ -318,7 +342,7 @@ def _coverage(S: _Setup, cfg: RenderConfig, need_z: bool):
             if need_z:
                 zt = ztab.index_select(0, pr)
                 izv = zt[:, 0] * ((k + t[:, 1]).to(zt.dtype) + 0.5) + zt[:, 1]
-                zbuf.scatter_reduce_(0, pix, (_bits(izv) << 32) | t[:, 2], "amax")
+                _scatter_amax_(zbuf, pix, (_bits(izv) << 32) | t[:, 2])
             else:
                 covered.index_fill_(0, pix, True)
     if need_z:
@@ -342,7 +366,7 @@ def _silhouette_edges(S: _Setup, covered: torch.Tensor, cfg: RenderConfig):
     dev = S.P.device
     n_pix = B * H * W
     r = S.r
-    ebuf = torch.full((n_pix,), _SENT, dtype=torch.long, device=dev)
+    ebuf = torch.full((n_pix,), -1, dtype=torch.long, device=dev)  # amax of (~d2 bits, edge): nearest edge
     with torch.no_grad():
         e_bf, e_k = S.contour.reshape(-1, 3).nonzero(as_tuple=True)
         if e_bf.numel() == 0 or r <= 0:
@@ -391,9 +415,9 @@ def _silhouette_edges(S: _Setup, covered: torch.Tensor, cfg: RenderConfig):
             opix = (py - row + oy.clamp(0, H - 1)) * W + ox.clamp(0, W - 1)
             out_bg = ~inimg | ~covered[opix]
             keep = (near & (~covered[pix] | out_bg)).nonzero().squeeze(1)
-            key = (_bits(d2[keep]) << 32) | (pe[keep] + 0)
-            ebuf.scatter_reduce_(0, pix[keep], key, "amin")
-    win = torch.where(ebuf != _SENT, ebuf & _LOW32, torch.full_like(ebuf, -1))
+            key = ((0x7FFFFFFF - _bits(d2[keep])) << 32) | pe[keep]
+            _scatter_amax_(ebuf, pix[keep], key)
+    win = torch.where(ebuf >= 0, ebuf & _LOW32, torch.full_like(ebuf, -1))
     return win, e_bf, e_k
 
 
@@ -604,3 +628,14 @@ def rasterize(verts, faces, cam, cfg: RenderConfig = RenderConfig()) -> Fragment
         o = _render(verts.detach(), faces, cam, None, None, None, ("face_id", "bary", "depth", "mask"), cfg, 0.0,
                     None, soft=False)
     return Fragments(o["face_id"], o["bary"], o["depth"], o["mask"])
+
+
+def surface_points(frags: Fragments, verts: torch.Tensor, faces: torch.Tensor) -> torch.Tensor:
+    """(B,H,W,3) surface point under each pixel centre from hard fragments (0 on background); differentiable in verts."""
+    faces = faces.to(device=verts.device, dtype=torch.long)
+    B, V, _ = verts.shape
+    fid = frags.face_id.clamp_min(0)
+    b = torch.arange(B, device=verts.device).reshape(B, 1, 1).expand_as(fid)
+    tri = verts.reshape(-1, 3)[(faces[fid] + (b * V)[..., None]).reshape(-1)].reshape(*fid.shape, 3, 3)
+    p = (frags.bary.to(verts.dtype)[..., None] * tri).sum(-2)
+    return torch.where(frags.mask[..., None], p, torch.zeros_like(p))

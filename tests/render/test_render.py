@@ -376,3 +376,42 @@ def test_real_asset(assets_dir, name):
     # float32 and float64 agree
     o64 = render(v[None].double(), f, cam, outputs=("alpha",))
     assert float((o64["alpha"][0].float() - a).abs().max()) < 1e-3
+
+
+def test_scatter_amax_fallback_matches_scatter_reduce():
+    from animamimic_addon.render.raster import _scatter_amax_sorted_
+    g = torch.Generator().manual_seed(0)
+    idx = torch.randint(0, 50, (1000,), generator=g)
+    key = torch.randint(0, 1 << 60, (1000,), generator=g)
+    a = torch.full((60,), -1, dtype=torch.long)
+    b = a.clone()
+    a.scatter_reduce_(0, idx, key, "amax")
+    _scatter_amax_sorted_(b, idx, key)
+    assert torch.equal(a, b)
+
+
+def test_face_adjacency():
+    from animamimic_addon.render import face_adjacency
+    # two triangles sharing edge (1,2), one with flipped winding, plus a fan of 3 faces on edge (0,1)
+    f = torch.tensor([[0, 1, 2], [2, 1, 3], [1, 2, 4]])
+    adj, flip = face_adjacency(f)
+    assert adj[0, 1] == -1 and adj[1, 0] == -1  # edge (1,2) has 3 faces: non-manifold -> boundary
+    f2 = torch.tensor([[0, 1, 2], [2, 1, 3], [0, 4, 1]])
+    adj, flip = face_adjacency(f2)
+    assert adj[0, 1] == 1 and adj[1, 0] == 0 and not flip[0, 1]
+    assert adj[0, 0] == 2 and adj[2, 2] == 0 and adj[2, 0] == -1
+    f3 = torch.tensor([[0, 1, 2], [1, 2, 3]])  # inconsistent winding across (1,2)
+    adj, flip = face_adjacency(f3)
+    assert adj[0, 1] == 1 and flip[0, 1] and flip[1, 0]
+
+
+def test_surface_points_match_bary():
+    from animamimic_addon.render import surface_points
+    v, f = _blob(2)
+    cam = frame_object(v.numpy(), 32, 32)
+    fr = rasterize(v[None], f, cam)
+    p = surface_points(fr, v[None], f)
+    xy, z = project(p[fr.mask], cam)
+    yy, xx = torch.nonzero(fr.mask[0], as_tuple=True)
+    assert (xy - torch.stack([xx, yy], -1).double() - 0.5).abs().max() < 1e-3
+    assert (p[~fr.mask] == 0).all()
