@@ -483,14 +483,16 @@ def _validate(verts, faces):
 
 
 def _background(background, B, H, W, dt, dev):
+    """Background as a (B,H,W,3) view: a value, an RGB, a colour per frame (B,3), an image (H,W,3) or images."""
     bg = torch.as_tensor(background, dtype=dt, device=dev)
-    if bg.dim() == 0:
+    try:
+        if bg.dim() <= 1:
+            return bg.reshape(1, 1, 1, -1).expand(B, H, W, 3)
+        if bg.dim() == 2:
+            return bg.reshape(-1, 1, 1, 3).expand(B, H, W, 3)
         return bg.expand(B, H, W, 3)
-    if bg.dim() == 1:
-        return bg.reshape(1, 1, 1, -1).expand(B, H, W, 3)
-    if bg.dim() == 3:
-        return bg.expand(B, H, W, 3)
-    return bg.expand(B, H, W, 3)
+    except RuntimeError:
+        raise InputError("background", f"cannot broadcast {tuple(bg.shape)} to ({B}, {H}, {W}, 3)") from None
 
 
 def _render(verts, faces, cam, color, uv, texture, outputs, cfg, background, lights, soft: bool):
@@ -564,6 +566,10 @@ def _render(verts, faces, cam, color, uv, texture, outputs, cfg, background, lig
             if bgt.dim() <= 1:  # constant colour: no per-pixel gather
                 bga = bgt.reshape(1, -1).expand(1, 3)
                 bg = bga.expand(n_pix, 3)
+            elif bgt.numel() == B * 3 and (bgt.dim() == 2 or tuple(bgt.shape[1:3]) == (1, 1)):  # a colour per frame
+                bgc = bgt.reshape(B, 3)
+                bga = bgc.index_select(0, b)
+                bg = bgc[:, None, :].expand(B, H * W, 3).reshape(n_pix, 3)
             else:
                 bg = _background(bgt, B, H, W, dt, dev).reshape(n_pix, 3)
                 bga = bg.index_select(0, pa)

@@ -415,3 +415,17 @@ def test_surface_points_match_bary():
     yy, xx = torch.nonzero(fr.mask[0], as_tuple=True)
     assert (xy - torch.stack([xx, yy], -1).double() - 0.5).abs().max() < 1e-3
     assert (p[~fr.mask] == 0).all()
+
+
+def test_background_per_frame_colour():
+    v, f = _blob(1)
+    cam = frame_object(v.numpy(), 24, 20)
+    vb = v[None].repeat(2, 1, 1)
+    cols = torch.tensor([[1.0, 0.0, 0.0], [0.0, 1.0, 0.0]], dtype=v.dtype)
+    o1 = render(vb, f, cam, background=cols, outputs=("rgb",))
+    o2 = render(vb, f, cam, background=cols[:, None, None, :], outputs=("rgb",))
+    o3 = render(vb, f, cam, background=cols[:, None, None, :].expand(2, 20, 24, 3).clone(), outputs=("rgb",))
+    assert torch.allclose(o1["rgb"], o2["rgb"]) and torch.allclose(o1["rgb"], o3["rgb"])
+    assert torch.allclose(o1["rgb"][1, 0, 0], cols[1])
+    with pytest.raises(InputError):
+        render(vb, f, cam, background=torch.zeros(3, 3), outputs=("rgb",))
