@@ -859,7 +859,9 @@ def _material_info(r: _Reader, mi) -> tuple:
     for k in ("EXT_texture_webp", "KHR_texture_basisu", "MSFT_texture_dds"):
         if src is None and k in ext:
             src = ext[k].get("source")
-    return factor, src, int(tex.get("texCoord", 0)), (tex.get("extensions") or {}).get("KHR_texture_transform")
+    tt = (tex.get("extensions") or {}).get("KHR_texture_transform")
+    tc = int(tt.get("texCoord", tex.get("texCoord", 0))) if isinstance(tt, dict) else int(tex.get("texCoord", 0))
+    return factor, src, tc, tt
 
 
 def _uv_transform(uv: np.ndarray, tt: Optional[dict]) -> np.ndarray:
@@ -977,6 +979,10 @@ def _build(r: _Reader) -> Asset:
     mesh_nodes = [n for n in scene_nodes if isinstance(nodes[n].get("mesh"), int)]
     if not mesh_nodes:
         r.fail("no node of the scene instances a mesh")
+    inst = [n for n in mesh_nodes if "EXT_mesh_gpu_instancing" in (nodes[n].get("extensions") or {})]
+    if inst:
+        r.warnings.append(f"{len(inst)} node(s) use EXT_mesh_gpu_instancing; only the node itself is loaded, "
+                          "not its instances")
     skins = doc.get("skins") or []
     def n_targets_of(n):
         mi = nodes[n].get("mesh")
