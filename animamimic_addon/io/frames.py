@@ -255,20 +255,24 @@ def _load_video(path, fps, max_frames, size, max_bytes) -> Frames:
         limit = int(max_frames) if max_frames is not None else None
         est = int(cap.get(cv2.CAP_PROP_FRAME_COUNT) or 0)
         frames, idx_out, wh, k, i = [], [], None, 0, 0
-        budget_checked = False
         while limit is None or len(frames) < limit:
-            ok, img = cap.read()
-            if not ok or img is None:
+            if not cap.grab():  # grab() skips decoding frames that resampling drops
                 break
             target = _nearest(k * src_fps / out_fps)
-            while target == i and (limit is None or len(frames) < limit):
-                if wh is None:
-                    wh = _target_size(img.shape[1], img.shape[0], size) or (img.shape[1], img.shape[0])
-                if not budget_checked and est > 0:
+            if target != i:
+                i += 1
+                continue
+            ok, img = cap.retrieve()
+            if not ok or img is None:
+                break
+            if wh is None:
+                wh = _target_size(img.shape[1], img.shape[0], size) or (img.shape[1], img.shape[0])
+                if est > 0:
                     n_est = max(1, int(est * out_fps / src_fps))
                     _check_bytes(path, n_est if limit is None else min(limit, n_est), wh[0], wh[1], max_bytes)
-                    budget_checked = True
-                frames.append(_resize(_to_float_rgb(img, False), wh))
+            f = _resize(_to_float_rgb(img, False), wh)
+            while target == i and (limit is None or len(frames) < limit):  # upsampling repeats frames
+                frames.append(f)
                 idx_out.append(i)
                 k += 1
                 target = _nearest(k * src_fps / out_fps)
