@@ -5,6 +5,7 @@
 * :mod:`.meshfile` -- ``load_mesh`` for glTF/OBJ/PLY/STL/OFF.
 * :mod:`.frames` -- ``load_frames`` (image folder or video), ``resample_frames``, ``save_frames``.
 * :mod:`.atomic` -- atomic file/JSON/folder writes.
+* :mod:`.blender_math` -- pure frame conversions used by the Blender bridge (ops/bridge.py).
 
 Submodules are imported on use (``from animamimic_addon.io import gltf``) so that importing the
 package stays cheap.
