@@ -79,6 +79,8 @@ _C4[:3, :3] = GLTF_TO_BLENDER
 MAX_DATA_URI_BYTES = 256 << 20  # decoded size of one data: URI
 MAX_FILE_BYTES = 2 << 30  # any single file (GLB, .gltf, .bin, image)
 MAX_TEXTURE_SIDE = 8192
+MAX_COORDINATE = 1e9  # |world coordinate| beyond this is damage, not a model
+MAX_CLIP_FRAMES = 100_000  # samples of one clip
 
 _GLB_MAGIC = b"glTF"
 _CHUNK_JSON = 0x4E4F534A
@@ -673,10 +675,14 @@ def _clip_times(asset: Asset, clip, fps: float, n_frames: Optional[int], start_s
         raise InputError(asset.source, "has no animation data")
     c = asset._scene.clips[clip_index(asset, clip)]
     if n_frames is None:
-        n_frames = int(math.floor(max(0.0, c.end - c.start - start_s) * fps + 1e-6)) + 1
+        span = max(0.0, c.end - c.start - float(start_s)) * fps
+        if not span < MAX_CLIP_FRAMES:
+            raise InputError(asset.source, f"clip {c.name!r} lasts {c.end - c.start:.4g} s, over "
+                                           f"{MAX_CLIP_FRAMES} frames at {fps:g} fps; pass n_frames")
+        n_frames = int(math.floor(span + 1e-6)) + 1
     n_frames = int(n_frames)
-    if n_frames < 1:
-        raise InputError("n_frames", f"must be at least 1, got {n_frames}")
+    if not 1 <= n_frames <= MAX_CLIP_FRAMES:
+        raise InputError("n_frames", f"must be in 1..{MAX_CLIP_FRAMES}, got {n_frames}")
     return c, c.start + float(start_s) + np.arange(n_frames) / float(fps)
 
 
@@ -685,7 +691,10 @@ def sample_clip(asset: Asset, clip, fps: float, n_frames: Optional[int] = None, 
     if asset.rig is None or asset._scene is None:
         raise InputError(asset.source, "has no rig (nothing skinned or animated), so no clip to sample")
     c, t = _clip_times(asset, clip, fps, n_frames, start_s)
-    R, T, warn = _joint_deltas(asset._scene, c, t)
+    with np.errstate(all="ignore"):
+        R, T, warn = _joint_deltas(asset._scene, c, t)
+    if not (np.isfinite(R).all() and np.isfinite(T).all() and np.abs(T).max(initial=0) < MAX_COORDINATE):
+        raise InputError(asset.source, f"clip {c.name!r}: joint motion is not finite (damaged keyframes)")
     for w in warn:
         if w not in asset.warnings:
             asset.warnings.append(w)
@@ -723,7 +732,10 @@ def sample_vertices(asset: Asset, clip, fps: float, n_frames: Optional[int] = No
     for w in warn:
         if w not in asset.warnings:
             asset.warnings.append(w)
-    posed = _skin(asset.rig, _blender_skin_matrices(sc, A), base)
+    with np.errstate(all="ignore"):
+        posed = _skin(asset.rig, _blender_skin_matrices(sc, A), base)
+    if not np.isfinite(posed).all():
+        raise InputError(asset.source, f"clip {c.name!r}: posed vertices are not finite (damaged keyframes)")
     return VertexMotion(float(fps), posed, name=c.name)
 
 
@@ -801,7 +813,11 @@ def clip_motion_amount(asset: Asset, clip, fps: float, max_vertices: int = MOTIO
     v = asset.mesh.vertices[sel]
     posed = _skin(asset.rig, _blender_skin_matrices(sc, A), v, sel)
     diag = max(asset.mesh.diagonal(), 1e-12)
-    return float(np.linalg.norm(posed - v[None], axis=-1).mean() / diag)
+    with np.errstate(all="ignore"):
+        amount = float(np.linalg.norm(posed - v[None], axis=-1).mean() / diag)
+    if not math.isfinite(amount):
+        raise InputError(asset.source, f"clip {c.name!r}: joint motion is not finite (damaged keyframes)")
+    return amount
 
 
 # ----------------------------------------------------------------------------------------------
@@ -961,7 +977,8 @@ def load_asset(path) -> Asset:
     path = str(path)
     r = _Reader(path)
     try:
-        return _build(r)
+        with np.errstate(all="ignore"):  # damaged floats (NaN/Inf, signalling NaNs) are checked explicitly
+            return _build(r)
     except InputError:
         raise
     except (KeyError, IndexError, TypeError, ValueError, AttributeError, struct.error) as e:
@@ -1115,6 +1132,8 @@ def _build(r: _Reader) -> Asset:
         S_inv[:, :3, :3] = np.linalg.inv(S)
     bind_rigid = Bfull.copy()
     bind_rigid[:, :3, :3] = Rb
+    if has_rig and not (np.isfinite(bind_rigid).all() and np.abs(bind_rigid[:, :3, 3]).max() < MAX_COORDINATE):
+        r.fail("joint bind frames are not finite or absurdly far away")
 
     # --- primitives ----------------------------------------------------------------------------
     acc = _Prims()
@@ -1240,6 +1259,8 @@ def _build(r: _Reader) -> Asset:
     F = remap[F]
     keep = np.nonzero(used)[0]
     Vk = V[keep]
+    if np.abs(Vk).max() > MAX_COORDINATE:
+        r.fail(f"vertex positions reach {np.abs(Vk).max():.3g}, beyond the sane limit {MAX_COORDINATE:g}")
     diag = float(np.linalg.norm(Vk.max(0) - Vk.min(0)))
     if not diag > 0:
         r.fail("mesh has zero size (all vertices coincide)")

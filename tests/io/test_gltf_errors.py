@@ -244,3 +244,59 @@ def test_draco_required(tmp_path, glb_bytes):
     p = tmp_path / "draco.glb"
     p.write_bytes(join_glb(j, bn))
     _expect(p, "draco")
+
+
+@pytest.mark.parametrize("name", ["khronos_RiggedSimple.glb", "quaternius_Snake.glb"])
+def test_binary_corruption_fuzz(tmp_path, assets_dir, name):
+    """Random byte damage in the binary chunk: an InputError, or a finite, valid asset (never NaN)."""
+    data = bytearray((assets_dir / name).read_bytes())
+    n = struct.unpack_from("<I", data, 12)[0]
+    bin_start = 20 + n + 8
+    rng = np.random.default_rng(1)
+    for k in range(12):
+        d = bytearray(data)
+        pos = rng.integers(bin_start, len(d), 40)
+        d[pos[0]:pos[0]] = b""  # keep length
+        for p_ in pos:
+            d[p_] = int(rng.integers(256))
+        p = tmp_path / f"fz{k}.glb"
+        p.write_bytes(bytes(d))
+        try:
+            a = gltf.load_asset(str(p))
+        except InputError as e:
+            assert "\n" not in str(e) and str(p) in str(e)
+            continue
+        m = a.mesh
+        assert np.isfinite(m.vertices).all() and np.isfinite(m.normals).all() and np.isfinite(m.color).all()
+        if m.uv is not None:
+            assert np.isfinite(m.uv).all()
+        if a.rig is not None:
+            a.rig.validate(m.n_vertices)
+            assert np.isfinite(a.rig.rest).all()
+            for c in a.clips[:2]:
+                mo = gltf.sample_clip(a, c.name, 12.0)
+                assert np.isfinite(mo.rotations).all() and np.isfinite(mo.translations).all()
+
+
+def test_absurd_clip_length_and_coordinates(tmp_path, glb_bytes):
+    j, bn = split_glb(glb_bytes)
+    inp = j["animations"][0]["samplers"][0]["input"]
+    bv = j["accessors"][inp]
+    view = j["bufferViews"][bv["bufferView"]]
+    start = view.get("byteOffset", 0) + bv.get("byteOffset", 0)
+    n = bv["count"]
+    times = np.frombuffer(bn, np.float32, n, start).copy()
+    times[-1] = 1e30
+    bn2 = bn[:start] + times.tobytes() + bn[start + 4 * n:]
+    p = tmp_path / "long.glb"
+    p.write_bytes(join_glb(j, bn2))
+    a = gltf.load_asset(str(p))
+    with pytest.raises(InputError, match="pass n_frames"):
+        gltf.sample_clip(a, 0, 24.0)
+    with pytest.raises(InputError, match="n_frames"):
+        gltf.sample_clip(a, 0, 24.0, n_frames=10 ** 9)
+    assert gltf.sample_clip(a, 0, 24.0, n_frames=3).n_frames == 3
+    b = Builder()
+    v = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0]], np.float32)
+    b.node(root=True, mesh=b.mesh(v, [[0, 1, 2]]), scale=[1e12, 1e12, 1e12])
+    _expect(b.write_glb(tmp_path / "huge.glb"), "sane limit")
