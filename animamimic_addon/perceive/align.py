@@ -25,7 +25,7 @@ import cv2
 import numpy as np
 
 from ..errors import InputError
-from .masks import cleanup_mask, estimate_background, key_alpha, to_gray_u8
+from .masks import cleanup_mask, estimate_background, key_alpha, to_gray_u8  # noqa: F401 (re-exported)
 
 
 def silhouette(image: np.ndarray, background=None, threshold: float = 14.0, softness: float = 6.0) -> np.ndarray:
@@ -80,6 +80,36 @@ def compare_to_canonical(frame0: np.ndarray, canonical_mask: np.ndarray, canonic
         out["message"] = (f"frame 0 is misaligned with the canonical render by about {out['misalign_px']:.1f} px "
                           f"(shift {shift[0]:+.1f}, {shift[1]:+.1f} px, scale {scale:.3f}, IoU {out['iou']:.2f}); "
                           "the video model may have moved or cropped the first frame")
+    return out
+
+
+def appearance_alignment(canonical_image: np.ndarray, frame0: np.ndarray, pts: np.ndarray, window: int = 15,
+                         levels: int = 4, fb_px: float = 1.0) -> dict:
+    """Similarity canonical -> frame 0 from Lucas-Kanade matches of ``pts`` (robust to shadows in the masks).
+
+    Returns {"A": (2, 3) or None, "inliers": fraction, "misalign_px": median point displacement}.
+    """
+    out = {"A": None, "inliers": 0.0, "misalign_px": float("nan")}
+    if len(pts) < 6:
+        return out
+    a, b = to_gray_u8(canonical_image), to_gray_u8(frame0)
+    p = (pts - 0.5).astype(np.float32).reshape(-1, 1, 2)
+    kw = dict(winSize=(int(window), int(window)), maxLevel=int(levels),
+              criteria=(cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 30, 0.01))
+    q, st, _ = cv2.calcOpticalFlowPyrLK(a, b, p, None, **kw)
+    r, st2, _ = cv2.calcOpticalFlowPyrLK(b, a, q, p.copy(), flags=cv2.OPTFLOW_USE_INITIAL_FLOW, **kw)
+    ok = (st.reshape(-1) > 0) & (st2.reshape(-1) > 0) & (np.linalg.norm((r - p).reshape(-1, 2), axis=1) < fb_px)
+    if ok.sum() < 6:
+        return out
+    A, inl = cv2.estimateAffinePartial2D(p.reshape(-1, 2)[ok], q.reshape(-1, 2)[ok], method=cv2.RANSAC,
+                                         ransacReprojThreshold=1.5)
+    if A is None:
+        return out
+    # Back to records pixel coordinates (centres at +0.5): x' = A x + (A t - t) with t = -0.5 offsets.
+    A = A.astype(np.float64)
+    A[:, 2] = A[:, 2] + 0.5 - A[:, :2] @ np.array([0.5, 0.5])
+    moved = pts @ A[:, :2].T + A[:, 2]
+    out.update(A=A, inliers=float(inl.sum() / len(pts)), misalign_px=float(np.median(np.linalg.norm(moved - pts, axis=1))))
     return out
 
 

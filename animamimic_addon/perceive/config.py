@@ -19,6 +19,7 @@ class PerceiveConfig:
     # -- keying masks ------------------------------------------------------------------------
     key_threshold: float = 14.0  # CIE Lab distance to the background colour at which alpha is 0.5
     key_softness: float = 6.0  # Lab distance over which the key alpha ramps from 0 to 1
+    shadow_weight: float = 1.0  # < 1 discounts darkening of the background (cast shadows) in the key
     grabcut_iters: int = 3  # 0 disables GrabCut refinement
     grabcut_band_px: int = 6  # width of the "probable background" ring outside the keyed mask
     mask_temporal: str = "flow"  # flow (neighbours warped by DIS flow) | median | none

@@ -54,11 +54,19 @@ def estimate_background(image: np.ndarray, fallback=None, width: int = 3) -> np.
     return bg
 
 
-def key_alpha(image: np.ndarray, background, threshold: float = 14.0, softness: float = 6.0) -> np.ndarray:
-    """(H, W) soft foreground alpha from the Lab distance of each pixel to the background colour."""
+def key_alpha(image: np.ndarray, background, threshold: float = 14.0, softness: float = 6.0,
+              shadow_weight: float = 1.0) -> np.ndarray:
+    """(H, W) soft foreground alpha from the Lab distance of each pixel to the background colour.
+
+    ``shadow_weight`` < 1 scales the lightness difference of pixels *darker* than the background
+    (cast shadows keep the background's chroma but lose lightness).
+    """
     lab = rgb_to_lab(image)
     bg = rgb_to_lab(np.asarray(background, np.float32).reshape(1, 3))[0]
-    d = np.linalg.norm(lab - bg, axis=-1)
+    diff = lab - bg
+    if shadow_weight != 1.0:
+        diff[..., 0] = np.where(diff[..., 0] < 0, diff[..., 0] * shadow_weight, diff[..., 0])
+    d = np.linalg.norm(diff, axis=-1)
     s = max(float(softness), 1e-3)
     return np.clip((d - (threshold - s / 2)) / s, 0.0, 1.0).astype(np.float32)
 
@@ -269,7 +277,7 @@ class KeyMasker:
     def frame_binary(self, image: np.ndarray, background) -> tuple[np.ndarray, np.ndarray]:
         """(H, W) bool mask of one frame (key, cleanup, GrabCut, cleanup) and where GrabCut changed the key."""
         c = self.cfg
-        alpha = key_alpha(image, background, c.key_threshold, c.key_softness)
+        alpha = key_alpha(image, background, c.key_threshold, c.key_softness, c.shadow_weight)
         key = cleanup_mask(alpha > 0.5, c.min_component_frac)
         bg_like = key_alpha(image, background, 0.5 * c.key_threshold, 1e-3) <= 0
         ref = cleanup_mask(grabcut_refine(image, key, c.grabcut_band_px, c.grabcut_iters, 1, bg_like),

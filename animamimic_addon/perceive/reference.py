@@ -224,11 +224,11 @@ def process(frames: Frames, mesh: Mesh, cam: Camera, cfg, cache_dir: str | None 
     masks = np.clip(np.nan_to_num(masks), 0, 1).astype(np.float32)
     masks[black] = 0.0
 
-    # Frame 0 against the canonical render.
+    # Frame 0 against the canonical render: silhouettes first; when they disagree, appearance decides
+    # (a contact shadow or clutter in the mask must not pass for a moved object).
     al = align.compare_to_canonical(images[0], canon_alpha, frame0_mask=masks[0], background=background,
                                     warn_px=cfg.misalign_warn_px)
-    if al["message"]:
-        warnings.append(al["message"])
+    shift_A = None
     empty = [t for t in range(T) if (masks[t] > 0.5).sum() == 0 and t not in set(black.tolist())]
     if empty:
         warnings.append(f"no object found in frame(s) {_frame_list(empty, frames)}: it may have left the view")
@@ -245,9 +245,24 @@ def process(frames: Frames, mesh: Mesh, cam: Camera, cfg, cache_dir: str | None 
     p3 = surface_points(mesh.vertices, mesh.faces, track_face, track_bary)
     pts0, _z = project_points(p3, wcam)
     if al["message"] and np.isfinite(al["misalign_px"]):
-        # Start where the content really is in frame 0: similarity about the canonical centroid.
-        cc, _, _ = align.mask_moments(canon_alpha > 0.5)
-        pts0 = cc + al["scale"] * (pts0 - cc) + np.asarray(al["shift_px"])
+        from .canonical import canonical_view  # noqa: PLC0415
+
+        bg0 = align.estimate_background(images[0], fallback=background)
+        canon_img, _ = canonical_view(mesh, wcam, background=tuple(float(c) for c in bg0), device=device)
+        app = align.appearance_alignment(canon_img, images[0], pts0, cfg.lk_window)
+        if app["A"] is not None and app["inliers"] > 0.4:
+            if app["misalign_px"] > cfg.misalign_warn_px:
+                shift_A = app["A"]
+                warnings.append(f"frame 0 is misaligned with the canonical render by about {app['misalign_px']:.1f} px "
+                                f"(silhouette IoU {al['iou']:.2f}); tracks start where the content is, the video "
+                                "model may have moved or cropped the first frame")
+            else:
+                warnings.append(f"frame-0 mask differs from the canonical silhouette (IoU {al['iou']:.2f}) although "
+                                "the content is aligned: shadows or background clutter in the masks?")
+        else:
+            warnings.append(al["message"])
+    if shift_A is not None:  # start where the content really is in frame 0
+        pts0 = pts0 @ shift_A[:, :2].T + shift_A[:, 2]
     tracks, vis = tracker(images, pts0, masks, ctx)
     tracks = np.nan_to_num(tracks.astype(np.float32))
     vis = np.clip(np.nan_to_num(vis.astype(np.float32)), 0, 1)
