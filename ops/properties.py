@@ -91,6 +91,11 @@ class AMM_Settings(bpy.types.PropertyGroup):
     preset: EnumProperty(name="Quality", items=PRESETS, default="quick")
     iterations: IntProperty(name="Iterations", default=0, min=0, soft_max=5000,
                             description="Stage 1 iterations (0 = the quality preset's)")
+    track_iterations: IntProperty(name="Track warm-up", default=-1, min=-1, soft_max=1000,
+                                  description="Stage 1 tracks-only iterations before the rendered ones "
+                                              "(-1 = the quality preset's)")
+    time_limit: FloatProperty(name="Time limit (s)", default=0.0, min=0.0, soft_max=3600.0,
+                              description="Stop stage 1 after this many seconds and keep the best so far (0 = none)")
     weights: PointerProperty(type=AMM_LossWeights)
     device: EnumProperty(name="Device", items=DEVICES, default="auto")
     stage2_enabled: BoolProperty(name="Physics refinement", default=True,
@@ -199,6 +204,10 @@ def config_dict_from_props(props, prefs=None) -> dict:
     d["rig"]["path"] = _abspath(props.rig_path)
     if props.iterations > 0:
         d["stage1"]["iterations"] = int(props.iterations)
+    if props.track_iterations >= 0 and "pre_iterations" in d["stage1"]:
+        d["stage1"]["pre_iterations"] = int(props.track_iterations)
+    if props.time_limit > 0 and "time_budget_s" in d["stage1"]:
+        d["stage1"]["time_budget_s"] = float(props.time_limit)
     for n in WEIGHT_NAMES:
         d["stage1"]["weights"][n] = float(f"{getattr(props.weights, n):.6g}")  # float32 -> tidy
     d["stage2"]["enabled"] = bool(props.stage2_enabled)

@@ -330,6 +330,7 @@ def _animate_scene(scene, tmp_path, n=6):
     frames = _rendered_clip(obj, cam, tmp_path / "clipA", n=n)
     props = scene.animamimic
     props.iterations = 4
+    props.track_iterations = 10
     props.preset = "quick"
     S.select_only(obj)
     return obj, frames
@@ -360,7 +361,8 @@ def test_animate_two_clips_two_actions_loop_in_place(scene, tmp_path):
     out = Path(props.output_dir) / "Bar"
     rep = json.loads((out / "Bend_report.json").read_text())
     s1 = rep["reports"]["stage1"]
-    n_it = 4 + int(s1.get("pre_iterations", 0))  # the Iterations setting + stage 1's own track-only warm start
+    n_it = 4 + int(s1.get("pre_iterations", 0))  # Iterations + the track-only warm start (0 without tracks)
+    assert s1.get("pre_iterations", 10) in (0, 10)
     assert s1["iterations"] == n_it and len(s1["loss_curve"]) == n_it
     assert "Animate: Actions Bend" in props.last_result and "mask" in props.last_result  # final loss terms
     assert S.ops("state").stage(bpy.context) == "animated"
@@ -526,6 +528,7 @@ def test_demo_workflow_canonical_rig_animate_preview_export(scene, tmp_path):
     props.camera = cam_obj
     props.canonical_size = 256
     props.iterations = 8
+    props.track_iterations = 20
     timings = {}
     for op in ("render_canonical", "rig"):
         t0 = time.time()
