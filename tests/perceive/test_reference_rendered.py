@@ -77,6 +77,11 @@ def test_degraded_frames_still_give_usable_masks(fox_gt):
     imgs = E.degrade(fox_gt.images[:6], fox_gt.alpha[:6])
     ref = R.process(Frames(imgs, 24.0), fox_gt.mesh, fox_gt.cam, PerceiveConfig(n_tracks=100), None)
     assert E.mask_ious(ref.masks, fox_gt.alpha[:6]).min() > 0.75
+    # A contact shadow in the mask is not taken for a moved object: tracks start on the projections.
+    assert not any("misaligned" in w for w in ref.warnings)
+    xy, tv = E.true_tracks(fox_gt, ref.track_face, ref.track_bary)
+    assert np.abs(ref.tracks[0] - xy[0]).max() < 1e-3
+    assert E.track_metrics(ref.tracks, ref.track_vis, xy[:6], tv[:6])["err_median_px"] < 1.5
 
 
 def _small(fox_gt, T=4):
