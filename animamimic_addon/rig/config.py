@@ -13,6 +13,7 @@ class RigConfig:
     time_budget_s: float = 120.0
     # heuristic rigger (rigging.md §1.3, §2)
     max_voxels: int = 3_000_000  # the pitch grows until the grid fits
+    max_inside_voxels: int = 200_000  # ... and until the volume has at most this many voxels
     ball_scale: float = 2.5  # TEASAR: cover a ball of ball_scale x radius + ball_const voxels per path voxel
     ball_const: float = 2.0
     prune_factor: float = 2.0  # drop leaf chains shorter than this x the junction radius

@@ -53,6 +53,10 @@ def check_mesh(mesh: Mesh) -> float:
     return diag
 
 
+def diag_of(V: np.ndarray) -> float:
+    return float(np.linalg.norm(np.ptp(np.asarray(V, np.float64), axis=0)))
+
+
 def single_bone(mesh: Mesh, reason: str) -> Rig:
     """Fallback rig: one root bone along the principal axis, every vertex fully weighted to it."""
     V = mesh.vertices.astype(np.float64)
@@ -74,11 +78,18 @@ def skeleton_tree(mesh: Mesh, cfg: RigConfig, deadline: Deadline) -> tuple[Joint
     """Voxels -> curve skeleton -> joint tree; (None, reason) when the volume is too small."""
     V = mesh.vertices.astype(np.float64)
     grid = voxelize(V, mesh.faces, cfg.voxel_pitch_frac, cfg.max_voxels)
-    deadline.step(1, "skeleton")
     n_in = int(grid.inside.sum())
+    if n_in > cfg.max_inside_voxels:  # compact solids: a coarser pitch resolves them just as well
+        frac = cfg.voxel_pitch_frac * (n_in / cfg.max_inside_voxels) ** (1 / 3)
+        grid = voxelize(V, mesh.faces, frac, cfg.max_voxels)
+        n_in = int(grid.inside.sum())
+    deadline.step(1, "skeleton")
     if n_in < 8:
         return None, f"volume has only {n_in} voxels"
-    sk = curve_skeleton(grid, ball_scale=cfg.ball_scale, ball_const=cfg.ball_const, deadline=deadline)
+    thin = grid.n_shell > 0.5 * n_in  # mostly open sheets: no medial curve, keep a coarse skeleton
+    const = max(cfg.ball_const, 0.25 / cfg.voxel_pitch_frac * (cfg.voxel_pitch_frac * diag_of(V) / grid.pitch)) \
+        if thin else cfg.ball_const
+    sk = curve_skeleton(grid, ball_scale=cfg.ball_scale, ball_const=const, deadline=deadline)
     if len(sk.points) < 2:
         return None, "the curve skeleton has a single node"
     deadline.step(2, "joints")
@@ -88,6 +99,8 @@ def skeleton_tree(mesh: Mesh, cfg: RigConfig, deadline: Deadline) -> tuple[Joint
                           merge_factor=cfg.merge_factor)
     jt.meta = {"voxels": n_in, "shell_voxels": grid.n_shell, "volume_components": sk.n_components,
                "pitch": grid.pitch}
+    if thin:
+        jt.meta["warning"] = "mostly open surface (no enclosed volume): coarse skeleton along the sheet"
     return jt, ""
 
 

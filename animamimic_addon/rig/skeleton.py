@@ -74,7 +74,6 @@ def teasar_component(coords: np.ndarray, dbf: np.ndarray, P: sparse.csr_matrix, 
     daf = csgraph.dijkstra(G, directed=False, indices=root)
     _, pred = csgraph.dijkstra(P, directed=False, indices=root, return_predecessors=True)
     daf = np.where(np.isfinite(daf), daf, -1)
-    tree = cKDTree(coords)
     join_limit = 3.0 * (ball_scale * float(dbf.max()) + ball_const)
     covered = np.zeros(n, bool)
     in_skel = np.zeros(n, bool)
@@ -82,7 +81,7 @@ def teasar_component(coords: np.ndarray, dbf: np.ndarray, P: sparse.csr_matrix, 
     edges = []
     order = np.argsort(-daf)  # farthest first
     ptr = 0
-    covered[tree.query_ball_point(coords[root], ball_scale * dbf[root] + ball_const)] = True
+    _cover(coords, covered, coords[root][None], np.array([ball_scale * dbf[root] + ball_const]))
     while True:
         while ptr < n and covered[order[ptr]]:
             ptr += 1
@@ -108,14 +107,31 @@ def teasar_component(coords: np.ndarray, dbf: np.ndarray, P: sparse.csr_matrix, 
         for a, b in zip(path[:-1], path[1:]):
             edges.append((a, b))
         in_skel[path] = True
-        for lst in tree.query_ball_point(coords[path], ball_scale * dbf[path] + ball_const):
-            covered[lst] = True
+        _cover(coords, covered, coords[path], ball_scale * dbf[path] + ball_const)
         covered[v] = True
     nodes = np.nonzero(in_skel)[0]
     remap = -np.ones(n, np.int64)
     remap[nodes] = np.arange(len(nodes))
     E = remap[np.array(edges, np.int64).reshape(-1, 2)]
     return nodes, E
+
+
+def _cover(coords: np.ndarray, covered: np.ndarray, centres: np.ndarray, radii: np.ndarray,
+           chunk: int = 4_000_000) -> None:
+    """Mark (in place) voxels within radius r_l of any centre l as covered (only uncovered ones are tested)."""
+    lo = centres.min(0) - radii.max()
+    hi = centres.max(0) + radii.max()
+    cand = np.nonzero(~covered & np.all((coords >= lo) & (coords <= hi), axis=1))[0]
+    if len(cand) == 0:
+        return
+    step = max(1, chunk // max(len(centres), 1))
+    c = centres.astype(np.float64)
+    r2 = radii.astype(np.float64) ** 2
+    for s in range(0, len(cand), step):
+        ids = cand[s:s + step]
+        X = coords[ids].astype(np.float64)
+        d2 = ((X[:, None, :] - c[None]) ** 2).sum(-1)
+        covered[ids[(d2 <= r2[None]).any(1)]] = True
 
 
 def _nearest_skeleton_path(M: sparse.csr_matrix, in_skel: np.ndarray, v: int, limit: float):

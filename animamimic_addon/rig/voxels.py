@@ -96,16 +96,16 @@ def voxelize(vertices: np.ndarray, faces: np.ndarray, pitch_frac: float = 1 / 15
     # Normalise coordinates for the winding-number query (scale-free numerics).
     c = (lo + hi) / 2
     s = 1.0 / max(diag, 1e-300)
-    Vn = (V - c) * s
     ax = [np.arange(n) for n in shape]
     grid = np.stack(np.meshgrid(*ax, indexing="ij"), -1).reshape(-1, 3)
     Q = ((origin + pitch * grid) - c) * s
-    # Long thin triangles put most queries in the exact near field: split edges above 4 voxels first.
-    Vs, Fs = split_long_edges(Vn, F, 4 * pitch * s)
-    w = igl.fast_winding_number(Vs, Fs, Q).reshape(tuple(shape))
+    # Long thin triangles put most queries in the exact near field (slow) and need many surface
+    # samples: split edges above 4 voxels first.
+    Vsub, Fsub = split_long_edges(V, F, 4 * pitch)
+    w = igl.fast_winding_number((Vsub - c) * s, Fsub, Q).reshape(tuple(shape))
     closed = np.abs(w) > 0.5
     # Voxels touched by the surface.
-    pts = surface_samples(V, F, 0.5 * pitch)
+    pts = surface_samples(Vsub, Fsub, 0.5 * pitch)
     ijk = np.clip(np.rint((pts - origin) / pitch).astype(np.int64), 0, shape - 1)
     touched = np.zeros(tuple(shape), bool)
     touched[ijk[:, 0], ijk[:, 1], ijk[:, 2]] = True
