@@ -14,6 +14,7 @@ import math
 import os
 import platform
 import statistics
+import subprocess
 import sys
 import threading
 import time
@@ -108,7 +109,8 @@ def run_case(device, n_frames, res, subdiv, outputs, repeats):
             sync(device)
             t2 = time.perf_counter()
             c2 = time.process_time()
-        if it == 0:
+        peaks.append(torch.cuda.max_memory_allocated(device) - base if device.type == "cuda" else pk.delta)
+        if it == 0:  # warm-up (its memory growth counts: later iterations reuse the allocator's pages)
             with torch.no_grad():
                 stats["alpha_mean"] = float(o["alpha"].mean())
                 stats["grad_finite"] = bool(torch.isfinite(x.grad).all())
@@ -117,7 +119,6 @@ def run_case(device, n_frames, res, subdiv, outputs, repeats):
         times_f.append(t1 - t0)
         times_b.append(t2 - t1)
         cpu.append(c2 - c0)
-        peaks.append(torch.cuda.max_memory_allocated(device) - base if device.type == "cuda" else pk.delta)
     t_prev = time.perf_counter()
     with torch.no_grad():
         render_preview(vb, faces, cam, outputs=outputs, cfg=cfg)
@@ -154,6 +155,9 @@ def main(argv=None):
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--threads", type=int, default=0, help="torch CPU threads (0 = torch default)")
     ap.add_argument("--out", default="")
+    ap.add_argument("--one", default="", help=argparse.SUPPRESS)  # RES:SUBDIV:MODE, run in a fresh process
+    ap.add_argument("--in-process", action="store_true", help="run all cases in this process (peak memory is then "
+                                                              "polluted by earlier cases)")
     a = ap.parse_args(argv)
     if a.threads > 0:
         torch.set_num_threads(a.threads)
@@ -162,6 +166,10 @@ def main(argv=None):
         print("CUDA not available", file=sys.stderr)
         return 2
     sil, full = ("alpha",), ("alpha", "rgb", "depth")
+    if a.one:
+        res, sub, mode = a.one.split(":")
+        print(json.dumps(run_case(device, a.frames, int(res), int(sub), sil if mode == "sil" else full, a.repeats)))
+        return 0
     if a.quick:
         cases = [(256, 4, sil), (256, 4, full)]
         repeats = min(a.repeats, 2)
@@ -170,7 +178,16 @@ def main(argv=None):
         repeats = a.repeats
     results = []
     for res, sub, outs in cases:
-        r = run_case(device, a.frames, res, sub, outs, repeats)
+        if a.in_process:
+            r = run_case(device, a.frames, res, sub, outs, repeats)
+        else:  # a fresh process per case: clean peak-memory figures
+            cmd = [sys.executable, __file__, "--device", a.device, "--frames", str(a.frames), "--repeats",
+                   str(repeats), "--threads", str(a.threads), "--one", f"{res}:{sub}:{'sil' if outs == sil else 'full'}"]
+            p = subprocess.run(cmd, capture_output=True, text=True)
+            if p.returncode != 0:
+                print(p.stderr[-2000:], file=sys.stderr)
+                return p.returncode
+            r = json.loads(p.stdout.strip().splitlines()[-1])
         results.append(r)
         print(f"{r['frames']} x {res}px x {r['faces']} faces {'+'.join(outs):16s} fwd {r['forward_s']:.3f}s "
               f"bwd {r['backward_s']:.3f}s total {r['fwd_bwd_s']:.3f}s (cpu {r['fwd_bwd_process_cpu_s']:.2f}s) peak {r['peak_mem_mib']:.0f} MiB",

@@ -616,7 +616,21 @@ def _sample_texture(texture, uv, fl, bary, dt, dev):
 
 def render(verts, faces, cam, *, color=None, uv=None, texture=None, outputs=("alpha", "rgb", "depth"),
            cfg: RenderConfig = RenderConfig(), background=0.0, lights=None) -> dict:
-    """Differentiable soft render of B frames: dict of (B,H,W) alpha, (B,H,W,3) rgb, (B,H,W) depth (+ face_id, mask, bary)."""
+    """Differentiable soft render of B frames: dict of (B,H,W) alpha, (B,H,W,3) rgb, (B,H,W) depth (+ face_id, mask, bary).
+
+    verts (B,V,3) world-space tensor on any device (float32 or float64); faces (F,3) long;
+    cam a records.Camera or a list of B cameras of one image size (image = cam.width x cam.height).
+    color: per corner (F,3,3) / (B,F,3,3), or per vertex (B,V,3) / (V,3); default white.
+    uv (F,3,2) per-corner UV (v up) with texture (Ht,Wt,3) (row 0 = top): bilinear, wrapping,
+    multiplied into the colour; differentiable w.r.t. the texture.  background: a value, an RGB
+    (3,), a colour per frame (B,3) or (B,1,1,3), or images (H,W,3) / (B,H,W,3) (differentiable).
+    lights: None = cfg.ambient + cfg.diffuse headlight, or {"ambient": a, "directional":
+    [(direction the light travels, camera space (3,), intensity), ...]}; shading is two-sided
+    Lambert with face normals.  outputs: any of "alpha", "rgb", "depth" (camera z, not
+    alpha-weighted, 0 where nothing is within the soft radius), "face_id" (-1 = none),
+    "mask" (hard coverage, bool), "bary" (perspective-correct).  Gradients: alpha, rgb and depth
+    w.r.t. verts (silhouette edges through alpha), rgb w.r.t. colours, texture and background.
+    """
     return _render(verts, faces, cam, color, uv, texture, outputs, cfg, background, lights, soft=True)
 
 
