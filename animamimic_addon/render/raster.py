@@ -585,17 +585,60 @@ def _render(verts, faces, cam, color, uv, texture, outputs, cfg, background, lig
 
 def _persp_bary(cor, iz, px, py):
     """Perspective-correct barycentrics (3 x (A,)), screen ones clamped to the triangle, and depth (A,) at pixel centres."""
-    dx0, dy0 = cor[0] - px, cor[1] - py
-    dx1, dy1 = cor[2] - px, cor[3] - py
-    dx2, dy2 = cor[4] - px, cor[5] - py
-    e0 = dx1 * dy2 - dy1 * dx2
-    e1 = dx2 * dy0 - dy2 * dx0
-    e2 = dx0 * dy1 - dy0 * dx1
-    sgn = torch.where((e0 + e1 + e2).detach() < 0, -1.0, 1.0).to(e0.dtype)
-    e0, e1, e2 = (e0 * sgn).clamp_min(0), (e1 * sgn).clamp_min(0), (e2 * sgn).clamp_min(0)
-    w0, w1, w2 = e0 * iz[0], e1 * iz[1], e2 * iz[2]
+    b0, b1, b2, depth = _PerspBary.apply(*cor, *iz, px, py)
+    return (b0, b1, b2), depth
+
+
+def _interp_fwd(x0, y0, x1, y1, x2, y2, iz0, iz1, iz2, px, py):
+    """Shared forward of _PerspBary: clamped edge functions e, weights w = e / z, 1 / sum(w), sum(e)."""
+    dx0, dy0, dx1, dy1, dx2, dy2 = x0 - px, y0 - py, x1 - px, y1 - py, x2 - px, y2 - py
+    r0 = dx1 * dy2 - dy1 * dx2
+    r1 = dx2 * dy0 - dy2 * dx0
+    r2 = dx0 * dy1 - dy0 * dx1
+    sgn = torch.where(r0 + r1 + r2 < 0, -1.0, 1.0).to(r0.dtype)
+    e0, e1, e2 = (r0 * sgn).clamp_min(0), (r1 * sgn).clamp_min(0), (r2 * sgn).clamp_min(0)
+    w0, w1, w2 = e0 * iz0, e1 * iz1, e2 * iz2
     inv = 1.0 / (w0 + w1 + w2).clamp_min(1e-30)
-    return (w0 * inv, w1 * inv, w2 * inv), (e0 + e1 + e2) * inv
+    return (dx0, dy0, dx1, dy1, dx2, dy2), sgn, (e0, e1, e2), (w0, w1, w2), inv
+
+
+class _PerspBary(torch.autograd.Function):
+    """Fused perspective-correct interpolation at pixel centres (saves only its inputs; backward by hand)."""
+
+    @staticmethod
+    def forward(ctx, x0, y0, x1, y1, x2, y2, iz0, iz1, iz2, px, py):
+        _, _, (e0, e1, e2), (w0, w1, w2), inv = _interp_fwd(x0, y0, x1, y1, x2, y2, iz0, iz1, iz2, px, py)
+        ctx.save_for_backward(x0, y0, x1, y1, x2, y2, iz0, iz1, iz2, px, py)
+        return w0 * inv, w1 * inv, w2 * inv, (e0 + e1 + e2) * inv
+
+    @staticmethod
+    def backward(ctx, gb0, gb1, gb2, gd):
+        x0, y0, x1, y1, x2, y2, iz0, iz1, iz2, px, py = ctx.saved_tensors
+        (dx0, dy0, dx1, dy1, dx2, dy2), sgn, (e0, e1, e2), (w0, w1, w2), inv = _interp_fwd(
+            x0, y0, x1, y1, x2, y2, iz0, iz1, iz2, px, py)
+        z = torch.zeros_like(inv)
+        gb0 = z if gb0 is None else gb0
+        gb1 = z if gb1 is None else gb1
+        gb2 = z if gb2 is None else gb2
+        gd = z if gd is None else gd
+        E = e0 + e1 + e2
+        g_inv = gd * E + gb0 * w0 + gb1 * w1 + gb2 * w2
+        g_ws = -g_inv * inv * inv
+        gw0, gw1, gw2 = gb0 * inv + g_ws, gb1 * inv + g_ws, gb2 * inv + g_ws
+        g_e = gd * inv
+        ge0, ge1, ge2 = gw0 * iz0 + g_e, gw1 * iz1 + g_e, gw2 * iz2 + g_e
+        g_iz = (gw0 * e0, gw1 * e1, gw2 * e2)
+        g0 = ge0 * sgn * (e0 > 0)
+        g1 = ge1 * sgn * (e1 > 0)
+        g2 = ge2 * sgn * (e2 > 0)
+        # r0 = dx1 dy2 - dy1 dx2, r1 = dx2 dy0 - dy2 dx0, r2 = dx0 dy1 - dy0 dx1
+        gx0 = g2 * dy1 - g1 * dy2
+        gy0 = g1 * dx2 - g2 * dx1
+        gx1 = g0 * dy2 - g2 * dy0
+        gy1 = g2 * dx0 - g0 * dx2
+        gx2 = g1 * dy0 - g0 * dy1
+        gy2 = g0 * dx1 - g1 * dx0
+        return gx0, gy0, gx1, gy1, gx2, gy2, g_iz[0], g_iz[1], g_iz[2], None, None
 
 
 def _sample_texture(texture, uv, fl, bary, dt, dev):
