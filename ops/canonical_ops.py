@@ -2,8 +2,6 @@
 image-to-video model, rendered from the camera the fit will use, which is stored on the object."""
 from __future__ import annotations
 
-import os
-
 import bpy
 
 from . import state

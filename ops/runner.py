@@ -12,7 +12,6 @@ written.  Headless (``bpy.app.background``, where modal timers never fire) ``inv
 """
 from __future__ import annotations
 
-import time
 import traceback
 from dataclasses import dataclass, field
 from typing import Any, Callable, Optional

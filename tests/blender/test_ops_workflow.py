@@ -3,7 +3,6 @@ Render canonical view, Rig, Animate (two clips -> two Actions, loop, in place), 
 physics, Write preview, Export glTF (validated) / FBX, and undo / cancel leaving the scene as before."""
 import importlib.util
 import json
-import os
 import sys
 import threading
 import time
