@@ -90,7 +90,7 @@ class DepthAnythingV2:
         enc = next((e for e in self._configs if e in self.checkpoint.name), "vits")
         feats, outs = self._configs[enc]
         model = Net(encoder=enc, features=feats, out_channels=outs)
-        model.load_state_dict(torch.load(str(self.checkpoint), map_location="cpu"))
+        model.load_state_dict(torch.load(str(self.checkpoint), map_location="cpu", weights_only=True))
         self._model = model.to(_device(self.device)).eval()
         return self._model
 
@@ -139,7 +139,7 @@ class VGGTDepth:
         from vggt.models.vggt import VGGT  # noqa: PLC0415 - optional plug-in
 
         model = VGGT()
-        model.load_state_dict(torch.load(str(self.checkpoint), map_location="cpu"))
+        model.load_state_dict(torch.load(str(self.checkpoint), map_location="cpu", weights_only=True))
         self._model = model.to(_device(self.device)).eval()
         return self._model
 

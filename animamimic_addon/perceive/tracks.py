@@ -421,7 +421,7 @@ class AllTrackerTracker:
 
         tiny = "tiny" in self.checkpoint.name
         model = Net(16, use_basicencoder=True, no_split=True) if tiny else Net(16)
-        state = torch.load(str(self.checkpoint), map_location="cpu", weights_only=False)
+        state = torch.load(str(self.checkpoint), map_location="cpu", weights_only=True)
         model.load_state_dict(state.get("model", state), strict=True)
         self._model = model.to(_torch_device(self.device)).eval()
         return self._model
