@@ -89,7 +89,11 @@ def _colour_name(background) -> str:
 
 def motion_prompt(mesh_name: str, template: str = DEFAULT_TEMPLATE, action: str = "moves naturally",
                   background=(1.0, 1.0, 1.0)) -> str:
-    """A suggested motion prompt: ``template`` with {name}, {action}, {background} filled in."""
+    """A suggested motion prompt: ``template`` with {name}, {action}, {background} filled in.
+
+    ``background`` is an RGB colour; with ``canonical_view(..., background="auto")`` pass the
+    image's corner pixel (always background, the object is framed with a margin).
+    """
     name = re.sub(r"[_\-.]+", " ", str(mesh_name or "object"))
     name = re.sub(r"\s+", " ", re.sub(r"\b(mesh|geo|obj|lod\d*|\d+)\b", " ", name, flags=re.I)).strip().lower()
     try:

@@ -197,6 +197,9 @@ def process(frames: Frames, mesh: Mesh, cam: Camera, cfg, cache_dir: str | None 
             ctx.progress("perceive", 0, 0, message=msg, fraction=frac)
 
     T = frames.n_frames
+    if np.issubdtype(frames.images.dtype, np.integer):  # 8/16-bit pixels: scale to [0, 1]
+        frames = Frames(frames.images.astype(np.float32) / float(np.iinfo(frames.images.dtype).max), frames.fps,
+                        list(frames.paths))
     if T == 1:
         warnings.append("reference has only 1 frame: there is no motion to fit")
     wcam = working_camera(cam, cfg.max_size)

@@ -110,6 +110,7 @@ def test_canonical_view_save_and_prompt(assets_dir, tmp_path):
     img3, _ = canonical.canonical_view(mesh, cam=cam, background="auto")
     name, colour = suggest_background(img, (np.abs(img - 1).sum(-1) > 0.05).astype(np.float32))
     assert np.allclose(img3[0, 0], colour, atol=1e-5)
+    assert name in canonical.motion_prompt("x", background=img3[0, 0])
     prompt = canonical.motion_prompt("Rigged_Simple_mesh.001", action="bends from side to side", background=colour)
     assert "rigged simple" in prompt and "bends from side to side" in prompt and name in prompt
     paths = canonical.save_canonical(tmp_path / "canon", img, cam, prompt)

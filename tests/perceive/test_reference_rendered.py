@@ -98,6 +98,8 @@ def test_warnings_name_the_frames(fox_gt):
     assert ref.masks[2].max() == 0 and (ref.track_vis[2] == 0).all()
     one = R.process(Frames(fox_gt.images[:1].copy(), 24.0), fox_gt.mesh, fox_gt.cam, cfg, None)
     assert any("only 1 frame" in w for w in one.warnings) and one.tracks.shape[0] == 1
+    u8 = Frames((fox_gt.images[:1] * 255 + 0.5).astype(np.uint8), 24.0)  # 8-bit pixels are scaled, not clipped
+    assert E.mask_ious(R.process(u8, fox_gt.mesh, fox_gt.cam, cfg, None).masks, fox_gt.alpha[:1])[0] > 0.9
 
 
 def test_object_leaving_the_frame_is_reported(fox_gt):
