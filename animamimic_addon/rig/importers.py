@@ -16,6 +16,8 @@ volume (winding number), ties going to "as is".  Missing skin weights are comput
 """
 from __future__ import annotations
 
+import pickle
+import zipfile
 from pathlib import Path
 
 import numpy as np
@@ -176,12 +178,52 @@ def rig_from_gltf(path, mesh: Mesh, cfg: RigConfig | None = None) -> Rig:
     return rig
 
 
+_NPZ_CLASSES = {(m, n) for m in ("numpy.core.multiarray", "numpy._core.multiarray") for n in ("_reconstruct", "scalar")}
+_NPZ_CLASSES |= {("numpy", "ndarray"), ("numpy", "dtype")}
+
+
+class _NumpyOnlyUnpickler(pickle.Unpickler):
+    """Unpickles object arrays of plain values (str, int, None, numpy scalars); refuses any other class."""
+
+    def find_class(self, module, name):
+        if (module, name) in _NPZ_CLASSES:
+            return super().find_class(module, name)
+        raise pickle.UnpicklingError(f"object array refers to {module}.{name}, not plain data; refused")
+
+
+class _Npz(dict):
+    @property
+    def files(self):
+        return list(self)
+
+
+def _load_npz_safe(src) -> _Npz:
+    """Arrays of an .npz; object arrays read with a numpy-only unpickler (no code from the file runs)."""
+    out = _Npz()
+    with zipfile.ZipFile(src) as zf:
+        for member in zf.namelist():
+            if not member.endswith(".npy"):
+                continue
+            with zf.open(member) as fh:
+                version = np.lib.format.read_magic(fh)
+                read_header = np.lib.format.read_array_header_1_0 if version == (1, 0) else \
+                    np.lib.format.read_array_header_2_0
+                shape, fortran, dtype = read_header(fh)
+                if dtype.hasobject:
+                    arr = np.asarray(_NumpyOnlyUnpickler(fh).load())
+                else:
+                    arr = np.frombuffer(fh.read(), dtype=dtype, count=int(np.prod(shape)))
+                    arr = arr.reshape(shape, order="F" if fortran else "C").copy()
+            out[member[:-4]] = arr
+    return out
+
+
 def rig_from_unirig(npz_path, mesh: Mesh, cfg: RigConfig | None = None) -> Rig:
     """A UniRig npz (skeleton or skin prediction, or raw_data) mapped onto ``mesh``."""
     src = str(npz_path)
     try:
-        d = np.load(src, allow_pickle=True)  # UniRig stores parents/names as object arrays
-    except (OSError, ValueError) as e:
+        d = _load_npz_safe(src)  # UniRig stores parents/names as object arrays: never a full unpickle
+    except (OSError, ValueError, zipfile.BadZipFile, pickle.UnpicklingError, EOFError) as e:
         raise InputError(src, f"cannot read UniRig npz ({e})") from None
     for k in ("joints", "parents"):
         if k not in d.files:
