@@ -350,7 +350,10 @@ class Sam2Masker:
         os.environ.setdefault("HF_HUB_OFFLINE", "1")
         from sam2.build_sam import build_sam2_video_predictor  # noqa: PLC0415 - optional plug-in
 
-        self._predictor = build_sam2_video_predictor(self.config, str(self.checkpoint), device=self.device)
+        import torch  # noqa: PLC0415
+
+        dev = ("cuda" if torch.cuda.is_available() else "cpu") if self.device in ("", "auto") else self.device
+        self._predictor = build_sam2_video_predictor(self.config, str(self.checkpoint), device=dev)
         return self._predictor
 
     def __call__(self, images: np.ndarray, background=None, init_mask=None, ctx=None) -> np.ndarray:

@@ -167,11 +167,12 @@ def _touches_border(mask: np.ndarray, min_px: int = 3) -> bool:
 
 # -- main entry ----------------------------------------------------------------------------------
 def process(frames: Frames, mesh: Mesh, cam: Camera, cfg, cache_dir: str | None = None, ctx=None,
-            device: str = "cpu", background=None) -> Reference:
+            device: str | None = None, background=None) -> Reference:
     """Masks, surface-point tracks and (optional) depth of the reference frames; cached on disk.
 
     ``background``: the canonical render's background colour when known (else estimated
-    from each frame's border).  ``device`` is used by learned plug-ins and the rasteriser.
+    from each frame's border).  ``device``: torch device of the rasteriser and the learned
+    plug-ins; None = the rasteriser on the CPU (one small render) and plug-ins on CUDA when present.
     """
     validate_inputs(frames, mesh, cam)
     key = cache_key(frames, mesh, cam, cfg, {"background": background})
@@ -183,7 +184,9 @@ def process(frames: Frames, mesh: Mesh, cam: Camera, cfg, cache_dir: str | None 
             pass  # unreadable cache entry: recompute and overwrite
     t_start = time.perf_counter()
     warnings: list = []
-    masker, tracker, depth_est = make_masker(cfg, device), make_tracker(cfg, device), make_depth(cfg, device)
+    plug_dev = device or "auto"
+    device = device or "cpu"
+    masker, tracker, depth_est = make_masker(cfg, plug_dev), make_tracker(cfg, plug_dev), make_depth(cfg, plug_dev)
     for plug in (masker, tracker, depth_est):  # fail before any work when a plug-in cannot run
         if plug is not None:
             ok, why = plug.available()
