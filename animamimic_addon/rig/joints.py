@@ -258,7 +258,7 @@ def build_joint_tree(sk: CurveSkeleton, grid: VoxelGrid, vertices: np.ndarray, p
             ci = np.array(chain)
             socket = len(adj[j]) >= 3 or (j == root and len(adj[j]) >= 2)
             idx = chain_joints(P[ci], R[ci], socket, rdp_factor, split_factor, socket_factor,
-                               min_tol=1.0 * grid.pitch, min_split=min_bone_frac * diag)
+                               min_tol=1.5 * grid.pitch, min_split=min_bone_frac * diag)
             if not idx or idx[-1] != len(chain) - 1:
                 idx = idx + [len(chain) - 1]
             parent = node_joint[j]

@@ -23,7 +23,8 @@ def related_joints(parents: np.ndarray, max_hops: int = 3) -> np.ndarray:
         if par[j] >= 0:
             anc[j] |= anc[par[j]]
     c = np.nonzero(par >= 0)[0]
-    hops = shortest_path(coo_matrix((np.ones(len(c)), (c, par[c])), shape=(J, J)), directed=False, unweighted=True)
+    hops = shortest_path(coo_matrix((np.ones(len(c)), (c, par[c])), shape=(J, J)).tocsr(), directed=False,
+                         unweighted=True)
     return anc | anc.T | (hops <= max_hops)
 
 

@@ -76,11 +76,37 @@ def split_long_edges(V: np.ndarray, F: np.ndarray, max_edge: float, max_faces: i
     return trimesh.remesh.subdivide_to_size(V, F, max_edge, max_iter=20)
 
 
+def _winding_inside(Vw: np.ndarray, F: np.ndarray, origin: np.ndarray, pitch: float, shape: tuple,
+                    touched: np.ndarray) -> np.ndarray:
+    """|winding number| > 0.5 per voxel, evaluated exactly only near the surface and where the
+    even-index coarse lattice disagrees; elsewhere the (surface-free) coarse cell's value is used."""
+    import igl
+
+    def wn(ijk):
+        if len(ijk) == 0:
+            return np.zeros(0, bool)
+        return np.abs(igl.fast_winding_number(Vw, F, np.ascontiguousarray(origin + pitch * ijk))) > 0.5
+
+    cshape = tuple((n + 1) // 2 for n in shape)
+    cijk = np.stack(np.meshgrid(*[np.arange(n) for n in cshape], indexing="ij"), -1).reshape(-1, 3)
+    coarse = wn(2.0 * cijk).reshape(cshape)
+    lo = [np.arange(n) // 2 for n in shape]
+    hi = [(np.arange(n) + 1) // 2 for n in shape]
+    vals = [coarse[np.ix_(a, b, cc)] for a in (lo[0], hi[0]) for b in (lo[1], hi[1]) for cc in (lo[2], hi[2])]
+    first = vals[0]
+    agree = np.ones(shape, bool)
+    for v in vals[1:]:
+        agree &= v == first
+    exact = ~agree | ndimage.binary_dilation(touched, _N26, iterations=2)
+    out = first.copy()
+    ids = np.argwhere(exact)
+    out[tuple(ids.T)] = wn(ids.astype(np.float64))
+    return out
+
+
 def voxelize(vertices: np.ndarray, faces: np.ndarray, pitch_frac: float = 1 / 150,
              max_voxels: int = 3_000_000) -> VoxelGrid:
     """Winding-number voxel grid of a triangle soup at pitch ``pitch_frac`` x bbox diagonal."""
-    import igl
-
     V = np.ascontiguousarray(vertices, np.float64)
     F = np.ascontiguousarray(faces, np.int64)
     lo, hi = V.min(0), V.max(0)
@@ -89,6 +115,7 @@ def voxelize(vertices: np.ndarray, faces: np.ndarray, pitch_frac: float = 1 / 15
     ext = hi - lo
     while True:
         shape = np.ceil(ext / pitch).astype(np.int64) + 5  # 2 voxels of padding each side
+        shape += shape % 2 == 0  # odd sizes: the coarse (even-index) lattice covers both ends
         if int(np.prod(shape)) <= max_voxels:
             break
         pitch *= 1.1
@@ -96,19 +123,16 @@ def voxelize(vertices: np.ndarray, faces: np.ndarray, pitch_frac: float = 1 / 15
     # Normalise coordinates for the winding-number query (scale-free numerics).
     c = (lo + hi) / 2
     s = 1.0 / max(diag, 1e-300)
-    ax = [np.arange(n) for n in shape]
-    grid = np.stack(np.meshgrid(*ax, indexing="ij"), -1).reshape(-1, 3)
-    Q = ((origin + pitch * grid) - c) * s
     # Long thin triangles put most queries in the exact near field (slow) and need many surface
     # samples: split edges above 4 voxels first.
     Vsub, Fsub = split_long_edges(V, F, 4 * pitch)
-    w = igl.fast_winding_number((Vsub - c) * s, Fsub, Q).reshape(tuple(shape))
-    closed = np.abs(w) > 0.5
+    Vw = np.ascontiguousarray((Vsub - c) * s)
     # Voxels touched by the surface.
     pts = surface_samples(Vsub, Fsub, 0.5 * pitch)
     ijk = np.clip(np.rint((pts - origin) / pitch).astype(np.int64), 0, shape - 1)
     touched = np.zeros(tuple(shape), bool)
     touched[ijk[:, 0], ijk[:, 1], ijk[:, 2]] = True
+    closed = _winding_inside(Vw, Fsub, (origin - c) * s, pitch * s, tuple(shape), touched)
     near_closed = ndimage.binary_dilation(closed, _N26, iterations=1)
     shell = touched & ~near_closed
     if shell.any():
