@@ -114,6 +114,9 @@ def _load_trimesh(path: str, up: str) -> Mesh:
     Vk = V[used]
     if not float(np.linalg.norm(Vk.max(0) - Vk.min(0))) > 0:
         raise InputError(path, "mesh has zero size (all vertices coincide)")
+    area = np.linalg.norm(np.cross(Vk[Fk[:, 1]] - Vk[Fk[:, 0]], Vk[Fk[:, 2]] - Vk[Fk[:, 0]]), axis=1)
+    if not (area > 0).any():
+        raise InputError(path, "every face has zero area (all triangles are degenerate)")
     uv, texture = _merge_textures(F, prim_of_face, UV_list, tex_list,
                                   np.cumsum([0] + [len(v) for v in V_list]))
     if up == "Y":
