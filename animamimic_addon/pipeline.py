@@ -137,7 +137,10 @@ def run_pipeline(mesh: Mesh, frames: Frames, cfg: Config, *, camera: Camera | No
             rig = make_rig(mesh, cfg.rig, ctx)
             if path is not None:
                 checkpoint.save_rig(path, rig)
-    rig.validate(mesh.n_vertices)
+    try:
+        rig.validate(mesh.n_vertices)
+    except ValueError as e:
+        raise InputError("rig", str(e)) from None
     seconds["rig"] = time.perf_counter() - t0
 
     t0 = time.perf_counter()
