@@ -141,6 +141,10 @@ def run_pipeline(mesh: Mesh, frames: Frames, cfg: Config, *, camera: Camera | No
         rig.validate(mesh.n_vertices)
     except ValueError as e:
         raise InputError("rig", str(e)) from None
+    proxy = rig.meta.get("proxy_vertices") if isinstance(rig.meta, dict) else None
+    if proxy and int(proxy) < mesh.n_vertices:
+        warnings.append(f"mesh has {len(mesh.faces)} faces (over rig.max_faces = {cfg.rig.max_faces}): skin "
+                        f"weights were solved on a decimated proxy of {int(proxy)} vertices and transferred")
     seconds["rig"] = time.perf_counter() - t0
 
     t0 = time.perf_counter()
