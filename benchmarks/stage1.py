@@ -99,9 +99,9 @@ def silhouette_iou(verts_a, verts_b, faces, cam, device="cpu") -> float:
     return float(np.mean(ious))
 
 
-def fit_quality(asset, n_frames, res, iterations, device, weights: dict, clip=None) -> dict:
+def fit_quality(asset, n_frames, res, iterations, device, weights: dict, clip=None, azimuth=0.0) -> dict:
     mesh, rig, motion, verts, ref = syn.asset_scene(asset, clip, n_frames=n_frames, size=res, n_tracks=400,
-                                                    render=have_render())
+                                                    render=have_render(), azimuth_deg=azimuth)
     cfg = Config(device=device)
     cfg.render.resolution = res
     cfg.stage1.iterations = iterations
@@ -110,7 +110,8 @@ def fit_quality(asset, n_frames, res, iterations, device, weights: dict, clip=No
     m, rep = S.fit_motion(mesh, rig, ref, cfg)
     fit_v = kin.motion_vertices(rig, m, mesh.vertices)
     diag = mesh.diagonal()
-    out = {"clip": motion.name, "frames": n_frames, "resolution": res, "iterations": rep["iterations"],
+    out = {"clip": motion.name, "azimuth_deg": azimuth, "visible_tracks": float(ref.track_vis.mean()),
+           "frames": n_frames, "resolution": res, "iterations": rep["iterations"],
            "weights": weights, "seconds": rep["seconds"], "seconds_per_iteration": rep["seconds_per_iteration"],
            "vertex_error_pct": 100 * float(np.linalg.norm(fit_v - verts, axis=-1).mean() / diag),
            "rest_error_pct": 100 * float(np.linalg.norm(mesh.vertices[None] - verts, axis=-1).mean() / diag),
@@ -118,7 +119,7 @@ def fit_quality(asset, n_frames, res, iterations, device, weights: dict, clip=No
     if have_render():
         out["iou_input"] = silhouette_iou(fit_v, verts, mesh.faces, ref.camera, device)
         for az in (-45, 45):
-            cam = syn.frame_camera(np.concatenate([verts.reshape(-1, 3), mesh.vertices]), res, res, az)
+            cam = syn.frame_camera(np.concatenate([verts.reshape(-1, 3), mesh.vertices]), res, res, azimuth + az)
             out[f"iou_{az:+d}"] = silhouette_iou(fit_v, verts, mesh.faces, cam, device)
     return out
 
@@ -140,7 +141,7 @@ def main(argv=None):
     torch.manual_seed(0)
     rend = have_render()
     frames = [4, 16] if args.quick else [4, 16, 48]
-    sizes = [64, 128] if args.quick else [64, 128, 256, 512]
+    sizes = [64, 128] if args.quick else [64, 128, 256] + ([512] if args.device == "cuda" else [])
     result = {"benchmark": "stage1", "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
               "machine": machine(args.device), "asset": Path(args.asset).name, "renderer": rend, "timing": [],
               "quality": []}
@@ -152,12 +153,12 @@ def main(argv=None):
             result["timing"].append(row)
             print(json.dumps(row), file=sys.stderr)
     n_q = 12 if args.quick else 24
-    it = min(args.iterations, 150) if args.quick else args.iterations
-    variants = {"tracks": {"rgb": 0.0, "mask": 0.0}}
+    it = min(args.iterations, 150) if args.quick else args.iterations  # main iterations (+ tracks pre-fit)
+    variants = [("tracks", {"rgb": 0.0, "mask": 0.0}, 0.0)]
     if rend:
-        variants.update({"full": {}, "mask+rgb": {"track": 0.0}})
-    for name, w in variants.items():
-        q = fit_quality(args.asset, n_q, 128 if args.quick else 256, it, args.device, w, args.clip)
+        variants += [("mask+rgb", {"track": 0.0}, 0.0), ("full", {}, 0.0), ("full", {}, 90.0)]
+    for name, w, az in variants:
+        q = fit_quality(args.asset, n_q, 128 if args.quick else 256, it, args.device, w, args.clip, az)
         q["variant"] = name
         result["quality"].append(q)
         print(json.dumps({k: v for k, v in q.items() if k != "final"}), file=sys.stderr)

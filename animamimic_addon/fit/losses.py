@@ -81,14 +81,20 @@ def normalise_depth(depth, mask, eps: float = 1e-6):
     return (depth - med.view(shape)) / (scale.view(shape) + eps)
 
 
-def depth_loss(pred_depth, ref_depth, mask, reduction="mean"):
-    """Mean squared error of :func:`normalise_depth`-ed rendered vs reference depth within ``mask``."""
+def depth_loss(pred_depth, ref_depth, mask, reduction="mean", beta: float = 0.1):
+    """Huber (``beta``) error of :func:`normalise_depth`-ed rendered vs reference depth within ``mask``.
+
+    Robust, because depth jumps at occlusion boundaries inside the silhouette give large
+    errors that carry no useful gradient.
+    """
     m = (mask > 0.5)
     p = normalise_depth(pred_depth, m.to(pred_depth.dtype))
     r = normalise_depth(ref_depth.to(pred_depth.dtype), m.to(pred_depth.dtype))
     w = m.to(pred_depth.dtype)
     diff = torch.where(m, p - r, torch.zeros_like(p))
-    per = (w * diff ** 2).flatten(1).sum(1) / w.flatten(1).sum(1).clamp_min(1)
+    ad = diff.abs()
+    hub = torch.where(ad < beta, 0.5 * diff ** 2 / beta, ad - 0.5 * beta)
+    per = (w * hub).flatten(1).sum(1) / w.flatten(1).sum(1).clamp_min(1)
     return _reduce(per, reduction)
 
 
@@ -305,10 +311,9 @@ class VertexLoss:
             outputs.append("depth")
         kw = {}
         if self.use_rgb:
+            kw.update(color=self.color)  # base colour (multiplies the texture when there is one)
             if self.uv is not None:
                 kw.update(uv=self.uv, texture=self.texture)
-            else:
-                kw.update(color=self.color)
             if frame_index is not None:
                 kw["background"] = self.background[frame_index][:, None, None, :]
         return render(vertices, self.faces, self.render_cam, outputs=tuple(outputs), cfg=self.cfg.render, **kw)

@@ -142,9 +142,11 @@ def reference_from_vertices(mesh: Mesh, verts: np.ndarray, cam: Camera, n_tracks
         from ..render import render as render_fn
         from ..render.config import RenderConfig
 
-        out = render_fn(torch.as_tensor(verts), torch.as_tensor(mesh.faces), cam,
-                        color=torch.as_tensor(mesh.color), outputs=("alpha", "rgb", "depth"),
-                        cfg=render_cfg or RenderConfig())
+        look = {"color": None if mesh.color is None else torch.as_tensor(mesh.color)}  # as VertexLoss renders
+        if mesh.uv is not None and mesh.texture is not None:
+            look.update(uv=torch.as_tensor(mesh.uv), texture=torch.as_tensor(mesh.texture))
+        out = render_fn(torch.as_tensor(verts), torch.as_tensor(mesh.faces), cam, outputs=("alpha", "rgb", "depth"),
+                        cfg=render_cfg or RenderConfig(), **look)
         masks = out["alpha"].detach().numpy().astype(np.float32)
         images = out["rgb"].detach().numpy().astype(np.float32)
         if with_depth:

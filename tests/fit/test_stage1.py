@@ -171,7 +171,6 @@ def test_rendered_terms_zero_at_truth():
         assert t0[k] < 1e-4 and t1[k] > 10 * t0[k] + 1e-4, (k, t0[k], t1[k])
 
 
-@pytest.mark.slow
 @needs_render
 def test_mask_rgb_only_recovers_motion():
     mesh, rig, motion, verts, ref = syn.cylinder_scene(6, 3, 48, n_tracks=50, render=True, amplitude_deg=25)
@@ -184,7 +183,6 @@ def test_mask_rgb_only_recovers_motion():
     assert rep["final"]["mask"] < 0.05
 
 
-@pytest.mark.slow
 @needs_render
 def test_full_loss_recovers_motion():
     mesh, rig, motion, verts, ref = syn.cylinder_scene(6, 3, 48, n_tracks=50, render=True, amplitude_deg=25)
