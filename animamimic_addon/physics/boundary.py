@@ -6,9 +6,10 @@
 * Boundary: within each bone's cluster, the ``frac`` share of its tet vertices nearest the
   bone follow that joint's skinning transform ``global_posed[j] @ inv(rest[j])`` rigidly
   (a vertex claimed by several bones goes to the nearest one).
-* Tet-vertex skin weights are interpolated from the surface (inverse-distance blend of the
-  k nearest surface vertices' weights, top 4 kept), giving the LBS target x_skin(t) for
-  every tet vertex, used as the initial state and as a Newton initial guess.
+* Tet-vertex skin weights: hull vertices blend the k nearest surface vertices' weights,
+  interior vertices get the harmonic interpolant over the tet edges (top 4 kept), giving the
+  LBS target x_skin(t) of every tet vertex: the initial state (relaxed to equilibrium) and a
+  Newton initial guess.
 """
 from __future__ import annotations
 
@@ -73,9 +74,15 @@ def boundary_vertices(tet_verts: np.ndarray, tets: np.ndarray, rig, tet_joint: n
     return idx, owner[idx]
 
 
-def tet_skin_weights(tet_verts: np.ndarray, surface_vertices: np.ndarray, rig, k: int = 4,
-                     top: int = 4) -> tuple[np.ndarray, np.ndarray]:
-    """(skin_index (N, top), skin_weight (N, top)) for tet vertices, from the surface weights."""
+def tet_skin_weights(tet_verts: np.ndarray, surface_vertices: np.ndarray, rig, tets: np.ndarray | None = None,
+                     k: int = 4, top: int = 4) -> tuple[np.ndarray, np.ndarray]:
+    """(skin_index (N, top), skin_weight (N, top)) for tet vertices, from the surface weights.
+
+    Vertices on the tet mesh's hull take an inverse-distance blend of the ``k`` nearest surface
+    vertices' weights; with ``tets`` given, interior vertices are then filled by a harmonic
+    (graph-Laplacian) interpolation over the tet edges, which avoids the weight jumps (and
+    inverted skinned tets) of nearest-surface lookups deep inside the volume.
+    """
     from scipy.spatial import cKDTree
 
     W = rig.dense_weights(len(surface_vertices)).astype(np.float64)
@@ -86,12 +93,39 @@ def tet_skin_weights(tet_verts: np.ndarray, surface_vertices: np.ndarray, rig, k
     w = 1.0 / np.maximum(dist, 1e-9) ** 2
     w /= w.sum(1, keepdims=True)
     Wt = (w[..., None] * W[nn]).sum(1)  # (N, J)
+    if tets is not None:
+        Wt = harmonic_fill(Wt, np.asarray(tets, np.int64), len(tet_verts))
     top = int(min(top, Wt.shape[1]))
     idx = np.argsort(-Wt, 1)[:, :top]
-    ww = np.take_along_axis(Wt, idx, 1)
+    ww = np.clip(np.take_along_axis(Wt, idx, 1), 0.0, None)
     s = ww.sum(1, keepdims=True)
     ww = np.where(s > 0, ww / np.maximum(s, 1e-30), 1.0 / top)
     return idx.astype(np.int64), ww
+
+
+def harmonic_fill(values: np.ndarray, tets: np.ndarray, n: int) -> np.ndarray:
+    """Keep ``values`` (N, C) on hull vertices, replace interior ones by the graph-harmonic interpolant."""
+    import scipy.sparse as sp
+    import scipy.sparse.linalg as spla
+
+    from .tets import boundary_faces
+
+    hull = np.zeros(n, bool)
+    hull[np.unique(boundary_faces(tets))] = True
+    inner = np.nonzero(~hull)[0]
+    if len(inner) == 0 or hull.sum() == 0:
+        return values
+    e = np.concatenate([tets[:, [a, b]] for a in range(4) for b in range(a + 1, 4)], 0)
+    e = np.unique(np.sort(e, 1), axis=0)
+    A = sp.coo_matrix((np.ones(2 * len(e)), (np.r_[e[:, 0], e[:, 1]], np.r_[e[:, 1], e[:, 0]])), shape=(n, n)).tocsr()
+    A.data[:] = 1.0
+    L = sp.diags(np.asarray(A.sum(1)).reshape(-1)) - A
+    hb = np.nonzero(hull)[0]
+    Lii = L[inner][:, inner].tocsc()
+    rhs = -(L[inner][:, hb] @ values[hb])
+    out = values.copy()
+    out[inner] = spla.splu(Lii).solve(np.ascontiguousarray(rhs))
+    return out
 
 
 def skinning_mats(rig, motion, device="cpu") -> torch.Tensor:

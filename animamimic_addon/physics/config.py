@@ -11,7 +11,7 @@ class Stage2Config:
     poisson: float = 0.4
     density: float = 1000.0
     substeps: int = 1
-    newton_iters: int = 10
+    newton_iters: int = 20  # per step; converged steps stop early
     newton_tol: float = 1e-4  # relative residual |grad|_inf / (mean mass * edge / h^2)
     gravity: bool = False
     fit_iterations: int = 20  # Adam iterations per level

@@ -14,7 +14,9 @@ d2Psi/ds2, and for each pair (i, j) (k the third index) a twist mode
 ``U (e_i e_j^T - e_j e_i^T) V^T / sqrt 2`` with eigenvalue
 ``2 mu (1 - 2 / (s_i + s_j)) + lam (J - 1) s_k`` and a flip mode
 ``U (e_i e_j^T + e_j e_i^T) V^T / sqrt 2`` with eigenvalue ``2 mu - lam (J - 1) s_k``.
-The projected (SPD) Hessian clamps negative eigenvalues to zero (mode HESS_PROJECTED);
+The projected (SPD) Hessian clamps negative eigenvalues to zero (mode HESS_PROJECTED) or
+flips their sign (HESS_ABS, "absolute eigenvalue filtering", Chen et al. 2024, which keeps
+rotational stiffness of compressed tets and converges much faster in Newton);
 HESS_EXACT keeps them (used by the adjoint, where the true Hessian is required).
 The element Hessian is ``vol * B^T (dP/dF) B`` with B = dvec(F)/dx, assembled per
 mode as rank-one 12-vector products, giving 16 3x3 blocks per tet.
@@ -31,7 +33,7 @@ import torch
 
 import warp as wp
 
-HESS_NONE, HESS_PROJECTED, HESS_EXACT = 0, 1, 2
+HESS_NONE, HESS_PROJECTED, HESS_EXACT, HESS_ABS = 0, 1, 2, 3
 
 _INIT = False
 
@@ -155,6 +157,8 @@ def element_kernel(x: wp.array(dtype=wp.vec3d), tets: wp.array2d(dtype=wp.int32)
         lk = da[k]
         if hess_mode == 1:
             lk = wp.max(lk, zero)
+        elif hess_mode == 3:
+            lk = wp.abs(lk)
         D = wp.mat33d(Qa[0, k], zero, zero, zero, Qa[1, k], zero, zero, zero, Qa[2, k])
         _mode(hess, e, lk, U * D * wp.transpose(V), dmt, v)
     # twist and flip modes for the pairs (0,1), (0,2), (1,2)
@@ -176,6 +180,9 @@ def element_kernel(x: wp.array(dtype=wp.vec3d), tets: wp.array2d(dtype=wp.int32)
         if hess_mode == 1:
             lt = wp.max(lt, zero)
             lf = wp.max(lf, zero)
+        elif hess_mode == 3:
+            lt = wp.abs(lt)
+            lf = wp.abs(lf)
         Tm = wp.mat33d()
         Tm[i, j] = r2
         Tm[j, i] = -r2

@@ -35,12 +35,20 @@ class SolverOptions:
     line_search_max: int = 12
     gravity: bool = False
     exact_first: bool = True  # try the exact Hessian, fall back to the SPD projection when CG meets negative curvature
+    exact_retry: float = 0.9  # after a fallback, retry the exact Hessian once the residual fell by this factor
+    projection: str = "abs"  # SPD projection of element Hessians: 'abs' (|eigenvalue|) or 'clamp' (max(eig, 0))
 
     @staticmethod
     def from_config(cfg) -> "SolverOptions":
-        return SolverOptions(int(cfg.newton_iters), float(cfg.newton_tol), float(getattr(cfg, "cg_tol", 1e-6)),
-                             int(getattr(cfg, "cg_max_iter", 400)), int(getattr(cfg, "line_search_max", 12)),
-                             bool(cfg.gravity), bool(getattr(cfg, "exact_hessian_first", True)))
+        d = SolverOptions()
+        return SolverOptions(newton_iters=int(cfg.newton_iters), newton_tol=float(cfg.newton_tol),
+                             cg_tol=float(getattr(cfg, "cg_tol", d.cg_tol)),
+                             cg_max_iter=int(getattr(cfg, "cg_max_iter", d.cg_max_iter)),
+                             line_search_max=int(getattr(cfg, "line_search_max", d.line_search_max)),
+                             gravity=bool(cfg.gravity),
+                             exact_first=bool(getattr(cfg, "exact_hessian_first", d.exact_first)),
+                             exact_retry=float(getattr(cfg, "exact_retry", d.exact_retry)),
+                             projection=str(getattr(cfg, "hessian_projection", d.projection)))
 
 
 class System:
@@ -231,13 +239,22 @@ class StepInfo:
     converged: bool = False
     line_search_fail: int = 0
     projected: int = 0
+    trace: list = field(default_factory=list)  # (residual, step length alpha, CG iterations, exact Hessian)
 
 
 def newton_step(sys: System, x_n, v_n, b_next, youngs, h: float, opt: SolverOptions, guess=None):
-    """One backward-Euler step: (x_{n+1} (N, 3), StepInfo).  ``b_next``: boundary positions (Nb, 3)."""
+    """One backward-Euler step: (x_{n+1} (N, 3), StepInfo).  ``b_next``: boundary positions (Nb, 3).
+
+    The start is whichever of x_tilde and the ``guess`` (one (N, 3) or a list) has the lowest Phi.
+    """
     xt = sys.x_tilde(x_n, v_n, h, opt.gravity)
     f_ref = float(sys.mass.mean()) * sys.edge_length / (h * h)
-    cands = [xt] if guess is None else [xt, guess]
+    if guess is None:
+        cands = [xt]
+    elif isinstance(guess, (list, tuple)):
+        cands = [xt, *guess]
+    else:
+        cands = [xt, guess]
     best, best_phi = None, None
     for c in cands:
         c = c.clone()
@@ -251,8 +268,9 @@ def newton_step(sys: System, x_n, v_n, b_next, youngs, h: float, opt: SolverOpti
         info.converged = True
         return x, info
     exact, fallback_at = opt.exact_first, 0.0
+    proj = fem.HESS_ABS if opt.projection == "abs" else fem.HESS_PROJECTED
     for it in range(opt.newton_iters + 1):
-        mode = (fem.HESS_EXACT if exact else fem.HESS_PROJECTED) if it < opt.newton_iters else fem.HESS_NONE
+        mode = (fem.HESS_EXACT if exact else proj) if it < opt.newton_iters else fem.HESS_NONE
         phi, g, _, He = sys.potential(x, xt, youngs, h, mode)
         gf = g[sys.free]
         info.residual = float(gf.abs().max()) / f_ref
@@ -261,7 +279,7 @@ def newton_step(sys: System, x_n, v_n, b_next, youngs, h: float, opt: SolverOpti
         if info.residual <= opt.newton_tol:
             info.converged = True
             break
-        if opt.exact_first and not exact and info.residual < 1e-2 * fallback_at:
+        if opt.exact_first and not exact and info.residual < opt.exact_retry * fallback_at:
             exact = True  # near the solution the exact Hessian is usually SPD again: quadratic convergence
             phi, g, _, He = sys.potential(x, xt, youngs, h, fem.HESS_EXACT)
             gf = g[sys.free]
@@ -273,7 +291,7 @@ def newton_step(sys: System, x_n, v_n, b_next, youngs, h: float, opt: SolverOpti
         slope = float((gf * dx).sum())
         if exact and (not ok or not slope < 0):  # indefinite: projected Hessian for the rest of the step
             exact, fallback_at = False, info.residual
-            He = sys.el.evaluate(x, youngs, fem.HESS_PROJECTED)[2]
+            He = sys.el.evaluate(x, youngs, proj)[2]
             A, Dinv = sys.matrix(He, h)
             dx, cg_it, _, _ = pcg(A, Dinv, -gf, opt.cg_tol, opt.cg_max_iter)
             info.cg_iters += cg_it
@@ -294,6 +312,7 @@ def newton_step(sys: System, x_n, v_n, b_next, youngs, h: float, opt: SolverOpti
             info.line_search_fail += 1
         x = xn
         info.newton_iters += 1
+        info.trace.append((info.residual, alpha, cg_it, exact))
     return x, info
 
 
@@ -334,7 +353,13 @@ def simulate(sys: System, state0, boundary_traj, youngs, opt: SolverOptions, dt:
         for s in range(1, S + 1):
             a = s / S
             b = (1 - a) * B[f - 1] + a * B[f]
-            guess = None if G is None else (1 - a) * G[f - 1] + a * G[f]
+            guess = None
+            if G is not None:
+                # the target itself, and the target plus the current offset from the previous target
+                a0 = (s - 1) / S
+                g_prev = (1 - a0) * G[f - 1] + a0 * G[f]
+                g_next = (1 - a) * G[f - 1] + a * G[f]
+                guess = [g_next, g_next + (x - g_prev)]
             xn, info = newton_step(sys, x, v, b, E, h, opt, guess)
             v = (xn - x) / h
             x = xn

@@ -27,7 +27,7 @@ from ..records import VertexMotion
 from . import boundary as bnd
 from . import tets as tetmod
 from .adjoint import rollout
-from .solver import SolverOptions, System
+from .solver import SolverOptions, System, newton_step
 
 
 def loss_value(loss_fn, vertices: torch.Tensor, frame_index: torch.Tensor) -> torch.Tensor:
@@ -95,7 +95,7 @@ class Scene:
             tv, tt = (np.asarray(a) for a in tet_mesh)
         self.tet_verts, self.tets = tv.astype(np.float64), tt.astype(np.int64)
         self.tet_index, self.bary = tetmod.embed(mesh.vertices, tv, tt)
-        self.skin_index, self.skin_weight = bnd.tet_skin_weights(tv, mesh.vertices, rig)
+        self.skin_index, self.skin_weight = bnd.tet_skin_weights(tv, mesh.vertices, rig, tt)
         self.mats = bnd.skinning_mats(rig, motion, dev)  # (T, J, 4, 4)
         self.x_skin = bnd.skinned(tv, self.skin_index, self.skin_weight, self.mats)  # (T, N, 3)
         self.tet_joint = bnd.tet_clusters(tv, tt, rig)
@@ -104,11 +104,30 @@ class Scene:
         self.system = System(tv, tt, self.b_idx, cfg.density, cfg.poisson, dev)
         self.dt = 1.0 / float(motion.fps)
         xs = self.x_skin
-        self.x0 = xs[0].clone()
         self.v0 = (xs[1] - xs[0]) / self.dt
+        self.x0, self.relax_info = self.relax(xs[0], cfg)
         self._emb_tets = torch.as_tensor(tt, device=dev)
         self._emb_index = torch.as_tensor(self.tet_index, device=dev)
         self._emb_bary = torch.as_tensor(self.bary, dtype=torch.float64, device=dev)
+
+    def relax(self, x: torch.Tensor, cfg, steps: int = 8):
+        """Frame-0 state: the skinned tet vertices relaxed towards static equilibrium.
+
+        Skinning can invert tets (bridged gaps, blend zones); ``steps`` proximal steps (backward
+        Euler from rest velocity, time step 1/fps, initial E) remove most of that before the
+        clip starts.  With uniform E the static equilibrium does not depend on E's scale; x0 is
+        treated as a constant by the adjoint.
+        """
+        opt = SolverOptions.from_config(cfg)
+        E = torch.full((self.system.n_tets,), float(cfg.youngs), dtype=torch.float64, device=self.device)
+        zero = torch.zeros_like(x)
+        b0 = self.b_traj[0]
+        info = None
+        for _ in range(max(0, steps)):
+            x, info = newton_step(self.system, x, zero, b0, E, self.dt, opt)
+            if info.newton_iters == 0:
+                break
+        return x, info
 
     def surface(self, X: torch.Tensor) -> torch.Tensor:
         """(T, V, 3) embedded surface from tet trajectories (T, N, 3) (differentiable)."""
