@@ -318,6 +318,24 @@ class VertexLoss:
                 kw["background"] = self.background[frame_index][:, None, None, :]
         return render(vertices, self.faces, self.render_cam, outputs=tuple(outputs), cfg=self.cfg.render, **kw)
 
+    def image_term_names(self) -> list:
+        return [n for n, on in (("mask", self.use_mask), ("rgb", self.use_rgb), ("depth", self.use_depth)) if on]
+
+    def image_terms(self, vertices: torch.Tensor, frame_index: torch.Tensor) -> torch.Tensor:
+        """(n_terms, T') per-frame rendered terms (order of :meth:`image_term_names`)."""
+        out = self.render(vertices, frame_index)
+        m = self.masks[frame_index]
+        rows = []
+        if self.use_mask:
+            rows.append(mask_loss(out["alpha"], m, reduction="none"))
+        if self.use_rgb:
+            union = torch.maximum(m, out["alpha"].detach())
+            rows.append(rgb_loss(out["rgb"], self.images[frame_index], union, reduction="none"))
+        if self.use_depth:
+            both = m * (out["alpha"].detach() > 0.5)
+            rows.append(depth_loss(out["depth"], self.ref_depth[frame_index], both, reduction="none"))
+        return torch.stack(rows, 0)
+
     def __call__(self, vertices: torch.Tensor, frame_index, context: int = 0, n_total: int | None = None,
                  render_terms: bool = True):
         """(total, terms) for vertices (T', V, 3) of consecutive frames ``frame_index`` (T',)."""
@@ -344,16 +362,18 @@ class VertexLoss:
             add("track", w.track, track_loss(xy, self.tracks[data_i], self.track_vis[data_i], self.image_size,
                                              reduction="none"))
         if nd > 0 and self.needs_render and render_terms:
-            out = self.render(data_v, data_i)
-            m = self.masks[data_i]
-            if self.use_mask:
-                add("mask", w.mask, mask_loss(out["alpha"], m, reduction="none"))
-            if self.use_rgb:
-                union = torch.maximum(m, out["alpha"].detach())
-                add("rgb", w.rgb, rgb_loss(out["rgb"], self.images[data_i], union, reduction="none"))
-            if self.use_depth:
-                both = m * (out["alpha"].detach() > 0.5)
-                add("depth", w.depth, depth_loss(out["depth"], self.ref_depth[data_i], both, reduction="none"))
+            chunk = max(1, int(self.cfg.stage1.batch_frames))
+            if nd <= chunk or not torch.is_grad_enabled() or not vertices.requires_grad:
+                per = self.image_terms(data_v, data_i)
+            else:  # long clips (stage 2): render in chunks, recomputed in backward -> bounded memory
+                from torch.utils.checkpoint import checkpoint
+
+                parts = [checkpoint(self.image_terms, data_v[a:a + chunk], data_i[a:a + chunk], use_reentrant=False)
+                         for a in range(0, nd, chunk)]
+                per = torch.cat(parts, 1)
+            names = self.image_term_names()
+            for r, name in enumerate(names):
+                add(name, getattr(w, name), per[r])
         # smoothness: differences whose last frame is a data frame (each counted once over batches)
         for k, wk, name in ((1, w.smooth1, "smooth1"), (2, w.smooth2, "smooth2")):
             if wk <= 0:

@@ -191,3 +191,20 @@ def test_full_loss_recovers_motion():
     m, rep = S.fit_motion(mesh, rig, ref, cfg)
     assert rep["pre_iterations"] == 100 and rep["iterations"] == 160
     assert _err(mesh, rig, m, verts) < 0.025
+
+
+@needs_render
+def test_long_clip_chunked_render_matches():
+    mesh, rig, motion, verts, ref = syn.cylinder_scene(7, 3, 32, n_tracks=20, render=True)
+    cfg = _cfg(1, rgb=1.0, mask=1.0)
+    cfg.render.resolution = 32
+    v = (torch.as_tensor(verts) + 0.02).requires_grad_(True)
+    grads, totals = [], []
+    for chunk in (16, 3):  # one render call vs checkpointed chunks of 3 frames
+        cfg.stage1.batch_frames = chunk
+        total, terms = VertexLoss(mesh, ref, None, cfg, device="cpu")(v, torch.arange(7))
+        (g,) = torch.autograd.grad(total, v)
+        grads.append(g)
+        totals.append(total.detach())
+    assert torch.allclose(totals[0], totals[1], rtol=1e-5) and terms["mask"] > 0
+    assert torch.allclose(grads[0], grads[1], atol=1e-6, rtol=1e-4)
