@@ -14,6 +14,11 @@ exactly the same object as stage 1 (FK + LBS).  Conventions:
   positive affine transform of depth (larger = farther).  A depth plug-in producing
   disparity must flip its sign (``-disparity`` is close to an affine map of depth over
   one object's depth range); ``Reference.depth`` should hold ``normalise_depth`` output.
+* RGB: the render is composited over each frame's background colour (median of the
+  pixels outside its mask) and compared with the frame over the union of both
+  silhouettes, so it is exactly zero at the truth on a plain background.
+* Mask: ``1 - sum(min(a, m)) / sum(max(a, m))``, the IoU for binary masks, zero iff the
+  soft silhouette equals the mask (the product form is not zero for soft masks).
 * ``reg_loss`` works on the per-joint rotation angle theta = |log R| in [0, pi]:
   ``|| theta - clip(theta, -theta_hat, theta_hat) ||_2`` over the non-root joints of a
   frame, averaged over frames.  It is exactly zero while every joint stays within theta_hat.

@@ -1,17 +1,35 @@
 """Stage 1: fit per-frame joint motion (6D rotation + translation per joint) to the reference.
 
-One Adam step per iteration over every frame: frames are processed in batches of
-``cfg.stage1.batch_frames`` whose gradients accumulate (bounded memory, any clip length).
-Each batch also evaluates the two frames before it ("context"), which feed only the
-smoothness terms, so every first/second difference is counted exactly once and the
-batched loss and gradient equal the one-batch ones.
+Parameters (fit/params.py): per frame and joint (root included) a 6D rotation (identity
+at start) and a translation (zero), in the joint's rest-local frame; the root's
+translation and rotation carry the world motion, so the result drives the rig in the
+reference camera's world directly.  Vertices come from FK + dense-weight LBS.
 
-Schedule (see Stage1Config): linear warm-up over ``warmup`` iterations, then cosine decay
-to ``lr * lr_decay``.  Rotations use ``lr``; translations ``lr * trans_lr_scale * d`` with
-d the rest mesh's bbox diagonal (so the schedule is unit-free), non-root translations a
-further ``child_trans_scale`` (0 freezes bone lengths).  A step whose loss or gradient is
-not finite is rejected, the learning rate halved and a warning reported.  The best
-parameters seen (lowest total loss) are returned.
+Schedule (Stage1Config, tuned on the shared assets, see benchmarks/RESULTS.md):
+
+1. ``pre_iterations`` (100) cheap iterations without rendering (track + smooth + reg),
+   when the reference has tracks and the loss renders: a few ms each instead of a
+   render per frame, and a better start for phase 2.
+2. ``iterations`` (300) iterations of the full loss (rgb + mask + track + depth + smooth
+   + reg), fresh Adam state.
+
+Each phase: linear warm-up over ``warmup`` iterations, then cosine decay to
+``lr * lr_decay``.  Rotations use ``lr`` (default 1e-2: the paper's 1e-3 moves a 6D
+entry about 1e-3 per step and does not reach the pose in a few hundred steps);
+translations ``lr * trans_lr_scale * d`` with d the rest mesh's bbox diagonal (unit-free),
+non-root translations a further ``child_trans_scale`` (default 0 = fixed bone lengths:
+free bone translations make the single-view fit more ambiguous, see RESULTS.md).
+
+One Adam step per iteration covers every frame: frames are processed in batches of
+``batch_frames`` whose gradients accumulate (bounded memory, any clip length).  Each
+batch also evaluates the two frames before it ("context"), which feed only the
+smoothness terms, so every first/second difference is counted exactly once and the
+batched loss and gradient equal the one-batch ones (tests/fit).
+
+A step whose loss or gradient is not finite is rejected (parameters restored to the best
+so far), the learning rate halved and a warning reported; ``max_rejects`` such steps
+stop the fit.  ``time_budget_s`` stops it early with a warning.  The best parameters seen
+(lowest total loss of the last phase) are returned.
 """
 from __future__ import annotations
 
