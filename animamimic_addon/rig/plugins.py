@@ -13,6 +13,7 @@ import os
 import subprocess
 import sys
 import tempfile
+import time
 from pathlib import Path
 from typing import Protocol, runtime_checkable
 
@@ -151,23 +152,30 @@ class UniRigRigger:
         trimesh.Trimesh(V, mesh.faces, process=False).export(p)
         return p
 
-    @staticmethod
-    def _find(folder: Path, name: str) -> Path:
-        hits = sorted(folder.rglob(name))
+    def _find(self, folder: Path, name: str, since: float) -> Path:
+        """The newest ``name`` written since ``since`` under the work folder or the checkout
+        (UniRig's README documents only --input/--output, not where its npz files go)."""
+        hits = [p for base in (folder, self._root()) for p in base.rglob(name) if p.stat().st_mtime >= since - 1]
         if not hits:
-            raise InputError("UniRig rigger", f"no {name} was written under {folder}")
-        return hits[0]
+            raise InputError("UniRig rigger", f"no {name} was written under {folder} or {self._root()}")
+        return max(hits, key=lambda p: p.stat().st_mtime)
+
+    def _skeleton_fbx(self, mesh: Mesh, td: Path, budget: float) -> float:
+        """Run UniRig's skeleton stage on the mesh; returns the start time."""
+        t0 = time.time()
+        inp = self._write_input(mesh, td)
+        self._run(UNIRIG_SCRIPTS[0], ["--input", str(inp), "--output", str(td / "skeleton.fbx")], budget)
+        return t0
 
     def skeleton(self, mesh: Mesh, cfg: RigConfig | None = None) -> Rig:
         from .importers import rig_from_unirig
 
+        cfg = cfg or self.cfg
         self._require()
         with tempfile.TemporaryDirectory(prefix="animamimic-unirig-") as td:
             td = Path(td)
-            inp = self._write_input(mesh, td)
-            self._run(UNIRIG_SCRIPTS[0], ["--input", str(inp), "--output", str(td / "skeleton.fbx"),
-                                          "--npz_dir", str(td / "npz")], (cfg or self.cfg).time_budget_s)
-            rig = rig_from_unirig(self._find(td, "predict_skeleton.npz"), mesh, cfg or self.cfg)
+            t0 = self._skeleton_fbx(mesh, td, cfg.time_budget_s)
+            rig = rig_from_unirig(self._find(td, "predict_skeleton.npz", t0), mesh, cfg)
         rig.meta["source"] = "unirig"
         return rig
 
@@ -175,8 +183,9 @@ class UniRigRigger:
         """UniRig's skin network needs its own skeleton FBX; for any other skeleton use bone heat."""
         from .heuristic import heat_skin
 
+        cfg = cfg or self.cfg
         if rig.meta.get("source") != "unirig":
-            out = heat_skin(mesh, rig, cfg or self.cfg)
+            out = heat_skin(mesh, rig, cfg)
             out.validate(mesh.n_vertices)
             return out
         self._require()
@@ -184,15 +193,12 @@ class UniRigRigger:
 
         with tempfile.TemporaryDirectory(prefix="animamimic-unirig-") as td:
             td = Path(td)
-            inp = self._write_input(mesh, td)
-            self._run(UNIRIG_SCRIPTS[0], ["--input", str(inp), "--output", str(td / "skeleton.fbx"),
-                                          "--npz_dir", str(td / "npz")], (cfg or self.cfg).time_budget_s)
-            self._run(UNIRIG_SCRIPTS[1], ["--input", str(td / "skeleton.fbx"), "--output", str(td / "skin.fbx"),
-                                          "--npz_dir", str(td / "npz")], (cfg or self.cfg).time_budget_s)
-            out = rig_from_unirig(self._find(td, "predict_skin.npz"), mesh, cfg or self.cfg)
+            t0 = self._skeleton_fbx(mesh, td, cfg.time_budget_s)
+            self._run(UNIRIG_SCRIPTS[1], ["--input", str(td / "skeleton.fbx"), "--output", str(td / "skin.fbx")],
+                      cfg.time_budget_s)
+            out = rig_from_unirig(self._find(td, "predict_skin.npz", t0), mesh, cfg)
         out.meta["source"] = "unirig"
         return out
-
 
 _REGISTRY = {"heuristic": HeuristicRigger, "unirig": UniRigRigger}
 
