@@ -22,6 +22,7 @@ class RigConfig:
     rdp_factor: float = 0.6  # bend tolerance (RDP) in median chain radii
     split_factor: float = 6.0  # split bones longer than this many local radii
     min_bone_frac: float = 0.05  # ... but never shorter than this fraction of the diagonal
+    max_joints: int = 100  # bones get longer (fewer joints) until the tree has at most this many
     socket_factor: float = 1.0  # socket joint this many junction radii down each limb
     min_weight: float = 0.025  # weights below this are dropped (Blender's threshold)
     rigid_piece_frac: float = 0.1  # loose pieces smaller than this x diagonal move rigidly

@@ -93,10 +93,13 @@ def skeleton_tree(mesh: Mesh, cfg: RigConfig, deadline: Deadline) -> tuple[Joint
     if len(sk.points) < 2:
         return None, "the curve skeleton has a single node"
     deadline.step(2, "joints")
-    jt = build_joint_tree(sk, grid, V, prune_factor=cfg.prune_factor, min_chain_frac=cfg.min_chain_frac,
-                          rdp_factor=cfg.rdp_factor, split_factor=cfg.split_factor,
-                          socket_factor=cfg.socket_factor, min_bone_frac=cfg.min_bone_frac,
-                          merge_factor=cfg.merge_factor)
+    for coarsen in (1.0, 1.5, 2.0, 3.0, 4.0):  # longer bones and fewer bends until under max_joints
+        jt = build_joint_tree(sk, grid, V, prune_factor=cfg.prune_factor, min_chain_frac=cfg.min_chain_frac,
+                              rdp_factor=cfg.rdp_factor * coarsen, split_factor=cfg.split_factor * coarsen,
+                              socket_factor=cfg.socket_factor, min_bone_frac=cfg.min_bone_frac * coarsen,
+                              merge_factor=cfg.merge_factor)
+        if len(jt.names) <= cfg.max_joints:
+            break
     jt.meta = {"voxels": n_in, "shell_voxels": grid.n_shell, "volume_components": sk.n_components,
                "pitch": grid.pitch}
     if thin:

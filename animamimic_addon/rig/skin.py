@@ -217,6 +217,14 @@ def transfer(Vsrc: np.ndarray, Fsrc: np.ndarray, Wsrc: np.ndarray, P: np.ndarray
     return W / np.maximum(W.sum(1, keepdims=True), 1e-12)
 
 
+def weld(V: np.ndarray, tol: float = 1e-6) -> tuple[np.ndarray, np.ndarray]:
+    """(unique vertices, inverse map) merging vertices closer than ``tol`` x the bbox diagonal (grid snap)."""
+    diag = float(np.linalg.norm(np.ptp(V, axis=0))) or 1.0
+    key = np.round((V - V.min(0)) / (tol * diag)).astype(np.int64)
+    _, first, inv = np.unique(key, axis=0, return_index=True, return_inverse=True)
+    return V[first], inv.reshape(-1)
+
+
 def clean_faces(V: np.ndarray, F: np.ndarray) -> np.ndarray:
     """Faces with three distinct vertices and non-zero area (relative to the bbox)."""
     F = np.asarray(F, np.int64)
@@ -233,8 +241,14 @@ def skin_mesh(V: np.ndarray, F: np.ndarray, heads: np.ndarray, parents: np.ndarr
               rigid_piece_frac: float = 0.1, use_visibility: bool = True, deadline=None
               ) -> tuple[np.ndarray, np.ndarray, dict]:
     """Top-k (indices, weights) of bone heat on the full mesh (proxy-solved when it is big) and stats."""
-    V = np.asarray(V, np.float64)
-    Fc = clean_faces(V, F)
+    V_in = np.asarray(V, np.float64)
+    # weld coincident vertices (UV seams, flat shading split glTF vertices): heat must diffuse across
+    V, inv = weld(V_in)
+    Fc = clean_faces(V, inv[np.asarray(F, np.int64)])
+    if part_ids is not None:
+        pid = np.zeros(len(V), np.int64)
+        pid[inv] = np.asarray(part_ids)
+        part_ids = pid
     owner, A, B = bone_segments(np.asarray(heads, np.float64), np.asarray(parents), np.asarray(tails, np.float64))
     J = len(heads)
     Vp, Fp = decimate(V, Fc, max_faces)
@@ -249,5 +263,5 @@ def skin_mesh(V: np.ndarray, F: np.ndarray, heads: np.ndarray, parents: np.ndarr
     if proxy:
         W = transfer(Vp, Fp, W, V)
     W, n_rigid = rigid_pieces(W, V, Fc, part_ids, rigid_piece_frac)
-    idx, w = top_k(W, k, min_weight)
-    return idx, w, {"proxy_vertices": int(len(Vp)), "rigid_pieces": n_rigid}
+    idx, w = top_k(W[inv], k, min_weight)
+    return idx, w, {"proxy_vertices": int(len(Vp)), "rigid_pieces": n_rigid, "welded_vertices": int(len(V))}
