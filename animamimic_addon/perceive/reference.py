@@ -30,7 +30,7 @@ from .depth import make_depth, normalise_depth_np
 from .masks import make_masker
 from .tracks import make_tracker, project_points, queries_from_fragments, surface_points
 
-CACHE_VERSION = 1
+CACHE_VERSION = 2
 
 
 # -- validation ----------------------------------------------------------------------------------
@@ -95,7 +95,7 @@ def _atomic_savez(path: Path, **arrays) -> None:
     fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=str(path.parent))
     try:
         with os.fdopen(fd, "wb") as f:
-            np.savez(f, **arrays)
+            np.savez_compressed(f, **arrays)
         os.replace(tmp, path)
     except BaseException:
         try:
@@ -105,26 +105,39 @@ def _atomic_savez(path: Path, **arrays) -> None:
         raise
 
 
-def save_reference(path, ref: Reference) -> None:
-    """Write a Reference's derived arrays (not the frames) to an npz atomically."""
+def save_reference(path, ref: Reference, policy: str = "same") -> None:
+    """Write a Reference's derived arrays (not the frames: only how they were fitted) to a compressed npz, atomically."""
     arrays = dict(masks=ref.masks.astype(np.float32), track_face=ref.track_face.astype(np.int64),
                   track_bary=ref.track_bary.astype(np.float32), tracks=ref.tracks.astype(np.float32),
-                  track_vis=ref.track_vis.astype(np.float32), images=ref.frames.images.astype(np.float32),
+                  track_vis=ref.track_vis.astype(np.float32), policy=np.array(policy),
                   camera=np.array(json.dumps(ref.camera.to_dict())), warnings=np.array(json.dumps(ref.warnings)))
     if ref.depth is not None:
         arrays["depth"] = ref.depth.astype(np.float32)
     _atomic_savez(Path(path), **arrays)
 
 
-def load_reference(path, frames: Frames) -> Reference:
-    """Reference from an npz written by :func:`save_reference` (frames' fps/paths from ``frames``)."""
+def load_reference(path, frames: Frames, cfg, background=None) -> Reference:
+    """Reference from an npz written by :func:`save_reference`; the frames are re-fitted to its camera."""
     with np.load(str(path), allow_pickle=False) as z:
-        images = z["images"]
-        return Reference(frames=Frames(images, frames.fps, list(frames.paths)),
-                         camera=Camera.from_dict(json.loads(str(z["camera"]))), masks=z["masks"],
+        cam = Camera.from_dict(json.loads(str(z["camera"])))
+        policy = str(z["policy"])
+        images = prepare_images(frames, cam, cfg, None, background, policy)[0]
+        if images.shape[:3] != z["masks"].shape:
+            raise ValueError("cached masks do not match the frames")
+        return Reference(frames=Frames(images, frames.fps, list(frames.paths)), camera=cam, masks=z["masks"],
                          track_face=z["track_face"], track_bary=z["track_bary"], tracks=z["tracks"],
                          track_vis=z["track_vis"], depth=z["depth"] if "depth" in z.files else None,
                          warnings=list(json.loads(str(z["warnings"]))))
+
+
+def prepare_images(frames: Frames, cam: Camera, cfg, canon_alpha=None, background=None, policy: str | None = None):
+    """(T, H, W, 3) float32 frames in [0, 1] at the camera's size, the fitting policy used, and a message or None."""
+    im = frames.images
+    if np.issubdtype(im.dtype, np.integer):  # 8/16-bit pixels: scale to [0, 1]
+        im = im.astype(np.float32) / float(np.iinfo(im.dtype).max)
+    mode = cfg.aspect if policy in (None, "same", "resize") else policy
+    images, used, msg = align.conform_frames(im, cam, mode, canon_alpha, background, cfg.aspect_tol)
+    return np.clip(images, 0.0, 1.0).astype(np.float32), used, msg
 
 
 # -- geometry helpers ------------------------------------------------------------------------------
@@ -179,8 +192,8 @@ def process(frames: Frames, mesh: Mesh, cam: Camera, cfg, cache_dir: str | None 
     path = Path(cache_dir) / f"perceive-{key}.npz" if cache_dir else None
     if path is not None and path.is_file():
         try:
-            return load_reference(path, frames)
-        except (OSError, ValueError, KeyError):
+            return load_reference(path, frames, cfg, background)
+        except (OSError, ValueError, KeyError, EOFError):
             pass  # unreadable cache entry: recompute and overwrite
     t_start = time.perf_counter()
     warnings: list = []
@@ -200,9 +213,6 @@ def process(frames: Frames, mesh: Mesh, cam: Camera, cfg, cache_dir: str | None 
             ctx.progress("perceive", 0, 0, message=msg, fraction=frac)
 
     T = frames.n_frames
-    if np.issubdtype(frames.images.dtype, np.integer):  # 8/16-bit pixels: scale to [0, 1]
-        frames = Frames(frames.images.astype(np.float32) / float(np.iinfo(frames.images.dtype).max), frames.fps,
-                        list(frames.paths))
     if T == 1:
         warnings.append("reference has only 1 frame: there is no motion to fit")
     wcam = working_camera(cam, cfg.max_size)
@@ -212,11 +222,9 @@ def process(frames: Frames, mesh: Mesh, cam: Camera, cfg, cache_dir: str | None 
     face_id, bary, canon_alpha = rasterize_rest(mesh, wcam, device)
     if canon_alpha.sum() == 0:
         raise InputError("camera", "the mesh is not visible from the camera (empty canonical render)")
-    images, policy, msg = align.conform_frames(frames.images, wcam, cfg.aspect, canon_alpha, background,
-                                               cfg.aspect_tol)
+    images, policy, msg = prepare_images(frames, wcam, cfg, canon_alpha, background)
     if msg:
         warnings.append(msg)
-    images = np.clip(images, 0.0, 1.0).astype(np.float32)
     ref_frames = Frames(images, frames.fps, list(frames.paths))
 
     black = np.nonzero(images.reshape(T, -1).max(1) < 0.02)[0]
@@ -284,6 +292,6 @@ def process(frames: Frames, mesh: Mesh, cam: Camera, cfg, cache_dir: str | None 
     ref = Reference(frames=ref_frames, camera=wcam, masks=masks, track_face=track_face, track_bary=track_bary,
                     tracks=tracks, track_vis=vis, depth=depth, warnings=warnings)
     if path is not None:
-        save_reference(path, ref)
+        save_reference(path, ref, policy)
     progress(f"perceive done in {time.perf_counter() - t_start:.1f} s", 1.0)
     return ref

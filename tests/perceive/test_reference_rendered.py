@@ -66,6 +66,8 @@ def test_cache_hit_is_identical_and_fast(fox_gt, processed):
         assert np.array_equal(getattr(ref, name), getattr(again, name)), name
     assert again.warnings == ref.warnings
     assert again.camera.to_dict() == ref.camera.to_dict()
+    assert np.array_equal(again.frames.images, ref.frames.images)
+    assert files[0].stat().st_size < 0.5 * ref.masks.nbytes  # compressed, frames not stored
     assert hit_s < 0.5 * first_s
     # Any setting change is a different entry.
     R.process(fox_gt.frames(), fox_gt.mesh, fox_gt.cam, PerceiveConfig(n_tracks=100), str(cache),
@@ -124,13 +126,17 @@ def test_misaligned_first_frame_is_reported_and_compensated(fox_gt):
     assert abs(np.median(ref.tracks[0, :, 0] - xy[0, :, 0]) - 8.0) < 1.0  # starts where the content is
 
 
-def test_aspect_mismatch_letterboxed_frames(fox_gt):
+def test_aspect_mismatch_letterboxed_frames(fox_gt, tmp_path):
     fr = _small(fox_gt)
     bg = np.asarray(fox_gt.background, np.float32)
     pad = np.broadcast_to(bg, (4, 144, 36, 3))
     wide = Frames(np.concatenate([pad, fr.images, pad], 2).astype(np.float32), 24.0)  # 216 x 144
-    ref = R.process(wide, fox_gt.mesh, fox_gt.cam, PerceiveConfig(n_tracks=60), None, background=fox_gt.background)
+    ref = R.process(wide, fox_gt.mesh, fox_gt.cam, PerceiveConfig(n_tracks=60), str(tmp_path),
+                    background=fox_gt.background)
     assert any("aspect" in w and "fitted by crop" in w for w in ref.warnings), ref.warnings
+    hit = R.process(wide, fox_gt.mesh, fox_gt.cam, PerceiveConfig(n_tracks=60), str(tmp_path),
+                    background=fox_gt.background)
+    assert np.array_equal(hit.frames.images, ref.frames.images) and np.array_equal(hit.masks, ref.masks)
     assert ref.masks.shape[1:] == (144, 144)
     assert E.mask_ious(ref.masks, fox_gt.alpha[:4]).min() > 0.85
 
