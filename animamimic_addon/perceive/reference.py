@@ -9,7 +9,9 @@ normalised depth (:mod:`.depth`), and collects warnings that name the frames con
 
 Cache: ``<cache_dir>/perceive-<key>.npz`` with key = BLAKE2b of the frames' pixels and fps,
 the mesh's vertices and faces, the camera, every perception setting and a format version;
-written atomically (temporary file + ``os.replace``) and reused when the key matches.
+written atomically (temporary file + ``os.replace``, compressed) and reused when the key
+matches.  The frames themselves are not stored: a hit re-fits the given frames to the camera
+with the stored aspect policy, which gives identical pixels.
 """
 from __future__ import annotations
 
@@ -275,6 +277,8 @@ def process(frames: Frames, mesh: Mesh, cam: Camera, cfg, cache_dir: str | None 
                                 "the content is aligned: shadows or background clutter in the masks?")
         else:
             warnings.append(al["message"])
+    elif al["message"]:  # no object in frame 0 (or an empty canonical render)
+        warnings.append(al["message"])
     if shift_A is not None:  # start where the content really is in frame 0
         pts0 = pts0 @ shift_A[:, :2].T + shift_A[:, 2]
     tracks, vis = tracker(images, pts0, masks, ctx)

@@ -96,7 +96,7 @@ def test_warnings_name_the_frames(fox_gt):
     fr.images[2] = 0.0
     ref = R.process(fr, fox_gt.mesh, fox_gt.cam, cfg, None, background=fox_gt.background)
     msg = " | ".join(ref.warnings)
-    assert "all-black" in msg and "2 (frame_002.png)" in msg
+    assert "all-black" in msg and "2 (frame_002.png)" in msg and "frame_001" not in msg
     assert ref.masks[2].max() == 0 and (ref.track_vis[2] == 0).all()
     one = R.process(Frames(fox_gt.images[:1].copy(), 24.0), fox_gt.mesh, fox_gt.cam, cfg, None)
     assert any("only 1 frame" in w for w in one.warnings) and one.tracks.shape[0] == 1
@@ -206,3 +206,12 @@ def test_frames_and_camera_are_brought_to_one_working_size(fox_gt):
     assert np.isclose(small.camera.K[0, 0], fox_gt.cam.K[0, 0] * 100 / 144)
     xy, _ = E.true_tracks(fox_gt, small.track_face, small.track_bary, cam=small.camera)
     assert np.abs(small.tracks[0] - xy[0]).max() < 1e-3
+
+
+def test_black_first_frame_is_reported(fox_gt):
+    fr = _small(fox_gt, 3)
+    fr.images[0] = 0.0
+    ref = R.process(fr, fox_gt.mesh, fox_gt.cam, PerceiveConfig(n_tracks=40), None, background=fox_gt.background)
+    msg = " | ".join(ref.warnings)
+    assert "all-black frame(s) 0 (frame_000.png)" in msg and "frame 0: no object found" in msg
+    assert np.isfinite(ref.tracks).all() and (ref.track_vis[0] == 0).all()
