@@ -6,7 +6,9 @@ class PerceiveConfig:
     """Masks, tracks and depth extracted from the reference frames."""
 
     mask: str = "key"  # key (background keying + GrabCut) | sam2
-    tracks: str = "flow"  # flow (chained DIS dense flow) | lk (pyramidal Lucas-Kanade); both fwd-bwd checked | cotracker3 | alltracker
+    # flow (chained DIS dense flow) | lk (pyramidal Lucas-Kanade), both forward-backward checked;
+    # cotracker3 | alltracker (learned plug-ins, local weights)
+    tracks: str = "flow"
     n_tracks: int = 600
     depth: str = "none"  # none | depth_anything_v2 | vggt
     weights_dir: str = ""  # local folder of learned plug-in checkpoints (never downloaded)
@@ -42,4 +44,4 @@ class PerceiveConfig:
     alltracker_code: str = ""  # local clone of aharley/alltracker (not pip-installable)
     # -- depth -------------------------------------------------------------------------------
     depth_checkpoint: str = ""  # depth_anything_v2_vits.pth or the VGGT model.pt
-    seed: int = 0
+    seed: int = 0  # query-point sampling jitter

@@ -9,8 +9,10 @@ projection of that surface point.
 
 Default trackers (OpenCV, no weights), selected by ``cfg.tracks``:
 
+* ``"flow"`` (default): chained DIS dense optical flow, forward-backward consistency of the flows.
 * ``"lk"``: pyramidal Lucas-Kanade frame to frame with a forward-backward check.
-* ``"flow"``: chained DIS dense optical flow, forward-backward consistency of the flows.
+
+(benchmarks/perceive.py: equal median error, flow keeps ~99 % of the visible points, LK ~95 %.)
 
 Both then (``cfg.track_anchor``) refine every chained position by Lucas-Kanade directly from
 frame 0 (initialised at the chained position), kept when its own forward-backward error is
@@ -25,7 +27,7 @@ being chained.  With ``cfg.track_reacquire`` it is searched for again in every l
 its position is predicted by the affine motion (frame 0 -> t) of its 8 nearest visible
 neighbours, refined by Lucas-Kanade from its frame-0 appearance and accepted under the same
 forward-backward, mask and distance checks; otherwise (and without re-acquisition) it stays
-lost.  A lost point's position is the neighbour prediction (always finite), with
+lost.  Only points valid in frame 0 can be re-acquired.  A lost point's position is the neighbour prediction (always finite), with
 visibility 0, so consumers must weight by ``track_vis``.
 
 Coordinates follow :mod:`animamimic_addon.records`: (x, y) with pixel centres at
