@@ -11,18 +11,21 @@ Method (soft silhouette edges + hard visibility):
   ``cfg.max_pairs``); a hard z-buffer keeps the nearest face per pixel with
   ``scatter_reduce(amin)`` on a packed (float32 depth bits << 32 | face) int64 key.  All
   frames of the batch go through the same launches; nothing of size pixels x faces exists.
-* Soft silhouette (differentiable): ``alpha = sigmoid(+-d^2 / sigma)`` where d is the
-  screen distance from the pixel centre to the nearest *visible silhouette edge* and the
-  sign is + on covered pixels, - elsewhere (SoftRas' edge function, but measured to the
-  silhouette rather than to every triangle, so the interior is exactly 1 and there are no
-  seams along interior edges).  Silhouette edges are contour edges (neighbour face missing,
-  not drawn, or facing the other way) enumerated with their bbox grown by
-  ``r = sqrt(sigma ln(1/eps))`` px; an edge counts at a covered pixel only if the probe
-  point ``r + 0.5`` px outside the edge is background, so contours in front of other
-  surfaces (an arm over the body) do not soften the surface behind them.  The 0.5
-  iso-line is exactly the hard silhouette, and alpha is continuous in the vertices; when
-  the edge crosses a pixel centre both sides give 0.5.  Gradients reach vertices on the
-  silhouette through d.
+* Soft silhouette (differentiable): SoftRas' edge function ``sigmoid(+-d^2 / sigma)``, but
+  with d the screen distance from the pixel centre to the nearest *silhouette edge* instead
+  of to every triangle, so the interior is exactly 1 and interior edges leave no seams.
+  Silhouette edges are contour edges (neighbour face missing, not drawn, or facing the other
+  way), enumerated in their bbox grown by ``r = sqrt(sigma ln(1/eps))`` px.  Background
+  pixels get ``alpha = sigmoid(-d^2/sigma)``; covered pixels ``1 - w (1 - sigmoid(d^2/sigma))``
+  where w is the background fraction of the hard mask (bilinear) at two probe points
+  ``r + 0.75`` and ``r + 1.75`` px beyond the edge: 1 on a true silhouette, 0 for a contour
+  in front of another surface (an arm over the body), which therefore does not soften the
+  surface.  Per pixel the edge with the largest effect wins (no grad), then d is recomputed
+  differentiably.  The 0.5 iso-line is exactly the hard silhouette and alpha is continuous
+  when an edge crosses a pixel centre (0.5 from both sides); it can still jump a little when
+  the mask under a probe changes (concave silhouettes, inner contours near the silhouette)
+  or a face turns edge-on and an edge stops being a contour.  Known limitation: a contour
+  hidden behind a surface but within ~2 px of that surface's silhouette softens it too.
 * RGB and depth (differentiable): per pixel, the z-buffer face (or, in the soft band just
   outside the silhouette, the face of the nearest silhouette edge) is interpolated with
   perspective-correct barycentrics (screen barycentrics clamped to the triangle outside it):
@@ -366,11 +369,12 @@ def _silhouette_edges(S: _Setup, covered: torch.Tensor, cfg: RenderConfig):
     dev = S.P.device
     n_pix = B * H * W
     r = S.r
+    sigma = cfg.sigma
     ebuf = torch.full((n_pix,), -1, dtype=torch.long, device=dev)  # amax of (~d2 bits, edge): nearest edge
     with torch.no_grad():
         e_bf, e_k = S.contour.reshape(-1, 3).nonzero(as_tuple=True)
         if e_bf.numel() == 0 or r <= 0:
-            return torch.full((n_pix,), -1, dtype=torch.long, device=dev), e_bf, e_k
+            return torch.full((n_pix,), -1, dtype=torch.long, device=dev), None, e_bf, e_k
         P = S.P.reshape(-1, 3, 2)
         A = P[e_bf, e_k]
         Bp = P[e_bf, (e_k + 1) % 3]
@@ -397,8 +401,10 @@ def _silhouette_edges(S: _Setup, covered: torch.Tensor, cfg: RenderConfig):
         row0 = j0 + torch.div(e_bf, F, rounding_mode="floor") * H
         itab = torch.stack([excl, nx, ny, i0, row0], 1)
         etab = torch.stack([A[:, 0], A[:, 1], Bp[:, 0], Bp[:, 1], nxo, nyo], 1)
-        ro = max(r, 1.0) + 0.5  # probe distance outside the edge
+        ro = [r + 0.75, r + 1.75]  # probe distances outside the edge (bilinear: 4 pixel centres beyond a straight edge)
+        n_probe = len(ro)
         r2 = r * r
+        kp_pix, kp_key, kp_w = [], [], []
         for a, b, n in _chunks(cnt, cfg.max_pairs):
             pe, px, py = _enumerate(itab, a, b, n, W)
             fx = px.to(etab.dtype) + 0.5
@@ -406,23 +412,49 @@ def _silhouette_edges(S: _Setup, covered: torch.Tensor, cfg: RenderConfig):
             fy = row.to(etab.dtype) + 0.5
             et = etab[pe]
             d2, qx, qy = _seg_d2(et[:, 0], et[:, 1], et[:, 2], et[:, 3], fx, fy)
-            pix = py * W + px
-            near = d2 < r2
-            # covered pixels: the edge is a visible silhouette only if the probe point outside it is background
-            ox = torch.floor(qx + et[:, 4] * ro).long()
-            oy = torch.floor(qy + et[:, 5] * ro).long()
-            inimg = (ox >= 0) & (ox < W) & (oy >= 0) & (oy < H)
-            opix = (py - row + oy.clamp(0, H - 1)) * W + ox.clamp(0, W - 1)
-            out_bg = ~inimg | ~covered[opix]
-            keep = (near & (~covered[pix] | out_bg)).nonzero().squeeze(1)
-            key = ((0x7FFFFFFF - _bits(d2[keep])) << 32) | pe[keep]
+            sel = (d2 < r2).nonzero().squeeze(1)  # pairs within the soft radius
+            pe, d2, qx, qy, et, row, py = pe[sel], d2[sel], qx[sel], qy[sel], et[sel], row[sel], py[sel]
+            pix = py * W + px[sel]
+            cov = covered[pix]
+            base = py - row
+            # covered pixels: weight = background fraction (bilinear in the hard mask) at probes beyond the edge
+            w = torch.zeros_like(d2)
+            for dist in ro:
+                sx = qx + et[:, 4] * dist - 0.5
+                sy = qy + et[:, 5] * dist - 0.5
+                x0f, y0f = torch.floor(sx), torch.floor(sy)
+                tx, ty = sx - x0f, sy - y0f
+                x0, y0 = x0f.long(), y0f.long()
+                for ddx, ddy, wt in ((0, 0, (1 - tx) * (1 - ty)), (1, 0, tx * (1 - ty)), (0, 1, (1 - tx) * ty),
+                                     (1, 1, tx * ty)):
+                    ox, oy = x0 + ddx, y0 + ddy
+                    inimg = (ox >= 0) & (ox < W) & (oy >= 0) & (oy < H)
+                    opix = (base + oy.clamp(0, H - 1)) * W + ox.clamp(0, W - 1)
+                    w += wt * (~inimg | ~covered[opix]).to(w.dtype)
+            w = torch.where(cov, w / n_probe, torch.ones_like(w))
+            keep = (w > 0).nonzero().squeeze(1)
+            d2k, wk, ck = d2[keep], w[keep], cov[keep]
+            sg = torch.sigmoid(d2k / sigma)
+            amount = torch.where(ck, wk * (1 - sg), 1 - sg)  # alpha deficit (covered) or alpha (background)
+            key = (_bits(amount) << 32) | pe[keep]
             _scatter_amax_(ebuf, pix[keep], key)
+            kp_pix.append(pix[keep])
+            kp_key.append(key)
+            kp_w.append(wk)
+    wbuf = torch.zeros(n_pix, dtype=S.P.dtype, device=dev)
+    for pk, kk, wk in zip(kp_pix, kp_key, kp_w):
+        m = ebuf.index_select(0, pk) == kk
+        wbuf.index_copy_(0, pk[m], wk[m])
     win = torch.where(ebuf >= 0, ebuf & _LOW32, torch.full_like(ebuf, -1))
-    return win, e_bf, e_k
+    return win, wbuf, e_bf, e_k
 
 
-def _soft_alpha(S: _Setup, covered, win, e_bf, e_k, cfg: RenderConfig):
-    """Differentiable alpha (B*H*W,): sigmoid(+-d^2/sigma) to the nearest visible silhouette edge, else hard coverage."""
+def _soft_alpha(S: _Setup, covered, win, wbuf, e_bf, e_k, cfg: RenderConfig):
+    """Differentiable alpha (B*H*W,): soft edge of the winning silhouette edge, else hard coverage.
+
+    Background pixels: sigmoid(-d^2/sigma); covered pixels: 1 - w (1 - sigmoid(d^2/sigma)) with w
+    the fraction of probe points beyond the edge that are background (1 on a plain silhouette).
+    """
     dt = S.scr.dtype
     alpha = covered.to(dt)
     pix = (win >= 0).nonzero().squeeze(1)
@@ -436,8 +468,10 @@ def _soft_alpha(S: _Setup, covered, win, e_bf, e_k, cfg: RenderConfig):
     fx = (pix % S.W).to(dt) + 0.5
     fy = (torch.div(pix, S.W, rounding_mode="floor") % S.H).to(dt) + 0.5
     d2, _, _ = _seg_d2(ab[:, 0], ab[:, 1], ab[:, 2], ab[:, 3], fx, fy)
-    s = torch.where(covered[pix], d2, -d2) / cfg.sigma
-    return alpha.index_copy_(0, pix, torch.sigmoid(s))
+    cov = covered[pix]
+    sg = torch.sigmoid(torch.where(cov, d2, -d2) / cfg.sigma)
+    w = wbuf.index_select(0, pix).to(dt)
+    return alpha.index_copy_(0, pix, torch.where(cov, 1 - w * (1 - sg), sg))
 
 
 def _colour_table(color, S: _Setup, dt, dev):
@@ -515,8 +549,8 @@ def _render(verts, faces, cam, color, uv, texture, outputs, cfg, background, lig
     zbuf, covered = _coverage(S, cfg, need_sel)
     out = {}
     if soft:
-        win, e_bf, e_k = _silhouette_edges(S, covered, cfg)
-        alpha = _soft_alpha(S, covered, win, e_bf, e_k, cfg)
+        win, wbuf, e_bf, e_k = _silhouette_edges(S, covered, cfg)
+        alpha = _soft_alpha(S, covered, win, wbuf, e_bf, e_k, cfg)
     else:
         win = None
         alpha = covered.to(dt)

@@ -153,7 +153,8 @@ def test_hard_and_soft_agree():
     assert float((a - m).abs().sum()) < 1.0 * float(border)  # the soft edge integrates to under a pixel of width
     # the soft edge lies only within the soft radius of the silhouette, and there are no interior seams
     edge = (m - torch.nn.functional.max_pool2d(-m[None, None], 3, 1, 1)[0, 0].neg()) > 0
-    k = 2 * math.ceil(soft_radius(RenderConfig())) + 3
+    r = soft_radius(RenderConfig())
+    k = 2 * math.ceil(2 * r + 1.75) + 3  # an edge within r whose background probe (<= r + 1.75 px out) is empty
     band = torch.nn.functional.max_pool2d(edge.double()[None, None], k, 1, k // 2)[0, 0] > 0
     soft = (a > 1e-9) & (a < 1 - 1e-9)
     assert soft.any() and not (soft & ~band).any()
@@ -429,3 +430,20 @@ def test_background_per_frame_colour():
     assert torch.allclose(o1["rgb"][1, 0, 0], cols[1])
     with pytest.raises(InputError):
         render(vb, f, cam, background=torch.zeros(3, 3), outputs=("rgb",))
+
+
+def test_alpha_moves_smoothly():
+    """Sliding the mesh by 0.02 px per step changes alpha by about the slope of the soft edge, not in jumps."""
+    v, f = _blob(3, seed=0)
+    cam = frame_object(v.numpy(), 96, 80, azimuth_deg=40)
+    step = 0.02 / (cam.K[0, 0] / np.linalg.norm(cam.position))
+    prev, jumps = None, []
+    for i in range(16):
+        a = render((v + torch.tensor([step * i, 0, 0.3 * step * i], dtype=v.dtype))[None], f, cam,
+                   outputs=("alpha",))["alpha"][0]
+        if prev is not None:
+            jumps.append(float((a - prev).abs().max()))
+        prev = a
+    jumps = np.array(jumps)
+    assert np.median(jumps) < 0.03  # max slope of sigmoid(d^2/0.5) is ~0.65 per px -> ~0.013 per step
+    assert jumps.max() < 0.4
