@@ -117,10 +117,13 @@ def fit_quality(asset, n_frames, res, iterations, device, weights: dict, clip=No
            "rest_error_pct": 100 * float(np.linalg.norm(mesh.vertices[None] - verts, axis=-1).mean() / diag),
            "final": rep["final"], "warnings": rep["warnings"][:5]}
     if have_render():
+        rest_v = np.repeat(mesh.vertices[None], n_frames, 0)
         out["iou_input"] = silhouette_iou(fit_v, verts, mesh.faces, ref.camera, device)
+        out["rest_iou_input"] = silhouette_iou(rest_v, verts, mesh.faces, ref.camera, device)
         for az in (-45, 45):
             cam = syn.frame_camera(np.concatenate([verts.reshape(-1, 3), mesh.vertices]), res, res, azimuth + az)
             out[f"iou_{az:+d}"] = silhouette_iou(fit_v, verts, mesh.faces, cam, device)
+            out[f"rest_iou_{az:+d}"] = silhouette_iou(rest_v, verts, mesh.faces, cam, device)
     return out
 
 

@@ -208,3 +208,15 @@ def test_long_clip_chunked_render_matches():
         totals.append(total.detach())
     assert torch.allclose(totals[0], totals[1], rtol=1e-5) and terms["mask"] > 0
     assert torch.allclose(grads[0], grads[1], atol=1e-6, rtol=1e-4)
+
+
+@needs_render
+def test_cpu_determinism_with_render():
+    mesh, rig, motion, verts, ref = syn.cylinder_scene(3, 3, 32, n_tracks=20, render=True)
+    cfg = _cfg(4, rgb=1.0, mask=1.0)
+    cfg.stage1.pre_iterations = 3
+    cfg.render.resolution = 32
+    a, ra = S.fit_motion(mesh, rig, ref, cfg)
+    b, rb = S.fit_motion(mesh, rig, ref, cfg)
+    assert ra["iterations"] == 7 and ra["loss_curve"] == rb["loss_curve"]
+    assert np.array_equal(a.rotations, b.rotations) and np.array_equal(a.translations, b.translations)
