@@ -123,3 +123,11 @@ def test_refine_tetrahedralises_a_skinned_cylinder():
     # the simulated surface stays close to the skinned one (no blow-up), yet is not identical
     err = np.abs(vm.positions - y_skin.numpy()).max()
     assert 1e-6 < err < 0.1
+
+
+def test_time_budget_stops_fitting_but_returns_a_result():
+    mesh, rig, motion, tet = bar_scene(n_frames=4)
+    cfg = Stage2Config(levels=2, fit_iterations=5, time_budget_s=1e-3)
+    vm, rep = stage2.refine(mesh, rig, motion, lambda v, f: (v ** 2).mean(), cfg, tet_mesh=tet)
+    assert rep["iterations"] == 0 and any("time budget" in w for w in rep["warnings"])
+    assert np.isfinite(vm.positions).all() and len(rep["loss_per_iteration"]) == 1
