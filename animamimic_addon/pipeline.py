@@ -5,6 +5,7 @@ Blender operators.  No bpy here: inputs are records, outputs are records + repor
 """
 from __future__ import annotations
 
+import dataclasses
 import os
 import time
 from dataclasses import dataclass, field
@@ -78,21 +79,27 @@ def fit_camera(cam: Camera, width: int, height: int) -> Camera:
 
 
 def working_frames(frames: Frames, cam: Camera, resolution: int) -> tuple[Frames, Camera]:
-    """Downscale frames (and the camera) so the longest side is at most ``resolution``."""
+    """Scale the camera (and frames) so the longest side is at most ``resolution``.
+
+    Frames whose aspect differs from the camera's keep their own aspect here; perception
+    fits them to the camera (crop / letterbox / stretch, see perceive.align).
+    """
     import cv2
 
+    s = min(1.0, resolution / max(cam.width, cam.height))
+    if s < 1.0:
+        cam = fit_camera(cam, max(8, int(round(cam.width * s))), max(8, int(round(cam.height * s))))
     h, w = frames.images.shape[1:3]
-    if (w, h) != (cam.width, cam.height):
-        if abs(w / h - cam.width / cam.height) > 0.02:
-            raise InputError("reference frames", f"aspect ratio {w}x{h} differs from the camera's "
-                             f"{cam.width}x{cam.height}; render the canonical view at the video's aspect")
-        cam = fit_camera(cam, w, h)
-    scale = min(1.0, resolution / max(w, h))
-    if scale >= 1.0:
+    if abs(w / h - cam.width / cam.height) <= 0.01 * (cam.width / cam.height):
+        size = (cam.width, cam.height)
+    else:
+        f = min(1.0, resolution / max(w, h))
+        size = (max(8, int(round(w * f))), max(8, int(round(h * f))))
+    if size == (w, h):
         return frames, cam
-    nw, nh = max(8, int(round(w * scale))), max(8, int(round(h * scale)))
-    imgs = np.stack([cv2.resize(im, (nw, nh), interpolation=cv2.INTER_AREA) for im in frames.images])
-    return Frames(imgs.astype(np.float32), frames.fps, list(frames.paths)), fit_camera(cam, nw, nh)
+    interp = cv2.INTER_AREA if size[0] < w else cv2.INTER_LINEAR
+    imgs = np.stack([cv2.resize(im, size, interpolation=interp) for im in frames.images])
+    return dataclasses.replace(frames, images=imgs.astype(np.float32)), cam
 
 
 def run_pipeline(mesh: Mesh, frames: Frames, cfg: Config, *, camera: Camera | None = None,
