@@ -304,6 +304,7 @@ def _name(pos, par, rad, chains, lat) -> list:
     r_root = rad[0]
     counter = defaultdict(int)
     chain_kind = {0: "root"}
+    chain_base, continued = {}, set()
     legs_at_root = 0
     for start, members, ci in chains:
         if not members:
@@ -326,12 +327,18 @@ def _name(pos, par, rad, chains, lat) -> list:
             legs_at_root += 1
         s = float((pos[members].mean(0) - pos[start]) @ lat)
         side = "_L" if s > 0.3 * rad[start] else "_R" if s < -0.3 * rad[start] else ""
-        n = counter[(kind, side)]
-        counter[(kind, side)] += 1
-        base = f"{kind}{n if n else ''}{side}"
+        cont = chain_base.get(start)
+        if kind == "spine" and cont is not None and cont[0].startswith("spine") and start not in continued:
+            base, i0 = cont[0], cont[1] + 1  # the spine goes on through a junction: keep counting
+            continued.add(start)
+        else:
+            n = counter[(kind, side)]
+            counter[(kind, side)] += 1
+            base, i0 = f"{kind}{n if n else ''}{side}", 0
         for i, m in enumerate(members):
-            names[m] = f"{base}_{i:02d}"
+            names[m] = f"{base}_{i0 + i:02d}"
             chain_kind[m] = kind
+            chain_base[m] = (base, i0 + i)
     names[0] = "hips" if legs_at_root >= 2 else "root"
     seen = set()
     for j in range(J):
