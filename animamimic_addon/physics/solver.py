@@ -202,8 +202,16 @@ def pcg(A, Dinv: torch.Tensor, b: torch.Tensor, tol: float, max_iter: int):
     if bnorm == 0.0 or n == 0:
         return x.reshape(n, 3), 0, 0.0, True
 
-    def prec(r):
-        return (Dinv @ r.reshape(n, 3, 1)).reshape(-1)
+    if Dinv.device.type == "cpu":  # scipy block-diagonal matvec: ~5x faster than a torch bmm of 3x3s on CPU
+        import scipy.sparse as sp
+
+        P = sp.bsr_matrix((Dinv.numpy(), np.arange(n), np.arange(n + 1)), shape=(3 * n, 3 * n))
+
+        def prec(r):
+            return torch.from_numpy(P @ r.numpy())
+    else:
+        def prec(r):
+            return (Dinv @ r.reshape(n, 3, 1)).reshape(-1)
 
     r = bf.clone()
     z = prec(r)
