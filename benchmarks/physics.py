@@ -8,6 +8,10 @@ gradient, + projected Hessian), the CSR assembly and one PCG iteration.
 
     python benchmarks/physics.py --device cpu --out physics_cpu.json
     python benchmarks/physics.py --device cuda --sizes 1000,10000,50000,200000 --out physics_cuda.json
+    python benchmarks/physics.py --sizes "" --asset ../shared/assets/khronos_CesiumMan.glb --out artifacts.json
+
+``--asset`` adds a skinning-artifact comparison on a glTF clip (ground-truth motion, default
+E, no fitting): blend-zone triangle-area distortion and self-intersections, LBS vs stage 2.
 """
 from __future__ import annotations
 
@@ -122,6 +126,40 @@ def bench_size(n_target: int, device: str, frames: int, youngs: float, adjoint_p
     return out
 
 
+def bench_artifacts(path: str, device: str, n_frames: int, fps: float, edge_length_fac: float) -> dict:
+    """Skinning artifacts (blend-zone area distortion, self-intersections) of LBS vs the stage-2
+    simulation at the default Young's modulus (no fitting) on a glTF clip's ground-truth motion."""
+    from animamimic_addon import kinematics as kin
+    from animamimic_addon.io.gltf import load_asset, sample_clip
+    from animamimic_addon.physics import metrics, stage2
+    from animamimic_addon.physics.config import Stage2Config
+
+    asset = load_asset(path)
+    names = [c.name for c in asset.clips]
+    pick = [n for n in names if any(k in n.lower() for k in ("walk", "run", "gallop"))]
+    motion = sample_clip(asset, pick[0] if pick else 0, fps, n_frames)
+    mesh, rig = asset.mesh, asset.rig
+    y_skin = kin.motion_vertices(rig, motion, mesh.vertices)
+    ys = torch.as_tensor(y_skin, device=device)
+    cfg = Stage2Config(edge_length_fac=edge_length_fac, fit_iterations=0, levels=1)
+    t0 = time.perf_counter()
+    vm, rep = stage2.refine(mesh, rig, motion, lambda v, f: ((v - ys[f]) ** 2).sum(-1).mean(), cfg, device=device)
+    secs = time.perf_counter() - t0
+    mask = metrics.blend_faces(rig, mesh.faces)
+    out = {"asset": Path(path).name, "clip": pick[0] if pick else names[0] if names else 0, "frames": n_frames,
+           "fps": fps, "verts": mesh.n_vertices, "blend_faces": int(mask.sum()), "n_tets": rep["n_tets"],
+           "seconds_refine": secs, "seconds_setup": rep["seconds_setup"], "newton_per_step": rep["newton_per_step"],
+           "unconverged_steps": rep["unconverged_steps"],
+           "area_distortion_blend_skin": metrics.area_distortion(y_skin, mesh.vertices, mesh.faces, mask),
+           "area_distortion_blend_physics": metrics.area_distortion(vm.positions, mesh.vertices, mesh.faces, mask),
+           "area_distortion_all_skin": metrics.area_distortion(y_skin, mesh.vertices, mesh.faces),
+           "area_distortion_all_physics": metrics.area_distortion(vm.positions, mesh.vertices, mesh.faces),
+           "self_intersections_skin": int(sum(metrics.self_intersections_per_frame(y_skin, mesh.faces))),
+           "self_intersections_physics": int(sum(metrics.self_intersections_per_frame(vm.positions, mesh.faces))),
+           "max_deviation_from_skin_rel": float(np.abs(vm.positions - y_skin).max() / mesh.diagonal())}
+    return out
+
+
 def main(argv=None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--device", default="cpu", help="cpu | cuda | cuda:N")
@@ -129,6 +167,10 @@ def main(argv=None) -> dict:
     ap.add_argument("--frames", type=int, default=6, help="frames per rollout (first is the initial state)")
     ap.add_argument("--youngs", type=float, default=2e4)
     ap.add_argument("--no-adjoint", action="store_true")
+    ap.add_argument("--asset", action="append", default=[], help="glTF clip(s) for the skinning-artifact comparison")
+    ap.add_argument("--asset-frames", type=int, default=6)
+    ap.add_argument("--asset-fps", type=float, default=12.0)
+    ap.add_argument("--edge-length-fac", type=float, default=0.08)
     ap.add_argument("--out", default="")
     a = ap.parse_args(argv)
     if a.device.startswith("cuda") and not torch.cuda.is_available():
@@ -141,6 +183,13 @@ def main(argv=None) -> dict:
         res["results"].append(r)
         print(f"# {r['tets']} tets: {r['seconds_per_frame']:.3f} s/frame, {r['seconds_per_newton_iter']:.4f} s/newton",
               file=sys.stderr, flush=True)
+    res["artifacts"] = []
+    for path in a.asset:
+        r = bench_artifacts(path, a.device, a.asset_frames, a.asset_fps, a.edge_length_fac)
+        res["artifacts"].append(r)
+        print(f"# {r['asset']}: area distortion {r['area_distortion_blend_skin']:.4f} -> "
+              f"{r['area_distortion_blend_physics']:.4f}, self-intersections {r['self_intersections_skin']} -> "
+              f"{r['self_intersections_physics']}", file=sys.stderr, flush=True)
     text = json.dumps(res, indent=2)
     print(text)
     if a.out:
