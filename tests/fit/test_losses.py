@@ -126,3 +126,14 @@ def test_vertex_loss_sanitises_nan_tracks():
     assert loss.warnings and "non-finite" in loss.warnings[0]
     total, _ = loss(torch.as_tensor(verts), torch.arange(4))
     assert torch.isfinite(total)
+
+
+def test_depth_normalisation_matches_perception():
+    from animamimic_addon.perceive.depth import normalise_depth as perceive_norm
+
+    g = torch.Generator().manual_seed(3)
+    d = torch.rand(3, 16, 16, generator=g) + 1
+    m = (torch.rand(3, 16, 16, generator=g) > 0.4).float()
+    assert torch.allclose(perceive_norm(d, m) * m, L.normalise_depth(d, m) * m, atol=1e-5)
+    # the reference as delivered by perception (0 outside its mask) gives a zero loss at the truth
+    assert L.depth_loss(d, perceive_norm(d, m), m) < 1e-8
