@@ -1,0 +1,67 @@
+"""The benchmark command end to end on the smallest shared asset, with tiny settings."""
+import json
+
+import numpy as np
+import pytest
+
+from animamimic_addon.bench import harness, metrics
+from animamimic_addon.records import Motion
+
+KEYS = {"vertex_err_pct_diag", "input_ssim", "input_psnr", "input_mask_iou", "novel_mask_iou", "novel_ssim",
+        "jitter", "track_err_px"}
+
+
+def test_metrics_basic():
+    a = np.zeros((2, 8, 8), np.float32)
+    a[:, 2:6, 2:6] = 1
+    b = np.roll(a, 2, axis=2)
+    assert metrics.mask_iou(a, a) == 1.0
+    assert abs(metrics.mask_iou(a, b) - 8 / 24) < 1e-9
+    img = np.random.default_rng(0).random((2, 32, 32, 3))
+    assert metrics.ssim(img, img) == pytest.approx(1.0)
+    assert metrics.ssim(img, 1 - img) < 0.5
+    assert metrics.psnr(img, img + 0.1) == pytest.approx(20.0, abs=1e-6)
+    x = np.zeros((5, 3, 3))
+    assert metrics.vertex_error_pct(x + [1, 0, 0], x, 10.0) == pytest.approx(10.0)
+    lin = np.arange(6, dtype=float)[:, None, None] * np.ones((6, 2, 3))
+    assert metrics.jitter_pct(lin, 1.0, 24) == pytest.approx(0.0)
+
+
+def test_ease_in_starts_at_rest():
+    rng = np.random.default_rng(1)
+    from scipy.spatial.transform import Rotation
+
+    R = Rotation.from_rotvec(rng.normal(size=(10 * 3, 3))).as_matrix().reshape(10, 3, 3, 3)
+    m = harness.ease_in_from_rest(Motion(24.0, R, rng.normal(size=(10, 3, 3))), 4)
+    assert np.allclose(m.rotations[0], np.eye(3), atol=1e-6) and np.allclose(m.translations[0], 0)
+    assert np.allclose(m.rotations[5], R[5], atol=1e-6)
+
+
+def test_bench_command_on_rigged_simple(assets_dir, tmp_path):
+    assets = tmp_path / "assets"
+    assets.mkdir()
+    (assets / "khronos_RiggedSimple.glb").write_bytes((assets_dir / "khronos_RiggedSimple.glb").read_bytes())
+    (assets / "broken.glb").write_bytes(b"glTF\x02\x00\x00\x00garbage")
+    cfg = tmp_path / "tiny.toml"
+    cfg.write_text("device = 'cpu'\n[stage1]\niterations = 8\npre_iterations = 10\n[stage2]\nenabled = false\n"
+                   "[perceive]\nn_tracks = 80\n")
+    out = tmp_path / "out"
+    rc = harness.main(["--assets", str(assets), "--out", str(out), "--frames", "8", "--res", "64",
+                       "--config", str(cfg), "--variants", "rest", "full"])
+    assert rc == 0
+    res = json.loads((out / "results.json").read_text())
+    assert res["version"] == 1
+    by = {(r["asset"], r["variant"]): r for r in res["runs"]}
+    assert by[("broken", "full")]["status"] == "error" and by[("broken", "full")]["error"]
+    ok = by[("khronos_RiggedSimple", "full")]
+    assert ok["status"] == "ok", ok["error"]
+    assert KEYS <= set(ok["metrics"]) and ok["frames"] == 8 and ok["res"] == 64
+    assert set(ok["seconds"]) == {"rig", "perceive", "stage1", "stage2", "export", "total"}
+    rest = by[("khronos_RiggedSimple", "rest")]["metrics"]
+    # with these tiny settings the fit must beat standing still in the input view; the 3D bar
+    # (vertex error, novel views) is the benchmark's job at real settings
+    assert ok["metrics"]["input_mask_iou"] > rest["input_mask_iou"]
+    assert ok["metrics"]["input_ssim"] > rest["input_ssim"]
+    assert 0 <= ok["metrics"]["vertex_err_pct_diag"] < 10
+    assert (out / "khronos_RiggedSimple_contact.png").stat().st_size > 1000
+    assert "| khronos_RiggedSimple |" in (out / "results.md").read_text()
