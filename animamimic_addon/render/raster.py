@@ -41,7 +41,6 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Optional
 
 import numpy as np
 import torch
@@ -504,6 +503,7 @@ def _lights(lights, cfg: RenderConfig, dt, dev):
 
 
 def _validate(verts, faces):
+    """Check shapes, index range and finiteness (InputError otherwise); faces as long on verts' device."""
     if not torch.is_tensor(verts) or verts.dim() != 3 or verts.shape[-1] != 3:
         raise InputError("verts", f"expected a (B, V, 3) tensor, got {getattr(verts, 'shape', type(verts))}")
     if not torch.is_tensor(faces) or faces.dim() != 2 or (faces.numel() and faces.shape[1] != 3):
@@ -530,6 +530,7 @@ def _background(background, B, H, W, dt, dev):
 
 
 def _render(verts, faces, cam, color, uv, texture, outputs, cfg, background, lights, soft: bool):
+    """Shared body of render / render_preview / rasterize (soft=False: hard edges, alpha = coverage)."""
     faces = _validate(verts, faces)
     B, V, _ = verts.shape
     F = faces.shape[0]
@@ -591,10 +592,11 @@ def _render(verts, faces, cam, color, uv, texture, outputs, cfg, background, lig
                 c = g[10:19]
                 albedo = torch.stack([bary[0] * c[i] + bary[1] * c[3 + i] + bary[2] * c[6 + i] for i in range(3)], 1)
             else:
-                albedo = torch.ones(pa.numel(), 3, dtype=dt, device=dev)
+                albedo = None  # white
             if texture is not None:
-                albedo = albedo * _sample_texture(texture, uv, fl, bary, dt, dev)
-            fg = albedo * shade[:, None]
+                tex = _sample_texture(texture, uv, fl, bary, dt, dev)
+                albedo = tex if albedo is None else albedo * tex
+            fg = shade[:, None].expand(-1, 3) if albedo is None else albedo * shade[:, None]
             a = alpha.index_select(0, pa)[:, None]
             bgt = torch.as_tensor(background, dtype=dt, device=dev)
             if bgt.dim() <= 1:  # constant colour: no per-pixel gather
