@@ -193,13 +193,13 @@ def _chunks(cnt: torch.Tensor, max_pairs: int):
     if total <= max_pairs:
         return [(0, n, total)]
     cuts = torch.searchsorted(cum, torch.arange(max_pairs, total, max_pairs, device=cnt.device), right=True)
-    bounds = sorted(set([0, n] + [int(c) for c in cuts.tolist() if 0 < int(c) < n]))
-    cum_l = cum.tolist()
+    bounds = torch.unique(torch.cat([torch.tensor([0, n], device=cnt.device), cuts.clamp(0, n)]))
+    ends = cum[bounds[1:] - 1]
+    starts = torch.cat([torch.zeros(1, dtype=cum.dtype, device=cum.device), cum[bounds[1:-1] - 1]])
     out = []
-    for a, b in zip(bounds[:-1], bounds[1:]):
-        s = cum_l[b - 1] - (cum_l[a - 1] if a else 0)
-        if s > 0:
-            out.append((a, b, s))
+    for a, b, c in zip(bounds[:-1].tolist(), bounds[1:].tolist(), (ends - starts).tolist()):  # few chunks: small lists
+        if c > 0:
+            out.append((a, b, c))
     return out
 
 
