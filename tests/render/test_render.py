@@ -447,3 +447,26 @@ def test_alpha_moves_smoothly():
     jumps = np.array(jumps)
     assert np.median(jumps) < 0.03  # max slope of sigmoid(d^2/0.5) is ~0.65 per px -> ~0.013 per step
     assert jumps.max() < 0.4
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
+def test_cuda_matches_cpu():
+    """One code path: the CUDA images and gradients equal the CPU ones."""
+    v, f = _blob(3)
+    cam = frame_object(v.numpy(), 64, 48)
+    vc = torch.rand(1, v.shape[0], 3, dtype=v.dtype, generator=torch.Generator().manual_seed(0))
+    outs = {}
+    for dev in ("cpu", "cuda"):
+        x = v[None].to(dev).requires_grad_(True)
+        o = render(x, f.to(dev), cam, color=vc.to(dev), background=0.2, outputs=("alpha", "rgb", "depth", "face_id"))
+        (o["alpha"].sum() + o["rgb"].sum() + o["depth"].sum()).backward()
+        outs[dev] = {k: t.detach().cpu() for k, t in o.items()}
+        outs[dev]["grad"] = x.grad.cpu()
+        fr = rasterize(x.detach(), f.to(dev), cam)
+        outs[dev]["frag_face"] = fr.face_id.cpu()
+    for k in outs["cpu"]:
+        a, b = outs["cpu"][k], outs["cuda"][k]
+        if a.dtype.is_floating_point:
+            assert torch.allclose(a, b, atol=1e-6, rtol=1e-6), k
+        else:
+            assert (a != b).float().mean() < 1e-3, k
