@@ -706,7 +706,8 @@ def render(verts, faces, cam, *, color=None, uv=None, texture=None, outputs=("al
     lights: None = cfg.ambient + cfg.diffuse headlight, or {"ambient": a, "directional":
     [(direction the light travels, camera space (3,), intensity), ...]}; shading is two-sided
     Lambert with face normals.  outputs: any of "alpha", "rgb", "depth" (camera z, not
-    alpha-weighted, 0 where nothing is within the soft radius), "face_id" (-1 = none),
+    alpha-weighted, 0 where nothing is within the soft radius), "face_id" (the face shaded at
+    the pixel, also in the soft band outside the silhouette; -1 = none; rasterize() gives hard ids),
     "mask" (hard coverage, bool), "bary" (perspective-correct).  Gradients: alpha, rgb and depth
     w.r.t. verts (silhouette edges through alpha), rgb w.r.t. colours, texture and background.
     """
