@@ -6,10 +6,14 @@ One step from (x_n, v_n) with time step h solves
     x_tilde = x_n + h v_n (+ h^2 g),       v_{n+1} = (x_{n+1} - x_n) / h,
 
 over the free vertices, with the Dirichlet (boundary) vertices set to their prescribed
-positions.  Newton uses the SPD-projected fixed-corotated Hessian (fem.py), a
-block-Jacobi preconditioned CG on a torch CSR matrix built from zero-copy Warp buffers
-(one code path for CPU and CUDA; warp.optim.linear.cg is avoided, it is ~30x slow on
-CPU), and Armijo backtracking on Phi.  Convergence: the relative residual
+positions.  Newton tries the exact fixed-corotated Hessian (fem.py) first (quadratic
+convergence while H = M/h^2 + d2Psi is SPD, the usual case near a solution); when PCG meets
+negative curvature it switches to the per-element SPD projection (|eigenvalue| by default,
+``projection='clamp'`` for max(eig, 0)) and retries the exact one once the residual has
+dropped (``exact_retry``).  The linear solves are block-Jacobi PCG on a CSR matrix assembled
+from zero-copy Warp buffers (scipy matvecs on CPU, torch sparse CSR on CUDA;
+warp.optim.linear.cg is avoided, it is ~30x slow on CPU), and Armijo backtracking on Phi
+globalises each step.  Initial guess: the lowest-Phi of x_tilde and the caller's guesses.  Convergence: the relative residual
 ``||grad Phi||_inf / f_ref`` falls below ``newton_tol``, with ``f_ref = mean(m) L / h^2``
 (the force that moves an average vertex by one mean edge length L in one step).
 """
