@@ -109,10 +109,12 @@ def import_mesh(bpy, path: str, keep_armature: bool, InputError):
 
             gltf_io.load_asset(str(p))
             res = bpy.ops.import_scene.gltf(filepath=str(p))
-        elif ext == ".obj":
-            res = bpy.ops.wm.obj_import(filepath=str(p))
-        elif ext == ".ply":
-            res = bpy.ops.wm.ply_import(filepath=str(p))
+        elif ext in (".obj", ".ply"):
+            # same: the engine's reader names NaN/Inf vertices, bad indices and degenerate meshes first
+            from animamimic.animamimic_addon.io import meshfile
+
+            meshfile.load_mesh(str(p))
+            res = (bpy.ops.wm.obj_import if ext == ".obj" else bpy.ops.wm.ply_import)(filepath=str(p))
         else:
             raise InputError(path, f"unsupported mesh format {ext!r}; use .glb, .gltf, .obj or .ply")
     except RuntimeError as e:
