@@ -180,6 +180,11 @@ def run_pipeline(mesh: Mesh, frames: Frames, cfg: Config, *, camera: Camera | No
 
     vmotion = None
     seconds["stage2"] = 0.0
+    s2_unfit = (f"needs at least 2 frames, got {motion.n_frames}" if motion.n_frames < 2 else
+                "needs at least 4 vertices and 4 faces" if min(mesh.n_vertices, len(mesh.faces)) < 4 else "")
+    if s2_unfit and stage2_policy == "if_better" and "stage2" in stages and cfg.stage2.enabled:
+        warnings.append(f"stage 2 skipped: it {s2_unfit}; keeping the stage 1 result")
+        stage2_policy = "never"
     if "stage2" in stages and cfg.stage2.enabled and stage2_policy != "never":
         t0 = time.perf_counter()
         step("stage2", 0.7)
