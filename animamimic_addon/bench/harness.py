@@ -311,7 +311,8 @@ def main(argv=None) -> int:
     p.add_argument("--frames", type=int, default=49)
     p.add_argument("--fps", type=float, default=24.0)
     p.add_argument("--res", type=int, default=256)
-    p.add_argument("--azimuth", type=float, default=30.0, help="input-view azimuth about +Z in degrees (0 = front)")
+    p.add_argument("--azimuth", type=float, default=60.0,
+                   help="input-view azimuth about +Z in degrees (0 = front, 90 = side)")
     p.add_argument("--quick", action="store_true", help="small settings that finish on CPU in minutes per asset")
     p.add_argument("--variants", nargs="+", default=["rest", "full"], choices=VARIANTS)
     p.add_argument("--only", nargs="*", default=None, help="asset file stems to run (default: all)")
