@@ -342,7 +342,7 @@ def _pipeline_on(images, demo, **over):
     mesh, fr, cam = demo
     cfg = tiny_config(stage1__iterations=2, stage1__pre_iterations=0, **over)
     return pipeline.run_pipeline(mesh, Frames(images.astype(np.float32), fr.fps, list(fr.paths)), cfg,
-                                 camera=cam, stage2_policy="never")
+                                 camera=cam, stage2_policy="if_better" if cfg.stage2.enabled else "never")
 
 
 def _handled(images, demo, word):
@@ -367,8 +367,11 @@ def test_object_absent_from_frames(demo):
 
 
 def test_single_frame_pipeline(demo):
-    res = _pipeline_on(demo[1].images[:1], demo)
+    """1 frame: warned, stage 1 runs, stage 2 (auto) is skipped with a notice instead of failing late."""
+    res = _pipeline_on(demo[1].images[:1], demo, stage2__enabled=True)
     assert any("1 frame" in w for w in res.warnings)
+    assert any("stage 2 skipped" in w for w in res.warnings), res.warnings
+    assert res.vertex_motion is None
     assert res.motion.n_frames == 1 and np.isfinite(res.motion.rotations).all()
 
 
