@@ -46,6 +46,10 @@ class _Rollout(torch.autograd.Function):
         ax = torch.zeros(N, 3, dtype=torch.float64, device=sysm.device)
         av = torch.zeros_like(ax)
         gE = torch.zeros(sysm.n_tets, dtype=torch.float64, device=sysm.device)
+        if not bool(torch.isfinite(gX).all()):  # non-finite in, non-finite out: never masked to a zero gradient
+            nan = torch.full((N, 3), float("nan"), dtype=torch.float64, device=sysm.device)
+            dt_E, dt_x, dt_v = ctx.in_dtypes
+            return (torch.full_like(gE, float("nan")).to(dt_E), nan.to(dt_x), nan.clone().to(dt_v)) + (None,) * 8
         mh = (sysm.mass[free] / (h * h))[:, None]
         cg_total, projected = 0, 0
         check = getattr(ctx.job_ctx, "check_cancel", None)
