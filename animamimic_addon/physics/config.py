@@ -25,4 +25,5 @@ class Stage2Config:
     youngs_max: float = 1e8
     max_faces: int = 20000  # surfaces above this are decimated before tetrahedralisation
     min_cluster_tets: int = 8  # clusters smaller than 2x this are not split further
+    reference_size: float = 1.5  # simulate as if the tet mesh's bbox diagonal were this many metres (0 = as is)
     time_budget_s: float = 900.0  # stop fitting after this many seconds (0 = no limit); best result so far is kept

@@ -97,11 +97,17 @@ class Scene:
         self.tet_index, self.bary = tetmod.embed(mesh.vertices, tv, tt)
         self.skin_index, self.skin_weight = bnd.tet_skin_weights(tv, mesh.vertices, rig, tt)
         self.mats = bnd.skinning_mats(rig, motion, dev)  # (T, J, 4, 4)
-        self.x_skin = bnd.skinned(tv, self.skin_index, self.skin_weight, self.mats)  # (T, N, 3)
+        # simulate at a reference size: elastodynamics is not scale-invariant (E would have to
+        # scale with size^2), and assets come in arbitrary units (cm-scale files read as metres)
+        diag = float(np.linalg.norm(tv.max(0) - tv.min(0)))
+        ref = float(getattr(cfg, "reference_size", 0.0))
+        self.scale = ref / max(diag, 1e-12) if ref > 0 else 1.0
+        k = self.scale
+        self.x_skin = k * bnd.skinned(tv, self.skin_index, self.skin_weight, self.mats)  # (T, N, 3), sim units
         self.tet_joint = bnd.tet_clusters(tv, tt, rig)
         self.b_idx, self.b_joint = bnd.boundary_vertices(tv, tt, rig, self.tet_joint, cfg.boundary_frac)
-        self.b_traj = bnd.rigid_follow(tv[self.b_idx], self.b_joint, self.mats)  # (T, Nb, 3)
-        self.system = System(tv, tt, self.b_idx, cfg.density, cfg.poisson, dev)
+        self.b_traj = k * bnd.rigid_follow(tv[self.b_idx], self.b_joint, self.mats)  # (T, Nb, 3), sim units
+        self.system = System(tv * k, tt, self.b_idx, cfg.density, cfg.poisson, dev)
         self.dt = 1.0 / float(motion.fps)
         xs = self.x_skin
         self.v0 = (xs[1] - xs[0]) / self.dt
@@ -130,8 +136,8 @@ class Scene:
         return x, info
 
     def surface(self, X: torch.Tensor) -> torch.Tensor:
-        """(T, V, 3) embedded surface from tet trajectories (T, N, 3) (differentiable)."""
-        return tetmod.embedded_positions(X, self._emb_tets, self._emb_index, self._emb_bary)
+        """(T, V, 3) embedded surface in world units from tet trajectories (T, N, 3) in sim units."""
+        return tetmod.embedded_positions(X, self._emb_tets, self._emb_index, self._emb_bary) / self.scale
 
     def simulate(self, log_youngs_tet: torch.Tensor, opt: SolverOptions, substeps=1, stats=None, ctx=None):
         """(T, N, 3) differentiable tet trajectory for per-tet log E."""
@@ -282,6 +288,7 @@ def refine(mesh, rig, motion, loss_fn, cfg, ctx=None, device="cpu", tet_mesh=Non
         "n_tets": int(scene.system.n_tets),
         "n_tet_verts": int(scene.system.n_verts),
         "n_boundary": int(len(scene.b_idx)),
+        "sim_scale": float(scene.scale),
         "newton_iters": int(sim_stats["newton_iters"]),
         "newton_per_step": sim_stats["newton_iters"] / steps,
         "max_residual": sim_stats["max_residual"],
