@@ -23,6 +23,8 @@ class Stage1Config:
     theta_hat_deg: float = 90.0  # joint rotation clip for L_reg
     weights: LossWeights = field(default_factory=LossWeights)
     pre_iterations: int = 100  # cheap tracks-only iterations before the rendered ones (skipped without tracks)
+    track_robust: float = 0.0  # Cauchy scale of the track loss, fraction of the image size (0 = plain distance)
+    depth_anchor: float = 1.0  # weight of |mean camera depth - rest| / bbox diagonal (0 = off; see fit/losses.py)
     warmup: int = 10  # iterations of linear lr warm-up
     trans_lr_scale: float = 1.0  # translation lr = lr * this * bbox diagonal
     child_trans_scale: float = 0.0  # extra factor on non-root translations (0 = fixed bone lengths)

@@ -61,14 +61,19 @@ def mask_loss(pred_alpha, ref_mask, reduction="mean"):
     return _reduce(per, reduction)
 
 
-def track_loss(pred_xy, ref_xy, vis, image_size: float = 1.0, reduction="mean"):
-    """Visibility-weighted mean Euclidean track error per frame, in units of ``image_size`` px.
+def track_loss(pred_xy, ref_xy, vis, image_size: float = 1.0, reduction="mean", robust: float = 0.0):
+    """Visibility-weighted mean track error per frame, in units of ``image_size`` pixels.
 
-    pred_xy, ref_xy: (T, N, 2) pixels; vis: (T, N) weights in [0, 1].  Frames with no
-    visible track contribute zero.
+    pred_xy, ref_xy: (T, N, 2) pixels; vis: (T, N) weights in [0, 1].  ``robust`` = 0: the
+    Euclidean distance d; ``robust`` = s > 0: the Cauchy-type ``s * log(1 + (d / s)^2)``
+    (quadratic below s, influence falling as 1/d above it: drifting or occluded tracks of a
+    real tracker barely pull).  Frames with no visible track contribute zero.
     """
     d2 = ((pred_xy - ref_xy) ** 2).sum(-1) / float(image_size) ** 2
-    dist = torch.sqrt(d2 + 1e-12) - 1e-6  # zero (to 1e-6) at the truth, smooth gradient
+    if robust > 0:
+        dist = robust * torch.log1p(d2 / robust ** 2)
+    else:
+        dist = torch.sqrt(d2 + 1e-12) - 1e-6  # zero (to 1e-6) at the truth, smooth gradient
     w = vis.to(pred_xy.dtype)
     per = (w * dist).sum(1) / w.sum(1).clamp_min(1e-6)
     return _reduce(per, reduction)
@@ -115,6 +120,13 @@ def smooth_loss(vertices, order: int = 1, scale: float = 1.0, reduction="mean"):
         return vertices.sum() * 0.0 if reduction != "none" else vertices.new_zeros(0)
     per = (d ** 2).sum(-1).mean(-1) / float(scale) ** 2
     return _reduce(per, reduction)
+
+
+def depth_anchor_loss(vertices, world_to_cam, rest_z, scale: float, reduction="mean"):
+    """Per frame |mean camera z of (T, V, 3) vertices - rest_z| / scale (monocular scale prior)."""
+    z = (vertices @ world_to_cam[:3, :3].T.to(vertices.dtype) + world_to_cam[:3, 3].to(vertices.dtype))[..., 2]
+    dz = (z.mean(-1) - rest_z) / float(scale)
+    return _reduce(torch.sqrt(dz ** 2 + 1e-12) - 1e-6, reduction)
 
 
 def rotation_angle(R: torch.Tensor) -> torch.Tensor:
@@ -232,6 +244,10 @@ class VertexLoss:
         self.faces = tt(mesh.faces, torch.long)
         self.cam_K, self.cam_w2c = tt(self.cam.K), tt(self.cam.world_to_cam)
         self.image_size = float(max(self.cam.width, self.cam.height))
+        # depth anchor: the mean camera depth of the mesh stays near the rest mesh's (frame 0 = rest)
+        self.anchor_weight = float(getattr(s1, "depth_anchor", 0.0))
+        rest_v = torch.as_tensor(mesh.vertices, device=dev, dtype=dt)
+        self.rest_z = (rest_v @ self.cam_w2c[:3, :3].T.to(dt) + self.cam_w2c[:3, 3].to(dt))[:, 2].mean()
 
         # tracks: sanitise non-finite entries (invisible), reject malformed indices
         tracks = np.asarray(reference.tracks, np.float32)
@@ -365,7 +381,7 @@ class VertexLoss:
         if nd > 0 and self.use_track:
             xy, _ = self.project(self.track_points(data_v))
             add("track", w.track, track_loss(xy, self.tracks[data_i], self.track_vis[data_i], self.image_size,
-                                             reduction="none"))
+                                             reduction="none", robust=float(self.cfg.stage1.track_robust)))
         if nd > 0 and self.needs_render and render_terms:
             chunk = max(1, int(self.cfg.stage1.batch_frames))
             if nd <= chunk or not torch.is_grad_enabled() or not vertices.requires_grad:
@@ -379,6 +395,9 @@ class VertexLoss:
             names = self.image_term_names()
             for r, name in enumerate(names):
                 add(name, getattr(w, name), per[r])
+        if nd > 0 and self.anchor_weight > 0:
+            add("anchor", self.anchor_weight, depth_anchor_loss(data_v, self.cam_w2c, self.rest_z, self.diag,
+                                                                reduction="none"))
         # smoothness: differences whose last frame is a data frame (each counted once over batches)
         for k, wk, name in ((1, w.smooth1, "smooth1"), (2, w.smooth2, "smooth2")):
             if wk <= 0:

@@ -93,6 +93,7 @@ def test_smooth_and_reg():
 
 def _track_cfg():
     cfg = Config(device="cpu")
+    cfg.stage1.depth_anchor = 0.0
     cfg.stage1.weights.rgb = 0.0
     cfg.stage1.weights.mask = 0.0
     return cfg
@@ -137,3 +138,15 @@ def test_depth_normalisation_matches_perception():
     assert torch.allclose(perceive_norm(d, m) * m, L.normalise_depth(d, m) * m, atol=1e-5)
     # the reference as delivered by perception (0 outside its mask) gives a zero loss at the truth
     assert L.depth_loss(d, perceive_norm(d, m), m) < 1e-8
+
+
+def test_depth_anchor():
+    mesh, rig, motion, verts, ref = syn.cylinder_scene(3, 3, 32, n_tracks=10, render=False)
+    w2c = torch.as_tensor(ref.camera.world_to_cam, dtype=torch.float32)
+    rest = torch.as_tensor(mesh.vertices).expand(3, -1, -1)
+    rz = (rest[0] @ w2c[:3, :3].T + w2c[:3, 3])[:, 2].mean()
+    assert L.depth_anchor_loss(rest, w2c, rz, 2.0) < 1e-5
+    # a sideways shift keeps the depth (to first order); a shift along the view ray does not
+    fwd = w2c[2, :3]
+    assert math.isclose(float(L.depth_anchor_loss(rest + 0.2 * fwd, w2c, rz, 2.0)), 0.1, rel_tol=1e-3)
+    assert L.depth_anchor_loss(rest + 0.2 * w2c[0, :3], w2c, rz, 2.0) < 1e-5

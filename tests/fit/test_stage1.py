@@ -25,6 +25,7 @@ def _have_render():
 def _cfg(iterations=150, **weights):
     cfg = Config(device="cpu", seed=0)
     cfg.stage1.iterations = iterations
+    cfg.stage1.depth_anchor = 0.0  # the synthetic cylinder's root moves in depth on purpose
     w = cfg.stage1.weights
     w.rgb, w.mask, w.track = 0.0, 0.0, 1.0
     for k, v in weights.items():
