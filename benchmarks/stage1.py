@@ -99,10 +99,39 @@ def silhouette_iou(verts_a, verts_b, faces, cam, device="cpu") -> float:
     return float(np.mean(ious))
 
 
-def fit_quality(asset, n_frames, res, iterations, device, weights: dict, clip=None, azimuth=0.0) -> dict:
-    mesh, rig, motion, verts, ref = syn.asset_scene(asset, clip, n_frames=n_frames, size=res, n_tracks=400,
-                                                    render=have_render(), azimuth_deg=azimuth)
+def perceived_scene(asset, clip, n_frames, res, azimuth, device):
+    """The same clip eased in from the rest pose (frame 0 = rest, as the pipeline assumes), rendered
+    over white, then masks and tracks from the engine's own perception front-end (perceive.process)."""
+    from animamimic_addon.bench.harness import ease_in_from_rest
+    from animamimic_addon.perceive.reference import process
+    from animamimic_addon.records import Frames
+    from animamimic_addon.render import render
+
+    mesh, rig, motion, verts, ref = syn.asset_scene(asset, clip, n_frames=n_frames, size=res, n_tracks=10,
+                                                    render=False, azimuth_deg=azimuth)
+    motion = ease_in_from_rest(motion, max(2, min(8, n_frames // 4)))
+    verts = kin.motion_vertices(rig, motion, mesh.vertices)
+    look = {"color": torch.as_tensor(mesh.color)} if mesh.color is not None else {}
+    if mesh.uv is not None and mesh.texture is not None:
+        look.update(uv=torch.as_tensor(mesh.uv), texture=torch.as_tensor(mesh.texture))
+    with torch.no_grad():
+        img = render(torch.as_tensor(verts), torch.as_tensor(mesh.faces), ref.camera, outputs=("rgb",),
+                     background=1.0, **look)["rgb"].numpy()
+    frames = Frames(img.astype(np.float32), motion.fps, [])
+    ref = process(frames, mesh, ref.camera, Config().perceive, None, None, device, background=(1.0, 1.0, 1.0))
+    return mesh, rig, motion, verts, ref
+
+
+def fit_quality(asset, n_frames, res, iterations, device, weights: dict, clip=None, azimuth=0.0,
+                perceived=False, stage1: dict | None = None) -> dict:
+    if perceived:
+        mesh, rig, motion, verts, ref = perceived_scene(asset, clip, n_frames, res, azimuth, device)
+    else:
+        mesh, rig, motion, verts, ref = syn.asset_scene(asset, clip, n_frames=n_frames, size=res, n_tracks=400,
+                                                        render=have_render(), azimuth_deg=azimuth)
     cfg = Config(device=device)
+    for k, v in (stage1 or {}).items():
+        setattr(cfg.stage1, k, v)
     cfg.render.resolution = res
     cfg.stage1.iterations = iterations
     for k, v in weights.items():
@@ -110,7 +139,8 @@ def fit_quality(asset, n_frames, res, iterations, device, weights: dict, clip=No
     m, rep = S.fit_motion(mesh, rig, ref, cfg)
     fit_v = kin.motion_vertices(rig, m, mesh.vertices)
     diag = mesh.diagonal()
-    out = {"clip": motion.name, "azimuth_deg": azimuth, "visible_tracks": float(ref.track_vis.mean()),
+    out = {"clip": motion.name, "azimuth_deg": azimuth, "perception": "engine" if perceived else "perfect",
+           "stage1": stage1 or {}, "visible_tracks": float(ref.track_vis.mean()),
            "frames": n_frames, "resolution": res, "iterations": rep["iterations"],
            "weights": weights, "seconds": rep["seconds"], "seconds_per_iteration": rep["seconds_per_iteration"],
            "vertex_error_pct": 100 * float(np.linalg.norm(fit_v - verts, axis=-1).mean() / diag),
@@ -157,11 +187,14 @@ def main(argv=None):
             print(json.dumps(row), file=sys.stderr)
     n_q = 12 if args.quick else 24
     it = min(args.iterations, 150) if args.quick else args.iterations  # main iterations (+ tracks pre-fit)
-    variants = [("tracks", {"rgb": 0.0, "mask": 0.0}, 0.0)]
+    variants = [("tracks", {"rgb": 0.0, "mask": 0.0}, 0.0, False, {})]
     if rend:
-        variants += [("mask+rgb", {"track": 0.0}, 0.0), ("full", {}, 0.0), ("full", {}, 90.0)]
-    for name, w, az in variants:
-        q = fit_quality(args.asset, n_q, 128 if args.quick else 256, it, args.device, w, args.clip, az)
+        variants += [("mask+rgb", {"track": 0.0}, 0.0, False, {}), ("full", {}, 0.0, False, {}),
+                     ("full", {}, 90.0, False, {}), ("full", {}, 90.0, True, {}),
+                     ("full, no depth anchor", {}, 90.0, True, {"depth_anchor": 0.0})]
+    for name, w, az, perceived, s1 in variants:
+        q = fit_quality(args.asset, n_q, 128 if args.quick else 256, it, args.device, w, args.clip, az, perceived,
+                        s1)
         q["variant"] = name
         result["quality"].append(q)
         print(json.dumps({k: v for k, v in q.items() if k != "final"}), file=sys.stderr)

@@ -19,6 +19,12 @@ exactly the same object as stage 1 (FK + LBS).  Conventions:
   silhouettes, so it is exactly zero at the truth on a plain background.
 * Mask: ``1 - sum(min(a, m)) / sum(max(a, m))``, the IoU for binary masks, zero iff the
   soft silhouette equals the mask (the product form is not zero for soft masks).
+* Depth anchor (``Stage1Config.depth_anchor``, stage 1 and 2): ``|mean camera z of the
+  mesh - that of the rest mesh| / bbox diagonal`` per frame.  A single view barely fixes
+  how far the mesh is from the camera, and masks that are a few % too large (real keying)
+  otherwise pull the whole mesh toward the camera (Fox, engine perception: 4-15 % of the
+  diagonal, 8 % vertex error; with the anchor 3.4 %).  Frame 0 is the rest pose in this
+  pipeline; set it to 0 for clips that really move toward or away from the camera.
 * ``reg_loss`` works on the per-joint rotation angle theta = |log R| in [0, pi]:
   ``|| theta - clip(theta, -theta_hat, theta_hat) ||_2`` over the non-root joints of a
   frame, averaged over frames.  It is exactly zero while every joint stays within theta_hat.
