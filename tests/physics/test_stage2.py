@@ -152,3 +152,19 @@ def test_reference_size_makes_the_result_scale_invariant():
     vm2, rep2 = stage2.refine(mesh100, rig100, motion100, loss, cfg, tet_mesh=(v * s, t))
     assert math.isclose(rep1["sim_scale"] / rep2["sim_scale"], s, rel_tol=1e-9)
     assert np.abs(vm2.positions / s - vm1.positions).max() < 1e-4 * mesh.diagonal()
+
+
+def test_refine_takes_the_stage1_vertex_loss():
+    from animamimic_addon.config import Config
+    from animamimic_addon.fit.losses import VertexLoss
+    from animamimic_addon.fit.synthetic import cylinder_scene
+
+    mesh, rig, motion, verts, ref = cylinder_scene(n_frames=4, size=32, n_tracks=50, render=True)
+    cfg = Config()
+    cfg.device = "cpu"
+    cfg.stage2.edge_length_fac, cfg.stage2.fit_iterations, cfg.stage2.levels = 0.2, 1, 1
+    vm, rep = stage2.refine(mesh, rig, motion, VertexLoss(mesh, ref, ref.camera, cfg), cfg.stage2, None, "cpu")
+    assert np.isfinite(vm.positions).all() and vm.positions.shape == verts.shape
+    assert all(np.isfinite(h) for h in rep["loss_per_iteration"]) and len(rep["loss_per_iteration"]) == 2
+    # the reference is pure LBS of the true motion, so physics at default E need not beat it; the flag says so
+    assert rep["improved"] == (rep["loss_final"] < rep["loss_skinning"])
