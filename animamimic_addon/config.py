@@ -33,6 +33,7 @@ class Config:
     seed: int = 0
     fps: float = 0.0  # 0 = the frames' own fps (or 24)
     cache_dir: str = ""  # "" = a folder next to the output
+    max_fit_faces: int = 60000  # larger meshes: perception + stage 1 on a decimated proxy (motion is rig-level)
     rig: RigConfig = field(default_factory=RigConfig)
     render: RenderConfig = field(default_factory=RenderConfig)
     perceive: PerceiveConfig = field(default_factory=PerceiveConfig)

@@ -102,6 +102,36 @@ def working_frames(frames: Frames, cam: Camera, resolution: int) -> tuple[Frames
     return dataclasses.replace(frames, images=imgs.astype(np.float32)), cam
 
 
+def fit_proxy(mesh: Mesh, rig: Rig, max_faces: int) -> tuple[Mesh, Rig]:
+    """A decimated copy of mesh + rig for perception and stage 1 (the Motion is rig-level, so it
+    drives the full mesh unchanged); vertex colour and weights come from the closest full-mesh point."""
+    import igl
+
+    from .rig.skin import decimate, top_k, transfer
+
+    Vd, Fd = decimate(mesh.vertices.astype(np.float64), mesh.faces, max_faces)
+    Vs, Fs = mesh.vertices.astype(np.float64), mesh.faces
+    W = transfer(Vs, Fs, rig.dense_weights(mesh.n_vertices), Vd)
+    idx, w = top_k(W, rig.skin_index.shape[1])
+    _, I, C = igl.point_mesh_squared_distance(np.ascontiguousarray(Vd), Vs, Fs)
+    T = Fs[I]
+    bc = igl.barycentric_coordinates(C, Vs[T[:, 0]], Vs[T[:, 1]], Vs[T[:, 2]])
+    bc = np.clip(np.nan_to_num(bc, nan=1 / 3), 0, 1)
+    bc /= np.maximum(bc.sum(1, keepdims=True), 1e-12)
+    col = np.full((len(Vd), 3), 0.8, np.float32)
+    if mesh.color is not None:
+        col = (bc[:, :, None] * mesh.color[I]).sum(1)
+    if mesh.uv is not None and mesh.texture is not None:
+        uv = (bc[:, :, None] * mesh.uv[I]).sum(1)
+        H, Wt = mesh.texture.shape[:2]
+        px = np.clip((uv[:, 0] % 1.0) * Wt, 0, Wt - 1).astype(int)
+        py = np.clip((1 - uv[:, 1] % 1.0) * H, 0, H - 1).astype(int)
+        col = col * mesh.texture[py, px]
+    pm = Mesh(Vd, Fd, color=col[Fd], name=f"{mesh.name}_proxy")
+    pr = dataclasses.replace(rig, skin_index=idx, skin_weight=w, meta=dict(rig.meta, fit_proxy=len(Vd)))
+    return pm, pr
+
+
 def run_pipeline(mesh: Mesh, frames: Frames, cfg: Config, *, camera: Camera | None = None,
                  rig: Rig | None = None, reference: Reference | None = None,
                  cache_dir: str | None = None, ctx=None,
@@ -152,6 +182,13 @@ def run_pipeline(mesh: Mesh, frames: Frames, cfg: Config, *, camera: Camera | No
     if proxy and int(proxy) < mesh.n_vertices:
         warnings.append(f"mesh has {len(mesh.faces)} faces (over rig.max_faces = {cfg.rig.max_faces}): skin "
                         f"weights were solved on a decimated proxy of {int(proxy)} vertices and transferred")
+    full_mesh, full_rig = mesh, rig
+    if mesh.n_faces > cfg.max_fit_faces:
+        mesh, rig = fit_proxy(mesh, rig, cfg.max_fit_faces)
+        warnings.append(f"mesh has {full_mesh.n_faces} faces (over max_fit_faces = {cfg.max_fit_faces}): "
+                        f"perception and stage 1 ran on a decimated proxy of {mesh.n_faces} faces; "
+                        f"stage 2 is skipped for such meshes")
+        mesh_key = checkpoint.content_key(mesh.vertices, mesh.faces)
     seconds["rig"] = time.perf_counter() - t0
 
     t0 = time.perf_counter()
@@ -182,6 +219,8 @@ def run_pipeline(mesh: Mesh, frames: Frames, cfg: Config, *, camera: Camera | No
     seconds["stage2"] = 0.0
     s2_unfit = (f"needs at least 2 frames, got {motion.n_frames}" if motion.n_frames < 2 else
                 "needs at least 4 vertices and 4 faces" if min(mesh.n_vertices, len(mesh.faces)) < 4 else "")
+    if full_mesh is not mesh:
+        stage2_policy = "never"
     if s2_unfit and stage2_policy == "if_better" and "stage2" in stages and cfg.stage2.enabled:
         warnings.append(f"stage 2 skipped: it {s2_unfit}; keeping the stage 1 result")
         stage2_policy = "never"
@@ -202,7 +241,7 @@ def run_pipeline(mesh: Mesh, frames: Frames, cfg: Config, *, camera: Camera | No
             warnings.append("stage 2 did not lower the loss; keeping the stage 1 result")
         seconds["stage2"] = time.perf_counter() - t0
     seconds["total"] = sum(seconds.values())
-    return PipelineResult(rig, reference, motion, vmotion, reference.camera, reports, seconds, warnings)
+    return PipelineResult(full_rig, reference, motion, vmotion, reference.camera, reports, seconds, warnings)
 
 
 def default_cache_dir(out_dir: str) -> str:

@@ -1,0 +1,49 @@
+"""The engine pipeline end to end on a real asset, as batch and the benchmark drive it."""
+import numpy as np
+
+from animamimic_addon import config, kinematics
+from animamimic_addon.bench.harness import ease_in_from_rest, render_frames
+from animamimic_addon.io import gltf
+from animamimic_addon.pipeline import run_pipeline
+from animamimic_addon.records import Frames
+from animamimic_addon.render import camera as C
+
+
+def _scene(assets_dir, n=6, res=64):
+    a = gltf.load_asset(str(assets_dir / "khronos_CesiumMan.glb"))
+    m = ease_in_from_rest(gltf.sample_clip(a, 0, 12.0, n), 2)
+    true = kinematics.motion_vertices(a.rig, m, a.mesh.vertices)
+    cam = C.frame_object(true.reshape(-1, 3), res, res, azimuth_deg=60)
+    rgb, _ = render_frames(true, a.mesh, cam)
+    return a, Frames(rgb, 12.0), cam
+
+
+def _tiny():
+    cfg = config.from_dict({"device": "cpu", "stage1": {"iterations": 4, "pre_iterations": 5},
+                            "perceive": {"n_tracks": 60}, "stage2": {"enabled": False}})
+    return cfg
+
+
+def test_pipeline_resumes_from_checkpoints(assets_dir, tmp_path):
+    a, frames, cam = _scene(assets_dir)
+    cfg = _tiny()
+    r1 = run_pipeline(a.mesh, frames, cfg, camera=cam, rig=a.rig, cache_dir=str(tmp_path))
+    r2 = run_pipeline(a.mesh, frames, cfg, camera=cam, rig=a.rig, cache_dir=str(tmp_path))
+    assert "stage1" in r2.reports.get("resumed", []) and "stage1" not in r1.reports.get("resumed", [])
+    assert np.array_equal(r1.motion.rotations, r2.motion.rotations)
+    cfg.stage1.iterations += 1  # a changed setting must not reuse the stale checkpoint
+    r3 = run_pipeline(a.mesh, frames, cfg, camera=cam, rig=a.rig, cache_dir=str(tmp_path))
+    assert "stage1" not in r3.reports.get("resumed", [])
+
+
+def test_pipeline_fits_large_meshes_on_a_proxy(assets_dir, tmp_path):
+    a, frames, cam = _scene(assets_dir)
+    cfg = _tiny()
+    cfg.max_fit_faces = a.mesh.n_faces // 4
+    cfg.stage2.enabled = True
+    r = run_pipeline(a.mesh, frames, cfg, camera=cam, rig=a.rig)
+    assert any("proxy" in w for w in r.warnings)
+    assert r.vertex_motion is None  # stage 2 is not run on the proxy
+    assert r.rig.skin_index.shape[0] == a.mesh.n_vertices  # the full rig comes back
+    v = kinematics.motion_vertices(r.rig, r.motion, a.mesh.vertices)
+    assert v.shape == (frames.n_frames, a.mesh.n_vertices, 3) and np.isfinite(v).all()
