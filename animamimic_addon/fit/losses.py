@@ -19,11 +19,14 @@ exactly the same object as stage 1 (FK + LBS).  Conventions:
   silhouettes, so it is exactly zero at the truth on a plain background.
 * Mask: ``1 - sum(min(a, m)) / sum(max(a, m))``, the IoU for binary masks, zero iff the
   soft silhouette equals the mask (the product form is not zero for soft masks).
-* Depth anchor (``Stage1Config.depth_anchor``, stage 1 and 2): ``|mean camera z of the
-  mesh - that of the rest mesh| / bbox diagonal`` per frame.  A single view barely fixes
-  how far the mesh is from the camera, and masks that are a few % too large (real keying)
-  otherwise pull the whole mesh toward the camera (Fox, engine perception: 4-15 % of the
-  diagonal, 8 % vertex error; with the anchor 3.4 %).  Frame 0 is the rest pose in this
+* Depth anchor (stage 1 only, ``Stage1Config.depth_anchor``): :func:`depth_anchor_loss`
+  of the posed vertices, ``|mean camera z - that of the rest mesh| / bbox diagonal`` per
+  frame.  A single view barely fixes how far the mesh is from the camera, and masks a few %
+  too large (real keying) otherwise pull the whole mesh toward the camera (Fox, side view,
+  engine perception: 4-15 % of the diagonal, 9.8 % vertex error; 3.9 % with the anchor;
+  anchoring only the root joint's depth left 5.8 %, the body pitched toward the camera).
+  It costs a little where the clip's own mean depth changes (Fox walking toward the
+  camera, perfect data: 2.9 % instead of 2.2 %).  Frame 0 is the rest pose in this
   pipeline; set it to 0 for clips that really move toward or away from the camera.
 * ``reg_loss`` works on the per-joint rotation angle theta = |log R| in [0, pi]:
   ``|| theta - clip(theta, -theta_hat, theta_hat) ||_2`` over the non-root joints of a
@@ -129,7 +132,7 @@ def smooth_loss(vertices, order: int = 1, scale: float = 1.0, reduction="mean"):
 
 
 def depth_anchor_loss(vertices, world_to_cam, rest_z, scale: float, reduction="mean"):
-    """Per frame |mean camera z of (T, V, 3) vertices - rest_z| / scale (monocular scale prior)."""
+    """Per frame |mean camera z of (T, V, 3) points - rest_z| / scale (monocular scale prior)."""
     z = (vertices @ world_to_cam[:3, :3].T.to(vertices.dtype) + world_to_cam[:3, 3].to(vertices.dtype))[..., 2]
     dz = (z.mean(-1) - rest_z) / float(scale)
     return _reduce(torch.sqrt(dz ** 2 + 1e-12) - 1e-6, reduction)
@@ -250,10 +253,6 @@ class VertexLoss:
         self.faces = tt(mesh.faces, torch.long)
         self.cam_K, self.cam_w2c = tt(self.cam.K), tt(self.cam.world_to_cam)
         self.image_size = float(max(self.cam.width, self.cam.height))
-        # depth anchor: the mean camera depth of the mesh stays near the rest mesh's (frame 0 = rest)
-        self.anchor_weight = float(getattr(s1, "depth_anchor", 0.0))
-        rest_v = torch.as_tensor(mesh.vertices, device=dev, dtype=dt)
-        self.rest_z = (rest_v @ self.cam_w2c[:3, :3].T.to(dt) + self.cam_w2c[:3, 3].to(dt))[:, 2].mean()
 
         # tracks: sanitise non-finite entries (invisible), reject malformed indices
         tracks = np.asarray(reference.tracks, np.float32)
@@ -401,9 +400,6 @@ class VertexLoss:
             names = self.image_term_names()
             for r, name in enumerate(names):
                 add(name, getattr(w, name), per[r])
-        if nd > 0 and self.anchor_weight > 0:
-            add("anchor", self.anchor_weight, depth_anchor_loss(data_v, self.cam_w2c, self.rest_z, self.diag,
-                                                                reduction="none"))
         # smoothness: differences whose last frame is a data frame (each counted once over batches)
         for k, wk, name in ((1, w.smooth1, "smooth1"), (2, w.smooth2, "smooth2")):
             if wk <= 0:

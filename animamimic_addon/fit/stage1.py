@@ -41,7 +41,7 @@ import torch
 
 from ..errors import InputError
 from ..records import Mesh, Motion, Reference, Rig
-from .losses import VertexLoss, reg_from_rotations
+from .losses import VertexLoss, depth_anchor_loss, reg_from_rotations
 from .params import JointParams, RigModel, init_params, motion_from_params, params_from_motion
 
 
@@ -78,8 +78,12 @@ def _check_inputs(mesh: Mesh, rig: Rig, reference: Reference):
 
 
 def evaluate(model: RigModel, params: JointParams, loss_fn: VertexLoss, parents, theta_hat: float,
-             w_reg: float, batches, n_frames: int, backward: bool, ctx=None, render_terms: bool = True):
-    """Total loss and unweighted terms over all batches; accumulates gradients when ``backward``."""
+             w_reg: float, batches, n_frames: int, backward: bool, ctx=None, render_terms: bool = True,
+             anchor: tuple | None = None):
+    """Total loss and unweighted terms over all batches; accumulates gradients when ``backward``.
+
+    ``anchor`` = (weight, world_to_cam (4,4) tensor, rest mean depth, scale): the mesh-depth prior.
+    """
     total, terms = 0.0, {}
     for s, e, c in batches:
         if ctx is not None and hasattr(ctx, "check_cancel"):
@@ -93,6 +97,10 @@ def evaluate(model: RigModel, params: JointParams, loss_fn: VertexLoss, parents,
                 reg = reg_from_rotations(R[c:], theta_hat, parents, reduction="sum") / n_frames
                 bt["reg"] = reg.detach()
                 loss = loss + w_reg * reg
+            if anchor is not None and anchor[0] > 0:
+                an = depth_anchor_loss(verts[c:], anchor[1], anchor[2], anchor[3], reduction="sum") / n_frames
+                bt["anchor"] = an.detach()
+                loss = loss + anchor[0] * an
         if backward:
             loss.backward()
         total += float(loss.detach())
@@ -135,6 +143,12 @@ def fit_motion(mesh: Mesh, rig: Rig, reference: Reference, cfg=None, ctx=None, i
     theta_hat = math.radians(s1.theta_hat_deg)
     w_reg = float(s1.weights.reg)
     n_main = max(0, int(s1.iterations))
+    anchor = None
+    if s1.depth_anchor > 0:
+        w2c = torch.as_tensor(reference.camera.world_to_cam, device=device, dtype=torch.float32)
+        rest_v = torch.as_tensor(mesh.vertices, device=device)
+        rest_z = (rest_v @ w2c[:3, :3].T + w2c[:3, 3])[:, 2].mean()
+        anchor = (float(s1.depth_anchor), w2c, rest_z, diag)
     # phase 1 (cheap, no rendering): tracks + smoothness + reg, only when the main loss renders
     n_pre = max(0, int(s1.pre_iterations)) if (loss_fn.use_track and loss_fn.needs_render) else 0
     n_all = n_pre + n_main
@@ -159,7 +173,7 @@ def fit_motion(mesh: Mesh, rig: Rig, reference: Reference, cfg=None, ctx=None, i
                 g["lr"] = g["base"] * f
             opt.zero_grad(set_to_none=True)
             total, terms = evaluate(model, params, loss_fn, rig.parents, theta_hat, w_reg, batches, T, True, ctx,
-                                    render_terms)
+                                    render_terms, anchor)
             if params.trans.grad is not None:
                 params.trans.grad.mul_(child_scale)
             if math.isfinite(total) and _grads_finite(params.parameters()):
@@ -182,7 +196,8 @@ def fit_motion(mesh: Mesh, rig: Rig, reference: Reference, cfg=None, ctx=None, i
                              message="tracks pre-fit" if not render_terms and n_pre else "",
                              losses={k: float(v) for k, v in terms.items()})
         # the parameters after the last step have not been evaluated yet
-        final = evaluate(model, params, loss_fn, rig.parents, theta_hat, w_reg, batches, T, False, ctx, render_terms)
+        final = evaluate(model, params, loss_fn, rig.parents, theta_hat, w_reg, batches, T, False, ctx, render_terms,
+                         anchor)
         if not (math.isfinite(final[0]) and final[0] <= best[0]) and math.isfinite(best[0]):
             params.load_state(best[1])
             return best[0], best[3], best[2]

@@ -221,3 +221,20 @@ def test_cpu_determinism_with_render():
     b, rb = S.fit_motion(mesh, rig, ref, cfg)
     assert ra["iterations"] == 7 and ra["loss_curve"] == rb["loss_curve"]
     assert np.array_equal(a.rotations, b.rotations) and np.array_equal(a.translations, b.translations)
+
+
+def test_depth_anchor_on_root(scene):
+    mesh, rig, motion, verts, ref = scene
+    cfg = _cfg(3)
+    cfg.stage1.depth_anchor = 1.0
+    m, rep = S.fit_motion(mesh, rig, ref, cfg)
+    assert "anchor" in rep["final"] and rep["loss_curve"][0] is not None
+    # zero at the rest pose, positive once the mesh moves along the viewing ray
+    moved = type(motion).rest_pose(10, 4)
+    fwd = ref.camera.world_to_cam[2, :3].astype(np.float32)
+    moved.translations[:, 0] = 0.2 * fwd
+    cfg.stage1.iterations, cfg.stage1.weights.track = 0, 0.0
+    cfg.stage1.weights.smooth1 = cfg.stage1.weights.smooth2 = 0.0
+    _, r0 = S.fit_motion(mesh, rig, ref, cfg, init=type(motion).rest_pose(10, 4))
+    _, r1 = S.fit_motion(mesh, rig, ref, cfg, init=moved)
+    assert r0["final"]["anchor"] < 1e-5 and abs(r1["final"]["anchor"] - 0.2 / mesh.diagonal()) < 1e-3
