@@ -117,8 +117,10 @@ def preset(name: str) -> Config:
         cfg.render.resolution = 160
         cfg.stage1.iterations = 120
         cfg.perceive.n_tracks = 300
-        cfg.stage2.fit_iterations = 4
+        cfg.stage2.fit_iterations = 3
         cfg.stage2.levels = 1
+        cfg.stage2.edge_length_fac = 0.12
+        cfg.stage2.time_budget_s = 150.0
     elif name == "high":
         cfg.render.resolution = 512
         cfg.stage1.iterations = 1000

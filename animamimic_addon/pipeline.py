@@ -179,7 +179,7 @@ def run_pipeline(mesh: Mesh, frames: Frames, cfg: Config, *, camera: Camera | No
     except ValueError as e:
         raise InputError("rig", str(e)) from None
     proxy = rig.meta.get("proxy_vertices") if isinstance(rig.meta, dict) else None
-    if proxy and int(proxy) < mesh.n_vertices:
+    if proxy and int(proxy) < mesh.n_vertices and mesh.n_faces > cfg.rig.max_faces:
         warnings.append(f"mesh has {len(mesh.faces)} faces (over rig.max_faces = {cfg.rig.max_faces}): skin "
                         f"weights were solved on a decimated proxy of {int(proxy)} vertices and transferred")
     full_mesh, full_rig = mesh, rig
