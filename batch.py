@@ -171,18 +171,6 @@ def remove_armature(bpy, mesh_obj, arm_obj):
     bpy.data.objects.remove(arm_obj, do_unlink=True)
 
 
-def export_all(bpy, glb_path: str, fbx_path: str) -> dict:
-    """Blender's glTF and FBX exporters with settings that keep the Armature, Actions and shape keys."""
-    t0 = time.perf_counter()
-    bpy.ops.export_scene.gltf(filepath=glb_path, export_format="GLB", export_animations=True, export_skins=True,
-                              export_morph=True, export_morph_animation=True, export_yup=True)
-    t1 = time.perf_counter()
-    bpy.ops.export_scene.fbx(filepath=fbx_path, bake_anim=True, add_leaf_bones=False, use_armature_deform_only=True,
-                             object_types={"ARMATURE", "MESH", "CAMERA"})
-    t2 = time.perf_counter()
-    return {"glb": os.path.basename(glb_path), "fbx": os.path.basename(fbx_path), "glb_s": t1 - t0, "fbx_s": t2 - t1}
-
-
 def write_preview(out: Path, reference_rgb, result_rgb):
     """OUT/preview/preview_####.png: reference | result side by side."""
     import cv2
@@ -293,7 +281,11 @@ def run(args) -> int:
         bpy.ops.wm.save_as_mainfile(filepath=str(tmp / "result.blend"), check_existing=False)
         exports = {}
         if not args.no_export:
-            exports = export_all(bpy, str(tmp / "result.glb"), str(tmp / "result.fbx"))
+            from animamimic.ops import export_ops
+
+            exports = export_ops.export_objects([mesh_obj, arm_obj], str(tmp / "result.glb"), str(tmp / "result.fbx"))
+            if not exports.get("glb_valid", True):
+                result.warnings.append(f"result.glb: {exports.get('glb_validation')}")
         t_export = time.perf_counter() - t0
 
         # --- preview + report -----------------------------------------------------------------

@@ -69,6 +69,40 @@ def validate_gltf(path: str, timeout: float = 120.0) -> tuple[bool, str]:
     return True, f"structural check passed ({_describe_asset(asset)})"
 
 
+def write_gltf(path: str) -> None:
+    """Blender's glTF exporter on the selection, keeping the Armature, every Action and shape keys."""
+    fmt = "GLB" if path.lower().endswith(".glb") else "GLTF_SEPARATE"
+    bpy.ops.export_scene.gltf(
+        filepath=path, export_format=fmt, use_selection=True, export_yup=True, export_apply=False,
+        export_skins=True, export_animations=True, export_animation_mode='ACTIONS',
+        export_morph=True, export_morph_animation=True, export_def_bones=False,
+        export_force_sampling=True)
+
+
+def write_fbx(path: str) -> None:
+    """Blender's FBX exporter on the selection: Armature, every Action as a take, shape keys."""
+    bpy.ops.export_scene.fbx(
+        filepath=path, use_selection=True, object_types={'ARMATURE', 'MESH'},
+        use_mesh_modifiers=False, add_leaf_bones=False, use_armature_deform_only=False,
+        bake_anim=True, bake_anim_use_all_actions=True, bake_anim_use_nla_strips=False,
+        bake_anim_use_all_bones=True, bake_anim_force_startend_keying=True,
+        bake_anim_simplify_factor=0.0)
+
+
+def export_objects(objs, glb_path: str | None = None, fbx_path: str | None = None) -> dict:
+    """Export ``objs`` (mesh + Armature) with the settings above and validate the glTF; for batch."""
+    out = {}
+    with _Selection(bpy.context, objs):
+        if glb_path:
+            write_gltf(glb_path)
+            ok, msg = validate_gltf(glb_path)
+            out.update(glb=os.path.basename(glb_path), glb_valid=ok, glb_validation=msg)
+        if fbx_path:
+            write_fbx(fbx_path)
+            out["fbx"] = os.path.basename(fbx_path)
+    return out
+
+
 def _describe_asset(asset) -> str:
     parts = []
     for attr, label in (("rig", "rig"), ("clips", "clips"), ("animations", "animations"), ("morphs", "morph targets")):
@@ -165,14 +199,9 @@ class AMM_OT_export_gltf(bpy.types.Operator):
             path += ".glb"
         os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
         objs = _export_objects(context)
-        fmt = "GLB" if path.lower().endswith(".glb") else "GLTF_SEPARATE"
         try:
             with _Selection(context, objs):
-                bpy.ops.export_scene.gltf(
-                    filepath=path, export_format=fmt, use_selection=True, export_yup=True, export_apply=False,
-                    export_skins=True, export_animations=True, export_animation_mode='ACTIONS',
-                    export_morph=True, export_morph_animation=True, export_def_bones=False,
-                    export_force_sampling=True)
+                write_gltf(path)
         except RuntimeError as e:
             self.report({'ERROR'}, f"glTF export failed: {str(e).strip().splitlines()[-1]}")
             return {'CANCELLED'}
@@ -227,12 +256,7 @@ class AMM_OT_export_fbx(bpy.types.Operator):
         objs = _export_objects(context)
         try:
             with _Selection(context, objs):
-                bpy.ops.export_scene.fbx(
-                    filepath=path, use_selection=True, object_types={'ARMATURE', 'MESH'},
-                    use_mesh_modifiers=False, add_leaf_bones=False, use_armature_deform_only=False,
-                    bake_anim=True, bake_anim_use_all_actions=True, bake_anim_use_nla_strips=False,
-                    bake_anim_use_all_bones=True, bake_anim_force_startend_keying=True,
-                    bake_anim_simplify_factor=0.0)
+                write_fbx(path)
         except RuntimeError as e:
             self.report({'ERROR'}, f"FBX export failed: {str(e).strip().splitlines()[-1]}")
             return {'CANCELLED'}

@@ -165,11 +165,14 @@ def test_failure_mid_way_leaves_nothing_partial(tmp_path, frames4, capfd, monkey
     out.mkdir()
     (out / "old_result.txt").write_text("from an earlier run")
 
-    def broken_export(bpy, glb, fbx):
+    def broken_export(objs, glb, fbx):
         Path(glb).write_bytes(b"half a file")
         raise RuntimeError("disk full (simulated)")
 
-    monkeypatch.setattr(batch, "export_all", broken_export)
+    batch.load_extension_package()
+    from animamimic.ops import export_ops
+
+    monkeypatch.setattr(export_ops, "export_objects", broken_export)
     r = _inproc(capfd, "--demo", "--frames", frames4, "--config", tiny_toml, "--iterations", 3, "--out", out)
     assert r.returncode == 1, r.stderr[-2000:]
     one_line(r.stderr.strip().splitlines()[-1])
@@ -229,3 +232,21 @@ def test_kill_and_resume_matches_uninterrupted(tmp_path, frames4, tiny_toml):
     np.testing.assert_array_equal(ma.rotations, mb.rotations)
     np.testing.assert_array_equal(ma.translations, mb.translations)
     assert ref_rep["reports"]["stage1"]["loss"] == rep["reports"]["stage1"]["loss"]
+
+
+def test_successful_run_writes_every_output(tmp_path, frames4, capfd, tiny_toml):
+    """The demo with tiny settings: .blend, validated .glb, .fbx, report.json and the preview."""
+    out = tmp_path / "ok"
+    r = _inproc(capfd, "--demo", "--frames", frames4, "--config", tiny_toml, "--iterations", 3, "--out", out)
+    assert r.returncode == 0, r.stderr[-2000:]
+    names = {p.name for p in out.iterdir()}
+    assert {"result.blend", "result.glb", "result.fbx", "report.json", "preview"} <= names
+    rep = json.loads((out / "report.json").read_text())
+    assert rep["status"] == "ok" and rep["n_frames"] == 4 and rep["joints"] >= 2
+    if shutil.which(str(ROOT / "node_modules" / ".bin" / "gltf-transform")):
+        assert rep["exports"]["glb_valid"], rep["exports"]
+    assert len(list((out / "preview").glob("preview_*.png"))) == 4
+    from animamimic_addon.io import gltf
+
+    asset = gltf.load_asset(str(out / "result.glb"))
+    assert asset.rig is not None and asset.clips and asset.mesh.n_vertices > 0
