@@ -16,12 +16,14 @@ def scaled_camera(cam, longest: int):
     return fit_camera(cam, max(8, int(round(cam.width * s))), max(8, int(round(cam.height * s))))
 
 
-def _canonical_job(ctx, mesh, cam, res, out_dir, prompt):
-    """Worker: render the canonical view (auto-framed when ``cam`` is None) and write its files. No bpy."""
+def _canonical_job(ctx, mesh, cam, res, out_dir, name, action):
+    """Worker: render the canonical view (auto-framed when ``cam`` is None) on a flat background far
+    from the object's colours (easy to key in the video), and write its files. No bpy."""
     from ..animamimic_addon.perceive import canonical
 
     ctx.progress("canonical", 0, 1, message="rendering the canonical view", fraction=0.1)
-    img, cam = canonical.canonical_view(mesh, cam, res)
+    img, cam = canonical.canonical_view(mesh, cam, res, background="auto")
+    prompt = canonical.motion_prompt(name, action=action, background=img[0, 0])
     ctx.check_cancel()
     paths = canonical.save_canonical(out_dir, img, cam, prompt)
     ctx.progress("canonical", 1, 1, message="written", fraction=1.0)
@@ -47,14 +49,12 @@ class AMM_OT_render_canonical(JobOperator, bpy.types.Operator):
         scene = context.scene
         props = state.settings(context)
         mesh_obj = state.active_mesh(context)
-        from ..animamimic_addon.perceive.canonical import motion_prompt
-
         mesh = state.rest_mesh(mesh_obj)
         cam_obj = props.camera or scene.camera
         size = int(props.canonical_size)
         cam = scaled_camera(bridge.camera_from_blender(cam_obj, scene), size) if cam_obj is not None else None
         out_dir = state.output_dir(context, mesh_obj)
-        prompt = motion_prompt(mesh_obj.name, action=props.prompt_motion.strip() or "moves naturally")
+        action = props.prompt_motion.strip() or "moves naturally"
         mesh_name = mesh_obj.name
         cam_name = cam_obj.name if cam_obj is not None else None
 
@@ -74,7 +74,7 @@ class AMM_OT_render_canonical(JobOperator, bpy.types.Operator):
             return (f"canonical.png ({cam_rec.width}x{cam_rec.height}), camera.json, prompt.txt in {out_dir}; "
                     f"camera {cam_o.name!r}")
 
-        return Plan("Render canonical view", _canonical_job, (mesh, cam, size, out_dir, prompt), apply,
+        return Plan("Render canonical view", _canonical_job, (mesh, cam, size, out_dir, mesh_name, action), apply,
                     targets=(mesh_obj.name,), info={"out_dir": out_dir})
 
 

@@ -63,7 +63,7 @@ def pick_clip(asset, fps: float, requested: str = "auto") -> str:
 
 
 def render_frames(vertices_T: np.ndarray, mesh: Mesh, cam: Camera, device: str = "cpu",
-                  background: float = 1.0, batch: int = 8) -> tuple[np.ndarray, np.ndarray]:
+                  background=1.0, batch: int = 8) -> tuple[np.ndarray, np.ndarray]:
     """(T,H,W,3) RGB and (T,H,W) alpha of a vertex trajectory, no grad, in batches."""
     import torch
 
@@ -80,7 +80,8 @@ def render_frames(vertices_T: np.ndarray, mesh: Mesh, cam: Camera, device: str =
     with torch.no_grad():
         for s in range(0, vertices_T.shape[0], batch):
             v = torch.as_tensor(vertices_T[s:s + batch], device=device)
-            out = R.render(v, faces, cam, outputs=("alpha", "rgb"), background=background, **kw)
+            bgt = torch.as_tensor(background, dtype=v.dtype, device=device)
+            out = R.render(v, faces, cam, outputs=("alpha", "rgb"), background=bgt, **kw)
             rgbs.append(out["rgb"].clamp(0, 1).cpu().numpy())
             alphas.append(out["alpha"].clamp(0, 1).cpu().numpy())
     return np.concatenate(rgbs), np.concatenate(alphas)
@@ -137,16 +138,17 @@ def _peak_mem_mb(device: str) -> int:
 
 
 def evaluate(pred_T: np.ndarray, true_T: np.ndarray, mesh: Mesh, cam: Camera, ref_rgb: np.ndarray,
-             ref_alpha: np.ndarray, reference, novel: list, device: str, fps: float, truth_novel: list):
+             ref_alpha: np.ndarray, reference, novel: list, device: str, fps: float, truth_novel: list,
+             background=1.0):
     """All metrics of one prediction; returns (metrics dict, renders for the contact sheet)."""
     diag = mesh.diagonal()
-    rgb, alpha = render_frames(pred_T, mesh, cam, device)
+    rgb, alpha = render_frames(pred_T, mesh, cam, device, background=background)
     out = {"vertex_err_pct_diag": M.vertex_error_pct(pred_T, true_T, diag),
            "input_ssim": M.ssim(rgb, ref_rgb), "input_psnr": M.psnr(rgb, ref_rgb),
            "input_mask_iou": M.mask_iou(alpha, ref_alpha)}
     ious, ssims, views = [], [], []
     for c, (t_rgb, t_alpha) in zip(novel, truth_novel):
-        n_rgb, n_alpha = render_frames(pred_T, mesh, c, device)
+        n_rgb, n_alpha = render_frames(pred_T, mesh, c, device, background=background)
         ious.append(M.mask_iou(n_alpha, t_alpha))
         ssims.append(M.ssim(n_rgb, t_rgb))
         views.append(n_rgb)
@@ -201,13 +203,17 @@ def run_asset(path: Path, out_dir: Path, cfg: Config, args) -> list:
 
         cam = C.frame_object(true_T.reshape(-1, 3), args.res, args.res, azimuth_deg=args.azimuth)
         center = true_T[0].mean(0)
-        ref_rgb, ref_alpha = render_frames(true_T, mesh, cam, device)
+        # the canonical view's background (a flat colour far from the object's): the video starts from it
+        from ..perceive.canonical import canonical_view
+
+        bg = tuple(float(c) for c in canonical_view(mesh, cam, background="auto", device=device)[0][0, 0])
+        ref_rgb, ref_alpha = render_frames(true_T, mesh, cam, device, background=bg)
         asset_dir = out_dir / path.stem
         frames_dir = asset_dir / "frames"
         frames_io.save_frames(ref_rgb, str(frames_dir))
         (asset_dir / "camera.json").write_text(json.dumps(cam.to_dict()))
         novel = novel_cameras(cam, center, cfg.render.novel_view_deg)
-        truth_novel = [render_frames(true_T, mesh, c, device) for c in novel]
+        truth_novel = [render_frames(true_T, mesh, c, device, background=bg) for c in novel]
         # --- as a user would: a static mesh + the frames folder + the canonical camera ------
         t0 = time.perf_counter()
         frames = frames_io.load_frames(str(frames_dir), fps=args.fps)
@@ -251,7 +257,7 @@ def run_asset(path: Path, out_dir: Path, cfg: Config, args) -> list:
                     if variant == "stage1+2" or rep2.get("improved", True):
                         pred = vm.positions
             metrics, (rgb, views) = evaluate(pred, true_T, mesh, cam, ref_rgb, ref_alpha, reference, novel,
-                                             device, args.fps, truth_novel)
+                                             device, args.fps, truth_novel, bg)
             row["metrics"] = metrics
             if variant == "full" or (variant == args.variants[0] and "full" not in args.variants):
                 contact_sheet(str(out_dir / f"{path.stem}_contact.png"), ref_rgb, rgb, views[0], views[1])
