@@ -25,6 +25,8 @@ class Stage1Config:
     pre_iterations: int = 100  # cheap tracks-only iterations before the rendered ones (skipped without tracks)
     track_robust: float = 0.0  # Cauchy scale of the track loss, fraction of the image size (0 = plain distance)
     depth_anchor: float = 1.0  # weight of |mean camera depth - rest| / bbox diagonal (0 = off; see fit/losses.py)
+    track_occlusion_every: int = 10  # re-derive track visibility from the fitted mesh's z-buffer every N iterations (0 = off)
+    track_occlusion_tol: float = 0.01  # a track point is hidden when a surface is this much nearer (x bbox diagonal)
     warmup: int = 10  # iterations of linear lr warm-up
     trans_lr_scale: float = 1.0  # translation lr = lr * this * bbox diagonal
     child_trans_scale: float = 0.0  # extra factor on non-root translations (0 = fixed bone lengths)

@@ -213,6 +213,38 @@ def _resize_stack(a: np.ndarray, w: int, h: int) -> np.ndarray:
     return np.stack([cv2.resize(np.asarray(x, np.float32), (w, h), interpolation=cv2.INTER_AREA) for x in a])
 
 
+def occluded_points(vertices, faces, points, cam, tol: float, render_cfg=None) -> torch.Tensor:
+    """(T, N) bool: surface ``points`` (T, N, 3) of the mesh ``vertices`` (T, V, 3) hidden by it in ``cam``.
+
+    A point is occluded when every pixel of the 3x3 block around its projection is covered
+    by a surface nearer the camera than the point by more than ``tol`` (world units).  The
+    block's farthest depth is used, so points on a grazing or silhouette surface (whose own
+    pixel may hold a neighbouring face a little nearer) stay visible; points projecting
+    outside the image or onto background are visible.  No grad.
+    """
+    from ..render import project, rasterize
+    from ..render.config import RenderConfig
+
+    with torch.no_grad():
+        fr = rasterize(vertices.detach(), faces, cam, render_cfg if render_cfg is not None else RenderConfig())
+        T, H, W = fr.depth.shape
+        far = torch.where(fr.mask, fr.depth, torch.full_like(fr.depth, float("inf")))
+        far = block_max3(far)  # (T, H, W) farthest depth of the 3x3 block (inf: background in it)
+        xy, z = project(points.detach().reshape(T, -1, 3), [cam] * T if T > 1 else cam)
+        xy, z = xy.reshape(T, -1, 2), z.reshape(T, -1)
+        ix, iy = torch.floor(xy[..., 0]).long(), torch.floor(xy[..., 1]).long()
+        inside = (ix >= 0) & (ix < W) & (iy >= 0) & (iy < H) & torch.isfinite(z)
+        b = torch.arange(T, device=z.device)[:, None].expand_as(ix)
+        zb = far[b, iy.clamp(0, H - 1), ix.clamp(0, W - 1)]
+        return inside & (z > zb + float(tol))
+
+
+def block_max3(x: torch.Tensor) -> torch.Tensor:
+    """Maximum over each pixel's 3x3 block of (T, H, W) ``x`` (edges replicated)."""
+    xp = F.pad(x[:, None], (1, 1, 1, 1), mode="replicate")
+    return F.max_pool2d(xp, 3, stride=1)[:, 0]
+
+
 # --------------------------------------------------------------------------------------------
 # the full loss
 
@@ -273,6 +305,8 @@ class VertexLoss:
             self.track_face = tt(face, torch.long)
             self.track_bary = tt(reference.track_bary)
             self.tracks, self.track_vis = tt(tracks), tt(np.clip(vis, 0, 1))
+            self.track_vis_ref = self.track_vis  # perception's visibility; track_vis = this * occlusion
+            self.track_occluded_fraction = 0.0
 
         # rendered terms at the render resolution
         self.use_mask = self.weights.mask > 0
@@ -311,6 +345,28 @@ class VertexLoss:
         """(T, N, 3) tracked surface points: barycentric combinations on the posed mesh."""
         tri = vertices[:, self.faces[self.track_face]]  # (T, N, 3, 3)
         return (self.track_bary[None, :, :, None] * tri).sum(-2)
+
+    def update_track_visibility(self, vertices: torch.Tensor, tol: float = 0.01, start: int = 0) -> float:
+        """Drop the track samples of frames ``start..`` hidden by the posed mesh ``vertices`` (T', V, 3) (no grad).
+
+        Sets those rows of ``track_vis`` to ``track_vis_ref * visible`` (``tol`` x the bbox
+        diagonal, see :func:`occluded_points`) and returns the fraction of all
+        perception-visible samples currently dropped (``track_occluded_fraction``).
+        """
+        if not self.use_track:
+            return 0.0
+        with torch.no_grad():
+            v = vertices.detach()
+            sl = slice(int(start), int(start) + int(v.shape[0]))
+            hidden = occluded_points(v, self.faces, self.track_points(v), self.render_cam, tol * self.diag,
+                                     self.cfg.render)
+            if self.track_vis is self.track_vis_ref:
+                self.track_vis = self.track_vis_ref.clone()
+            self.track_vis[sl] = torch.where(hidden, torch.zeros_like(self.track_vis_ref[sl]), self.track_vis_ref[sl])
+            seen = self.track_vis_ref > 0
+            dropped = float((seen & (self.track_vis == 0)).sum())
+        self.track_occluded_fraction = dropped / max(1.0, float(seen.sum()))
+        return self.track_occluded_fraction
 
     def project(self, points: torch.Tensor):
         """World points -> (pixel xy, camera depth) in the reference camera."""

@@ -13,6 +13,15 @@ Schedule (Stage1Config, tuned on the shared assets, see benchmarks/RESULTS.md):
 2. ``iterations`` (300) iterations of the full loss (rgb + mask + track + depth + smooth
    + reg), fresh Adam state.
 
+Occlusion-aware tracks (``track_occlusion_every``, default every 10 iterations of both
+phases, from iteration 0): the current fit of every frame is rasterised (no grad) and the
+track samples its z-buffer hides (a surface nearer than ``track_occlusion_tol`` x the bbox
+diagonal over the point's whole 3x3 pixel block, fit/losses.py ``occluded_points``) get
+visibility 0 until the next update; the tracker's own visibility is kept in
+``loss_fn.track_vis_ref``.  A tracker glues a hidden point to the surface in front of it and
+its forward-backward check cannot tell, so such samples would pull the hidden part toward
+the occluder.  The best-so-far loss restarts at each update (the track term changed).
+
 Each phase: linear warm-up over ``warmup`` iterations, then cosine decay to
 ``lr * lr_decay``.  Rotations use ``lr`` (default 1e-2: the paper's 1e-3 moves a 6D
 entry about 1e-3 per step and does not reach the pose in a few hundred steps);
@@ -153,6 +162,16 @@ def fit_motion(mesh: Mesh, rig: Rig, reference: Reference, cfg=None, ctx=None, i
     n_pre = max(0, int(s1.pre_iterations)) if (loss_fn.use_track and loss_fn.needs_render) else 0
     n_all = n_pre + n_main
     curve: list = []
+    occ_every = int(s1.track_occlusion_every) if loss_fn.use_track and hasattr(loss_fn, "update_track_visibility") else 0
+
+    def update_occlusion() -> float:
+        frac = 0.0
+        with torch.no_grad():
+            for s, e, _ in batches:
+                verts = model.vertices(params.rotations(slice(s, e)), params.translations(slice(s, e)))
+                frac = loss_fn.update_track_visibility(verts, float(s1.track_occlusion_tol), start=s)
+        return frac
+
     state = {"rejects": 0, "lr_scale": 1.0, "stop": False}
 
     def run_phase(n_it: int, offset: int, render_terms: bool):
@@ -171,6 +190,9 @@ def fit_motion(mesh: Mesh, rig: Rig, reference: Reference, cfg=None, ctx=None, i
             f = lr_factor(i, n_it, s1.warmup, s1.lr_decay) * state["lr_scale"]
             for g in opt.param_groups:
                 g["lr"] = g["base"] * f
+            if occ_every > 0 and i % occ_every == 0:
+                update_occlusion()
+                best = (math.inf,) + best[1:]  # the track loss changed: compare only from here on
             opt.zero_grad(set_to_none=True)
             total, terms = evaluate(model, params, loss_fn, rig.parents, theta_hat, w_reg, batches, T, True, ctx,
                                     render_terms, anchor)
@@ -225,6 +247,7 @@ def fit_motion(mesh: Mesh, rig: Rig, reference: Reference, cfg=None, ctx=None, i
         "best_iteration": int(best_it),
         "pre_iterations": n_pre,
         "rejected_steps": rejects,
+        "track_occluded_fraction": float(getattr(loss_fn, "track_occluded_fraction", 0.0)),
         "warnings": warnings,
     }
     return motion, report
