@@ -4,7 +4,7 @@ from dataclasses import dataclass, field
 @dataclass
 class LossWeights:
     rgb: float = 1.0
-    mask: float = 1.0
+    mask: float = 0.3  # 1.0 before: keyed masks ~3 % too large pull the fit; harness --quick mean error 4.52 -> 4.22 % (RESULTS.md)
     track: float = 1.0
     depth: float = 0.0
     smooth1: float = 0.1
