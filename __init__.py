@@ -272,6 +272,15 @@ CLASSES = (AnimaMimicPreferences, ANIMAMIMIC_OT_install_dependencies)
 _state = {"classes": [], "ops": False, "panels": False}
 
 
+def _set_warp_cache():
+    """Warp compiles its kernels into the extension's own user folder (unless the user set a folder)."""
+    try:
+        path = bpy.utils.extension_path_user(__package__, path="warp-cache", create=True)
+    except (ValueError, AttributeError, OSError):  # not installed as an extension (tests, batch)
+        return
+    os.environ.setdefault("ANIMAMIMIC_WARP_CACHE", path)
+
+
 def register():
     """Preferences first, then the dependency paths, then ops and panels."""
     if bpy is None:
@@ -283,6 +292,7 @@ def register():
             bpy.utils.register_class(cls)
             _state["classes"].append(cls)
         add_dependency_paths(preferences())
+        _set_warp_cache()
         from . import ops, panels
 
         ops.register()
