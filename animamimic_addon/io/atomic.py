@@ -53,6 +53,7 @@ def atomic_path(path):
 
 
 def _fsync_file(p: str) -> None:
+    """Best-effort fsync of a file or folder (errors ignored)."""
     try:
         fd = os.open(p, os.O_RDONLY)
     except OSError:
@@ -66,18 +67,8 @@ def _fsync_file(p: str) -> None:
 
 
 def _fsync_dir(folder: str) -> None:
-    if os.name != "posix":
-        return
-    try:
-        fd = os.open(folder, os.O_RDONLY)
-    except OSError:
-        return
-    try:
-        os.fsync(fd)
-    except OSError:
-        pass
-    finally:
-        os.close(fd)
+    if os.name == "posix":  # folders cannot be opened for fsync elsewhere
+        _fsync_file(folder)
 
 
 def atomic_write_bytes(path, data: bytes) -> None:
