@@ -163,16 +163,10 @@ def _reason(context):
     return None
 
 
-class AMM_OT_export_gltf(bpy.types.Operator):
-    """Export the mesh, its Armature, every Action and the shape keys to glTF (.glb), then validate the file"""
+class _ExportOperator:
+    """Shared poll (with its reason) and file-browser invoke of the two export operators."""
 
-    bl_idname = "animamimic.export_gltf"
-    bl_label = "Export glTF"
-    bl_options = {'REGISTER'}
-
-    filepath: bpy.props.StringProperty(subtype='FILE_PATH', default="")
-    filter_glob: bpy.props.StringProperty(default="*.glb;*.gltf", options={'HIDDEN'})
-    validate: bpy.props.BoolProperty(name="Validate", default=True)
+    extension = ".glb"
 
     @classmethod
     def disabled_reason(cls, context):
@@ -187,11 +181,24 @@ class AMM_OT_export_gltf(bpy.types.Operator):
 
     def invoke(self, context, event):
         if not self.filepath:
-            self.filepath = _default_path(context, ".glb")
+            self.filepath = _default_path(context, self.extension)
         if bpy.app.background:
             return self.execute(context)
         context.window_manager.fileselect_add(self)
         return {'RUNNING_MODAL'}
+
+
+class AMM_OT_export_gltf(_ExportOperator, bpy.types.Operator):
+    """Export the mesh, its Armature, every Action and the shape keys to glTF (.glb), then validate the file"""
+
+    bl_idname = "animamimic.export_gltf"
+    bl_label = "Export glTF"
+    bl_options = {'REGISTER'}
+
+    filepath: bpy.props.StringProperty(subtype='FILE_PATH', default="")
+    filter_glob: bpy.props.StringProperty(default="*.glb;*.gltf", options={'HIDDEN'})
+    validate: bpy.props.BoolProperty(name="Validate", default=True)
+
 
     def execute(self, context):
         path = bpy.path.abspath(self.filepath or _default_path(context, ".glb"))
@@ -219,34 +226,17 @@ class AMM_OT_export_gltf(bpy.types.Operator):
         return {'FINISHED'}
 
 
-class AMM_OT_export_fbx(bpy.types.Operator):
+class AMM_OT_export_fbx(_ExportOperator, bpy.types.Operator):
     """Export the mesh, its Armature, every Action (as takes) and the shape keys to FBX"""
 
     bl_idname = "animamimic.export_fbx"
     bl_label = "Export FBX"
     bl_options = {'REGISTER'}
+    extension = ".fbx"
 
     filepath: bpy.props.StringProperty(subtype='FILE_PATH', default="")
     filter_glob: bpy.props.StringProperty(default="*.fbx", options={'HIDDEN'})
 
-    @classmethod
-    def disabled_reason(cls, context):
-        return _reason(context)
-
-    @classmethod
-    def poll(cls, context):
-        why = _reason(context)
-        if why:
-            cls.poll_message_set(why)
-        return why is None
-
-    def invoke(self, context, event):
-        if not self.filepath:
-            self.filepath = _default_path(context, ".fbx")
-        if bpy.app.background:
-            return self.execute(context)
-        context.window_manager.fileselect_add(self)
-        return {'RUNNING_MODAL'}
 
     def execute(self, context):
         path = bpy.path.abspath(self.filepath or _default_path(context, ".fbx"))
