@@ -24,7 +24,7 @@ import numpy as np
 import torch
 
 from ..errors import InputError, MissingWeights
-from .masks import resolve_weights
+from .masks import LocalWeightsPlugin, resolve_weights
 
 
 def normalise_depth(depth: torch.Tensor, mask: torch.Tensor, eps: float = 1e-6) -> torch.Tensor:
@@ -55,7 +55,7 @@ def _device(device: str) -> torch.device:
     return torch.device(device)
 
 
-class DepthAnythingV2:
+class DepthAnythingV2(LocalWeightsPlugin):
     """Depth Anything V2 (Small is Apache-2.0; Base/Large are CC-BY-NC-4.0) from a local .pth."""
 
     name = "depth_anything_v2"
@@ -63,11 +63,6 @@ class DepthAnythingV2:
     default_file = "depth_anything_v2_vits.pth"
     _configs = {"vits": (64, [48, 96, 192, 384]), "vitb": (128, [96, 192, 384, 768]),
                 "vitl": (256, [256, 512, 1024, 1024])}
-
-    def __init__(self, checkpoint: str = "", weights_dir: str = "", device: str = "cpu"):
-        self.checkpoint = resolve_weights(checkpoint or self.default_file, weights_dir)
-        self.device = device
-        self._model = None
 
     def available(self) -> tuple[bool, str]:
         if not self.checkpoint.is_file():
@@ -107,17 +102,12 @@ class DepthAnythingV2:
         return out
 
 
-class VGGTDepth:
+class VGGTDepth(LocalWeightsPlugin):
     """VGGT-1B depth head from a local ``model.pt`` (check the checkpoint's licence)."""
 
     name = "vggt"
     licence = "VGGT-1B: non-commercial (a commercial checkpoint exists; check)"
     default_file = "model.pt"
-
-    def __init__(self, checkpoint: str = "", weights_dir: str = "", device: str = "cpu"):
-        self.checkpoint = resolve_weights(checkpoint or self.default_file, weights_dir)
-        self.device = device
-        self._model = None
 
     def available(self) -> tuple[bool, str]:
         if not self.checkpoint.is_file():

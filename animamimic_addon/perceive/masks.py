@@ -318,6 +318,18 @@ def resolve_weights(path: str, weights_dir: str = "") -> Path:
     return p
 
 
+class LocalWeightsPlugin:
+    """Base of the learned plug-ins: a local checkpoint (``default_file`` inside ``weights_dir`` unless
+    given), a device and a lazily loaded model. Nothing is ever downloaded."""
+
+    default_file = ""
+
+    def __init__(self, checkpoint: str = "", weights_dir: str = "", device: str = "cpu"):
+        self.checkpoint = resolve_weights(checkpoint or self.default_file, weights_dir)
+        self.device = device
+        self._model = None
+
+
 class Sam2Masker:
     """SAM 2 video predictor from a local checkpoint (Apache-2.0), prompted with the frame-0 mask."""
 

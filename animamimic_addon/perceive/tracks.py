@@ -48,7 +48,7 @@ import cv2
 import numpy as np
 
 from ..errors import InputError, MissingWeights
-from .masks import dis_flow, resolve_weights, to_gray_u8
+from .masks import LocalWeightsPlugin, dis_flow, resolve_weights, to_gray_u8
 
 
 # -- query points --------------------------------------------------------------------------------
@@ -327,17 +327,12 @@ def _torch_device(device: str):
     return torch.device(device)
 
 
-class CoTracker3Tracker:
+class CoTracker3Tracker(LocalWeightsPlugin):
     """CoTracker3 offline model from a local ``scaled_offline.pth`` (code: a local co-tracker install)."""
 
     name = "cotracker3"
     licence = "CC-BY-NC-4.0 (CoTracker3 code and weights)"
     default_file = "scaled_offline.pth"
-
-    def __init__(self, checkpoint: str = "", weights_dir: str = "", device: str = "cpu"):
-        self.checkpoint = resolve_weights(checkpoint or self.default_file, weights_dir)
-        self.device = device
-        self._model = None
 
     def available(self) -> tuple[bool, str]:
         if not self.checkpoint.is_file():
