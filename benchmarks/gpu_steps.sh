@@ -1,25 +1,26 @@
 #!/usr/bin/env bash
 # Run the benchmarks on the GPU machine (Python 3.12 + torch there; no bpy, no network).
-# The 149 MB warp wheel travels split in three ignored folders (.whl1-3, 50 MB parts) and the
-# other wheels beside them, one folder per consecutive call while the machine stays warm:
-#   step 1: render benchmark      (carry .whl1)      step 2: stage-1 benchmark (carry .whl2)
-#   step 3: install wheels + physics benchmark (carry .whl3)
-#   step 4: opencv + the ground-truth benchmark harness (carry .whl4 .assets)
+# The tree that travels is capped at 64 MiB, so the Warp package (warp/ + dist-info, tar | xz -9,
+# 101 MB) travels in two ignored folders beside the other cp312 wheels, one folder per
+# consecutive call while the machine stays warm (each is copied to /root, outside the repo copy):
+#   step A: copy .whlA + .assets, install the non-Warp wheels   (carry .whlA .assets)
+#   step B: copy .whlB, unpack Warp, physics benchmark           (carry .whlB)
+#   bench NAME [ARGS]: the ground-truth harness on the copied assets, results_NAME.json/.md to $OUT
 set -uo pipefail
-step=$1
-W=/root/amwheels; SITE=/root/amsite
-mkdir -p "$W" "$SITE"
+step=$1; shift
+W=/root/amwheels; SITE=/root/amsite; A=/root/amassets
+mkdir -p "$W" "$SITE" "$A"
 export PYTHONPATH="$SITE:${PYTHONPATH:-}" PYTHONUNBUFFERED=1 ANIMAMIMIC_WARP_CACHE=/root/warpcache
 [ -d ".whl$step" ] && cp .whl$step/* "$W"/
+[ -d .assets ] && cp .assets/* "$A"/
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader
 case $step in
-1) python benchmarks/render.py --device cuda --out "$OUT/render_cuda.json" ;;
-2) python benchmarks/stage1.py --device cuda --asset demo/horse.glb --out "$OUT/stage1_cuda.json" ;;
-3) cat "$W"/warp.part* > "$W/warp_lang-1.19.0-py3-none-manylinux_2_28_x86_64.whl" && rm -f "$W"/warp.part* &&
-   python -m pip install -q --no-index --no-deps --no-compile --target "$SITE" "$W"/*.whl &&
+A) python -m pip install -q --no-index --no-deps --no-compile --target "$SITE" "$W"/*.whl &&
+   python -c "import trimesh, robust_laplacian, fast_simplification, igl; print('wheels ok')" ;;
+B) cat "$W"/warpxz.part* | xz -d | tar xf - -C "$SITE" && rm -f "$W"/warpxz.part* &&
    python -c "import warp; warp.init()" &&
-   python benchmarks/physics.py --device cuda --out "$OUT/physics_cuda.json" ;;
-4) python -m pip install -q --no-index --no-deps --no-compile --target "$SITE" "$W"/opencv*.whl &&
-   python -m animamimic_addon.bench --assets .assets --out "$OUT/bench" --device cuda --frames 49 --res 256 \
-     --variants rest full stage1 ;;
+   python benchmarks/physics.py --device cuda --sizes 1000,10000,50000,200000 --out "$OUT/physics_cuda.json" ;;
+bench) name=$1; shift; B=/root/bench_$name; mkdir -p $B
+   python -m animamimic_addon.bench --assets "$A" --out $B --device cuda "$@"; rc=$?
+   cp $B/results.json "$OUT/results_$name.json"; cp $B/results.md "$OUT/results_$name.md"; exit $rc ;;
 esac

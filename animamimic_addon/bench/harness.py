@@ -137,10 +137,24 @@ def _peak_mem_mb(device: str) -> int:
     return int(rss)
 
 
+def artifact_metrics(pred_T: np.ndarray, mesh: Mesh, blend_mask, every: int = 4) -> dict:
+    """Skinning artifacts of a trajectory: blend-zone triangle-area distortion, self-intersections per frame."""
+    from ..physics import metrics as PM
+
+    out = {"blend_area_distortion": PM.area_distortion(pred_T, mesh.vertices, mesh.faces, blend_mask)}
+    counts = PM.self_intersections_per_frame(pred_T[::max(1, every)], mesh.faces)
+    out["self_intersections"] = float(np.mean(counts)) if counts else 0.0
+    return out
+
+
 def evaluate(pred_T: np.ndarray, true_T: np.ndarray, mesh: Mesh, cam: Camera, ref_rgb: np.ndarray,
              ref_alpha: np.ndarray, reference, novel: list, device: str, fps: float, truth_novel: list,
-             background=1.0):
-    """All metrics of one prediction; returns (metrics dict, renders for the contact sheet)."""
+             background=1.0, blend_mask=None):
+    """All metrics of one prediction; returns (metrics dict, renders for the contact sheet).
+
+    ``blend_mask`` (F,) bool: the faces near joints (the artist rig's blend zones) for the
+    skinning-artifact measures (``artifact_metrics``); None skips them.
+    """
     diag = mesh.diagonal()
     rgb, alpha = render_frames(pred_T, mesh, cam, device, background=background)
     out = {"vertex_err_pct_diag": M.vertex_error_pct(pred_T, true_T, diag),
@@ -168,6 +182,8 @@ def evaluate(pred_T: np.ndarray, true_T: np.ndarray, mesh: Mesh, cam: Camera, re
         out["track_err_px"] = float((xp - xt).norm(dim=-1).mean())
     else:
         out["track_err_px"] = None
+    if blend_mask is not None:
+        out.update(artifact_metrics(pred_T, mesh, blend_mask))
     return out, (rgb, views)
 
 
@@ -222,6 +238,11 @@ def run_asset(path: Path, out_dir: Path, cfg: Config, args) -> list:
         t0 = time.perf_counter()
         reference = reference_mod.process(frames, mesh, cam, cfg.perceive, str(asset_dir / "cache"))
         t_perc = time.perf_counter() - t0
+        from ..physics import metrics as PM
+
+        blend_mask = PM.blend_faces(asset.rig, mesh.faces)  # near the artist's joints
+        base["truth"] = artifact_metrics(true_T, mesh, blend_mask)
+        base["truth"]["rest_self_intersections"] = float(PM.self_intersections(mesh.vertices, mesh.faces))
     except Exception as e:  # noqa: BLE001 - a failing asset is a row, the run goes on
         msg = f"{type(e).__name__}: {e}"
         if args.debug:
@@ -229,7 +250,7 @@ def run_asset(path: Path, out_dir: Path, cfg: Config, args) -> list:
         return [dict(base, variant=v, metrics={}, seconds={}, peak_mem_mb=_peak_mem_mb(device), status="error",
                      error=msg) for v in args.variants]
 
-    stage1_cache = {}
+    stage1_cache, stage2_cache = {}, {}
     for variant in args.variants:
         row = dict(base, variant=variant, status="ok", error=None)
         secs = {"rig": t_rig, "perceive": t_perc, "stage1": 0.0, "stage2": 0.0, "export": 0.0}
@@ -250,14 +271,19 @@ def run_asset(path: Path, out_dir: Path, cfg: Config, args) -> list:
                     from ..fit.losses import VertexLoss
                     from ..physics import stage2 as stage2_mod
 
-                    t0 = time.perf_counter()
-                    loss_fn = VertexLoss(mesh, reference, reference.camera, vcfg)
-                    vm, rep2 = stage2_mod.refine(mesh, rig, m, loss_fn, vcfg.stage2, None, device)
-                    secs["stage2"] = time.perf_counter() - t0
+                    if key not in stage2_cache:
+                        t0 = time.perf_counter()
+                        loss_fn = VertexLoss(mesh, reference, reference.camera, vcfg)
+                        vm, rep2 = stage2_mod.refine(mesh, rig, m, loss_fn, vcfg.stage2, None, device)
+                        stage2_cache[key] = (vm, rep2, time.perf_counter() - t0)
+                    vm, rep2, secs["stage2"] = stage2_cache[key]
+                    row["stage2"] = {k: rep2.get(k) for k in ("improved", "loss_skinning", "loss_final", "n_tets",
+                                                              "artifact_skinning", "artifact_stage2",
+                                                              "youngs_per_cluster")}
                     if variant == "stage1+2" or rep2.get("improved", True):
                         pred = vm.positions
             metrics, (rgb, views) = evaluate(pred, true_T, mesh, cam, ref_rgb, ref_alpha, reference, novel,
-                                             device, args.fps, truth_novel, bg)
+                                             device, args.fps, truth_novel, bg, blend_mask)
             row["metrics"] = metrics
             if variant == "full" or (variant == args.variants[0] and "full" not in args.variants):
                 contact_sheet(str(out_dir / f"{path.stem}_contact.png"), ref_rgb, rgb, views[0], views[1])
@@ -276,7 +302,7 @@ def run_asset(path: Path, out_dir: Path, cfg: Config, args) -> list:
 
 def results_markdown(runs: list, machine: dict) -> str:
     keys = ["vertex_err_pct_diag", "input_mask_iou", "novel_mask_iou", "input_ssim", "input_psnr",
-            "novel_ssim", "jitter", "track_err_px"]
+            "novel_ssim", "jitter", "track_err_px", "blend_area_distortion", "self_intersections"]
     lines = [f"# AnimaMimic benchmark ({machine['date']}, {machine['machine']})", "",
              "| asset | clip | variant | " + " | ".join(keys) + " | s total | status |",
              "|" + "---|" * (len(keys) + 5)]

@@ -18,6 +18,7 @@ class Stage2Config:
     fit_lr: float = 0.1  # Adam lr on log E
     levels: int = 2  # coarse-to-fine levels: 1 = one cluster per bone, each further level halves clusters
     boundary_frac: float = 0.15  # share of tets nearest each joint that follow it
+    boundary_min_weight: float = 0.9  # a tet vertex follows a joint only if that joint holds this much of its skin weight
     cg_tol: float = 1e-6  # relative PCG residual of each Newton linear solve
     cg_max_iter: int = 400
     line_search_max: int = 12
@@ -26,4 +27,6 @@ class Stage2Config:
     max_faces: int = 20000  # surfaces above this are decimated before tetrahedralisation
     min_cluster_tets: int = 8  # clusters smaller than 2x this are not split further
     reference_size: float = 1.5  # simulate as if the tet mesh's bbox diagonal were this many metres (0 = as is)
+    surface: str = "delta"  # 'delta': skinned surface + simulated displacement from the skinned tets; 'embedded': embedded tets
+    keep_loss_tolerance: float = 0.05  # 'improved' also when the loss rises at most this fraction and blend-zone area distortion drops
     time_budget_s: float = 900.0  # stop fitting after this many seconds (0 = no limit); best result so far is kept

@@ -10,8 +10,11 @@ cluster in two by the plane through its centroid normal to its principal axis
 
 The loss is any callable ``loss(vertices (T, V, 3) torch, frame_index (T,) long)``
 returning a scalar tensor or a tuple whose first item is that scalar (fit.losses.VertexLoss).
-The report says whether the best physics trajectory beats pure skinning (``improved``);
-when it does not, the caller keeps stage 1 (pipeline's 'if_better' policy).
+The report says whether the best physics trajectory beats pure skinning (``improved``):
+either its loss is lower (``better_fit``), or it is at most ``keep_loss_tolerance`` higher
+while the blend-zone triangle-area distortion (metrics.py, faces near the rig's joints) is
+lower, since reducing skinning artifacts near joints at an equal fit is the point of this
+stage.  When it is not, the caller keeps stage 1 (pipeline's 'if_better' policy).
 """
 from __future__ import annotations
 
@@ -107,6 +110,13 @@ class Scene:
         self.tet_joint = bnd.tet_clusters(tv, tt, rig)
         self.b_idx, self.b_joint = bnd.boundary_vertices(tv, tt, rig, self.tet_joint, cfg.boundary_frac)
         self.b_traj = k * bnd.rigid_follow(tv[self.b_idx], self.b_joint, self.mats)  # (T, Nb, 3), sim units
+        # a core vertex its joint does not dominate (skin weight < boundary_min_weight, e.g. the
+        # root bone's segment inside a body skinned to the spine) follows its skinned position
+        si, sw = self.skin_index[self.b_idx], self.skin_weight[self.b_idx]
+        w_own = (sw * (si == self.b_joint[:, None])).sum(1)
+        rigid = torch.as_tensor(w_own >= float(getattr(cfg, "boundary_min_weight", 0.0)), device=dev)
+        self.b_rigid_fraction = float(rigid.float().mean()) if len(self.b_idx) else 1.0
+        self.b_traj = torch.where(rigid[None, :, None], self.b_traj, self.x_skin[:, self.b_idx])
         self.system = System(tv * k, tt, self.b_idx, cfg.density, cfg.poisson, dev)
         self.dt = 1.0 / float(motion.fps)
         xs = self.x_skin
@@ -115,6 +125,9 @@ class Scene:
         self._emb_tets = torch.as_tensor(tt, device=dev)
         self._emb_index = torch.as_tensor(self.tet_index, device=dev)
         self._emb_bary = torch.as_tensor(self.bary, dtype=torch.float64, device=dev)
+        self.surface_mode = getattr(cfg, "surface", "delta")
+        self.y_skin = torch.as_tensor(kin.motion_vertices(rig, motion, mesh.vertices, device=str(dev)),
+                                      device=dev, dtype=torch.float64)  # (T, V, 3) world units
 
     def relax(self, x: torch.Tensor, cfg, steps: int = 8):
         """Frame-0 state: the skinned tet vertices relaxed towards static equilibrium.
@@ -136,8 +149,18 @@ class Scene:
         return x, info
 
     def surface(self, X: torch.Tensor) -> torch.Tensor:
-        """(T, V, 3) embedded surface in world units from tet trajectories (T, N, 3) in sim units."""
-        return tetmod.embedded_positions(X, self._emb_tets, self._emb_index, self._emb_bary) / self.scale
+        """(T, V, 3) surface in world units from tet trajectories (T, N, 3) in sim units.
+
+        'delta' (default): the skinned surface plus the embedded displacement of the simulated
+        tets from the skinned tets, so a simulation that reproduces skinning reproduces the
+        stage-1 surface exactly and the coarse embedding adds no error of its own (secondary
+        motion on top of skinning, as in Complementary Dynamics, Zhang et al. 2020);
+        'embedded': the embedded simulated positions themselves.
+        """
+        if self.surface_mode == "embedded":
+            return tetmod.embedded_positions(X, self._emb_tets, self._emb_index, self._emb_bary) / self.scale
+        d = tetmod.embedded_positions(X - self.x_skin.to(X.dtype), self._emb_tets, self._emb_index, self._emb_bary)
+        return self.y_skin.to(X.dtype) + d / self.scale
 
     def simulate(self, log_youngs_tet: torch.Tensor, opt: SolverOptions, substeps=1, stats=None, ctx=None):
         """(T, N, 3) differentiable tet trajectory for per-tet log E."""
@@ -163,7 +186,7 @@ def refine(mesh, rig, motion, loss_fn, cfg, ctx=None, device="cpu", tet_mesh=Non
     t_setup = time.perf_counter() - t_start
 
     with torch.no_grad():
-        y_skin = torch.as_tensor(kin.motion_vertices(rig, motion, mesh.vertices, device=str(dev)), device=dev)
+        y_skin = scene.y_skin.float()
         loss_skin = float(loss_value(loss_fn, y_skin.float(), frame_index))
 
     labels = np.unique(scene.tet_joint, return_inverse=True)[1].reshape(-1)
@@ -267,9 +290,18 @@ def refine(mesh, rig, motion, loss_fn, cfg, ctx=None, device="cpu", tet_mesh=Non
     joint_of = np.zeros(len(logc_best), np.int64)
     for c in range(len(logc_best)):
         joint_of[c] = np.bincount(scene.tet_joint[lab_best == c]).argmax()
-    improved = best["loss"] < loss_skin
+    from . import metrics as PM
+
+    blend = PM.blend_faces(rig, mesh.faces)
+    rest = np.asarray(mesh.vertices, np.float64)
+    art_skin = PM.area_distortion(y_skin.double().cpu().numpy(), rest, mesh.faces, blend)
+    art_s2 = PM.area_distortion(best["Y"].double().cpu().numpy(), rest, mesh.faces, blend)
+    better_fit = best["loss"] < loss_skin
+    fewer_artifacts = art_s2 < art_skin and best["loss"] <= loss_skin * (1.0 + cfg.keep_loss_tolerance)
+    improved = better_fit or fewer_artifacts
     if not improved:
-        warnings.append(f"stage 2 does not beat pure skinning (loss {best['loss']:.6g} vs {loss_skin:.6g})")
+        warnings.append(f"stage 2 does not beat pure skinning (loss {best['loss']:.6g} vs {loss_skin:.6g}, "
+                        f"blend-zone area distortion {art_s2:.4f} vs {art_skin:.4f})")
     steps = max(1, sim_stats["steps"])
     report = {
         "loss_skinning": loss_skin,
@@ -277,6 +309,9 @@ def refine(mesh, rig, motion, loss_fn, cfg, ctx=None, device="cpu", tet_mesh=Non
         "loss_final": best["loss"],
         "loss_per_iteration": history,
         "improved": bool(improved),
+        "better_fit": bool(better_fit),
+        "artifact_skinning": art_skin,
+        "artifact_stage2": art_s2,
         "worse_than_skinning": bool(not improved),
         "youngs_per_cluster": np.exp(logc_best).tolist(),
         "cluster_joint": [names[j] for j in joint_of],

@@ -170,3 +170,48 @@ def test_refine_takes_the_stage1_vertex_loss():
     assert all(np.isfinite(h) for h in rep["loss_per_iteration"]) and len(rep["loss_per_iteration"]) == 2
     # the reference is pure LBS of the true motion, so physics at default E need not beat it; the flag says so
     assert rep["improved"] == (rep["loss_final"] < rep["loss_skinning"])
+
+
+def test_delta_surface_is_the_skinned_surface_when_the_tets_follow_skinning():
+    mesh, rig, motion, tet = bar_scene(n_frames=5)
+    cfg = Stage2Config()
+    sc = stage2.Scene(mesh, rig, motion, cfg, tet_mesh=tet)
+    y = sc.surface(sc.x_skin)
+    assert torch.allclose(y, sc.y_skin, atol=1e-9)
+    X = sc.x_skin + 0.01 * torch.randn_like(sc.x_skin)
+    assert (sc.surface(X) - sc.y_skin).abs().max() > 1e-4  # the simulated displacement does reach the surface
+    emb = stage2.Scene(mesh, rig, motion, Stage2Config(surface="embedded"), tet_mesh=tet)
+    assert torch.allclose(emb.surface(X) - emb.surface(emb.x_skin), sc.surface(X) - sc.y_skin, atol=1e-9)
+
+
+def test_boundary_core_follows_its_joint_only_where_that_joint_dominates_the_skin():
+    mesh, rig, motion, tet = bar_scene(n_frames=5)
+    cfg = Stage2Config(boundary_frac=0.5, boundary_min_weight=0.9)
+    sc = stage2.Scene(mesh, rig, motion, cfg, tet_mesh=tet)
+    from animamimic_addon.physics import boundary as bnd
+
+    si, sw = sc.skin_index[sc.b_idx], sc.skin_weight[sc.b_idx]
+    own = (sw * (si == sc.b_joint[:, None])).sum(1)
+    rigid = bnd.rigid_follow(sc.tet_verts[sc.b_idx], sc.b_joint, sc.mats) * sc.scale
+    skinned = sc.x_skin[:, sc.b_idx]
+    dom, mixed = own >= 0.9, own < 0.9
+    assert dom.any() and mixed.any()
+    assert torch.allclose(sc.b_traj[:, dom], rigid[:, dom])
+    assert torch.allclose(sc.b_traj[:, mixed], skinned[:, mixed])
+    assert 0.0 < sc.b_rigid_fraction < 1.0
+
+
+def test_stage2_is_kept_at_an_equal_fit_when_it_reduces_blend_zone_distortion():
+    mesh, rig, motion, tet = bar_scene(n_frames=6)
+    cfg = Stage2Config(levels=1, fit_iterations=1, keep_loss_tolerance=0.05, youngs=1e6)
+
+    def flat(verts, fi):  # no preference between fits: only the artifacts decide
+        return verts.sum() * 0.0 + 1.0
+
+    vm, rep = stage2.refine(mesh, rig, motion, flat, cfg, tet_mesh=tet)
+    assert not rep["better_fit"]
+    assert rep["artifact_stage2"] < rep["artifact_skinning"], rep
+    assert rep["improved"]
+    rep_strict = stage2.refine(mesh, rig, motion, flat, Stage2Config(levels=1, fit_iterations=1, youngs=1e6,
+                                                                      keep_loss_tolerance=-0.01), tet_mesh=tet)[1]
+    assert not rep_strict["improved"]
