@@ -279,6 +279,8 @@ def run_asset(path: Path, out_dir: Path, cfg: Config, args) -> list:
                     vm, rep2, secs["stage2"] = stage2_cache[key]
                     row["stage2"] = {k: rep2.get(k) for k in ("improved", "loss_skinning", "loss_final", "n_tets",
                                                               "artifact_skinning", "artifact_stage2",
+                                                              "self_intersections_skinning",
+                                                              "self_intersections_stage2",
                                                               "youngs_per_cluster")}
                     if variant == "stage1+2" or rep2.get("improved", True):
                         pred = vm.positions

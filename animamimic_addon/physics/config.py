@@ -28,5 +28,6 @@ class Stage2Config:
     min_cluster_tets: int = 8  # clusters smaller than 2x this are not split further
     reference_size: float = 1.5  # simulate as if the tet mesh's bbox diagonal were this many metres (0 = as is)
     surface: str = "delta"  # 'delta': skinned surface + simulated displacement from the skinned tets; 'embedded': embedded tets
-    keep_loss_tolerance: float = 0.05  # 'improved' also when the loss rises at most this fraction and blend-zone area distortion drops
+    keep_loss_tolerance: float = 0.05  # 'improved' also when the loss rises at most this fraction and artifacts drop
+    keep_check_every: int = 4  # self-intersections for that decision are counted on every N-th frame
     time_budget_s: float = 900.0  # stop fitting after this many seconds (0 = no limit); best result so far is kept

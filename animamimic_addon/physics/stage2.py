@@ -13,8 +13,8 @@ returning a scalar tensor or a tuple whose first item is that scalar (fit.losses
 The report says whether the best physics trajectory beats pure skinning (``improved``):
 either its loss is lower (``better_fit``), or it is at most ``keep_loss_tolerance`` higher
 while the blend-zone triangle-area distortion (metrics.py, faces near the rig's joints) is
-lower, since reducing skinning artifacts near joints at an equal fit is the point of this
-stage.  When it is not, the caller keeps stage 1 (pipeline's 'if_better' policy).
+lower and self-intersections (every ``keep_check_every``-th frame) are no more frequent,
+since reducing skinning artifacts near joints at an equal fit is the point of this stage.  When it is not, the caller keeps stage 1 (pipeline's 'if_better' policy).
 """
 from __future__ import annotations
 
@@ -297,11 +297,19 @@ def refine(mesh, rig, motion, loss_fn, cfg, ctx=None, device="cpu", tet_mesh=Non
     art_skin = PM.area_distortion(y_skin.double().cpu().numpy(), rest, mesh.faces, blend)
     art_s2 = PM.area_distortion(best["Y"].double().cpu().numpy(), rest, mesh.faces, blend)
     better_fit = best["loss"] < loss_skin
-    fewer_artifacts = art_s2 < art_skin and best["loss"] <= loss_skin * (1.0 + cfg.keep_loss_tolerance)
+    every = max(1, int(cfg.keep_check_every))
+    isect_skin = isect_s2 = 0.0
+    if not better_fit and art_s2 < art_skin:  # counting crossings costs ~0.1-0.5 s a frame: only when it decides
+        isect_skin = float(np.mean(PM.self_intersections_per_frame(y_skin.double().cpu().numpy()[::every], mesh.faces)))
+        isect_s2 = float(np.mean(PM.self_intersections_per_frame(best["Y"].double().cpu().numpy()[::every],
+                                                                 mesh.faces)))
+    fewer_artifacts = (art_s2 < art_skin and isect_s2 <= isect_skin
+                       and best["loss"] <= loss_skin * (1.0 + cfg.keep_loss_tolerance))
     improved = better_fit or fewer_artifacts
     if not improved:
         warnings.append(f"stage 2 does not beat pure skinning (loss {best['loss']:.6g} vs {loss_skin:.6g}, "
-                        f"blend-zone area distortion {art_s2:.4f} vs {art_skin:.4f})")
+                        f"blend-zone area distortion {art_s2:.4f} vs {art_skin:.4f}, "
+                        f"self-intersections {isect_s2:.1f} vs {isect_skin:.1f})")
     steps = max(1, sim_stats["steps"])
     report = {
         "loss_skinning": loss_skin,
@@ -312,6 +320,8 @@ def refine(mesh, rig, motion, loss_fn, cfg, ctx=None, device="cpu", tet_mesh=Non
         "better_fit": bool(better_fit),
         "artifact_skinning": art_skin,
         "artifact_stage2": art_s2,
+        "self_intersections_skinning": isect_skin,
+        "self_intersections_stage2": isect_s2,
         "worse_than_skinning": bool(not improved),
         "youngs_per_cluster": np.exp(logc_best).tolist(),
         "cluster_joint": [names[j] for j in joint_of],

@@ -215,3 +215,26 @@ def test_stage2_is_kept_at_an_equal_fit_when_it_reduces_blend_zone_distortion():
     rep_strict = stage2.refine(mesh, rig, motion, flat, Stage2Config(levels=1, fit_iterations=1, youngs=1e6,
                                                                       keep_loss_tolerance=-0.01), tet_mesh=tet)[1]
     assert not rep_strict["improved"]
+
+
+def test_stage2_is_not_kept_when_it_adds_self_intersections(monkeypatch):
+    mesh, rig, motion, tet = bar_scene(n_frames=6)
+    from animamimic_addon.physics import metrics as PM
+
+    calls = []
+
+    def fake_counts(vertices, faces):  # skinning first, then stage 2 with more crossings
+        calls.append(len(vertices))
+        return [0] * len(vertices) if len(calls) == 1 else [3] * len(vertices)
+
+    monkeypatch.setattr(PM, "self_intersections_per_frame", fake_counts)
+    cfg = Stage2Config(levels=1, fit_iterations=1, keep_loss_tolerance=0.05, youngs=1e6, keep_check_every=2)
+
+    def flat(verts, fi):
+        return verts.sum() * 0.0 + 1.0
+
+    rep = stage2.refine(mesh, rig, motion, flat, cfg, tet_mesh=tet)[1]
+    assert rep["artifact_stage2"] < rep["artifact_skinning"]
+    assert calls == [3, 3]  # every 2nd of 6 frames, both trajectories
+    assert rep["self_intersections_stage2"] > rep["self_intersections_skinning"]
+    assert not rep["improved"] and any("self-intersections" in w for w in rep["warnings"])
