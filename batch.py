@@ -51,7 +51,8 @@ def parse_args(argv):
     p.add_argument("--config", default=None, help="TOML config file")
     p.add_argument("--preset", default=None, choices=["quick", "default", "high"])
     p.add_argument("--stage2", default="auto", choices=["auto", "on", "off"],
-                   help="auto: keep stage 2 when it lowers the loss (default); on: always; off: skip")
+                   help="auto: keep stage 2 when it lowers the loss, or reduces skinning artifacts at an equal fit "
+                        "(default); on: always; off: skip")
     p.add_argument("--shape-keys", default="add", choices=["add", "replace"],
                    help="shape-key cache plays on top of the Armature (add) or instead of it (replace)")
     p.add_argument("--device", default=None, help="auto | cpu | cuda")

@@ -128,7 +128,8 @@ class AMM_OT_refine_physics(JobOperator, bpy.types.Operator):
             if isinstance(skin, (int, float)) and tail:
                 tail += f" (skinning alone {skin:.4g})"
             if report.get("improved") is False:
-                plan.info["warnings"].append("stage 2 did not lower the loss")
+                plan.info["warnings"].append("stage 2 neither lowered the loss nor reduced skinning artifacts at an "
+                                             "equal fit (the shape keys were written as asked)")
             return f"{vm.n_frames} frames of shape keys ({mode}) on {mesh_name!r}{tail}"
 
         plan = Plan("Refine physics", _physics_job, (mesh, rig, motion, cam, path, cfg, cache, fps), apply,
