@@ -22,7 +22,7 @@ from . import metrics as M
 from ..config import Config, preset
 from ..records import Camera, Frames, Mesh, Motion
 
-VARIANTS = ("rest", "full", "no_track", "no_mask", "no_rgb", "no_depth", "stage1", "stage1+2")
+VARIANTS = ("rest", "full", "no_track", "no_mask", "no_rgb", "no_depth", "stage1", "stage1+2", "oracle_depth")
 LOCOMOTION_WORDS = ("walk", "run", "gallop", "trot", "fly", "attack", "jump", "dance", "wave", "swim", "punch")
 IDLE_WORDS = ("idle", "tpose", "t-pose", "pose", "death", "sit", "survey")
 
@@ -87,6 +87,21 @@ def render_frames(vertices_T: np.ndarray, mesh: Mesh, cam: Camera, device: str =
     return np.concatenate(rgbs), np.concatenate(alphas)
 
 
+def render_depth(vertices_T: np.ndarray, mesh: Mesh, cam: Camera, device: str = "cpu", batch: int = 8) -> np.ndarray:
+    """(T,H,W) camera-space depth of a vertex trajectory (0 off the object), no grad."""
+    import torch
+
+    from .. import render as R
+
+    faces = torch.as_tensor(mesh.faces, device=device)
+    out = []
+    with torch.no_grad():
+        for s in range(0, vertices_T.shape[0], batch):
+            v = torch.as_tensor(vertices_T[s:s + batch], device=device)
+            out.append(R.render(v, faces, cam, outputs=("alpha", "depth"))["depth"].cpu().numpy())
+    return np.concatenate(out).astype(np.float32)
+
+
 def novel_cameras(cam: Camera, center: np.ndarray, degrees: float) -> list:
     from ..render import camera as C
 
@@ -123,7 +138,7 @@ def variant_config(base: Config, variant: str) -> Config:
         w.rgb = 0.0
     elif variant == "no_depth":
         w.depth = 0.0
-    if variant in ("stage1", "no_track", "no_mask", "no_rgb", "no_depth"):
+    if variant in ("stage1", "no_track", "no_mask", "no_rgb", "no_depth", "oracle_depth"):
         cfg.stage2.enabled = False
     return cfg
 
@@ -259,11 +274,14 @@ def run_asset(path: Path, out_dir: Path, cfg: Config, args) -> list:
             if variant == "rest":
                 pred = np.broadcast_to(mesh.vertices, true_T.shape).copy()
             else:
+                ref_v = reference
+                if variant == "oracle_depth":  # what a perfect depth plug-in would give: the true depth maps
+                    ref_v = dataclasses.replace(reference, depth=render_depth(true_T, mesh, cam, device))
                 key = (vcfg.stage1.weights.rgb, vcfg.stage1.weights.mask, vcfg.stage1.weights.track,
-                       vcfg.stage1.weights.depth)
+                       vcfg.stage1.weights.depth, ref_v.depth is not None)
                 if key not in stage1_cache:
                     t0 = time.perf_counter()
-                    m, rep = stage1_mod.fit_motion(mesh, rig, reference, vcfg)
+                    m, rep = stage1_mod.fit_motion(mesh, rig, ref_v, vcfg)
                     stage1_cache[key] = (m, rep, time.perf_counter() - t0)
                 m, rep, secs["stage1"] = stage1_cache[key]
                 pred = kinematics.motion_vertices(rig, m, mesh.vertices)

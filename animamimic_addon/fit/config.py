@@ -6,7 +6,7 @@ class LossWeights:
     rgb: float = 1.0
     mask: float = 0.3  # 1.0 before: keyed masks ~3 % too large pull the fit; harness --quick mean error 4.52 -> 4.22 % (RESULTS.md)
     track: float = 1.0
-    depth: float = 0.0
+    depth: float = 0.3  # used only when a depth plug-in ran; with true depth maps: Fox 4.45 -> 3.95 %, novel IoU 0.76 -> 0.81 (RESULTS.md)
     smooth1: float = 0.1
     smooth2: float = 0.1
     reg: float = 0.1

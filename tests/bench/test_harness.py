@@ -47,7 +47,7 @@ def test_bench_command_on_rigged_simple(assets_dir, tmp_path):
                    "[perceive]\nn_tracks = 80\n")
     out = tmp_path / "out"
     rc = harness.main(["--assets", str(assets), "--out", str(out), "--frames", "8", "--res", "64",
-                       "--config", str(cfg), "--variants", "rest", "full"])
+                       "--config", str(cfg), "--variants", "rest", "full", "oracle_depth"])
     assert rc == 0
     res = json.loads((out / "results.json").read_text())
     assert res["version"] == 1
@@ -65,3 +65,7 @@ def test_bench_command_on_rigged_simple(assets_dir, tmp_path):
     assert 0 <= ok["metrics"]["vertex_err_pct_diag"] < 10
     assert (out / "khronos_RiggedSimple_contact.png").stat().st_size > 1000
     assert "| khronos_RiggedSimple |" in (out / "results.md").read_text()
+    assert {"blend_area_distortion", "self_intersections"} <= set(ok["metrics"]) and "truth" in ok
+    oracle = by[("khronos_RiggedSimple", "oracle_depth")]
+    assert oracle["status"] == "ok", oracle["error"]
+    assert oracle["metrics"]["vertex_err_pct_diag"] != ok["metrics"]["vertex_err_pct_diag"]  # the depth term ran
