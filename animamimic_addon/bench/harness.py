@@ -62,9 +62,9 @@ def pick_clip(asset, fps: float, requested: str = "auto") -> str:
     return max(scored)[1]
 
 
-def render_frames(vertices_T: np.ndarray, mesh: Mesh, cam: Camera, device: str = "cpu",
-                  background=1.0, batch: int = 8) -> tuple[np.ndarray, np.ndarray]:
-    """(T,H,W,3) RGB and (T,H,W) alpha of a vertex trajectory, no grad, in batches."""
+def _render_batched(vertices_T: np.ndarray, mesh: Mesh, cam: Camera, device: str, outputs: tuple,
+                    background=1.0, batch: int = 8) -> dict:
+    """{output: (T, ...) array} of a vertex trajectory rendered in batches with the mesh's look, no grad."""
     import torch
 
     from .. import render as R
@@ -76,30 +76,27 @@ def render_frames(vertices_T: np.ndarray, mesh: Mesh, cam: Camera, device: str =
     if mesh.uv is not None and mesh.texture is not None:
         kw["uv"] = torch.as_tensor(mesh.uv, device=device)
         kw["texture"] = torch.as_tensor(mesh.texture, device=device)
-    rgbs, alphas = [], []
+    parts: dict = {k: [] for k in outputs}
     with torch.no_grad():
         for s in range(0, vertices_T.shape[0], batch):
             v = torch.as_tensor(vertices_T[s:s + batch], device=device)
             bgt = torch.as_tensor(background, dtype=v.dtype, device=device)
-            out = R.render(v, faces, cam, outputs=("alpha", "rgb"), background=bgt, **kw)
-            rgbs.append(out["rgb"].clamp(0, 1).cpu().numpy())
-            alphas.append(out["alpha"].clamp(0, 1).cpu().numpy())
-    return np.concatenate(rgbs), np.concatenate(alphas)
+            out = R.render(v, faces, cam, outputs=outputs, background=bgt, **kw)
+            for k in outputs:
+                parts[k].append(out[k].cpu().numpy())
+    return {k: np.concatenate(v) for k, v in parts.items()}
+
+
+def render_frames(vertices_T: np.ndarray, mesh: Mesh, cam: Camera, device: str = "cpu",
+                  background=1.0, batch: int = 8) -> tuple[np.ndarray, np.ndarray]:
+    """(T,H,W,3) RGB and (T,H,W) alpha of a vertex trajectory, no grad, in batches."""
+    out = _render_batched(vertices_T, mesh, cam, device, ("alpha", "rgb"), background, batch)
+    return np.clip(out["rgb"], 0, 1), np.clip(out["alpha"], 0, 1)
 
 
 def render_depth(vertices_T: np.ndarray, mesh: Mesh, cam: Camera, device: str = "cpu", batch: int = 8) -> np.ndarray:
     """(T,H,W) camera-space depth of a vertex trajectory (0 off the object), no grad."""
-    import torch
-
-    from .. import render as R
-
-    faces = torch.as_tensor(mesh.faces, device=device)
-    out = []
-    with torch.no_grad():
-        for s in range(0, vertices_T.shape[0], batch):
-            v = torch.as_tensor(vertices_T[s:s + batch], device=device)
-            out.append(R.render(v, faces, cam, outputs=("alpha", "depth"))["depth"].cpu().numpy())
-    return np.concatenate(out).astype(np.float32)
+    return _render_batched(vertices_T, mesh, cam, device, ("alpha", "depth"), batch=batch)["depth"].astype(np.float32)
 
 
 def novel_cameras(cam: Camera, center: np.ndarray, degrees: float) -> list:
