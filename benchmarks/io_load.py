@@ -5,25 +5,13 @@
 from __future__ import annotations
 
 import argparse
-import json
-import os
-import platform
 import sys
 import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
-
-
-def machine(device: str) -> dict:
-    import torch
-
-    m = {"platform": platform.platform(), "python": platform.python_version(), "cpu_count": os.cpu_count(),
-         "torch": torch.__version__, "device": device}
-    if device == "cuda" and torch.cuda.is_available():
-        m["gpu"] = torch.cuda.get_device_name(0)
-    return m
+from animamimic_addon.bench.report import emit, machine  # noqa: E402
 
 
 def main(argv=None) -> dict:
@@ -59,13 +47,7 @@ def main(argv=None) -> dict:
     out = {"benchmark": "io_load", "fps": args.fps, "machine": machine(args.device), "assets": rows,
            "total_load_s": round(sum(r["load_s"] for r in rows), 4),
            "total_sample_s": round(sum(r["sample_all_clips_s"] for r in rows), 4)}
-    text = json.dumps(out, indent=2)
-    print(text)
-    if args.out:
-        from animamimic_addon.io.atomic import atomic_write_text
-
-        atomic_write_text(args.out, text + "\n")
-    return out
+    return emit(out, args.out)
 
 
 if __name__ == "__main__":

@@ -18,8 +18,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
-import platform
 import sys
 import time
 from pathlib import Path
@@ -29,6 +27,7 @@ import torch
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
+from animamimic_addon.bench.report import emit, machine  # noqa: E402
 
 from animamimic_addon.perceive import evaluate as E  # noqa: E402
 from animamimic_addon.perceive import reference as R  # noqa: E402
@@ -38,17 +37,6 @@ from animamimic_addon.records import Frames  # noqa: E402
 
 ASSETS = ROOT.parent / "shared" / "assets"
 DEFAULT = "khronos_Fox,quaternius_Horse,khronos_CesiumMan,quaternius_Trex,threejs_RobotExpressive"
-
-
-def machine(device: str) -> dict:
-    import cv2
-
-    info = {"platform": platform.platform(), "python": platform.python_version(), "cpu_count": os.cpu_count(),
-            "torch": torch.__version__, "opencv": cv2.__version__, "threads": torch.get_num_threads(),
-            "device": device}
-    if device.startswith("cuda") and torch.cuda.is_available():
-        info["gpu"] = torch.cuda.get_device_name(0)
-    return info
 
 
 def _round(d):
@@ -128,16 +116,9 @@ def main(argv=None):
                                          "occlusion_accuracy", "process_s", "tracker_only_s")}
         summ[k]["n_assets"] = len(rows)
     out = {"benchmark": "perceive", "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
-           "machine": machine(a.device), "args": vars(a), "summary": summ, "results": results,
+           "machine": machine(a.device, opencv=__import__("cv2").__version__), "args": vars(a), "summary": summ, "results": results,
            "total_s": round(time.perf_counter() - t_all, 1)}
-    text = json.dumps(out, indent=1)
-    print(text)
-    if a.out:
-        tmp = a.out + ".tmp"
-        with open(tmp, "w") as f:
-            f.write(text)
-        os.replace(tmp, a.out)
-    return out
+    return emit(out, a.out, indent=1)
 
 
 if __name__ == "__main__":

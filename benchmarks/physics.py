@@ -16,9 +16,6 @@ E, no fitting): blend-zone triangle-area distortion and self-intersections, LBS 
 from __future__ import annotations
 
 import argparse
-import json
-import os
-import platform
 import sys
 import time
 from pathlib import Path
@@ -27,6 +24,7 @@ import numpy as np
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from animamimic_addon.bench.report import emit, machine, sync  # noqa: E402
 
 from animamimic_addon.physics import adjoint, fem, solver as S, tets as tetmod  # noqa: E402
 
@@ -38,22 +36,6 @@ def shape_for(n: int):
         return SHAPES[n]
     k = max(1, round((n / 6 / 3) ** (1 / 3)))
     return (k, k, max(1, round(n / 6 / k / k)))
-
-
-def machine(device: str) -> dict:
-    import warp as wp
-
-    info = {"platform": platform.platform(), "python": platform.python_version(), "cpu_count": os.cpu_count(),
-            "torch": torch.__version__, "torch_threads": torch.get_num_threads(), "warp": wp.__version__,
-            "device": device}
-    if device.startswith("cuda") and torch.cuda.is_available():
-        info["gpu"] = torch.cuda.get_device_name(torch.device(device))
-    return info
-
-
-def sync(device):
-    if str(device).startswith("cuda"):
-        torch.cuda.synchronize()
 
 
 def timeit(fn, device, reps=5):
@@ -177,7 +159,7 @@ def main(argv=None) -> dict:
         raise SystemExit("--device cuda asked for, but torch sees no CUDA device")
     fem.init_warp()
     res = {"benchmark": "physics", "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
-           "machine": machine(a.device), "config": vars(a), "results": []}
+           "machine": machine(a.device, warp=__import__("warp").__version__), "config": vars(a), "results": []}
     for n in [int(s) for s in a.sizes.split(",") if s.strip()]:
         r = bench_size(n, a.device, a.frames, a.youngs, not a.no_adjoint)
         res["results"].append(r)
@@ -190,11 +172,7 @@ def main(argv=None) -> dict:
         print(f"# {r['asset']}: area distortion {r['area_distortion_blend_skin']:.4f} -> "
               f"{r['area_distortion_blend_physics']:.4f}, self-intersections {r['self_intersections_skin']} -> "
               f"{r['self_intersections_physics']}", file=sys.stderr, flush=True)
-    text = json.dumps(res, indent=2)
-    print(text)
-    if a.out:
-        Path(a.out).write_text(text)
-    return res
+    return emit(res, a.out)
 
 
 if __name__ == "__main__":

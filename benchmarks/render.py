@@ -12,7 +12,6 @@ import argparse
 import json
 import math
 import os
-import platform
 import statistics
 import subprocess
 import sys
@@ -25,6 +24,7 @@ import torch
 import trimesh
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from animamimic_addon.bench.report import emit, machine, sync  # noqa: E402
 from animamimic_addon.render import RenderConfig, frame_object, render, render_preview  # noqa: E402
 
 
@@ -75,11 +75,6 @@ def frames(v: np.ndarray, n: int, offset=(0.0, 0.0, 0.0)):
         R = np.array([[math.cos(a), -math.sin(a), 0], [math.sin(a), math.cos(a), 0], [0, 0, 1]])
         out.append(v @ R.T + np.asarray(offset))
     return np.stack(out).astype(np.float32)
-
-
-def sync(device):
-    if device.type == "cuda":
-        torch.cuda.synchronize(device)
 
 
 def run_case(device, n_frames, res, subdiv, outputs, repeats):
@@ -134,19 +129,6 @@ def run_case(device, n_frames, res, subdiv, outputs, repeats):
     }
 
 
-def machine(device):
-    info = {"platform": platform.platform(), "python": platform.python_version(), "cpu_count": os.cpu_count(),
-            "torch": torch.__version__, "torch_threads": torch.get_num_threads(), "device": str(device)}
-    try:
-        info["affinity_cpus"] = len(os.sched_getaffinity(0))
-        info["loadavg"] = os.getloadavg()
-    except (AttributeError, OSError):
-        pass
-    if device.type == "cuda":
-        info["gpu"] = torch.cuda.get_device_name(device)
-    return info
-
-
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--device", default="cpu", choices=["cpu", "cuda"])
@@ -195,10 +177,7 @@ def main(argv=None):
     doc = {"benchmark": "render", "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
            "machine": machine(device), "results": results,
            "targets": {"cpu_49x256x5k_sil_rgb_fwd_bwd_s": 3.0, "cuda_49x512x20k_fwd_bwd_s": 0.05}}
-    text = json.dumps(doc, indent=1)
-    print(text)
-    if a.out:
-        Path(a.out).write_text(text)
+    emit(doc, a.out, indent=1)
     return 0
 
 

@@ -21,7 +21,6 @@ import argparse
 import glob
 import json
 import os
-import platform
 import sys
 import time
 from pathlib import Path
@@ -31,6 +30,7 @@ import torch
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
+from animamimic_addon.bench.report import emit, machine  # noqa: E402
 
 from animamimic_addon import kinematics  # noqa: E402
 from animamimic_addon.io import gltf  # noqa: E402
@@ -148,14 +148,6 @@ def expressiveness(rig: Rig, V: np.ndarray, Y: np.ndarray, fps: float, steps: in
     return float(np.linalg.norm(P - Y, axis=-1).mean() / diag * 100)
 
 
-def machine(device: str) -> dict:
-    info = {"platform": platform.platform(), "python": platform.python_version(), "cpu_count": os.cpu_count(),
-            "torch": torch.__version__, "torch_threads": torch.get_num_threads(), "device": device}
-    if device == "cuda" and torch.cuda.is_available():
-        info["gpu"] = torch.cuda.get_device_name(0)
-    return info
-
-
 def run_asset(path: str, frames: int, steps: int, device: str) -> dict:
     asset = gltf.load_asset(path)
     mesh = asset.mesh
@@ -219,11 +211,7 @@ def main(argv=None):
     result = {"benchmark": "rig", "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
               "machine": machine(args.device), "frames": args.frames, "adam_steps": args.steps,
               "summary": summary, "assets": rows}
-    text = json.dumps(result, indent=2)
-    print(text)
-    if args.out:
-        Path(args.out).write_text(text)
-    return result
+    return emit(result, args.out)
 
 
 if __name__ == "__main__":

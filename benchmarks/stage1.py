@@ -14,8 +14,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
-import platform
 import sys
 import time
 from pathlib import Path
@@ -25,6 +23,7 @@ import torch
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
+from animamimic_addon.bench.report import emit, machine, sync  # noqa: E402
 
 from animamimic_addon import kinematics as kin  # noqa: E402
 from animamimic_addon.config import Config  # noqa: E402
@@ -34,19 +33,6 @@ from animamimic_addon.fit.losses import VertexLoss  # noqa: E402
 from animamimic_addon.fit.params import RigModel, init_params  # noqa: E402
 
 DEFAULT_ASSET = ROOT.parent / "shared" / "assets" / "khronos_Fox.glb"
-
-
-def machine(device: str) -> dict:
-    info = {"platform": platform.platform(), "python": platform.python_version(), "cpu_count": os.cpu_count(),
-            "torch": torch.__version__, "threads": torch.get_num_threads(), "device": device}
-    if device.startswith("cuda") and torch.cuda.is_available():
-        info["gpu"] = torch.cuda.get_device_name(0)
-    return info
-
-
-def _sync(device):
-    if str(device).startswith("cuda"):
-        torch.cuda.synchronize()
 
 
 def have_render() -> bool:
@@ -74,12 +60,12 @@ def time_iteration(asset, n_frames, res, device, repeats=3, batch=16, render=Tru
     batches = S.frame_batches(n_frames, batch)
     times = []
     for i in range(repeats + 1):
-        _sync(device)
+        sync(device)
         t0 = time.perf_counter()
         for p in params.parameters():
             p.grad = None
         S.evaluate(model, params, loss, rig.parents, 1.5, 0.1, batches, n_frames, True)
-        _sync(device)
+        sync(device)
         if i:
             times.append(time.perf_counter() - t0)
     return float(np.median(times)), mesh.n_faces, mesh.n_vertices, rig.n_joints
@@ -198,11 +184,7 @@ def main(argv=None):
         q["variant"] = name
         result["quality"].append(q)
         print(json.dumps({k: v for k, v in q.items() if k != "final"}), file=sys.stderr)
-    text = json.dumps(result, indent=2)
-    print(text)
-    if args.out:
-        Path(args.out).write_text(text)
-    return result
+    return emit(result, args.out)
 
 
 if __name__ == "__main__":

@@ -20,7 +20,7 @@ import numpy as np
 
 from . import metrics as M
 from ..config import Config, preset
-from ..records import Camera, Frames, Mesh, Motion
+from ..records import Camera, Mesh, Motion
 
 VARIANTS = ("rest", "full", "no_track", "no_mask", "no_rgb", "no_depth", "stage1", "stage1+2", "oracle_depth")
 LOCOMOTION_WORDS = ("walk", "run", "gallop", "trot", "fly", "attack", "jump", "dance", "wave", "swim", "punch")
@@ -29,7 +29,7 @@ IDLE_WORDS = ("idle", "tpose", "t-pose", "pose", "death", "sit", "survey")
 
 def ease_in_from_rest(motion: Motion, n_ease: int) -> Motion:
     """Blend the first ``n_ease`` frames from the rest pose into the clip (frame 0 = rest)."""
-    from scipy.spatial.transform import Rotation, Slerp
+    from scipy.spatial.transform import Rotation
 
     R, t = motion.rotations.copy(), motion.translations.copy()
     T, J = R.shape[:2]
@@ -338,14 +338,10 @@ def results_markdown(runs: list, machine: dict) -> str:
 
 
 def machine_info(device: str) -> dict:
-    import torch
+    from .report import machine
 
-    info = {"date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()), "platform": platform.platform(),
-            "cpu_count": os.cpu_count(), "torch": torch.__version__, "device": device,
-            "machine": f"{os.cpu_count()}-core {platform.machine()} CPU"}
-    if device.startswith("cuda"):
-        info["gpu"] = torch.cuda.get_device_name(0)
-        info["machine"] = info["gpu"]
+    info = machine(device, date=time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()))
+    info["machine"] = info.get("gpu") or f"{os.cpu_count()}-core {platform.machine()} CPU"
     return info
 
 
