@@ -5,7 +5,9 @@
 * Clusters: each tet belongs to the bone nearest its centroid.
 * Boundary: within each bone's cluster, the ``frac`` share of its tet vertices nearest the
   bone follow that joint's skinning transform ``global_posed[j] @ inv(rest[j])`` rigidly
-  (a vertex claimed by several bones goes to the nearest one).
+  (a vertex claimed by several bones goes to the nearest one); a driven vertex its bone does
+  not dominate (own skin weight below ``min_weight``, e.g. the root's segment inside a body
+  skinned to the spine) follows its skinned position instead (``follow_targets``).
 * Tet-vertex skin weights: hull vertices blend the k nearest surface vertices' weights,
   interior vertices get the harmonic interpolant over the tet edges (top 4 kept), giving the
   LBS target x_skin(t) of every tet vertex: the initial state (relaxed to equilibrium) and a
@@ -153,3 +155,13 @@ def rigid_follow(points: np.ndarray, joint: np.ndarray, mats: torch.Tensor) -> t
     p = torch.as_tensor(points, dtype=dt, device=dev)
     M = mats[:, torch.as_tensor(joint, device=dev)]  # (T, Nb, 4, 4)
     return (M[..., :3, :3] @ p[None, :, :, None])[..., 0] + M[..., :3, 3]
+
+
+def follow_targets(points: np.ndarray, joint: np.ndarray, skin_index: np.ndarray, skin_weight: np.ndarray,
+                   mats: torch.Tensor, skinned_traj: torch.Tensor, min_weight: float):
+    """((T, Nb, 3) boundary trajectory, (Nb,) bool rigid): rigid by ``joint`` where it holds ``min_weight``
+    of the skin weight, else the skinned trajectory ``skinned_traj`` (T, Nb, 3)."""
+    own = (np.asarray(skin_weight) * (np.asarray(skin_index) == np.asarray(joint)[:, None])).sum(1)
+    rigid = torch.as_tensor(own >= float(min_weight), device=mats.device)
+    traj = torch.where(rigid[None, :, None], rigid_follow(points, joint, mats), skinned_traj)
+    return traj, rigid

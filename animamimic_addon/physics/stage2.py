@@ -109,14 +109,11 @@ class Scene:
         self.x_skin = k * bnd.skinned(tv, self.skin_index, self.skin_weight, self.mats)  # (T, N, 3), sim units
         self.tet_joint = bnd.tet_clusters(tv, tt, rig)
         self.b_idx, self.b_joint = bnd.boundary_vertices(tv, tt, rig, self.tet_joint, cfg.boundary_frac)
-        self.b_traj = k * bnd.rigid_follow(tv[self.b_idx], self.b_joint, self.mats)  # (T, Nb, 3), sim units
-        # a core vertex its joint does not dominate (skin weight < boundary_min_weight, e.g. the
-        # root bone's segment inside a body skinned to the spine) follows its skinned position
-        si, sw = self.skin_index[self.b_idx], self.skin_weight[self.b_idx]
-        w_own = (sw * (si == self.b_joint[:, None])).sum(1)
-        rigid = torch.as_tensor(w_own >= float(getattr(cfg, "boundary_min_weight", 0.0)), device=dev)
+        b_traj, rigid = bnd.follow_targets(tv[self.b_idx], self.b_joint, self.skin_index[self.b_idx],
+                                           self.skin_weight[self.b_idx], self.mats, self.x_skin[:, self.b_idx] / k,
+                                           cfg.boundary_min_weight)
+        self.b_traj = k * b_traj  # (T, Nb, 3), sim units
         self.b_rigid_fraction = float(rigid.float().mean()) if len(self.b_idx) else 1.0
-        self.b_traj = torch.where(rigid[None, :, None], self.b_traj, self.x_skin[:, self.b_idx])
         self.system = System(tv * k, tt, self.b_idx, cfg.density, cfg.poisson, dev)
         self.dt = 1.0 / float(motion.fps)
         xs = self.x_skin
@@ -125,7 +122,7 @@ class Scene:
         self._emb_tets = torch.as_tensor(tt, device=dev)
         self._emb_index = torch.as_tensor(self.tet_index, device=dev)
         self._emb_bary = torch.as_tensor(self.bary, dtype=torch.float64, device=dev)
-        self.surface_mode = getattr(cfg, "surface", "delta")
+        self.surface_mode = cfg.surface
         self.y_skin = torch.as_tensor(kin.motion_vertices(rig, motion, mesh.vertices, device=str(dev)),
                                       device=dev, dtype=torch.float64)  # (T, V, 3) world units
 
