@@ -105,19 +105,14 @@ def working_frames(frames: Frames, cam: Camera, resolution: int) -> tuple[Frames
 def fit_proxy(mesh: Mesh, rig: Rig, max_faces: int) -> tuple[Mesh, Rig]:
     """A decimated copy of mesh + rig for perception and stage 1 (the Motion is rig-level, so it
     drives the full mesh unchanged); vertex colour and weights come from the closest full-mesh point."""
-    import igl
-
-    from .rig.skin import decimate, top_k, transfer
+    from .rig.skin import closest_barycentric, decimate, top_k, transfer
 
     Vd, Fd = decimate(mesh.vertices.astype(np.float64), mesh.faces, max_faces)
     Vs, Fs = mesh.vertices.astype(np.float64), mesh.faces
-    W = transfer(Vs, Fs, rig.dense_weights(mesh.n_vertices), Vd)
+    hit = closest_barycentric(Vs, Fs, Vd)
+    W = transfer(Vs, Fs, rig.dense_weights(mesh.n_vertices), Vd, hit)
     idx, w = top_k(W, rig.skin_index.shape[1])
-    _, I, C = igl.point_mesh_squared_distance(np.ascontiguousarray(Vd), Vs, Fs)
-    T = Fs[I]
-    bc = igl.barycentric_coordinates(C, Vs[T[:, 0]], Vs[T[:, 1]], Vs[T[:, 2]])
-    bc = np.clip(np.nan_to_num(bc, nan=1 / 3), 0, 1)
-    bc /= np.maximum(bc.sum(1, keepdims=True), 1e-12)
+    I, bc = hit
     col = np.full((len(Vd), 3), 0.8, np.float32)
     if mesh.color is not None:
         col = (bc[:, :, None] * mesh.color[I]).sum(1)

@@ -198,22 +198,31 @@ def decimate(V: np.ndarray, F: np.ndarray, max_faces: int) -> tuple[np.ndarray, 
     return np.asarray(Vd, np.float64), np.asarray(Fd, np.int64)
 
 
-def transfer(Vsrc: np.ndarray, Fsrc: np.ndarray, Wsrc: np.ndarray, P: np.ndarray) -> np.ndarray:
-    """Weights at points P by barycentric interpolation at their closest point on the source mesh."""
+def closest_barycentric(Vsrc: np.ndarray, Fsrc: np.ndarray, P: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(face index (N,), clipped barycentrics (N, 3) summing to 1) of each point's closest point on the mesh."""
     import igl
 
     Vs = np.ascontiguousarray(Vsrc, np.float64)
     Fs = np.ascontiguousarray(Fsrc, np.int64)
-    if len(Fs) == 0:
-        from scipy.spatial import cKDTree
-
-        return Wsrc[cKDTree(Vs).query(P)[1]]
     _, I, C = igl.point_mesh_squared_distance(np.ascontiguousarray(P, np.float64), Vs, Fs)
     T = Fs[I]
     bc = igl.barycentric_coordinates(C, Vs[T[:, 0]], Vs[T[:, 1]], Vs[T[:, 2]])
     bc = np.clip(np.nan_to_num(bc, nan=1 / 3), 0, 1)
-    bc = bc / np.maximum(bc.sum(1, keepdims=True), 1e-12)
-    W = (bc[:, :, None] * Wsrc[T]).sum(1)
+    return I, bc / np.maximum(bc.sum(1, keepdims=True), 1e-12)
+
+
+def transfer(Vsrc: np.ndarray, Fsrc: np.ndarray, Wsrc: np.ndarray, P: np.ndarray, hit=None) -> np.ndarray:
+    """Weights at points P by barycentric interpolation at their closest point on the source mesh.
+
+    ``hit``: a precomputed ``closest_barycentric(Vsrc, Fsrc, P)``.
+    """
+    Fs = np.asarray(Fsrc, np.int64)
+    if len(Fs) == 0:
+        from scipy.spatial import cKDTree
+
+        return Wsrc[cKDTree(np.asarray(Vsrc, np.float64)).query(P)[1]]
+    I, bc = hit if hit is not None else closest_barycentric(Vsrc, Fs, P)
+    W = (bc[:, :, None] * Wsrc[Fs[I]]).sum(1)
     return W / np.maximum(W.sum(1, keepdims=True), 1e-12)
 
 
