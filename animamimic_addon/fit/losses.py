@@ -131,10 +131,15 @@ def smooth_loss(vertices, order: int = 1, scale: float = 1.0, reduction="mean"):
     return _reduce(per, reduction)
 
 
+def mean_camera_depth(vertices, world_to_cam):
+    """(...) mean camera-space z of points (..., V, 3) under a (4, 4) world-to-camera matrix."""
+    z = (vertices @ world_to_cam[:3, :3].T.to(vertices.dtype) + world_to_cam[:3, 3].to(vertices.dtype))[..., 2]
+    return z.mean(-1)
+
+
 def depth_anchor_loss(vertices, world_to_cam, rest_z, scale: float, reduction="mean"):
     """Per frame |mean camera z of (T, V, 3) points - rest_z| / scale (monocular scale prior)."""
-    z = (vertices @ world_to_cam[:3, :3].T.to(vertices.dtype) + world_to_cam[:3, 3].to(vertices.dtype))[..., 2]
-    dz = (z.mean(-1) - rest_z) / float(scale)
+    dz = (mean_camera_depth(vertices, world_to_cam) - rest_z) / float(scale)
     return _reduce(torch.sqrt(dz ** 2 + 1e-12) - 1e-6, reduction)
 
 

@@ -50,7 +50,7 @@ import torch
 
 from ..errors import InputError
 from ..records import Mesh, Motion, Reference, Rig
-from .losses import VertexLoss, depth_anchor_loss, reg_from_rotations
+from .losses import VertexLoss, depth_anchor_loss, mean_camera_depth, reg_from_rotations
 from .params import JointParams, RigModel, init_params, motion_from_params, params_from_motion
 
 
@@ -155,8 +155,7 @@ def fit_motion(mesh: Mesh, rig: Rig, reference: Reference, cfg=None, ctx=None, i
     anchor = None
     if s1.depth_anchor > 0:
         w2c = torch.as_tensor(reference.camera.world_to_cam, device=device, dtype=torch.float32)
-        rest_v = torch.as_tensor(mesh.vertices, device=device)
-        rest_z = (rest_v @ w2c[:3, :3].T + w2c[:3, 3])[:, 2].mean()
+        rest_z = mean_camera_depth(torch.as_tensor(mesh.vertices, device=device), w2c)
         anchor = (float(s1.depth_anchor), w2c, rest_z, diag)
     # phase 1 (cheap, no rendering): tracks + smoothness + reg, only when the main loss renders
     n_pre = max(0, int(s1.pre_iterations)) if (loss_fn.use_track and loss_fn.needs_render) else 0
