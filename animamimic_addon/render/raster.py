@@ -15,7 +15,7 @@ Method (soft silhouette edges + hard visibility):
   with d the screen distance from the pixel centre to the nearest *silhouette edge* instead
   of to every triangle, so the interior is exactly 1 and interior edges leave no seams.
   Silhouette edges are contour edges (neighbour face missing, not drawn, or facing the other
-  way), enumerated in their bbox grown by ``r = sqrt(sigma ln(1/eps))`` px.  Background
+  way; neighbours found on vertices welded by position, so split seams are not contours), enumerated in their bbox grown by ``r = sqrt(sigma ln(1/eps))`` px.  Background
   pixels get ``alpha = sigmoid(-d^2/sigma)``; covered pixels ``1 - w (1 - sigmoid(d^2/sigma))``
   where w is the background fraction of the hard mask (bilinear) at two probe points
   ``r + 0.75`` and ``r + 1.75`` px beyond the edge: 1 on a true silhouette, 0 for a contour
@@ -118,6 +118,30 @@ def _pinhole(c: torch.Tensor, K: torch.Tensor):
 
 
 _ADJ_CACHE: dict = {}
+_WELD_CACHE: dict = {}
+
+
+def welded_faces(faces: torch.Tensor, verts: torch.Tensor, tol: float = 1e-6) -> torch.Tensor:
+    """(F,3) faces re-indexed so vertices at the same position (``tol`` x extent) share one index.
+
+    Split vertices (UV seams, flat shading: glTF duplicates them) would otherwise make every
+    edge between them a contour.  Cached per faces tensor and vertex count, from the first
+    positions seen (the weld does not change with the pose).
+    """
+    key = (faces.data_ptr(), tuple(faces.shape), faces._version, str(faces.device), int(verts.shape[-2]))
+    hit = _WELD_CACHE.get(key)
+    if hit is not None:
+        return hit
+    with torch.no_grad():
+        v = verts.detach().reshape(-1, verts.shape[-2], 3)[0].double()
+        ext = float((v.amax(0) - v.amin(0)).max().clamp_min(1e-12)) if v.numel() else 1.0
+        q = torch.round((v - v.amin(0)) / (ext * tol)).long() if v.numel() else v.long()
+        _, inv = torch.unique(q, dim=0, return_inverse=True)
+        out = inv[faces] if faces.numel() else faces
+    if len(_WELD_CACHE) > 16:
+        _WELD_CACHE.clear()
+    _WELD_CACHE[key] = out
+    return out
 
 
 def face_adjacency(faces: torch.Tensor):
@@ -270,7 +294,7 @@ class _Setup:
             self.P = P
             # contour edges: neighbour missing, not drawn or facing the other way
             if soft and F > 0 and self.r > 0:
-                adj, flip = face_adjacency(faces)
+                adj, flip = face_adjacency(welded_faces(faces, verts))
                 nb = adj.clamp_min(0)
                 nb_drawn = drawn[:, nb] & (adj >= 0)
                 same = (front[:, nb] ^ flip) == front[..., None]

@@ -406,6 +406,20 @@ def test_face_adjacency():
     assert adj[0, 1] == 1 and flip[0, 1] and flip[1, 0]
 
 
+def test_split_vertices_render_like_welded():
+    """glTF duplicates vertices along seams / flat-shaded faces: those edges are not silhouette edges."""
+    v, f = _blob(3)
+    vs = v[f.reshape(-1)]  # every face with its own three vertices
+    fs = torch.arange(vs.shape[0]).reshape(-1, 3)
+    cam = frame_object(v.numpy(), 96, 80)
+    a = render(v[None], f, cam, outputs=("alpha", "rgb"))
+    b = render(vs[None], fs, cam, outputs=("alpha", "rgb"))
+    assert torch.allclose(a["alpha"], b["alpha"], atol=1e-9)
+    assert torch.allclose(a["rgb"], b["rgb"], atol=1e-9)
+    mask = a["alpha"][0] > 0.5
+    assert abs(float(b["alpha"].sum()) / float(mask.sum()) - 1.0) < 0.02  # soft area = hard area
+
+
 def test_surface_points_match_bary():
     from animamimic_addon.render import surface_points
     v, f = _blob(2)
