@@ -22,7 +22,31 @@ from . import metrics as M
 from ..config import Config, preset
 from ..records import Camera, Mesh, Motion
 
-VARIANTS = ("rest", "full", "no_track", "no_mask", "no_rgb", "no_depth", "stage1", "stage1+2", "oracle_depth")
+VARIANTS = ("rest", "full", "no_track", "no_mask", "no_rgb", "no_depth", "stage1", "stage1+2", "oracle_depth",
+            "oracle_3d")
+
+
+class TrueVertexLoss:
+    """Stage-1 loss replaced by the mean 3D distance to the true vertices (% of the diagonal).
+
+    Variant ``oracle_3d``: the best this rig and parameterisation can do with perfect 3D
+    information, i.e. the floor under any image-based fit.
+    """
+
+    warnings: list = []
+    use_track = False
+    needs_render = False
+
+    def __init__(self, true_vertices: np.ndarray, diag: float, device: str = "cpu"):
+        import torch
+
+        self.truth = torch.as_tensor(true_vertices, dtype=torch.float32, device=device)
+        self.scale = 100.0 / max(float(diag), 1e-9)
+
+    def __call__(self, verts, frame_index, context: int = 0, n_total: int = 1, render_terms: bool = True):
+        d = (verts[context:] - self.truth[frame_index[context:].to(self.truth.device)]).norm(dim=-1).mean(-1)
+        loss = d.sum() * self.scale / n_total
+        return loss, {"vertex_3d": loss.detach()}
 LOCOMOTION_WORDS = ("walk", "run", "gallop", "trot", "fly", "attack", "jump", "dance", "wave", "swim", "punch")
 IDLE_WORDS = ("idle", "tpose", "t-pose", "pose", "death", "sit", "survey")
 
@@ -135,8 +159,11 @@ def variant_config(base: Config, variant: str) -> Config:
         w.rgb = 0.0
     elif variant == "no_depth":
         w.depth = 0.0
-    if variant in ("stage1", "no_track", "no_mask", "no_rgb", "no_depth", "oracle_depth"):
+    if variant in ("stage1", "no_track", "no_mask", "no_rgb", "no_depth", "oracle_depth", "oracle_3d"):
         cfg.stage2.enabled = False
+    if variant == "oracle_3d":  # no image terms: no anchor, no clip penalty, a faster lr, more (cheap) steps
+        cfg.stage1.depth_anchor, cfg.stage1.weights.reg = 0.0, 0.0
+        cfg.stage1.lr, cfg.stage1.iterations = 3e-2, 400
     return cfg
 
 
@@ -275,10 +302,11 @@ def run_asset(path: Path, out_dir: Path, cfg: Config, args) -> list:
                 if variant == "oracle_depth":  # what a perfect depth plug-in would give: the true depth maps
                     ref_v = dataclasses.replace(reference, depth=render_depth(true_T, mesh, cam, device))
                 key = (vcfg.stage1.weights.rgb, vcfg.stage1.weights.mask, vcfg.stage1.weights.track,
-                       vcfg.stage1.weights.depth, ref_v.depth is not None)
+                       vcfg.stage1.weights.depth, ref_v.depth is not None, variant == "oracle_3d")
                 if key not in stage1_cache:
                     t0 = time.perf_counter()
-                    m, rep = stage1_mod.fit_motion(mesh, rig, ref_v, vcfg)
+                    oracle = TrueVertexLoss(true_T, mesh.diagonal(), device) if variant == "oracle_3d" else None
+                    m, rep = stage1_mod.fit_motion(mesh, rig, ref_v, vcfg, loss_fn=oracle)
                     stage1_cache[key] = (m, rep, time.perf_counter() - t0)
                 m, rep, secs["stage1"] = stage1_cache[key]
                 pred = kinematics.motion_vertices(rig, m, mesh.vertices)

@@ -47,7 +47,7 @@ def test_bench_command_on_rigged_simple(assets_dir, tmp_path):
                    "[perceive]\nn_tracks = 80\n")
     out = tmp_path / "out"
     rc = harness.main(["--assets", str(assets), "--out", str(out), "--frames", "8", "--res", "64",
-                       "--config", str(cfg), "--variants", "rest", "full", "oracle_depth"])
+                       "--config", str(cfg), "--variants", "rest", "full", "oracle_depth", "oracle_3d"])
     assert rc == 0
     res = json.loads((out / "results.json").read_text())
     assert res["version"] == 1
@@ -69,3 +69,7 @@ def test_bench_command_on_rigged_simple(assets_dir, tmp_path):
     oracle = by[("khronos_RiggedSimple", "oracle_depth")]
     assert oracle["status"] == "ok", oracle["error"]
     assert oracle["metrics"]["vertex_err_pct_diag"] != ok["metrics"]["vertex_err_pct_diag"]  # the depth term ran
+    # fitted to the true 3D vertices, the engine rig gets far closer than any image fit here
+    o3 = by[("khronos_RiggedSimple", "oracle_3d")]
+    assert o3["status"] == "ok", o3["error"]
+    assert o3["metrics"]["vertex_err_pct_diag"] < 0.5 * ok["metrics"]["vertex_err_pct_diag"]
