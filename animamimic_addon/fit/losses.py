@@ -28,6 +28,17 @@ exactly the same object as stage 1 (FK + LBS).  Conventions:
   It costs a little where the clip's own mean depth changes (Fox walking toward the
   camera, perfect data: 2.9 % instead of 2.2 %).  Frame 0 is the rest pose in this
   pipeline; set it to 0 for clips that really move toward or away from the camera.
+* Mask calibration (``Stage1Config.mask_calibration``, :func:`calibrate_masks`): frame 0 is
+  the canonical view, i.e. the rest mesh in the reference camera, so a keyer's or
+  segmenter's edge bias can be measured there.  The inward edge shift that gives frame 0's
+  mask the rest render's area (both as binary masks re-drawn in the renderer's edge profile)
+  is applied to every frame; below 0.25 px the masks are left as they are, and when frame 0
+  does not overlap the rest render (IoU < 0.8) calibration is skipped with a warning.
+  Keyed masks on the benchmark are 2-10 % too large in area; uncorrected, that bias pulls the
+  mesh toward the camera whenever the depth anchor is weak or off.
+* ``depth_anchor_mode = "rigid"`` anchors the depth of the rest centroid moved by the root
+  joint alone, so bending a limb toward the camera costs nothing; ``"mean"`` anchors the
+  posed vertices' mean depth.
 * ``reg_loss`` works on the per-joint rotation angle theta = |log R| in [0, pi]:
   ``|| theta - clip(theta, -theta_hat, theta_hat) ||_2`` over the non-root joints of a
   frame, averaged over frames.  It is exactly zero while every joint stays within theta_hat.
@@ -218,6 +229,59 @@ def _resize_stack(a: np.ndarray, w: int, h: int) -> np.ndarray:
     return np.stack([cv2.resize(np.asarray(x, np.float32), (w, h), interpolation=cv2.INTER_AREA) for x in a])
 
 
+def edge_distance(binary: np.ndarray) -> np.ndarray:
+    """(H, W) signed distance in pixels from each pixel centre to a binary mask's edge (inside > 0)."""
+    import cv2
+
+    b = (np.asarray(binary) > 0.5).astype(np.uint8)
+    inside = cv2.distanceTransform(b, cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
+    outside = cv2.distanceTransform(1 - b, cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
+    return np.where(b > 0, inside - 0.5, 0.5 - outside).astype(np.float32)
+
+
+def shifted_mask(dist: np.ndarray, shift: float, sigma: float) -> np.ndarray:
+    """Soft mask with the renderer's edge profile ``sigmoid(+-d^2/sigma)``, edge moved ``shift`` px inward."""
+    d = dist - float(shift)
+    return (0.5 + 0.5 * np.tanh(0.5 * np.sign(d) * d * d / max(float(sigma), 1e-6))).astype(np.float32)
+
+
+def mask_edge_shift(dist0: np.ndarray, target_area: float, sigma: float, limit: float = 2.0) -> float:
+    """Inward edge shift (px, within +-``limit``) giving a frame's mask the ``target_area`` (bisection)."""
+    lo, hi = -float(limit), float(limit)
+    for _ in range(40):
+        mid = 0.5 * (lo + hi)
+        if shifted_mask(dist0, mid, sigma).sum() > target_area:
+            lo = mid
+        else:
+            hi = mid
+    return 0.5 * (lo + hi)
+
+
+def calibrate_masks(masks: np.ndarray, rest_alpha: np.ndarray, sigma: float, min_iou: float = 0.8,
+                    limit: float = 2.0, min_shift: float = 0.25):
+    """Masks (T,H,W) with their edges moved so frame 0 has the area of ``rest_alpha`` (the rendered rest mesh).
+
+    Both are compared as binary masks re-drawn in the renderer's edge profile, so thin parts
+    (whose soft area exceeds their binary area) do not bias the shift.
+
+    Frame 0 is the canonical view (rest pose, reference camera): the keyer's or segmenter's
+    edge bias measured there is removed from every frame (re-drawn from their binary edges in
+    the renderer's profile).  Returns (masks, shift px); the masks are returned unchanged when
+    the shift is below ``min_shift`` px, and with shift None when frame 0 and the rest render
+    overlap less than ``min_iou`` (frame 0 is not the rest pose).
+    """
+    m0, r0 = np.asarray(masks[0]) > 0.5, np.asarray(rest_alpha) > 0.5
+    union = float((m0 | r0).sum())
+    if union == 0 or float((m0 & r0).sum()) / union < min_iou:
+        return masks, None
+    target = float(shifted_mask(edge_distance(r0), 0.0, sigma).sum())  # the rest render in the same profile
+    shift = mask_edge_shift(edge_distance(m0), target, sigma, limit)
+    if abs(shift) < min_shift:  # unbiased already: keep the masks' own (sub-pixel) edges
+        return masks, shift
+    out = np.stack([shifted_mask(edge_distance(m), shift, sigma) for m in np.asarray(masks)])
+    return out, shift
+
+
 def occluded_points(vertices, faces, points, cam, tol: float, render_cfg=None) -> torch.Tensor:
     """(T, N) bool: surface ``points`` (T, N, 3) of the mesh ``vertices`` (T, V, 3) hidden by it in ``cam``.
 
@@ -326,7 +390,11 @@ class VertexLoss:
             if not np.isfinite(masks).all():
                 raise InputError("reference masks", "contain NaN or infinite values")
             rw, rh = self.render_cam.width, self.render_cam.height
-            self.masks = tt(np.clip(_resize_stack(masks, rw, rh), 0, 1))
+            masks = np.clip(_resize_stack(masks, rw, rh), 0, 1)
+            self.mask_shift = None
+            if self.use_mask and s1.mask_calibration:
+                masks, self.mask_shift = self._calibrated(mesh, masks)
+            self.masks = tt(masks)
             if self.use_rgb:
                 imgs = np.asarray(reference.frames.images, np.float32)
                 if imgs.shape[0] != T:
@@ -340,6 +408,19 @@ class VertexLoss:
             self.color = tt(mesh.color) if mesh.color is not None else None
             self.uv = tt(mesh.uv) if mesh.uv is not None and mesh.texture is not None else None
             self.texture = tt(mesh.texture) if self.uv is not None else None
+
+    def _calibrated(self, mesh, masks: np.ndarray):
+        """Masks with frame 0's edge bias against the rendered rest mesh removed (see :func:`calibrate_masks`)."""
+        from ..render import render
+
+        with torch.no_grad():
+            v = torch.as_tensor(mesh.vertices, device=self.device, dtype=self.dtype)[None]
+            rest = render(v, self.faces, self.render_cam, outputs=["alpha"], cfg=self.cfg.render)["alpha"][0]
+        out, shift = calibrate_masks(masks, rest.cpu().numpy(), self.cfg.render.sigma)
+        if shift is None:
+            self.warnings.append("frame 0 does not match the rest mesh in the reference camera: "
+                                 "masks used uncalibrated")
+        return out, shift
 
     # ---------------------------------------------------------------------------------------
     @property

@@ -51,7 +51,7 @@ import torch
 from ..errors import InputError
 from ..records import Mesh, Motion, Reference, Rig
 from .losses import VertexLoss, depth_anchor_loss, mean_camera_depth, reg_from_rotations
-from .params import JointParams, RigModel, init_params, motion_from_params, params_from_motion
+from .params import JointParams, RigModel, blend_vertices, init_params, motion_from_params, params_from_motion
 
 
 def lr_factor(it: int, total: int, warmup: int, decay: float) -> float:
@@ -91,7 +91,9 @@ def evaluate(model: RigModel, params: JointParams, loss_fn: VertexLoss, parents,
              anchor: tuple | None = None):
     """Total loss and unweighted terms over all batches; accumulates gradients when ``backward``.
 
-    ``anchor`` = (weight, world_to_cam (4,4) tensor, rest mean depth, scale): the mesh-depth prior.
+    ``anchor`` = (weight, world_to_cam (4,4) tensor, rest mean depth, scale, root joint or None,
+    rest centroid (3,)): the mesh-depth prior, on the posed vertices' mean depth (root None) or on
+    the depth of the rest centroid moved by the root joint alone (``depth_anchor_mode = "rigid"``).
     """
     total, terms = 0.0, {}
     for s, e, c in batches:
@@ -100,14 +102,17 @@ def evaluate(model: RigModel, params: JointParams, loss_fn: VertexLoss, parents,
         sl = slice(s - c, e)
         with torch.set_grad_enabled(backward):
             R, t = params.rotations(sl), params.translations(sl)
-            verts = model.vertices(R, t)
+            M = model.globals(R, t) @ model.rest_inv  # (T', J, 4, 4) skinning matrices
+            verts = blend_vertices(model.verts, model.weights, M)
             loss, bt = loss_fn(verts, torch.arange(s - c, e), context=c, n_total=n_frames, render_terms=render_terms)
             if w_reg > 0:
                 reg = reg_from_rotations(R[c:], theta_hat, parents, reduction="sum") / n_frames
                 bt["reg"] = reg.detach()
                 loss = loss + w_reg * reg
             if anchor is not None and anchor[0] > 0:
-                an = depth_anchor_loss(verts[c:], anchor[1], anchor[2], anchor[3], reduction="sum") / n_frames
+                pts = verts[c:] if anchor[4] is None else \
+                    (M[c:, anchor[4], :3, :3] @ anchor[5] + M[c:, anchor[4], :3, 3])[:, None]  # rest centroid, root-moved
+                an = depth_anchor_loss(pts, anchor[1], anchor[2], anchor[3], reduction="sum") / n_frames
                 bt["anchor"] = an.detach()
                 loss = loss + anchor[0] * an
         if backward:
@@ -155,8 +160,12 @@ def fit_motion(mesh: Mesh, rig: Rig, reference: Reference, cfg=None, ctx=None, i
     anchor = None
     if s1.depth_anchor > 0:
         w2c = torch.as_tensor(reference.camera.world_to_cam, device=device, dtype=torch.float32)
-        rest_z = mean_camera_depth(torch.as_tensor(mesh.vertices, device=device), w2c)
-        anchor = (float(s1.depth_anchor), w2c, rest_z, diag)
+        rest_v = torch.as_tensor(mesh.vertices, device=device, dtype=torch.float32)
+        rest_z = mean_camera_depth(rest_v, w2c)
+        if s1.depth_anchor_mode not in ("mean", "rigid"):
+            raise InputError("stage1.depth_anchor_mode", f"unknown mode {s1.depth_anchor_mode!r}; use mean or rigid")
+        root_j = int(np.nonzero(rig.parents < 0)[0][0]) if s1.depth_anchor_mode == "rigid" else None
+        anchor = (float(s1.depth_anchor), w2c, rest_z, diag, root_j, rest_v.mean(0))
     # phase 1 (cheap, no rendering): tracks + smoothness + reg, only when the main loss renders
     n_pre = max(0, int(s1.pre_iterations)) if (loss_fn.use_track and loss_fn.needs_render) else 0
     n_all = n_pre + n_main

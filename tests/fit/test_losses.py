@@ -150,3 +150,43 @@ def test_depth_anchor():
     fwd = w2c[2, :3]
     assert math.isclose(float(L.depth_anchor_loss(rest + 0.2 * fwd, w2c, rz, 2.0)), 0.1, rel_tol=1e-3)
     assert L.depth_anchor_loss(rest + 0.2 * w2c[0, :3], w2c, rz, 2.0) < 1e-5
+
+
+def test_mask_edge_shift_and_calibration():
+    import cv2
+
+    # a disc of radius 12 px: its edge distance is the radius minus the distance to the centre
+    yy, xx = np.mgrid[0:48, 0:48] + 0.5
+    r = np.hypot(xx - 24, yy - 24)
+    disc = (r < 12).astype(np.float32)
+    d = L.edge_distance(disc)
+    assert abs(float(d[24, 29]) - (12 - float(r[24, 29]))) < 0.6 and float(d[24, 24 + 20]) < -7
+    soft = L.shifted_mask(d, 0.0, 0.5)
+    assert abs(float(soft.sum()) - float(disc.sum())) < 0.02 * float(disc.sum())
+    # masks one pixel too wide (a keyer's bias) are calibrated back to the rest render's area
+    rest = disc
+    wide = cv2.dilate(disc, np.ones((3, 3), np.uint8))
+    moved = np.roll(wide, 6, axis=1)  # a later frame: same bias, shifted object
+    out, shift = L.calibrate_masks(np.stack([wide, moved]), rest, 0.5)
+    assert 0.6 < shift < 1.4
+    for m in out:
+        assert abs(float(m.sum()) - float(rest.sum())) < 0.03 * float(rest.sum())
+    # frame 0 far from the rest render (not the rest pose): left alone
+    same, none = L.calibrate_masks(np.stack([np.roll(wide, 20, axis=1)]), rest, 0.5)
+    assert none is None and same[0] is not None and float(same[0].sum()) == float(wide.sum())
+
+
+def test_vertex_loss_calibrates_masks_against_rest_render():
+    cfg = Config()
+    cfg.render.resolution = 96
+    mesh, rig, motion, verts, ref = syn.cylinder_scene(3, 3, 96, n_tracks=10, render=True)
+    import cv2
+    ref.masks[:] = np.stack([cv2.dilate((m > 0.5).astype(np.float32), np.ones((3, 3), np.uint8)) for m in ref.masks])
+    on = L.VertexLoss(mesh, ref, None, cfg, device="cpu")
+    cfg.stage1.mask_calibration = False
+    off = L.VertexLoss(mesh, ref, None, cfg, device="cpu")
+    assert on.mask_shift is not None and on.mask_shift > 0.5 and off.mask_shift is None
+    truth = torch.as_tensor(verts)
+    _, t_on = on(truth, torch.arange(3))
+    _, t_off = off(truth, torch.arange(3))
+    assert t_on["mask"] < 0.5 * t_off["mask"]  # the truth fits the calibrated masks much better

@@ -238,3 +238,23 @@ def test_depth_anchor_on_root(scene):
     _, r0 = S.fit_motion(mesh, rig, ref, cfg, init=type(motion).rest_pose(10, 4))
     _, r1 = S.fit_motion(mesh, rig, ref, cfg, init=moved)
     assert r0["final"]["anchor"] < 1e-5 and abs(r1["final"]["anchor"] - 0.2 / mesh.diagonal()) < 1e-3
+
+
+def test_rigid_depth_anchor_ignores_articulation(scene):
+    mesh, rig, motion, verts, ref = scene
+    cfg = _cfg(0, track=0.0, smooth1=0.0, smooth2=0.0)
+    cfg.stage1.depth_anchor = 1.0
+    fwd = ref.camera.world_to_cam[2, :3].astype(np.float32)
+    bent = type(motion).rest_pose(10, 4)
+    bent.rotations[:, 2] = kin.axis_angle_to_matrix(torch.tensor([0.9, 0.0, 0.0])).numpy()  # a child joint bends
+    moved = type(motion).rest_pose(10, 4)
+    moved.translations[:, 0] = 0.2 * fwd  # the whole mesh moves along the viewing ray
+    out = {}
+    for mode in ("mean", "rigid"):
+        cfg.stage1.depth_anchor_mode = mode
+        out[mode] = [S.fit_motion(mesh, rig, ref, cfg, init=m)[1]["final"]["anchor"] for m in (bent, moved)]
+    assert out["mean"][0] > 1e-3 and out["rigid"][0] < 1e-5  # only the mean anchor penalises the bend
+    assert abs(out["rigid"][1] - 0.2 / mesh.diagonal()) < 1e-3 and abs(out["mean"][1] - out["rigid"][1]) < 1e-4
+    cfg.stage1.depth_anchor_mode = "nearest"
+    with pytest.raises(InputError):
+        S.fit_motion(mesh, rig, ref, cfg)
