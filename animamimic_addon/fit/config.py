@@ -24,7 +24,7 @@ class Stage1Config:
     weights: LossWeights = field(default_factory=LossWeights)
     pre_iterations: int = 100  # cheap tracks-only iterations before the rendered ones (skipped without tracks)
     track_robust: float = 0.0  # Cauchy scale of the track loss, fraction of the image size (0 = plain distance)
-    mask_calibration: bool = True  # move mask edges so frame 0 matches the rendered rest mesh's area (fit/losses.py)
+    mask_calibration: bool = False  # move mask edges so frame 0 matches the rendered rest mesh (fit/losses.py); no gain with the anchor on (RESULTS.md)
     depth_anchor_mode: str = "mean"  # mean: posed vertices' mean depth; rigid: rest centroid moved by the root only
     depth_anchor: float = 1.0  # weight of |mean camera depth - rest| / bbox diagonal (0 = off; see fit/losses.py)
     track_occlusion_every: int = 10  # re-derive track visibility from the fitted mesh's z-buffer every N iterations (0 = off)

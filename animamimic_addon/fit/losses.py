@@ -28,7 +28,8 @@ exactly the same object as stage 1 (FK + LBS).  Conventions:
   It costs a little where the clip's own mean depth changes (Fox walking toward the
   camera, perfect data: 2.9 % instead of 2.2 %).  Frame 0 is the rest pose in this
   pipeline; set it to 0 for clips that really move toward or away from the camera.
-* Mask calibration (``Stage1Config.mask_calibration``, :func:`calibrate_masks`): frame 0 is
+* Mask calibration (``Stage1Config.mask_calibration``, off by default: no gain measured with
+  the depth anchor on, benchmarks/RESULTS.md; :func:`calibrate_masks`): frame 0 is
   the canonical view, i.e. the rest mesh in the reference camera, so a keyer's or
   segmenter's edge bias can be measured there.  The inward edge shift that gives frame 0's
   mask the rest render's area (both as binary masks re-drawn in the renderer's edge profile)

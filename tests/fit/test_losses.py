@@ -182,6 +182,7 @@ def test_vertex_loss_calibrates_masks_against_rest_render():
     mesh, rig, motion, verts, ref = syn.cylinder_scene(3, 3, 96, n_tracks=10, render=True)
     import cv2
     ref.masks[:] = np.stack([cv2.dilate((m > 0.5).astype(np.float32), np.ones((3, 3), np.uint8)) for m in ref.masks])
+    cfg.stage1.mask_calibration = True
     on = L.VertexLoss(mesh, ref, None, cfg, device="cpu")
     cfg.stage1.mask_calibration = False
     off = L.VertexLoss(mesh, ref, None, cfg, device="cpu")
