@@ -26,6 +26,7 @@ class Stage1Config:
     track_robust: float = 0.0  # Cauchy scale of the track loss, fraction of the image size (0 = plain distance)
     mask_calibration: bool = False  # move mask edges so frame 0 matches the rendered rest mesh (fit/losses.py); no gain with the anchor on (RESULTS.md)
     depth_anchor_mode: str = "mean"  # mean: posed vertices' mean depth; rigid: rest centroid moved by the root only
+    depth_anchor_free: float = 0.0  # no anchor penalty within this fraction of the diagonal of the rest depth
     depth_anchor: float = 1.0  # weight of |mean camera depth - rest| / bbox diagonal (0 = off; see fit/losses.py)
     track_occlusion_every: int = 10  # re-derive track visibility from the fitted mesh's z-buffer every N iterations (0 = off)
     track_occlusion_tol: float = 0.01  # a track point is hidden when a surface is this much nearer (x bbox diagonal)

@@ -149,10 +149,11 @@ def mean_camera_depth(vertices, world_to_cam):
     return z.mean(-1)
 
 
-def depth_anchor_loss(vertices, world_to_cam, rest_z, scale: float, reduction="mean"):
-    """Per frame |mean camera z of (T, V, 3) points - rest_z| / scale (monocular scale prior)."""
+def depth_anchor_loss(vertices, world_to_cam, rest_z, scale: float, reduction="mean", free: float = 0.0):
+    """Per frame max(|mean camera z of (T, V, 3) points - rest_z| / scale - free, 0) (monocular scale prior)."""
     dz = (mean_camera_depth(vertices, world_to_cam) - rest_z) / float(scale)
-    return _reduce(torch.sqrt(dz ** 2 + 1e-12) - 1e-6, reduction)
+    d = torch.sqrt(dz ** 2 + 1e-12) - 1e-6
+    return _reduce(torch.relu(d - float(free)) if free > 0 else d, reduction)
 
 
 def rotation_angle(R: torch.Tensor) -> torch.Tensor:

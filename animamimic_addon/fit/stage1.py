@@ -44,6 +44,7 @@ from __future__ import annotations
 
 import math
 import time
+from dataclasses import dataclass
 
 import numpy as np
 import torch
@@ -86,15 +87,30 @@ def _check_inputs(mesh: Mesh, rig: Rig, reference: Reference):
     return T
 
 
+@dataclass
+class DepthAnchor:
+    """The mesh-depth prior: on the posed vertices' mean depth (root None) or on the depth of the
+    rest centroid moved by the root joint alone (``depth_anchor_mode = "rigid"``)."""
+
+    weight: float
+    world_to_cam: torch.Tensor  # (4, 4)
+    rest_z: torch.Tensor  # the rest mesh's mean camera depth
+    scale: float  # bbox diagonal
+    root: int | None
+    centroid: torch.Tensor  # (3,) rest centroid
+    free: float = 0.0  # no penalty within this fraction of the diagonal
+
+    def __call__(self, verts: torch.Tensor, mats: torch.Tensor) -> torch.Tensor:
+        """Summed anchor over frames of posed vertices (T', V, 3) and skinning matrices (T', J, 4, 4)."""
+        pts = verts if self.root is None else \
+            (mats[:, self.root, :3, :3] @ self.centroid + mats[:, self.root, :3, 3])[:, None]
+        return depth_anchor_loss(pts, self.world_to_cam, self.rest_z, self.scale, "sum", self.free)
+
+
 def evaluate(model: RigModel, params: JointParams, loss_fn: VertexLoss, parents, theta_hat: float,
              w_reg: float, batches, n_frames: int, backward: bool, ctx=None, render_terms: bool = True,
-             anchor: tuple | None = None):
-    """Total loss and unweighted terms over all batches; accumulates gradients when ``backward``.
-
-    ``anchor`` = (weight, world_to_cam (4,4) tensor, rest mean depth, scale, root joint or None,
-    rest centroid (3,)): the mesh-depth prior, on the posed vertices' mean depth (root None) or on
-    the depth of the rest centroid moved by the root joint alone (``depth_anchor_mode = "rigid"``).
-    """
+             anchor: DepthAnchor | None = None):
+    """Total loss and unweighted terms over all batches; accumulates gradients when ``backward``."""
     total, terms = 0.0, {}
     for s, e, c in batches:
         if ctx is not None and hasattr(ctx, "check_cancel"):
@@ -109,12 +125,10 @@ def evaluate(model: RigModel, params: JointParams, loss_fn: VertexLoss, parents,
                 reg = reg_from_rotations(R[c:], theta_hat, parents, reduction="sum") / n_frames
                 bt["reg"] = reg.detach()
                 loss = loss + w_reg * reg
-            if anchor is not None and anchor[0] > 0:
-                pts = verts[c:] if anchor[4] is None else \
-                    (M[c:, anchor[4], :3, :3] @ anchor[5] + M[c:, anchor[4], :3, 3])[:, None]  # rest centroid, root-moved
-                an = depth_anchor_loss(pts, anchor[1], anchor[2], anchor[3], reduction="sum") / n_frames
+            if anchor is not None and anchor.weight > 0:
+                an = anchor(verts[c:], M[c:]) / n_frames
                 bt["anchor"] = an.detach()
-                loss = loss + anchor[0] * an
+                loss = loss + anchor.weight * an
         if backward:
             loss.backward()
         total += float(loss.detach())
@@ -165,7 +179,8 @@ def fit_motion(mesh: Mesh, rig: Rig, reference: Reference, cfg=None, ctx=None, i
         if s1.depth_anchor_mode not in ("mean", "rigid"):
             raise InputError("stage1.depth_anchor_mode", f"unknown mode {s1.depth_anchor_mode!r}; use mean or rigid")
         root_j = int(np.nonzero(rig.parents < 0)[0][0]) if s1.depth_anchor_mode == "rigid" else None
-        anchor = (float(s1.depth_anchor), w2c, rest_z, diag, root_j, rest_v.mean(0))
+        anchor = DepthAnchor(float(s1.depth_anchor), w2c, rest_z, diag, root_j, rest_v.mean(0),
+                             float(s1.depth_anchor_free))
     # phase 1 (cheap, no rendering): tracks + smoothness + reg, only when the main loss renders
     n_pre = max(0, int(s1.pre_iterations)) if (loss_fn.use_track and loss_fn.needs_render) else 0
     n_all = n_pre + n_main

@@ -130,8 +130,8 @@ def welded_faces(faces: torch.Tensor, verts: torch.Tensor, tol: float = 1e-6) ->
     """
     key = (faces.data_ptr(), tuple(faces.shape), faces._version, str(faces.device), int(verts.shape[-2]))
     hit = _WELD_CACHE.get(key)
-    if hit is not None:
-        return hit
+    if hit is not None and (hit[0] is faces or torch.equal(hit[0], faces)):
+        return hit[1]
     with torch.no_grad():
         v = verts.detach().reshape(-1, verts.shape[-2], 3)[0].double()
         ext = float((v.amax(0) - v.amin(0)).max().clamp_min(1e-12)) if v.numel() else 1.0
@@ -140,7 +140,7 @@ def welded_faces(faces: torch.Tensor, verts: torch.Tensor, tol: float = 1e-6) ->
         out = inv[faces] if faces.numel() else faces
     if len(_WELD_CACHE) > 16:
         _WELD_CACHE.clear()
-    _WELD_CACHE[key] = out
+    _WELD_CACHE[key] = (faces, out)  # holding faces keeps its memory (the key) from being reused
     return out
 
 
@@ -148,8 +148,8 @@ def face_adjacency(faces: torch.Tensor):
     """(F,3) face across edge k (corners k -> k+1), -1 for boundary / non-manifold edges; (F,3) bool winding flip."""
     key = (faces.data_ptr(), tuple(faces.shape), faces._version, str(faces.device))
     hit = _ADJ_CACHE.get(key)
-    if hit is not None:
-        return hit
+    if hit is not None and (hit[0] is faces or torch.equal(hit[0], faces)):
+        return hit[1]
     F = faces.shape[0]
     dev = faces.device
     a = faces.reshape(-1)
@@ -172,7 +172,7 @@ def face_adjacency(faces: torch.Tensor):
     out = (adj.reshape(F, 3), flip.reshape(F, 3))
     if len(_ADJ_CACHE) > 16:
         _ADJ_CACHE.clear()
-    _ADJ_CACHE[key] = out
+    _ADJ_CACHE[key] = (faces, out)  # holding faces keeps its memory (the key) from being reused
     return out
 
 

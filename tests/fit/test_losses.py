@@ -150,6 +150,9 @@ def test_depth_anchor():
     fwd = w2c[2, :3]
     assert math.isclose(float(L.depth_anchor_loss(rest + 0.2 * fwd, w2c, rz, 2.0)), 0.1, rel_tol=1e-3)
     assert L.depth_anchor_loss(rest + 0.2 * w2c[0, :3], w2c, rz, 2.0) < 1e-5
+    # a free zone: nothing within +-free x scale, linear beyond it
+    assert L.depth_anchor_loss(rest + 0.1 * fwd, w2c, rz, 2.0, free=0.06) < 1e-6
+    assert math.isclose(float(L.depth_anchor_loss(rest + 0.2 * fwd, w2c, rz, 2.0, free=0.06)), 0.04, rel_tol=1e-2)
 
 
 def test_mask_edge_shift_and_calibration():

@@ -484,3 +484,19 @@ def test_cuda_matches_cpu():
             assert torch.allclose(a, b, atol=1e-6, rtol=1e-6), k
         else:
             assert (a != b).float().mean() < 1e-3, k
+
+
+def test_adjacency_cache_is_not_fooled_by_reused_memory():
+    from animamimic_addon.render import raster as RR
+
+    f1 = torch.tensor([[0, 1, 2], [2, 1, 3]])
+    a1, _ = RR.face_adjacency(f1)
+    f2 = f1.clone()
+    f2[1] = torch.tensor([0, 3, 1])  # other faces, same shape
+    a2, _ = RR.face_adjacency(f2)
+    assert a1[0, 1] == 1 and a2[0, 1] == -1 and a2[0, 0] == 1
+    v = torch.zeros(1, 4, 3)
+    v[0, :, 0] = torch.arange(4.0)
+    w1 = RR.welded_faces(f1, v)
+    v2 = torch.zeros(1, 4, 3)  # all four corners at one place: one welded vertex
+    assert (RR.welded_faces(f1.clone(), v2) == 0).all() and (w1 == f1).all()
