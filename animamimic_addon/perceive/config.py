@@ -36,6 +36,7 @@ class PerceiveConfig:
     lk_window: int = 15  # Lucas-Kanade window side (pixels)
     lk_levels: int = 3  # pyramid levels
     track_anchor: bool = True  # refine each chained position against frame 0 (limits drift)
+    track_anchor_check: bool = True  # keep a refinement only where it matches frame 0's patch better
     track_reacquire: bool = True  # lost points may be re-found from frame 0 near their neighbours' motion
     track_mask_margin_px: int = 3  # a tracked point must lie within the mask dilated by this
     flow_preset: str = "medium"  # DIS preset for tracks="flow": ultrafast | fast | medium

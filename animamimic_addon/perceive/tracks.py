@@ -208,6 +208,23 @@ class _LK:
         return q, err, ok1 & ok2
 
 
+def patch_error(a: np.ndarray, pa: np.ndarray, b: np.ndarray, pb: np.ndarray, window: int) -> np.ndarray:
+    """(N,) mean absolute grey difference of the window x window patches of a at pa and b at pb (bilinear)."""
+    if len(pa) == 0:
+        return np.zeros(0)
+    r = (np.arange(int(window)) - (int(window) - 1) / 2.0).astype(np.float32)
+    dx, dy = np.meshgrid(r, r)
+
+    def patches(img, p):
+        q = (p - 0.5).astype(np.float32)
+        mx = (q[:, 0, None, None] + dx[None]).reshape(-1, int(window))
+        my = (q[:, 1, None, None] + dy[None]).reshape(-1, int(window))
+        return cv2.remap(img, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE).astype(np.float32)
+
+    d = np.abs(patches(a, pa) - patches(b, pb)).reshape(len(pa), -1)
+    return d.mean(1)
+
+
 def _sample_flow(flow: np.ndarray, pts: np.ndarray) -> np.ndarray:
     """Bilinear flow (x, y) at records-convention points."""
     p = (pts - 0.5).astype(np.float32)
@@ -271,6 +288,11 @@ def track_points(images: np.ndarray, pts0: np.ndarray, masks: np.ndarray | None,
             if cfg.track_anchor and t > 1:
                 qa, ea, oka = lk.fb(gray[0], b, pts0[idx], guess=q, levels=1)
                 use = oka & (ea < thr) & (np.linalg.norm(qa - q, axis=1) < max(2.0, 2 * thr))
+                if cfg.track_anchor_check and use.any():  # only where it matches frame 0's patch better
+                    w = cfg.lk_window
+                    u = np.nonzero(use)[0]
+                    better = patch_error(gray[0], pts0[idx[u]], b, qa[u], w) < patch_error(gray[0], pts0[idx[u]], b, q[u], w)
+                    use[u[~better]] = False
                 q = np.where(use[:, None], qa, q)
                 e = np.where(use, np.minimum(ea, e), e)
                 ok = ok | use

@@ -114,3 +114,24 @@ def test_sampling_spreads_points():
     # Spread: every quadrant of the region gets a fair share.
     q = (px[:, 0] >= 50).astype(int) * 2 + (px[:, 1] >= 50)
     assert np.bincount(q, minlength=4).min() >= 15
+
+
+def test_patch_error_finds_the_matching_patch(disc):
+    ims, gt, motion, c0 = disc
+    g0 = M.to_gray_u8(ims[0])
+    px = TR.sample_query_pixels(gt[0], 40, ims[0])
+    p0 = px[:, ::-1] + 0.5
+    assert np.allclose(TR.patch_error(g0, p0, g0, p0, 15), 0)
+    off = TR.patch_error(g0, p0, g0, p0 + np.array([3.0, 0.0]), 15)
+    half = TR.patch_error(g0, p0, g0, p0 + np.array([1.0, 0.0]), 15)
+    assert (off > 0).mean() > 0.9 and np.median(off) > np.median(half)
+
+
+@pytest.mark.parametrize("check", [False, True])
+def test_anchor_check_keeps_rigid_tracks(disc, check):
+    ims, gt, motion, c0 = disc
+    cfg = PerceiveConfig(track_anchor_check=check)
+    p0 = TR.sample_query_pixels(gt[0], 80, ims[0])[:, ::-1] + 0.5
+    tr, vis = TR.track_points(ims, p0, gt.astype(np.float32), cfg, "flow")
+    err = np.linalg.norm(tr - move_points(p0, motion, c0), axis=-1)
+    assert np.median(err[vis > 0]) < 0.6
