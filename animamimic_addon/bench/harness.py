@@ -33,7 +33,7 @@ class TrueVertexLoss:
     information, i.e. the floor under any image-based fit.
     """
 
-    warnings: list = []
+    warnings: tuple = ()
     use_track = False
     needs_render = False
 
@@ -47,6 +47,8 @@ class TrueVertexLoss:
         d = (verts[context:] - self.truth[frame_index[context:].to(self.truth.device)]).norm(dim=-1).mean(-1)
         loss = d.sum() * self.scale / n_total
         return loss, {"vertex_3d": loss.detach()}
+
+
 LOCOMOTION_WORDS = ("walk", "run", "gallop", "trot", "fly", "attack", "jump", "dance", "wave", "swim", "punch")
 IDLE_WORDS = ("idle", "tpose", "t-pose", "pose", "death", "sit", "survey")
 

@@ -116,10 +116,13 @@ class RigModel:
         """(..., J, 4, 4) posed global joint frames."""
         return kin.forward_kinematics(self.parents, self.rest_local, R, t)
 
-    def vertices(self, R: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
-        """(..., V, 3) posed vertices for (..., J, 3, 3) rotations and (..., J, 3) translations."""
-        M = self.globals(R, t) @ self.rest_inv  # (..., J, 4, 4) skinning matrices
-        return blend_vertices(self.verts, self.weights, M)
+    def skinning(self, R: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
+        """(..., J, 4, 4) skinning matrices (posed global frame x inverse rest frame)."""
+        return self.globals(R, t) @ self.rest_inv
+
+    def vertices(self, R: torch.Tensor, t: torch.Tensor, mats: torch.Tensor | None = None) -> torch.Tensor:
+        """(..., V, 3) posed vertices for (..., J, 3, 3) rotations and (..., J, 3) translations (or ``mats``)."""
+        return blend_vertices(self.verts, self.weights, self.skinning(R, t) if mats is None else mats)
 
 
 def blend_vertices(verts: torch.Tensor, weights: torch.Tensor, mats: torch.Tensor) -> torch.Tensor:

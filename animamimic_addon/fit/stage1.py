@@ -52,7 +52,7 @@ import torch
 from ..errors import InputError
 from ..records import Mesh, Motion, Reference, Rig
 from .losses import VertexLoss, depth_anchor_loss, mean_camera_depth, reg_from_rotations
-from .params import JointParams, RigModel, blend_vertices, init_params, motion_from_params, params_from_motion
+from .params import JointParams, RigModel, init_params, motion_from_params, params_from_motion
 
 
 def lr_factor(it: int, total: int, warmup: int, decay: float) -> float:
@@ -118,8 +118,8 @@ def evaluate(model: RigModel, params: JointParams, loss_fn: VertexLoss, parents,
         sl = slice(s - c, e)
         with torch.set_grad_enabled(backward):
             R, t = params.rotations(sl), params.translations(sl)
-            M = model.globals(R, t) @ model.rest_inv  # (T', J, 4, 4) skinning matrices
-            verts = blend_vertices(model.verts, model.weights, M)
+            M = model.skinning(R, t)  # (T', J, 4, 4), also used by the rigid depth anchor
+            verts = model.vertices(R, t, M)
             loss, bt = loss_fn(verts, torch.arange(s - c, e), context=c, n_total=n_frames, render_terms=render_terms)
             if w_reg > 0:
                 reg = reg_from_rotations(R[c:], theta_hat, parents, reduction="sum") / n_frames

@@ -217,19 +217,26 @@ def patch_error(a: np.ndarray, pa: np.ndarray, b: np.ndarray, pb: np.ndarray, wi
 
     def patches(img, p):
         q = (p - 0.5).astype(np.float32)
-        mx = (q[:, 0, None, None] + dx[None]).reshape(-1, int(window))
-        my = (q[:, 1, None, None] + dy[None]).reshape(-1, int(window))
-        return cv2.remap(img, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE).astype(np.float32)
+        mx = (q[:, 0, None, None] + dx[None]).reshape(len(p), -1)
+        my = (q[:, 1, None, None] + dy[None]).reshape(len(p), -1)
+        return _remap_rows(img, mx, my)
 
     d = np.abs(patches(a, pa) - patches(b, pb)).reshape(len(pa), -1)
     return d.mean(1)
 
 
+def _remap_rows(img: np.ndarray, mx: np.ndarray, my: np.ndarray, rows: int = 16384) -> np.ndarray:
+    """Bilinear samples of img at (mx, my) maps (N, K), in row chunks (cv2.remap needs < 32767 rows)."""
+    out = [cv2.remap(img, mx[i:i + rows], my[i:i + rows], cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+           for i in range(0, len(mx), rows)]
+    return np.concatenate(out).reshape(mx.shape).astype(np.float32)
+
+
 def _sample_flow(flow: np.ndarray, pts: np.ndarray) -> np.ndarray:
     """Bilinear flow (x, y) at records-convention points."""
     p = (pts - 0.5).astype(np.float32)
-    fx = cv2.remap(flow[..., 0], p[:, 0:1], p[:, 1:2], cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
-    fy = cv2.remap(flow[..., 1], p[:, 0:1], p[:, 1:2], cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+    fx = _remap_rows(np.ascontiguousarray(flow[..., 0]), p[:, 0:1], p[:, 1:2])
+    fy = _remap_rows(np.ascontiguousarray(flow[..., 1]), p[:, 0:1], p[:, 1:2])
     return np.concatenate([fx.reshape(-1, 1), fy.reshape(-1, 1)], 1).astype(np.float64)
 
 

@@ -135,3 +135,14 @@ def test_anchor_check_keeps_rigid_tracks(disc, check):
     tr, vis = TR.track_points(ims, p0, gt.astype(np.float32), cfg, "flow")
     err = np.linalg.norm(tr - move_points(p0, motion, c0), axis=-1)
     assert np.median(err[vis > 0]) < 0.6
+
+
+def test_point_sampling_handles_more_rows_than_remap_allows():
+    rng = np.random.default_rng(0)
+    img = rng.random((32, 32)).astype(np.float32)
+    pts = rng.random((40000, 2)) * 30 + 1
+    flow = np.stack([img, 2 * img], -1)
+    f = TR._sample_flow(flow, pts)
+    assert f.shape == (40000, 2) and np.allclose(f[:, 1], 2 * f[:, 0], atol=1e-5)
+    e = TR.patch_error(img, pts[:3000], img, pts[:3000], 15)
+    assert e.shape == (3000,) and np.allclose(e, 0)
