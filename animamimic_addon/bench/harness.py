@@ -148,6 +148,26 @@ def contact_sheet(path: str, ref: np.ndarray, ours: np.ndarray, left: np.ndarray
         os.replace(tmp + ".png", tmp)
 
 
+def physics_truth(mesh: Mesh, rig, motion: Motion, cfg: Config, youngs: float, device: str = "cpu"):
+    """(T, V, 3) ground truth that is not skinning: the artist rig's true motion driving stage 2's
+    simulation at a uniform Young's modulus ``youngs``, and a small report (deviation from LBS)."""
+    import math
+
+    import torch
+
+    from ..physics import stage2 as S2
+
+    c2 = dataclasses.replace(cfg.stage2, youngs=float(youngs))
+    scene = S2.Scene(mesh, rig, motion, c2, device)
+    logE = torch.full((scene.system.n_tets,), math.log(float(youngs)), dtype=torch.float64, device=scene.device)
+    with torch.no_grad():
+        Y = scene.surface(scene.simulate(logE, S2.SolverOptions.from_config(c2), c2.substeps)).cpu().numpy()
+    lbs = scene.y_skin.cpu().numpy()
+    dev = np.linalg.norm(Y - lbs, axis=-1) / max(mesh.diagonal(), 1e-9) * 100
+    return Y.astype(np.float32), {"youngs": float(youngs), "n_tets": int(scene.system.n_tets),
+                                  "mean_dev_from_lbs_pct": float(dev.mean()), "max_dev_from_lbs_pct": float(dev.max())}
+
+
 def variant_config(base: Config, variant: str) -> Config:
     cfg = dataclasses.replace(base)
     cfg.stage1 = dataclasses.replace(base.stage1, weights=dataclasses.replace(base.stage1.weights))
@@ -254,6 +274,8 @@ def run_asset(path: Path, out_dir: Path, cfg: Config, args) -> list:
         motion = ease_in_from_rest(motion, max(2, min(8, motion.n_frames // 4)))
         mesh = asset.mesh
         true_T = kinematics.motion_vertices(asset.rig, motion, mesh.vertices)
+        if getattr(args, "truth", "lbs") == "physics":
+            true_T, base["truth_physics"] = physics_truth(mesh, asset.rig, motion, cfg, args.truth_youngs, device)
         T = true_T.shape[0]
         base["frames"] = T
         from ..render import camera as C
@@ -390,6 +412,10 @@ def main(argv=None) -> int:
                    help="input-view azimuth about +Z in degrees (0 = front, 90 = side)")
     p.add_argument("--quick", action="store_true", help="small settings that finish on CPU in minutes per asset")
     p.add_argument("--variants", nargs="+", default=["rest", "full"], choices=VARIANTS)
+    p.add_argument("--truth", default="lbs", choices=["lbs", "physics"],
+                   help="ground truth: the clip's skinned vertices, or those driving a soft-body "
+                        "simulation (not skinning: stage 2's fair test)")
+    p.add_argument("--truth-youngs", type=float, default=5e3, help="Young's modulus (Pa) of --truth physics")
     p.add_argument("--only", nargs="*", default=None, help="asset file stems to run (default: all)")
     p.add_argument("--config", default=None, help="TOML config to start from")
     p.add_argument("--device", default=None, help="auto | cpu | cuda (overrides the config)")

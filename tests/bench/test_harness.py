@@ -73,3 +73,22 @@ def test_bench_command_on_rigged_simple(assets_dir, tmp_path):
     o3 = by[("khronos_RiggedSimple", "oracle_3d")]
     assert o3["status"] == "ok", o3["error"]
     assert o3["metrics"]["vertex_err_pct_diag"] < 0.5 * ok["metrics"]["vertex_err_pct_diag"]
+
+
+def test_physics_truth_is_not_skinning(assets_dir):
+    from animamimic_addon import kinematics
+    from animamimic_addon.config import preset
+    from animamimic_addon.io import gltf
+
+    asset = gltf.load_asset(str(assets_dir / "khronos_RiggedSimple.glb"))
+    motion = harness.ease_in_from_rest(gltf.sample_clip(asset, harness.pick_clip(asset, 24.0), 24.0, 6), 2)
+    cfg = preset("quick")
+    Y, rep = harness.physics_truth(asset.mesh, asset.rig, motion, cfg, 5e3)
+    lbs = kinematics.motion_vertices(asset.rig, motion, asset.mesh.vertices)
+    assert Y.shape == lbs.shape and np.isfinite(Y).all()
+    # frame 0 is (nearly) the skinned rest pose; later frames carry the simulated soft-body lag
+    d = np.linalg.norm(Y - lbs, axis=-1).mean(-1) / asset.mesh.diagonal()
+    assert d[0] < 0.01 and d[1:].max() > 1e-3 and rep["max_dev_from_lbs_pct"] > 0.1
+    # the material matters (a stiff body keeps its shape in the bend instead of lagging)
+    Ys, _ = harness.physics_truth(asset.mesh, asset.rig, motion, cfg, 5e6)
+    assert np.abs(Ys - Y).max() > 1e-3 * asset.mesh.diagonal()
