@@ -202,10 +202,8 @@ def artifact_metrics(pred_T: np.ndarray, mesh: Mesh, blend_mask, every: int = 4)
     """Skinning artifacts of a trajectory: blend-zone triangle-area distortion, self-intersections per frame."""
     from ..physics import metrics as PM
 
-    out = {"blend_area_distortion": PM.area_distortion(pred_T, mesh.vertices, mesh.faces, blend_mask)}
-    counts = PM.self_intersections_per_frame(pred_T[::max(1, every)], mesh.faces)
-    out["self_intersections"] = float(np.mean(counts)) if counts else 0.0
-    return out
+    return {"blend_area_distortion": PM.area_distortion(pred_T, mesh.vertices, mesh.faces, blend_mask),
+            "self_intersections": PM.mean_self_intersections(pred_T, mesh.faces, every)}
 
 
 def evaluate(pred_T: np.ndarray, true_T: np.ndarray, mesh: Mesh, cam: Camera, ref_rgb: np.ndarray,

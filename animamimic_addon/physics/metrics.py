@@ -98,3 +98,9 @@ def self_intersections(vertices: np.ndarray, faces: np.ndarray, chunk: int = 200
 def self_intersections_per_frame(vertices: np.ndarray, faces: np.ndarray) -> list:
     """Self-intersection count of every frame of (T, V, 3)."""
     return [self_intersections(x, faces) for x in np.asarray(vertices)]
+
+
+def mean_self_intersections(vertices: np.ndarray, faces: np.ndarray, every: int = 1) -> float:
+    """Mean self-intersection count over every ``every``-th frame of (T, V, 3) (0 for no frames)."""
+    counts = self_intersections_per_frame(np.asarray(vertices)[::max(1, int(every))], faces)
+    return float(np.mean(counts)) if len(counts) else 0.0

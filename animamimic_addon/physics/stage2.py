@@ -14,7 +14,8 @@ The report says whether the best physics trajectory beats pure skinning (``impro
 either its loss is lower (``better_fit``), or it is at most ``keep_loss_tolerance`` higher
 while the blend-zone triangle-area distortion (metrics.py, faces near the rig's joints) is
 lower and self-intersections (every ``keep_check_every``-th frame) are no more frequent,
-since reducing skinning artifacts near joints at an equal fit is the point of this stage.  When it is not, the caller keeps stage 1 (pipeline's 'if_better' policy).
+since reducing skinning artifacts near joints at an equal fit is the point of this stage.
+When it is not, the caller keeps stage 1 (pipeline's 'if_better' policy).
 """
 from __future__ import annotations
 
@@ -184,7 +185,7 @@ def refine(mesh, rig, motion, loss_fn, cfg, ctx=None, device="cpu", tet_mesh=Non
 
     with torch.no_grad():
         y_skin = scene.y_skin.float()
-        loss_skin = float(loss_value(loss_fn, y_skin.float(), frame_index))
+        loss_skin = float(loss_value(loss_fn, y_skin, frame_index))
 
     labels = np.unique(scene.tet_joint, return_inverse=True)[1].reshape(-1)
     cluster_joint = np.unique(scene.tet_joint)
@@ -291,15 +292,14 @@ def refine(mesh, rig, motion, loss_fn, cfg, ctx=None, device="cpu", tet_mesh=Non
 
     blend = PM.blend_faces(rig, mesh.faces)
     rest = np.asarray(mesh.vertices, np.float64)
-    art_skin = PM.area_distortion(y_skin.double().cpu().numpy(), rest, mesh.faces, blend)
-    art_s2 = PM.area_distortion(best["Y"].double().cpu().numpy(), rest, mesh.faces, blend)
+    traj_skin, traj_s2 = y_skin.double().cpu().numpy(), best["Y"].double().cpu().numpy()  # both as fitted (float32)
+    art_skin = PM.area_distortion(traj_skin, rest, mesh.faces, blend)
+    art_s2 = PM.area_distortion(traj_s2, rest, mesh.faces, blend)
     better_fit = best["loss"] < loss_skin
-    every = max(1, int(cfg.keep_check_every))
     isect_skin = isect_s2 = 0.0
     if not better_fit and art_s2 < art_skin:  # counting crossings costs ~0.1-0.5 s a frame: only when it decides
-        isect_skin = float(np.mean(PM.self_intersections_per_frame(y_skin.double().cpu().numpy()[::every], mesh.faces)))
-        isect_s2 = float(np.mean(PM.self_intersections_per_frame(best["Y"].double().cpu().numpy()[::every],
-                                                                 mesh.faces)))
+        isect_skin = PM.mean_self_intersections(traj_skin, mesh.faces, cfg.keep_check_every)
+        isect_s2 = PM.mean_self_intersections(traj_s2, mesh.faces, cfg.keep_check_every)
     fewer_artifacts = (art_s2 < art_skin and isect_s2 <= isect_skin
                        and best["loss"] <= loss_skin * (1.0 + cfg.keep_loss_tolerance))
     improved = better_fit or fewer_artifacts
