@@ -15,7 +15,8 @@ Method (soft silhouette edges + hard visibility):
   with d the screen distance from the pixel centre to the nearest *silhouette edge* instead
   of to every triangle, so the interior is exactly 1 and interior edges leave no seams.
   Silhouette edges are contour edges (neighbour face missing, not drawn, or facing the other
-  way; neighbours found on vertices welded by position, so split seams are not contours), enumerated in their bbox grown by ``r = sqrt(sigma ln(1/eps))`` px.  Background
+  way; neighbours found on vertices welded by position, so split seams are not contours),
+  enumerated in their bbox grown by ``r = sqrt(sigma ln(1/eps))`` px.  Background
   pixels get ``alpha = sigmoid(-d^2/sigma)``; covered pixels ``1 - w (1 - sigmoid(d^2/sigma))``
   where w is the background fraction of the hard mask (bilinear) at two probe points
   ``r + 0.75`` and ``r + 1.75`` px beyond the edge: 1 on a true silhouette, 0 for a contour
@@ -121,6 +122,20 @@ _ADJ_CACHE: dict = {}
 _WELD_CACHE: dict = {}
 
 
+def _faces_cached(cache: dict, faces: torch.Tensor, extra: tuple, compute):
+    """``compute()`` memoised per faces tensor (+ ``extra``): the entry holds ``faces`` so its
+    memory (part of the key) cannot be reused by another mesh, and a hit must match in content."""
+    key = (faces.data_ptr(), tuple(faces.shape), faces._version, str(faces.device)) + extra
+    hit = cache.get(key)
+    if hit is not None and (hit[0] is faces or torch.equal(hit[0], faces)):
+        return hit[1]
+    out = compute()
+    if len(cache) > 16:
+        cache.clear()
+    cache[key] = (faces, out)
+    return out
+
+
 def welded_faces(faces: torch.Tensor, verts: torch.Tensor, tol: float = 1e-6) -> torch.Tensor:
     """(F,3) faces re-indexed so vertices at the same position (``tol`` x extent) share one index.
 
@@ -128,28 +143,24 @@ def welded_faces(faces: torch.Tensor, verts: torch.Tensor, tol: float = 1e-6) ->
     edge between them a contour.  Cached per faces tensor and vertex count, from the first
     positions seen (the weld does not change with the pose).
     """
-    key = (faces.data_ptr(), tuple(faces.shape), faces._version, str(faces.device), int(verts.shape[-2]))
-    hit = _WELD_CACHE.get(key)
-    if hit is not None and (hit[0] is faces or torch.equal(hit[0], faces)):
-        return hit[1]
-    with torch.no_grad():
-        v = verts.detach().reshape(-1, verts.shape[-2], 3)[0].double()
-        ext = float((v.amax(0) - v.amin(0)).max().clamp_min(1e-12)) if v.numel() else 1.0
-        q = torch.round((v - v.amin(0)) / (ext * tol)).long() if v.numel() else v.long()
-        _, inv = torch.unique(q, dim=0, return_inverse=True)
-        out = inv[faces] if faces.numel() else faces
-    if len(_WELD_CACHE) > 16:
-        _WELD_CACHE.clear()
-    _WELD_CACHE[key] = (faces, out)  # holding faces keeps its memory (the key) from being reused
-    return out
+
+    def weld():
+        with torch.no_grad():
+            v = verts.detach().reshape(-1, verts.shape[-2], 3)[0].double()
+            ext = float((v.amax(0) - v.amin(0)).max().clamp_min(1e-12)) if v.numel() else 1.0
+            q = torch.round((v - v.amin(0)) / (ext * tol)).long() if v.numel() else v.long()
+            _, inv = torch.unique(q, dim=0, return_inverse=True)
+            return inv[faces] if faces.numel() else faces
+
+    return _faces_cached(_WELD_CACHE, faces, (int(verts.shape[-2]),), weld)
 
 
 def face_adjacency(faces: torch.Tensor):
     """(F,3) face across edge k (corners k -> k+1), -1 for boundary / non-manifold edges; (F,3) bool winding flip."""
-    key = (faces.data_ptr(), tuple(faces.shape), faces._version, str(faces.device))
-    hit = _ADJ_CACHE.get(key)
-    if hit is not None and (hit[0] is faces or torch.equal(hit[0], faces)):
-        return hit[1]
+    return _faces_cached(_ADJ_CACHE, faces, (), lambda: _face_adjacency(faces))
+
+
+def _face_adjacency(faces: torch.Tensor):
     F = faces.shape[0]
     dev = faces.device
     a = faces.reshape(-1)
@@ -169,11 +180,7 @@ def face_adjacency(faces: torch.Tensor):
     flip = torch.zeros(F * 3, dtype=torch.bool, device=dev)
     # consistent winding: the partner traverses the edge in the opposite direction
     flip[order[two]] = (a[order[two]] == a[partner[two]])
-    out = (adj.reshape(F, 3), flip.reshape(F, 3))
-    if len(_ADJ_CACHE) > 16:
-        _ADJ_CACHE.clear()
-    _ADJ_CACHE[key] = (faces, out)  # holding faces keeps its memory (the key) from being reused
-    return out
+    return adj.reshape(F, 3), flip.reshape(F, 3)
 
 
 def _bits(x: torch.Tensor) -> torch.Tensor:
