@@ -208,21 +208,21 @@ class _LK:
         return q, err, ok1 & ok2
 
 
+def patches(img: np.ndarray, pts: np.ndarray, window: int) -> np.ndarray:
+    """(N, window^2) bilinear grey patches of img centred on records-convention points."""
+    r = (np.arange(int(window)) - (int(window) - 1) / 2.0).astype(np.float32)
+    dx, dy = np.meshgrid(r, r)
+    q = (np.asarray(pts).reshape(-1, 2) - 0.5).astype(np.float32)
+    mx = (q[:, 0, None, None] + dx[None]).reshape(len(q), -1)
+    my = (q[:, 1, None, None] + dy[None]).reshape(len(q), -1)
+    return _remap_rows(img, mx, my)
+
+
 def patch_error(a: np.ndarray, pa: np.ndarray, b: np.ndarray, pb: np.ndarray, window: int) -> np.ndarray:
     """(N,) mean absolute grey difference of the window x window patches of a at pa and b at pb (bilinear)."""
     if len(pa) == 0:
         return np.zeros(0)
-    r = (np.arange(int(window)) - (int(window) - 1) / 2.0).astype(np.float32)
-    dx, dy = np.meshgrid(r, r)
-
-    def patches(img, p):
-        q = (p - 0.5).astype(np.float32)
-        mx = (q[:, 0, None, None] + dx[None]).reshape(len(p), -1)
-        my = (q[:, 1, None, None] + dy[None]).reshape(len(p), -1)
-        return _remap_rows(img, mx, my)
-
-    d = np.abs(patches(a, pa) - patches(b, pb)).reshape(len(pa), -1)
-    return d.mean(1)
+    return np.abs(patches(a, pa, window) - patches(b, pb, window)).mean(1)
 
 
 def _remap_rows(img: np.ndarray, mx: np.ndarray, my: np.ndarray, rows: int = 16384) -> np.ndarray:
@@ -298,8 +298,10 @@ def track_points(images: np.ndarray, pts0: np.ndarray, masks: np.ndarray | None,
                 if cfg.track_anchor_check and use.any():  # only where it matches frame 0's patch better
                     w = cfg.lk_window
                     u = np.nonzero(use)[0]
-                    better = patch_error(gray[0], pts0[idx[u]], b, qa[u], w) < patch_error(gray[0], pts0[idx[u]], b, q[u], w)
-                    use[u[~better]] = False
+                    tpl = patches(gray[0], pts0[idx[u]], w)  # frame 0's template, sampled once for both
+                    err_a = np.abs(patches(b, qa[u], w) - tpl).mean(1)
+                    err_c = np.abs(patches(b, q[u], w) - tpl).mean(1)
+                    use[u[err_a >= err_c]] = False
                 q = np.where(use[:, None], qa, q)
                 e = np.where(use, np.minimum(ea, e), e)
                 ok = ok | use
