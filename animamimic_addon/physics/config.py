@@ -16,6 +16,8 @@ class Stage2Config:
     gravity: bool = False
     fit_iterations: int = 20  # Adam iterations per level
     fit_lr: float = 0.1  # Adam lr on log E
+    global_search: int = 5  # forward simulations of a 1-D search for one common E before the per-cluster fit (0 = off)
+    global_search_factor: float = 4.0  # that search steps E by this factor
     levels: int = 2  # coarse-to-fine levels: 1 = one cluster per bone, each further level halves clusters
     boundary_frac: float = 0.15  # share of tets nearest each joint that follow it
     boundary_min_weight: float = 0.9  # a tet vertex follows a joint only if that joint holds this much of its skin weight

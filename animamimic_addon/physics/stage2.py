@@ -4,7 +4,10 @@
 bone to that joint's stage-1 transform, simulates the rest by backward Euler (solver.py)
 and fits one log Young's modulus per cluster (tets by nearest bone) with Adam on the
 caller's loss of the embedded surface trajectory, using adjoint gradients (adjoint.py).
-Coarse to fine: level 0 has one cluster per bone; every further level splits each
+Coarse to fine: first one common E for the whole body, by a 1-D search of forward
+simulations in steps of ``global_search_factor`` (Adam's steps of ``fit_lr`` in log E
+would take tens of iterations to move E by that much); then level 0 has one cluster per
+bone; every further level splits each
 cluster in two by the plane through its centroid normal to its principal axis
 (clusters under ``2 * min_cluster_tets`` tets stay whole), children inheriting log E.
 
@@ -61,6 +64,37 @@ def split_clusters(labels: np.ndarray, centroids: np.ndarray, min_tets: int) -> 
     return new, np.asarray(parent, np.int64)
 
 
+def bracket_min(f, x0: float, f0: float, step: float, lo: float, hi: float, max_evals: int):
+    """(x, f(x), evaluations) lowest of f found by stepping from x0 downhill, then one parabolic step."""
+    seen = {round(x0, 12): (x0, f0)}
+
+    def ev(x):
+        x = min(hi, max(lo, x))
+        k = round(x, 12)
+        if k not in seen and len(seen) - 1 < max_evals:
+            v = float(f(x))
+            seen[k] = (x, v if math.isfinite(v) else math.inf)
+        return seen.get(k, (x, math.inf))[1]
+
+    cur, fc = x0, f0
+    for d in (step, -step):  # the first direction that descends
+        if ev(cur + d) < fc:
+            while True:
+                nxt = min(hi, max(lo, cur + d))
+                fn = ev(nxt)
+                if nxt == cur or fn >= fc:
+                    break
+                cur, fc = nxt, fn
+            break
+    left, right = seen.get(round(cur - step, 12)), seen.get(round(cur + step, 12))
+    if left and right and math.isfinite(left[1] + right[1]):  # vertex of the parabola through the 3 points
+        curv = left[1] - 2.0 * fc + right[1]
+        if curv > 0:
+            ev(cur + 0.5 * step * (left[1] - right[1]) / curv)
+    x, v = min(seen.values(), key=lambda p: p[1])
+    return x, v, len(seen) - 1
+
+
 def _resolve_device(device) -> torch.device:
     d = str(device)
     if d == "auto":
@@ -83,6 +117,8 @@ def _validate(mesh, rig, motion, cfg):
         raise InputError("stage2", "youngs and density must be positive")
     if cfg.fit_iterations < 0 or cfg.levels < 1:
         raise InputError("stage2", "fit_iterations must be >= 0 and levels >= 1")
+    if cfg.global_search < 0 or not cfg.global_search_factor > 1.0:
+        raise InputError("stage2", "global_search must be >= 0 and global_search_factor > 1")
     if not (np.all(np.isfinite(motion.rotations)) and np.all(np.isfinite(motion.translations))):
         raise InputError("motion", "has non-finite rotations or translations")
 
@@ -197,7 +233,7 @@ def refine(mesh, rig, motion, loss_fn, cfg, ctx=None, device="cpu", tet_mesh=Non
     best = {"loss": math.inf, "Y": None, "logc": None, "labels": None}
     sim_stats = {"newton_iters": 0, "steps": 0, "max_residual": 0.0, "unconverged_steps": 0, "adjoint_cg_iters": 0,
                  "sim_seconds": 0.0, "adjoint_projected_steps": 0}
-    total = cfg.levels * cfg.fit_iterations + 1
+    total = cfg.global_search + cfg.levels * cfg.fit_iterations + 1
     it_global = 0
     lr = float(cfg.fit_lr)
     budget_hit = False
@@ -223,6 +259,32 @@ def refine(mesh, rig, motion, loss_fn, cfg, ctx=None, device="cpu", tet_mesh=Non
         sim_stats["adjoint_projected_steps"] += st.get("adjoint_projected_steps", 0)
         sim_stats["sim_seconds"] += time.perf_counter() - t0
         return L, Y
+
+    search = {"evaluations": 0, "youngs": float(cfg.youngs), "loss": None}
+    if cfg.global_search > 0:
+        def common(x):
+            nonlocal it_global
+            if cfg.time_budget_s > 0 and time.perf_counter() - t_start > cfg.time_budget_s:
+                return math.inf
+            with torch.no_grad():
+                L, Y = evaluate(torch.full_like(logc, x), labels, False)
+            it_global += 1
+            lv = float(L) if L is not None and torch.isfinite(L) else math.inf
+            if lv < best["loss"]:
+                best.update(loss=lv, Y=Y.detach(), logc=torch.full_like(logc, x), labels=labels.copy())
+            if ctx is not None:
+                ctx.progress("stage2", it_global, total, lv if math.isfinite(lv) else None,
+                             message=f"common stiffness: E = {math.exp(x):.3g} Pa",
+                             losses={"stage2": lv, "skinning": loss_skin})
+            return lv
+
+        x0 = float(logc[0])
+        f0 = common(x0)
+        x, fx, n = bracket_min(common, x0, f0, math.log(cfg.global_search_factor), lo, hi, cfg.global_search - 1)
+        if math.isfinite(fx):
+            logc = torch.full_like(logc, x)
+        search.update(evaluations=n + 1, youngs=math.exp(x), loss=fx if math.isfinite(fx) else None)
+    it_search = it_global
 
     for level in range(cfg.levels):
         if level > 0:
@@ -324,7 +386,10 @@ def refine(mesh, rig, motion, loss_fn, cfg, ctx=None, device="cpu", tet_mesh=Non
         "cluster_joint": [names[j] for j in joint_of],
         "cluster_tets": np.bincount(lab_best, minlength=len(logc_best)).tolist(),
         "levels_run": level + 1,
-        "iterations": it_global,
+        "iterations": it_global - it_search,
+        "search_evaluations": search["evaluations"],
+        "search_youngs": search["youngs"],
+        "search_loss": search["loss"],
         "rejected_steps": rejected,
         "lr_final": lr,
         "n_tets": int(scene.system.n_tets),

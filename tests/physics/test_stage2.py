@@ -24,7 +24,7 @@ def _target(mesh, rig, motion, tet, cfg, youngs_per_joint):
 
 def test_material_fit_recovers_a_known_stiffness_ratio():
     mesh, rig, motion, tet = bar_scene(n_frames=8)
-    cfg = Stage2Config(levels=1, fit_iterations=16, fit_lr=0.3, youngs=1e4, reference_size=0.0)
+    cfg = Stage2Config(levels=1, fit_iterations=16, fit_lr=0.3, youngs=1e4, reference_size=0.0, global_search=0)
     Y = _target(mesh, rig, motion, tet, cfg, [5e3, 2e4])
 
     def loss(verts, fi):
@@ -41,6 +41,38 @@ def test_material_fit_recovers_a_known_stiffness_ratio():
     assert isinstance(vm, VertexMotion) and vm.positions.shape == (motion.n_frames, mesh.n_vertices, 3)
     assert rep["unconverged_steps"] == 0 and rep["rejected_steps"] == 0
     assert len(rep["loss_per_iteration"]) == 17
+
+
+def test_bracket_min_finds_the_minimum_of_a_parabola_in_few_evaluations():
+    calls = []
+
+    def f(x):
+        calls.append(x)
+        return (x - 2.3) ** 2
+
+    x, fx, n = stage2.bracket_min(f, 0.0, f(0.0), 1.0, -10.0, 10.0, 8)
+    assert abs(x - 2.3) < 1e-9 and n == len(calls) - 1 <= 8  # steps 1, 2, 3 (rises), then the parabola's vertex
+    x, fx, n = stage2.bracket_min(lambda x: -x, 0.0, 0.0, 1.0, -10.0, 2.5, 8)  # descends into the upper bound
+    assert x == 2.5 and n <= 4
+    x, fx, n = stage2.bracket_min(lambda x: (x + 5) ** 2, 0.0, 25.0, 1.0, -10.0, 10.0, 2)  # evaluation cap
+    assert n == 2 and x == -1.0  # tried +1 (worse), then -1; no budget left for -2
+
+
+def test_common_stiffness_search_recovers_a_uniform_modulus():
+    mesh, rig, motion, tet = bar_scene(n_frames=8)
+    base = Stage2Config(levels=1, fit_iterations=0, youngs=8e4, reference_size=0.0, global_search=6)
+    Y = _target(mesh, rig, motion, tet, base, [6e3, 6e3])
+
+    def loss(verts, fi):
+        return 1e4 * ((verts - Y[fi]) ** 2).sum(-1).mean()
+
+    vm, rep = stage2.refine(mesh, rig, motion, loss, base, tet_mesh=tet)
+    assert rep["search_evaluations"] == 6 and rep["iterations"] == 0
+    assert 4e3 < rep["search_youngs"] < 9e3, rep["search_youngs"]  # from 8e4 in steps of 4x, then a parabola
+    assert rep["loss_final"] == rep["search_loss"] < 0.05 * rep["loss_skinning"]
+    off = stage2.refine(mesh, rig, motion, loss, Stage2Config(levels=1, fit_iterations=0, youngs=8e4,
+                                                               reference_size=0.0, global_search=0), tet_mesh=tet)[1]
+    assert off["search_evaluations"] == 0 and off["loss_final"] > 10 * rep["loss_final"]
 
 
 def test_report_flags_when_physics_is_worse_than_skinning():
@@ -67,7 +99,7 @@ def test_coarse_to_fine_splits_clusters():
 
 def test_nan_loss_rejects_the_step_and_halves_lr():
     mesh, rig, motion, tet = bar_scene(n_frames=4)
-    cfg = Stage2Config(levels=1, fit_iterations=3, fit_lr=0.2)
+    cfg = Stage2Config(levels=1, fit_iterations=3, fit_lr=0.2, global_search=0)
     calls = {"n": 0}
 
     def loss(verts, fi):

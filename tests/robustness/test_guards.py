@@ -115,7 +115,7 @@ def test_stage2_rejects_non_finite_step(kind):
 
     mesh, rig, motion, tet = _bar_scene()
     y = torch.as_tensor(kin.motion_vertices(rig, motion, mesh.vertices)).float() * 1.01
-    cfg = Stage2Config(levels=1, fit_iterations=4, fit_lr=0.2)
+    cfg = Stage2Config(levels=1, fit_iterations=4, fit_lr=0.2, global_search=0)  # Adam steps only
 
     def run(bad):
         calls = [0]
