@@ -32,4 +32,4 @@ class Stage2Config:
     surface: str = "delta"  # 'delta': skinned surface + simulated displacement from the skinned tets; 'embedded': embedded tets
     keep_loss_tolerance: float = 0.05  # 'improved' also when the loss rises at most this fraction and artifacts drop
     keep_check_every: int = 4  # self-intersections for that decision are counted on every N-th frame
-    time_budget_s: float = 900.0  # stop fitting after this many seconds (0 = no limit); best result so far is kept
+    time_budget_s: float = 900.0  # no simulation starts that would end past this many seconds, judged by the last one (0 = no limit); the best so far is kept

@@ -238,6 +238,15 @@ def refine(mesh, rig, motion, loss_fn, cfg, ctx=None, device="cpu", tet_mesh=Non
     lr = float(cfg.fit_lr)
     budget_hit = False
 
+    last_seconds = {False: 0.0, True: 0.0}  # duration of the last evaluation without / with gradient
+
+    def over_budget(with_grad) -> bool:
+        """True when the next evaluation would end past the time budget (judged by the last one)."""
+        if cfg.time_budget_s <= 0:
+            return False
+        est = last_seconds[with_grad] or (2.0 * last_seconds[False] if with_grad else 0.0)
+        return time.perf_counter() - t_start + est > cfg.time_budget_s
+
     def evaluate(logc_, labels_, with_grad):
         lab = torch.as_tensor(labels_, device=dev)
         st = {}
@@ -257,18 +266,21 @@ def refine(mesh, rig, motion, loss_fn, cfg, ctx=None, device="cpu", tet_mesh=Non
         sim_stats["unconverged_steps"] += st.get("unconverged_steps", 0)
         sim_stats["adjoint_cg_iters"] += st.get("adjoint_cg_iters", 0)
         sim_stats["adjoint_projected_steps"] += st.get("adjoint_projected_steps", 0)
-        sim_stats["sim_seconds"] += time.perf_counter() - t0
+        last_seconds[with_grad] = time.perf_counter() - t0
+        sim_stats["sim_seconds"] += last_seconds[with_grad]
         return L, Y
 
     search = {"evaluations": 0, "youngs": float(cfg.youngs), "loss": None}
     if cfg.global_search > 0:
         def common(x):
-            nonlocal it_global
-            if cfg.time_budget_s > 0 and time.perf_counter() - t_start > cfg.time_budget_s:
+            nonlocal it_global, budget_hit
+            if over_budget(False):
+                budget_hit = True
                 return math.inf
             with torch.no_grad():
                 L, Y = evaluate(torch.full_like(logc, x), labels, False)
             it_global += 1
+            search["evaluations"] += 1
             lv = float(L) if L is not None and torch.isfinite(L) else math.inf
             if lv < best["loss"]:
                 best.update(loss=lv, Y=Y.detach(), logc=torch.full_like(logc, x), labels=labels.copy())
@@ -280,10 +292,10 @@ def refine(mesh, rig, motion, loss_fn, cfg, ctx=None, device="cpu", tet_mesh=Non
 
         x0 = float(logc[0])
         f0 = common(x0)
-        x, fx, n = bracket_min(common, x0, f0, math.log(cfg.global_search_factor), lo, hi, cfg.global_search - 1)
+        x, fx, _ = bracket_min(common, x0, f0, math.log(cfg.global_search_factor), lo, hi, cfg.global_search - 1)
         if math.isfinite(fx):
             logc = torch.full_like(logc, x)
-        search.update(evaluations=n + 1, youngs=math.exp(x), loss=fx if math.isfinite(fx) else None)
+        search.update(youngs=math.exp(x), loss=fx if math.isfinite(fx) else None)
     it_search = it_global
 
     for level in range(cfg.levels):
@@ -294,7 +306,7 @@ def refine(mesh, rig, motion, loss_fn, cfg, ctx=None, device="cpu", tet_mesh=Non
         param = logc.clone().requires_grad_(True)
         adam = torch.optim.Adam([param], lr=lr)
         for it in range(cfg.fit_iterations):
-            if cfg.time_budget_s > 0 and time.perf_counter() - t_start > cfg.time_budget_s:
+            if over_budget(True):
                 budget_hit = True
                 break
             adam.zero_grad()
@@ -330,9 +342,14 @@ def refine(mesh, rig, motion, loss_fn, cfg, ctx=None, device="cpu", tet_mesh=Non
             warnings.append(f"stage 2 stopped at its time budget ({cfg.time_budget_s:g} s)")
             break
 
-    # final parameters (after the last Adam step) are evaluated too
-    with torch.no_grad():
-        L, Y = evaluate(logc, labels, False)
+    # final parameters (after the last Adam step) are evaluated too, unless that would overrun the budget
+    L = None
+    if best["Y"] is None or not over_budget(False):
+        with torch.no_grad():
+            L, Y = evaluate(logc, labels, False)
+    elif not budget_hit:
+        budget_hit = True
+        warnings.append(f"stage 2 stopped at its time budget ({cfg.time_budget_s:g} s)")
     if L is not None and torch.isfinite(L):
         lv = float(L)
         history.append(lv)

@@ -168,6 +168,23 @@ def test_time_budget_stops_fitting_but_returns_a_result():
     assert np.isfinite(vm.positions).all() and len(rep["loss_per_iteration"]) == 1
 
 
+def test_time_budget_is_not_overrun_by_a_long_evaluation():
+    import time
+
+    mesh, rig, motion, tet = bar_scene(n_frames=4)
+    budget = 2.0
+    cfg = Stage2Config(levels=1, fit_iterations=20, global_search=3, time_budget_s=budget)
+
+    def slow(v, f):  # every evaluation takes > 0.6 s: stopping only once past the budget would overrun it
+        time.sleep(0.6)
+        return (v ** 2).mean()
+
+    vm, rep = stage2.refine(mesh, rig, motion, slow, cfg, tet_mesh=tet)
+    assert rep["seconds"] <= budget + 0.3, rep["seconds"]
+    assert rep["search_evaluations"] >= 1 and any("time budget" in w for w in rep["warnings"])
+    assert np.isfinite(vm.positions).all()
+
+
 def test_reference_size_makes_the_result_scale_invariant():
     from animamimic_addon.records import Mesh, Rig
 
