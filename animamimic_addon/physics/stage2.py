@@ -342,9 +342,12 @@ def refine(mesh, rig, motion, loss_fn, cfg, ctx=None, device="cpu", tet_mesh=Non
             warnings.append(f"stage 2 stopped at its time budget ({cfg.time_budget_s:g} s)")
             break
 
-    # final parameters (after the last Adam step) are evaluated too, unless that would overrun the budget
+    # final parameters (after the last Adam step) are evaluated too, unless no Adam step ran (they are
+    # then the search's best, already evaluated) or that would overrun the budget
     L = None
-    if best["Y"] is None or not over_budget(False):
+    if best["Y"] is not None and it_global == it_search:
+        pass
+    elif best["Y"] is None or not over_budget(False):
         with torch.no_grad():
             L, Y = evaluate(logc, labels, False)
     elif not budget_hit:

@@ -68,6 +68,7 @@ def test_common_stiffness_search_recovers_a_uniform_modulus():
 
     vm, rep = stage2.refine(mesh, rig, motion, loss, base, tet_mesh=tet)
     assert rep["search_evaluations"] == 6 and rep["iterations"] == 0
+    assert rep["loss_per_iteration"] == []  # no Adam step ran: the search's best is not simulated again
     assert 4e3 < rep["search_youngs"] < 9e3, rep["search_youngs"]  # from 8e4 in steps of 4x, then a parabola
     assert rep["loss_final"] == rep["search_loss"] < 0.05 * rep["loss_skinning"]
     off = stage2.refine(mesh, rig, motion, loss, Stage2Config(levels=1, fit_iterations=0, youngs=8e4,
