@@ -130,7 +130,7 @@ class Scene:
         dev = _resolve_device(device)
         self.device = dev
         if tet_mesh is None:
-            tv, tt = tetmod.tetrahedralize(mesh, cfg.edge_length_fac, max_faces=cfg.max_faces)
+            tv, tt = tetmod.tetrahedralize(mesh, cfg.edge_length_fac, max_faces=cfg.max_faces, envelope=cfg.envelope)
         else:
             tv, tt = (np.asarray(a) for a in tet_mesh)
         self.tet_verts, self.tets = tv.astype(np.float64), tt.astype(np.int64)

@@ -44,10 +44,13 @@ def compact(verts: np.ndarray, tets: np.ndarray) -> tuple[np.ndarray, np.ndarray
 
 
 def tetrahedralize(mesh, edge_length_fac: float = 0.08, *, max_faces: int = MAX_FACES, threads: int = 0,
-                   optimize: bool = True) -> tuple[np.ndarray, np.ndarray]:
+                   optimize: bool = True, envelope: float = 1e-3) -> tuple[np.ndarray, np.ndarray]:
     """(tet_verts (N, 3) float64, tets (M, 4) int64, all positive volumes) of a records.Mesh.
 
     Surfaces with more than ``max_faces`` faces are decimated first (fast_simplification).
+    ``envelope`` is fTetWild's epsilon: how far (fraction of the bbox diagonal) the tet mesh's
+    boundary may stray from the surface; detailed or many-piece surfaces need many small tets
+    to stay within a tight one.
     Raises InputError when the mesh is empty or fTetWild fails / returns nothing usable.
     """
     V = np.asarray(mesh.vertices, np.float64)
@@ -59,6 +62,8 @@ def tetrahedralize(mesh, edge_length_fac: float = 0.08, *, max_faces: int = MAX_
         raise InputError(name, "has non-finite vertex coordinates")
     if not (0.0 < edge_length_fac < 1.0):
         raise InputError("stage2.edge_length_fac", f"must be in (0, 1), got {edge_length_fac}")
+    if not (0.0 < envelope < 0.1):
+        raise InputError("stage2.envelope", f"must be in (0, 0.1), got {envelope}")
     if Fc.shape[0] > max_faces:
         import fast_simplification
 
@@ -71,7 +76,7 @@ def tetrahedralize(mesh, edge_length_fac: float = 0.08, *, max_faces: int = MAX_
         os.chdir(tmp)
         try:
             tv, tt = ptw.tetrahedralize(V, Fc.astype(np.int32), edge_length_fac=float(edge_length_fac),
-                                        optimize=optimize, num_threads=int(threads), quiet=True,
+                                        optimize=optimize, epsilon=float(envelope), num_threads=int(threads), quiet=True,
                                         vtk_ordering=True)
         except Exception as e:  # noqa: BLE001 - any fTetWild failure becomes one user-facing line
             raise InputError(name, f"tetrahedralisation failed ({type(e).__name__}: {e})") from None

@@ -70,3 +70,16 @@ def test_tetrahedralize_rejects_bad_input():
     v[0, 0] = np.nan
     with pytest.raises(InputError, match="non-finite"):
         tetmod.tetrahedralize(Mesh(v, s.faces), 0.1)
+
+
+def test_a_wider_envelope_needs_fewer_tets_for_many_small_pieces():
+    # twenty small spheres (a generated mesh of loose pieces): a tight envelope resolves each in small tets
+    parts = [trimesh.creation.icosphere(2, radius=0.03).apply_translation((0.1 * (i % 5), 0.1 * (i // 5), 0.0))
+             for i in range(20)]
+    s = trimesh.util.concatenate(parts)
+    mesh = Mesh(s.vertices, s.faces, name="pieces")
+    tight = tetmod.tetrahedralize(mesh, 0.12, envelope=1e-3)[1]
+    wide = tetmod.tetrahedralize(mesh, 0.12, envelope=1e-2)[1]
+    assert len(wide) < 0.5 * len(tight), (len(wide), len(tight))
+    with pytest.raises(InputError, match="envelope"):
+        tetmod.tetrahedralize(mesh, 0.12, envelope=0.0)
