@@ -7,7 +7,7 @@ class Stage2Config:
 
     enabled: bool = True
     edge_length_fac: float = 0.08  # pytetwild target edge length (fraction of bbox diagonal)
-    envelope: float = 1e-3  # fTetWild epsilon: how far the tet boundary may stray from the surface (fraction of bbox diagonal)
+    envelope: float = 2e-3  # fTetWild epsilon: how far the tet boundary may stray from the surface (fraction of bbox diagonal)
     youngs: float = 2e4  # initial Young's modulus (Pa)
     poisson: float = 0.4
     density: float = 1000.0

@@ -44,7 +44,7 @@ def compact(verts: np.ndarray, tets: np.ndarray) -> tuple[np.ndarray, np.ndarray
 
 
 def tetrahedralize(mesh, edge_length_fac: float = 0.08, *, max_faces: int = MAX_FACES, threads: int = 0,
-                   optimize: bool = True, envelope: float = 1e-3) -> tuple[np.ndarray, np.ndarray]:
+                   optimize: bool = True, envelope: float = 2e-3) -> tuple[np.ndarray, np.ndarray]:
     """(tet_verts (N, 3) float64, tets (M, 4) int64, all positive volumes) of a records.Mesh.
 
     Surfaces with more than ``max_faces`` faces are decimated first (fast_simplification).
