@@ -237,6 +237,7 @@ def refine(mesh, rig, motion, loss_fn, cfg, ctx=None, device="cpu", tet_mesh=Non
     it_global = 0
     lr = float(cfg.fit_lr)
     budget_hit = False
+    budget_warning = f"stage 2 stopped at its time budget ({cfg.time_budget_s:g} s)"
 
     last_seconds = {False: 0.0, True: 0.0}  # duration of the last evaluation without / with gradient
 
@@ -339,20 +340,19 @@ def refine(mesh, rig, motion, loss_fn, cfg, ctx=None, device="cpu", tet_mesh=Non
                 param.clamp_(lo, hi)
         logc = param.detach().clone()
         if budget_hit:
-            warnings.append(f"stage 2 stopped at its time budget ({cfg.time_budget_s:g} s)")
+            warnings.append(budget_warning)
             break
 
     # final parameters (after the last Adam step) are evaluated too, unless no Adam step ran (they are
     # then the search's best, already evaluated) or that would overrun the budget
     L = None
-    if best["Y"] is not None and it_global == it_search:
-        pass
-    elif best["Y"] is None or not over_budget(False):
+    adam_ran = it_global > it_search
+    if best["Y"] is None or (adam_ran and not over_budget(False)):
         with torch.no_grad():
             L, Y = evaluate(logc, labels, False)
-    elif not budget_hit:
+    elif adam_ran and not budget_hit:
         budget_hit = True
-        warnings.append(f"stage 2 stopped at its time budget ({cfg.time_budget_s:g} s)")
+        warnings.append(budget_warning)
     if L is not None and torch.isfinite(L):
         lv = float(L)
         history.append(lv)
