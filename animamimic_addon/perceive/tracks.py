@@ -218,11 +218,16 @@ def patches(img: np.ndarray, pts: np.ndarray, window: int) -> np.ndarray:
     return _remap_rows(img, mx, my)
 
 
+def template_error(template: np.ndarray, img: np.ndarray, pts: np.ndarray, window: int) -> np.ndarray:
+    """(N,) mean absolute grey difference between (N, window^2) template patches and img's patches at pts."""
+    return np.abs(patches(img, pts, window) - template).mean(1)
+
+
 def patch_error(a: np.ndarray, pa: np.ndarray, b: np.ndarray, pb: np.ndarray, window: int) -> np.ndarray:
     """(N,) mean absolute grey difference of the window x window patches of a at pa and b at pb (bilinear)."""
     if len(pa) == 0:
         return np.zeros(0)
-    return np.abs(patches(a, pa, window) - patches(b, pb, window)).mean(1)
+    return template_error(patches(a, pa, window), b, pb, window)
 
 
 def _remap_rows(img: np.ndarray, mx: np.ndarray, my: np.ndarray, rows: int = 16384) -> np.ndarray:
@@ -299,9 +304,7 @@ def track_points(images: np.ndarray, pts0: np.ndarray, masks: np.ndarray | None,
                     w = cfg.lk_window
                     u = np.nonzero(use)[0]
                     tpl = patches(gray[0], pts0[idx[u]], w)  # frame 0's template, sampled once for both
-                    err_a = np.abs(patches(b, qa[u], w) - tpl).mean(1)
-                    err_c = np.abs(patches(b, q[u], w) - tpl).mean(1)
-                    use[u[err_a >= err_c]] = False
+                    use[u[template_error(tpl, b, qa[u], w) >= template_error(tpl, b, q[u], w)]] = False
                 q = np.where(use[:, None], qa, q)
                 e = np.where(use, np.minimum(ea, e), e)
                 ok = ok | use
