@@ -78,12 +78,12 @@ def candidate_pairs(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
     return np.stack([i[~shared], j[~shared]], 1)
 
 
-def self_intersections(vertices: np.ndarray, faces: np.ndarray, chunk: int = 200000) -> int:
-    """Number of crossing triangle pairs (sharing no vertex) of one mesh (V, 3)."""
+def crossing_pairs(vertices: np.ndarray, faces: np.ndarray, chunk: int = 200000) -> np.ndarray:
+    """(P, 2) face pairs i < j (sharing no vertex) that cross, of one mesh (V, 3)."""
     v = np.asarray(vertices, np.float64)
     f = np.asarray(faces, np.int64)
     pairs = candidate_pairs(v, f)
-    hits = 0
+    out = []
     for s in range(0, len(pairs), chunk):
         i, j = pairs[s:s + chunk, 0], pairs[s:s + chunk, 1]
         A, B = v[f[i]], v[f[j]]
@@ -91,8 +91,13 @@ def self_intersections(vertices: np.ndarray, faces: np.ndarray, chunk: int = 200
         for a, b in ((0, 1), (1, 2), (2, 0)):
             hit |= _segment_hits(A[:, a], A[:, b], B)
             hit |= _segment_hits(B[:, a], B[:, b], A)
-        hits += int(hit.sum())
-    return hits
+        out.append(pairs[s:s + chunk][hit])
+    return np.concatenate(out, 0) if out else np.zeros((0, 2), np.int64)
+
+
+def self_intersections(vertices: np.ndarray, faces: np.ndarray) -> int:
+    """Number of crossing triangle pairs (sharing no vertex) of one mesh (V, 3)."""
+    return len(crossing_pairs(vertices, faces))
 
 
 def self_intersections_per_frame(vertices: np.ndarray, faces: np.ndarray) -> list:

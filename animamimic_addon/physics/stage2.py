@@ -13,6 +13,9 @@ cluster in two by the plane through its centroid normal to its principal axis
 
 The loss is any callable ``loss(vertices (T, V, 3) torch, frame_index (T,) long)``
 returning a scalar tensor or a tuple whose first item is that scalar (fit.losses.VertexLoss).
+The simulation has no contact handling, so the best trajectory then goes through the crossing
+guard (guard.py, ``crossing_guard``): its displacement from skinning is removed, with a fade,
+wherever it makes self-intersections that skinning does not have, and its loss is re-evaluated.
 The report says whether the best physics trajectory beats pure skinning (``improved``):
 either its loss is lower (``better_fit``), or it is at most ``keep_loss_tolerance`` higher
 while the blend-zone triangle-area distortion (metrics.py, faces near the rig's joints) is
@@ -363,6 +366,21 @@ def refine(mesh, rig, motion, loss_fn, cfg, ctx=None, device="cpu", tet_mesh=Non
     if best["Y"] is None:
         raise InputError("stage 2", "every simulation failed (non-finite); check the mesh scale and stage2 settings")
 
+    guard = None
+    if cfg.crossing_guard:  # no contact handling in the solve: undo its displacement where it adds crossings
+        from .guard import without_new_crossings
+
+        if ctx is not None:
+            ctx.progress("stage2", total, total, best["loss"], message="removing new self-intersections")
+        t0 = time.perf_counter()
+        Yg, guard = without_new_crossings(best["Y"].double().cpu().numpy(), y_skin.double().cpu().numpy(),
+                                          mesh.vertices, mesh.faces, check=ctx.check_cancel if ctx is not None else None)
+        if guard["displacement_kept"] < 1.0:
+            Yt = torch.as_tensor(Yg, dtype=torch.float32, device=dev)
+            with torch.no_grad():
+                best.update(Y=Yt, loss=float(loss_value(loss_fn, Yt, frame_index)))
+        guard["seconds"] = time.perf_counter() - t0
+
     names = list(rig.names)
     logc_best = best["logc"].cpu().numpy()
     lab_best = best["labels"]
@@ -410,6 +428,7 @@ def refine(mesh, rig, motion, loss_fn, cfg, ctx=None, device="cpu", tet_mesh=Non
         "search_evaluations": search["evaluations"],
         "search_youngs": search["youngs"],
         "search_loss": search["loss"],
+        "crossing_guard": guard,
         "rejected_steps": rejected,
         "lr_final": lr,
         "n_tets": int(scene.system.n_tets),

@@ -1,0 +1,100 @@
+"""Crossing guard: stage 2 adds no self-intersection that skinning does not have.
+
+The simulation has no contact handling, so its displacement can push one part of the surface
+through another (a soft belly into a thigh, a jaw through the teeth).  Per frame, every crossing
+triangle pair that the skinned surface does not have is found (``metrics.crossing_pairs``); the
+displacement from skinning is removed on those faces' vertices and faded back in over ``rings``
+rings of neighbours and ``frames`` frames either side (so nothing pops), and the changed frames
+are checked again, up to ``rounds`` times; a frame still crossing after that is skinning's.
+Vertices are welded by position first, so split seams (UV, flat shading) never open.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from . import metrics as PM
+
+
+def weld_index(vertices: np.ndarray, tol: float = 1e-6) -> np.ndarray:
+    """(V,) id shared by vertices at the same position (``tol`` x the largest extent)."""
+    v = np.asarray(vertices, np.float64)
+    ext = max(float((v.max(0) - v.min(0)).max()), 1e-12) if len(v) else 1.0
+    return np.unique(np.round((v - v.min(0)) / (ext * tol)).astype(np.int64), axis=0, return_inverse=True)[1].reshape(-1)
+
+
+def vertex_adjacency(faces: np.ndarray, n: int):
+    """(n, n) sparse boolean adjacency of the vertices of triangles (F, 3)."""
+    import scipy.sparse as sp
+
+    f = np.asarray(faces, np.int64)
+    i = np.concatenate([f[:, 0], f[:, 1], f[:, 2], f[:, 1], f[:, 2], f[:, 0]])
+    j = np.concatenate([f[:, 1], f[:, 2], f[:, 0], f[:, 0], f[:, 1], f[:, 2]])
+    return sp.csr_matrix((np.ones(len(i), bool), (i, j)), shape=(n, n))
+
+
+def fade(hit: np.ndarray, adjacency, rings: int, frames: int) -> np.ndarray:
+    """(T, n) removal weight: 1 on hit (T, n), falling linearly to 0 over ``rings`` rings and ``frames`` frames."""
+    out = hit.astype(np.float64)
+    reach = hit.T.astype(np.float64)  # (n, T)
+    for k in range(1, rings + 1):
+        reach = ((adjacency @ reach) > 0) | (reach > 0)
+        out = np.maximum(out, (1.0 - k / (rings + 1)) * reach.T)
+        reach = reach.astype(np.float64)
+    spread = out.copy()
+    for s in range(1, frames + 1):
+        w = 1.0 - s / (frames + 1)
+        spread[s:] = np.maximum(spread[s:], w * out[:-s])
+        spread[:-s] = np.maximum(spread[:-s], w * out[s:])
+    return spread
+
+
+def without_new_crossings(traj: np.ndarray, ref: np.ndarray, rest: np.ndarray, faces: np.ndarray,
+                          rings: int = 2, frames: int = 2, rounds: int = 4, check=None):
+    """((T, V, 3) trajectory, info): ``traj`` with its displacement from ``ref`` removed where it makes new crossings.
+
+    ``check`` (optional) is called before each frame's test (e.g. a job's cancel check)."""
+    traj, ref = np.asarray(traj, np.float64), np.asarray(ref, np.float64)
+    faces = np.asarray(faces, np.int64)
+    T = traj.shape[0]
+    wid = weld_index(rest)
+    n = int(wid.max()) + 1 if len(wid) else 0
+    A = vertex_adjacency(wid[faces], n)
+    disp = traj - ref
+    keep = np.ones((T, n))
+
+    def pose(t):
+        return ref[t] + keep[t][wid][:, None] * disp[t]
+
+    def new_pairs(t):
+        if check is not None:
+            check()
+        p = PM.crossing_pairs(pose(t), faces)
+        if len(p) == 0:
+            return p
+        return p[~np.isin(p[:, 0] * len(faces) + p[:, 1], base[t])]
+
+    base = [np.sort(q[:, 0] * len(faces) + q[:, 1]) for q in (PM.crossing_pairs(ref[t], faces) for t in range(T))]
+    todo = [t for t in range(T) if np.abs(disp[t]).max() > 0]
+    first = None
+    rounds_run = 0
+    for _ in range(max(1, rounds)):
+        hit = np.zeros((T, n), bool)
+        count = 0
+        for t in todo:
+            p = new_pairs(t)
+            count += len(p)
+            if len(p):
+                hit[t, wid[faces[p.reshape(-1)]].reshape(-1)] = True
+        first = count if first is None else first
+        if not hit.any():
+            break
+        rounds_run += 1
+        new_keep = np.minimum(keep, 1.0 - fade(hit, A, rings, frames))
+        todo = np.nonzero((new_keep < keep).any(1))[0].tolist()
+        keep = new_keep
+    reverted = [t for t in todo if len(new_pairs(t))] if hit.any() else []
+    keep[reverted] = 0.0
+    out = ref + keep[:, wid][..., None] * disp
+    info = {"new_crossings_found": int(first or 0), "rounds": rounds_run, "frames_reverted": len(reverted),
+            "displacement_kept": float(keep[:, wid].mean()) if keep.size else 1.0}
+    return out, info

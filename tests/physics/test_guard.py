@@ -1,0 +1,67 @@
+"""Crossing guard: stage 2's displacement is removed only where it makes new self-intersections."""
+import numpy as np
+
+from animamimic_addon.physics import guard as G
+from animamimic_addon.physics import metrics as PM
+
+
+def _sheets(n=12):
+    """Two n x n grid sheets, z = 0 and z = 0.1, as one mesh (vertices (2 n^2, 3), faces)."""
+    u = np.linspace(-1, 1, n)
+    x, y = np.meshgrid(u, u, indexing="ij")
+    grid = np.stack([x.ravel(), y.ravel(), np.zeros(n * n)], 1)
+    idx = np.arange(n * n).reshape(n, n)
+    a, b, c, d = idx[:-1, :-1].ravel(), idx[1:, :-1].ravel(), idx[1:, 1:].ravel(), idx[:-1, 1:].ravel()
+    f = np.concatenate([np.stack([a, b, c], 1), np.stack([a, c, d], 1)])
+    top = grid + [0.05, 0.03, 0.1]  # offset: generic position against the bottom grid
+    return np.concatenate([grid, top]), np.concatenate([f, f + n * n])
+
+
+def _push(v, T=9, dip_frame=4, depth=0.3):
+    """(T, V, 3): every vertex drifts +0.01 x per frame; at ``dip_frame`` the top sheet's centre dips through the bottom."""
+    traj = np.repeat(v[None], T, 0).astype(np.float64)
+    traj[..., 0] += 0.01 * np.arange(T)[:, None]
+    top = v[:, 2] > 0.05
+    bump = np.exp(-((v[:, 0] ** 2 + v[:, 1] ** 2) / 0.1)) * top
+    traj[dip_frame, :, 2] -= depth * bump
+    return traj
+
+
+def test_new_crossings_are_removed_and_the_rest_of_the_displacement_kept():
+    v, f = _sheets()
+    ref = np.repeat(v[None], 9, 0)
+    traj = _push(v)
+    assert PM.self_intersections(traj[4], f) > 0 and all(PM.self_intersections(r, f) == 0 for r in ref)
+    out, info = G.without_new_crossings(traj, ref, v, f)
+    assert all(PM.self_intersections(x, f) == 0 for x in out)
+    assert info["new_crossings_found"] > 0 and info["frames_reverted"] == 0
+    # untouched where nothing crosses: frames far from the dip, and the sheets' corners at the dip
+    for t in (0, 1, 7, 8):
+        assert np.allclose(out[t], traj[t])
+    corners = np.abs(v[:, :2]).min(1) > 0.8
+    assert np.allclose(out[4][corners], traj[4][corners])
+    # faded in time: the frames next to the dip keep part of their drift near the centre, not all of it
+    centre = (np.abs(v[:, :2]).max(1) < 0.1) & (v[:, 2] > 0.05)
+    kept = (out[:, centre, 0] - ref[:, centre, 0]) / np.maximum(traj[:, centre, 0] - ref[:, centre, 0], 1e-12)
+    assert kept[4].max() < 0.5 and np.all(kept[3] > kept[4]) and np.all(kept[5] > kept[4]) and kept[[3, 5]].max() < 1.0
+
+
+def test_crossings_skinning_already_has_are_left_alone():
+    v, f = _sheets()
+    ref = _push(v)  # the reference itself crosses at frame 4
+    traj = ref + np.array([0.0, 0.02, 0.0])  # the displacement adds no crossing of its own
+    out, info = G.without_new_crossings(traj, ref, v, f)
+    assert np.allclose(out, traj) and info["new_crossings_found"] == 0 and info["displacement_kept"] == 1.0
+
+
+def test_split_vertices_move_together():
+    v, f = _sheets()
+    # split the top sheet's centre vertex: a second copy at the same position used by half its faces
+    c = int(np.argmin(np.linalg.norm(v - [0.05, 0.03, 0.1], axis=1)))
+    v2 = np.concatenate([v, v[c:c + 1]])
+    f2 = f.copy()
+    uses = np.nonzero((f2 == c).any(1))[0][::2]
+    f2[uses] = np.where(f2[uses] == c, len(v), f2[uses])
+    out, _ = G.without_new_crossings(_push(v2), np.repeat(v2[None], 9, 0), v2, f2)
+    assert np.allclose(out[:, c], out[:, -1])  # the seam does not open
+    assert all(PM.self_intersections(x, f2) == 0 for x in out)
