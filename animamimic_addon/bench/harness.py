@@ -346,7 +346,8 @@ def run_asset(path: Path, out_dir: Path, cfg: Config, args) -> list:
                                                               "artifact_skinning", "artifact_stage2",
                                                               "self_intersections_skinning",
                                                               "self_intersections_stage2",
-                                                              "search_youngs", "youngs_per_cluster")}
+                                                              "search_youngs", "youngs_per_cluster",
+                                                              "crossing_guard")}
                     if variant == "stage1+2" or rep2.get("improved", True):
                         pred = vm.positions
             metrics, (rgb, views) = evaluate(pred, true_T, mesh, cam, ref_rgb, ref_alpha, reference, novel,
