@@ -127,6 +127,9 @@ class AMM_OT_refine_physics(JobOperator, bpy.types.Operator):
             tail = f", loss {loss:.4g}" if isinstance(loss, (int, float)) else ""
             if isinstance(skin, (int, float)) and tail:
                 tail += f" (skinning alone {skin:.4g})"
+            guard = report.get("crossing_guard") or {}
+            if guard.get("new_crossings_found"):
+                tail += f"; displacement undone at {guard['new_crossings_found']} new self-intersections"
             if report.get("improved") is False:
                 plan.info["warnings"].append("stage 2 neither lowered the loss nor reduced skinning artifacts at an "
                                              "equal fit (the shape keys were written as asked)")

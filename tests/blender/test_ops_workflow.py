@@ -478,6 +478,7 @@ def test_refine_physics_writes_shape_keys(scene, tmp_path):
     assert keys is not None and len([k for k in keys.key_blocks if k.name.startswith("Bend_physics_")]) == 4
     rep = json.loads((Path(props.output_dir) / "Bar" / "Bend_report.json").read_text())
     assert "stage1" in rep["reports"] and "loss_final" in rep["reports"]["stage2"]
+    assert rep["reports"]["stage2"]["crossing_guard"]["rounds"] >= 0  # the guard ran (on by default)
     assert "loss" in props.last_result
 
 
