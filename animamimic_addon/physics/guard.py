@@ -12,14 +12,13 @@ from __future__ import annotations
 
 import numpy as np
 
+from ..rig.skin import weld
 from . import metrics as PM
 
 
-def weld_index(vertices: np.ndarray, tol: float = 1e-6) -> np.ndarray:
-    """(V,) id shared by vertices at the same position (``tol`` x the largest extent)."""
-    v = np.asarray(vertices, np.float64)
-    ext = max(float((v.max(0) - v.min(0)).max()), 1e-12) if len(v) else 1.0
-    return np.unique(np.round((v - v.min(0)) / (ext * tol)).astype(np.int64), axis=0, return_inverse=True)[1].reshape(-1)
+def pair_keys(pairs: np.ndarray, n_faces: int) -> np.ndarray:
+    """(P,) one integer per face pair (i, j), i < j."""
+    return pairs[:, 0] * n_faces + pairs[:, 1]
 
 
 def vertex_adjacency(faces: np.ndarray, n: int):
@@ -56,7 +55,7 @@ def without_new_crossings(traj: np.ndarray, ref: np.ndarray, rest: np.ndarray, f
     traj, ref = np.asarray(traj, np.float64), np.asarray(ref, np.float64)
     faces = np.asarray(faces, np.int64)
     T = traj.shape[0]
-    wid = weld_index(rest)
+    wid = weld(np.asarray(rest, np.float64))[1]  # displacement weights live on welded vertices
     n = int(wid.max()) + 1 if len(wid) else 0
     A = vertex_adjacency(wid[faces], n)
     disp = traj - ref
@@ -69,32 +68,28 @@ def without_new_crossings(traj: np.ndarray, ref: np.ndarray, rest: np.ndarray, f
         if check is not None:
             check()
         p = PM.crossing_pairs(pose(t), faces)
-        if len(p) == 0:
-            return p
-        return p[~np.isin(p[:, 0] * len(faces) + p[:, 1], base[t])]
+        return p[~np.isin(pair_keys(p, len(faces)), base[t])]
 
-    base = [np.sort(q[:, 0] * len(faces) + q[:, 1]) for q in (PM.crossing_pairs(ref[t], faces) for t in range(T))]
+    base = [pair_keys(PM.crossing_pairs(ref[t], faces), len(faces)) for t in range(T)]  # skinning's own crossings
     todo = [t for t in range(T) if np.abs(disp[t]).max() > 0]
-    first = None
-    rounds_run = 0
+    found, rounds_run, hit = [], 0, np.zeros((T, n), bool)
     for _ in range(max(1, rounds)):
-        hit = np.zeros((T, n), bool)
-        count = 0
+        hit[:] = False
+        found.append(0)
         for t in todo:
             p = new_pairs(t)
-            count += len(p)
-            if len(p):
-                hit[t, wid[faces[p.reshape(-1)]].reshape(-1)] = True
-        first = count if first is None else first
+            found[-1] += len(p)
+            hit[t, wid[faces[p.reshape(-1)]].reshape(-1)] = True
         if not hit.any():
             break
         rounds_run += 1
         new_keep = np.minimum(keep, 1.0 - fade(hit, A, rings, frames))
         todo = np.nonzero((new_keep < keep).any(1))[0].tolist()
         keep = new_keep
+    # rounds used up with frames changed in the last one unchecked: any of them still crossing is skinning's
     reverted = [t for t in todo if len(new_pairs(t))] if hit.any() else []
     keep[reverted] = 0.0
     out = ref + keep[:, wid][..., None] * disp
-    info = {"new_crossings_found": int(first or 0), "rounds": rounds_run, "frames_reverted": len(reverted),
+    info = {"new_crossings_found": found[0], "rounds": rounds_run, "frames_reverted": len(reverted),
             "displacement_kept": float(keep[:, wid].mean()) if keep.size else 1.0}
     return out, info
