@@ -5,7 +5,8 @@ through another (a soft belly into a thigh, a jaw through the teeth).  Per frame
 triangle pair that the skinned surface does not have is found (``metrics.crossing_pairs``); the
 displacement from skinning is removed on those faces' vertices and faded back in over ``rings``
 rings of neighbours and ``frames`` frames either side (so nothing pops), and the changed frames
-are checked again, up to ``rounds`` times; a frame still crossing after that is skinning's.
+are checked again, up to ``rounds`` times; a frame still crossing after that becomes skinning's,
+with the same fade over the frames either side.
 Vertices are welded by position first, so split seams (UV, flat shading) never open.
 """
 from __future__ import annotations
@@ -86,10 +87,18 @@ def without_new_crossings(traj: np.ndarray, ref: np.ndarray, rest: np.ndarray, f
         new_keep = np.minimum(keep, 1.0 - fade(hit, A, rings, frames))
         todo = np.nonzero((new_keep < keep).any(1))[0].tolist()
         keep = new_keep
-    # rounds used up with frames changed in the last one unchecked: any of them still crossing is skinning's
-    reverted = [t for t in todo if len(new_pairs(t))] if hit.any() else []
-    keep[reverted] = 0.0
+    # rounds used up: a frame still crossing becomes skinning's, faded in over its neighbours too;
+    # a neighbour that crosses after that fade is reverted outright
+    stuck = [t for t in todo if len(new_pairs(t))] if hit.any() else []
+    if stuck:
+        hit[:] = False
+        hit[stuck] = True
+        new_keep = np.minimum(keep, 1.0 - fade(hit, A, 0, frames))
+        changed = np.nonzero((new_keep < keep).any(1))[0]
+        keep = new_keep
+        stuck += [int(t) for t in changed if t not in stuck and len(new_pairs(t))]
+        keep[stuck] = 0.0
     out = ref + keep[:, wid][..., None] * disp
-    info = {"new_crossings_found": found[0], "rounds": rounds_run, "frames_reverted": len(reverted),
+    info = {"new_crossings_found": found[0], "rounds": rounds_run, "frames_reverted": len(stuck),
             "displacement_kept": float(keep[:, wid].mean()) if keep.size else 1.0}
     return out, info

@@ -65,3 +65,15 @@ def test_split_vertices_move_together():
     out, _ = G.without_new_crossings(_push(v2), np.repeat(v2[None], 9, 0), v2, f2)
     assert np.allclose(out[:, c], out[:, -1])  # the seam does not open
     assert all(PM.self_intersections(x, f2) == 0 for x in out)
+
+
+def test_a_frame_still_crossing_after_the_last_round_falls_back_to_skinning_with_a_fade():
+    v, f = _sheets()
+    ref = np.repeat(v[None], 9, 0)
+    traj = _push(v)
+    out, info = G.without_new_crossings(traj, ref, v, f, rings=0, frames=2, rounds=1)  # one round is not enough here
+    assert info["frames_reverted"] == 1
+    assert np.allclose(out[4], ref[4]) and all(PM.self_intersections(x, f) == 0 for x in out)
+    drift = (out[:, :, 0] - ref[:, :, 0]) / (traj[:, :, 0] - ref[:, :, 0] + 1e-30)  # share of the drift kept
+    assert np.allclose(drift[[3, 5]], 1 / 3) and np.allclose(drift[[2, 6]], 2 / 3)  # no pop at frame 4
+    assert np.allclose(out[[0, 1, 7, 8]], traj[[0, 1, 7, 8]])
