@@ -24,7 +24,7 @@ import numpy as np
 import torch
 
 from ..errors import InputError, MissingWeights
-from .masks import LocalWeightsPlugin, resolve_weights
+from .masks import LocalWeightsPlugin
 
 
 def normalise_depth(depth: torch.Tensor, mask: torch.Tensor, eps: float = 1e-6) -> torch.Tensor:
