@@ -59,21 +59,32 @@ def _segment_hits(p0, p1, tri, eps=1e-12):
 
 
 def candidate_pairs(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
-    """(P, 2) face pairs i < j with overlapping bounding spheres and no shared vertex."""
+    """(P, 2) face pairs i < j with overlapping bounding spheres and no shared vertex.
+
+    Pairs of ordinary faces (sphere radius up to the 99th percentile r99) come from one
+    KD-tree self-join within 2 r99; pairs with one of the few larger faces from a ball query
+    around each of those, so one huge face does not widen the search for all the others.
+    """
     from scipy.spatial import cKDTree
 
     tri = vertices[faces]
     c = tri.mean(1)
     r = np.linalg.norm(tri - c[:, None], axis=-1).max(1)
+    if len(faces) < 2:
+        return np.zeros((0, 2), np.int64)
     tree = cKDTree(c)
-    lists = tree.query_ball_point(c, r + r.max())
-    counts = np.fromiter((len(x) for x in lists), np.int64, len(lists))
-    i = np.repeat(np.arange(len(faces)), counts)
-    j = np.fromiter((k for x in lists for k in x), np.int64, int(counts.sum()))
-    keep = (i < j)
-    i, j = i[keep], j[keep]
-    keep = np.linalg.norm(c[i] - c[j], axis=-1) <= r[i] + r[j]
-    i, j = i[keep], j[keep]
+    r99 = float(np.percentile(r, 99))
+    parts = [tree.query_pairs(2.0 * r99, output_type="ndarray").astype(np.int64).reshape(-1, 2)]
+    big = np.nonzero(r > r99)[0]
+    if len(big):
+        lists = tree.query_ball_point(c[big], r[big] + r.max())
+        counts = np.fromiter((len(x) for x in lists), np.int64, len(lists))
+        parts.append(np.stack([np.repeat(big, counts), np.concatenate([np.asarray(x, np.int64) for x in lists])], 1))
+    ij = np.concatenate(parts, 0)
+    i, j = ij.min(1), ij.max(1)
+    keep = (i < j) & (np.linalg.norm(c[i] - c[j], axis=-1) <= r[i] + r[j])
+    key = np.unique(i[keep] * len(faces) + j[keep])
+    i, j = key // len(faces), key % len(faces)
     shared = (faces[i][:, :, None] == faces[j][:, None, :]).any((1, 2))
     return np.stack([i[~shared], j[~shared]], 1)
 
