@@ -42,3 +42,19 @@ def test_self_intersections_zero_on_sphere_positive_on_overlap():
     n = metrics.self_intersections(v2, f2)
     assert n > 20
     assert metrics.self_intersections_per_frame(np.stack([v2, v2 @ np.array([[0.0, -1, 0], [1, 0, 0], [0, 0, 1]]).T + 3]), f2) == [n, n]
+
+
+def test_candidate_pairs_equal_brute_force_with_a_few_huge_faces():
+    rng = np.random.default_rng(3)
+    small = rng.uniform(-1, 1, (300, 1, 3)) + 0.05 * rng.standard_normal((300, 3, 3))  # 300 little triangles
+    huge = rng.uniform(-1, 1, (3, 3, 3)) * 2.0  # and 3 big ones spanning the cloud
+    tris = np.concatenate([small, huge]).reshape(-1, 3)
+    faces = np.arange(len(tris)).reshape(-1, 3)
+    faces[5] = faces[4]  # two faces sharing vertices are never candidates
+    got = {tuple(p) for p in metrics.candidate_pairs(tris, faces)}
+    t = tris[faces]
+    c = t.mean(1)
+    r = np.linalg.norm(t - c[:, None], axis=-1).max(1)
+    want = {(i, j) for i in range(len(faces)) for j in range(i + 1, len(faces))
+            if np.linalg.norm(c[i] - c[j]) <= r[i] + r[j] and not set(faces[i]) & set(faces[j])}
+    assert got == want and any(i >= 300 or j >= 300 for i, j in want)
