@@ -58,6 +58,15 @@ def _segment_hits(p0, p1, tri, eps=1e-12):
     return good & (u > tol) & (v > tol) & (u + v < 1 - tol) & (t > tol) & (t < 1 - tol)
 
 
+def one_side(P: np.ndarray, Q: np.ndarray, rel: float = 1e-9) -> np.ndarray:
+    """(K,) bool: all three corners of triangles Q (K, 3, 3) lie strictly on one side of P's plane (beyond a margin)."""
+    n = np.cross(P[:, 1] - P[:, 0], P[:, 2] - P[:, 0])
+    dq = Q - P[:, None, 0]
+    d = np.einsum("kij,kj->ki", dq, n)
+    m = rel * np.linalg.norm(n, axis=-1) * np.linalg.norm(dq, axis=-1).max(1)
+    return (d > m[:, None]).all(1) | (d < -m[:, None]).all(1)
+
+
 def candidate_pairs(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
     """(P, 2) face pairs i < j with overlapping bounding spheres and no shared vertex.
 
@@ -96,13 +105,15 @@ def crossing_pairs(vertices: np.ndarray, faces: np.ndarray, chunk: int = 200000)
     pairs = candidate_pairs(v, f)
     out = []
     for s in range(0, len(pairs), chunk):
-        i, j = pairs[s:s + chunk, 0], pairs[s:s + chunk, 1]
-        A, B = v[f[i]], v[f[j]]
-        hit = np.zeros(len(i), bool)
+        pc = pairs[s:s + chunk]
+        A, B = v[f[pc[:, 0]]], v[f[pc[:, 1]]]
+        near = ~(one_side(A, B) | one_side(B, A))  # the rest cannot cross
+        pc, A, B = pc[near], A[near], B[near]
+        hit = np.zeros(len(pc), bool)
         for a, b in ((0, 1), (1, 2), (2, 0)):
             hit |= _segment_hits(A[:, a], A[:, b], B)
             hit |= _segment_hits(B[:, a], B[:, b], A)
-        out.append(pairs[s:s + chunk][hit])
+        out.append(pc[hit])
     return np.concatenate(out, 0) if out else np.zeros((0, 2), np.int64)
 
 

@@ -58,3 +58,24 @@ def test_candidate_pairs_equal_brute_force_with_a_few_huge_faces():
     want = {(i, j) for i in range(len(faces)) for j in range(i + 1, len(faces))
             if np.linalg.norm(c[i] - c[j]) <= r[i] + r[j] and not set(faces[i]) & set(faces[j])}
     assert got == want and any(i >= 300 or j >= 300 for i, j in want)
+
+
+def test_one_side_rejects_only_triangles_that_cannot_cross():
+    P = np.array([[[0.0, 0, 0], [1, 0, 0], [0, 1, 0]]] * 3)  # the z = 0 plane
+    Q = np.array([[[0.2, 0.2, 0.1], [0.5, 0.2, 0.3], [0.2, 0.5, 0.2]],  # above: cannot cross
+                  [[0.2, 0.2, -0.1], [0.5, 0.2, 0.3], [0.2, 0.5, 0.2]],  # straddles
+                  [[0.2, 0.2, 0.0], [0.5, 0.2, 0.3], [0.2, 0.5, 0.2]]])  # touches: left to the exact test
+    assert metrics.one_side(P, Q).tolist() == [True, False, False]
+    # crossing_pairs with the rejection equals the plain edge test on a self-crossing mesh
+    a = trimesh.creation.icosphere(2)
+    b = a.copy()
+    b.apply_translation([0.9, 0.1, 0.05])
+    m = trimesh.util.concatenate([a, b])
+    v, f = np.asarray(m.vertices), np.asarray(m.faces)
+    pairs = metrics.candidate_pairs(v, f)
+    A, B = v[f[pairs[:, 0]]], v[f[pairs[:, 1]]]
+    hit = np.zeros(len(pairs), bool)
+    for i, j in ((0, 1), (1, 2), (2, 0)):
+        hit |= metrics._segment_hits(A[:, i], A[:, j], B) | metrics._segment_hits(B[:, i], B[:, j], A)
+    got = metrics.crossing_pairs(v, f)
+    assert hit.sum() > 0 and np.array_equal(got, pairs[hit])
