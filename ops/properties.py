@@ -102,6 +102,9 @@ class AMM_Settings(bpy.types.PropertyGroup):
                                  description="Allow Refine physics (stage 2, soft tissue FEM)")
     stage2_iterations: IntProperty(name="Material fit iterations", default=0, min=0, soft_max=200,
                                    description="Stage 2 material-fit iterations (0 = the quality preset's)")
+    stage2_crossing_guard: BoolProperty(name="No new self-intersections", default=True,
+                                        description="Undo the physics offsets where they would push the surface through "
+                                                    "itself more than the Armature does (the simulation has no contact)")
     shape_mode: EnumProperty(name="Shape keys", default="add", items=(
         ("add", "On top of Armature", "Shape keys hold the physics offsets; the Armature still deforms"),
         ("replace", "Instead of Armature", "Shape keys hold the whole motion; the Armature modifier is off"),
@@ -213,6 +216,7 @@ def config_dict_from_props(props, prefs=None) -> dict:
     d["stage2"]["enabled"] = bool(props.stage2_enabled)
     if props.stage2_iterations > 0:
         d["stage2"]["fit_iterations"] = int(props.stage2_iterations)
+    d["stage2"]["crossing_guard"] = bool(props.stage2_crossing_guard)
     return d
 
 

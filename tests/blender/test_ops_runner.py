@@ -87,6 +87,7 @@ def test_config_from_props_maps_every_setting(scene):
     props.weights.depth = 0.25
     props.stage2_enabled = False
     props.stage2_iterations = 3
+    props.stage2_crossing_guard = False
     props.rig_source = "file"
     props.rig_path = "/tmp/some_rig.glb"
     props.track_iterations = 5
@@ -96,7 +97,7 @@ def test_config_from_props_maps_every_setting(scene):
     assert cfg.stage1.iterations == 37 and cfg.device == "cpu"
     assert cfg.render.resolution == C.preset("high").render.resolution
     assert cfg.stage1.weights.mask == 2.5 and cfg.stage1.weights.depth == 0.25 and cfg.stage1.weights.smooth1 == 0.1
-    assert cfg.stage2.enabled is False and cfg.stage2.fit_iterations == 3
+    assert cfg.stage2.enabled is False and cfg.stage2.fit_iterations == 3 and cfg.stage2.crossing_guard is False
     assert cfg.rig.source == "file" and cfg.rig.path == "/tmp/some_rig.glb"
     # saved with the file: the values are RNA properties of the scene, read back by attribute
     assert scene.animamimic.weights.mask == pytest.approx(2.5)
