@@ -17,11 +17,6 @@ from ..rig.skin import weld
 from . import metrics as PM
 
 
-def pair_keys(pairs: np.ndarray, n_faces: int) -> np.ndarray:
-    """(P,) one integer per face pair (i, j), i < j."""
-    return pairs[:, 0] * n_faces + pairs[:, 1]
-
-
 def vertex_adjacency(faces: np.ndarray, n: int):
     """(n, n) sparse boolean adjacency of the vertices of triangles (F, 3)."""
     import scipy.sparse as sp
@@ -69,9 +64,9 @@ def without_new_crossings(traj: np.ndarray, ref: np.ndarray, rest: np.ndarray, f
         if check is not None:
             check()
         p = PM.crossing_pairs(pose(t), faces)
-        return p[~np.isin(pair_keys(p, len(faces)), base[t])]
+        return p[~np.isin(PM.pair_keys(p, len(faces)), base[t])]
 
-    base = [pair_keys(PM.crossing_pairs(ref[t], faces), len(faces)) for t in range(T)]  # skinning's own crossings
+    base = [PM.pair_keys(PM.crossing_pairs(ref[t], faces), len(faces)) for t in range(T)]  # skinning's own crossings
     todo = [t for t in range(T) if np.abs(disp[t]).max() > 0]
     found, rounds_run, hit = [], 0, np.zeros((T, n), bool)
     for _ in range(max(1, rounds)):
@@ -98,7 +93,8 @@ def without_new_crossings(traj: np.ndarray, ref: np.ndarray, rest: np.ndarray, f
         keep = new_keep
         stuck += [int(t) for t in changed if t not in stuck and len(new_pairs(t))]
         keep[stuck] = 0.0
-    out = ref + keep[:, wid][..., None] * disp
+    kept = keep[:, wid]  # (T, V)
+    out = ref + kept[..., None] * disp
     info = {"new_crossings_found": found[0], "rounds": rounds_run, "frames_reverted": len(stuck),
-            "displacement_kept": float(keep[:, wid].mean()) if keep.size else 1.0}
+            "displacement_kept": float(kept.mean()) if kept.size else 1.0}
     return out, info

@@ -58,6 +58,11 @@ def _segment_hits(p0, p1, tri, eps=1e-12):
     return good & (u > tol) & (v > tol) & (u + v < 1 - tol) & (t > tol) & (t < 1 - tol)
 
 
+def pair_keys(pairs: np.ndarray, n_faces: int) -> np.ndarray:
+    """(P,) one integer per face pair (i, j) of a mesh with ``n_faces`` faces."""
+    return pairs[:, 0] * n_faces + pairs[:, 1]
+
+
 def one_side(P: np.ndarray, Q: np.ndarray, rel: float = 1e-9) -> np.ndarray:
     """(K,) bool: all three corners of triangles Q (K, 3, 3) lie strictly on one side of P's plane (beyond a margin)."""
     n = np.cross(P[:, 1] - P[:, 0], P[:, 2] - P[:, 0])
@@ -92,8 +97,8 @@ def candidate_pairs(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
     ij = np.concatenate(parts, 0)
     i, j = ij.min(1), ij.max(1)
     keep = (i < j) & (np.linalg.norm(c[i] - c[j], axis=-1) <= r[i] + r[j])
-    key = np.unique(i[keep] * len(faces) + j[keep])
-    i, j = key // len(faces), key % len(faces)
+    key = np.unique(pair_keys(np.stack([i[keep], j[keep]], 1), len(faces)))
+    i, j = np.divmod(key, len(faces))
     shared = (faces[i][:, :, None] == faces[j][:, None, :]).any((1, 2))
     return np.stack([i[~shared], j[~shared]], 1)
 
