@@ -48,7 +48,7 @@ def timeit(fn, device, reps=5):
     return (time.perf_counter() - t0) / reps
 
 
-def bench_size(n_target: int, device: str, frames: int, youngs: float, adjoint_pass: bool) -> dict:
+def bench_size(n_target: int, device: str, frames: int, youngs: float, adjoint_pass: bool, cg_graph: bool = True) -> dict:
     shape = shape_for(n_target)
     nx, ny, nz = shape
     v, t = tetmod.box_tets(shape, (0, 0, 0), (0.1, 0.1 * ny / nx, 0.1 * nz / nx))
@@ -80,8 +80,8 @@ def bench_size(n_target: int, device: str, frames: int, youngs: float, adjoint_p
     t_asm = timeit(lambda: sysm.matrix(He, 1 / 24), device)
     A, Dinv = sysm.matrix(He, 1 / 24)
     rhs = torch.randn(sysm.n_free, 3, dtype=torch.float64, device=sysm.device)
-    t_cg = timeit(lambda: S.pcg(A, Dinv, rhs, 0.0, 20), device, reps=3) / 20
-    opt = S.SolverOptions()
+    t_cg = timeit(lambda: S.pcg(A, Dinv, rhs, 0.0, 32, cg_graph), device, reps=3) / 32
+    opt = S.SolverOptions(cg_graph=cg_graph)
     st: dict = {}
     logE = torch.log(E).clone().requires_grad_(adjoint_pass)
     sync(device)
@@ -89,7 +89,9 @@ def bench_size(n_target: int, device: str, frames: int, youngs: float, adjoint_p
     X = adjoint.rollout(sysm, logE, x0, v0, B, opt, 1 / 24, 1, G, st)
     sync(device)
     t_fwd = time.perf_counter() - t0
-    out = {"tets": int(len(t)), "verts": int(len(v)), "dofs_free": 3 * sysm.n_free, "grid": list(shape),
+    graph_error = A.cache.get("graph_failed")
+    out = {"tets": int(len(t)), "verts": int(len(v)), "cg_graph": cg_graph and device.startswith("cuda"),
+           "cg_graph_error": graph_error, "dofs_free": 3 * sysm.n_free, "grid": list(shape),
            "setup_s": setup, "element_energy_grad_s": t_el, "element_with_hessian_s": t_el_h,
            "assembly_s": t_asm, "pcg_iteration_s": t_cg, "frames": frames - 1,
            "newton_iters": st["newton_iters"], "newton_per_frame": st["newton_iters"] / (frames - 1),
@@ -153,6 +155,8 @@ def main(argv=None) -> dict:
     ap.add_argument("--asset-frames", type=int, default=6)
     ap.add_argument("--asset-fps", type=float, default=12.0)
     ap.add_argument("--edge-length-fac", type=float, default=0.08)
+    ap.add_argument("--cg-modes", default="graph",
+                    help="PCG on CUDA, comma separated: graph (CUDA-graph blocks) and/or sync (host check per iteration)")
     ap.add_argument("--out", default="")
     a = ap.parse_args(argv)
     if a.device.startswith("cuda") and not torch.cuda.is_available():
@@ -161,10 +165,13 @@ def main(argv=None) -> dict:
     res = {"benchmark": "physics", "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
            "machine": machine(a.device, warp=__import__("warp").__version__), "config": vars(a), "results": []}
     for n in [int(s) for s in a.sizes.split(",") if s.strip()]:
-        r = bench_size(n, a.device, a.frames, a.youngs, not a.no_adjoint)
-        res["results"].append(r)
-        print(f"# {r['tets']} tets: {r['seconds_per_frame']:.3f} s/frame, {r['seconds_per_newton_iter']:.4f} s/newton",
-              file=sys.stderr, flush=True)
+        for mode in [m.strip() for m in a.cg_modes.split(",") if m.strip()]:
+            r = bench_size(n, a.device, a.frames, a.youngs, not a.no_adjoint, mode == "graph")
+            res["results"].append(r)
+            print(f"# {r['tets']} tets, PCG {mode}: {r['seconds_per_frame']:.3f} s/frame, "
+                  f"{r['seconds_per_newton_iter']:.4f} s/newton, {r['pcg_iteration_s'] * 1e3:.3f} ms/PCG iteration, "
+                  f"{r['cg_iters']} PCG iterations{' (' + r['cg_graph_error'] + ')' if r['cg_graph_error'] else ''}",
+                  file=sys.stderr, flush=True)
     res["artifacts"] = []
     for path in a.asset:
         r = bench_artifacts(path, a.device, a.asset_frames, a.asset_fps, a.edge_length_fac)

@@ -67,12 +67,12 @@ class _Rollout(torch.autograd.Function):
             if float(a.abs().max()) > 0:
                 _, ge, He = sysm.el.evaluate(xs, E, fem.HESS_EXACT)
                 A, Dinv = sysm.matrix(He, h)
-                lam, it, rel, ok = pcg(A, Dinv, a, tol, max_iter)
+                lam, it, rel, ok = pcg(A, Dinv, a, tol, max_iter, opt.cg_graph)
                 cg_total += it
                 if not ok or rel > 1e-4:
                     _, ge, He = sysm.el.evaluate(xs, E, fem.HESS_PROJECTED)
                     A, Dinv = sysm.matrix(He, h)
-                    lam, it, rel, ok = pcg(A, Dinv, a, tol, max_iter)
+                    lam, it, rel, ok = pcg(A, Dinv, a, tol, max_iter, opt.cg_graph)
                     cg_total += it
                     projected += 1
                 lam_full = torch.zeros(N, 3, dtype=torch.float64, device=sysm.device)

@@ -24,6 +24,7 @@ class Stage2Config:
     boundary_min_weight: float = 0.9  # a tet vertex follows a joint only if that joint holds this much of its skin weight
     cg_tol: float = 1e-6  # relative PCG residual of each Newton linear solve
     cg_max_iter: int = 400
+    cg_cuda_graph: bool = True  # on CUDA, PCG iterations replay as CUDA graphs (no host sync per iteration)
     line_search_max: int = 12
     youngs_min: float = 1e2  # log E is clamped to [log youngs_min, log youngs_max]
     youngs_max: float = 1e8

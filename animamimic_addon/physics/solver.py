@@ -11,8 +11,9 @@ convergence while H = M/h^2 + d2Psi is SPD, the usual case near a solution); whe
 negative curvature it switches to the per-element SPD projection (|eigenvalue| by default,
 ``projection='clamp'`` for max(eig, 0)) and retries the exact one once the residual has
 dropped (``exact_retry``).  The linear solves are block-Jacobi PCG on a CSR matrix assembled
-from zero-copy Warp buffers (scipy matvecs on CPU, torch sparse CSR on CUDA;
-warp.optim.linear.cg is avoided, it is ~30x slow on CPU), and Armijo backtracking on Phi
+from zero-copy Warp buffers (scipy matvecs on CPU, torch sparse CSR on CUDA, where blocks of
+PCG iterations replay as CUDA graphs, GraphPCG; warp.optim.linear.cg is avoided, it is ~30x
+slow on CPU), and Armijo backtracking on Phi
 globalises each step.  Initial guess: the lowest-Phi of x_tilde and the caller's guesses.  Convergence: the relative residual
 ``||grad Phi||_inf / f_ref`` falls below ``newton_tol``, with ``f_ref = mean(m) L / h^2``
 (the force that moves an average vertex by one mean edge length L in one step).
@@ -41,6 +42,7 @@ class SolverOptions:
     exact_first: bool = True  # try the exact Hessian, fall back to the SPD projection when CG meets negative curvature
     exact_retry: float = 0.9  # after a fallback, retry the exact Hessian once the residual fell by this factor
     projection: str = "abs"  # SPD projection of element Hessians: 'abs' (|eigenvalue|) or 'clamp' (max(eig, 0))
+    cg_graph: bool = True  # on CUDA, run PCG as CUDA-graph blocks of iterations (GraphPCG); same iterates
 
     @staticmethod
     def from_config(cfg) -> "SolverOptions":
@@ -52,7 +54,8 @@ class SolverOptions:
                              gravity=bool(cfg.gravity),
                              exact_first=bool(getattr(cfg, "exact_hessian_first", d.exact_first)),
                              exact_retry=float(getattr(cfg, "exact_retry", d.exact_retry)),
-                             projection=str(getattr(cfg, "hessian_projection", d.projection)))
+                             projection=str(getattr(cfg, "hessian_projection", d.projection)),
+                             cg_graph=bool(getattr(cfg, "cg_cuda_graph", d.cg_graph)))
 
 
 class System:
@@ -118,6 +121,7 @@ class System:
         self._crow = torch.as_tensor(crow, device=dev)
         self._col = torch.as_tensor(col, device=dev)
         self.n_blocks = nb
+        self._pcg_cache: dict = {}  # GraphPCG of this pattern (CUDA)
 
     # -- potential ------------------------------------------------------------------------
     def x_tilde(self, x: torch.Tensor, v: torch.Tensor, h: float, gravity: bool) -> torch.Tensor:
@@ -149,7 +153,7 @@ class System:
         blocks[self._diag_block] = diag
         vals = blocks.reshape(-1).index_select(0, self._perm)
         Dinv = inv3(diag.reshape(-1, 3, 3))
-        return CSR(self._crow, self._col, vals, 3 * self.n_free), Dinv
+        return CSR(self._crow, self._col, vals, 3 * self.n_free, self._pcg_cache), Dinv
 
 
 class CSR:
@@ -157,8 +161,9 @@ class CSR:
     torch's CPU sparse matvec costs ~0.2-0.6 ms per call even for tiny matrices) and torch
     sparse CSR on CUDA."""
 
-    def __init__(self, crow: torch.Tensor, col: torch.Tensor, vals: torch.Tensor, n: int):
-        self.n, self.vals = n, vals
+    def __init__(self, crow: torch.Tensor, col: torch.Tensor, vals: torch.Tensor, n: int, cache: dict | None = None):
+        self.n, self.vals, self.crow, self.col = n, vals, crow, col
+        self.cache = cache if cache is not None else {}  # shared by the matrices of one pattern
         if vals.device.type == "cpu":
             import scipy.sparse as sp
 
@@ -197,10 +202,22 @@ def _dot(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     return (a * b).sum()
 
 
-def pcg(A, Dinv: torch.Tensor, b: torch.Tensor, tol: float, max_iter: int):
-    """Block-Jacobi PCG for A x = b (b: (Nf, 3)); returns (x, iterations, relative residual, ok)."""
+def pcg(A, Dinv: torch.Tensor, b: torch.Tensor, tol: float, max_iter: int, graph: bool = True):
+    """Block-Jacobi PCG for A x = b (b: (Nf, 3)); returns (x, iterations, relative residual, ok).
+
+    On CUDA with ``graph`` the iterations run as GraphPCG's CUDA-graph blocks (the same
+    iterates, without a host sync per iteration); elsewhere one host-checked loop.
+    """
     n = b.shape[0]
     bf = b.reshape(-1)
+    if n and graph and Dinv.device.type == "cuda" and not A.cache.get("graph_failed"):
+        loop = A.cache.get("graph")
+        if loop is None:
+            loop = A.cache["graph"] = GraphPCG(A.crow, A.col, A.n, Dinv.device, Dinv.dtype)
+        x, it, rel, ok = loop.solve(A.vals, Dinv, bf, tol, max_iter)
+        if loop.graph_error is not None:
+            A.cache["graph_failed"] = loop.graph_error  # eager blocks from now on, same results
+        return x.reshape(n, 3), it, rel, ok
     bnorm = float(torch.linalg.vector_norm(bf))
     x = torch.zeros_like(bf)
     if bnorm == 0.0 or n == 0:
@@ -241,6 +258,114 @@ def pcg(A, Dinv: torch.Tensor, b: torch.Tensor, tol: float, max_iter: int):
         p = z + (rz_new / rz) * p
         rz = rz_new
     return x.reshape(n, 3), it, rel, ok
+
+
+class GraphPCG:
+    """pcg's iterations on fixed buffers of one CSR pattern, ``block`` at a time with the tests on the device.
+
+    An iteration that meets the tolerance, negative curvature or ``max_iter`` freezes the state
+    (zero steps after it), so reading it back once per block gives pcg's iterates, count and
+    residual.  On CUDA a block is captured once as a CUDA graph and replayed for every solve
+    (~20 kernel launches per iteration become one replay per block); where capture fails the
+    block runs eagerly (``graph_error`` says why).  On CPU it runs eagerly (tests).
+    """
+
+    def __init__(self, crow: torch.Tensor, col: torch.Tensor, n: int, device, dtype=torch.float64, block: int = 16):
+        f = dict(device=device, dtype=dtype)
+        self.n, self.block, self.device = n, int(block), torch.device(device)
+        self.vals = torch.zeros(col.shape[0], **f)
+        self.A = torch.sparse_csr_tensor(crow, col, self.vals, (n, n), check_invariants=False)
+        self.Dinv = torch.zeros(n // 3, 3, 3, **f)
+        self.x, self.r, self.z, self.p = (torch.zeros(n, **f) for _ in range(4))
+        self.rz, self.rel, self.bnorm, self.tol = (torch.zeros((), **f) for _ in range(4))
+        self.active = torch.zeros((), dtype=torch.bool, device=device)
+        self.indefinite = torch.zeros_like(self.active)
+        self.steps, self.count, self.max_iter = (torch.zeros((), dtype=torch.long, device=device) for _ in range(3))
+        self.graph, self.graph_error = None, None
+
+    def _prec(self, r: torch.Tensor) -> torch.Tensor:
+        """Block-Jacobi preconditioner as elementwise 3x3 products."""
+        return (self.Dinv * r.view(-1, 1, 3)).sum(-1).reshape(-1)
+
+    def _iteration(self) -> None:
+        """One PCG iteration, in place; a no-op once inactive."""
+        act = self.active & (self.count < self.max_iter)
+        Ap = (self.A @ self.p[:, None])[:, 0]
+        pAp = _dot(self.p, Ap)
+        bad = act & ~(pAp > 0)
+        self.x.copy_(torch.where(bad & (self.count == 0), self.z, self.x))  # no curvature yet: use z
+        self.indefinite.logical_or_(bad)
+        act = act & ~bad
+        alpha = torch.where(act, self.rz / torch.where(act, pAp, torch.ones_like(pAp)), torch.zeros_like(pAp))
+        self.x.add_(alpha * self.p)
+        self.r.sub_(alpha * Ap)
+        self.rel.copy_(torch.where(act, torch.linalg.vector_norm(self.r) / self.bnorm, self.rel))
+        self.steps.add_(act.long())
+        self.count.add_(1)
+        act = act & (self.rel > self.tol)
+        z = self._prec(self.r)
+        rz_new = _dot(self.r, z)
+        self.p.copy_(torch.where(act, z + (rz_new / torch.where(act, self.rz, torch.ones_like(pAp))) * self.p, self.p))
+        self.rz.copy_(torch.where(act, rz_new, self.rz))
+        self.active.copy_(act & (self.count < self.max_iter))
+
+    def _run_block(self) -> None:
+        """``block`` iterations: a graph replay on CUDA (captured on first use), else eager."""
+        if self.device.type == "cuda" and self.graph is None and self.graph_error is None:
+            saved = [t.clone() for t in self._state()]
+            try:
+                side = torch.cuda.Stream(self.device)
+                side.wait_stream(torch.cuda.current_stream(self.device))
+                with torch.cuda.stream(side):  # warm-up (library handles, workspaces) off the capture
+                    for _ in range(2):
+                        self._iteration()
+                torch.cuda.current_stream(self.device).wait_stream(side)
+                for t, s in zip(self._state(), saved):
+                    t.copy_(s)
+                g = torch.cuda.CUDAGraph()
+                with torch.cuda.graph(g):
+                    for _ in range(self.block):
+                        self._iteration()
+                self.graph = g
+            except Exception as e:  # capture unsupported here: eager blocks, same arithmetic
+                self.graph_error = f"{type(e).__name__}: {e}"
+                for t, s in zip(self._state(), saved):
+                    t.copy_(s)
+        if self.graph is not None:
+            self.graph.replay()
+        else:
+            for _ in range(self.block):
+                self._iteration()
+
+    def _state(self):
+        return (self.x, self.r, self.z, self.p, self.rz, self.rel, self.active, self.indefinite, self.steps,
+                self.count)
+
+    def solve(self, vals: torch.Tensor, Dinv: torch.Tensor, b: torch.Tensor, tol: float, max_iter: int):
+        """(x (n,), iterations, relative residual, ok) of A(vals) x = b, as pcg."""
+        self.vals.copy_(vals)
+        self.Dinv.copy_(Dinv)
+        self.r.copy_(b)
+        self.bnorm.copy_(torch.linalg.vector_norm(b))
+        if float(self.bnorm) == 0.0:
+            return torch.zeros_like(b), 0, 0.0, True
+        self.x.zero_()
+        self.z.copy_(self._prec(self.r))
+        self.p.copy_(self.z)
+        self.rz.copy_(_dot(self.r, self.z))
+        self.rel.fill_(1.0)
+        self.tol.fill_(tol)
+        self.max_iter.fill_(int(max_iter))
+        self.steps.zero_()
+        self.count.zero_()
+        self.indefinite.zero_()
+        self.active.fill_(max_iter > 0)
+        for _ in range(-(-max(0, int(max_iter)) // self.block)):
+            self._run_block()
+            if not bool(self.active):
+                break
+        ok = not bool(self.indefinite)
+        return self.x.clone(), int(self.steps) + (0 if ok else 1), float(self.rel), ok
 
 
 @dataclass
@@ -298,14 +423,14 @@ def newton_step(sys: System, x_n, v_n, b_next, youngs, h: float, opt: SolverOpti
         if it == opt.newton_iters:
             break
         A, Dinv = sys.matrix(He, h)
-        dx, cg_it, _, ok = pcg(A, Dinv, -gf, opt.cg_tol, opt.cg_max_iter)
+        dx, cg_it, _, ok = pcg(A, Dinv, -gf, opt.cg_tol, opt.cg_max_iter, opt.cg_graph)
         info.cg_iters += cg_it
         slope = float((gf * dx).sum())
         if exact and (not ok or not slope < 0):  # indefinite: projected Hessian for the rest of the step
             exact, fallback_at = False, info.residual
             He = sys.el.evaluate(x, youngs, proj)[2]
             A, Dinv = sys.matrix(He, h)
-            dx, cg_it, _, _ = pcg(A, Dinv, -gf, opt.cg_tol, opt.cg_max_iter)
+            dx, cg_it, _, _ = pcg(A, Dinv, -gf, opt.cg_tol, opt.cg_max_iter, opt.cg_graph)
             info.cg_iters += cg_it
             info.projected += 1
             slope = float((gf * dx).sum())

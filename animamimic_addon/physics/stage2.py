@@ -441,6 +441,8 @@ def refine(mesh, rig, motion, loss_fn, cfg, ctx=None, device="cpu", tet_mesh=Non
         "unconverged_steps": int(sim_stats["unconverged_steps"]),
         "adjoint_cg_iters": int(sim_stats["adjoint_cg_iters"]),
         "adjoint_projected_steps": int(sim_stats["adjoint_projected_steps"]),
+        "cg_cuda_graph": (None if dev.type != "cuda" or not cfg.cg_cuda_graph
+                          else scene.system._pcg_cache.get("graph_failed", "on")),
         "seconds_setup": t_setup,
         "seconds_sim": sim_stats["sim_seconds"],
         "seconds": time.perf_counter() - t_start,

@@ -93,3 +93,54 @@ def test_csr_matrix_matches_dense_assembly():
     sol, it, rel, ok = S.pcg(A, Dinv, rhs, 1e-12, 500)
     assert ok and rel < 1e-12
     assert torch.allclose(A @ sol.reshape(-1), rhs.reshape(-1), atol=1e-9)
+
+
+
+def test_graph_pcg_blocks_stop_where_the_host_checked_loop_stops():
+    """GraphPCG (blocks of 16 iterations, replayed as CUDA graphs there, eager here) is pcg with deferred tests.
+
+    Its matvec and preconditioner round differently from pcg's scipy ones, so late iterates differ
+    by rounding; the stopping rules (tolerance, max_iter, negative curvature) must match.
+    """
+    v, t = tetmod.box_tets((4, 2, 2), (0, 0, 0), (0.4, 0.1, 0.1))
+    sysm = S.System(v, t, np.nonzero(v[:, 0] < 1e-9)[0], 1000.0, 0.4)
+    E = torch.full((len(t),), 2e4, dtype=torch.float64)
+    x = torch.tensor(v + 0.01 * np.random.default_rng(1).standard_normal(v.shape))
+    rhs = torch.randn(sysm.n_free, 3, dtype=torch.float64, generator=torch.Generator().manual_seed(0))
+    b = rhs.reshape(-1)
+    A, Dinv = sysm.matrix(sysm.el.evaluate(x, E, fem.HESS_PROJECTED)[2].clone(), 0.1)
+    loop = S.GraphPCG(A.crow, A.col, A.n, "cpu")
+
+    def residual(A_, sol):
+        return float(torch.linalg.vector_norm(A_ @ sol - b) / torch.linalg.vector_norm(b))
+
+    # max_iter inside the first block and across blocks: the same early iterates, count = max_iter
+    for max_iter in (7, 16, 23):
+        ref = S.pcg(A, Dinv, rhs, 1e-12, max_iter)
+        got = loop.solve(A.vals, Dinv, b, 1e-12, max_iter)
+        assert got[1] == ref[1] == max_iter and got[3]
+        assert torch.allclose(got[0], ref[0].reshape(-1), rtol=1e-6, atol=1e-9 * float(ref[0].abs().max()))
+    # to a tolerance: stops at the first iterate under it (its true residual), about when pcg does
+    for A_, Dinv_ in (sysm.matrix(sysm.el.evaluate(x, E, fem.HESS_PROJECTED)[2].clone(), 0.1),
+                      sysm.matrix(sysm.el.evaluate(x, 10 * E, fem.HESS_PROJECTED)[2].clone(), 0.1)):
+        ref = S.pcg(A_, Dinv_, rhs, 1e-6, 500)
+        got = loop.solve(A_.vals, Dinv_, b, 1e-6, 500)
+        assert got[3] and got[2] <= 1e-6 and abs(residual(A_, got[0]) - got[2]) < 1e-9
+        assert abs(got[1] - ref[1]) <= 2 and 16 < got[1] < 500
+        at = loop.solve(A_.vals, Dinv_, b, 0.0, got[1])
+        before = loop.solve(A_.vals, Dinv_, b, 0.0, got[1] - 1)
+        assert at[2] == got[2] and torch.equal(at[0], got[0])  # the count names the iterate returned
+        assert before[2] > 1e-6  # and the one before was not yet under the tolerance
+    # an indefinite matrix (the exact Hessian of a crushed mesh, no mass): the same stop and iterate
+    crushed = torch.tensor(v * np.array([1.0, 1.0, -0.3]) + 0.02 * np.random.default_rng(2).standard_normal(v.shape))
+    A3, Dinv3 = sysm.matrix(sysm.el.evaluate(crushed, E, fem.HESS_EXACT)[2].clone(), 1e3)
+    ref = S.pcg(A3, Dinv3, rhs, 1e-12, 500)
+    got = loop.solve(A3.vals, Dinv3, b, 1e-12, 500)
+    assert not ref[3] and not got[3] and got[1] == ref[1]
+    assert torch.allclose(got[0], ref[0].reshape(-1), rtol=1e-6, atol=1e-9 * float(ref[0].abs().max()))
+    # negative curvature at once (a negated matrix): the preconditioned residual, as pcg
+    neg = S.CSR(A.crow, A.col, -A.vals, A.n)
+    ref, got = S.pcg(neg, Dinv, rhs, 1e-8, 500), loop.solve(neg.vals, Dinv, b, 1e-8, 500)
+    assert ref[1:] == got[1:] == (1, 1.0, False)
+    assert torch.allclose(got[0], (Dinv @ rhs[..., None]).reshape(-1), rtol=1e-12, atol=0)
+    assert loop.solve(A.vals, Dinv, torch.zeros_like(b), 1e-8, 500)[1:] == (0, 0.0, True)
