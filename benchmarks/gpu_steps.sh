@@ -19,7 +19,7 @@ A) python -m pip install -q --no-index --no-deps --no-compile --target "$SITE" "
    python -c "import trimesh, robust_laplacian, fast_simplification, igl; print('wheels ok')" ;;
 B) cat "$W"/warpxz.part* | xz -d | tar xf - -C "$SITE" && rm -f "$W"/warpxz.part* &&
    python -c "import warp; warp.init()" &&
-   python benchmarks/physics.py --device cuda --sizes 1000,10000,50000,200000 --out "$OUT/physics_cuda.json" ;;
+   python benchmarks/physics.py --device cuda --sizes "${SIZES:-1000,10000,50000,200000}" --cg-modes "${CG_MODES:-graph}" --out "$OUT/physics_cuda.json" ;;
 bench) name=$1; shift; B=/root/bench_$name; mkdir -p $B
    timeout "${BENCH_TIMEOUT:-540}" python -m animamimic_addon.bench --assets "$A" --out $B --device cuda "$@"; rc=$?
    cp $B/results.json "$OUT/results_$name.json"; cp $B/results.md "$OUT/results_$name.md"; exit $rc ;;
