@@ -41,8 +41,8 @@ def area_distortion(vertices: np.ndarray, rest: np.ndarray, faces: np.ndarray, f
     return float(np.abs(np.log(r)).mean())
 
 
-def _segment_hits(p0, p1, tri, eps=1e-12):
-    """(K,) bool: segments p0 -> p1 (K, 3) cross triangles tri (K, 3, 3) (Moller-Trumbore)."""
+def _segment_hits(p0, p1, tri, depth: float = 0.0, eps=1e-12):
+    """(K,) bool: segments p0 -> p1 (K, 3) cross triangles tri (K, 3, 3), both ends beyond ``depth`` of its plane."""
     d = p1 - p0
     e1, e2 = tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]
     pv = np.cross(d, e2)
@@ -55,7 +55,13 @@ def _segment_hits(p0, p1, tri, eps=1e-12):
     v = (d * q).sum(-1) * inv
     t = (e2 * q).sum(-1) * inv
     tol = 1e-9  # strict: touching at a vertex / along an edge is not a crossing
-    return good & (u > tol) & (v > tol) & (u + v < 1 - tol) & (t > tol) & (t < 1 - tol)
+    hit = good & (u > tol) & (v > tol) & (u + v < 1 - tol) & (t > tol) & (t < 1 - tol)
+    if depth > 0:  # (near-)coplanar overlaps flip with rounding: a crossing must go deeper than that
+        n = np.cross(e1, e2)
+        n /= np.maximum(np.linalg.norm(n, axis=-1, keepdims=True), 1e-300)
+        h0, h1 = (tv * n).sum(-1), ((p1 - tri[:, 0]) * n).sum(-1)
+        hit &= np.minimum(np.abs(h0), np.abs(h1)) > depth
+    return hit
 
 
 def pair_keys(pairs: np.ndarray, n_faces: int) -> np.ndarray:
@@ -103,10 +109,21 @@ def candidate_pairs(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
     return np.stack([i[~shared], j[~shared]], 1)
 
 
-def crossing_pairs(vertices: np.ndarray, faces: np.ndarray, chunk: int = 200000) -> np.ndarray:
-    """(P, 2) face pairs i < j (sharing no vertex) that cross, of one mesh (V, 3)."""
+CONTACT_DEPTH = 1e-5  # of the bounding-box diagonal: shallower "crossings" are contact (and rounding)
+
+
+def crossing_pairs(vertices: np.ndarray, faces: np.ndarray, chunk: int = 200000,
+                   contact: float = CONTACT_DEPTH) -> np.ndarray:
+    """(P, 2) face pairs i < j (sharing no vertex) that cross deeper than ``contact`` x the diagonal, of one mesh (V, 3).
+
+    An edge counts as crossing a triangle when it passes through it with both ends farther than
+    that from its plane: coplanar overlapping pieces (common in generated and low-poly meshes)
+    otherwise flip between crossing and not with float rounding (Horse: 28 -> 1272 pairs a
+    frame under 1e-7 relative noise).
+    """
     v = np.asarray(vertices, np.float64)
     f = np.asarray(faces, np.int64)
+    depth = contact * float(np.linalg.norm(v.max(0) - v.min(0))) if len(v) else 0.0
     pairs = candidate_pairs(v, f)
     out = []
     for s in range(0, len(pairs), chunk):
@@ -116,8 +133,8 @@ def crossing_pairs(vertices: np.ndarray, faces: np.ndarray, chunk: int = 200000)
         pc, A, B = pc[near], A[near], B[near]
         hit = np.zeros(len(pc), bool)
         for a, b in ((0, 1), (1, 2), (2, 0)):
-            hit |= _segment_hits(A[:, a], A[:, b], B)
-            hit |= _segment_hits(B[:, a], B[:, b], A)
+            hit |= _segment_hits(A[:, a], A[:, b], B, depth)
+            hit |= _segment_hits(B[:, a], B[:, b], A, depth)
         out.append(pc[hit])
     return np.concatenate(out, 0) if out else np.zeros((0, 2), np.int64)
 

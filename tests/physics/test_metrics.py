@@ -79,3 +79,28 @@ def test_one_side_rejects_only_triangles_that_cannot_cross():
         hit |= metrics._segment_hits(A[:, i], A[:, j], B) | metrics._segment_hits(B[:, i], B[:, j], A)
     got = metrics.crossing_pairs(v, f)
     assert hit.sum() > 0 and np.array_equal(got, pairs[hit])
+
+
+
+def test_crossings_ignore_rounding_of_seams_and_coplanar_overlaps():
+    """Split seams and coplanar overlapping pieces stay uncrossed under 1e-7 relative noise; real crossings count."""
+    g = np.linspace(0.0, 1.0, 7)
+    X, Y = np.meshgrid(g, g, indexing="ij")
+    grid = np.stack([X.ravel(), Y.ravel(), np.zeros(X.size)], 1) + np.array([3.0, 2.0, 1.0])
+    idx = np.arange(X.size).reshape(7, 7)
+    quads = np.stack([idx[:-1, :-1], idx[1:, :-1], idx[1:, 1:], idx[:-1, 1:]], -1).reshape(-1, 4)
+    tri = np.concatenate([quads[:, [0, 1, 2]], quads[:, [0, 2, 3]]], 0)
+    sheet, fs = grid[tri].reshape(-1, 3), np.arange(3 * len(tri)).reshape(-1, 3)  # every face's corners split
+    patch = fs[np.abs(grid[tri].mean(1)[:, :2] - [3.5, 2.5]).max(1) < 0.25]
+    copy = sheet[patch.reshape(-1)] + [0.013, 0.007, 0.0]  # coplanar, overlapping
+    faces = np.concatenate([fs, len(sheet) + np.arange(patch.size).reshape(-1, 3)], 0)
+    flat = np.concatenate([sheet, copy], 0)
+    noisy = flat * (1 + 1e-7 * np.random.default_rng(0).standard_normal(flat.shape))
+    assert metrics.self_intersections(flat, faces) == metrics.self_intersections(noisy, faces) == 0
+    assert len(metrics.crossing_pairs(noisy, faces, contact=0.0)) > 0  # the plain edge test is fooled by the noise
+    # the copy tilted through the sheet: by 0.1 rad it crosses, by 1e-7 rad it only touches
+    c = copy.mean(0) + [0.0, 0.05, 0.0]  # an axis through no vertex row
+    for angle, crosses in ((0.1, True), (1e-7, False)):
+        R = np.array([[1.0, 0, 0], [0, np.cos(angle), -np.sin(angle)], [0, np.sin(angle), np.cos(angle)]])
+        tilted = np.concatenate([sheet, (copy - c) @ R.T + c], 0)
+        assert (metrics.self_intersections(tilted, faces) > 0) == crosses
