@@ -346,7 +346,7 @@ def run_asset(path: Path, out_dir: Path, cfg: Config, args) -> list:
                                                               "artifact_skinning", "artifact_stage2",
                                                               "self_intersections_skinning",
                                                               "self_intersections_stage2",
-                                                              "mask_skinning", "mask_stage2",
+                                                              "silhouette_iou_skinning", "silhouette_iou_stage2",
                                                               "search_youngs", "youngs_per_cluster",
                                                               "crossing_guard")}
                     if variant == "stage1+2" or rep2.get("improved", True):

@@ -488,6 +488,22 @@ class VertexLoss:
                 kw["background"] = self.background[frame_index][:, None, None, :]
         return render(vertices, self.faces, self.render_cam, outputs=tuple(outputs), cfg=self.cfg.render, **kw)
 
+    def silhouette_iou(self, vertices: torch.Tensor, chunk: int = 8) -> float:
+        """Mean over frames of the IoU of the rendered and the reference silhouettes (both > 0.5), for frames 0..T'-1."""
+        from ..render import render
+
+        if not hasattr(self, "masks"):
+            raise ValueError("no reference masks at the render resolution (every rendered term is off)")
+        per = []
+        with torch.no_grad():
+            for a in range(0, int(vertices.shape[0]), chunk):
+                v = vertices[a:a + chunk].to(self.device, self.dtype)
+                al = render(v, self.faces, self.render_cam, outputs=("alpha",), cfg=self.cfg.render)["alpha"] > 0.5
+                m = self.masks[a:a + v.shape[0]] > 0.5
+                inter, union = (al & m).flatten(1).sum(1), (al | m).flatten(1).sum(1)
+                per.append(torch.where(union > 0, inter / union.clamp_min(1), torch.ones_like(union, dtype=self.dtype)))
+        return float(torch.cat(per).mean())
+
     def image_term_names(self) -> list:
         return [n for n, on in (("mask", self.use_mask), ("rgb", self.use_rgb), ("depth", self.use_depth)) if on]
 

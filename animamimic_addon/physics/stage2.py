@@ -21,8 +21,8 @@ either its loss is lower (``better_fit``), or it is at most ``keep_loss_toleranc
 while the blend-zone triangle-area distortion (metrics.py, faces near the rig's joints) is
 lower and self-intersections (every ``keep_check_every``-th frame) are no more frequent,
 since reducing skinning artifacts near joints at an equal fit is the point of this stage;
-either way its silhouette term (the input view's masks) must not be above skinning's by
-more than ``keep_mask_tolerance``.
+either way its silhouettes' IoU with the reference masks (the input view) must not be below
+skinning's by more than ``keep_iou_drop``.
 When it is not, the caller keeps stage 1 (pipeline's 'if_better' policy).
 """
 from __future__ import annotations
@@ -40,14 +40,6 @@ from . import boundary as bnd
 from . import tets as tetmod
 from .adjoint import rollout
 from .solver import SolverOptions, System, newton_step
-
-
-def loss_term(loss_fn, vertices: torch.Tensor, frame_index: torch.Tensor, name: str) -> float | None:
-    """One named (unweighted) term of a loss returning (scalar, terms), or None when it has none."""
-    with torch.no_grad():
-        out = loss_fn(vertices, frame_index)
-    terms = out[1] if isinstance(out, (tuple, list)) and len(out) > 1 and isinstance(out[1], dict) else {}
-    return float(terms[name]) if name in terms else None
 
 
 def loss_value(loss_fn, vertices: torch.Tensor, frame_index: torch.Tensor) -> torch.Tensor:
@@ -412,18 +404,19 @@ def refine(mesh, rig, motion, loss_fn, cfg, ctx=None, device="cpu", tet_mesh=Non
         isect_s2 = PM.mean_self_intersections(traj_s2, mesh.faces, cfg.keep_check_every)
     fewer_artifacts = (art_s2 < art_skin and isect_s2 <= isect_skin
                        and best["loss"] <= loss_skin * (1.0 + cfg.keep_loss_tolerance))
-    mask_skin = mask_s2 = None
-    if (better_fit or fewer_artifacts) and cfg.keep_mask_tolerance >= 0 and getattr(loss_fn, "use_mask", False):
-        # the input view's silhouette must hold (fit.losses.VertexLoss with its mask term on)
-        mask_skin = loss_term(loss_fn, y_skin, frame_index, "mask")
-        mask_s2 = loss_term(loss_fn, best["Y"], frame_index, "mask") if mask_skin is not None else None
-    mask_held = mask_s2 is None or mask_s2 <= mask_skin * (1.0 + cfg.keep_mask_tolerance)
-    improved = (better_fit or fewer_artifacts) and mask_held
+    iou_skin = iou_s2 = None
+    if (better_fit or fewer_artifacts) and cfg.keep_iou_drop >= 0 and hasattr(loss_fn, "silhouette_iou"):
+        # the input view's silhouettes must hold (fit.losses.VertexLoss: against the reference masks)
+        if ctx is not None:
+            ctx.progress("stage2", total, total, best["loss"], message="comparing silhouettes")
+        iou_skin, iou_s2 = loss_fn.silhouette_iou(y_skin), loss_fn.silhouette_iou(best["Y"])
+    silhouette_held = iou_s2 is None or iou_s2 >= iou_skin - cfg.keep_iou_drop
+    improved = (better_fit or fewer_artifacts) and silhouette_held
     if not improved:
         warnings.append(f"stage 2 does not beat pure skinning (loss {best['loss']:.6g} vs {loss_skin:.6g}, "
                         f"blend-zone area distortion {art_s2:.4f} vs {art_skin:.4f}, "
                         f"self-intersections {isect_s2:.1f} vs {isect_skin:.1f}"
-                        + ("" if mask_held else f", silhouette term {mask_s2:.6g} vs {mask_skin:.6g}") + ")")
+                        + ("" if silhouette_held else f", silhouette IoU {iou_s2:.4f} vs {iou_skin:.4f}") + ")")
     steps = max(1, sim_stats["steps"])
     report = {
         "loss_skinning": loss_skin,
@@ -436,8 +429,8 @@ def refine(mesh, rig, motion, loss_fn, cfg, ctx=None, device="cpu", tet_mesh=Non
         "artifact_stage2": art_s2,
         "self_intersections_skinning": isect_skin,
         "self_intersections_stage2": isect_s2,
-        "mask_skinning": mask_skin,
-        "mask_stage2": mask_s2,
+        "silhouette_iou_skinning": iou_skin,
+        "silhouette_iou_stage2": iou_s2,
         "worse_than_skinning": bool(not improved),
         "youngs_per_cluster": np.exp(logc_best).tolist(),
         "cluster_joint": [names[j] for j in joint_of],

@@ -194,3 +194,16 @@ def test_vertex_loss_calibrates_masks_against_rest_render():
     _, t_on = on(truth, torch.arange(3))
     _, t_off = off(truth, torch.arange(3))
     assert t_on["mask"] < 0.5 * t_off["mask"]  # the truth fits the calibrated masks much better
+
+
+def test_silhouette_iou_is_one_at_the_truth_and_falls_with_a_shift():
+    cfg = Config()
+    cfg.render.resolution = 96
+    mesh, rig, motion, verts, ref = syn.cylinder_scene(3, 3, 96, n_tracks=10, render=True)
+    loss = L.VertexLoss(mesh, ref, None, cfg, device="cpu")
+    truth = torch.as_tensor(verts)
+    assert loss.silhouette_iou(truth, chunk=2) > 0.97
+    right = torch.as_tensor(ref.camera.world_to_cam[0, :3], dtype=truth.dtype)  # the image's x axis in the world
+    shifted = truth + 0.1 * float(mesh.diagonal()) * right
+    iou = loss.silhouette_iou(shifted)
+    assert 0.2 < iou < loss.silhouette_iou(truth) - 0.1

@@ -291,21 +291,22 @@ def test_stage2_is_not_kept_when_it_adds_self_intersections(monkeypatch):
     assert not rep["improved"] and any("self-intersections" in w for w in rep["warnings"])
 
 
+
 def test_stage2_is_not_kept_when_it_worsens_the_input_view_silhouette():
     mesh, rig, motion, tet = bar_scene(n_frames=6)
     y_skin = torch.as_tensor(kin.motion_vertices(rig, motion, mesh.vertices))
 
-    class SilhouetteWorse:  # a lower total away from skinning (a 'better fit'), but a worse mask term there
-        use_mask = True
-
+    class SilhouetteWorse:  # a lower loss away from skinning (a 'better fit'), but a worse silhouette there
         def __call__(self, verts, fi):
-            d = ((verts.double() - y_skin.to(verts.device)) ** 2).mean()
-            return -d, {"mask": (1.0 + d).detach()}
+            return -((verts.double() - y_skin.to(verts.device)) ** 2).mean()
+
+        def silhouette_iou(self, verts):
+            return 1.0 - float(((verts.double() - y_skin.to(verts.device)) ** 2).mean())
 
     cfg = Stage2Config(levels=1, fit_iterations=1, youngs=1e6)
     rep = stage2.refine(mesh, rig, motion, SilhouetteWorse(), cfg, tet_mesh=tet)[1]
-    assert rep["better_fit"] and rep["mask_stage2"] > rep["mask_skinning"] == 1.0
-    assert not rep["improved"] and any("silhouette" in w for w in rep["warnings"])
-    off = Stage2Config(levels=1, fit_iterations=1, youngs=1e6, keep_mask_tolerance=-1.0)
+    assert rep["better_fit"] and rep["silhouette_iou_stage2"] < rep["silhouette_iou_skinning"] == 1.0
+    assert not rep["improved"] and any("silhouette IoU" in w for w in rep["warnings"])
+    off = Stage2Config(levels=1, fit_iterations=1, youngs=1e6, keep_iou_drop=-1.0)
     rep_off = stage2.refine(mesh, rig, motion, SilhouetteWorse(), off, tet_mesh=tet)[1]
-    assert rep_off["improved"] and rep_off["mask_stage2"] is None
+    assert rep_off["improved"] and rep_off["silhouette_iou_stage2"] is None
