@@ -234,8 +234,8 @@ def run_pipeline(mesh: Mesh, frames: Frames, cfg: Config, *, camera: Camera | No
         if stage2_policy == "always" or better:
             vmotion = vm
         else:
-            warnings.append("stage 2 neither lowered the loss nor reduced skinning artifacts at an equal fit; "
-                            "keeping the stage 1 result")
+            warnings.append("stage 2 beat skinning neither on the loss nor on joint artifacts at an equal fit and "
+                            "silhouette; keeping the stage 1 result")
         seconds["stage2"] = time.perf_counter() - t0
     seconds["total"] = sum(seconds.values())
     return PipelineResult(full_rig, reference, motion, vmotion, reference.camera, reports, seconds, warnings)
