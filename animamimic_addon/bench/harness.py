@@ -348,7 +348,7 @@ def run_asset(path: Path, out_dir: Path, cfg: Config, args) -> list:
                                                               "self_intersections_stage2",
                                                               "silhouette_iou_skinning", "silhouette_iou_stage2",
                                                               "search_youngs", "youngs_per_cluster",
-                                                              "crossing_guard")}
+                                                              "silhouette_hold", "crossing_guard")}
                     if variant == "stage1+2" or rep2.get("improved", True):
                         pred = vm.positions
             metrics, (rgb, views) = evaluate(pred, true_T, mesh, cam, ref_rgb, ref_alpha, reference, novel,

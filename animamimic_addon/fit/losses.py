@@ -504,6 +504,32 @@ class VertexLoss:
                 per.append(torch.where(union > 0, inter / union.clamp_min(1), torch.ones_like(union, dtype=self.dtype)))
         return float(torch.cat(per).mean())
 
+    def pixels(self, vertices: torch.Tensor) -> np.ndarray:
+        """(..., 2) numpy pixel positions of world points at the render resolution."""
+        from ..render import project
+
+        with torch.no_grad():
+            return project(vertices.to(self.device, self.dtype), self.render_cam)[0].cpu().numpy()
+
+    def contour_distance(self, vertices: torch.Tensor, chunk: int = 8) -> tuple[np.ndarray, np.ndarray]:
+        """((T', V, 2) pixel positions at the render resolution, (T', V) their distance in px to each frame's rendered silhouette contour)."""
+        from ..render import render
+
+        pix, dist = [], []
+        with torch.no_grad():
+            for a in range(0, int(vertices.shape[0]), chunk):
+                v = vertices[a:a + chunk].to(self.device, self.dtype)
+                al = (render(v, self.faces, self.render_cam, outputs=("alpha",), cfg=self.cfg.render)["alpha"] > 0.5)
+                xy = self.pixels(v)
+                for k, m in enumerate(al.cpu().numpy()):
+                    d = np.abs(edge_distance(m))
+                    h, w = d.shape
+                    ix = np.clip(np.round(xy[k, :, 0] - 0.5).astype(np.int64), 0, w - 1)
+                    iy = np.clip(np.round(xy[k, :, 1] - 0.5).astype(np.int64), 0, h - 1)
+                    dist.append(d[iy, ix])
+                pix.append(xy)
+        return np.concatenate(pix, 0), np.stack(dist, 0)
+
     def image_term_names(self) -> list:
         return [n for n, on in (("mask", self.use_mask), ("rgb", self.use_rgb), ("depth", self.use_depth)) if on]
 

@@ -33,7 +33,9 @@ class Stage2Config:
     reference_size: float = 1.5  # simulate as if the tet mesh's bbox diagonal were this many metres (0 = as is)
     surface: str = "delta"  # 'delta': skinned surface + simulated displacement from the skinned tets; 'embedded': embedded tets
     keep_loss_tolerance: float = 0.05  # 'improved' also when the loss rises at most this fraction and artifacts drop
-    keep_iou_drop: float = 0.0  # and never when its silhouette IoU with the reference masks is below skinning's by more than this (< 0: no check)
+    keep_iou_drop: float = 1e-4  # and never when its silhouette IoU with the reference masks is below skinning's by more than this (rounding; < 0: no check)
+    silhouette_hold: bool = True  # scale the physics displacement down where it would move the input view's silhouette contour
+    silhouette_margin_px: float = 1.0  # (render pixels) how far short of the contour a held vertex stops
     crossing_guard: bool = True  # remove the physics displacement where it makes self-intersections skinning does not have
     keep_check_every: int = 4  # self-intersections for that decision are counted on every N-th frame
     time_budget_s: float = 900.0  # no simulation starts that would end past this many seconds, judged by the last one (0 = no limit); the best so far is kept

@@ -28,19 +28,45 @@ def vertex_adjacency(faces: np.ndarray, n: int):
 
 
 def fade(hit: np.ndarray, adjacency, rings: int, frames: int) -> np.ndarray:
-    """(T, n) removal weight: 1 on hit (T, n), falling linearly to 0 over ``rings`` rings and ``frames`` frames."""
+    """(T, n) removal weight: ``hit`` (T, n; bool or in [0, 1]) spread with a linear fall-off over ``rings`` rings and ``frames`` frames."""
     out = hit.astype(np.float64)
-    reach = hit.T.astype(np.float64)  # (n, T)
-    for k in range(1, rings + 1):
-        reach = ((adjacency @ reach) > 0) | (reach > 0)
-        out = np.maximum(out, (1.0 - k / (rings + 1)) * reach.T)
-        reach = reach.astype(np.float64)
+    if rings > 0:
+        i, j = adjacency.nonzero()
+        reach = out.T.copy()  # (n, T): the largest weight within k rings
+        for k in range(1, rings + 1):
+            grown = reach.copy()
+            np.maximum.at(grown, i, reach[j])
+            reach = grown
+            out = np.maximum(out, (1.0 - k / (rings + 1)) * reach.T)
     spread = out.copy()
     for s in range(1, frames + 1):
         w = 1.0 - s / (frames + 1)
         spread[s:] = np.maximum(spread[s:], w * out[:-s])
         spread[:-s] = np.maximum(spread[:-s], w * out[s:])
     return spread
+
+
+def silhouette_hold(traj: np.ndarray, ref: np.ndarray, move_px: np.ndarray, contour_px: np.ndarray,
+                    rest: np.ndarray, faces: np.ndarray, margin: float = 1.0, rings: int = 2, frames: int = 2):
+    """((T, V, 3) trajectory, info): ``traj``'s displacement from ``ref`` scaled so no vertex crosses the input view's contour.
+
+    ``move_px`` (T, V): how far the full displacement moves each vertex in the image; ``contour_px``
+    (T, V): its distance from ``ref``'s rendered silhouette contour.  A vertex keeps the share of
+    its displacement that stays ``margin`` px short of the contour (what the reference frames
+    pin down stays as stage 1 fitted it), with the same fade as the crossing guard.
+    """
+    traj, ref = np.asarray(traj, np.float64), np.asarray(ref, np.float64)
+    T = traj.shape[0]
+    wid = weld(np.asarray(rest, np.float64))[1]
+    n = int(wid.max()) + 1 if len(wid) else 0
+    allowed = np.clip((np.asarray(contour_px, np.float64) - margin) / np.maximum(move_px, 1e-9), 0.0, 1.0)
+    keep_w = np.ones((n, T))
+    np.minimum.at(keep_w, wid, allowed.T)  # welded copies move together
+    removal = fade(1.0 - keep_w.T, vertex_adjacency(wid[np.asarray(faces, np.int64)], n), rings, frames)
+    kept = (1.0 - removal)[:, wid]
+    out = ref + kept[..., None] * (traj - ref)
+    return out, {"displacement_kept": float(kept.mean()) if kept.size else 1.0,
+                 "vertices_held": float((allowed < 1.0).mean()) if allowed.size else 0.0}
 
 
 def without_new_crossings(traj: np.ndarray, ref: np.ndarray, rest: np.ndarray, faces: np.ndarray,

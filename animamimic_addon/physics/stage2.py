@@ -13,7 +13,9 @@ cluster in two by the plane through its centroid normal to its principal axis
 
 The loss is any callable ``loss(vertices (T, V, 3) torch, frame_index (T,) long)``
 returning a scalar tensor or a tuple whose first item is that scalar (fit.losses.VertexLoss).
-The simulation has no contact handling, so the best trajectory then goes through the crossing
+The best trajectory's displacement from skinning is first scaled down wherever it would move a vertex
+across the input view's silhouette contour (guard.silhouette_hold, ``silhouette_hold``: the frames
+pin that contour down, and stage 1 fitted it). The simulation has no contact handling, so the trajectory then goes through the crossing
 guard (guard.py, ``crossing_guard``): its displacement from skinning is removed, with a fade,
 wherever it makes self-intersections that skinning does not have, and its loss is re-evaluated.
 The report says whether the best physics trajectory beats pure skinning (``improved``):
@@ -368,6 +370,24 @@ def refine(mesh, rig, motion, loss_fn, cfg, ctx=None, device="cpu", tet_mesh=Non
     if best["Y"] is None:
         raise InputError("stage 2", "every simulation failed (non-finite); check the mesh scale and stage2 settings")
 
+    hold = None
+    if cfg.silhouette_hold and hasattr(loss_fn, "contour_distance"):
+        # the reference frames pin the input view's silhouette: stage 1 fitted it; physics fills in the rest
+        from .guard import silhouette_hold
+
+        if ctx is not None:
+            ctx.progress("stage2", total, total, best["loss"], message="holding the input view's silhouette")
+        t0 = time.perf_counter()
+        pix_skin, contour = loss_fn.contour_distance(y_skin)
+        move = np.linalg.norm(loss_fn.pixels(best["Y"]) - pix_skin, axis=-1)
+        Yh, hold = silhouette_hold(best["Y"].double().cpu().numpy(), y_skin.double().cpu().numpy(), move, contour,
+                                   mesh.vertices, mesh.faces, cfg.silhouette_margin_px)
+        if hold["displacement_kept"] < 1.0:
+            Yt = torch.as_tensor(Yh, dtype=torch.float32, device=dev)
+            with torch.no_grad():
+                best.update(Y=Yt, loss=float(loss_value(loss_fn, Yt, frame_index)))
+        hold["seconds"] = time.perf_counter() - t0
+
     guard = None
     if cfg.crossing_guard:  # no contact handling in the solve: undo its displacement where it adds crossings
         from .guard import without_new_crossings
@@ -440,6 +460,7 @@ def refine(mesh, rig, motion, loss_fn, cfg, ctx=None, device="cpu", tet_mesh=Non
         "search_evaluations": search["evaluations"],
         "search_youngs": search["youngs"],
         "search_loss": search["loss"],
+        "silhouette_hold": hold,
         "crossing_guard": guard,
         "rejected_steps": rejected,
         "lr_final": lr,
