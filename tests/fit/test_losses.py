@@ -207,3 +207,27 @@ def test_silhouette_iou_is_one_at_the_truth_and_falls_with_a_shift():
     shifted = truth + 0.1 * float(mesh.diagonal()) * right
     iou = loss.silhouette_iou(shifted)
     assert 0.2 < iou < loss.silhouette_iou(truth) - 0.1
+
+
+def test_contour_distance_is_small_on_the_outline_and_read_at_each_vertex_pixel():
+    cfg = Config()
+    cfg.render.resolution = 96
+    mesh, rig, motion, verts, ref = syn.cylinder_scene(3, 3, 96, n_tracks=10, render=True)
+    loss = L.VertexLoss(mesh, ref, None, cfg, device="cpu")
+    truth = torch.as_tensor(verts)
+    pix, dist = loss.contour_distance(truth, chunk=2)
+    assert pix.shape == (3, mesh.n_vertices, 2) and dist.shape == (3, mesh.n_vertices)
+    assert np.allclose(pix, loss.pixels(truth))
+    for t in range(3):
+        x = pix[t, :, 0]
+        outline = [int(np.argmin(x)), int(np.argmax(x))]  # the leftmost and rightmost vertices draw the outline
+        assert dist[t, outline].max() <= 1.5
+    # each vertex reads the distance map of its own frame's render at its own pixel (column x, row y)
+    from animamimic_addon.render import render
+
+    alpha = render(truth, loss.faces, loss.render_cam, outputs=("alpha",), cfg=cfg.render)["alpha"].numpy()
+    for t in range(3):
+        d = np.abs(L.edge_distance(alpha[t] > 0.5))
+        col, row = np.floor(pix[t, :, 0]).astype(int), np.floor(pix[t, :, 1]).astype(int)
+        assert np.allclose(dist[t], d[row, col])
+        assert dist[t].max() >= 3.0  # not all on the outline

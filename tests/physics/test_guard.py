@@ -77,3 +77,31 @@ def test_a_frame_still_crossing_after_the_last_round_falls_back_to_skinning_with
     drift = (out[:, :, 0] - ref[:, :, 0]) / (traj[:, :, 0] - ref[:, :, 0] + 1e-30)  # share of the drift kept
     assert np.allclose(drift[[3, 5]], 1 / 3) and np.allclose(drift[[2, 6]], 2 / 3)  # no pop at frame 4
     assert np.allclose(out[[0, 1, 7, 8]], traj[[0, 1, 7, 8]])
+
+
+def test_silhouette_hold_stops_vertices_short_of_the_contour_and_fades():
+    v, f = _sheets(16)
+    T = 7
+    ref = np.repeat(v[None], T, 0)
+    traj = ref + np.array([0.0, 0.0, 0.02])  # a small displacement everywhere
+    move = np.full((T, len(v)), 2.0)  # that moves each vertex 2 px in the image
+    contour = np.full((T, len(v)), 20.0)  # far from the contour ...
+    edge = np.abs(v[:, 0]) > 0.99  # ... but the sheets' x-edges, in frame 3, lie on it
+    contour[3, edge] = 0.5
+    near = (np.abs(v[:, 0]) > 0.8) & ~edge  # 2 px inside it: they may move half a px (1 px margin)
+    contour[3, near] = 2.0
+    out, info = G.silhouette_hold(traj, ref, move, contour, v, f, margin=1.0)
+    kept = (out - ref)[..., 2] / 0.02
+    assert np.allclose(kept[3, edge], 0.0)  # nothing crosses the contour
+    assert np.all(kept[3, near] <= 0.5 + 1e-9)  # at most the share that stays 1 px short of it
+    assert np.allclose(kept[0], 1.0) and np.allclose(kept[6], 1.0)  # other frames: untouched beyond the fade
+    assert 0.0 < kept[2, edge].min() < 1.0  # the frame next to it: faded, not switched
+    centre = np.abs(v[:, 0]) < 0.3
+    assert np.allclose(kept[3, centre], 1.0)  # far from the contour: all of it
+    assert 0.0 < info["displacement_kept"] < 1.0 and 0.0 < info["vertices_held"] < 1.0
+    # split copies of a vertex move together (welded by rest position)
+    vs, fs = np.concatenate([v, v[:1]]), np.concatenate([f, [[len(v), 1, 2]]])
+    out2, _ = G.silhouette_hold(np.concatenate([traj, traj[:, :1]], 1), np.concatenate([ref, ref[:, :1]], 1),
+                                np.concatenate([move, move[:, :1]], 1),
+                                np.concatenate([contour, np.full((T, 1), 0.5)], 1), vs, fs)
+    assert np.allclose(out2[:, 0], out2[:, -1]) and np.allclose(out2[:, 0], ref[:, 0])

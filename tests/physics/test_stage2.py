@@ -219,8 +219,17 @@ def test_refine_takes_the_stage1_vertex_loss():
     vm, rep = stage2.refine(mesh, rig, motion, VertexLoss(mesh, ref, ref.camera, cfg), cfg.stage2, None, "cpu")
     assert np.isfinite(vm.positions).all() and vm.positions.shape == verts.shape
     assert all(np.isfinite(h) for h in rep["loss_per_iteration"]) and len(rep["loss_per_iteration"]) == 2
-    # the reference is pure LBS of the true motion, so physics at default E need not beat it; the flag says so
-    assert rep["improved"] == (rep["loss_final"] < rep["loss_skinning"])
+    # the reference is pure LBS of the true motion, so physics at default E need not beat it; the flag says
+    # whether it did: a lower loss, or fewer artifacts within the loss tolerance, and the silhouette held
+    tol = cfg.stage2.keep_loss_tolerance
+    beat = (rep["loss_final"] < rep["loss_skinning"]
+            or (rep["artifact_stage2"] < rep["artifact_skinning"]
+                and rep["self_intersections_stage2"] <= rep["self_intersections_skinning"]
+                and rep["loss_final"] <= rep["loss_skinning"] * (1 + tol)))
+    held = rep["silhouette_iou_stage2"] is None or (
+        rep["silhouette_iou_stage2"] >= rep["silhouette_iou_skinning"] - cfg.stage2.keep_iou_drop)
+    assert rep["improved"] == (beat and held)
+    assert rep["silhouette_hold"] is not None and 0.0 <= rep["silhouette_hold"]["displacement_kept"] <= 1.0
 
 
 def test_delta_surface_is_the_skinned_surface_when_the_tets_follow_skinning():
@@ -310,3 +319,26 @@ def test_stage2_is_not_kept_when_it_worsens_the_input_view_silhouette():
     off = Stage2Config(levels=1, fit_iterations=1, youngs=1e6, keep_iou_drop=-1.0)
     rep_off = stage2.refine(mesh, rig, motion, SilhouetteWorse(), off, tet_mesh=tet)[1]
     assert rep_off["improved"] and rep_off["silhouette_iou_stage2"] is None
+
+
+def test_silhouette_hold_leaves_skinning_where_every_vertex_is_on_the_contour():
+    mesh, rig, motion, tet = bar_scene(n_frames=6)
+    y_skin = kin.motion_vertices(rig, motion, mesh.vertices)
+
+    class AllOnTheOutline:  # every vertex on the input view's contour: nothing may move in the image
+        def __call__(self, verts, fi):
+            return (verts ** 2).mean()
+
+        def pixels(self, verts):
+            return 100.0 * np.asarray(verts.detach().cpu().numpy(), np.float64)[..., :2]
+
+        def contour_distance(self, verts):
+            return self.pixels(verts), np.zeros(verts.shape[:2])
+
+    cfg = Stage2Config(levels=1, fit_iterations=0, youngs=2e4, keep_iou_drop=-1.0)
+    vm, rep = stage2.refine(mesh, rig, motion, AllOnTheOutline(), cfg, tet_mesh=tet)
+    assert rep["silhouette_hold"]["displacement_kept"] == 0.0
+    assert np.abs(vm.positions - y_skin).max() < 1e-5 * mesh.diagonal()
+    free = stage2.refine(mesh, rig, motion, AllOnTheOutline(), Stage2Config(levels=1, fit_iterations=0, youngs=2e4,
+                                                                           silhouette_hold=False), tet_mesh=tet)
+    assert free[1]["silhouette_hold"] is None and np.abs(free[0].positions - y_skin).max() > 1e-3 * mesh.diagonal()
