@@ -127,6 +127,9 @@ class AMM_OT_refine_physics(JobOperator, bpy.types.Operator):
             tail = f", loss {loss:.4g}" if isinstance(loss, (int, float)) else ""
             if isinstance(skin, (int, float)) and tail:
                 tail += f" (skinning alone {skin:.4g})"
+            hold = report.get("silhouette_hold") or {}
+            if hold.get("displacement_kept", 1.0) < 1.0:
+                tail += f"; {100 * (1 - hold['displacement_kept']):.0f} % of the offsets held back at the video's outline"
             guard = report.get("crossing_guard") or {}
             if guard.get("new_crossings_found"):
                 tail += f"; displacement undone at {guard['new_crossings_found']} new self-intersections"

@@ -102,6 +102,9 @@ class AMM_Settings(bpy.types.PropertyGroup):
                                  description="Allow Refine physics (stage 2, soft tissue FEM)")
     stage2_iterations: IntProperty(name="Material fit iterations", default=0, min=0, soft_max=200,
                                    description="Stage 2 material-fit iterations (0 = the quality preset's)")
+    stage2_silhouette_hold: BoolProperty(name="Keep the video's outline", default=True,
+                                         description="Scale the physics offsets down where they would move the mesh's "
+                                                     "outline in the reference view (the frames fix it; stage 1 fitted it)")
     stage2_crossing_guard: BoolProperty(name="No new self-intersections", default=True,
                                         description="Undo the physics offsets where they would push the surface through "
                                                     "itself more than the Armature does (the simulation has no contact)")
@@ -217,6 +220,7 @@ def config_dict_from_props(props, prefs=None) -> dict:
     if props.stage2_iterations > 0:
         d["stage2"]["fit_iterations"] = int(props.stage2_iterations)
     d["stage2"]["crossing_guard"] = bool(props.stage2_crossing_guard)
+    d["stage2"]["silhouette_hold"] = bool(props.stage2_silhouette_hold)
     return d
 
 

@@ -189,6 +189,7 @@ class VIEW3D_PT_animamimic_physics(_Base, bpy.types.Panel):
         col.enabled = props.stage2_enabled
         col.prop(props, "shape_mode")
         col.prop(props, "stage2_iterations")
+        col.prop(props, "stage2_silhouette_hold")
         col.prop(props, "stage2_crossing_guard")
         op_button(layout, context, "animamimic.refine_physics", text="Refine physics", icon='PHYSICS')
 

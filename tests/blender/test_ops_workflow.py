@@ -479,6 +479,7 @@ def test_refine_physics_writes_shape_keys(scene, tmp_path):
     rep = json.loads((Path(props.output_dir) / "Bar" / "Bend_report.json").read_text())
     assert "stage1" in rep["reports"] and "loss_final" in rep["reports"]["stage2"]
     assert rep["reports"]["stage2"]["crossing_guard"]["rounds"] >= 0  # the guard ran (on by default)
+    assert 0.0 <= rep["reports"]["stage2"]["silhouette_hold"]["displacement_kept"] <= 1.0  # so did the hold
     assert "loss" in props.last_result
 
 
