@@ -133,8 +133,9 @@ def run_pipeline(mesh: Mesh, frames: Frames, cfg: Config, *, camera: Camera | No
                  stages=STAGES, stage2_policy: str = "if_better") -> PipelineResult:
     """Run the stages in order; a given ``rig``/``reference`` skips that stage.
 
-    stage2_policy: 'if_better' keeps stage 2 only when its report says ``improved`` (a lower loss, or
-    fewer skinning artifacts at a loss at most ``stage2.keep_loss_tolerance`` higher), 'always', or 'never'.
+    stage2_policy: 'if_better' keeps stage 2 only when its report says ``improved`` (fewer skinning
+    artifacts at a loss at most ``stage2.keep_loss_tolerance`` higher, or a loss ``keep_loss_gain``
+    lower, with the input view's silhouette held: physics/stage2.py), 'always', or 'never'.
     """
     from .fit import stage1 as stage1_mod
     from .perceive import reference as reference_mod
@@ -234,8 +235,8 @@ def run_pipeline(mesh: Mesh, frames: Frames, cfg: Config, *, camera: Camera | No
         if stage2_policy == "always" or better:
             vmotion = vm
         else:
-            warnings.append("stage 2 beat skinning neither on the loss nor on joint artifacts at an equal fit and "
-                            "silhouette; keeping the stage 1 result")
+            warnings.append("stage 2 neither reduced skinning artifacts at an equal fit nor clearly lowered the loss "
+                            "with the video's outline held; keeping the stage 1 result")
         seconds["stage2"] = time.perf_counter() - t0
     seconds["total"] = sum(seconds.values())
     return PipelineResult(full_rig, reference, motion, vmotion, reference.camera, reports, seconds, warnings)

@@ -134,8 +134,9 @@ class AMM_OT_refine_physics(JobOperator, bpy.types.Operator):
             if guard.get("new_crossings_found"):
                 tail += f"; displacement undone at {guard['new_crossings_found']} new self-intersections"
             if report.get("improved") is False:
-                plan.info["warnings"].append("stage 2 beat skinning neither on the loss nor on joint artifacts at an "
-                                             "equal fit and silhouette (the shape keys were written as asked)")
+                plan.info["warnings"].append("stage 2 neither reduced skinning artifacts at an equal fit nor clearly "
+                                             "lowered the loss with the video's outline held (the shape keys were "
+                                             "written as asked)")
             return f"{vm.n_frames} frames of shape keys ({mode}) on {mesh_name!r}{tail}"
 
         plan = Plan("Refine physics", _physics_job, (mesh, rig, motion, cam, path, cfg, cache, fps), apply,

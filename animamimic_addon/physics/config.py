@@ -32,7 +32,8 @@ class Stage2Config:
     min_cluster_tets: int = 8  # clusters smaller than 2x this are not split further
     reference_size: float = 1.5  # simulate as if the tet mesh's bbox diagonal were this many metres (0 = as is)
     surface: str = "delta"  # 'delta': skinned surface + simulated displacement from the skinned tets; 'embedded': embedded tets
-    keep_loss_tolerance: float = 0.05  # 'improved' also when the loss rises at most this fraction and artifacts drop
+    keep_loss_tolerance: float = 0.05  # 'improved' when artifacts drop and the loss rises at most this fraction,
+    keep_loss_gain: float = 0.05  # or when the loss falls by at least this fraction (motion skinning cannot show)
     keep_iou_drop: float = 1e-4  # and never when its silhouette IoU with the reference masks is below skinning's by more than this (rounding; < 0: no check)
     silhouette_hold: bool = True  # scale the physics displacement down where it would move the input view's silhouette contour
     silhouette_margin_px: float = 1.0  # (render pixels) how far short of the contour a held vertex stops

@@ -18,13 +18,14 @@ across the input view's silhouette contour (guard.silhouette_hold, ``silhouette_
 pin that contour down, and stage 1 fitted it). The simulation has no contact handling, so the trajectory then goes through the crossing
 guard (guard.py, ``crossing_guard``): its displacement from skinning is removed, with a fade,
 wherever it makes self-intersections that skinning does not have, and its loss is re-evaluated.
-The report says whether the best physics trajectory beats pure skinning (``improved``):
-either its loss is lower (``better_fit``), or it is at most ``keep_loss_tolerance`` higher
-while the blend-zone triangle-area distortion (metrics.py, faces near the rig's joints) is
-lower and self-intersections (every ``keep_check_every``-th frame) are no more frequent,
-since reducing skinning artifacts near joints at an equal fit is the point of this stage;
-either way its silhouettes' IoU with the reference masks (the input view) must not be below
-skinning's by more than ``keep_iou_drop``.
+The report says whether the best physics trajectory beats pure skinning (``improved``): either
+its blend-zone triangle-area distortion (metrics.py, faces near the rig's joints) is lower,
+self-intersections (every ``keep_check_every``-th frame) are no more frequent and its loss is
+at most ``keep_loss_tolerance`` higher (reducing skinning artifacts near joints at an equal fit
+is the point of this stage), or its loss is at least ``keep_loss_gain`` lower (motion that
+skinning cannot show; a barely lower loss alone is not enough, ``better_fit`` says whether it
+is lower at all); and either way its silhouettes' IoU with the reference masks (the input view)
+is not below skinning's by more than ``keep_iou_drop``.
 When it is not, the caller keeps stage 1 (pipeline's 'if_better' policy).
 """
 from __future__ import annotations
@@ -419,19 +420,20 @@ def refine(mesh, rig, motion, loss_fn, cfg, ctx=None, device="cpu", tet_mesh=Non
     art_s2 = PM.area_distortion(traj_s2, rest, mesh.faces, blend)
     better_fit = best["loss"] < loss_skin
     isect_skin = isect_s2 = 0.0
-    if not better_fit and art_s2 < art_skin:  # counting crossings costs ~0.1-0.5 s a frame: only when it decides
+    if art_s2 < art_skin:  # counting crossings costs ~0.1-0.5 s a frame: only when it decides
         isect_skin = PM.mean_self_intersections(traj_skin, mesh.faces, cfg.keep_check_every)
         isect_s2 = PM.mean_self_intersections(traj_s2, mesh.faces, cfg.keep_check_every)
     fewer_artifacts = (art_s2 < art_skin and isect_s2 <= isect_skin
                        and best["loss"] <= loss_skin * (1.0 + cfg.keep_loss_tolerance))
     iou_skin = iou_s2 = None
-    if (better_fit or fewer_artifacts) and cfg.keep_iou_drop >= 0 and hasattr(loss_fn, "silhouette_iou"):
+    clearly_better = best["loss"] <= loss_skin * (1.0 - cfg.keep_loss_gain)
+    if (fewer_artifacts or clearly_better) and cfg.keep_iou_drop >= 0 and hasattr(loss_fn, "silhouette_iou"):
         # the input view's silhouettes must hold (fit.losses.VertexLoss: against the reference masks)
         if ctx is not None:
             ctx.progress("stage2", total, total, best["loss"], message="comparing silhouettes")
         iou_skin, iou_s2 = loss_fn.silhouette_iou(y_skin), loss_fn.silhouette_iou(best["Y"])
     silhouette_held = iou_s2 is None or iou_s2 >= iou_skin - cfg.keep_iou_drop
-    improved = (better_fit or fewer_artifacts) and silhouette_held
+    improved = (fewer_artifacts or clearly_better) and silhouette_held
     if not improved:
         warnings.append(f"stage 2 does not beat pure skinning (loss {best['loss']:.6g} vs {loss_skin:.6g}, "
                         f"blend-zone area distortion {art_s2:.4f} vs {art_skin:.4f}, "

@@ -220,12 +220,12 @@ def test_refine_takes_the_stage1_vertex_loss():
     assert np.isfinite(vm.positions).all() and vm.positions.shape == verts.shape
     assert all(np.isfinite(h) for h in rep["loss_per_iteration"]) and len(rep["loss_per_iteration"]) == 2
     # the reference is pure LBS of the true motion, so physics at default E need not beat it; the flag says
-    # whether it did: a lower loss, or fewer artifacts within the loss tolerance, and the silhouette held
+    # whether it did: fewer artifacts within the loss tolerance or a clearly lower loss, and the silhouette held
     tol = cfg.stage2.keep_loss_tolerance
-    beat = (rep["loss_final"] < rep["loss_skinning"]
-            or (rep["artifact_stage2"] < rep["artifact_skinning"]
-                and rep["self_intersections_stage2"] <= rep["self_intersections_skinning"]
-                and rep["loss_final"] <= rep["loss_skinning"] * (1 + tol)))
+    beat = ((rep["artifact_stage2"] < rep["artifact_skinning"]
+             and rep["self_intersections_stage2"] <= rep["self_intersections_skinning"]
+             and rep["loss_final"] <= rep["loss_skinning"] * (1 + tol))
+            or rep["loss_final"] <= rep["loss_skinning"] * (1 - cfg.stage2.keep_loss_gain))
     held = rep["silhouette_iou_stage2"] is None or (
         rep["silhouette_iou_stage2"] >= rep["silhouette_iou_skinning"] - cfg.stage2.keep_iou_drop)
     assert rep["improved"] == (beat and held)
@@ -318,7 +318,7 @@ def test_stage2_is_not_kept_when_it_worsens_the_input_view_silhouette():
     assert not rep["improved"] and any("silhouette IoU" in w for w in rep["warnings"])
     off = Stage2Config(levels=1, fit_iterations=1, youngs=1e6, keep_iou_drop=-1.0)
     rep_off = stage2.refine(mesh, rig, motion, SilhouetteWorse(), off, tet_mesh=tet)[1]
-    assert rep_off["improved"] and rep_off["silhouette_iou_stage2"] is None
+    assert rep_off["silhouette_iou_stage2"] is None and not any("silhouette IoU" in w for w in rep_off["warnings"])
 
 
 def test_silhouette_hold_leaves_skinning_where_every_vertex_is_on_the_contour():
