@@ -488,20 +488,24 @@ class VertexLoss:
                 kw["background"] = self.background[frame_index][:, None, None, :]
         return render(vertices, self.faces, self.render_cam, outputs=tuple(outputs), cfg=self.cfg.render, **kw)
 
-    def silhouette_iou(self, vertices: torch.Tensor, chunk: int = 8) -> float:
-        """Mean over frames of the IoU of the rendered and the reference silhouettes (both > 0.5), for frames 0..T'-1."""
+    def silhouettes(self, vertices: torch.Tensor, chunk: int = 8):
+        """Yields (first frame, vertices, rendered silhouette (t, H, W) bool) for chunks of frames 0..T'-1, without gradients."""
         from ..render import render
 
-        if not hasattr(self, "masks"):
-            raise ValueError("no reference masks at the render resolution (every rendered term is off)")
-        per = []
         with torch.no_grad():
             for a in range(0, int(vertices.shape[0]), chunk):
                 v = vertices[a:a + chunk].to(self.device, self.dtype)
-                al = render(v, self.faces, self.render_cam, outputs=("alpha",), cfg=self.cfg.render)["alpha"] > 0.5
-                m = self.masks[a:a + v.shape[0]] > 0.5
-                inter, union = (al & m).flatten(1).sum(1), (al | m).flatten(1).sum(1)
-                per.append(torch.where(union > 0, inter / union.clamp_min(1), torch.ones_like(union, dtype=self.dtype)))
+                yield a, v, render(v, self.faces, self.render_cam, outputs=("alpha",), cfg=self.cfg.render)["alpha"] > 0.5
+
+    def silhouette_iou(self, vertices: torch.Tensor, chunk: int = 8) -> float:
+        """Mean over frames of the IoU of the rendered and the reference silhouettes (both > 0.5), for frames 0..T'-1."""
+        if not hasattr(self, "masks"):
+            raise ValueError("no reference masks at the render resolution (every rendered term is off)")
+        per = []
+        for a, v, al in self.silhouettes(vertices, chunk):
+            m = self.masks[a:a + v.shape[0]] > 0.5
+            inter, union = (al & m).flatten(1).sum(1), (al | m).flatten(1).sum(1)
+            per.append(torch.where(union > 0, inter / union.clamp_min(1), torch.ones_like(union, dtype=self.dtype)))
         return float(torch.cat(per).mean())
 
     def pixels(self, vertices: torch.Tensor) -> np.ndarray:
@@ -513,21 +517,15 @@ class VertexLoss:
 
     def contour_distance(self, vertices: torch.Tensor, chunk: int = 8) -> tuple[np.ndarray, np.ndarray]:
         """((T', V, 2) pixel positions at the render resolution, (T', V) their distance in px to each frame's rendered silhouette contour)."""
-        from ..render import render
-
         pix, dist = [], []
-        with torch.no_grad():
-            for a in range(0, int(vertices.shape[0]), chunk):
-                v = vertices[a:a + chunk].to(self.device, self.dtype)
-                al = (render(v, self.faces, self.render_cam, outputs=("alpha",), cfg=self.cfg.render)["alpha"] > 0.5)
-                xy = self.pixels(v)
-                for k, m in enumerate(al.cpu().numpy()):
-                    d = np.abs(edge_distance(m))
-                    h, w = d.shape
-                    ix = np.clip(np.round(xy[k, :, 0] - 0.5).astype(np.int64), 0, w - 1)
-                    iy = np.clip(np.round(xy[k, :, 1] - 0.5).astype(np.int64), 0, h - 1)
-                    dist.append(d[iy, ix])
-                pix.append(xy)
+        for _, v, al in self.silhouettes(vertices, chunk):
+            xy = self.pixels(v)
+            for k, m in enumerate(al.cpu().numpy()):
+                d = np.abs(edge_distance(m))
+                ix = np.clip(np.floor(xy[k, :, 0]).astype(np.int64), 0, d.shape[1] - 1)  # pixel centres at i + 0.5
+                iy = np.clip(np.floor(xy[k, :, 1]).astype(np.int64), 0, d.shape[0] - 1)
+                dist.append(d[iy, ix])
+            pix.append(xy)
         return np.concatenate(pix, 0), np.stack(dist, 0)
 
     def image_term_names(self) -> list:

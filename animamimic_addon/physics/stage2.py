@@ -371,6 +371,13 @@ def refine(mesh, rig, motion, loss_fn, cfg, ctx=None, device="cpu", tet_mesh=Non
     if best["Y"] is None:
         raise InputError("stage 2", "every simulation failed (non-finite); check the mesh scale and stage2 settings")
 
+    def adopt(Y: np.ndarray, info: dict) -> None:
+        """The best trajectory becomes ``Y`` (a guard's output) with its loss, unless the guard kept everything."""
+        if info["displacement_kept"] < 1.0:
+            Yt = torch.as_tensor(Y, dtype=torch.float32, device=dev)
+            with torch.no_grad():
+                best.update(Y=Yt, loss=float(loss_value(loss_fn, Yt, frame_index)))
+
     hold = None
     if cfg.silhouette_hold and hasattr(loss_fn, "contour_distance"):
         # the reference frames pin the input view's silhouette: stage 1 fitted it; physics fills in the rest
@@ -383,10 +390,7 @@ def refine(mesh, rig, motion, loss_fn, cfg, ctx=None, device="cpu", tet_mesh=Non
         move = np.linalg.norm(loss_fn.pixels(best["Y"]) - pix_skin, axis=-1)
         Yh, hold = silhouette_hold(best["Y"].double().cpu().numpy(), y_skin.double().cpu().numpy(), move, contour,
                                    mesh.vertices, mesh.faces, cfg.silhouette_margin_px)
-        if hold["displacement_kept"] < 1.0:
-            Yt = torch.as_tensor(Yh, dtype=torch.float32, device=dev)
-            with torch.no_grad():
-                best.update(Y=Yt, loss=float(loss_value(loss_fn, Yt, frame_index)))
+        adopt(Yh, hold)
         hold["seconds"] = time.perf_counter() - t0
 
     guard = None
@@ -398,10 +402,7 @@ def refine(mesh, rig, motion, loss_fn, cfg, ctx=None, device="cpu", tet_mesh=Non
         t0 = time.perf_counter()
         Yg, guard = without_new_crossings(best["Y"].double().cpu().numpy(), y_skin.double().cpu().numpy(),
                                           mesh.vertices, mesh.faces, check=ctx.check_cancel if ctx is not None else None)
-        if guard["displacement_kept"] < 1.0:
-            Yt = torch.as_tensor(Yg, dtype=torch.float32, device=dev)
-            with torch.no_grad():
-                best.update(Y=Yt, loss=float(loss_value(loss_fn, Yt, frame_index)))
+        adopt(Yg, guard)
         guard["seconds"] = time.perf_counter() - t0
 
     names = list(rig.names)
