@@ -196,12 +196,16 @@ def test_vertex_loss_calibrates_masks_against_rest_render():
     assert t_on["mask"] < 0.5 * t_off["mask"]  # the truth fits the calibrated masks much better
 
 
-def test_silhouette_iou_is_one_at_the_truth_and_falls_with_a_shift():
+def _rendered_cylinder_loss():
+    """(config, mesh, reference, VertexLoss, true vertices) of a 3-frame rendered cylinder clip at 96 px."""
     cfg = Config()
     cfg.render.resolution = 96
     mesh, rig, motion, verts, ref = syn.cylinder_scene(3, 3, 96, n_tracks=10, render=True)
-    loss = L.VertexLoss(mesh, ref, None, cfg, device="cpu")
-    truth = torch.as_tensor(verts)
+    return cfg, mesh, ref, L.VertexLoss(mesh, ref, None, cfg, device="cpu"), torch.as_tensor(verts)
+
+
+def test_silhouette_iou_is_one_at_the_truth_and_falls_with_a_shift():
+    cfg, mesh, ref, loss, truth = _rendered_cylinder_loss()
     assert loss.silhouette_iou(truth, chunk=2) > 0.97
     right = torch.as_tensor(ref.camera.world_to_cam[0, :3], dtype=truth.dtype)  # the image's x axis in the world
     shifted = truth + 0.1 * float(mesh.diagonal()) * right
@@ -210,11 +214,7 @@ def test_silhouette_iou_is_one_at_the_truth_and_falls_with_a_shift():
 
 
 def test_contour_distance_is_small_on_the_outline_and_read_at_each_vertex_pixel():
-    cfg = Config()
-    cfg.render.resolution = 96
-    mesh, rig, motion, verts, ref = syn.cylinder_scene(3, 3, 96, n_tracks=10, render=True)
-    loss = L.VertexLoss(mesh, ref, None, cfg, device="cpu")
-    truth = torch.as_tensor(verts)
+    cfg, mesh, ref, loss, truth = _rendered_cylinder_loss()
     pix, dist = loss.contour_distance(truth, chunk=2)
     assert pix.shape == (3, mesh.n_vertices, 2) and dist.shape == (3, mesh.n_vertices)
     assert np.allclose(pix, loss.pixels(truth))
