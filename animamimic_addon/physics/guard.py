@@ -8,6 +8,10 @@ rings of neighbours and ``frames`` frames either side (so nothing pops), and the
 are checked again, up to ``rounds`` times; a frame still crossing after that becomes skinning's,
 with the same fade over the frames either side.
 Vertices are welded by position first, so split seams (UV, flat shading) never open.
+
+The silhouette hold (``silhouette_hold``) scales the same displacement, with the same fade, so
+that no vertex crosses the input view's rendered silhouette contour: the reference frames pin
+that outline down and stage 1 fitted it.
 """
 from __future__ import annotations
 

@@ -13,11 +13,12 @@ cluster in two by the plane through its centroid normal to its principal axis
 
 The loss is any callable ``loss(vertices (T, V, 3) torch, frame_index (T,) long)``
 returning a scalar tensor or a tuple whose first item is that scalar (fit.losses.VertexLoss).
-The best trajectory's displacement from skinning is first scaled down wherever it would move a vertex
-across the input view's silhouette contour (guard.silhouette_hold, ``silhouette_hold``: the frames
-pin that contour down, and stage 1 fitted it). The simulation has no contact handling, so the trajectory then goes through the crossing
-guard (guard.py, ``crossing_guard``): its displacement from skinning is removed, with a fade,
-wherever it makes self-intersections that skinning does not have, and its loss is re-evaluated.
+The best trajectory's displacement from skinning is first scaled down wherever it would move a
+vertex across the input view's silhouette contour (guard.silhouette_hold, ``silhouette_hold``:
+the frames pin that contour down, and stage 1 fitted it). The simulation has no contact
+handling, so the trajectory then goes through the crossing guard (guard.py, ``crossing_guard``):
+its displacement from skinning is removed, with a fade, wherever it makes self-intersections
+that skinning does not have. The loss is re-evaluated after each.
 The report says whether the best physics trajectory beats pure skinning (``improved``): either
 its blend-zone triangle-area distortion (metrics.py, faces near the rig's joints) is lower,
 self-intersections (every ``keep_check_every``-th frame) are no more frequent and its loss is
