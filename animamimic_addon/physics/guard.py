@@ -31,6 +31,13 @@ def vertex_adjacency(faces: np.ndarray, n: int):
     return sp.csr_matrix((np.ones(len(i), bool), (i, j)), shape=(n, n))
 
 
+def welded_adjacency(rest: np.ndarray, faces: np.ndarray):
+    """(weld id (V,), welded vertex count n, (n, n) adjacency): weights live on vertices welded by rest position."""
+    wid = weld(np.asarray(rest, np.float64))[1]
+    n = int(wid.max()) + 1 if len(wid) else 0
+    return wid, n, vertex_adjacency(wid[np.asarray(faces, np.int64)], n)
+
+
 def fade(hit: np.ndarray, adjacency, rings: int, frames: int) -> np.ndarray:
     """(T, n) removal weight: ``hit`` (T, n; bool or in [0, 1]) spread with a linear fall-off over ``rings`` rings and ``frames`` frames."""
     out = hit.astype(np.float64)
@@ -61,12 +68,11 @@ def silhouette_hold(traj: np.ndarray, ref: np.ndarray, move_px: np.ndarray, cont
     """
     traj, ref = np.asarray(traj, np.float64), np.asarray(ref, np.float64)
     T = traj.shape[0]
-    wid = weld(np.asarray(rest, np.float64))[1]
-    n = int(wid.max()) + 1 if len(wid) else 0
+    wid, n, A = welded_adjacency(rest, faces)
     allowed = np.clip((np.asarray(contour_px, np.float64) - margin) / np.maximum(move_px, 1e-9), 0.0, 1.0)
     keep_w = np.ones((n, T))
     np.minimum.at(keep_w, wid, allowed.T)  # welded copies move together
-    removal = fade(1.0 - keep_w.T, vertex_adjacency(wid[np.asarray(faces, np.int64)], n), rings, frames)
+    removal = fade(1.0 - keep_w.T, A, rings, frames)
     kept = (1.0 - removal)[:, wid]
     out = ref + kept[..., None] * (traj - ref)
     return out, {"displacement_kept": float(kept.mean()) if kept.size else 1.0,
@@ -81,9 +87,7 @@ def without_new_crossings(traj: np.ndarray, ref: np.ndarray, rest: np.ndarray, f
     traj, ref = np.asarray(traj, np.float64), np.asarray(ref, np.float64)
     faces = np.asarray(faces, np.int64)
     T = traj.shape[0]
-    wid = weld(np.asarray(rest, np.float64))[1]  # displacement weights live on welded vertices
-    n = int(wid.max()) + 1 if len(wid) else 0
-    A = vertex_adjacency(wid[faces], n)
+    wid, n, A = welded_adjacency(rest, faces)
     disp = traj - ref
     keep = np.ones((T, n))
 

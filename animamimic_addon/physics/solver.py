@@ -216,7 +216,7 @@ def pcg(A, Dinv: torch.Tensor, b: torch.Tensor, tol: float, max_iter: int, graph
             loop = A.cache["graph"] = GraphPCG(A.crow, A.col, A.n, Dinv.device, Dinv.dtype)
         x, it, rel, ok = loop.solve(A.vals, Dinv, bf, tol, max_iter)
         if loop.graph_error is not None:
-            A.cache["graph_failed"] = loop.graph_error  # eager blocks from now on, same results
+            A.cache["graph_failed"] = loop.graph_error  # the host-checked loop from now on
         return x.reshape(n, 3), it, rel, ok
     bnorm = float(torch.linalg.vector_norm(bf))
     x = torch.zeros_like(bf)
@@ -288,8 +288,8 @@ class GraphPCG:
         return (self.Dinv * r.view(-1, 1, 3)).sum(-1).reshape(-1)
 
     def _iteration(self) -> None:
-        """One PCG iteration, in place; a no-op once inactive."""
-        act = self.active & (self.count < self.max_iter)
+        """One PCG iteration, in place; a no-op once inactive (``active`` already holds count < max_iter)."""
+        act = self.active
         Ap = (self.A @ self.p[:, None])[:, 0]
         pAp = _dot(self.p, Ap)
         bad = act & ~(pAp > 0)
