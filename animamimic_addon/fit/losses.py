@@ -508,6 +508,15 @@ class VertexLoss:
             per.append(torch.where(union > 0, inter / union.clamp_min(1), torch.ones_like(union, dtype=self.dtype)))
         return float(torch.cat(per).mean())
 
+    def coverage(self, vertices: torch.Tensor) -> tuple[np.ndarray, np.ndarray]:
+        """((t, H, W) bool rendered silhouette (alpha > 0.5), (t, H, W) face id, -1 where none) of t frames, no grad."""
+        from ..render import render
+
+        with torch.no_grad():
+            out = render(vertices.to(self.device, self.dtype), self.faces, self.render_cam, outputs=("alpha", "face_id"),
+                         cfg=self.cfg.render)
+        return (out["alpha"] > 0.5).cpu().numpy(), out["face_id"].cpu().numpy()
+
     def pixels(self, vertices: torch.Tensor) -> np.ndarray:
         """(..., 2) numpy pixel positions of world points at the render resolution."""
         from ..render import project

@@ -79,10 +79,12 @@ def silhouette_hold(traj: np.ndarray, ref: np.ndarray, move_px: np.ndarray, cont
                  "vertices_held": float((allowed < 1.0).mean()) if allowed.size else 0.0}
 
 
-def without_new_crossings(traj: np.ndarray, ref: np.ndarray, rest: np.ndarray, faces: np.ndarray,
-                          rings: int = 2, frames: int = 2, rounds: int = 4, check=None):
-    """((T, V, 3) trajectory, info): ``traj`` with its displacement from ``ref`` removed where it makes new crossings.
+def revert_where(traj: np.ndarray, ref: np.ndarray, rest: np.ndarray, faces: np.ndarray, faults: dict,
+                 rings: int = 2, frames: int = 2, rounds: int = 4, check=None):
+    """((T, V, 3) trajectory, info): ``traj``'s displacement from ``ref`` removed on the faces ``faults`` blame, faded.
 
+    ``faults``: {name: f(t, pose (V, 3)) -> face indices at fault in frame t}; a frame where ``ref``
+    itself is at fault must name nothing there (compare with ``ref``, as the checks below do).
     ``check`` (optional) is called before each frame's test (e.g. a job's cancel check)."""
     traj, ref = np.asarray(traj, np.float64), np.asarray(ref, np.float64)
     faces = np.asarray(faces, np.int64)
@@ -91,44 +93,89 @@ def without_new_crossings(traj: np.ndarray, ref: np.ndarray, rest: np.ndarray, f
     disp = traj - ref
     keep = np.ones((T, n))
 
-    def pose(t):
-        return ref[t] + keep[t][wid][:, None] * disp[t]
-
-    def new_pairs(t):
+    def blamed(t, count=None):
         if check is not None:
             check()
-        p = PM.crossing_pairs(pose(t), faces)
-        return p[~np.isin(PM.pair_keys(p, len(faces)), base[t])]
+        pose = ref[t] + keep[t][wid][:, None] * disp[t]
+        out = []
+        for name, f in faults.items():
+            fi = np.asarray(f(t, pose), np.int64).reshape(-1)
+            if count is not None:
+                count[name] += len(fi)
+            out.append(fi)
+        return np.concatenate(out) if out else np.zeros(0, np.int64)
 
-    base = [PM.pair_keys(PM.crossing_pairs(ref[t], faces), len(faces)) for t in range(T)]  # skinning's own crossings
     todo = [t for t in range(T) if np.abs(disp[t]).max() > 0]
     found, rounds_run, hit = [], 0, np.zeros((T, n), bool)
     for _ in range(max(1, rounds)):
         hit[:] = False
-        found.append(0)
+        found.append(dict.fromkeys(faults, 0))
         for t in todo:
-            p = new_pairs(t)
-            found[-1] += len(p)
-            hit[t, wid[faces[p.reshape(-1)]].reshape(-1)] = True
+            hit[t, wid[faces[blamed(t, found[-1])]].reshape(-1)] = True
         if not hit.any():
             break
         rounds_run += 1
         new_keep = np.minimum(keep, 1.0 - fade(hit, A, rings, frames))
         todo = np.nonzero((new_keep < keep).any(1))[0].tolist()
         keep = new_keep
-    # rounds used up: a frame still crossing becomes skinning's, faded in over its neighbours too;
-    # a neighbour that crosses after that fade is reverted outright
-    stuck = [t for t in todo if len(new_pairs(t))] if hit.any() else []
+    # rounds used up: a frame still at fault becomes skinning's, faded in over its neighbours too;
+    # a neighbour at fault after that fade is reverted outright
+    stuck = [t for t in todo if len(blamed(t))] if hit.any() else []
     if stuck:
         hit[:] = False
         hit[stuck] = True
         new_keep = np.minimum(keep, 1.0 - fade(hit, A, 0, frames))
         changed = np.nonzero((new_keep < keep).any(1))[0]
         keep = new_keep
-        stuck += [int(t) for t in changed if t not in stuck and len(new_pairs(t))]
+        stuck += [int(t) for t in changed if t not in stuck and len(blamed(t))]
         keep[stuck] = 0.0
     kept = keep[:, wid]  # (T, V)
     out = ref + kept[..., None] * disp
-    info = {"new_crossings_found": found[0], "rounds": rounds_run, "frames_reverted": len(stuck),
+    info = {"found": found[0], "rounds": rounds_run, "frames_reverted": len(stuck),
             "displacement_kept": float(kept.mean()) if kept.size else 1.0}
+    return out, info
+
+
+def new_crossings(ref: np.ndarray, faces: np.ndarray):
+    """Fault check for ``revert_where``: the faces of crossing pairs that ``ref`` (T, V, 3) does not have in frame t."""
+    faces = np.asarray(faces, np.int64)
+    base = {}
+
+    def faults(t, pose):
+        if t not in base:  # skinning's own crossings
+            base[t] = PM.pair_keys(PM.crossing_pairs(np.asarray(ref[t], np.float64), faces), len(faces))
+        p = PM.crossing_pairs(pose, faces)
+        return p[~np.isin(PM.pair_keys(p, len(faces)), base[t])].reshape(-1)
+
+    return faults
+
+
+def changed_silhouette(coverage, ref: np.ndarray):
+    """Fault check for ``revert_where``: the faces on the pixels where frame t's silhouette differs from ``ref``'s.
+
+    ``coverage(t, pose (V, 3))`` -> ((H, W) bool silhouette, (H, W) face id, -1 where none) in the
+    input view; both renders' faces on a changed pixel are blamed (the one that moved in and the
+    one that moved away)."""
+    base = {}
+
+    def faults(t, pose):
+        if t not in base:
+            base[t] = coverage(t, np.asarray(ref[t], np.float64))
+        m0, f0 = base[t]
+        m, f = coverage(t, pose)
+        d = m != m0
+        if not d.any():
+            return np.zeros(0, np.int64)
+        fi = np.concatenate([f[d], f0[d]])
+        return np.unique(fi[fi >= 0])
+
+    return faults
+
+
+def without_new_crossings(traj: np.ndarray, ref: np.ndarray, rest: np.ndarray, faces: np.ndarray,
+                          rings: int = 2, frames: int = 2, rounds: int = 4, check=None):
+    """((T, V, 3) trajectory, info): ``traj`` with its displacement from ``ref`` removed where it makes new crossings."""
+    out, info = revert_where(traj, ref, rest, faces, {"crossings": new_crossings(ref, faces)}, rings, frames, rounds,
+                             check)
+    info["new_crossings_found"] = info.pop("found")["crossings"]
     return out, info

@@ -16,9 +16,12 @@ returning a scalar tensor or a tuple whose first item is that scalar (fit.losses
 The best trajectory's displacement from skinning is first scaled down wherever it would move a
 vertex across the input view's silhouette contour (guard.silhouette_hold, ``silhouette_hold``:
 the frames pin that contour down, and stage 1 fitted it). The simulation has no contact
-handling, so the trajectory then goes through the crossing guard (guard.py, ``crossing_guard``):
-its displacement from skinning is removed, with a fade, wherever it makes self-intersections
-that skinning does not have. The loss is re-evaluated after each.
+handling, so the trajectory then goes through the guard (guard.revert_where): its displacement
+from skinning is removed, with a fade, wherever it makes self-intersections that skinning does
+not have (``crossing_guard``) and, with the hold, on the faces at every input-view pixel whose
+silhouette still differs from skinning's, until none does (a frame that still does after the
+last round becomes skinning's): stage 2 leaves the input view's outline exactly as stage 1 fitted
+it. The loss is re-evaluated after each.
 The report says whether the best physics trajectory beats pure skinning (``improved``): either
 its blend-zone triangle-area distortion (metrics.py, faces near the rig's joints) is lower,
 self-intersections (every ``keep_check_every``-th frame) are no more frequent and its loss is
@@ -394,15 +397,32 @@ def refine(mesh, rig, motion, loss_fn, cfg, ctx=None, device="cpu", tet_mesh=Non
         adopt(Yh, hold)
         hold["seconds"] = time.perf_counter() - t0
 
-    guard = None
+    faults = {}
+    y_ref = y_skin.double().cpu().numpy()
     if cfg.crossing_guard:  # no contact handling in the solve: undo its displacement where it adds crossings
-        from .guard import without_new_crossings
+        from .guard import new_crossings
+
+        faults["crossings"] = new_crossings(y_ref, mesh.faces)
+    if cfg.silhouette_hold and hasattr(loss_fn, "coverage"):  # ... and wherever the input view's silhouette still changes
+        from .guard import changed_silhouette
+
+        def coverage(t, pose):
+            m, f = loss_fn.coverage(torch.as_tensor(pose[None], dtype=y_skin.dtype, device=y_skin.device))
+            return m[0], f[0]
+
+        faults["silhouette"] = changed_silhouette(coverage, y_ref)
+    guard = None
+    if faults:
+        from .guard import revert_where
 
         if ctx is not None:
-            ctx.progress("stage2", total, total, best["loss"], message="removing new self-intersections")
+            ctx.progress("stage2", total, total, best["loss"],
+                         message="removing new self-intersections" if "crossings" in faults else "checking the outline")
         t0 = time.perf_counter()
-        Yg, guard = without_new_crossings(best["Y"].double().cpu().numpy(), y_skin.double().cpu().numpy(),
-                                          mesh.vertices, mesh.faces, check=ctx.check_cancel if ctx is not None else None)
+        Yg, guard = revert_where(best["Y"].double().cpu().numpy(), y_ref, mesh.vertices, mesh.faces, faults,
+                                 check=ctx.check_cancel if ctx is not None else None)
+        guard["new_crossings_found"] = guard["found"].get("crossings", 0)
+        guard["silhouette_faces_found"] = guard["found"].get("silhouette", 0)
         adopt(Yg, guard)
         guard["seconds"] = time.perf_counter() - t0
 
@@ -465,7 +485,7 @@ def refine(mesh, rig, motion, loss_fn, cfg, ctx=None, device="cpu", tet_mesh=Non
         "search_youngs": search["youngs"],
         "search_loss": search["loss"],
         "silhouette_hold": hold,
-        "crossing_guard": guard,
+        "crossing_guard": guard,  # the guard: new crossings and, with the hold, changed input-view silhouette pixels
         "rejected_steps": rejected,
         "lr_final": lr,
         "n_tets": int(scene.system.n_tets),

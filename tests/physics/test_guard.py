@@ -105,3 +105,36 @@ def test_silhouette_hold_stops_vertices_short_of_the_contour_and_fades():
                                 np.concatenate([move, move[:, :1]], 1),
                                 np.concatenate([contour, np.full((T, 1), 0.5)], 1), vs, fs)
     assert np.allclose(out2[:, 0], out2[:, -1]) and np.allclose(out2[:, 0], ref[:, 0])
+
+
+def test_changed_silhouette_pixels_are_reverted_until_the_outline_is_skinnings():
+    import torch
+
+    from animamimic_addon.render import intrinsics, look_at, render
+    from animamimic_addon.records import Camera
+
+    v, f = _sheets()
+    v, f = v[: len(v) // 2], f[: len(f) // 2]  # one sheet, z = 0, seen from above
+    cam = Camera(intrinsics(64, 64, 40), look_at((0, 0, 4), (0, 0, 0), up=(0, 1, 0)), 64, 64)
+
+    def coverage(t, pose):
+        out = render(torch.as_tensor(pose[None]), torch.as_tensor(f), cam, outputs=("alpha", "face_id"))
+        return (out["alpha"][0] > 0.5).numpy(), out["face_id"][0].numpy()
+
+    T = 5
+    ref = np.repeat(v[None], T, 0)
+    traj = ref.copy()
+    inner = np.abs(v[:, :2]).max(1) < 0.5
+    traj[:, inner, 2] += 0.02 * np.arange(1, T + 1)[:, None]  # the middle bulges towards the camera
+    edge = v[:, 0] > 0.95
+    traj[2:4, edge, 0] += 0.15  # and the right edge pushes out of the outline in frames 2-3
+    check = G.changed_silhouette(coverage, ref)
+    assert len(check(2, traj[2])) > 0 and len(check(0, traj[0])) == 0  # the bulge alone leaves the outline be
+    out, info = G.revert_where(traj, ref, v, f, {"silhouette": check})
+    assert info["found"]["silhouette"] > 0 and info["frames_reverted"] == 0
+    for t in range(T):
+        assert len(check(t, out[t])) == 0  # every outline is skinning's again
+    middle = np.abs(v[:, :2]).max(1) < 0.3  # beyond the fade's two rings from the blamed faces
+    assert np.allclose(out[:, middle], traj[:, middle])  # the bulge there is all kept
+    assert np.allclose(out[[0, 1, 4]][:, edge], ref[[0, 1, 4]][:, edge])
+    assert np.abs(out[2:4, edge, 0] - ref[2:4, edge, 0]).max() < 0.15
