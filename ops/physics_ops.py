@@ -133,6 +133,9 @@ class AMM_OT_refine_physics(JobOperator, bpy.types.Operator):
             guard = report.get("crossing_guard") or {}
             if guard.get("new_crossings_found"):
                 tail += f"; displacement undone at {guard['new_crossings_found']} new self-intersections"
+            if guard.get("silhouette_faces_found"):
+                tail += (f"; displacement undone on {guard['silhouette_faces_found']} faces (summed over frames) "
+                         "that changed the video's outline")
             if report.get("improved") is False:
                 plan.info["warnings"].append("stage 2 neither reduced skinning artifacts at an equal fit nor clearly "
                                              "lowered the loss with the video's outline held (the shape keys were "
