@@ -342,3 +342,25 @@ def test_silhouette_hold_leaves_skinning_where_every_vertex_is_on_the_contour():
     free = stage2.refine(mesh, rig, motion, AllOnTheOutline(), Stage2Config(levels=1, fit_iterations=0, youngs=2e4,
                                                                            silhouette_hold=False), tet_mesh=tet)
     assert free[1]["silhouette_hold"] is None and np.abs(free[0].positions - y_skin).max() > 1e-3 * mesh.diagonal()
+
+
+def test_stage2_leaves_the_input_view_silhouette_exactly_as_skinning_rendered_it():
+    from animamimic_addon.config import Config
+    from animamimic_addon.fit.losses import VertexLoss
+    from animamimic_addon.fit.synthetic import cylinder_scene
+
+    mesh, rig, motion, verts, ref = cylinder_scene(n_frames=4, size=48, n_tracks=50, render=True)
+    cfg = Config()
+    cfg.device = "cpu"
+    cfg.stage2.edge_length_fac, cfg.stage2.fit_iterations, cfg.stage2.levels = 0.2, 0, 1
+    cfg.stage2.global_search, cfg.stage2.youngs = 0, 2e4  # soft: the physics visibly moves the surface
+    loss = VertexLoss(mesh, ref, ref.camera, cfg)
+    y_skin = torch.as_tensor(kin.motion_vertices(rig, motion, mesh.vertices)).float()
+    outline = loss.coverage(y_skin)[0]
+    vm, rep = stage2.refine(mesh, rig, motion, loss, cfg.stage2, None, "cpu")
+    assert (loss.coverage(torch.as_tensor(vm.positions).float())[0] == outline).all()
+    assert np.abs(vm.positions - y_skin.numpy()).max() > 1e-3 * mesh.diagonal()  # while the physics moved the rest
+    assert rep["silhouette_iou_stage2"] in (None, rep["silhouette_iou_skinning"])
+    cfg.stage2.silhouette_hold = False  # without the hold the same physics moves the outline
+    free = stage2.refine(mesh, rig, motion, loss, cfg.stage2, None, "cpu")[0]
+    assert (loss.coverage(torch.as_tensor(free.positions).float())[0] != outline).any()
