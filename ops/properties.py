@@ -103,7 +103,7 @@ class AMM_Settings(bpy.types.PropertyGroup):
     stage2_iterations: IntProperty(name="Material fit iterations", default=0, min=0, soft_max=200,
                                    description="Stage 2 material-fit iterations (0 = the quality preset's)")
     stage2_silhouette_hold: BoolProperty(name="Keep the video's outline", default=True,
-                                         description="Scale the physics offsets down where they would move the mesh's "
+                                         description="Hold the physics offsets back wherever they would change the mesh's "
                                                      "outline in the reference view (the frames fix it; stage 1 fitted it)")
     stage2_crossing_guard: BoolProperty(name="No new self-intersections", default=True,
                                         description="Undo the physics offsets where they would push the surface through "

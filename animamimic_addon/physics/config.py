@@ -35,7 +35,7 @@ class Stage2Config:
     keep_loss_tolerance: float = 0.05  # 'improved' when artifacts drop and the loss rises at most this fraction,
     keep_loss_gain: float = 0.05  # or when the loss falls by at least this fraction (motion skinning cannot show)
     keep_iou_drop: float = 1e-4  # and never when its silhouette IoU with the reference masks is below skinning's by more than this (rounding; < 0: no check)
-    silhouette_hold: bool = True  # scale the physics displacement down where it would move the input view's silhouette contour
+    silhouette_hold: bool = True  # the physics displacement never changes the input view's rendered silhouette (scaled, then reverted)
     silhouette_margin_px: float = 1.0  # (render pixels) how far short of the contour a held vertex stops
     crossing_guard: bool = True  # remove the physics displacement where it makes self-intersections skinning does not have
     keep_check_every: int = 4  # self-intersections for that decision are counted on every N-th frame
