@@ -57,16 +57,28 @@ def fade(hit: np.ndarray, adjacency, rings: int, frames: int) -> np.ndarray:
     return spread
 
 
+def along_rays(disp: np.ndarray, points: np.ndarray, eye) -> np.ndarray:
+    """(..., 3) the part of each displacement along the camera ray from ``eye`` through its point (invisible in that view)."""
+    r = points - np.asarray(eye, np.float64)
+    r /= np.maximum(np.linalg.norm(r, axis=-1, keepdims=True), 1e-300)
+    return (disp * r).sum(-1, keepdims=True) * r
+
+
 def silhouette_hold(traj: np.ndarray, ref: np.ndarray, move_px: np.ndarray, contour_px: np.ndarray,
-                    rest: np.ndarray, faces: np.ndarray, margin: float = 1.0, rings: int = 2, frames: int = 2):
+                    rest: np.ndarray, faces: np.ndarray, margin: float = 1.0, rings: int = 2, frames: int = 2,
+                    eye=None):
     """((T, V, 3) trajectory, info): ``traj``'s displacement from ``ref`` scaled so no vertex crosses the input view's contour.
 
     ``move_px`` (T, V): how far the full displacement moves each vertex in the image; ``contour_px``
     (T, V): its distance from ``ref``'s rendered silhouette contour.  A vertex keeps the share of
     its displacement that stays ``margin`` px short of the contour (what the reference frames
-    pin down stays as stage 1 fitted it), with the same fade as the crossing guard.
+    pin down stays as stage 1 fitted it), with the same fade as the crossing guard.  With the
+    camera centre ``eye``, only the part across the camera rays is scaled: along its ray a
+    vertex does not move in the image (the depth the frames do not show stays physics').
     """
     traj, ref = np.asarray(traj, np.float64), np.asarray(ref, np.float64)
+    disp = traj - ref
+    free = along_rays(disp, ref, eye) if eye is not None else np.zeros_like(disp)
     T = traj.shape[0]
     wid, n, A = welded_adjacency(rest, faces)
     allowed = np.clip((np.asarray(contour_px, np.float64) - margin) / np.maximum(move_px, 1e-9), 0.0, 1.0)
@@ -74,7 +86,7 @@ def silhouette_hold(traj: np.ndarray, ref: np.ndarray, move_px: np.ndarray, cont
     np.minimum.at(keep_w, wid, allowed.T)  # welded copies move together
     removal = fade(1.0 - keep_w.T, A, rings, frames)
     kept = (1.0 - removal)[:, wid]
-    out = ref + kept[..., None] * (traj - ref)
+    out = ref + free + kept[..., None] * (disp - free)
     return out, {"displacement_kept": float(kept.mean()) if kept.size else 1.0,
                  "vertices_held": float((allowed < 1.0).mean()) if allowed.size else 0.0}
 

@@ -392,8 +392,9 @@ def refine(mesh, rig, motion, loss_fn, cfg, ctx=None, device="cpu", tet_mesh=Non
         t0 = time.perf_counter()
         pix_skin, contour = loss_fn.contour_distance(y_skin)
         move = np.linalg.norm(loss_fn.pixels(best["Y"]) - pix_skin, axis=-1)
+        eye = loss_fn.render_cam.position if cfg.hold_keeps_depth and hasattr(loss_fn, "render_cam") else None
         Yh, hold = silhouette_hold(best["Y"].double().cpu().numpy(), y_skin.double().cpu().numpy(), move, contour,
-                                   mesh.vertices, mesh.faces, cfg.silhouette_margin_px)
+                                   mesh.vertices, mesh.faces, cfg.silhouette_margin_px, eye=eye)
         adopt(Yh, hold)
         hold["seconds"] = time.perf_counter() - t0
 

@@ -107,6 +107,19 @@ def test_silhouette_hold_stops_vertices_short_of_the_contour_and_fades():
     assert np.allclose(out2[:, 0], out2[:, -1]) and np.allclose(out2[:, 0], ref[:, 0])
 
 
+
+def test_silhouette_hold_keeps_the_displacement_along_the_camera_rays():
+    v, f = _sheets(8)
+    T, eye = 3, np.array([0.0, 0.0, 5.0])
+    ref = np.repeat(v[None], T, 0)
+    ray = (v - eye) / np.linalg.norm(v - eye, axis=1, keepdims=True)
+    side = np.cross(ray, [0.0, 1.0, 0.0])
+    traj = ref + 0.03 * ray + 0.02 * side  # a part along each vertex's ray, a part across it
+    move, contour = np.full((T, len(v)), 2.0), np.full((T, len(v)), 0.5)  # everything on the contour
+    out, info = G.silhouette_hold(traj, ref, move, contour, v, f, eye=eye)
+    assert np.allclose(out - ref, 0.03 * ray)  # along the ray it stays: it does not move in the image
+    assert np.allclose(G.silhouette_hold(traj, ref, move, contour, v, f)[0], ref)  # without the eye: all held
+
 def test_changed_silhouette_pixels_are_reverted_until_the_outline_is_skinnings():
     import torch
 
