@@ -49,6 +49,8 @@ def parse_args(argv):
     p.add_argument("--camera", default=None, help="camera.json written by 'Render canonical view'")
     p.add_argument("--camera-object", default=None, help="camera object in the scene (default: the scene camera)")
     p.add_argument("--config", default=None, help="TOML config file")
+    p.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE",
+                   help="config settings on top of the preset/config (TOML values), e.g. stage2.levels=2")
     p.add_argument("--preset", default=None, choices=["quick", "default", "high"])
     p.add_argument("--stage2", default="auto", choices=["auto", "on", "off"],
                    help="auto: keep stage 2 when it lowers the loss, or reduces skinning artifacts at an equal fit "
@@ -93,7 +95,7 @@ def build_config(am, args):
         cfg.stage1.iterations = args.iterations
     if args.stage2 == "off":
         cfg.stage2.enabled = False
-    return cfg
+    return cfgmod.with_settings(cfg, args.set)
 
 
 def import_mesh(bpy, path: str, keep_armature: bool, InputError):

@@ -110,6 +110,27 @@ def load_toml(path) -> Config:
     return from_dict(data)
 
 
+def with_settings(cfg: Config, items) -> Config:
+    """``cfg`` with ``KEY=VALUE`` settings applied (TOML values: ``stage2.levels=2``, ``stage2.enabled=false``)."""
+    data = to_dict(cfg)
+    for item in items:
+        key, sep, value = str(item).partition("=")
+        if not sep or not key.strip():
+            raise InputError(f"setting {item!r}", "expected KEY=VALUE, e.g. stage2.levels=2")
+        try:
+            value = tomllib.loads(f"v = {value.strip()}")["v"]
+        except tomllib.TOMLDecodeError:
+            value = value.strip()  # a bare word: a string
+        *parents, leaf = key.strip().split(".")
+        node = data
+        for name in parents:
+            if not isinstance(node.get(name), dict):
+                raise InputError(f"setting {item!r}", f"{name!r} is not a section of the config")
+            node = node[name]
+        node[leaf] = value
+    return from_dict(data)
+
+
 def preset(name: str) -> Config:
     """Named quality presets: 'quick' (CPU, minutes), 'default', 'high'."""
     cfg = Config()

@@ -41,6 +41,17 @@ def test_config_unknown_key_suggests():
         config.from_dict({"stage1": {"iterations": "many"}})
 
 
+
+def test_config_settings_on_top_of_a_preset():
+    cfg = config.with_settings(config.preset("quick"), ["stage2.levels=2", "stage2.crossing_guard=false",
+                                                        "device=cpu", "stage1.weights.rgb = 0.25"])
+    assert (cfg.stage2.levels, cfg.stage2.crossing_guard, cfg.device, cfg.stage1.weights.rgb) == (2, False, "cpu", 0.25)
+    assert cfg.stage1.iterations == config.preset("quick").stage1.iterations  # the rest is the preset's
+    for bad, msg in (("stage2.levelz=2", "did you mean 'levels'"), ("stage2.levels=true", "expected an integer"),
+                     ("levels", "expected KEY=VALUE"), ("stage2.levels.x=1", "not a section")):
+        with pytest.raises(InputError, match=msg):
+            config.with_settings(config.Config(), [bad])
+
 def test_job_cancel_and_result():
     def work(ctx, n):
         for i in range(n):

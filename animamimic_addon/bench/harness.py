@@ -418,13 +418,16 @@ def main(argv=None) -> int:
     p.add_argument("--truth-youngs", type=float, default=5e3, help="Young's modulus (Pa) of --truth physics")
     p.add_argument("--only", nargs="*", default=None, help="asset file stems to run (default: all)")
     p.add_argument("--config", default=None, help="TOML config to start from")
+    p.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE",
+                   help="config settings on top (TOML values), e.g. stage2.levels=2 stage2.crossing_guard=false")
     p.add_argument("--device", default=None, help="auto | cpu | cuda (overrides the config)")
     p.add_argument("--debug", action="store_true")
     args = p.parse_args(argv)
 
-    from ..config import load_toml
+    from ..config import load_toml, with_settings
 
     cfg = load_toml(args.config) if args.config else (preset("quick") if args.quick else Config())
+    cfg = with_settings(cfg, args.set)
     if args.device:
         cfg.device = args.device
     if args.quick:
