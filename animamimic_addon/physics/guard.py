@@ -118,21 +118,24 @@ def revert_where(traj: np.ndarray, ref: np.ndarray, rest: np.ndarray, faces: np.
         return np.concatenate(out) if out else np.zeros(0, np.int64)
 
     todo = [t for t in range(T) if np.abs(disp[t]).max() > 0]
-    found, rounds_run, hit = [], 0, np.zeros((T, n), bool)
+    found, rounds_run, hit, futile = [], 0, np.zeros((T, n), bool), set()
     for _ in range(max(1, rounds)):
         hit[:] = False
         found.append(dict.fromkeys(faults, 0))
         for t in todo:
             hit[t, wid[faces[blamed(t, found[-1])]].reshape(-1)] = True
         if not hit.any():
+            todo = []
             break
         rounds_run += 1
         new_keep = np.minimum(keep, 1.0 - fade(hit, A, rings, frames))
-        todo = np.nonzero((new_keep < keep).any(1))[0].tolist()
+        changed = (new_keep < keep).any(1)
+        futile.update(np.nonzero(hit.any(1) & ~changed)[0].tolist())  # at fault where nothing is left to remove
+        todo = np.nonzero(changed)[0].tolist()
         keep = new_keep
-    # rounds used up: a frame still at fault becomes skinning's, faded in over its neighbours too;
-    # a neighbour at fault after that fade is reverted outright
-    stuck = [t for t in todo if len(blamed(t))] if hit.any() else []
+    # a frame still at fault (rounds used up, or its blamed faces already at skinning) becomes skinning's,
+    # faded in over its neighbours too; a neighbour at fault after that fade is reverted outright
+    stuck = [t for t in sorted(futile.union(todo)) if len(blamed(t))]
     if stuck:
         hit[:] = False
         hit[stuck] = True
@@ -162,12 +165,14 @@ def new_crossings(ref: np.ndarray, faces: np.ndarray):
     return faults
 
 
-def changed_silhouette(coverage, ref: np.ndarray):
+def changed_silhouette(coverage, ref: np.ndarray, reach: int = 2):
     """Fault check for ``revert_where``: the faces on the pixels where frame t's silhouette differs from ``ref``'s.
 
     ``coverage(t, pose (V, 3))`` -> ((H, W) bool silhouette, (H, W) face id, -1 where none) in the
-    input view; both renders' faces on a changed pixel are blamed (the one that moved in and the
-    one that moved away)."""
+    input view; both renders' faces on and within ``reach`` px of a changed pixel are blamed (the
+    one that moved in, the one that moved away, and those whose soft edges shade it)."""
+    from scipy.ndimage import binary_dilation
+
     base = {}
 
     def faults(t, pose):
@@ -178,6 +183,7 @@ def changed_silhouette(coverage, ref: np.ndarray):
         d = m != m0
         if not d.any():
             return np.zeros(0, np.int64)
+        d = binary_dilation(d, iterations=reach)  # a soft edge is shaded by the faces beside the pixel too
         fi = np.concatenate([f[d], f0[d]])
         return np.unique(fi[fi >= 0])
 

@@ -151,3 +151,17 @@ def test_changed_silhouette_pixels_are_reverted_until_the_outline_is_skinnings()
     assert np.allclose(out[:, middle], traj[:, middle])  # the bulge there is all kept
     assert np.allclose(out[[0, 1, 4]][:, edge], ref[[0, 1, 4]][:, edge])
     assert np.abs(out[2:4, edge, 0] - ref[2:4, edge, 0]).max() < 0.15
+
+
+def test_a_frame_whose_blamed_faces_are_already_skinnings_is_reverted_not_forgotten():
+    v, f = _sheets()
+    ref = np.repeat(v[None], 8, 0)
+    traj = ref + np.array([0.01, 0.0, 0.0])
+
+    def faults(t, pose):  # frame 2 stays at fault while anything in it moved, but only ever blames face 0
+        return np.array([0]) if t == 2 and np.abs(pose - ref[t]).max() > 0 else np.zeros(0, np.int64)
+
+    out, info = G.revert_where(traj, ref, v, f, {"stuck": faults})
+    assert info["frames_reverted"] == 1 and np.allclose(out[2], ref[2])
+    assert all(len(faults(t, out[t])) == 0 for t in range(8))
+    assert np.allclose(out[5:], traj[5:]) and not np.allclose(out[3], ref[3])  # faded over 2 frames, not popped
