@@ -133,6 +133,9 @@ class AMM_OT_refine_physics(JobOperator, bpy.types.Operator):
             guard = report.get("crossing_guard") or {}
             if guard.get("new_crossings_found"):
                 tail += f"; displacement undone at {guard['new_crossings_found']} new self-intersections"
+            if guard.get("shading_faces_found"):
+                tail += (f"; displacement undone on {guard['shading_faces_found']} faces (summed over frames) "
+                         "that moved away from the video's colours")
             if guard.get("silhouette_faces_found"):
                 tail += (f"; displacement undone on {guard['silhouette_faces_found']} faces (summed over frames) "
                          "that changed the video's outline")

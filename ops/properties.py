@@ -102,9 +102,10 @@ class AMM_Settings(bpy.types.PropertyGroup):
                                  description="Allow Refine physics (stage 2, soft tissue FEM)")
     stage2_iterations: IntProperty(name="Material fit iterations", default=0, min=0, soft_max=200,
                                    description="Stage 2 material-fit iterations (0 = the quality preset's)")
-    stage2_silhouette_hold: BoolProperty(name="Keep the video's outline", default=True,
+    stage2_silhouette_hold: BoolProperty(name="Keep what the video shows", default=True,
                                          description="Hold the physics offsets back wherever they would change the mesh's "
-                                                     "outline in the reference view (the frames fix it; stage 1 fitted it)")
+                                                     "outline in the reference view, or move a pixel's colour further from "
+                                                     "the frame (the frames fix those; stage 1 fitted them)")
     stage2_crossing_guard: BoolProperty(name="No new self-intersections", default=True,
                                         description="Undo the physics offsets where they would push the surface through "
                                                     "itself more than the Armature does (the simulation has no contact)")
@@ -221,6 +222,7 @@ def config_dict_from_props(props, prefs=None) -> dict:
         d["stage2"]["fit_iterations"] = int(props.stage2_iterations)
     d["stage2"]["crossing_guard"] = bool(props.stage2_crossing_guard)
     d["stage2"]["silhouette_hold"] = bool(props.stage2_silhouette_hold)
+    d["stage2"]["shading_hold"] = bool(props.stage2_silhouette_hold)
     return d
 
 

@@ -165,29 +165,43 @@ def new_crossings(ref: np.ndarray, faces: np.ndarray):
     return faults
 
 
-def changed_silhouette(coverage, ref: np.ndarray, reach: int = 2):
-    """Fault check for ``revert_where``: the faces on the pixels where frame t's silhouette differs from ``ref``'s.
-
-    ``coverage(t, pose (V, 3))`` -> ((H, W) bool silhouette, (H, W) face id, -1 where none) in the
-    input view; both renders' faces on and within ``reach`` px of a changed pixel are blamed (the
-    one that moved in, the one that moved away, and those whose soft edges shade it)."""
+def _pixel_check(render, ref: np.ndarray, at_fault, reach: int = 0):
+    """Fault check on a per-pixel image of frame t: ``render(t, pose (V, 3))`` -> ((H, W) values, (H, W) face id, -1
+    where none); ``at_fault(values, ref's values)`` -> (H, W) bool; both renders' faces on (and within ``reach`` px
+    of) a pixel at fault are blamed (the one there now and the one there in ``ref``)."""
     from scipy.ndimage import binary_dilation
 
     base = {}
 
     def faults(t, pose):
         if t not in base:
-            base[t] = coverage(t, np.asarray(ref[t], np.float64))
-        m0, f0 = base[t]
-        m, f = coverage(t, pose)
-        d = m != m0
+            base[t] = render(t, np.asarray(ref[t], np.float64))
+        v0, f0 = base[t]
+        v, f = render(t, pose)
+        d = at_fault(v, v0)
         if not d.any():
             return np.zeros(0, np.int64)
-        d = binary_dilation(d, iterations=reach)  # a soft edge is shaded by the faces beside the pixel too
+        if reach > 0:
+            d = binary_dilation(d, iterations=reach)
         fi = np.concatenate([f[d], f0[d]])
         return np.unique(fi[fi >= 0])
 
     return faults
+
+
+def changed_silhouette(coverage, ref: np.ndarray, reach: int = 2):
+    """Fault check for ``revert_where``: the faces on the pixels where frame t's silhouette differs from ``ref``'s.
+
+    ``coverage(t, pose (V, 3))`` -> ((H, W) bool silhouette, (H, W) face id) in the input view; the
+    faces within ``reach`` px are blamed too (their soft edges shade the pixel)."""
+    return _pixel_check(coverage, ref, lambda m, m0: m != m0, reach)
+
+
+def worse_shading(shading, ref: np.ndarray, tolerance: float):
+    """Fault check for ``revert_where``: the faces on the pixels whose colour error grew by more than ``tolerance``.
+
+    ``shading(t, pose (V, 3))`` -> ((H, W) colour error against the reference frame t, (H, W) face id)."""
+    return _pixel_check(shading, ref, lambda e, e0: e > e0 + tolerance)
 
 
 def without_new_crossings(traj: np.ndarray, ref: np.ndarray, rest: np.ndarray, faces: np.ndarray,

@@ -412,6 +412,15 @@ def refine(mesh, rig, motion, loss_fn, cfg, ctx=None, device="cpu", tet_mesh=Non
             return m[0], f[0]
 
         faults["silhouette"] = changed_silhouette(coverage, y_ref)
+    if cfg.shading_hold and getattr(loss_fn, "use_rgb", False) and hasattr(loss_fn, "shading_error"):
+        from .guard import worse_shading  # ... and wherever a pixel's colour error against the frame grows
+
+        def shading(t, pose):
+            e, f = loss_fn.shading_error(torch.as_tensor(pose[None], dtype=y_skin.dtype, device=y_skin.device),
+                                         frame_index[t:t + 1])
+            return e[0], f[0]
+
+        faults["shading"] = worse_shading(shading, y_ref, cfg.shading_tolerance)
     guard = None
     if faults:
         from .guard import revert_where
@@ -424,6 +433,7 @@ def refine(mesh, rig, motion, loss_fn, cfg, ctx=None, device="cpu", tet_mesh=Non
                                  check=ctx.check_cancel if ctx is not None else None)
         guard["new_crossings_found"] = guard["found"].get("crossings", 0)
         guard["silhouette_faces_found"] = guard["found"].get("silhouette", 0)
+        guard["shading_faces_found"] = guard["found"].get("shading", 0)
         adopt(Yg, guard)
         guard["seconds"] = time.perf_counter() - t0
 

@@ -100,6 +100,7 @@ def test_config_from_props_maps_every_setting(scene):
     assert cfg.stage1.weights.mask == 2.5 and cfg.stage1.weights.depth == 0.25 and cfg.stage1.weights.smooth1 == 0.1
     assert cfg.stage2.enabled is False and cfg.stage2.fit_iterations == 3 and cfg.stage2.crossing_guard is False
     assert cfg.stage2.silhouette_hold is False and C.Config().stage2.silhouette_hold is True
+    assert cfg.stage2.shading_hold is False and C.Config().stage2.shading_hold is True
     assert cfg.rig.source == "file" and cfg.rig.path == "/tmp/some_rig.glb"
     # saved with the file: the values are RNA properties of the scene, read back by attribute
     assert scene.animamimic.weights.mask == pytest.approx(2.5)

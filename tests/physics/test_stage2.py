@@ -361,6 +361,30 @@ def test_stage2_leaves_the_input_view_silhouette_exactly_as_skinning_rendered_it
     assert (loss.coverage(torch.as_tensor(vm.positions).float())[0] == outline).all()
     assert np.abs(vm.positions - y_skin.numpy()).max() > 1e-3 * mesh.diagonal()  # while the physics moved the rest
     assert rep["silhouette_iou_stage2"] in (None, rep["silhouette_iou_skinning"])
-    cfg.stage2.silhouette_hold = False  # without the hold the same physics moves the outline
+    cfg.stage2.silhouette_hold = cfg.stage2.shading_hold = False  # without the holds the same physics moves the outline
     free = stage2.refine(mesh, rig, motion, loss, cfg.stage2, None, "cpu")[0]
     assert (loss.coverage(torch.as_tensor(free.positions).float())[0] != outline).any()
+
+
+def test_stage2_makes_no_pixel_of_the_input_view_further_from_the_frame():
+    from animamimic_addon.config import Config
+    from animamimic_addon.fit.losses import VertexLoss
+    from animamimic_addon.fit.synthetic import cylinder_scene
+
+    mesh, rig, motion, verts, ref = cylinder_scene(n_frames=4, size=48, n_tracks=50, render=True)
+    cfg = Config()
+    cfg.device = "cpu"
+    cfg.stage2.edge_length_fac, cfg.stage2.fit_iterations, cfg.stage2.levels = 0.2, 0, 1
+    cfg.stage2.global_search, cfg.stage2.youngs = 0, 2e4
+    loss = VertexLoss(mesh, ref, ref.camera, cfg)
+    assert loss.use_rgb
+    fi = torch.arange(4)
+    y_skin = torch.as_tensor(kin.motion_vertices(rig, motion, mesh.vertices)).float()
+    e_skin = loss.shading_error(y_skin, fi)[0]
+    vm, rep = stage2.refine(mesh, rig, motion, loss, cfg.stage2, None, "cpu")
+    tol = cfg.stage2.shading_tolerance
+    assert (loss.shading_error(torch.as_tensor(vm.positions).float(), fi)[0] <= e_skin + tol).all()
+    assert np.abs(vm.positions - y_skin.numpy()).max() > 1e-3 * mesh.diagonal()  # what the view does not show moved
+    cfg.stage2.shading_hold = False
+    free = stage2.refine(mesh, rig, motion, loss, cfg.stage2, None, "cpu")[0]
+    assert (loss.shading_error(torch.as_tensor(free.positions).float(), fi)[0] > e_skin + tol).any()
