@@ -518,7 +518,7 @@ class VertexLoss:
         return (out["alpha"] > 0.5).cpu().numpy(), out["face_id"].cpu().numpy()
 
     def shading_error(self, vertices: torch.Tensor, frame_index: torch.Tensor) -> tuple[np.ndarray, np.ndarray]:
-        """((t, H, W) RMS colour error against frames ``frame_index``, (t, H, W) face id, -1 where none), no grad."""
+        """((t, H, W) squared colour error (channel mean) against frames ``frame_index``, (t, H, W) face id, -1 where none), no grad."""
         if not self.use_rgb:
             raise ValueError("the rgb term is off (weight 0, or the mesh has no colours or texture)")
         with torch.no_grad():
@@ -529,7 +529,7 @@ class VertexLoss:
             from ..render import render
 
             out = render(v, self.faces, self.render_cam, outputs=("rgb", "face_id"), cfg=self.cfg.render, **kw)
-            err = ((out["rgb"] - self.images[frame_index]) ** 2).mean(-1).sqrt()
+            err = ((out["rgb"] - self.images[frame_index]) ** 2).mean(-1)
         return err.cpu().numpy(), out["face_id"].cpu().numpy()
 
     def pixels(self, vertices: torch.Tensor) -> np.ndarray:

@@ -37,8 +37,8 @@ class Stage2Config:
     keep_iou_drop: float = 1e-4  # and never when its silhouette IoU with the reference masks is below skinning's by more than this (rounding; < 0: no check)
     silhouette_hold: bool = True  # the physics displacement never changes the input view's rendered silhouette (scaled, then reverted)
     silhouette_margin_px: float = 1.0  # (render pixels) how far short of the contour a held vertex stops
-    shading_hold: bool = True  # ... nor makes a pixel's colour error against the frame grow by more than shading_tolerance (rgb term on)
-    shading_tolerance: float = 0.5 / 255  # (RMS colour, 0-1) half an 8-bit grey level
+    shading_hold: bool = True  # ... nor makes a frame's colour error against the video grow (rgb term on)
+    shading_tolerance: float = 0.0  # (relative) growth of a frame's summed squared colour error allowed
     hold_keeps_depth: bool = False  # the hold scales only the displacement across the camera rays; along them nothing moves in the image
     crossing_guard: bool = True  # remove the physics displacement where it makes self-intersections skinning does not have
     keep_check_every: int = 4  # self-intersections for that decision are counted on every N-th frame

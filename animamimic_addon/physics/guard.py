@@ -197,11 +197,23 @@ def changed_silhouette(coverage, ref: np.ndarray, reach: int = 2):
     return _pixel_check(coverage, ref, lambda m, m0: m != m0, reach)
 
 
-def worse_shading(shading, ref: np.ndarray, tolerance: float):
-    """Fault check for ``revert_where``: the faces on the pixels whose colour error grew by more than ``tolerance``.
+def worse_shading(shading, ref: np.ndarray, tolerance: float = 0.0):
+    """Fault check for ``revert_where``: frame t's colour error against its frame may not grow (by more than ``tolerance``,
+    relative); where it does, the faces at the pixels whose error grew most, enough to cover the excess, are blamed.
 
-    ``shading(t, pose (V, 3))`` -> ((H, W) colour error against the reference frame t, (H, W) face id)."""
-    return _pixel_check(shading, ref, lambda e, e0: e > e0 + tolerance)
+    ``shading(t, pose (V, 3))`` -> ((H, W) squared colour error against reference frame t, (H, W) face id)."""
+
+    def at_fault(e, e0):
+        grown = e - e0
+        excess = grown.sum() - tolerance * e0.sum()
+        out = np.zeros(e.shape, bool)
+        if excess > 0:
+            order = np.argsort(-grown, axis=None)
+            k = int(np.searchsorted(np.cumsum(grown.reshape(-1)[order]), excess)) + 1
+            out.reshape(-1)[order[:k]] = True
+        return out
+
+    return _pixel_check(shading, ref, at_fault)
 
 
 def without_new_crossings(traj: np.ndarray, ref: np.ndarray, rest: np.ndarray, faces: np.ndarray,

@@ -165,3 +165,20 @@ def test_a_frame_whose_blamed_faces_are_already_skinnings_is_reverted_not_forgot
     assert info["frames_reverted"] == 1 and np.allclose(out[2], ref[2])
     assert all(len(faults(t, out[t])) == 0 for t in range(8))
     assert np.allclose(out[5:], traj[5:]) and not np.allclose(out[3], ref[3])  # faded over 2 frames, not popped
+
+
+def test_shading_check_blames_only_enough_of_the_worst_pixels_to_cover_the_frames_excess():
+    ref = np.zeros((1, 3, 3))
+    fid = np.arange(16).reshape(4, 4)
+    grown = np.zeros((4, 4))
+    grown[0, 0], grown[1, 1], grown[2, 2], grown[3, 3] = 0.5, 0.3, -0.6, 0.2  # net +0.4 over the frame
+
+    def shading(t, pose):
+        return (grown if np.abs(pose).max() > 0 else np.zeros((4, 4))), fid
+
+    check = G.worse_shading(shading, ref)
+    assert check(0, np.ones((3, 3))).tolist() == [0]  # the worst pixel covers the excess alone
+    grown[2, 2] = -0.1  # net +0.9: the two worst, then the third, are needed
+    assert check(0, np.ones((3, 3))).tolist() == [0, 5, 15]
+    grown[2, 2] = -1.5  # net gain: no fault, though pixels grew
+    assert len(check(0, np.ones((3, 3)))) == 0 and len(check(0, ref[0])) == 0

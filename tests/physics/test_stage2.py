@@ -366,7 +366,7 @@ def test_stage2_leaves_the_input_view_silhouette_exactly_as_skinning_rendered_it
     assert (loss.coverage(torch.as_tensor(free.positions).float())[0] != outline).any()
 
 
-def test_stage2_makes_no_pixel_of_the_input_view_further_from_the_frame():
+def test_stage2_makes_no_frame_of_the_input_view_further_from_the_video():
     from animamimic_addon.config import Config
     from animamimic_addon.fit.losses import VertexLoss
     from animamimic_addon.fit.synthetic import cylinder_scene
@@ -382,9 +382,11 @@ def test_stage2_makes_no_pixel_of_the_input_view_further_from_the_frame():
     y_skin = torch.as_tensor(kin.motion_vertices(rig, motion, mesh.vertices)).float()
     e_skin = loss.shading_error(y_skin, fi)[0]
     vm, rep = stage2.refine(mesh, rig, motion, loss, cfg.stage2, None, "cpu")
-    tol = cfg.stage2.shading_tolerance
-    assert (loss.shading_error(torch.as_tensor(vm.positions).float(), fi)[0] <= e_skin + tol).all()
+    per_frame = e_skin.reshape(4, -1).sum(1)
+    e_s2 = loss.shading_error(torch.as_tensor(vm.positions).float(), fi)[0]
+    assert (e_s2.reshape(4, -1).sum(1) <= per_frame * (1 + cfg.stage2.shading_tolerance)).all()
     assert np.abs(vm.positions - y_skin.numpy()).max() > 1e-3 * mesh.diagonal()  # what the view does not show moved
     cfg.stage2.shading_hold = False
     free = stage2.refine(mesh, rig, motion, loss, cfg.stage2, None, "cpu")[0]
-    assert (loss.shading_error(torch.as_tensor(free.positions).float(), fi)[0] > e_skin + tol).any()
+    e_free = loss.shading_error(torch.as_tensor(free.positions).float(), fi)[0]
+    assert (e_free.reshape(4, -1).sum(1) > per_frame).any()
