@@ -11,7 +11,9 @@ Vertices are welded by position first, so split seams (UV, flat shading) never o
 
 The silhouette hold (``silhouette_hold``) scales the same displacement, with the same fade, so
 that no vertex crosses the input view's rendered silhouette contour: the reference frames pin
-that outline down and stage 1 fitted it.
+that outline down and stage 1 fitted it.  ``revert_where`` is the loop itself, over any fault
+checks: new crossings (``new_crossings``), input-view pixels whose silhouette changed
+(``changed_silhouette``) and frames whose colours moved away from the video (``worse_shading``).
 """
 from __future__ import annotations
 

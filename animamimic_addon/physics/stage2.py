@@ -18,10 +18,12 @@ vertex across the input view's silhouette contour (guard.silhouette_hold, ``silh
 the frames pin that contour down, and stage 1 fitted it). The simulation has no contact
 handling, so the trajectory then goes through the guard (guard.revert_where): its displacement
 from skinning is removed, with a fade, wherever it makes self-intersections that skinning does
-not have (``crossing_guard``) and, with the hold, on the faces at every input-view pixel whose
+not have (``crossing_guard``); with the hold, on the faces at every input-view pixel whose
 silhouette still differs from skinning's, until none does (a frame that still does after the
-last round becomes skinning's): stage 2 leaves the input view's outline exactly as stage 1 fitted
-it. The loss is re-evaluated after each.
+last round becomes skinning's), so stage 2 leaves the input view's outline exactly as stage 1
+fitted it; and with ``shading_hold`` (rgb term on), on the faces at the pixels whose colour
+error grew most wherever a frame's summed colour error against the video exceeds skinning's.
+The loss is re-evaluated after each.
 The report says whether the best physics trajectory beats pure skinning (``improved``): either
 its blend-zone triangle-area distortion (metrics.py, faces near the rig's joints) is lower,
 self-intersections (every ``keep_check_every``-th frame) are no more frequent and its loss is
