@@ -39,7 +39,7 @@ class Stage2Config:
     silhouette_margin_px: float = 1.0  # (render pixels) how far short of the contour a held vertex stops
     shading_hold: bool = True  # ... nor makes a frame's colour error against the video grow (rgb term on)
     shading_tolerance: float = 0.0  # (relative) growth of a frame's summed squared colour error allowed
-    hold_keeps_depth: bool = False  # the hold scales only the displacement across the camera rays; along them nothing moves in the image
+    hold_keeps_depth: bool = True  # the hold scales only the displacement across the camera rays; along them nothing moves in the image
     crossing_guard: bool = True  # remove the physics displacement where it makes self-intersections skinning does not have
     keep_check_every: int = 4  # self-intersections for that decision are counted on every N-th frame
     time_budget_s: float = 900.0  # no simulation starts that would end past this many seconds, judged by the last one (0 = no limit); the best so far is kept
