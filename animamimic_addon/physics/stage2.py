@@ -402,25 +402,24 @@ def refine(mesh, rig, motion, loss_fn, cfg, ctx=None, device="cpu", tet_mesh=Non
 
     faults = {}
     y_ref = y_skin.double().cpu().numpy()
+
+    def first_frame(images, pose, *args):
+        """A loss method's per-frame images of one (V, 3) numpy pose, as its single frame's."""
+        return tuple(x[0] for x in images(torch.as_tensor(pose[None], dtype=y_skin.dtype, device=y_skin.device), *args))
+
     if cfg.crossing_guard:  # no contact handling in the solve: undo its displacement where it adds crossings
         from .guard import new_crossings
 
         faults["crossings"] = new_crossings(y_ref, mesh.faces)
-    if cfg.silhouette_hold and hasattr(loss_fn, "coverage"):  # ... and wherever the input view's silhouette still changes
+    if cfg.silhouette_hold and hasattr(loss_fn, "coverage"):  # ... wherever the input view's outline still changes
         from .guard import changed_silhouette
 
-        def coverage(t, pose):
-            m, f = loss_fn.coverage(torch.as_tensor(pose[None], dtype=y_skin.dtype, device=y_skin.device))
-            return m[0], f[0]
-
-        faults["silhouette"] = changed_silhouette(coverage, y_ref)
+        faults["silhouette"] = changed_silhouette(lambda t, pose: first_frame(loss_fn.coverage, pose), y_ref)
     if cfg.shading_hold and getattr(loss_fn, "use_rgb", False) and hasattr(loss_fn, "shading_error"):
-        from .guard import worse_shading  # ... and wherever a pixel's colour error against the frame grows
+        from .guard import worse_shading  # ... and wherever a frame's colours move away from the video
 
         def shading(t, pose):
-            e, f = loss_fn.shading_error(torch.as_tensor(pose[None], dtype=y_skin.dtype, device=y_skin.device),
-                                         frame_index[t:t + 1])
-            return e[0], f[0]
+            return first_frame(loss_fn.shading_error, pose, frame_index[t:t + 1])
 
         faults["shading"] = worse_shading(shading, y_ref, cfg.shading_tolerance)
     guard = None
@@ -498,7 +497,7 @@ def refine(mesh, rig, motion, loss_fn, cfg, ctx=None, device="cpu", tet_mesh=Non
         "search_youngs": search["youngs"],
         "search_loss": search["loss"],
         "silhouette_hold": hold,
-        "crossing_guard": guard,  # the guard: new crossings and, with the hold, changed input-view silhouette pixels
+        "crossing_guard": guard,  # the guard: new crossings and, with the holds, input-view outline and colour changes
         "rejected_steps": rejected,
         "lr_final": lr,
         "n_tets": int(scene.system.n_tets),
