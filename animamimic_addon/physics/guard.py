@@ -223,5 +223,5 @@ def without_new_crossings(traj: np.ndarray, ref: np.ndarray, rest: np.ndarray, f
     """((T, V, 3) trajectory, info): ``traj`` with its displacement from ``ref`` removed where it makes new crossings."""
     out, info = revert_where(traj, ref, rest, faces, {"crossings": new_crossings(ref, faces)}, rings, frames, rounds,
                              check)
-    info["new_crossings_found"] = info.pop("found")["crossings"]
+    info["new_crossings_found"] = info.pop("found")["crossings"] // 2  # pairs: the check blames both faces of each
     return out, info
