@@ -130,15 +130,12 @@ class AMM_OT_refine_physics(JobOperator, bpy.types.Operator):
             hold = report.get("silhouette_hold") or {}
             if hold.get("displacement_kept", 1.0) < 1.0:
                 tail += f"; {100 * (1 - hold['displacement_kept']):.0f} % of the offsets held back at the video's outline"
-            guard = report.get("crossing_guard") or {}
-            if guard.get("new_crossings_found"):
-                tail += f"; displacement undone at {guard['new_crossings_found']} new self-intersections"
-            if guard.get("shading_faces_found"):
-                tail += (f"; displacement undone on {guard['shading_faces_found']} faces (summed over frames) "
-                         "that moved away from the video's colours")
-            if guard.get("silhouette_faces_found"):
-                tail += (f"; displacement undone on {guard['silhouette_faces_found']} faces (summed over frames) "
-                         "that changed the video's outline")
+            found = (report.get("crossing_guard") or {}).get("found") or {}
+            for check, why in (("crossings", "made new self-intersections"),
+                               ("shading", "moved away from the video's colours"),
+                               ("silhouette", "changed the video's outline")):
+                if found.get(check):
+                    tail += f"; displacement undone on {found[check]} faces (summed over frames) that {why}"
             if report.get("improved") is False:
                 plan.info["warnings"].append("stage 2 neither reduced skinning artifacts at an equal fit nor clearly "
                                              "lowered the loss with the video's outline held (the shape keys were "

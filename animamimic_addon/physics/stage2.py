@@ -384,6 +384,7 @@ def refine(mesh, rig, motion, loss_fn, cfg, ctx=None, device="cpu", tet_mesh=Non
             with torch.no_grad():
                 best.update(Y=Yt, loss=float(loss_value(loss_fn, Yt, frame_index)))
 
+    y_ref = y_skin.double().cpu().numpy()  # what the guards compare with
     hold = None
     if cfg.silhouette_hold and hasattr(loss_fn, "contour_distance"):
         # the reference frames pin the input view's silhouette: stage 1 fitted it; physics fills in the rest
@@ -395,13 +396,12 @@ def refine(mesh, rig, motion, loss_fn, cfg, ctx=None, device="cpu", tet_mesh=Non
         pix_skin, contour = loss_fn.contour_distance(y_skin)
         move = np.linalg.norm(loss_fn.pixels(best["Y"]) - pix_skin, axis=-1)
         eye = loss_fn.render_cam.position if cfg.hold_keeps_depth and hasattr(loss_fn, "render_cam") else None
-        Yh, hold = silhouette_hold(best["Y"].double().cpu().numpy(), y_skin.double().cpu().numpy(), move, contour,
+        Yh, hold = silhouette_hold(best["Y"].double().cpu().numpy(), y_ref, move, contour,
                                    mesh.vertices, mesh.faces, cfg.silhouette_margin_px, eye=eye)
         adopt(Yh, hold)
         hold["seconds"] = time.perf_counter() - t0
 
     faults = {}
-    y_ref = y_skin.double().cpu().numpy()
 
     def first_frame(images, pose, *args):
         """A loss method's per-frame images of one (V, 3) numpy pose, as its single frame's."""
@@ -432,9 +432,6 @@ def refine(mesh, rig, motion, loss_fn, cfg, ctx=None, device="cpu", tet_mesh=Non
         t0 = time.perf_counter()
         Yg, guard = revert_where(best["Y"].double().cpu().numpy(), y_ref, mesh.vertices, mesh.faces, faults,
                                  check=ctx.check_cancel if ctx is not None else None)
-        guard["new_crossings_found"] = guard["found"].get("crossings", 0)
-        guard["silhouette_faces_found"] = guard["found"].get("silhouette", 0)
-        guard["shading_faces_found"] = guard["found"].get("shading", 0)
         adopt(Yg, guard)
         guard["seconds"] = time.perf_counter() - t0
 
@@ -449,7 +446,7 @@ def refine(mesh, rig, motion, loss_fn, cfg, ctx=None, device="cpu", tet_mesh=Non
 
     blend = PM.blend_faces(rig, mesh.faces)
     rest = np.asarray(mesh.vertices, np.float64)
-    traj_skin, traj_s2 = y_skin.double().cpu().numpy(), best["Y"].double().cpu().numpy()  # both as fitted (float32)
+    traj_skin, traj_s2 = y_ref, best["Y"].double().cpu().numpy()  # both as fitted (float32)
     art_skin = PM.area_distortion(traj_skin, rest, mesh.faces, blend)
     art_s2 = PM.area_distortion(traj_s2, rest, mesh.faces, blend)
     better_fit = best["loss"] < loss_skin
