@@ -479,14 +479,18 @@ class VertexLoss:
             outputs.append("rgb")
         if self.use_depth:
             outputs.append("depth")
-        kw = {}
-        if self.use_rgb:
-            kw.update(color=self.color)  # base colour (multiplies the texture when there is one)
-            if self.uv is not None:
-                kw.update(uv=self.uv, texture=self.texture)
-            if frame_index is not None:
-                kw["background"] = self.background[frame_index][:, None, None, :]
+        kw = self._look(frame_index) if self.use_rgb else {}
         return render(vertices, self.faces, self.render_cam, outputs=tuple(outputs), cfg=self.cfg.render, **kw)
+
+    def _look(self, frame_index) -> dict:
+        """The renderer's colour arguments: base colour (multiplies the texture when there is one), texture, and
+        each reference frame's background colour (frames ``frame_index``; none when it is None)."""
+        kw = {"color": self.color}
+        if self.uv is not None:
+            kw.update(uv=self.uv, texture=self.texture)
+        if frame_index is not None:
+            kw["background"] = self.background[frame_index][:, None, None, :]
+        return kw
 
     def silhouettes(self, vertices: torch.Tensor, chunk: int = 8):
         """Yields (first frame, vertices, rendered silhouette (t, H, W) bool) for chunks of frames 0..T'-1, without gradients."""
@@ -521,14 +525,11 @@ class VertexLoss:
         """((t, H, W) squared colour error (channel mean) against frames ``frame_index``, (t, H, W) face id, -1 where none), no grad."""
         if not self.use_rgb:
             raise ValueError("the rgb term is off (weight 0, or the mesh has no colours or texture)")
-        with torch.no_grad():
-            v = vertices.to(self.device, self.dtype)
-            kw = {"color": self.color, "background": self.background[frame_index][:, None, None, :]}
-            if self.uv is not None:
-                kw.update(uv=self.uv, texture=self.texture)
-            from ..render import render
+        from ..render import render
 
-            out = render(v, self.faces, self.render_cam, outputs=("rgb", "face_id"), cfg=self.cfg.render, **kw)
+        with torch.no_grad():
+            out = render(vertices.to(self.device, self.dtype), self.faces, self.render_cam, outputs=("rgb", "face_id"),
+                         cfg=self.cfg.render, **self._look(frame_index))
             err = ((out["rgb"] - self.images[frame_index]) ** 2).mean(-1)
         return err.cpu().numpy(), out["face_id"].cpu().numpy()
 
