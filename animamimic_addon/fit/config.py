@@ -10,6 +10,7 @@ class LossWeights:
     smooth1: float = 0.1
     smooth2: float = 0.1
     reg: float = 0.1
+    hinge: float = 0.0  # each non-root joint's rotation off its main axis over the clip (fit/losses.py off_axis_energy)
 
 
 @dataclass
@@ -27,6 +28,14 @@ class Stage1Config:
     mask_calibration: bool = False  # move mask edges so frame 0 matches the rendered rest mesh (fit/losses.py); no gain with the anchor on (RESULTS.md)
     depth_anchor_mode: str = "mean"  # mean: posed vertices' mean depth; rigid: rest centroid moved by the root only
     depth_anchor_free: float = 0.0  # no anchor penalty within this fraction of the diagonal of the rest depth
+    # depth from one view: "auto" uses the no-sidestep prior (the centroid moves in the mesh's mirror plane) where
+    # the mesh has exactly one upright mirror plane and the camera looks across it, else the depth anchor
+    depth_prior: str = "auto"  # auto | anchor | lateral | both
+    lateral_prior: float = 3.0  # weight of the centroid's mean sideways drift (across the mirror plane) / diagonal
+    lateral_along_ray: bool = False  # the prior moves the centroid only along its camera ray (in depth, not in the image)
+    lateral_mirror_tol: float = 0.02  # a mirror plane: the mirrored vertices lie this close (x diagonal) to the mesh
+    lateral_unique_tol: float = 0.005  # ...and no upright plane 30+ degrees away mirrors it this well
+    lateral_min_view: float = 0.5  # auto: only where |camera view direction . lateral axis| >= this
     depth_anchor: float = 1.0  # weight of |mean camera depth - rest| / bbox diagonal (0 = off; see fit/losses.py)
     track_occlusion_every: int = 10  # re-derive track visibility from the fitted mesh's z-buffer every N iterations (0 = off)
     track_occlusion_tol: float = 0.01  # a track point is hidden when a surface is this much nearer (x bbox diagonal)

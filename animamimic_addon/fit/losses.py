@@ -156,10 +156,16 @@ def depth_anchor_loss(vertices, world_to_cam, rest_z, scale: float, reduction="m
     return _reduce(torch.relu(d - float(free)) if free > 0 else d, reduction)
 
 
+def sideways_drift_loss(centroids, axes, start, scale: float):
+    """Mean over frames of |summed steps (c_t - c_{t-1}) . n_t| / scale, c_{-1} = ``start``: centroids and axes (T, 3)."""
+    prev = torch.cat([start[None], centroids[:-1]])
+    drift = torch.cumsum(((centroids - prev) * axes).sum(-1), 0) / scale
+    return (torch.sqrt(drift ** 2 + 1e-12) - 1e-6).mean()
+
+
 def rotation_angle(R: torch.Tensor) -> torch.Tensor:
     """(..., 3, 3) -> (...) angle in [0, pi] by atan2 (finite gradient away from the identity)."""
-    skew = torch.stack((R[..., 2, 1] - R[..., 1, 2], R[..., 0, 2] - R[..., 2, 0], R[..., 1, 0] - R[..., 0, 1]), -1)
-    s = torch.sqrt((skew ** 2).sum(-1) + 1e-12) / 2
+    s = torch.sqrt((rotation_sine_vector(R) ** 2).sum(-1) + 0.25e-12)
     c = (R.diagonal(dim1=-2, dim2=-1).sum(-1) - 1) / 2
     return torch.atan2(s, c)
 
@@ -182,6 +188,29 @@ def reg_from_rotations(R, theta_hat, parents, reduction="mean"):
     """:func:`reg_loss` of (T, J, 3, 3) joint rotations, non-root joints only."""
     mask = torch.as_tensor(np.asarray(parents) >= 0, device=R.device)
     return reg_loss(rotation_angle(R), theta_hat, mask, reduction)
+
+
+def rotation_sine_vector(R: torch.Tensor) -> torch.Tensor:
+    """(..., 3, 3) rotations -> (..., 3) axis x sin(angle) (the skew part; smooth at the identity)."""
+    return 0.5 * torch.stack([R[..., 2, 1] - R[..., 1, 2], R[..., 0, 2] - R[..., 2, 0], R[..., 1, 0] - R[..., 0, 1]], -1)
+
+
+def off_axis_energy(R: torch.Tensor, joint_mask=None) -> torch.Tensor:
+    """Mean over joints and frames of the part of each joint's rotation (T, J, 3, 3) off its main axis over the clip."""
+    v = rotation_sine_vector(R)  # (T, J, 3)
+    with torch.no_grad():
+        S = torch.einsum("tji,tjk->jik", v, v).double()
+        axis = torch.linalg.eigh(S)[1][..., -1].to(v.dtype)  # (J, 3) each joint's main axis (a detached minimiser)
+    off = v - (v * axis).sum(-1, keepdim=True) * axis
+    e = (off ** 2).sum(-1)  # (T, J)
+    if joint_mask is not None:
+        e = e[:, joint_mask]
+    return e.mean() if e.numel() else e.sum()
+
+
+def hinge_from_rotations(R, parents):
+    """:func:`off_axis_energy` of (T, J, 3, 3) joint rotations, non-root joints only."""
+    return off_axis_energy(R, torch.as_tensor(np.asarray(parents) >= 0, device=R.device))
 
 
 # --------------------------------------------------------------------------------------------

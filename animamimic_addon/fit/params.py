@@ -120,6 +120,12 @@ class RigModel:
         """(..., J, 4, 4) skinning matrices (posed global frame x inverse rest frame)."""
         return self.globals(R, t) @ self.rest_inv
 
+    def centroids(self, mats: torch.Tensor) -> torch.Tensor:
+        """(..., 3) mean posed vertex for skinning matrices (..., J, 4, 4), without posing the vertices."""
+        if not hasattr(self, "_moments"):  # LBS is linear in the vertices: mean_v w_vj [v, 1] per joint
+            self._moments = self.weights.T @ torch.cat([self.verts, torch.ones_like(self.verts[:, :1])], 1) / len(self.verts)
+        return (mats[..., :3, :] * self._moments[:, None, :]).sum((-1, -3))
+
     def vertices(self, R: torch.Tensor, t: torch.Tensor, mats: torch.Tensor | None = None) -> torch.Tensor:
         """(..., V, 3) posed vertices for (..., J, 3, 3) rotations and (..., J, 3) translations (or ``mats``)."""
         return blend_vertices(self.verts, self.weights, self.skinning(R, t) if mats is None else mats)

@@ -51,7 +51,8 @@ import torch
 
 from ..errors import InputError
 from ..records import Mesh, Motion, Reference, Rig
-from .losses import VertexLoss, depth_anchor_loss, mean_camera_depth, reg_from_rotations
+from .losses import (VertexLoss, depth_anchor_loss, hinge_from_rotations, mean_camera_depth, reg_from_rotations,
+                     sideways_drift_loss)
 from .params import JointParams, RigModel, init_params, motion_from_params, params_from_motion
 
 
@@ -100,18 +101,108 @@ class DepthAnchor:
     centroid: torch.Tensor  # (3,) rest centroid
     free: float = 0.0  # no penalty within this fraction of the diagonal
 
-    def __call__(self, verts: torch.Tensor, mats: torch.Tensor) -> torch.Tensor:
-        """Summed anchor over frames of posed vertices (T', V, 3) and skinning matrices (T', J, 4, 4)."""
+    name = "anchor"
+
+    def __call__(self, verts: torch.Tensor, mats: torch.Tensor, context: int) -> torch.Tensor:
+        """Summed anchor over the data frames of posed vertices (T', V, 3) and skinning matrices (T', J, 4, 4)."""
+        verts, mats = verts[context:], mats[context:]
         pts = verts if self.root is None else \
             (mats[:, self.root, :3, :3] @ self.centroid + mats[:, self.root, :3, 3])[:, None]
         return depth_anchor_loss(pts, self.world_to_cam, self.rest_z, self.scale, "sum", self.free)
 
 
+@dataclass
+class LateralPrior:
+    """The no-sidestep prior: the mesh's centroid moves in its mirror plane, the plane turning with the root."""
+
+    weight: float
+    axis: torch.Tensor  # (3,) rest lateral axis (rig.joints.mirror_axis)
+    scale: float  # bbox diagonal
+    root: int
+    centroid: torch.Tensor  # (3,) rest centroid: frame 0 steps from there (the video starts from the canonical view)
+    eye: torch.Tensor | None = None  # (3,) camera centre: the prior then moves the centroid only along its ray
+
+    name = "lateral"
+
+    def __call__(self, model: RigModel, R: torch.Tensor, mats: torch.Tensor) -> torch.Tensor:
+        """Mean over all frames of |sideways drift| / scale (whole clip: skinning matrices (T, J, 4, 4))."""
+        n = (mats[:, self.root, :3, :3] @ self.axis).detach()
+        c = model.centroids(mats)
+        if self.eye is not None:
+            c = along_rays(c, self.eye)
+        return sideways_drift_loss(c, n, self.centroid, self.scale)
+
+
+def along_rays(points: torch.Tensor, eye: torch.Tensor) -> torch.Tensor:
+    """``points`` (..., 3) unchanged, their gradient kept only along each one's ray from ``eye`` (depth, not image)."""
+    p0 = points.detach()
+    ray = (p0 - eye) / torch.linalg.norm(p0 - eye, dim=-1, keepdim=True).clamp_min(1e-12)
+    return p0 + ((points - p0) * ray).sum(-1, keepdim=True) * ray
+
+
+@dataclass
+class HingePrior:
+    """Each non-root joint turns about one axis over the clip (fit/losses.py off_axis_energy)."""
+
+    weight: float
+    parents: np.ndarray
+
+    name = "hinge"
+
+    def __call__(self, model: RigModel, R: torch.Tensor, mats: torch.Tensor) -> torch.Tensor:
+        return hinge_from_rotations(R, self.parents)
+
+
+def _lateral_prior(mesh: Mesh, rig: Rig, cam, s1, diag: float, device):
+    """(LateralPrior or None, a note saying why not or how well the camera sees across the mirror plane)."""
+    from ..rig.joints import mirror_axis, other_mirror_error
+
+    if s1.lateral_prior <= 0:
+        return None, "its weight is 0"
+    axis, err = mirror_axis(mesh.vertices)
+    if err > s1.lateral_mirror_tol * diag:
+        return None, f"the mesh has no mirror plane (mirrored vertices {err / diag:.1%} of the diagonal off)"
+    if other_mirror_error(mesh.vertices, axis) < s1.lateral_unique_tol * diag:
+        return None, "the mesh is mirror-symmetric across more than one upright plane (round?), so sideways is unknown"
+    across = abs(float(np.asarray(cam.world_to_cam)[2, :3] @ axis))
+    if across < s1.lateral_min_view:
+        return None, (f"the camera looks along the mirror plane (|view . lateral axis| = {across:.2f} < "
+                      f"{s1.lateral_min_view:g}), where sideways steps say little about depth")
+    rest_c = torch.as_tensor(mesh.vertices, device=device, dtype=torch.float32).mean(0)
+    prior = LateralPrior(float(s1.lateral_prior), torch.as_tensor(axis, device=device, dtype=torch.float32), diag,
+                         int(np.nonzero(rig.parents < 0)[0][0]), rest_c,
+                         torch.as_tensor(cam.position, device=device, dtype=torch.float32) if s1.lateral_along_ray else None)
+    return prior, f"lateral axis {np.round(axis, 3).tolist()}, |view . axis| = {across:.2f}"
+
+
+def _depth_priors(mode: str, lateral_ok: bool, anchor_on: bool) -> set:
+    """Which of {"anchor", "lateral"} stage 1 uses for ``stage1.depth_prior`` = auto | anchor | lateral | both."""
+    if mode not in ("auto", "anchor", "lateral", "both"):
+        raise InputError("stage1.depth_prior", f"unknown {mode!r}; use auto, anchor, lateral or both")
+    lat = {"lateral"} if lateral_ok and mode != "anchor" else set()
+    anc = {"anchor"} if anchor_on and (mode in ("anchor", "both") or not lat) else set()
+    return lat | anc
+
+
 def evaluate(model: RigModel, params: JointParams, loss_fn: VertexLoss, parents, theta_hat: float,
              w_reg: float, batches, n_frames: int, backward: bool, ctx=None, render_terms: bool = True,
-             anchor: DepthAnchor | None = None):
-    """Total loss and unweighted terms over all batches; accumulates gradients when ``backward``."""
+             priors: tuple = (), clip_priors: tuple = ()):
+    """Total loss and unweighted terms over all batches; accumulates gradients when ``backward``.
+
+    ``priors`` are evaluated per batch on its posed vertices; ``clip_priors`` couple all frames,
+    so they are evaluated once on the whole clip's rotations and skinning matrices (no rendering).
+    """
     total, terms = 0.0, {}
+    if clip_priors:
+        with torch.set_grad_enabled(backward):
+            R = params.rotations()
+            M = model.skinning(R, params.translations())
+            values = {p.name: p(model, R, M) for p in clip_priors}
+            loss = sum(p.weight * values[p.name] for p in clip_priors)
+        if backward:
+            loss.backward()
+        total = float(loss.detach())
+        terms.update({k: float(v.detach()) for k, v in values.items()})
     for s, e, c in batches:
         if ctx is not None and hasattr(ctx, "check_cancel"):
             ctx.check_cancel()
@@ -125,10 +216,10 @@ def evaluate(model: RigModel, params: JointParams, loss_fn: VertexLoss, parents,
                 reg = reg_from_rotations(R[c:], theta_hat, parents, reduction="sum") / n_frames
                 bt["reg"] = reg.detach()
                 loss = loss + w_reg * reg
-            if anchor is not None and anchor.weight > 0:
-                an = anchor(verts[c:], M[c:]) / n_frames
-                bt["anchor"] = an.detach()
-                loss = loss + anchor.weight * an
+            for prior in priors:
+                pv = prior(verts, M, c) / n_frames
+                bt[prior.name] = pv.detach()
+                loss = loss + prior.weight * pv
         if backward:
             loss.backward()
         total += float(loss.detach())
@@ -171,16 +262,23 @@ def fit_motion(mesh: Mesh, rig: Rig, reference: Reference, cfg=None, ctx=None, i
     theta_hat = math.radians(s1.theta_hat_deg)
     w_reg = float(s1.weights.reg)
     n_main = max(0, int(s1.iterations))
-    anchor = None
-    if s1.depth_anchor > 0:
+    lateral, lateral_note = _lateral_prior(mesh, rig, reference.camera, s1, diag, device)
+    use = _depth_priors(s1.depth_prior, lateral is not None, float(s1.depth_anchor) > 0)
+    if s1.depth_prior in ("lateral", "both") and lateral is None and s1.lateral_prior > 0:
+        warnings.append(f"stage 1: {lateral_note}, so the no-sidestep prior is off")
+    priors = []
+    if "anchor" in use:
         w2c = torch.as_tensor(reference.camera.world_to_cam, device=device, dtype=torch.float32)
         rest_v = torch.as_tensor(mesh.vertices, device=device, dtype=torch.float32)
         rest_z = mean_camera_depth(rest_v, w2c)
         if s1.depth_anchor_mode not in ("mean", "rigid"):
             raise InputError("stage1.depth_anchor_mode", f"unknown mode {s1.depth_anchor_mode!r}; use mean or rigid")
         root_j = int(np.nonzero(rig.parents < 0)[0][0]) if s1.depth_anchor_mode == "rigid" else None
-        anchor = DepthAnchor(float(s1.depth_anchor), w2c, rest_z, diag, root_j, rest_v.mean(0),
-                             float(s1.depth_anchor_free))
+        priors.append(DepthAnchor(float(s1.depth_anchor), w2c, rest_z, diag, root_j, rest_v.mean(0),
+                                  float(s1.depth_anchor_free)))
+    clip_priors = [HingePrior(float(s1.weights.hinge), rig.parents)] if s1.weights.hinge > 0 else []
+    if "lateral" in use:
+        clip_priors.append(lateral)
     # phase 1 (cheap, no rendering): tracks + smoothness + reg, only when the main loss renders
     n_pre = max(0, int(s1.pre_iterations)) if (loss_fn.use_track and loss_fn.needs_render) else 0
     n_all = n_pre + n_main
@@ -218,7 +316,7 @@ def fit_motion(mesh: Mesh, rig: Rig, reference: Reference, cfg=None, ctx=None, i
                 best = (math.inf,) + best[1:]  # the track loss changed: compare only from here on
             opt.zero_grad(set_to_none=True)
             total, terms = evaluate(model, params, loss_fn, rig.parents, theta_hat, w_reg, batches, T, True, ctx,
-                                    render_terms, anchor)
+                                    render_terms, priors, clip_priors)
             if params.trans.grad is not None:
                 params.trans.grad.mul_(child_scale)
             if math.isfinite(total) and _grads_finite(params.parameters()):
@@ -242,7 +340,7 @@ def fit_motion(mesh: Mesh, rig: Rig, reference: Reference, cfg=None, ctx=None, i
                              losses={k: float(v) for k, v in terms.items()})
         # the parameters after the last step have not been evaluated yet
         final = evaluate(model, params, loss_fn, rig.parents, theta_hat, w_reg, batches, T, False, ctx, render_terms,
-                         anchor)
+                         priors, clip_priors)
         if not (math.isfinite(final[0]) and final[0] <= best[0]) and math.isfinite(best[0]):
             params.load_state(best[1])
             return best[0], best[3], best[2]
@@ -271,6 +369,8 @@ def fit_motion(mesh: Mesh, rig: Rig, reference: Reference, cfg=None, ctx=None, i
         "pre_iterations": n_pre,
         "rejected_steps": rejects,
         "track_occluded_fraction": float(getattr(loss_fn, "track_occluded_fraction", 0.0)),
+        "depth_prior": sorted(use) if use else ["none"],
+        "depth_prior_note": lateral_note,
         "warnings": warnings,
     }
     return motion, report

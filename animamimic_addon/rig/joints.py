@@ -9,6 +9,7 @@ rotates on its own; every joint inside the volume.  Names use +Z up (the engine'
 """
 from __future__ import annotations
 
+import math
 from collections import defaultdict, deque
 from dataclasses import dataclass, field
 
@@ -181,6 +182,32 @@ def chain_joints(P: np.ndarray, R: np.ndarray, socket: bool, rdp_factor: float =
 
 def lateral_axis(vertices: np.ndarray, n_sample: int = 3000, seed: int = 0) -> np.ndarray:
     """Horizontal unit axis across which the mesh is most mirror-symmetric, signed toward +X (or +Y)."""
+    return mirror_axis(vertices, n_sample, seed)[0]
+
+
+def mirror_error(V: np.ndarray, axis: np.ndarray, tree=None) -> float:
+    """Mean distance of the vertices mirrored across the plane through their mean normal to ``axis`` to the mesh's."""
+    from scipy.spatial import cKDTree
+
+    tree = tree if tree is not None else cKDTree(V)
+    return float(tree.query(V - 2 * ((V - V.mean(0)) @ axis)[:, None] * axis)[0].mean())
+
+
+def other_mirror_error(vertices: np.ndarray, axis: np.ndarray, n_sample: int = 3000, seed: int = 0,
+                       min_deg: float = 30.0, step_deg: float = 15.0) -> float:
+    """Least :func:`mirror_error` over horizontal axes at least ``min_deg`` from ``axis`` (small: no unique mirror)."""
+    from scipy.spatial import cKDTree
+
+    V = np.asarray(vertices, np.float64)
+    if len(V) > n_sample:
+        V = V[np.random.default_rng(seed).choice(len(V), n_sample, replace=False)]
+    tree, a0 = cKDTree(V), math.atan2(axis[1], axis[0])
+    angles = np.radians(np.arange(min_deg, 180.0 - min_deg + 1e-9, step_deg))
+    return min(mirror_error(V, np.array([math.cos(a0 + a), math.sin(a0 + a), 0.0]), tree) for a in angles)
+
+
+def mirror_axis(vertices: np.ndarray, n_sample: int = 3000, seed: int = 0) -> tuple[np.ndarray, float]:
+    """:func:`lateral_axis` and its :func:`mirror_error` (0 = exact mirror)."""
     from scipy.spatial import cKDTree
 
     V = np.asarray(vertices, np.float64)
@@ -196,15 +223,14 @@ def lateral_axis(vertices: np.ndarray, n_sample: int = 3000, seed: int = 0) -> n
     best, err = cands[0], np.inf
     for a in cands:
         n3 = np.array([a[0], a[1], 0.0])
-        M = V - 2 * ((V - c) @ n3)[:, None] * n3
-        e = float(tree.query(M)[0].mean())
+        e = mirror_error(V, n3, tree)
         if e < err - 1e-12:
             best, err = n3, e
     if abs(best[0]) > 0.3:
         best = best * np.sign(best[0])
     else:
         best = best * np.sign(best[1] or 1.0)
-    return best / np.linalg.norm(best)
+    return best / np.linalg.norm(best), err
 
 
 def _snap_inside(p: np.ndarray, r: float, grid: VoxelGrid) -> np.ndarray:

@@ -42,6 +42,16 @@ def test_params_map_joints_by_name():
     assert np.allclose(p.rotations()[5].detach().numpy(), motion.rotations[3], atol=1e-5)  # padded
 
 
+def test_rig_centroids_are_the_posed_vertices_mean():
+    mesh = syn.cylinder_mesh()
+    rig = syn.chain_rig(mesh, 4)
+    model = RigModel(rig, mesh.vertices)
+    motion = syn.bend_motion(5, 4)
+    R, t = torch.as_tensor(motion.rotations), torch.as_tensor(motion.translations)
+    M = model.skinning(R, t)
+    assert torch.allclose(model.centroids(M), model.vertices(R, t).mean(-2), atol=1e-5)
+
+
 def test_blend_vertices_identity():
     v = torch.randn(7, 3)
     w = torch.softmax(torch.randn(7, 2), -1)
@@ -89,6 +99,44 @@ def test_smooth_and_reg():
     assert math.isclose(float(reg2), 2.0 - math.pi / 2, rel_tol=1e-3)
     ang = L.rotation_angle(kin.axis_angle_to_matrix(torch.tensor([[0.3, 0, 0], [0, 2.5, 0]])))
     assert torch.allclose(ang, torch.tensor([0.3, 2.5]), atol=1e-5)
+
+
+def test_hinge_term_is_zero_for_one_axis_per_joint_and_grows_off_it():
+    parents = np.array([-1, 0, 1])
+    angles = torch.linspace(-1.0, 2.0, 6)
+    aa = torch.zeros(6, 3, 3)
+    aa[:, 0] = torch.randn(6, 3)  # the root may turn any way: not a hinge, not counted
+    aa[:, 1] = angles[:, None] * torch.tensor([0.6, 0.0, 0.8])
+    aa[:, 2] = angles.flip(0)[:, None] * torch.tensor([0.0, 1.0, 0.0])
+    assert float(L.hinge_from_rotations(kin.axis_angle_to_matrix(aa), parents)) < 1e-10
+    wobble = aa.clone()
+    wobble[::2, 1, 1] += 0.3  # every other frame tilts joint 1 off its axis
+    R = kin.axis_angle_to_matrix(wobble).requires_grad_(True)
+    h = L.hinge_from_rotations(R, parents)
+    assert 1e-3 < float(h) < 0.3 ** 2
+    h.backward()
+    assert torch.isfinite(R.grad).all() and float(R.grad[:, 1].abs().sum()) > 0
+    assert float(R.grad[:, 0].abs().sum()) == 0 and float(R.grad[:, 2].abs().sum()) < 1e-6
+    rest = torch.eye(3).expand(4, 3, 3, 3).clone().requires_grad_(True)  # all at rest: no axis yet, finite gradient
+    L.hinge_from_rotations(rest, parents).backward()
+    assert torch.isfinite(rest.grad).all()
+    sv = L.rotation_sine_vector(kin.axis_angle_to_matrix(torch.tensor([[0.0, 0.0, 0.5]])))
+    assert torch.allclose(sv, torch.tensor([[0.0, 0.0, math.sin(0.5)]]), atol=1e-6)
+
+
+def test_sideways_drift_counts_only_steps_across_the_turning_mirror_plane():
+    T = 8
+    start = torch.zeros(3)
+    fwd = torch.stack([torch.zeros(T), torch.linspace(0.1, 0.8, T), torch.zeros(T)], 1)  # along +Y, n = +X
+    X = torch.tensor([1.0, 0.0, 0.0]).expand(T, 3)
+    assert float(L.sideways_drift_loss(fwd, X, start, 1.0)) < 1e-5
+    side = fwd + torch.tensor([0.05, 0.0, 0.0])  # stepped 0.05 sideways at frame 0 and stayed there
+    assert abs(float(L.sideways_drift_loss(side, X, start, 2.0)) - 0.025) < 1e-5
+    # walk +Y, turn 90 degrees (the lateral axis turns with the root), walk -X: never a sideways step
+    path = torch.cat([fwd[:4], fwd[3:4] + torch.linspace(-0.1, -0.4, 4)[:, None] * torch.tensor([1.0, 0, 0])])
+    axes = torch.cat([X[:4], torch.tensor([0.0, 1.0, 0.0]).expand(4, 3)])
+    assert float(L.sideways_drift_loss(path, axes, start, 1.0)) < 1e-5
+    assert float(L.sideways_drift_loss(path, X, start, 1.0)) > 0.1  # a lateral axis that did not turn
 
 
 def _track_cfg():

@@ -258,3 +258,51 @@ def test_rigid_depth_anchor_ignores_articulation(scene):
     cfg.stage1.depth_anchor_mode = "nearest"
     with pytest.raises(InputError):
         S.fit_motion(mesh, rig, ref, cfg)
+
+
+def _walker(n_frames=10):
+    """A cylinder with a nose (mirror-symmetric across X only) walking 0.4 along +Y, seen at about 60 degrees."""
+    from animamimic_addon.records import Motion
+
+    mesh = syn.cylinder_mesh()
+    v = mesh.vertices.copy()
+    v[:, 1] = np.where(v[:, 1] > 0, 1.8 * v[:, 1], v[:, 1])
+    mesh = type(mesh)(v, mesh.faces, color=mesh.color, name="walker")
+    rig = syn.chain_rig(mesh, 3)
+    motion = Motion.rest_pose(n_frames, 3)
+    motion.translations[:, 0, 1] = np.linspace(0.0, 0.4, n_frames)
+    verts = kin.motion_vertices(rig, motion, mesh.vertices)
+    cam = syn.look_at((2.9, -1.7, 0.9), (0, 0.2, 0.45), 64, 64, fov_deg=40.0)
+    ref = syn.reference_from_vertices(mesh, verts, cam, 150, motion.fps, render=False)
+    return mesh, rig, verts, ref
+
+
+def test_no_sidestep_prior_recovers_a_walk_along_the_mirror_plane_that_the_depth_anchor_holds_back():
+    import dataclasses
+
+    mesh, rig, verts, ref = _walker()
+    noise = np.random.default_rng(0).normal(0, 0.3, ref.tracks.shape).astype(np.float32)
+    ref = dataclasses.replace(ref, tracks=ref.tracks + noise)  # a third of a pixel: depth from scale alone is weak
+    errs = {}
+    for name, anchor, lateral in (("anchor", 1.0, 0.0), ("lateral", 0.0, 1.0)):
+        cfg = _cfg(300)
+        cfg.stage1.depth_anchor, cfg.stage1.lateral_prior = anchor, lateral
+        m, rep = S.fit_motion(mesh, rig, ref, cfg)
+        assert name in rep["final"]
+        errs[name] = _err(mesh, rig, m, verts)
+    assert errs["lateral"] < 0.4 * errs["anchor"] and errs["lateral"] < 0.01, errs
+
+
+def test_no_sidestep_prior_is_off_with_a_warning_when_the_mesh_has_no_single_mirror_plane(scene):
+    mesh, rig, motion, verts, ref = scene
+    lumpy = type(mesh)(mesh.vertices + np.random.default_rng(1).normal(0, 0.05, mesh.vertices.shape).astype(np.float32),
+                       mesh.faces, name="lumpy")
+    cfg = _cfg(2)
+    cfg.stage1.lateral_prior, cfg.stage1.depth_prior = 1.0, "lateral"  # asked for: a warning when it cannot apply
+    for m, says in ((lumpy, "no mirror plane"), (mesh, "more than one upright plane")):  # the cylinder is round
+        _, rep = S.fit_motion(m, rig, ref, cfg)
+        assert "lateral" not in rep["final"] and any(says in w for w in rep["warnings"]), rep["warnings"]
+        assert rep["depth_prior"] == ["none"]  # the anchor is off in these tests
+    walker, walker_rig, _, walker_ref = _walker()
+    _, rep = S.fit_motion(walker, walker_rig, walker_ref, cfg)
+    assert "lateral" in rep["final"] and not any("no-sidestep" in w for w in rep["warnings"])
