@@ -120,6 +120,14 @@ class AMM_Settings(bpy.types.PropertyGroup):
         ("keep", "Keep", "Keep the root's travel"),
         ("in_place", "In place", "Remove horizontal root travel (game-engine locomotion)"),
     ))
+    depth_prior: EnumProperty(name="Depth from one view", default="auto", items=(
+        ("auto", "Automatic", "No sidestep where the mesh has one mirror plane and the camera looks across it, "
+                              "else hold the depth"),
+        ("lateral", "No sidestep", "The body moves in its mirror plane (forward, back, up, down), never sideways; "
+                                   "the camera's view of that plane then fixes the depth"),
+        ("anchor", "Hold depth", "The mesh keeps its distance from the camera on average"),
+        ("both", "Both", "No sidestep and hold depth together"),
+    ))
     action_name: StringProperty(name="Action name", default="AnimaMimic",
                                 description="Name of the Action when a clip has no name")
     output_dir: StringProperty(name="Output folder", subtype='DIR_PATH',
@@ -217,6 +225,7 @@ def config_dict_from_props(props, prefs=None) -> dict:
         d["stage1"]["time_budget_s"] = float(props.time_limit)
     for n in WEIGHT_NAMES:
         d["stage1"]["weights"][n] = float(f"{getattr(props.weights, n):.6g}")  # float32 -> tidy
+    d["stage1"]["depth_prior"] = props.depth_prior
     d["stage2"]["enabled"] = bool(props.stage2_enabled)
     if props.stage2_iterations > 0:
         d["stage2"]["fit_iterations"] = int(props.stage2_iterations)

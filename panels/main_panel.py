@@ -164,6 +164,7 @@ class VIEW3D_PT_animamimic_animate(_Base, bpy.types.Panel):
             box.label(text="Loss weights")
             for n in WEIGHT_NAMES:
                 box.prop(props.weights, n)
+            box.prop(props, "depth_prior")
             box.prop(props, "track_iterations")
             box.prop(props, "time_limit")
             box.prop(props, "output_dir")

@@ -184,7 +184,7 @@ def variant_config(base: Config, variant: str) -> Config:
     if variant in ("stage1", "no_track", "no_mask", "no_rgb", "no_depth", "oracle_depth", "oracle_3d"):
         cfg.stage2.enabled = False
     if variant == "oracle_3d":  # no image terms: no anchor, no clip penalty, a faster lr, more (cheap) steps
-        cfg.stage1.depth_anchor, cfg.stage1.weights.reg = 0.0, 0.0
+        cfg.stage1.depth_anchor, cfg.stage1.lateral_prior, cfg.stage1.weights.reg = 0.0, 0.0, 0.0
         cfg.stage1.lr, cfg.stage1.iterations = 3e-2, 400
     return cfg
 

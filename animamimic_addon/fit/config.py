@@ -32,10 +32,9 @@ class Stage1Config:
     # the mesh has exactly one upright mirror plane and the camera looks across it, else the depth anchor
     depth_prior: str = "auto"  # auto | anchor | lateral | both
     lateral_prior: float = 3.0  # weight of the centroid's mean sideways drift (across the mirror plane) / diagonal
-    lateral_along_ray: bool = False  # the prior moves the centroid only along its camera ray (in depth, not in the image)
     lateral_mirror_tol: float = 0.02  # a mirror plane: the mirrored vertices lie this close (x diagonal) to the mesh
     lateral_unique_tol: float = 0.005  # ...and no upright plane 30+ degrees away mirrors it this well
-    lateral_min_view: float = 0.5  # auto: only where |camera view direction . lateral axis| >= this
+    lateral_min_view: float = 0.35  # auto: only where |camera view direction . lateral axis| >= this (about 20 degrees off the front)
     depth_anchor: float = 1.0  # weight of |mean camera depth - rest| / bbox diagonal (0 = off; see fit/losses.py)
     track_occlusion_every: int = 10  # re-derive track visibility from the fitted mesh's z-buffer every N iterations (0 = off)
     track_occlusion_tol: float = 0.01  # a track point is hidden when a surface is this much nearer (x bbox diagonal)

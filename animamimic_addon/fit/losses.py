@@ -28,6 +28,20 @@ exactly the same object as stage 1 (FK + LBS).  Conventions:
   It costs a little where the clip's own mean depth changes (Fox walking toward the
   camera, perfect data: 2.9 % instead of 2.2 %).  Frame 0 is the rest pose in this
   pipeline; set it to 0 for clips that really move toward or away from the camera.
+* No-sidestep prior (stage 1, ``Stage1Config.lateral_prior``, used by ``depth_prior = "auto"``
+  instead of the anchor): :func:`sideways_drift_loss` of the posed vertices' centroid, the mean
+  over frames of |the summed centroid steps across the mesh's mirror plane| / bbox diagonal,
+  the plane's normal (``rig.joints.mirror_axis``) turning with the root and frame 0 stepping
+  from the rest centroid.  Creatures walk, run, jump and strike in their plane of symmetry, so
+  the centroid's sideways drift is near zero (true clips of the shared assets: 0.1-1.5 % of the
+  diagonal, against a mean camera-depth swing of 0.4-5.9 % that the anchor forbids), and a
+  camera that looks across that plane sees the in-plane motion: where it moves across the
+  image, how far it moves in depth follows.  It applies only to a mesh with exactly one upright
+  mirror plane, seen from at least about 20 degrees off its front or back (``lateral_min_view``).
+* Hinge prior (``LossWeights.hinge``, off): :func:`off_axis_energy` of the non-root joints'
+  rotations, the part of each joint's axis-times-sine vector off its main axis over the clip.
+  The true clips' joints turn about one axis each (0-12 % of the rotation off it), but on the
+  benchmark (weight 1, 5 assets) it moved the vertex error by -0.19 to +0.08 points, so it stays off.
 * Mask calibration (``Stage1Config.mask_calibration``, off by default: no gain measured with
   the depth anchor on, benchmarks/RESULTS.md; :func:`calibrate_masks`): frame 0 is
   the canonical view, i.e. the rest mesh in the reference camera, so a keyer's or

@@ -5,6 +5,14 @@ at start) and a translation (zero), in the joint's rest-local frame; the root's
 translation and rotation carry the world motion, so the result drives the rig in the
 reference camera's world directly.  Vertices come from FK + dense-weight LBS.
 
+Depth from one view (``depth_prior``, fit/losses.py): "auto" uses the no-sidestep prior
+(:class:`LateralPrior`: the centroid moves in the mesh's mirror plane) where the mesh has
+exactly one upright mirror plane and the camera looks across it, else the depth anchor
+(:class:`DepthAnchor`: the mean camera depth stays the rest pose's).  The report's
+``depth_prior`` and ``depth_prior_note`` say which ran and why.  Priors over the whole clip
+(no-sidestep, hinge) are evaluated once per iteration on every frame's skinning matrices, not
+per batch: the centroid comes from the rig's per-joint moments without posing the vertices.
+
 Schedule (Stage1Config, tuned on the shared assets, see benchmarks/RESULTS.md):
 
 1. ``pre_iterations`` (100) cheap iterations without rendering (track + smooth + reg),
@@ -120,24 +128,13 @@ class LateralPrior:
     scale: float  # bbox diagonal
     root: int
     centroid: torch.Tensor  # (3,) rest centroid: frame 0 steps from there (the video starts from the canonical view)
-    eye: torch.Tensor | None = None  # (3,) camera centre: the prior then moves the centroid only along its ray
 
     name = "lateral"
 
     def __call__(self, model: RigModel, R: torch.Tensor, mats: torch.Tensor) -> torch.Tensor:
         """Mean over all frames of |sideways drift| / scale (whole clip: skinning matrices (T, J, 4, 4))."""
         n = (mats[:, self.root, :3, :3] @ self.axis).detach()
-        c = model.centroids(mats)
-        if self.eye is not None:
-            c = along_rays(c, self.eye)
-        return sideways_drift_loss(c, n, self.centroid, self.scale)
-
-
-def along_rays(points: torch.Tensor, eye: torch.Tensor) -> torch.Tensor:
-    """``points`` (..., 3) unchanged, their gradient kept only along each one's ray from ``eye`` (depth, not image)."""
-    p0 = points.detach()
-    ray = (p0 - eye) / torch.linalg.norm(p0 - eye, dim=-1, keepdim=True).clamp_min(1e-12)
-    return p0 + ((points - p0) * ray).sum(-1, keepdim=True) * ray
+        return sideways_drift_loss(model.centroids(mats), n, self.centroid, self.scale)
 
 
 @dataclass
@@ -170,8 +167,7 @@ def _lateral_prior(mesh: Mesh, rig: Rig, cam, s1, diag: float, device):
                       f"{s1.lateral_min_view:g}), where sideways steps say little about depth")
     rest_c = torch.as_tensor(mesh.vertices, device=device, dtype=torch.float32).mean(0)
     prior = LateralPrior(float(s1.lateral_prior), torch.as_tensor(axis, device=device, dtype=torch.float32), diag,
-                         int(np.nonzero(rig.parents < 0)[0][0]), rest_c,
-                         torch.as_tensor(cam.position, device=device, dtype=torch.float32) if s1.lateral_along_ray else None)
+                         int(np.nonzero(rig.parents < 0)[0][0]), rest_c)
     return prior, f"lateral axis {np.round(axis, 3).tolist()}, |view . axis| = {across:.2f}"
 
 

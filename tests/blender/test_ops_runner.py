@@ -93,8 +93,10 @@ def test_config_from_props_maps_every_setting(scene):
     props.rig_path = "/tmp/some_rig.glb"
     props.track_iterations = 5
     props.time_limit = 30.0
+    props.depth_prior = "anchor"
     cfg = P.config_from_props(props)
     assert cfg.stage1.pre_iterations == 5 and cfg.stage1.time_budget_s == 30.0
+    assert cfg.stage1.depth_prior == "anchor" and C.Config().stage1.depth_prior == "auto"
     assert cfg.stage1.iterations == 37 and cfg.device == "cpu"
     assert cfg.render.resolution == C.preset("high").render.resolution
     assert cfg.stage1.weights.mask == 2.5 and cfg.stage1.weights.depth == 0.25 and cfg.stage1.weights.smooth1 == 0.1

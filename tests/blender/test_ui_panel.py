@@ -257,6 +257,7 @@ def test_advanced_fold_shows_loss_weights(scene):
     log = draw_all()
     weights = [e.prop for e in log if e.kind == "prop" and e.data == scene.animamimic.weights]
     assert weights == ["rgb", "mask", "track", "depth", "smooth1", "smooth2", "reg"]
+    assert "depth_prior" in [e.prop for e in log if e.kind == "prop" and e.data == scene.animamimic]
 
 
 def test_running_job_shows_progress_and_cancel_and_disables_buttons(scene):
