@@ -32,6 +32,7 @@ class Stage1Config:
     # the mesh has exactly one upright mirror plane and the camera looks across it, else the depth anchor
     depth_prior: str = "auto"  # auto | anchor | lateral | both
     lateral_prior: float = 3.0  # weight of the centroid's mean sideways drift (across the mirror plane) / diagonal
+    lateral_parts: bool = True  # every joint's skin-weighted centroid moves in the plane, not only the whole mesh's
     lateral_mirror_tol: float = 0.02  # a mirror plane: the mirrored vertices lie this close (x diagonal) to the mesh
     lateral_unique_tol: float = 0.005  # ...and no upright plane 30+ degrees away mirrors it this well
     lateral_min_view: float = 0.35  # auto: only where |camera view direction . lateral axis| >= this (about 20 degrees off the front)

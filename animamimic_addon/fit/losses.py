@@ -171,10 +171,11 @@ def depth_anchor_loss(vertices, world_to_cam, rest_z, scale: float, reduction="m
 
 
 def sideways_drift_loss(centroids, axes, start, scale: float):
-    """Mean over frames of |summed steps (c_t - c_{t-1}) . n_t| / scale, c_{-1} = ``start``: centroids and axes (T, 3)."""
+    """Mean over frames of |summed steps (c_t - c_{t-1}) . n_t| / scale, c_{-1} = ``start``: centroids (T, ..., 3),
+    axes broadcastable to them, start (..., 3) -> (...)."""
     prev = torch.cat([start[None], centroids[:-1]])
     drift = torch.cumsum(((centroids - prev) * axes).sum(-1), 0) / scale
-    return (torch.sqrt(drift ** 2 + 1e-12) - 1e-6).mean()
+    return (torch.sqrt(drift ** 2 + 1e-12) - 1e-6).mean(0)
 
 
 def rotation_angle(R: torch.Tensor) -> torch.Tensor:

@@ -126,6 +126,16 @@ class RigModel:
             self._moments = self.weights.T @ torch.cat([self.verts, torch.ones_like(self.verts[:, :1])], 1) / len(self.verts)
         return (mats[..., :3, :] * self._moments[:, None, :]).sum((-1, -3))
 
+    def part_centroids(self, mats: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """(..., J, 3) each joint's skin-weighted mean posed vertex and (J,) its share of the weights (sums to 1)."""
+        if not hasattr(self, "_part_moments"):
+            hom = torch.cat([self.verts, torch.ones_like(self.verts[:, :1])], 1)  # (V, 4)
+            mass = self.weights.sum(0)  # (J,)
+            m2 = torch.einsum("vj,vk,vi->jki", self.weights, self.weights, hom) / mass.clamp_min(1e-12)[:, None, None]
+            self._part_moments = (m2, mass / mass.sum())
+        m2, share = self._part_moments
+        return torch.einsum("...kri,jki->...jr", mats[..., :3, :], m2), share
+
     def vertices(self, R: torch.Tensor, t: torch.Tensor, mats: torch.Tensor | None = None) -> torch.Tensor:
         """(..., V, 3) posed vertices for (..., J, 3, 3) rotations and (..., J, 3) translations (or ``mats``)."""
         return blend_vertices(self.verts, self.weights, self.skinning(R, t) if mats is None else mats)

@@ -121,20 +121,28 @@ class DepthAnchor:
 
 @dataclass
 class LateralPrior:
-    """The no-sidestep prior: the mesh's centroid moves in its mirror plane, the plane turning with the root."""
+    """The no-sidestep prior: the mesh's centroid, or each joint's part of it, moves in the mesh's mirror plane,
+    the plane turning with the root."""
 
     weight: float
     axis: torch.Tensor  # (3,) rest lateral axis (rig.joints.mirror_axis)
     scale: float  # bbox diagonal
     root: int
-    centroid: torch.Tensor  # (3,) rest centroid: frame 0 steps from there (the video starts from the canonical view)
+    parts: bool = True  # each joint's skin-weighted centroid (weighted by its share), else the whole mesh's
 
     name = "lateral"
 
     def __call__(self, model: RigModel, R: torch.Tensor, mats: torch.Tensor) -> torch.Tensor:
-        """Mean over all frames of |sideways drift| / scale (whole clip: skinning matrices (T, J, 4, 4))."""
+        """Mean over all frames of |sideways drift| / scale (whole clip: skinning matrices (T, J, 4, 4)).
+
+        Frame 0 steps from the rest pose: the video starts from the canonical view.
+        """
         n = (mats[:, self.root, :3, :3] @ self.axis).detach()
-        return sideways_drift_loss(model.centroids(mats), n, self.centroid, self.scale)
+        rest = torch.eye(4, dtype=mats.dtype, device=mats.device).expand(mats.shape[-3], 4, 4)
+        if not self.parts:
+            return sideways_drift_loss(model.centroids(mats), n, model.centroids(rest), self.scale)
+        (c, share), (c0, _) = model.part_centroids(mats), model.part_centroids(rest)
+        return (sideways_drift_loss(c, n[:, None], c0, self.scale) * share).sum()
 
 
 @dataclass
@@ -165,9 +173,8 @@ def _lateral_prior(mesh: Mesh, rig: Rig, cam, s1, diag: float, device):
     if across < s1.lateral_min_view:
         return None, (f"the camera looks along the mirror plane (|view . lateral axis| = {across:.2f} < "
                       f"{s1.lateral_min_view:g}), where sideways steps say little about depth")
-    rest_c = torch.as_tensor(mesh.vertices, device=device, dtype=torch.float32).mean(0)
     prior = LateralPrior(float(s1.lateral_prior), torch.as_tensor(axis, device=device, dtype=torch.float32), diag,
-                         int(np.nonzero(rig.parents < 0)[0][0]), rest_c)
+                         int(np.nonzero(rig.parents < 0)[0][0]), bool(s1.lateral_parts))
     return prior, f"lateral axis {np.round(axis, 3).tolist()}, |view . axis| = {across:.2f}"
 
 

@@ -50,6 +50,10 @@ def test_rig_centroids_are_the_posed_vertices_mean():
     R, t = torch.as_tensor(motion.rotations), torch.as_tensor(motion.translations)
     M = model.skinning(R, t)
     assert torch.allclose(model.centroids(M), model.vertices(R, t).mean(-2), atol=1e-5)
+    parts, share = model.part_centroids(M)  # each joint's skin-weighted mean posed vertex
+    v, w = model.vertices(R, t), model.weights
+    assert torch.allclose(parts, torch.einsum("vj,tvr->tjr", w, v) / w.sum(0)[:, None], atol=1e-5)
+    assert torch.allclose((parts * share[:, None]).sum(-2), v.mean(-2), atol=1e-5)
 
 
 def test_blend_vertices_identity():
