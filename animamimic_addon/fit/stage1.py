@@ -268,7 +268,8 @@ def fit_motion(mesh: Mesh, rig: Rig, reference: Reference, cfg=None, ctx=None, i
     lateral, lateral_note = _lateral_prior(mesh, rig, reference.camera, s1, diag, device)
     use = _depth_priors(s1.depth_prior, lateral is not None, float(s1.depth_anchor) > 0)
     if s1.depth_prior in ("lateral", "both") and lateral is None and s1.lateral_prior > 0:
-        warnings.append(f"stage 1: {lateral_note}, so the no-sidestep prior is off")
+        warnings.append(f"stage 1: {lateral_note}, so the no-sidestep prior is off"
+                        + (" and the depth anchor holds the depth instead" if "anchor" in use else ""))
     priors = []
     if "anchor" in use:
         w2c = torch.as_tensor(reference.camera.world_to_cam, device=device, dtype=torch.float32)

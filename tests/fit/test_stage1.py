@@ -306,3 +306,14 @@ def test_no_sidestep_prior_is_off_with_a_warning_when_the_mesh_has_no_single_mir
     walker, walker_rig, _, walker_ref = _walker()
     _, rep = S.fit_motion(walker, walker_rig, walker_ref, cfg)
     assert "lateral" in rep["final"] and not any("no-sidestep" in w for w in rep["warnings"])
+
+
+def test_depth_prior_modes_pick_the_anchor_only_where_the_no_sidestep_prior_cannot_apply():
+    assert S._depth_priors("auto", True, True) == {"lateral"}
+    assert S._depth_priors("auto", False, True) == {"anchor"}
+    assert S._depth_priors("lateral", False, True) == {"anchor"}  # asked for, cannot apply: the anchor, with a warning
+    assert S._depth_priors("anchor", True, True) == {"anchor"}
+    assert S._depth_priors("both", True, True) == {"anchor", "lateral"}
+    assert S._depth_priors("auto", False, False) == set()
+    with pytest.raises(InputError):
+        S._depth_priors("sideways", True, True)
