@@ -130,9 +130,13 @@ class RigModel:
         """(..., J, 3) each joint's skin-weighted mean posed vertex and (J,) its share of the weights (sums to 1)."""
         if not hasattr(self, "_part_moments"):
             hom = torch.cat([self.verts, torch.ones_like(self.verts[:, :1])], 1)  # (V, 4)
+            J = self.n_joints
+            m2 = torch.zeros(J, J * 4, dtype=hom.dtype, device=hom.device)
+            for s in range(0, len(hom), 1 << 15):  # sum_v w_vj w_vk [v, 1], in chunks: bounded memory on big meshes
+                w = self.weights[s:s + (1 << 15)]
+                m2 += w.T @ (w[:, :, None] * hom[s:s + (1 << 15), None, :]).reshape(len(w), J * 4)
             mass = self.weights.sum(0)  # (J,)
-            m2 = torch.einsum("vj,vk,vi->jki", self.weights, self.weights, hom) / mass.clamp_min(1e-12)[:, None, None]
-            self._part_moments = (m2, mass / mass.sum())
+            self._part_moments = (m2.reshape(J, J, 4) / mass.clamp_min(1e-12)[:, None, None], mass / mass.sum())
         m2, share = self._part_moments
         return torch.einsum("...kri,jki->...jr", mats[..., :3, :], m2), share
 

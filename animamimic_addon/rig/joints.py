@@ -185,45 +185,44 @@ def lateral_axis(vertices: np.ndarray, n_sample: int = 3000, seed: int = 0) -> n
     return mirror_axis(vertices, n_sample, seed)[0]
 
 
-def mirror_error(V: np.ndarray, axis: np.ndarray, tree=None) -> float:
-    """Mean distance of the vertices mirrored across the plane through their mean normal to ``axis`` to the mesh's."""
+def _mirror_sample(vertices: np.ndarray, n_sample: int, seed: int, n_tree: int = 200_000):
+    """(query points: at most ``n_sample`` vertices, a k-d tree of up to ``n_tree`` of them, the vertices' mean)."""
     from scipy.spatial import cKDTree
 
-    tree = tree if tree is not None else cKDTree(V)
-    return float(tree.query(V - 2 * ((V - V.mean(0)) @ axis)[:, None] * axis)[0].mean())
+    V = np.asarray(vertices, np.float64)
+    rng = np.random.default_rng(seed)
+    Q = V[rng.choice(len(V), n_sample, replace=False)] if len(V) > n_sample else V
+    T = V[rng.choice(len(V), n_tree, replace=False)] if len(V) > n_tree else V
+    return Q, cKDTree(T), V.mean(0)
+
+
+def mirror_error(Q: np.ndarray, axis: np.ndarray, tree, centre: np.ndarray) -> float:
+    """Mean distance of the points ``Q`` mirrored across the plane through ``centre`` normal to ``axis`` to the mesh
+    (``tree`` over its vertices; not over ``Q`` alone, whose own spacing would count as error)."""
+    return float(tree.query(Q - 2 * ((Q - centre) @ axis)[:, None] * axis)[0].mean())
 
 
 def other_mirror_error(vertices: np.ndarray, axis: np.ndarray, n_sample: int = 3000, seed: int = 0,
                        min_deg: float = 30.0, step_deg: float = 15.0) -> float:
     """Least :func:`mirror_error` over horizontal axes at least ``min_deg`` from ``axis`` (small: no unique mirror)."""
-    from scipy.spatial import cKDTree
-
-    V = np.asarray(vertices, np.float64)
-    if len(V) > n_sample:
-        V = V[np.random.default_rng(seed).choice(len(V), n_sample, replace=False)]
-    tree, a0 = cKDTree(V), math.atan2(axis[1], axis[0])
+    Q, tree, centre = _mirror_sample(vertices, n_sample, seed)
+    a0 = math.atan2(axis[1], axis[0])
     angles = np.radians(np.arange(min_deg, 180.0 - min_deg + 1e-9, step_deg))
-    return min(mirror_error(V, np.array([math.cos(a0 + a), math.sin(a0 + a), 0.0]), tree) for a in angles)
+    return min(mirror_error(Q, np.array([math.cos(a0 + a), math.sin(a0 + a), 0.0]), tree, centre) for a in angles)
 
 
 def mirror_axis(vertices: np.ndarray, n_sample: int = 3000, seed: int = 0) -> tuple[np.ndarray, float]:
     """:func:`lateral_axis` and its :func:`mirror_error` (0 = exact mirror)."""
-    from scipy.spatial import cKDTree
-
-    V = np.asarray(vertices, np.float64)
-    if len(V) > n_sample:
-        V = V[np.random.default_rng(seed).choice(len(V), n_sample, replace=False)]
-    c = V.mean(0)
+    V, tree, c = _mirror_sample(vertices, n_sample, seed)
     H = (V - c)[:, :2]
     cands = [np.array([1.0, 0.0]), np.array([0.0, 1.0])]
     if len(V) >= 3:
         _, _, vt = np.linalg.svd(H - H.mean(0), full_matrices=False)
         cands += [vt[0], vt[-1]]
-    tree = cKDTree(V)
     best, err = cands[0], np.inf
     for a in cands:
         n3 = np.array([a[0], a[1], 0.0])
-        e = mirror_error(V, n3, tree)
+        e = mirror_error(V, n3, tree, c)
         if e < err - 1e-12:
             best, err = n3, e
     if abs(best[0]) > 0.3:
