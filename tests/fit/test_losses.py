@@ -56,6 +56,25 @@ def test_rig_centroids_are_the_posed_vertices_mean():
     assert torch.allclose((parts * share[:, None]).sum(-2), v.mean(-2), atol=1e-5)
 
 
+def test_part_centroids_of_a_mesh_bigger_than_one_moment_chunk():
+    from animamimic_addon.records import Rig
+
+    rng = np.random.default_rng(0)
+    V, J = 70_000, 3  # over two chunks of 32,768 vertices
+    verts = rng.normal(size=(V, 3)).astype(np.float32)
+    rest = np.tile(np.eye(4, dtype=np.float32), (J, 1, 1))
+    w = rng.random((V, J)).astype(np.float32)
+    w /= w.sum(1, keepdims=True)
+    rig = Rig(["a", "b", "c"], np.array([-1, 0, 1]), rest, np.tile(np.arange(J), (V, 1)), w)
+    model = RigModel(rig, verts)
+    motion = syn.bend_motion(2, J)
+    R, t = torch.as_tensor(motion.rotations), torch.as_tensor(motion.translations)
+    parts, _ = model.part_centroids(model.skinning(R, t))
+    W = model.weights.double()
+    direct = torch.einsum("vj,tvr->tjr", W, model.vertices(R, t).double()) / W.sum(0)[:, None]
+    assert torch.allclose(parts.double(), direct, atol=1e-4)
+
+
 def test_blend_vertices_identity():
     v = torch.randn(7, 3)
     w = torch.softmax(torch.randn(7, 2), -1)
