@@ -31,7 +31,7 @@ exactly the same object as stage 1 (FK + LBS).  Conventions:
 * No-sidestep prior (stage 1, ``Stage1Config.lateral_prior``, used by ``depth_prior = "auto"``
   instead of the anchor): :func:`sideways_drift_loss` of the posed vertices' centroid, the mean
   over frames of |the summed centroid steps across the mesh's mirror plane| / bbox diagonal,
-  the plane's normal (``rig.joints.mirror_axis``) turning with the root and frame 0 stepping
+  the plane's normal (``rig.joints.mirror_plane``) turning with the root and frame 0 stepping
   from the rest centroid.  Creatures walk, run, jump and strike in their plane of symmetry, so
   the centroid's sideways drift is near zero (true clips of the shared assets: 0.1-1.5 % of the
   diagonal, against a mean camera-depth swing of 0.4-5.9 % that the anchor forbids), and a

@@ -122,12 +122,14 @@ class RigModel:
 
     def centroids(self, mats: torch.Tensor) -> torch.Tensor:
         """(..., 3) mean posed vertex for skinning matrices (..., J, 4, 4), without posing the vertices."""
-        if not hasattr(self, "_moments"):  # LBS is linear in the vertices: mean_v w_vj [v, 1] per joint
-            self._moments = self.weights.T @ torch.cat([self.verts, torch.ones_like(self.verts[:, :1])], 1) / len(self.verts)
-        return (mats[..., :3, :] * self._moments[:, None, :]).sum((-1, -3))
+        parts, share = self.part_centroids(mats)
+        return (parts * share[:, None]).sum(-2)
 
     def part_centroids(self, mats: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """(..., J, 3) each joint's skin-weighted mean posed vertex and (J,) its share of the weights (sums to 1)."""
+        """(..., J, 3) each joint's skin-weighted mean posed vertex and (J,) its share of the weights (sums to 1).
+
+        LBS is linear in the vertices, so these come from the moments sum_v w_vj w_vk [v, 1] without posing them.
+        """
         if not hasattr(self, "_part_moments"):
             hom = torch.cat([self.verts, torch.ones_like(self.verts[:, :1])], 1)  # (V, 4)
             J = self.n_joints

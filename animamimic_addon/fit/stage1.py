@@ -125,9 +125,10 @@ class LateralPrior:
     the plane turning with the root."""
 
     weight: float
-    axis: torch.Tensor  # (3,) rest lateral axis (rig.joints.mirror_axis)
+    axis: torch.Tensor  # (3,) rest lateral axis (rig.joints.mirror_plane)
     scale: float  # bbox diagonal
     root: int
+    start: torch.Tensor  # the rest pose's centroids ((J, 3) parts or (3,)): frame 0 steps from there
     parts: bool = True  # each joint's skin-weighted centroid (weighted by its share), else the whole mesh's
 
     name = "lateral"
@@ -138,11 +139,10 @@ class LateralPrior:
         Frame 0 steps from the rest pose: the video starts from the canonical view.
         """
         n = (mats[:, self.root, :3, :3] @ self.axis).detach()
-        rest = torch.eye(4, dtype=mats.dtype, device=mats.device).expand(mats.shape[-3], 4, 4)
         if not self.parts:
-            return sideways_drift_loss(model.centroids(mats), n, model.centroids(rest), self.scale)
-        (c, share), (c0, _) = model.part_centroids(mats), model.part_centroids(rest)
-        return (sideways_drift_loss(c, n[:, None], c0, self.scale) * share).sum()
+            return sideways_drift_loss(model.centroids(mats), n, self.start, self.scale)
+        c, share = model.part_centroids(mats)
+        return (sideways_drift_loss(c, n[:, None], self.start, self.scale) * share).sum()
 
 
 @dataclass
@@ -158,23 +158,27 @@ class HingePrior:
         return hinge_from_rotations(R, self.parents)
 
 
-def _lateral_prior(mesh: Mesh, rig: Rig, cam, s1, diag: float, device):
+def _lateral_prior(mesh: Mesh, rig: Rig, model: RigModel, cam, s1, diag: float):
     """(LateralPrior or None, a note saying why not or how well the camera sees across the mirror plane)."""
-    from ..rig.joints import mirror_axis, other_mirror_error
+    from ..rig.joints import mirror_plane
 
     if s1.lateral_prior <= 0:
         return None, "its weight is 0"
-    axis, err = mirror_axis(mesh.vertices)
+    if s1.depth_prior == "anchor":
+        return None, "depth_prior is anchor"
+    axis, err, other = mirror_plane(mesh.vertices)
     if err > s1.lateral_mirror_tol * diag:
         return None, f"the mesh has no mirror plane (mirrored vertices {err / diag:.1%} of the diagonal off)"
-    if other_mirror_error(mesh.vertices, axis) < s1.lateral_unique_tol * diag:
+    if other < s1.lateral_unique_tol * diag:
         return None, "the mesh is mirror-symmetric across more than one upright plane (round?), so sideways is unknown"
     across = abs(float(np.asarray(cam.world_to_cam)[2, :3] @ axis))
     if across < s1.lateral_min_view:
         return None, (f"the camera looks along the mirror plane (|view . lateral axis| = {across:.2f} < "
                       f"{s1.lateral_min_view:g}), where sideways steps say little about depth")
-    prior = LateralPrior(float(s1.lateral_prior), torch.as_tensor(axis, device=device, dtype=torch.float32), diag,
-                         int(np.nonzero(rig.parents < 0)[0][0]), bool(s1.lateral_parts))
+    rest = torch.eye(4, dtype=model.verts.dtype, device=model.verts.device).expand(rig.n_joints, 4, 4)  # skinning at rest
+    start = model.part_centroids(rest)[0] if s1.lateral_parts else model.centroids(rest)
+    prior = LateralPrior(float(s1.lateral_prior), torch.as_tensor(axis, device=start.device, dtype=start.dtype), diag,
+                         int(np.nonzero(rig.parents < 0)[0][0]), start, bool(s1.lateral_parts))
     return prior, f"lateral axis {np.round(axis, 3).tolist()}, |view . axis| = {across:.2f}"
 
 
@@ -265,7 +269,7 @@ def fit_motion(mesh: Mesh, rig: Rig, reference: Reference, cfg=None, ctx=None, i
     theta_hat = math.radians(s1.theta_hat_deg)
     w_reg = float(s1.weights.reg)
     n_main = max(0, int(s1.iterations))
-    lateral, lateral_note = _lateral_prior(mesh, rig, reference.camera, s1, diag, device)
+    lateral, lateral_note = _lateral_prior(mesh, rig, model, reference.camera, s1, diag)
     use = _depth_priors(s1.depth_prior, lateral is not None, float(s1.depth_anchor) > 0)
     if s1.depth_prior in ("lateral", "both") and lateral is None and s1.lateral_prior > 0:
         warnings.append(f"stage 1: {lateral_note}, so the no-sidestep prior is off"

@@ -182,7 +182,19 @@ def chain_joints(P: np.ndarray, R: np.ndarray, socket: bool, rdp_factor: float =
 
 def lateral_axis(vertices: np.ndarray, n_sample: int = 3000, seed: int = 0) -> np.ndarray:
     """Horizontal unit axis across which the mesh is most mirror-symmetric, signed toward +X (or +Y)."""
-    return mirror_axis(vertices, n_sample, seed)[0]
+    return _best_mirror(*_mirror_sample(vertices, n_sample, seed))[0]
+
+
+def mirror_plane(vertices: np.ndarray, n_sample: int = 3000, seed: int = 0, min_deg: float = 30.0,
+                 step_deg: float = 15.0) -> tuple[np.ndarray, float, float]:
+    """(:func:`lateral_axis`, its :func:`mirror_error` (0 = exact mirror), the least mirror error of the horizontal
+    axes at least ``min_deg`` from it (small: no unique mirror plane, e.g. a round mesh))."""
+    Q, tree, centre = _mirror_sample(vertices, n_sample, seed)
+    axis, err = _best_mirror(Q, tree, centre)
+    a0 = math.atan2(axis[1], axis[0])
+    angles = np.radians(np.arange(min_deg, 180.0 - min_deg + 1e-9, step_deg))
+    other = min(mirror_error(Q, np.array([math.cos(a0 + a), math.sin(a0 + a), 0.0]), tree, centre) for a in angles)
+    return axis, err, other
 
 
 def _mirror_sample(vertices: np.ndarray, n_sample: int, seed: int, n_tree: int = 200_000):
@@ -202,18 +214,8 @@ def mirror_error(Q: np.ndarray, axis: np.ndarray, tree, centre: np.ndarray) -> f
     return float(tree.query(Q - 2 * ((Q - centre) @ axis)[:, None] * axis)[0].mean())
 
 
-def other_mirror_error(vertices: np.ndarray, axis: np.ndarray, n_sample: int = 3000, seed: int = 0,
-                       min_deg: float = 30.0, step_deg: float = 15.0) -> float:
-    """Least :func:`mirror_error` over horizontal axes at least ``min_deg`` from ``axis`` (small: no unique mirror)."""
-    Q, tree, centre = _mirror_sample(vertices, n_sample, seed)
-    a0 = math.atan2(axis[1], axis[0])
-    angles = np.radians(np.arange(min_deg, 180.0 - min_deg + 1e-9, step_deg))
-    return min(mirror_error(Q, np.array([math.cos(a0 + a), math.sin(a0 + a), 0.0]), tree, centre) for a in angles)
-
-
-def mirror_axis(vertices: np.ndarray, n_sample: int = 3000, seed: int = 0) -> tuple[np.ndarray, float]:
-    """:func:`lateral_axis` and its :func:`mirror_error` (0 = exact mirror)."""
-    V, tree, c = _mirror_sample(vertices, n_sample, seed)
+def _best_mirror(V: np.ndarray, tree, c: np.ndarray) -> tuple[np.ndarray, float]:
+    """(signed horizontal axis, :func:`mirror_error`) of the best of X, Y and the horizontal principal axes."""
     H = (V - c)[:, :2]
     cands = [np.array([1.0, 0.0]), np.array([0.0, 1.0])]
     if len(V) >= 3:
