@@ -53,18 +53,23 @@ from .masks import LocalWeightsPlugin, dis_flow, resolve_weights, to_gray_u8
 
 # -- query points --------------------------------------------------------------------------------
 def sample_query_pixels(valid: np.ndarray, n: int, image: np.ndarray | None = None, seed: int = 0,
-                        erode_px: int = 4, edge_px: float = 8.0) -> np.ndarray:
+                        erode_px: int = 4, edge_px: float = 8.0, even: bool = False) -> np.ndarray:
     """(M, 2) int pixel (row, col) spread over ``valid``: one per grid cell, best corner in the cell.
 
-    The corner score is damped within ``edge_px`` of the region's border, where a tracking
-    window would straddle the (differently moving) background.
+    With more occupied cells than ``n``, the best-scoring cells are kept, or (``even``) a random choice
+    of them, so low-texture parts keep their share of points.
+
+    Points keep ``erode_px`` from the region's border and the corner score is damped within
+    ``edge_px`` of it, where a tracking window would straddle the (differently moving)
+    background; both margins shrink with the part's own half-width (:func:`part_half_width`),
+    so thin parts (legs, tails at a low resolution) keep their points along their middle.
     """
-    v = valid.astype(np.uint8)
-    for r in range(int(erode_px), 0, -1):  # as much erosion as the region affords (thin parts: less)
-        k = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1))
-        ve = cv2.erode(v, k)
-        if ve.sum() >= max(2 * n, 1):
-            v = ve
+    d = cv2.distanceTransform(valid.astype(np.uint8), cv2.DIST_L2, 3)
+    half = part_half_width(d, 2 * int(erode_px) + 1)
+    v = np.zeros(valid.shape, np.uint8)
+    for r in range(int(erode_px), -1, -1):  # as much inset as the region affords
+        v = (d > np.minimum(r, 0.5 * half)).astype(np.uint8) & valid.astype(np.uint8)
+        if v.sum() >= max(2 * n, 1):
             break
     ys, xs = np.nonzero(v)
     if len(ys) == 0 or n <= 0:
@@ -74,8 +79,7 @@ def sample_query_pixels(valid: np.ndarray, n: int, image: np.ndarray | None = No
         score = cv2.cornerMinEigenVal(to_gray_u8(image), 5).astype(np.float64)
         score = score / (score.max() + 1e-12)
         if edge_px > 0:
-            dist = cv2.distanceTransform(valid.astype(np.uint8), cv2.DIST_L2, 3)
-            score = score * np.clip(dist / edge_px, 0.05, 1.0)
+            score = score * np.clip(d / np.clip(half, 1.0, edge_px), 0.05, 1.0)
     else:
         score = np.zeros(v.shape)
     # Cell size so that about n cells are covered; shrink until enough cells are occupied.
@@ -95,8 +99,15 @@ def sample_query_pixels(valid: np.ndarray, n: int, image: np.ndarray | None = No
     first[1:] = key[order][1:] != key[order][:-1]
     pick = order[first]
     if len(pick) > n:  # keep the best-scoring cells, spread (random among equals)
-        pick = pick[np.argsort(-s[pick], kind="stable")[:n]] if image is not None else rng.choice(pick, n, replace=False)
+        pick = pick[np.argsort(-s[pick], kind="stable")[:n]] if image is not None and not even else \
+            rng.choice(pick, n, replace=False)
     return np.stack([ys[pick], xs[pick]], 1).astype(np.int64)
+
+
+def part_half_width(dist: np.ndarray, window: int) -> np.ndarray:
+    """(H, W) local half-width of a region: the largest distance to its border within ``window`` px (``dist`` from cv2.distanceTransform)."""
+    k = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (window, window))
+    return cv2.dilate(dist, k)
 
 
 def surface_points(vertices: np.ndarray, faces: np.ndarray, face: np.ndarray, bary: np.ndarray) -> np.ndarray:
@@ -116,14 +127,14 @@ def project_points(points: np.ndarray, cam) -> tuple[np.ndarray, np.ndarray]:
 
 
 def queries_from_fragments(face_id: np.ndarray, bary: np.ndarray, mask: np.ndarray | None, n: int,
-                           image: np.ndarray | None = None, seed: int = 0):
+                           image: np.ndarray | None = None, seed: int = 0, even: bool = False):
     """(face (N,), bary (N, 3)) of query points from rasterised face-id / barycentric maps."""
     valid = face_id >= 0
     if mask is not None:
         vm = valid & (mask > 0.5)
         if vm.sum() >= max(16, n // 4):
             valid = vm
-    px = sample_query_pixels(valid, n, image, seed)
+    px = sample_query_pixels(valid, n, image, seed, even=even)
     return face_id[px[:, 0], px[:, 1]].astype(np.int64), bary[px[:, 0], px[:, 1]].astype(np.float32)
 
 

@@ -116,6 +116,32 @@ def test_sampling_spreads_points():
     assert np.bincount(q, minlength=4).min() >= 15
 
 
+@pytest.mark.parametrize("textured", [False, True])
+def test_thin_parts_keep_points_along_their_middle(textured):
+    valid = np.zeros((120, 160), bool)
+    valid[20:70, 20:140] = True  # body
+    valid[70:115, 40:45] = True  # legs 5 px wide, thinner than twice the 4 px border margin
+    valid[70:115, 110:114] = True
+    image = np.random.default_rng(0).random((120, 160, 3)).astype(np.float32) if textured else None
+    px = TR.sample_query_pixels(valid, 150, image, seed=0)
+    body = px[:, 0] < 70
+    d = TR.cv2.distanceTransform(valid.astype(np.uint8), TR.cv2.DIST_L2, 3)[px[:, 0], px[:, 1]]
+    assert d[body].min() > 3  # the body keeps (about) the full margin
+    for lo, hi in ((40, 45), (110, 114)):
+        leg = ~body & (px[:, 1] >= lo) & (px[:, 1] < hi)
+        assert leg.sum() >= 3 and (d[leg] > 1).all()  # off the leg's edges
+    assert valid[px[:, 0], px[:, 1]].all()
+
+
+def test_even_spread_keeps_low_texture_parts():
+    valid = np.zeros((100, 100), bool)
+    valid[10:90, 10:90] = True
+    image = np.full((100, 100, 3), 0.5, np.float32)
+    image[10:50] = np.random.default_rng(1).random((40, 100, 3))  # only the top half is textured
+    top = [(TR.sample_query_pixels(valid, 60, image, even=e)[:, 0] < 50).mean() for e in (False, True)]
+    assert top[0] > top[1] + 0.05 and 0.4 < top[1] < 0.6  # even: about the textured half's area share
+
+
 def test_patch_error_finds_the_matching_patch(disc):
     ims, gt, motion, c0 = disc
     g0 = M.to_gray_u8(ims[0])
