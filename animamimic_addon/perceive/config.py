@@ -32,7 +32,6 @@ class PerceiveConfig:
     sam2_checkpoint: str = ""  # sam2.1_hiera_*.pt (absolute, or relative to weights_dir)
     sam2_config: str = "configs/sam2.1/sam2.1_hiera_t.yaml"
     # -- tracks ------------------------------------------------------------------------------
-    track_spread: str = "corners"  # corners: with more grid cells than n_tracks keep the most textured | even: a random choice
     track_fb_px: float = 2.0  # forward-backward error above which a point is lost in that frame
     lk_window: int = 15  # Lucas-Kanade window side (pixels)
     lk_levels: int = 3  # pyramid levels

@@ -257,8 +257,7 @@ def process(frames: Frames, mesh: Mesh, cam: Camera, cfg, cache_dir: str | None 
     # Query points on the rest mesh's visible surface, then tracks.
     progress("tracks", 0.4)
     qmask = masks[0] if al["iou"] > 0.5 else None
-    track_face, track_bary = queries_from_fragments(face_id, bary, qmask, cfg.n_tracks, images[0], cfg.seed,
-                                                     even=cfg.track_spread == "even")
+    track_face, track_bary = queries_from_fragments(face_id, bary, qmask, cfg.n_tracks, images[0], cfg.seed)
     p3 = surface_points(mesh.vertices, mesh.faces, track_face, track_bary)
     pts0, _z = project_points(p3, wcam)
     if al["message"] and np.isfinite(al["misalign_px"]):

@@ -53,11 +53,8 @@ from .masks import LocalWeightsPlugin, dis_flow, resolve_weights, to_gray_u8
 
 # -- query points --------------------------------------------------------------------------------
 def sample_query_pixels(valid: np.ndarray, n: int, image: np.ndarray | None = None, seed: int = 0,
-                        erode_px: int = 4, edge_px: float = 8.0, even: bool = False) -> np.ndarray:
+                        erode_px: int = 4, edge_px: float = 8.0) -> np.ndarray:
     """(M, 2) int pixel (row, col) spread over ``valid``: one per grid cell, best corner in the cell.
-
-    With more occupied cells than ``n``, the best-scoring cells are kept, or (``even``) a random choice
-    of them, so low-texture parts keep their share of points.
 
     Points keep ``erode_px`` from the region's border and the corner score is damped within
     ``edge_px`` of it, where a tracking window would straddle the (differently moving)
@@ -99,8 +96,7 @@ def sample_query_pixels(valid: np.ndarray, n: int, image: np.ndarray | None = No
     first[1:] = key[order][1:] != key[order][:-1]
     pick = order[first]
     if len(pick) > n:  # keep the best-scoring cells, spread (random among equals)
-        pick = pick[np.argsort(-s[pick], kind="stable")[:n]] if image is not None and not even else \
-            rng.choice(pick, n, replace=False)
+        pick = pick[np.argsort(-s[pick], kind="stable")[:n]] if image is not None else rng.choice(pick, n, replace=False)
     return np.stack([ys[pick], xs[pick]], 1).astype(np.int64)
 
 
@@ -127,14 +123,14 @@ def project_points(points: np.ndarray, cam) -> tuple[np.ndarray, np.ndarray]:
 
 
 def queries_from_fragments(face_id: np.ndarray, bary: np.ndarray, mask: np.ndarray | None, n: int,
-                           image: np.ndarray | None = None, seed: int = 0, even: bool = False):
+                           image: np.ndarray | None = None, seed: int = 0):
     """(face (N,), bary (N, 3)) of query points from rasterised face-id / barycentric maps."""
     valid = face_id >= 0
     if mask is not None:
         vm = valid & (mask > 0.5)
         if vm.sum() >= max(16, n // 4):
             valid = vm
-    px = sample_query_pixels(valid, n, image, seed, even=even)
+    px = sample_query_pixels(valid, n, image, seed)
     return face_id[px[:, 0], px[:, 1]].astype(np.int64), bary[px[:, 0], px[:, 1]].astype(np.float32)
 
 

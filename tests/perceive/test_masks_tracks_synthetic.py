@@ -133,15 +133,6 @@ def test_thin_parts_keep_points_along_their_middle(textured):
     assert valid[px[:, 0], px[:, 1]].all()
 
 
-def test_even_spread_keeps_low_texture_parts():
-    valid = np.zeros((100, 100), bool)
-    valid[10:90, 10:90] = True
-    image = np.full((100, 100, 3), 0.5, np.float32)
-    image[10:50] = np.random.default_rng(1).random((40, 100, 3))  # only the top half is textured
-    top = [(TR.sample_query_pixels(valid, 60, image, even=e)[:, 0] < 50).mean() for e in (False, True)]
-    assert top[0] > top[1] + 0.05 and 0.4 < top[1] < 0.6  # even: about the textured half's area share
-
-
 def test_patch_error_finds_the_matching_patch(disc):
     ims, gt, motion, c0 = disc
     g0 = M.to_gray_u8(ims[0])
