@@ -63,9 +63,8 @@ def sample_query_pixels(valid: np.ndarray, n: int, image: np.ndarray | None = No
     """
     d = cv2.distanceTransform(valid.astype(np.uint8), cv2.DIST_L2, 3)
     half = part_half_width(d, 2 * int(erode_px) + 1)
-    v = np.zeros(valid.shape, np.uint8)
-    for r in range(int(erode_px), -1, -1):  # as much inset as the region affords
-        v = (d > np.minimum(r, 0.5 * half)).astype(np.uint8) & valid.astype(np.uint8)
+    for r in range(max(0, int(erode_px)), -1, -1):  # as much inset as the region affords
+        v = d > np.minimum(r, 0.5 * half)  # (d is 0 outside the region)
         if v.sum() >= max(2 * n, 1):
             break
     ys, xs = np.nonzero(v)
