@@ -260,7 +260,9 @@ def run_asset(path: Path, out_dir: Path, cfg: Config, args) -> list:
 
     device = setup_torch(cfg)
     rows = []
-    base = {"asset": path.stem, "clip": None, "frames": args.frames, "res": args.res, "device": device}
+    frame_res = getattr(args, "frame_res", None) or args.res
+    base = {"asset": path.stem, "clip": None, "frames": args.frames, "res": args.res, "frame_res": frame_res,
+            "device": device}
     t_all = time.perf_counter()
     try:
         asset = gltf.load_asset(str(path))
@@ -284,11 +286,14 @@ def run_asset(path: Path, out_dir: Path, cfg: Config, args) -> list:
         from ..perceive.canonical import canonical_view
 
         bg = tuple(float(c) for c in canonical_view(mesh, cam, background="auto", device=device)[0][0, 0])
-        ref_rgb, ref_alpha = render_frames(true_T, mesh, cam, device, background=bg)
+        ref_rgb, ref_alpha = render_frames(true_T, mesh, cam, device, background=bg)  # the metrics' truth
+        # the input: the same camera at the frames' own resolution (metrics stay at --res)
+        frame_cam = cam if frame_res == args.res else reference_mod.scale_camera(cam, frame_res, frame_res)
+        in_rgb = ref_rgb if frame_cam is cam else render_frames(true_T, mesh, frame_cam, device, background=bg)[0]
         asset_dir = out_dir / path.stem
         frames_dir = asset_dir / "frames"
-        frames_io.save_frames(ref_rgb, str(frames_dir))
-        (asset_dir / "camera.json").write_text(json.dumps(cam.to_dict()))
+        frames_io.save_frames(in_rgb, str(frames_dir))
+        (asset_dir / "camera.json").write_text(json.dumps(frame_cam.to_dict()))
         novel = novel_cameras(cam, center, cfg.render.novel_view_deg)
         truth_novel = [render_frames(true_T, mesh, c, device, background=bg) for c in novel]
         # --- as a user would: a static mesh + the frames folder + the canonical camera ------
@@ -297,7 +302,7 @@ def run_asset(path: Path, out_dir: Path, cfg: Config, args) -> list:
         rig = make_rig(mesh, cfg.rig)
         t_rig = time.perf_counter() - t0
         t0 = time.perf_counter()
-        reference = reference_mod.process(frames, mesh, cam, cfg.perceive, str(asset_dir / "cache"))
+        reference = reference_mod.process(frames, mesh, frame_cam, cfg.perceive, str(asset_dir / "cache"))
         t_perc = time.perf_counter() - t0
         from ..physics import metrics as PM
 
@@ -407,7 +412,9 @@ def main(argv=None) -> int:
     p.add_argument("--clip", default="auto", help="clip name, or auto (the one that moves most)")
     p.add_argument("--frames", type=int, default=49)
     p.add_argument("--fps", type=float, default=24.0)
-    p.add_argument("--res", type=int, default=256)
+    p.add_argument("--res", type=int, default=256, help="the fit's and the metrics' image size (px)")
+    p.add_argument("--frame-res", type=int, default=None,
+                   help="the input frames' size (px; default: --res); the camera is the same, scaled")
     p.add_argument("--azimuth", type=float, default=60.0,
                    help="input-view azimuth about +Z in degrees (0 = front, 90 = side)")
     p.add_argument("--quick", action="store_true", help="small settings that finish on CPU in minutes per asset")

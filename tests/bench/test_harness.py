@@ -75,6 +75,28 @@ def test_bench_command_on_rigged_simple(assets_dir, tmp_path):
     assert o3["metrics"]["vertex_err_pct_diag"] < 0.5 * ok["metrics"]["vertex_err_pct_diag"]
 
 
+def test_frames_at_their_own_resolution(assets_dir, tmp_path):
+    from animamimic_addon.io.frames import load_frames
+
+    assets = tmp_path / "assets"
+    assets.mkdir()
+    (assets / "khronos_RiggedSimple.glb").write_bytes((assets_dir / "khronos_RiggedSimple.glb").read_bytes())
+    cfg = tmp_path / "tiny.toml"
+    cfg.write_text("device = 'cpu'\n[stage1]\niterations = 8\npre_iterations = 10\n[stage2]\nenabled = false\n"
+                   "[perceive]\nn_tracks = 80\n")
+    out = tmp_path / "out"
+    rc = harness.main(["--assets", str(assets), "--out", str(out), "--frames", "6", "--res", "48",
+                       "--frame-res", "96", "--config", str(cfg), "--variants", "rest", "full"])
+    assert rc == 0
+    runs = json.loads((out / "results.json").read_text())["runs"]
+    assert all(r["status"] == "ok" and r["res"] == 48 and r["frame_res"] == 96 for r in runs), runs
+    assert load_frames(str(out / "khronos_RiggedSimple" / "frames")).images.shape[:3] == (6, 96, 96)
+    cam = json.loads((out / "khronos_RiggedSimple" / "camera.json").read_text())
+    assert (cam["width"], cam["height"]) == (96, 96)
+    by = {r["variant"]: r["metrics"] for r in runs}
+    assert by["full"]["input_mask_iou"] > by["rest"]["input_mask_iou"]  # the 96 px tracks drove the 48 px fit
+
+
 def test_physics_truth_is_not_skinning(assets_dir):
     from animamimic_addon import kinematics
     from animamimic_addon.config import preset
