@@ -260,7 +260,7 @@ def run_asset(path: Path, out_dir: Path, cfg: Config, args) -> list:
 
     device = setup_torch(cfg)
     rows = []
-    frame_res = getattr(args, "frame_res", None) or args.res
+    frame_res = args.frame_res or args.res
     base = {"asset": path.stem, "clip": None, "frames": args.frames, "res": args.res, "frame_res": frame_res,
             "device": device}
     t_all = time.perf_counter()

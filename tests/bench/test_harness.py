@@ -37,14 +37,20 @@ def test_ease_in_starts_at_rest():
     assert np.allclose(m.rotations[5], R[5], atol=1e-6)
 
 
-def test_bench_command_on_rigged_simple(assets_dir, tmp_path):
+def _rigged_simple_with_tiny_config(assets_dir, tmp_path):
+    """(an assets folder holding the smallest shared asset, a TOML config of tiny CPU settings)."""
     assets = tmp_path / "assets"
     assets.mkdir()
     (assets / "khronos_RiggedSimple.glb").write_bytes((assets_dir / "khronos_RiggedSimple.glb").read_bytes())
-    (assets / "broken.glb").write_bytes(b"glTF\x02\x00\x00\x00garbage")
     cfg = tmp_path / "tiny.toml"
     cfg.write_text("device = 'cpu'\n[stage1]\niterations = 8\npre_iterations = 10\n[stage2]\nenabled = false\n"
                    "[perceive]\nn_tracks = 80\n")
+    return assets, cfg
+
+
+def test_bench_command_on_rigged_simple(assets_dir, tmp_path):
+    assets, cfg = _rigged_simple_with_tiny_config(assets_dir, tmp_path)
+    (assets / "broken.glb").write_bytes(b"glTF\x02\x00\x00\x00garbage")
     out = tmp_path / "out"
     rc = harness.main(["--assets", str(assets), "--out", str(out), "--frames", "8", "--res", "64",
                        "--config", str(cfg), "--variants", "rest", "full", "oracle_depth", "oracle_3d"])
@@ -78,12 +84,7 @@ def test_bench_command_on_rigged_simple(assets_dir, tmp_path):
 def test_frames_at_their_own_resolution(assets_dir, tmp_path):
     from animamimic_addon.io.frames import load_frames
 
-    assets = tmp_path / "assets"
-    assets.mkdir()
-    (assets / "khronos_RiggedSimple.glb").write_bytes((assets_dir / "khronos_RiggedSimple.glb").read_bytes())
-    cfg = tmp_path / "tiny.toml"
-    cfg.write_text("device = 'cpu'\n[stage1]\niterations = 8\npre_iterations = 10\n[stage2]\nenabled = false\n"
-                   "[perceive]\nn_tracks = 80\n")
+    assets, cfg = _rigged_simple_with_tiny_config(assets_dir, tmp_path)
     out = tmp_path / "out"
     rc = harness.main(["--assets", str(assets), "--out", str(out), "--frames", "6", "--res", "48",
                        "--frame-res", "96", "--config", str(cfg), "--variants", "rest", "full"])
