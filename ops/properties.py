@@ -121,8 +121,8 @@ class AMM_Settings(bpy.types.PropertyGroup):
         ("in_place", "In place", "Remove horizontal root travel (game-engine locomotion)"),
     ))
     depth_prior: EnumProperty(name="Depth from one view", default="auto", items=(
-        ("auto", "Automatic", "No sidestep where the mesh has one mirror plane and the camera looks across it, "
-                              "else hold the depth"),
+        ("auto", "Automatic", "No sidestep where the mesh has one mirror plane, is not an upright figure and the "
+                              "camera looks across the plane, else hold the depth"),
         ("lateral", "No sidestep", "The body moves in its mirror plane (forward, back, up, down), never sideways; "
                                    "the camera's view of that plane then fixes the depth"),
         ("anchor", "Hold depth", "The mesh keeps its distance from the camera on average"),

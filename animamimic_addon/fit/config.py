@@ -26,7 +26,9 @@ class Stage1Config:
     pre_iterations: int = 100  # cheap tracks-only iterations before the rendered ones (skipped without tracks)
     track_robust: float = 0.0  # Cauchy scale of the track loss, fraction of the image size (0 = plain distance)
     mask_calibration: bool = False  # move mask edges so frame 0 matches the rendered rest mesh (fit/losses.py); no gain with the anchor on (RESULTS.md)
-    depth_anchor_mode: str = "mean"  # mean: posed vertices' mean depth; rigid: rest centroid moved by the root only
+    # mean: posed vertices' mean depth; rigid: rest centroid moved by the root only; auto: mean where the mesh has one
+    # mirror plane (paired limbs), rigid where it has none (a bending column moves its mean depth; RESULTS.md)
+    depth_anchor_mode: str = "auto"
     depth_anchor_free: float = 0.0  # no anchor penalty within this fraction of the diagonal of the rest depth
     # depth from one view: "auto" uses the no-sidestep prior (the centroid moves in the mesh's mirror plane) where
     # the mesh has exactly one upright mirror plane and the camera looks across it, else the depth anchor
@@ -36,6 +38,7 @@ class Stage1Config:
     lateral_mirror_tol: float = 0.02  # a mirror plane: the mirrored vertices lie this close (x diagonal) to the mesh
     lateral_unique_tol: float = 0.005  # ...and no upright plane 30+ degrees away mirrors it this well
     lateral_min_view: float = 0.35  # auto: only where |camera view direction . lateral axis| >= this (about 20 degrees off the front)
+    lateral_max_upright: float = 1.5  # auto: not where height / front-to-back length > this (upright bipeds sway sideways)
     depth_anchor: float = 1.0  # weight of |mean camera depth - rest| / bbox diagonal (0 = off; see fit/losses.py)
     track_occlusion_every: int = 10  # re-derive track visibility from the fitted mesh's z-buffer every N iterations (0 = off)
     track_occlusion_tol: float = 0.01  # a track point is hidden when a surface is this much nearer (x bbox diagonal)

@@ -37,7 +37,10 @@ exactly the same object as stage 1 (FK + LBS).  Conventions:
   diagonal, against a mean camera-depth swing of 0.4-5.9 % that the anchor forbids), and a
   camera that looks across that plane sees the in-plane motion: where it moves across the
   image, how far it moves in depth follows.  It applies only to a mesh with exactly one upright
-  mirror plane, seen from at least about 20 degrees off its front or back (``lateral_min_view``).
+  mirror plane, seen from at least about 20 degrees off its front or back (``lateral_min_view``);
+  ``auto`` also leaves it off for a mesh that stands upright (height over front-to-back length
+  above ``lateral_max_upright``, 1.5): a walking biped shifts its weight over each foot, so its
+  hips and arms leave the plane (CesiumMan, RobotExpressive; RESULTS.md).
 * Hinge prior (``LossWeights.hinge``, off): :func:`off_axis_energy` of the non-root joints'
   rotations, the part of each joint's axis-times-sine vector off its main axis over the clip.
   The true clips' joints turn about one axis each (0-12 % of the rotation off it), but on the
@@ -53,7 +56,9 @@ exactly the same object as stage 1 (FK + LBS).  Conventions:
   mesh toward the camera whenever the depth anchor is weak or off.
 * ``depth_anchor_mode = "rigid"`` anchors the depth of the rest centroid moved by the root
   joint alone, so bending a limb toward the camera costs nothing; ``"mean"`` anchors the
-  posed vertices' mean depth.
+  posed vertices' mean depth; ``"auto"`` (default) is "mean" for a mesh with one mirror plane,
+  whose paired limbs swing in opposite phases about a steady mean, and "rigid" for one without
+  (a round column or a lone tail bends its whole mass toward or away from the camera).
 * ``reg_loss`` works on the per-joint rotation angle theta = |log R| in [0, pi]:
   ``|| theta - clip(theta, -theta_hat, theta_hat) ||_2`` over the non-root joints of a
   frame, averaged over frames.  It is exactly zero while every joint stays within theta_hat.

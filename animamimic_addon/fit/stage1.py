@@ -7,8 +7,10 @@ reference camera's world directly.  Vertices come from FK + dense-weight LBS.
 
 Depth from one view (``depth_prior``, fit/losses.py): "auto" uses the no-sidestep prior
 (:class:`LateralPrior`: the centroid moves in the mesh's mirror plane) where the mesh has
-exactly one upright mirror plane and the camera looks across it, else the depth anchor
-(:class:`DepthAnchor`: the mean camera depth stays the rest pose's).  The report's
+exactly one upright mirror plane, does not stand upright (``lateral_max_upright``: a walking
+human sways sideways) and the camera looks across the plane, else the depth anchor
+(:class:`DepthAnchor`: the mean camera depth stays the rest pose's, or with no mirror plane
+the depth of the rest centroid moved by the root alone, ``depth_anchor_mode = "auto"``).  The report's
 ``depth_prior`` and ``depth_prior_note`` say which ran and why.  Priors over the whole clip
 (no-sidestep, hinge) are evaluated once per iteration on every frame's skinning matrices, not
 per batch: the centroid comes from the rig's per-joint moments without posing the vertices.
@@ -158,28 +160,55 @@ class HingePrior:
         return hinge_from_rotations(R, self.parents)
 
 
-def _lateral_prior(mesh: Mesh, rig: Rig, model: RigModel, cam, s1, diag: float):
-    """(LateralPrior or None, a note saying why not or how well the camera sees across the mirror plane)."""
+def upright_ratio(vertices: np.ndarray, lateral: np.ndarray) -> float:
+    """Height (along +Z) over front-to-back length (horizontal, in the mirror plane), 1st-99th percentile extents."""
+    fwd = np.cross([0.0, 0.0, 1.0], lateral)
+    c = np.asarray(vertices, np.float64) - np.mean(vertices, 0)
+    extent = lambda ax: float(np.subtract(*np.percentile(c @ ax, [99, 1])))  # noqa: E731
+    return extent(np.array([0.0, 0.0, 1.0])) / max(extent(fwd / max(np.linalg.norm(fwd), 1e-12)), 1e-12)
+
+
+def single_mirror_plane(vertices: np.ndarray, s1, diag: float):
+    """(the lateral axis of the mesh's one upright mirror plane, or None; a note saying why not)."""
     from ..rig.joints import mirror_plane
 
-    if s1.lateral_prior <= 0:
-        return None, "its weight is 0"
-    if s1.depth_prior == "anchor":
-        return None, "depth_prior is anchor"
-    axis, err, other = mirror_plane(mesh.vertices)
+    axis, err, other = mirror_plane(vertices)
     if err > s1.lateral_mirror_tol * diag:
         return None, f"the mesh has no mirror plane (mirrored vertices {err / diag:.1%} of the diagonal off)"
     if other < s1.lateral_unique_tol * diag:
         return None, "the mesh is mirror-symmetric across more than one upright plane (round?), so sideways is unknown"
+    return axis, ""
+
+
+def _lateral_prior(mesh: Mesh, rig: Rig, model: RigModel, cam, s1, diag: float, axis, why: str):
+    """(LateralPrior or None, a note saying why not or how well the camera sees across the mirror plane ``axis``)."""
+    if s1.lateral_prior <= 0:
+        return None, "its weight is 0"
+    if s1.depth_prior == "anchor":
+        return None, "depth_prior is anchor"
+    if axis is None:
+        return None, why
     across = abs(float(np.asarray(cam.world_to_cam)[2, :3] @ axis))
     if across < s1.lateral_min_view:
         return None, (f"the camera looks along the mirror plane (|view . lateral axis| = {across:.2f} < "
                       f"{s1.lateral_min_view:g}), where sideways steps say little about depth")
+    upright = upright_ratio(mesh.vertices, axis)
+    if s1.depth_prior == "auto" and upright > s1.lateral_max_upright:
+        return None, (f"the mesh stands upright (height {upright:.1f}x its front-to-back length > "
+                      f"{s1.lateral_max_upright:g}), and upright bipeds sway sideways as they walk")
     rest = torch.eye(4, dtype=model.verts.dtype, device=model.verts.device).expand(rig.n_joints, 4, 4)  # skinning at rest
     start = model.part_centroids(rest)[0] if s1.lateral_parts else model.centroids(rest)
     prior = LateralPrior(float(s1.lateral_prior), torch.as_tensor(axis, device=start.device, dtype=start.dtype), diag,
                          int(np.nonzero(rig.parents < 0)[0][0]), start, bool(s1.lateral_parts))
-    return prior, f"lateral axis {np.round(axis, 3).tolist()}, |view . axis| = {across:.2f}"
+    return prior, f"lateral axis {np.round(axis, 3).tolist()}, |view . axis| = {across:.2f}, upright {upright:.2f}"
+
+
+def _anchor_mode(mode: str, paired: bool) -> str:
+    """``stage1.depth_anchor_mode`` resolved: auto is "mean" for a mesh with one mirror plane (paired limbs swing in
+    opposite phases about a steady mean depth) and "rigid" otherwise (one chain, e.g. a bending column, moves its mean)."""
+    if mode not in ("auto", "mean", "rigid"):
+        raise InputError("stage1.depth_anchor_mode", f"unknown mode {mode!r}; use auto, mean or rigid")
+    return mode if mode != "auto" else ("mean" if paired else "rigid")
 
 
 def _depth_priors(mode: str, lateral_ok: bool, anchor_on: bool) -> set:
@@ -269,19 +298,19 @@ def fit_motion(mesh: Mesh, rig: Rig, reference: Reference, cfg=None, ctx=None, i
     theta_hat = math.radians(s1.theta_hat_deg)
     w_reg = float(s1.weights.reg)
     n_main = max(0, int(s1.iterations))
-    lateral, lateral_note = _lateral_prior(mesh, rig, model, reference.camera, s1, diag)
+    mirror_axis, mirror_note = single_mirror_plane(mesh.vertices, s1, diag)
+    lateral, lateral_note = _lateral_prior(mesh, rig, model, reference.camera, s1, diag, mirror_axis, mirror_note)
     use = _depth_priors(s1.depth_prior, lateral is not None, float(s1.depth_anchor) > 0)
     if s1.depth_prior in ("lateral", "both") and lateral is None and s1.lateral_prior > 0:
         warnings.append(f"stage 1: {lateral_note}, so the no-sidestep prior is off"
                         + (" and the depth anchor holds the depth instead" if "anchor" in use else ""))
-    priors = []
+    priors, anchor_mode = [], None
     if "anchor" in use:
         w2c = torch.as_tensor(reference.camera.world_to_cam, device=device, dtype=torch.float32)
         rest_v = torch.as_tensor(mesh.vertices, device=device, dtype=torch.float32)
         rest_z = mean_camera_depth(rest_v, w2c)
-        if s1.depth_anchor_mode not in ("mean", "rigid"):
-            raise InputError("stage1.depth_anchor_mode", f"unknown mode {s1.depth_anchor_mode!r}; use mean or rigid")
-        root_j = int(np.nonzero(rig.parents < 0)[0][0]) if s1.depth_anchor_mode == "rigid" else None
+        anchor_mode = _anchor_mode(s1.depth_anchor_mode, mirror_axis is not None)
+        root_j = int(np.nonzero(rig.parents < 0)[0][0]) if anchor_mode == "rigid" else None
         priors.append(DepthAnchor(float(s1.depth_anchor), w2c, rest_z, diag, root_j, rest_v.mean(0),
                                   float(s1.depth_anchor_free)))
     clip_priors = [HingePrior(float(s1.weights.hinge), rig.parents)] if s1.weights.hinge > 0 else []
@@ -379,6 +408,7 @@ def fit_motion(mesh: Mesh, rig: Rig, reference: Reference, cfg=None, ctx=None, i
         "track_occluded_fraction": float(getattr(loss_fn, "track_occluded_fraction", 0.0)),
         "depth_prior": sorted(use) if use else ["none"],
         "depth_prior_note": lateral_note,
+        "depth_anchor_mode": anchor_mode,
         "warnings": warnings,
     }
     return motion, report

@@ -287,6 +287,7 @@ def test_no_sidestep_prior_recovers_a_walk_along_the_mirror_plane_that_the_depth
     for name, anchor, lateral in (("anchor", 1.0, 0.0), ("lateral", 0.0, 1.0)):
         cfg = _cfg(300)
         cfg.stage1.depth_anchor, cfg.stage1.lateral_prior = anchor, lateral
+        cfg.stage1.depth_prior = name  # the walker is a tall column, which "auto" treats as an upright figure
         m, rep = S.fit_motion(mesh, rig, ref, cfg)
         assert name in rep["final"]
         errs[name] = _err(mesh, rig, m, verts)
@@ -317,3 +318,29 @@ def test_depth_prior_modes_pick_the_anchor_only_where_the_no_sidestep_prior_cann
     assert S._depth_priors("auto", False, False) == set()
     with pytest.raises(InputError):
         S._depth_priors("sideways", True, True)
+
+
+def test_auto_depth_prior_holds_the_depth_of_an_upright_figure_and_not_of_a_low_one():
+    mesh, rig, verts, ref = _walker(4)
+    low = type(mesh)(mesh.vertices * np.array([1.0, 1.0, 0.25], np.float32), mesh.faces, name="low")
+    assert S.upright_ratio(mesh.vertices, np.array([1.0, 0, 0])) > 1.5 > S.upright_ratio(low.vertices, np.array([1.0, 0, 0]))
+    cfg = _cfg(2)
+    cfg.stage1.lateral_prior, cfg.stage1.depth_anchor = 1.0, 1.0
+    _, rep = S.fit_motion(mesh, rig, ref, cfg)  # auto
+    assert rep["depth_prior"] == ["anchor"] and "upright" in rep["depth_prior_note"], rep["depth_prior_note"]
+    assert rep["depth_anchor_mode"] == "mean"  # one mirror plane: paired limbs
+    _, rep = S.fit_motion(low, rig, ref, cfg)
+    assert rep["depth_prior"] == ["lateral"], rep["depth_prior_note"]
+    cfg.stage1.depth_prior = "lateral"  # asked for: the upright figure gets it too, without a warning
+    _, rep = S.fit_motion(mesh, rig, ref, cfg)
+    assert rep["depth_prior"] == ["lateral"] and not rep["warnings"]
+
+
+def test_auto_anchor_mode_is_rigid_only_for_a_mesh_without_one_mirror_plane(scene):
+    mesh, rig, motion, verts, ref = scene  # the round cylinder
+    assert (S._anchor_mode("auto", True), S._anchor_mode("auto", False)) == ("mean", "rigid")
+    assert (S._anchor_mode("mean", False), S._anchor_mode("rigid", True)) == ("mean", "rigid")
+    cfg = _cfg(2)
+    cfg.stage1.lateral_prior, cfg.stage1.depth_anchor = 1.0, 1.0
+    _, rep = S.fit_motion(mesh, rig, ref, cfg)
+    assert rep["depth_prior"] == ["anchor"] and rep["depth_anchor_mode"] == "rigid", rep
