@@ -125,7 +125,8 @@ class AMM_Settings(bpy.types.PropertyGroup):
                               "camera looks across the plane, else hold the depth"),
         ("lateral", "No sidestep", "The body moves in its mirror plane (forward, back, up, down), never sideways; "
                                    "the camera's view of that plane then fixes the depth"),
-        ("anchor", "Hold depth", "The mesh keeps its distance from the camera on average"),
+        ("anchor", "Hold depth", "The mesh keeps its distance from the camera on average (with no mirror "
+                                  "plane, its root does)"),
         ("both", "Both", "No sidestep and hold depth together"),
     ))
     action_name: StringProperty(name="Action name", default="AnimaMimic",
