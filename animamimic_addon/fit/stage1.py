@@ -162,10 +162,10 @@ class HingePrior:
 
 def upright_ratio(vertices: np.ndarray, lateral: np.ndarray) -> float:
     """Height (along +Z) over front-to-back length (horizontal, in the mirror plane), 1st-99th percentile extents."""
-    fwd = np.cross([0.0, 0.0, 1.0], lateral)
-    c = np.asarray(vertices, np.float64) - np.mean(vertices, 0)
-    extent = lambda ax: float(np.subtract(*np.percentile(c @ ax, [99, 1])))  # noqa: E731
-    return extent(np.array([0.0, 0.0, 1.0])) / max(extent(fwd / max(np.linalg.norm(fwd), 1e-12)), 1e-12)
+    axes = np.stack([[0.0, 0.0, 1.0], np.cross([0.0, 0.0, 1.0], lateral)], 1)  # up, forward
+    lo, hi = np.percentile((np.asarray(vertices, np.float64) - np.mean(vertices, 0)) @ axes, [1, 99], axis=0)
+    height, length = hi - lo
+    return float(height / max(length, 1e-12))
 
 
 def single_mirror_plane(vertices: np.ndarray, s1, diag: float):
