@@ -31,7 +31,8 @@ class Stage1Config:
     depth_anchor_mode: str = "auto"
     depth_anchor_free: float = 0.0  # no anchor penalty within this fraction of the diagonal of the rest depth
     # depth from one view: "auto" uses the no-sidestep prior (the centroid moves in the mesh's mirror plane) where
-    # the mesh has exactly one upright mirror plane and the camera looks across it, else the depth anchor
+    # the mesh has exactly one upright mirror plane, is not an upright figure and the camera looks across the plane,
+    # else the depth anchor
     depth_prior: str = "auto"  # auto | anchor | lateral | both
     lateral_prior: float = 3.0  # weight of the centroid's mean sideways drift (across the mirror plane) / diagonal
     lateral_parts: bool = True  # every joint's skin-weighted centroid moves in the plane, not only the whole mesh's
