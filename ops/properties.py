@@ -19,7 +19,7 @@ from bpy.props import (BoolProperty, CollectionProperty, EnumProperty, FloatProp
 from ..animamimic_addon.fit.config import LossWeights
 
 _LW = LossWeights()
-WEIGHT_NAMES = ("rgb", "mask", "track", "depth", "smooth1", "smooth2", "reg")
+WEIGHT_NAMES = ("rgb", "mask", "track", "depth", "cover", "smooth1", "smooth2", "reg")
 
 RIG_SOURCES = (
     ("heuristic", "Automatic", "Build a skeleton and skin weights from the mesh (no model weights needed)"),
@@ -58,6 +58,8 @@ class AMM_LossWeights(bpy.types.PropertyGroup):
                          description="Projected surface points vs 2D tracks")
     depth: FloatProperty(name="Depth", default=_LW.depth, min=0.0, soft_max=10.0,
                          description="Point depth vs estimated depth (needs a depth plug-in)")
+    cover: FloatProperty(name="Coverage", default=_LW.cover, min=0.0, soft_max=10.0,
+                         description="Parts of the mask the mesh leaves empty pull the nearest part of the mesh (off when Mask is 0)")
     smooth1: FloatProperty(name="Smooth (velocity)", default=_LW.smooth1, min=0.0, soft_max=10.0,
                            description="First-order vertex differences across frames")
     smooth2: FloatProperty(name="Smooth (acceleration)", default=_LW.smooth2, min=0.0, soft_max=10.0,

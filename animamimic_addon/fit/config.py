@@ -10,6 +10,9 @@ class LossWeights:
     smooth1: float = 0.1
     smooth2: float = 0.1
     reg: float = 0.1
+    # mask pixels the render leaves empty pull the nearest projected vertex (fit/losses.py coverage_loss);
+    # --quick, 3 perception seeds: vertex error 2.96 -> 2.80 %, novel-view IoU 0.784 -> 0.791 (RESULTS.md)
+    cover: float = 3.0
     hinge: float = 0.0  # each non-root joint's rotation off its main axis over the clip (fit/losses.py off_axis_energy)
 
 

@@ -41,6 +41,13 @@ exactly the same object as stage 1 (FK + LBS).  Conventions:
   ``auto`` also leaves it off for a mesh that stands upright (height over front-to-back length
   above ``lateral_max_upright``, 1.5): a walking biped shifts its weight over each foot, so its
   hips and arms leave the plane (CesiumMan, RobotExpressive; RESULTS.md).
+* Coverage (``LossWeights.cover``): :func:`coverage_loss`, for each mask pixel that the render
+  leaves empty (alpha < 0.5), its distance beyond 1 px to the nearest projected vertex, summed and
+  divided by the mask's area and the image size.  The soft silhouette's gradient reaches only a
+  pixel or two past the rendered edge, so a limb whose tracks drifted onto its neighbour (legs
+  crossing) or a tail with no tracks stays wherever the tracks left it; this term pulls the
+  nearest part of the mesh, hidden or not, toward the empty piece of the mask.  It is zero
+  where the render covers the mask, and off when the mask term is (weight 0).
 * Hinge prior (``LossWeights.hinge``, off): :func:`off_axis_energy` of the non-root joints'
   rotations, the part of each joint's axis-times-sine vector off its main axis over the clip.
   The true clips' joints turn about one axis each (0-12 % of the rotation off it), but on the
@@ -129,6 +136,33 @@ def normalise_depth(depth, mask, eps: float = 1e-6):
     dev = (depth - med.view(shape)).abs() * m
     scale = dev.flatten(1).sum(1) / m.flatten(1).sum(1).clamp_min(1)
     return (depth - med.view(shape)) / (scale.view(shape) + eps)
+
+
+COVER_VERTICES = 2048  # projected vertices the coverage term searches (a strided subset of larger meshes)
+
+
+def coverage_loss(xy, uncovered, n_mask, image_size: float, margin_px: float = 1.0, max_pixels: int = 256,
+                  reduction="mean"):
+    """Per frame: summed (distance from each mask pixel the render leaves uncovered to the nearest projected vertex
+    - margin)+ over the mask's pixel count, in image sizes.
+
+    xy: (T, V, 2) projected vertices (pixels); uncovered: (T, H, W) bool; n_mask: (T,) mask pixel counts.  Unlike
+    the soft silhouette, whose gradient lives within a pixel or two of the rendered edge, this pulls the nearest
+    part of the mesh (hidden or not) toward a piece of the mask left empty far from it, e.g. a limb whose tracks
+    were lost.  At most ``max_pixels`` uncovered pixels per frame are used, evenly spaced (each stands for its share).
+    """
+    per = []
+    for k in range(int(xy.shape[0])):
+        ys, xs = torch.nonzero(uncovered[k], as_tuple=True)
+        n = int(ys.numel())
+        if n == 0:
+            per.append(xy.new_zeros(()))
+            continue
+        pick = torch.linspace(0, n - 1, min(n, int(max_pixels)), device=ys.device).round().long()
+        pts = torch.stack([xs[pick], ys[pick]], 1).to(xy.dtype) + 0.5
+        d = torch.cdist(pts, xy[k]).min(1).values
+        per.append((d - margin_px).clamp_min(0).sum() * (n / pick.numel()) / (n_mask[k].clamp_min(1) * image_size))
+    return _reduce(torch.stack(per), reduction)
 
 
 def depth_loss(pred_depth, ref_depth, mask, reduction="mean", beta: float = 0.1):
@@ -430,12 +464,17 @@ class VertexLoss:
 
         # rendered terms at the render resolution
         self.use_mask = self.weights.mask > 0
+        self.use_cover = self.weights.cover > 0 and self.use_mask  # the mask's long reach: off with the mask term
+        if self.use_cover:  # every k-th vertex, about COVER_VERTICES of them, is enough to find the nearest part
+            V = len(mesh.vertices)
+            self.cover_vertices = torch.arange(0, V, max(1, -(-V // COVER_VERTICES)), device=self.device)
         self.use_depth = self.weights.depth > 0 and reference.depth is not None
         appearance = mesh.color is not None or (mesh.uv is not None and mesh.texture is not None)
         self.use_rgb = self.weights.rgb > 0 and appearance
         if self.weights.rgb > 0 and not appearance:
             self.warnings.append("the mesh has no colours or texture: the rgb loss is off")
         self.render_cam = scaled_camera(self.cam, int(rcfg.resolution))
+        self.render_size = float(max(self.render_cam.width, self.render_cam.height))
         if self.use_mask or self.use_rgb or self.use_depth:
             masks = np.asarray(reference.masks, np.float32)
             if not np.isfinite(masks).all():
@@ -603,7 +642,8 @@ class VertexLoss:
         return np.concatenate(pix, 0), np.stack(dist, 0)
 
     def image_term_names(self) -> list:
-        return [n for n, on in (("mask", self.use_mask), ("rgb", self.use_rgb), ("depth", self.use_depth)) if on]
+        return [n for n, on in (("mask", self.use_mask), ("rgb", self.use_rgb), ("depth", self.use_depth),
+                                ("cover", self.use_cover)) if on]
 
     def image_terms(self, vertices: torch.Tensor, frame_index: torch.Tensor) -> torch.Tensor:
         """(n_terms, T') per-frame rendered terms (order of :meth:`image_term_names`)."""
@@ -618,6 +658,12 @@ class VertexLoss:
         if self.use_depth:
             both = m * (out["alpha"].detach() > 0.5)
             rows.append(depth_loss(out["depth"], self.ref_depth[frame_index], both, reduction="none"))
+        if self.use_cover:
+            from ..render import project
+
+            xy = project(vertices[:, self.cover_vertices], self.render_cam)[0]
+            unc = (m > 0.5) & (out["alpha"].detach() < 0.5)
+            rows.append(coverage_loss(xy, unc, (m > 0.5).flatten(1).sum(1), self.render_size, reduction="none"))
         return torch.stack(rows, 0)
 
     def __call__(self, vertices: torch.Tensor, frame_index, context: int = 0, n_total: int | None = None,

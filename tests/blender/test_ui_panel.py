@@ -256,7 +256,7 @@ def test_advanced_fold_shows_loss_weights(scene):
     scene.animamimic.show_advanced = True
     log = draw_all()
     weights = [e.prop for e in log if e.kind == "prop" and e.data == scene.animamimic.weights]
-    assert weights == ["rgb", "mask", "track", "depth", "smooth1", "smooth2", "reg"]
+    assert weights == ["rgb", "mask", "track", "depth", "cover", "smooth1", "smooth2", "reg"]
     assert "depth_prior" in [e.prop for e in log if e.kind == "prop" and e.data == scene.animamimic]
 
 

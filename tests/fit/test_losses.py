@@ -1,3 +1,4 @@
+import dataclasses
 import math
 
 import numpy as np
@@ -302,3 +303,46 @@ def test_contour_distance_is_small_on_the_outline_and_read_at_each_vertex_pixel(
         col, row = np.floor(pix[t, :, 0]).astype(int), np.floor(pix[t, :, 1]).astype(int)
         assert np.allclose(dist[t], d[row, col])
         assert dist[t].max() >= 3.0  # not all on the outline
+
+
+def test_coverage_is_zero_on_covered_masks_and_pulls_only_the_nearest_vertex_toward_an_empty_piece():
+    xy = torch.tensor([[[5.5, 5.5], [8.5, 5.5], [30.5, 30.5]]], requires_grad=True)
+    empty = torch.zeros(1, 40, 40, dtype=torch.bool)
+    n_mask = torch.tensor([100])
+    assert float(L.coverage_loss(xy.detach(), empty, n_mask, 40.0)) == 0.0
+    near = empty.clone()
+    near[0, 5, 9] = True  # within the 1 px margin of the vertex at (8.5, 5.5)
+    assert float(L.coverage_loss(xy.detach(), near, n_mask, 40.0)) == 0.0
+    far = empty.clone()
+    far[0, 5:7, 14:17] = True  # 6 pixels about 6-7 px right of the second vertex
+    loss = L.coverage_loss(xy, far, n_mask, 40.0)
+    d = np.hypot(np.array([14, 15, 16, 14, 15, 16]) + 0.5 - 8.5, np.array([5, 5, 5, 6, 6, 6]) + 0.5 - 5.5)
+    assert float(loss) == pytest.approx(float((d - 1.0).sum()) / (100 * 40.0), rel=1e-5)
+    loss.backward()
+    g = xy.grad[0]
+    assert float(g[0].abs().sum()) == 0.0 and float(g[2].abs().sum()) == 0.0  # only the nearest vertex is pulled
+    assert float(g[1, 0]) < 0  # descending the loss moves it right, toward the empty pixels
+    # a subsample of the empty pixels stands for all of them
+    sub = L.coverage_loss(xy.detach(), far, n_mask, 40.0, max_pixels=3)
+    assert float(sub) == pytest.approx(float(loss), rel=0.2)
+
+
+def test_vertex_loss_coverage_is_small_at_the_truth_and_a_step_down_it_moves_a_shifted_mesh_back():
+    cfg, mesh, ref, _, truth = _rendered_cylinder_loss()
+    cfg.stage1.weights = dataclasses.replace(cfg.stage1.weights, rgb=0.0, mask=1.0, track=0.0, smooth1=0.0,
+                                             smooth2=0.0, cover=1.0)
+    loss = L.VertexLoss(mesh, ref, None, cfg, device="cpu")
+    assert loss.image_term_names() == ["mask", "cover"]
+    off = dataclasses.replace(cfg, stage1=dataclasses.replace(cfg.stage1, weights=dataclasses.replace(
+        cfg.stage1.weights, mask=0.0)))
+    assert L.VertexLoss(mesh, ref, None, off, device="cpu").image_term_names() == []  # no mask term, no coverage
+    idx = torch.arange(3)
+    at_truth = float(loss.image_terms(truth, idx)[1].max())
+    right = torch.as_tensor(ref.camera.world_to_cam[0, :3], dtype=truth.dtype)  # the image's x axis in the world
+    shifted = (truth + 0.15 * float(mesh.diagonal()) * right).requires_grad_(True)
+    away = loss.image_terms(shifted, idx)[1]
+    assert float(away.min()) > 20 * max(at_truth, 1e-6)
+    away.sum().backward()
+    step = shifted.detach() - 0.05 * float(mesh.diagonal()) * shifted.grad / shifted.grad.norm()
+    assert float(loss.image_terms(step, idx)[1].sum()) < float(away.sum())
+    assert float((shifted.grad @ right).sum()) > 0  # the pull is back toward the unshifted mask, against x
