@@ -27,6 +27,7 @@ class Stage1Config:
     theta_hat_deg: float = 90.0  # joint rotation clip for L_reg
     weights: LossWeights = field(default_factory=LossWeights)
     pre_iterations: int = 100  # cheap tracks-only iterations before the rendered ones (skipped without tracks)
+    cover_margin_px: float = 1.0  # the coverage term ignores empty mask pixels this close to a projected vertex
     track_robust: float = 0.0  # Cauchy scale of the track loss, fraction of the image size (0 = plain distance)
     mask_calibration: bool = False  # move mask edges so frame 0 matches the rendered rest mesh (fit/losses.py); no gain with the anchor on (RESULTS.md)
     # mean: posed vertices' mean depth; rigid: rest centroid moved by the root only; auto: mean where the mesh has one

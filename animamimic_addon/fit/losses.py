@@ -42,12 +42,13 @@ exactly the same object as stage 1 (FK + LBS).  Conventions:
   above ``lateral_max_upright``, 1.5): a walking biped shifts its weight over each foot, so its
   hips and arms leave the plane (CesiumMan, RobotExpressive; RESULTS.md).
 * Coverage (``LossWeights.cover``): :func:`coverage_loss`, for each mask pixel that the render
-  leaves empty (alpha < 0.5), its distance beyond 1 px to the nearest projected vertex, summed and
-  divided by the mask's area and the image size.  The soft silhouette's gradient reaches only a
-  pixel or two past the rendered edge, so a limb whose tracks drifted onto its neighbour (legs
-  crossing) or a tail with no tracks stays wherever the tracks left it; this term pulls the
-  nearest part of the mesh, hidden or not, toward the empty piece of the mask.  It is zero
-  where the render covers the mask, and off when the mask term is (weight 0).
+  leaves empty (alpha < 0.5), its distance to the nearest projected vertex beyond
+  ``Stage1Config.cover_margin_px`` (1 px), summed and divided by the mask's area and the image
+  size.  The soft silhouette's gradient reaches only a pixel or two past the rendered edge, so a
+  limb whose tracks drifted onto its neighbour (legs crossing) or a tail with no tracks stays
+  wherever the tracks left it; this term pulls the nearest part of the mesh, hidden or not,
+  toward the empty piece of the mask.  It is zero where the render covers the mask, and off
+  when the mask term is (weight 0).
 * Hinge prior (``LossWeights.hinge``, off): :func:`off_axis_energy` of the non-root joints'
   rotations, the part of each joint's axis-times-sine vector off its main axis over the clip.
   The true clips' joints turn about one axis each (0-12 % of the rotation off it), but on the
@@ -160,8 +161,11 @@ def coverage_loss(xy, uncovered, n_mask, image_size: float, margin_px: float = 1
             continue
         pick = torch.linspace(0, n - 1, min(n, int(max_pixels)), device=ys.device).round().long()
         pts = torch.stack([xs[pick], ys[pick]], 1).to(xy.dtype) + 0.5
-        d = torch.cdist(pts, xy[k]).min(1).values
-        per.append((d - margin_px).clamp_min(0).sum() * (n / pick.numel()) / (n_mask[k].clamp_min(1) * image_size))
+        with torch.no_grad():  # the nearest vertex of each pixel; only those beyond the margin carry a gradient
+            near, j = torch.cdist(pts, xy[k]).min(1)
+            far = near > margin_px
+        d = (pts[far] - xy[k, j[far]]).norm(dim=1)
+        per.append((d - margin_px).sum() * (n / pick.numel()) / (n_mask[k].clamp_min(1) * image_size))
     return _reduce(torch.stack(per), reduction)
 
 
@@ -663,7 +667,8 @@ class VertexLoss:
 
             xy = project(vertices[:, self.cover_vertices], self.render_cam)[0]
             unc = (m > 0.5) & (out["alpha"].detach() < 0.5)
-            rows.append(coverage_loss(xy, unc, (m > 0.5).flatten(1).sum(1), self.render_size, reduction="none"))
+            rows.append(coverage_loss(xy, unc, (m > 0.5).flatten(1).sum(1), self.render_size,
+                                      float(self.cfg.stage1.cover_margin_px), reduction="none"))
         return torch.stack(rows, 0)
 
     def __call__(self, vertices: torch.Tensor, frame_index, context: int = 0, n_total: int | None = None,
