@@ -10,9 +10,10 @@ class LossWeights:
     smooth1: float = 0.1
     smooth2: float = 0.1
     reg: float = 0.1
-    # mask pixels the render leaves empty pull the nearest projected vertex (fit/losses.py coverage_loss);
-    # --quick, 3 perception seeds: vertex error 2.96 -> 2.80 %, novel-view IoU 0.784 -> 0.791 (RESULTS.md)
-    cover: float = 3.0
+    # mask pixels the render leaves empty pull the nearest projected vertex (fit/losses.py coverage_loss); off: at 3,
+    # --quick over 3 seeds 2.96 -> 2.80 %, but default settings 2.96 -> 3.00 % (RobotExpressive 4.93 -> 5.72;
+    # RESULTS.md, twelfth session)
+    cover: float = 0.0
     hinge: float = 0.0  # each non-root joint's rotation off its main axis over the clip (fit/losses.py off_axis_energy)
 
 

@@ -41,7 +41,7 @@ exactly the same object as stage 1 (FK + LBS).  Conventions:
   ``auto`` also leaves it off for a mesh that stands upright (height over front-to-back length
   above ``lateral_max_upright``, 1.5): a walking biped shifts its weight over each foot, so its
   hips and arms leave the plane (CesiumMan, RobotExpressive; RESULTS.md).
-* Coverage (``LossWeights.cover``): :func:`coverage_loss`, for each mask pixel that the render
+* Coverage (``LossWeights.cover``, off): :func:`coverage_loss`, for each mask pixel that the render
   leaves empty (alpha < 0.5), its distance to the nearest projected vertex beyond
   ``Stage1Config.cover_margin_px`` (1 px), summed and divided by the mask's area and the image
   size.  The soft silhouette's gradient reaches only a pixel or two past the rendered edge, so a
