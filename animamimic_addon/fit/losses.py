@@ -666,9 +666,9 @@ class VertexLoss:
             from ..render import project
 
             xy = project(vertices[:, self.cover_vertices], self.render_cam)[0]
-            unc = (m > 0.5) & (out["alpha"].detach() < 0.5)
-            rows.append(coverage_loss(xy, unc, (m > 0.5).flatten(1).sum(1), self.render_size,
-                                      float(self.cfg.stage1.cover_margin_px), reduction="none"))
+            inside = m > 0.5
+            rows.append(coverage_loss(xy, inside & (out["alpha"].detach() < 0.5), inside.flatten(1).sum(1),
+                                      self.render_size, float(self.cfg.stage1.cover_margin_px), reduction="none"))
         return torch.stack(rows, 0)
 
     def __call__(self, vertices: torch.Tensor, frame_index, context: int = 0, n_total: int | None = None,
