@@ -23,7 +23,7 @@ from ..config import Config, preset
 from ..records import Camera, Mesh, Motion
 
 VARIANTS = ("rest", "full", "no_track", "no_mask", "no_rgb", "no_depth", "stage1", "stage1+2", "oracle_depth",
-            "oracle_3d")
+            "oracle_perception", "oracle_3d")
 
 
 class TrueVertexLoss:
@@ -125,6 +125,18 @@ def render_depth(vertices_T: np.ndarray, mesh: Mesh, cam: Camera, device: str = 
     return _render_batched(vertices_T, mesh, cam, device, ("alpha", "depth"), batch=batch)["depth"].astype(np.float32)
 
 
+def perfect_perception(reference, true_T: np.ndarray, mesh: Mesh, device: str = "cpu"):
+    """The reference as perfect perception would give it: every track point at its true place in every frame
+    (tracked through occlusion) and the true depth maps (variant ``oracle_perception``)."""
+    from ..perceive.tracks import project_points, surface_points
+
+    cam = reference.camera
+    xy = np.stack([project_points(surface_points(v, mesh.faces, reference.track_face, reference.track_bary), cam)[0]
+                   for v in true_T])
+    return dataclasses.replace(reference, tracks=xy.astype(np.float32), track_vis=np.ones(xy.shape[:2], np.float32),
+                               depth=render_depth(true_T, mesh, cam, device))
+
+
 def novel_cameras(cam: Camera, center: np.ndarray, degrees: float) -> list:
     from ..render import camera as C
 
@@ -181,8 +193,11 @@ def variant_config(base: Config, variant: str) -> Config:
         w.rgb = 0.0
     elif variant == "no_depth":
         w.depth = 0.0
-    if variant in ("stage1", "no_track", "no_mask", "no_rgb", "no_depth", "oracle_depth", "oracle_3d"):
+    if variant in ("stage1", "no_track", "no_mask", "no_rgb", "no_depth", "oracle_depth", "oracle_perception",
+                   "oracle_3d"):
         cfg.stage2.enabled = False
+    if variant == "oracle_perception":  # every point is seen: no visibility from the fitted mesh's z-buffer
+        cfg.stage1.track_occlusion_every = 0
     if variant == "oracle_3d":  # no image terms: no anchor, no clip penalty, a faster lr, more (cheap) steps
         cfg.stage1.depth_anchor, cfg.stage1.lateral_prior, cfg.stage1.weights.reg = 0.0, 0.0, 0.0
         cfg.stage1.lr, cfg.stage1.iterations = 3e-2, 400
@@ -328,8 +343,11 @@ def run_asset(path: Path, out_dir: Path, cfg: Config, args) -> list:
                 ref_v = reference
                 if variant == "oracle_depth":  # what a perfect depth plug-in would give: the true depth maps
                     ref_v = dataclasses.replace(reference, depth=render_depth(true_T, mesh, cam, device))
+                elif variant == "oracle_perception":
+                    ref_v = perfect_perception(reference, true_T, mesh, device)
                 key = (vcfg.stage1.weights.rgb, vcfg.stage1.weights.mask, vcfg.stage1.weights.track,
-                       vcfg.stage1.weights.depth, ref_v.depth is not None, variant == "oracle_3d")
+                       vcfg.stage1.weights.depth, ref_v.depth is not None,
+                       variant if variant in ("oracle_perception", "oracle_3d") else "")
                 if key not in stage1_cache:
                     t0 = time.perf_counter()
                     oracle = TrueVertexLoss(true_T, mesh.diagonal(), device) if variant == "oracle_3d" else None
