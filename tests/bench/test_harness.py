@@ -53,7 +53,8 @@ def test_bench_command_on_rigged_simple(assets_dir, tmp_path):
     (assets / "broken.glb").write_bytes(b"glTF\x02\x00\x00\x00garbage")
     out = tmp_path / "out"
     rc = harness.main(["--assets", str(assets), "--out", str(out), "--frames", "8", "--res", "64",
-                       "--config", str(cfg), "--variants", "rest", "full", "oracle_depth", "oracle_perception", "oracle_3d"])
+                       "--config", str(cfg),
+                       "--variants", "rest", "full", "oracle_depth", "oracle_perception", "oracle_3d"])
     assert rc == 0
     res = json.loads((out / "results.json").read_text())
     assert res["version"] == 1
@@ -88,22 +89,15 @@ def test_bench_command_on_rigged_simple(assets_dir, tmp_path):
 def test_perfect_perception_puts_every_point_where_the_truth_has_it_in_every_frame(assets_dir):
     import dataclasses
 
-    from animamimic_addon import kinematics
     from animamimic_addon.config import preset
-    from animamimic_addon.io import gltf
     from animamimic_addon.perceive import reference as reference_mod
+    from animamimic_addon.perceive.evaluate import render_clip
     from animamimic_addon.perceive.tracks import project_points
-    from animamimic_addon.records import Frames
-    from animamimic_addon.render import frame_object
 
-    asset = gltf.load_asset(str(assets_dir / "khronos_RiggedSimple.glb"))
-    motion = harness.ease_in_from_rest(gltf.sample_clip(asset, harness.pick_clip(asset, 24.0), 24.0, 6), 2)
-    true_T = kinematics.motion_vertices(asset.rig, motion, asset.mesh.vertices).astype(np.float32)
-    cam = frame_object(true_T.reshape(-1, 3), 64, 64, azimuth_deg=60.0)
+    gt = render_clip(str(assets_dir / "khronos_RiggedSimple.glb"), n_frames=6, res=64)
     cfg = preset("quick").perceive
     cfg.n_tracks = 60
-    ref = reference_mod.process(Frames(harness.render_frames(true_T, asset.mesh, cam)[0], 24.0, []), asset.mesh, cam,
-                                cfg, None)
+    ref = reference_mod.process(gt.frames(), gt.mesh, gt.cam, cfg, None)
     # a lost point, and point 0 moved onto its face's first corner
     bary = ref.track_bary.copy()
     bary[0] = (1.0, 0.0, 0.0)
@@ -111,11 +105,11 @@ def test_perfect_perception_puts_every_point_where_the_truth_has_it_in_every_fra
     vis[3:, 1] = 0.0
     ref = dataclasses.replace(ref, track_bary=bary, track_vis=vis)
     assert ref.depth is None
-    perfect = harness.perfect_perception(ref, true_T, asset.mesh)
+    perfect = harness.perfect_perception(ref, gt.vertices, gt.mesh)
     assert perfect.tracks.shape == ref.tracks.shape and (perfect.track_vis == 1).all()
     assert perfect.depth.shape == (6, 64, 64) and (perfect.depth > 0).any()
-    corner = asset.mesh.faces[ref.track_face[0], 0]
-    assert np.allclose(perfect.tracks[:, 0], project_points(true_T[:, corner], cam)[0], atol=1e-3)
+    corner = gt.mesh.faces[ref.track_face[0], 0]
+    assert np.allclose(perfect.tracks[:, 0], project_points(gt.vertices[:, corner], gt.cam)[0], atol=1e-3)
     assert np.abs(perfect.tracks[-1] - perfect.tracks[0]).max() > 0.5  # the points move with the clip
 
 
