@@ -193,8 +193,7 @@ def variant_config(base: Config, variant: str) -> Config:
         w.rgb = 0.0
     elif variant == "no_depth":
         w.depth = 0.0
-    if variant in ("stage1", "no_track", "no_mask", "no_rgb", "no_depth", "oracle_depth", "oracle_perception",
-                   "oracle_3d"):
+    if variant not in ("full", "stage1+2"):  # stage 2 runs in these two only
         cfg.stage2.enabled = False
     if variant == "oracle_perception":  # every point is seen: no visibility from the fitted mesh's z-buffer
         cfg.stage1.track_occlusion_every = 0
