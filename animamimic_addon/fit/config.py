@@ -17,6 +17,65 @@ class LossWeights:
     hinge: float = 0.0  # each non-root joint's rotation off its main axis over the clip (fit/losses.py off_axis_energy)
 
 
+def _check_ranges(obj, ranges: dict, where: str) -> None:
+    """Raise InputError for a field of ``obj`` outside its (lo, hi) range (inclusive)."""
+    from ..errors import InputError
+
+    for name, (lo, hi) in ranges.items():
+        v = getattr(obj, name)
+        if not (lo <= v <= hi):
+            raise InputError(f"config key '{where}.{name}'", f"{v!r} is outside [{lo}, {hi}]")
+
+
+@dataclass
+class ArticulationConfig:
+    """Joint degrees of freedom and limits from the rig's geometry (rig/articulation.py, fit/params.py).
+
+    Leg joints (off the mirror plane, pointing down) bend about the body's left-right axis: the first
+    ``upper_joints`` of a leg with bounded abduction and twist, the others as hinges; body joints (spine, neck,
+    tail, head) bend a bounded angle per segment.  Angles are ``limit * tanh(u / limit)`` of free parameters u
+    (a reparametrisation, not a penalty); an off-axis limit of 0 removes that axis.
+    """
+
+    enabled: bool = True
+    flex_deg: float = 150.0  # flexion about the hinge axis (legs)
+    upper_abduction_deg: float = 20.0  # the upper leg joint's rotation out of the leg's plane
+    upper_twist_deg: float = 10.0  # ...and about its bone
+    hinge_off_axis_deg: float = 0.0  # distal leg joints off their hinge axis (0 = pure hinge)
+    body_bend_deg: float = 45.0  # spine/neck/tail/head bend per segment, about each axis across the bone
+    body_twist_deg: float = 15.0  # ...and about the bone
+    upper_joints: int = 1  # joints at the top of a leg that are not hinges
+    off_plane: float = 0.02  # a chain is off the mirror plane when its mean offset from it > this x diagonal
+    foot_tol: float = 0.02  # a leg's lowest vertex this close (x diagonal) to the rest ground is a foot
+
+    def check(self) -> None:
+        _check_ranges(self, {"flex_deg": (0.0, 180.0), "upper_abduction_deg": (0.0, 180.0),
+                             "upper_twist_deg": (0.0, 180.0), "hinge_off_axis_deg": (0.0, 180.0),
+                             "body_bend_deg": (0.0, 180.0), "body_twist_deg": (0.0, 180.0), "upper_joints": (0, 8),
+                             "off_plane": (0.0, 1.0), "foot_tol": (0.0, 0.5)}, "stage1.articulation")
+
+
+@dataclass
+class GroundConfig:
+    """Ground plane and foot contact (fit/losses.py ``GroundContact``): the plane under the rest pose along +Z.
+
+    Feet (rig/articulation.py) do not go below it (``floor``); a foot in stance (within ``contact_height`` of the
+    plane and moving less than ``contact_speed`` per frame, from the current fit) does not slide and lies where its
+    pixel ray meets the plane (``stance``).  Off where the rig has no feet on the rest ground.
+    """
+
+    enabled: bool = True
+    floor: float = 10.0  # weight of the feet's mean depth below the plane / diagonal
+    stance: float = 1.0  # weight of stance feet's slide plus their distance to their ray's point on the plane
+    contact_height: float = 0.02  # x diagonal
+    contact_speed: float = 0.01  # x diagonal per frame
+    min_grazing_deg: float = 3.0  # no ray term where the pixel ray meets the plane flatter than this
+
+    def check(self) -> None:
+        _check_ranges(self, {"floor": (0.0, 1e4), "stance": (0.0, 1e4), "contact_height": (0.0, 0.5),
+                             "contact_speed": (0.0, 0.5), "min_grazing_deg": (0.0, 45.0)}, "stage1.ground")
+
+
 @dataclass
 class Stage1Config:
     """Joint-motion fit (Adam on per-frame 6D rotations and translations)."""
@@ -53,3 +112,5 @@ class Stage1Config:
     child_trans_scale: float = 0.0  # extra factor on non-root translations (0 = fixed bone lengths)
     max_rejects: int = 20  # stop after this many non-finite steps
     time_budget_s: float = 0.0  # stop early after this many seconds (0 = no limit)
+    articulation: ArticulationConfig = field(default_factory=ArticulationConfig)
+    ground: GroundConfig = field(default_factory=GroundConfig)

@@ -221,6 +221,42 @@ def sideways_drift_loss(centroids, axes, start, scale: float):
     return (torch.sqrt(drift ** 2 + 1e-12) - 1e-6).mean(0)
 
 
+def floor_loss(feet: torch.Tensor, ground: float, scale: float) -> torch.Tensor:
+    """Mean over frames and feet of how far (T, F, 3) foot points are below the plane z = ``ground``, / scale."""
+    return torch.relu(ground - feet[..., 2]).mean() / float(scale)
+
+
+def stance_mask(feet: torch.Tensor, rest_feet: torch.Tensor, ground: float, height: float, speed: float):
+    """(T, F) bool, no grad: a foot is in stance where it is within ``height`` of the plane and moved less than
+    ``speed`` since the frame before (frame 0: since the rest pose)."""
+    with torch.no_grad():
+        prev = torch.cat([rest_feet[None], feet[:-1]])
+        return ((feet[..., 2] - ground) < height) & ((feet - prev).norm(dim=-1) < speed)
+
+
+def ray_plane_points(points: torch.Tensor, eye: torch.Tensor, ground: float, min_sin: float):
+    """(where each point's camera ray meets the plane z = ``ground``, (...) bool: the ray meets it at least
+    asin(``min_sin``) steep and in front of the camera), no grad: the depth a foot on the plane must have."""
+    with torch.no_grad():
+        d = points - eye
+        n = d.norm(dim=-1).clamp_min(1e-12)
+        s = (ground - eye[2]) / torch.where(d[..., 2].abs() > 1e-12, d[..., 2], torch.full_like(d[..., 2], 1e-12))
+        ok = (-d[..., 2] / n >= min_sin) & (s > 0)
+        return eye + s[..., None] * d, ok
+
+
+def stance_loss(feet: torch.Tensor, stance: torch.Tensor, targets: torch.Tensor, ok: torch.Tensor,
+                scale: float) -> torch.Tensor:
+    """Stance feet (T, F, 3): their horizontal slide between consecutive stance frames plus their distance to their
+    ray's point on the plane (``targets``, where ``ok``), mean over frames and feet, / scale."""
+    T = max(1, int(feet.shape[0]) * int(feet.shape[1]))
+    both = (stance[1:] & stance[:-1]).to(feet.dtype)
+    slide = ((feet[1:, :, :2] - feet[:-1, :, :2]).norm(dim=-1) * both).sum()
+    on = (stance & ok).to(feet.dtype)
+    ray = (torch.sqrt(((feet - targets) ** 2).sum(-1) + 1e-12) * on).sum()
+    return (slide + ray) / (T * float(scale))
+
+
 def rotation_angle(R: torch.Tensor) -> torch.Tensor:
     """(..., 3, 3) -> (...) angle in [0, pi] by atan2 (finite gradient away from the identity)."""
     s = torch.sqrt((rotation_sine_vector(R) ** 2).sum(-1) + 0.25e-12)

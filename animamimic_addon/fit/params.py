@@ -5,6 +5,11 @@ transform is ``rest_local[j] @ [R[t, j] | T[t, j]]`` (a Blender pose bone's matr
 so identity rotations and zero translations give the rest pose.  The root's translation is
 expressed in the root's rest frame, which for a root is the world frame rotated by its rest
 orientation: root motion is therefore part of the same parameter set.
+
+Bounded joints (an articulation model, rig/articulation.py): a joint with finite limits L (3,) about
+the columns of its basis B (3, 3, in its rest frame) is driven by free parameters u (3,) instead of
+its 6D rotation: ``R = exp([B (L * tanh(u / L))]x)``, each angle within its limit, an axis with
+L = 0 removed (a hinge optimises one angle).  u = 0 is the rest pose, and near it the angles equal u.
 """
 from __future__ import annotations
 
@@ -17,12 +22,54 @@ from .. import kinematics as kin
 from ..records import Motion, Rig
 
 
+def bounded_angles(u: torch.Tensor, limits: torch.Tensor) -> torch.Tensor:
+    """``limits * tanh(u / limits)`` per axis (0 where the limit is 0): (..., 3), (3,) or broadcastable."""
+    safe = limits.clamp_min(1e-12)
+    return torch.where(limits > 0, safe * torch.tanh(u / safe), torch.zeros_like(u))
+
+
+@dataclass
+class BoundedJoints:
+    """The bounded joints' free angles ``u`` (T, Jb, 3), their indices (Jb,), bases (Jb, 3, 3), limits (Jb, 3)."""
+
+    u: torch.nn.Parameter
+    joints: torch.Tensor
+    basis: torch.Tensor
+    limits: torch.Tensor
+
+    def rotations(self, frames=None) -> torch.Tensor:
+        u = self.u if frames is None else self.u[frames]
+        return kin.axis_angle_to_matrix(torch.einsum("jab,tjb->tja", self.basis, bounded_angles(u, self.limits)))
+
+
+def bounded_joints(articulation, n_frames: int, device="cpu", dtype=torch.float32, R=None) -> BoundedJoints | None:
+    """:class:`BoundedJoints` for an articulation's bounded joints (None if none), at the rest pose or, with
+    rotations ``R`` (T, J, 3, 3) numpy, at their nearest bounded angles."""
+    if articulation is None or not articulation.bounded.any():
+        return None
+    idx = np.nonzero(articulation.bounded)[0]
+    B = np.asarray(articulation.basis, np.float64)[idx]
+    L = np.asarray(articulation.limits, np.float64)[idx]
+    u = np.zeros((n_frames, len(idx), 3))
+    if R is not None:
+        from scipy.spatial.transform import Rotation
+
+        rv = Rotation.from_matrix(np.asarray(R, np.float64)[:, idx].reshape(-1, 3, 3)).as_rotvec()
+        a = np.einsum("jba,tjb->tja", B, rv.reshape(n_frames, len(idx), 3))  # angles about the basis axes
+        Ls = np.maximum(L, 1e-12)
+        u = np.where(L > 0, Ls * np.arctanh(np.clip(a / Ls, -0.999, 0.999)), 0.0)
+    t = lambda a: torch.as_tensor(a, dtype=dtype, device=device)  # noqa: E731
+    return BoundedJoints(torch.nn.Parameter(t(u)), torch.as_tensor(idx, device=device), t(B), t(L))
+
+
 @dataclass
 class JointParams:
-    """Optimisable motion: ``rot6d`` (T, J, 6) and ``trans`` (T, J, 3) torch Parameters."""
+    """Optimisable motion: ``rot6d`` (T, J, 6) and ``trans`` (T, J, 3) torch Parameters; ``bounded`` joints (if any)
+    take their rotations from :class:`BoundedJoints` instead of ``rot6d``."""
 
     rot6d: torch.nn.Parameter
     trans: torch.nn.Parameter
+    bounded: BoundedJoints | None = None
 
     @property
     def n_frames(self) -> int:
@@ -35,37 +82,44 @@ class JointParams:
     def rotations(self, frames=None) -> torch.Tensor:
         """(T', J, 3, 3) rotation matrices, optionally for a slice/index of frames."""
         d6 = self.rot6d if frames is None else self.rot6d[frames]
-        return kin.rotation_6d_to_matrix(d6)
+        R = kin.rotation_6d_to_matrix(d6)
+        if self.bounded is None:
+            return R
+        return R.index_copy(-3, self.bounded.joints, self.bounded.rotations(frames))
 
     def translations(self, frames=None) -> torch.Tensor:
         """(T', J, 3) translations, optionally for a slice/index of frames."""
         return self.trans if frames is None else self.trans[frames]
 
-    def parameters(self) -> list:
-        return [self.rot6d, self.trans]
+    def rotation_parameters(self) -> list:
+        return [self.rot6d] + ([self.bounded.u] if self.bounded is not None else [])
 
-    def state(self) -> tuple[torch.Tensor, torch.Tensor]:
+    def parameters(self) -> list:
+        return self.rotation_parameters() + [self.trans]
+
+    def state(self) -> tuple:
         """Detached copies (for best-so-far snapshots)."""
-        return self.rot6d.detach().clone(), self.trans.detach().clone()
+        return tuple(p.detach().clone() for p in self.parameters())
 
     def load_state(self, state) -> None:
         with torch.no_grad():
-            self.rot6d.copy_(state[0])
-            self.trans.copy_(state[1])
+            for p, s in zip(self.parameters(), state):
+                p.copy_(s)
 
 
-def init_params(n_frames: int, n_joints: int, device="cpu", dtype=torch.float32) -> JointParams:
-    """Rest pose for every frame: identity 6D rotations, zero translations."""
+def init_params(n_frames: int, n_joints: int, device="cpu", dtype=torch.float32, articulation=None) -> JointParams:
+    """Rest pose for every frame: identity 6D rotations, zero translations (and zero bounded angles)."""
     if n_frames < 1 or n_joints < 1:
         raise ValueError(f"need at least one frame and one joint, got T={n_frames}, J={n_joints}")
     eye6 = torch.tensor([1.0, 0.0, 0.0, 0.0, 1.0, 0.0], dtype=dtype, device=device)
     rot6d = eye6.expand(n_frames, n_joints, 6).clone()
     trans = torch.zeros(n_frames, n_joints, 3, dtype=dtype, device=device)
-    return JointParams(torch.nn.Parameter(rot6d), torch.nn.Parameter(trans))
+    return JointParams(torch.nn.Parameter(rot6d), torch.nn.Parameter(trans),
+                       bounded_joints(articulation, n_frames, device, dtype))
 
 
 def params_from_motion(motion: Motion, device="cpu", dtype=torch.float32, rig: Rig | None = None,
-                       n_frames: int | None = None) -> JointParams:
+                       n_frames: int | None = None, articulation=None) -> JointParams:
     """Parameters that reproduce ``motion`` (warm start); joint order mapped onto ``rig`` by name.
 
     With ``n_frames`` the motion is resampled by nearest frame (or padded with its last frame).
@@ -89,7 +143,8 @@ def params_from_motion(motion: Motion, device="cpu", dtype=torch.float32, rig: R
     Rt = torch.as_tensor(R, dtype=dtype, device=device)
     d6 = kin.matrix_to_rotation_6d(Rt)
     return JointParams(torch.nn.Parameter(d6.clone()),
-                       torch.nn.Parameter(torch.as_tensor(T, dtype=dtype, device=device).clone()))
+                       torch.nn.Parameter(torch.as_tensor(T, dtype=dtype, device=device).clone()),
+                       bounded_joints(articulation, R.shape[0], device, dtype, R))
 
 
 def motion_from_params(params: JointParams, fps: float, names=None, name: str = "AnimaMimic") -> Motion:

@@ -61,8 +61,8 @@ import torch
 
 from ..errors import InputError
 from ..records import Mesh, Motion, Reference, Rig
-from .losses import (VertexLoss, depth_anchor_loss, hinge_from_rotations, mean_camera_depth, reg_from_rotations,
-                     sideways_drift_loss)
+from .losses import (VertexLoss, depth_anchor_loss, floor_loss, hinge_from_rotations, mean_camera_depth,
+                     ray_plane_points, reg_from_rotations, sideways_drift_loss, stance_loss, stance_mask)
 from .params import JointParams, RigModel, init_params, motion_from_params, params_from_motion
 
 
@@ -158,6 +158,77 @@ class HingePrior:
 
     def __call__(self, model: RigModel, R: torch.Tensor, mats: torch.Tensor) -> torch.Tensor:
         return hinge_from_rotations(R, self.parents)
+
+
+@dataclass
+class FootPoints:
+    """Each foot's rest point rigidly carried by its joint (rig/articulation.py ``feet``)."""
+
+    joints: torch.Tensor  # (F,)
+    rest: torch.Tensor  # (F, 3)
+
+    def __call__(self, mats: torch.Tensor) -> torch.Tensor:
+        """(T, F, 3) posed foot points for skinning matrices (T, J, 4, 4)."""
+        M = mats[:, self.joints]
+        return (M[..., :3, :3] @ self.rest[..., None])[..., 0] + M[..., :3, 3]
+
+
+@dataclass
+class FloorPrior:
+    """Feet do not go below the ground plane (the rest pose's lowest point, along +Z)."""
+
+    weight: float
+    feet: FootPoints
+    ground: float
+    scale: float
+
+    name = "floor"
+
+    def __call__(self, model: RigModel, R: torch.Tensor, mats: torch.Tensor) -> torch.Tensor:
+        return floor_loss(self.feet(mats), self.ground, self.scale)
+
+
+@dataclass
+class StancePrior:
+    """Feet in stance (low and slow in the current fit) stay put and lie where their pixel ray meets the ground."""
+
+    weight: float
+    feet: FootPoints
+    ground: float
+    scale: float
+    eye: torch.Tensor  # (3,) camera centre
+    height: float  # x scale
+    speed: float  # x scale per frame
+    min_sin: float
+
+    name = "stance"
+
+    def __call__(self, model: RigModel, R: torch.Tensor, mats: torch.Tensor) -> torch.Tensor:
+        f = self.feet(mats)
+        stance = stance_mask(f, self.feet.rest, self.ground, self.height * self.scale, self.speed * self.scale)
+        targets, ok = ray_plane_points(f, self.eye, self.ground, self.min_sin)
+        return stance_loss(f, stance, targets, ok, self.scale)
+
+
+def ground_priors(art, cam, gcfg, diag: float, device) -> tuple[list, str]:
+    """([FloorPrior, StancePrior] or [], a note): the ground and contact priors where the rig has feet on the rest
+    ground (``stage1.ground``)."""
+    if not gcfg.enabled:
+        return [], "off (stage1.ground.enabled = false)"
+    if art is None or not art.feet:
+        return [], "off: no leg of the rig ends on the rest ground" if art is not None else "off: no articulation"
+    f32 = dict(device=device, dtype=torch.float32)
+    feet = FootPoints(torch.as_tensor([j for _, j, _ in art.feet], device=device),
+                      torch.as_tensor(np.stack([p for _, _, p in art.feet]), **f32))
+    w2c = np.asarray(cam.world_to_cam, np.float64)
+    eye = torch.as_tensor(-w2c[:3, :3].T @ w2c[:3, 3], **f32)
+    out = []
+    if gcfg.floor > 0:
+        out.append(FloorPrior(float(gcfg.floor), feet, art.ground, diag))
+    if gcfg.stance > 0:
+        out.append(StancePrior(float(gcfg.stance), feet, art.ground, diag, eye, float(gcfg.contact_height),
+                               float(gcfg.contact_speed), math.sin(math.radians(gcfg.min_grazing_deg))))
+    return out, f"{len(art.feet)} feet on the ground z = {art.ground:.4g}"
 
 
 def upright_ratio(vertices: np.ndarray, lateral: np.ndarray) -> float:
@@ -264,6 +335,23 @@ def evaluate(model: RigModel, params: JointParams, loss_fn: VertexLoss, parents,
     return total, terms
 
 
+def articulation_of(rig: Rig, mesh: Mesh, s1, lateral):
+    """The rig's articulation model (rig/articulation.py) over ``mesh`` with the mirror-plane normal ``lateral``
+    (None: no mirror plane), or None when ``stage1.articulation`` is off."""
+    s1.articulation.check()
+    s1.ground.check()
+    if not s1.articulation.enabled and not s1.ground.enabled:
+        return None
+    from ..rig.articulation import classify
+
+    art = classify(rig, mesh.vertices, lateral, s1.articulation)
+    if not s1.articulation.enabled:  # the ground still needs the feet; every joint keeps its free rotation
+        art.limits[:] = np.inf
+        art.kinds = ["root" if p < 0 else "free" for p in rig.parents]
+        art.note += " (joints free: stage1.articulation.enabled = false)"
+    return art
+
+
 def fit_motion(mesh: Mesh, rig: Rig, reference: Reference, cfg=None, ctx=None, init: Motion | None = None,
                loss_fn: VertexLoss | None = None):
     """Fit a records.Motion driving ``rig`` so the skinned ``mesh`` matches ``reference`` in its camera.
@@ -286,19 +374,20 @@ def fit_motion(mesh: Mesh, rig: Rig, reference: Reference, cfg=None, ctx=None, i
         loss_fn = VertexLoss(mesh, reference, reference.camera, cfg, device=device)
     warnings += list(loss_fn.warnings)
     model = RigModel(rig, mesh.vertices, device)
-    if init is not None:
-        params = params_from_motion(init, device, rig=rig, n_frames=T)
-    else:
-        params = init_params(T, rig.n_joints, device)
-
     diag = max(mesh.diagonal(), 1e-9)
+    mirror_axis, mirror_note = single_mirror_plane(mesh.vertices, s1, diag)
+    art = articulation_of(rig, mesh, s1, mirror_axis)
+    if init is not None:
+        params = params_from_motion(init, device, rig=rig, n_frames=T, articulation=art)
+    else:
+        params = init_params(T, rig.n_joints, device, articulation=art)
+
     root = torch.as_tensor(rig.parents < 0, device=device)
     child_scale = torch.where(root, 1.0, float(s1.child_trans_scale)).to(params.trans.dtype)[None, :, None]
     batches = frame_batches(T, s1.batch_frames)
     theta_hat = math.radians(s1.theta_hat_deg)
     w_reg = float(s1.weights.reg)
     n_main = max(0, int(s1.iterations))
-    mirror_axis, mirror_note = single_mirror_plane(mesh.vertices, s1, diag)
     lateral, lateral_note = _lateral_prior(mesh, rig, model, reference.camera, s1, diag, mirror_axis, mirror_note)
     use = _depth_priors(s1.depth_prior, lateral is not None, float(s1.depth_anchor) > 0)
     if s1.depth_prior in ("lateral", "both") and lateral is None and s1.lateral_prior > 0:
@@ -316,6 +405,8 @@ def fit_motion(mesh: Mesh, rig: Rig, reference: Reference, cfg=None, ctx=None, i
     clip_priors = [HingePrior(float(s1.weights.hinge), rig.parents)] if s1.weights.hinge > 0 else []
     if "lateral" in use:
         clip_priors.append(lateral)
+    ground, ground_note = ground_priors(art, reference.camera, s1.ground, diag, device)
+    clip_priors += ground
     # phase 1 (cheap, no rendering): tracks + smoothness + reg, only when the main loss renders
     n_pre = max(0, int(s1.pre_iterations)) if (loss_fn.use_track and loss_fn.needs_render) else 0
     n_all = n_pre + n_main
@@ -335,7 +426,8 @@ def fit_motion(mesh: Mesh, rig: Rig, reference: Reference, cfg=None, ctx=None, i
     def run_phase(n_it: int, offset: int, render_terms: bool):
         lr = float(s1.lr)
         tlr = lr * s1.trans_lr_scale * diag
-        opt = torch.optim.Adam([{"params": [params.rot6d], "base": lr}, {"params": [params.trans], "base": tlr}],
+        opt = torch.optim.Adam([{"params": params.rotation_parameters(), "base": lr},
+                                {"params": [params.trans], "base": tlr}],
                                lr=lr, betas=(0.9, 0.99))
         best = (math.inf, params.state(), offset - 1, {})
         for i in range(n_it):
@@ -409,6 +501,9 @@ def fit_motion(mesh: Mesh, rig: Rig, reference: Reference, cfg=None, ctx=None, i
         "depth_prior": sorted(use) if use else ["none"],
         "depth_prior_note": lateral_note,
         "depth_anchor_mode": anchor_mode,
+        "articulation": art.counts() if art is not None else None,
+        "articulation_note": art.note if art is not None else "off (stage1.articulation.enabled = false)",
+        "ground_note": ground_note,
         "warnings": warnings,
     }
     return motion, report
