@@ -47,12 +47,14 @@ class ArticulationConfig:
     upper_joints: int = 1  # joints at the top of a leg that are not hinges
     off_plane: float = 0.02  # a chain is off the mirror plane when its mean offset from it > this x diagonal
     foot_tol: float = 0.02  # a leg's lowest vertex this close (x diagonal) to the rest ground is a foot
+    lr_scale: float = 2.0  # the bounded angles' lr = stage1.lr x this
 
     def check(self) -> None:
         _check_ranges(self, {"flex_deg": (0.0, 180.0), "upper_abduction_deg": (0.0, 180.0),
                              "upper_twist_deg": (0.0, 180.0), "hinge_off_axis_deg": (0.0, 180.0),
                              "body_bend_deg": (0.0, 180.0), "body_twist_deg": (0.0, 180.0), "upper_joints": (0, 8),
-                             "off_plane": (0.0, 1.0), "foot_tol": (0.0, 0.5)}, "stage1.articulation")
+                             "off_plane": (0.0, 1.0), "foot_tol": (0.0, 0.5),
+                             "lr_scale": (0.0, 100.0)}, "stage1.articulation")
 
 
 @dataclass

@@ -8,8 +8,9 @@ orientation: root motion is therefore part of the same parameter set.
 
 Bounded joints (an articulation model, rig/articulation.py): a joint with finite limits L (3,) about
 the columns of its basis B (3, 3, in its rest frame) is driven by free parameters u (3,) instead of
-its 6D rotation: ``R = exp([B (L * tanh(u / L))]x)``, each angle within its limit, an axis with
-L = 0 removed (a hinge optimises one angle).  u = 0 is the rest pose, and near it the angles equal u.
+its 6D rotation: ``R = exp([B a(u)]x)`` with each angle ``a`` equal to u up to half its limit L, then
+saturating onto L by a tanh (:func:`bounded_angles`), an axis with L = 0 removed (a hinge optimises one
+angle).  u = 0 is the rest pose.
 """
 from __future__ import annotations
 
@@ -22,10 +23,26 @@ from .. import kinematics as kin
 from ..records import Motion, Rig
 
 
-def bounded_angles(u: torch.Tensor, limits: torch.Tensor) -> torch.Tensor:
-    """``limits * tanh(u / limits)`` per axis (0 where the limit is 0): (..., 3), (3,) or broadcastable."""
-    safe = limits.clamp_min(1e-12)
-    return torch.where(limits > 0, safe * torch.tanh(u / safe), torch.zeros_like(u))
+KNEE = 0.5  # bounded angles equal their parameters up to this fraction of the limit
+
+
+def bounded_angles(u: torch.Tensor, limits: torch.Tensor, knee: float = KNEE) -> torch.Tensor:
+    """Per axis: ``u`` up to ``knee`` x the limit, then a tanh onto the rest of it (never past the limit; 0 where the
+    limit is 0): (..., 3), limits broadcastable.  Linear near the rest pose, so the bound does not slow small moves."""
+    lim = limits.clamp_min(1e-12)
+    k = knee * lim
+    inner = torch.maximum(torch.minimum(u, k), -k)  # gradient 1 inside (also at u = 0, unlike abs/sign)
+    a = inner + (lim - k) * torch.tanh((u - inner) / (lim - k).clamp_min(1e-12))
+    return torch.where(limits > 0, a, torch.zeros_like(u))
+
+
+def unbounded_angles(a: np.ndarray, limits: np.ndarray, knee: float = KNEE) -> np.ndarray:
+    """The inverse of :func:`bounded_angles` (numpy; angles clipped just inside their limits)."""
+    lim = np.maximum(limits, 1e-12)
+    k = knee * lim
+    m = np.minimum(np.abs(a), 0.999 * lim)
+    over = np.where(m > k, (lim - k) * np.arctanh(np.clip((m - k) / np.maximum(lim - k, 1e-12), 0, 0.999)), 0.0)
+    return np.where(limits > 0, np.sign(a) * (np.minimum(m, k) + over), 0.0)
 
 
 @dataclass
@@ -56,8 +73,7 @@ def bounded_joints(articulation, n_frames: int, device="cpu", dtype=torch.float3
 
         rv = Rotation.from_matrix(np.asarray(R, np.float64)[:, idx].reshape(-1, 3, 3)).as_rotvec()
         a = np.einsum("jba,tjb->tja", B, rv.reshape(n_frames, len(idx), 3))  # angles about the basis axes
-        Ls = np.maximum(L, 1e-12)
-        u = np.where(L > 0, Ls * np.arctanh(np.clip(a / Ls, -0.999, 0.999)), 0.0)
+        u = unbounded_angles(a, L)
     t = lambda a: torch.as_tensor(a, dtype=dtype, device=device)  # noqa: E731
     return BoundedJoints(torch.nn.Parameter(t(u)), torch.as_tensor(idx, device=device), t(B), t(L))
 

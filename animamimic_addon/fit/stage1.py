@@ -426,8 +426,10 @@ def fit_motion(mesh: Mesh, rig: Rig, reference: Reference, cfg=None, ctx=None, i
     def run_phase(n_it: int, offset: int, render_terms: bool):
         lr = float(s1.lr)
         tlr = lr * s1.trans_lr_scale * diag
-        opt = torch.optim.Adam([{"params": params.rotation_parameters(), "base": lr},
-                                {"params": [params.trans], "base": tlr}],
+        groups = [{"params": [params.rot6d], "base": lr}, {"params": [params.trans], "base": tlr}]
+        if params.bounded is not None:  # an Adam step turns a 6D rotation about twice as far as an angle
+            groups.append({"params": [params.bounded.u], "base": lr * s1.articulation.lr_scale})
+        opt = torch.optim.Adam(groups,
                                lr=lr, betas=(0.9, 0.99))
         best = (math.inf, params.state(), offset - 1, {})
         for i in range(n_it):
