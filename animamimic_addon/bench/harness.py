@@ -23,7 +23,9 @@ from ..config import Config, preset
 from ..records import Camera, Mesh, Motion
 
 VARIANTS = ("rest", "full", "no_track", "no_mask", "no_rgb", "no_depth", "stage1", "stage1+2", "oracle_depth",
-            "oracle_perception", "oracle_3d")
+            "oracle_perception", "oracle_3d", "no_articulation", "no_ground", "plain")
+# stage-1 ablations of the anatomy priors (stage 2 off): plain = articulation and ground both off
+ABLATIONS = {"no_articulation": ("articulation",), "no_ground": ("ground",), "plain": ("articulation", "ground")}
 
 
 class TrueVertexLoss:
@@ -49,6 +51,10 @@ class TrueVertexLoss:
         return loss, {"vertex_3d": loss.detach()}
 
 
+class ClipNotFound(ValueError):
+    """The asset has no clip that a ``--clip`` entry names (its rows are skipped)."""
+
+
 LOCOMOTION_WORDS = ("walk", "run", "gallop", "trot", "fly", "attack", "jump", "dance", "wave", "swim", "punch")
 IDLE_WORDS = ("idle", "tpose", "t-pose", "pose", "death", "sit", "survey")
 
@@ -68,17 +74,37 @@ def ease_in_from_rest(motion: Motion, n_ease: int) -> Motion:
     return Motion(motion.fps, R, t, names=motion.names, name=motion.name)
 
 
+CLIP_WORDS = {"run": ("run", "gallop"), "jump": ("jump",), "attack": ("attack", "punch", "kick"),
+              "idle": ("idle",)}  # --clip words: a clip whose name holds one of these (the first word found wins)
+
+
+def clip_matches(names: list, word: str) -> list:
+    """The clip names that a ``--clip`` entry picks: the exact name, else those holding one of its words
+    (:data:`CLIP_WORDS`, tried in order; any other entry is its own word), case-insensitive."""
+    if word in names:
+        return [word]
+    for w in CLIP_WORDS.get(word.lower(), (word.lower(),)):
+        hits = [n for n in names if w in n.lower()]
+        if hits:
+            return hits
+    return []
+
+
 def pick_clip(asset, fps: float, requested: str = "auto") -> str:
-    """The clip that moves most, preferring locomotion/action clips over idles."""
+    """The clip that moves most, preferring locomotion/action clips over idles; with ``requested`` (a clip name or
+    a word, :func:`clip_matches`) the one of its matches that moves most."""
     from ..io import gltf
 
     names = [c.name for c in asset.clips]
     if not names:
         raise ValueError("asset has no animation clips")
     if requested not in ("", "auto"):
-        if requested not in names:
-            raise ValueError(f"clip {requested!r} not found; clips: {', '.join(names)}")
-        return requested
+        names = clip_matches(names, requested)
+        if not names:
+            raise ClipNotFound(f"no clip matches {requested!r}; clips: {', '.join(c.name for c in asset.clips)}")
+        if len(names) == 1:
+            return names[0]
+        return max((gltf.clip_motion_amount(asset, n, fps), n) for n in names)[1]
     scored = []
     for n in names:
         amt = gltf.clip_motion_amount(asset, n, fps)
@@ -193,6 +219,8 @@ def variant_config(base: Config, variant: str) -> Config:
         w.rgb = 0.0
     elif variant == "no_depth":
         w.depth = 0.0
+    for part in ABLATIONS.get(variant, ()):
+        setattr(cfg.stage1, part, dataclasses.replace(getattr(cfg.stage1, part), enabled=False))
     if variant not in ("full", "stage1+2"):  # stage 2 runs in these two only
         cfg.stage2.enabled = False
     if variant == "oracle_perception":  # every point is seen: no visibility from the fitted mesh's z-buffer
@@ -260,8 +288,10 @@ def evaluate(pred_T: np.ndarray, true_T: np.ndarray, mesh: Mesh, cam: Camera, re
     return out, (rgb, views)
 
 
-def run_asset(path: Path, out_dir: Path, cfg: Config, args) -> list:
-    """All requested variants for one asset; returns result rows (errors become status rows)."""
+def run_asset(path: Path, out_dir: Path, cfg: Config, args, clip_request: str | None = None,
+              azimuth: float | None = None, case: str = "") -> list:
+    """All requested variants for one asset, clip entry and input azimuth (default: ``args``' first); returns result
+    rows (errors become status rows; an asset without a matching clip gives none).  ``case`` names its folder."""
     import torch
 
     from .. import kinematics
@@ -275,14 +305,19 @@ def run_asset(path: Path, out_dir: Path, cfg: Config, args) -> list:
     device = setup_torch(cfg)
     rows = []
     frame_res = args.frame_res or args.res
-    base = {"asset": path.stem, "clip": None, "frames": args.frames, "res": args.res, "frame_res": frame_res,
-            "device": device}
+    clip_request = clip_request if clip_request is not None else _as_list(args.clip)[0]
+    azimuth = float(azimuth if azimuth is not None else _as_list(args.azimuth)[0])
+    base = {"asset": path.stem, "clip": None, "clip_request": clip_request, "azimuth": azimuth,
+            "frames": args.frames, "res": args.res, "frame_res": frame_res, "device": device}
     t_all = time.perf_counter()
     try:
         asset = gltf.load_asset(str(path))
         if asset.rig is None or not asset.clips:
             raise ValueError("not a skinned, animated glTF")
-        clip = pick_clip(asset, args.fps, args.clip)
+        try:
+            clip = pick_clip(asset, args.fps, clip_request)
+        except ClipNotFound:
+            return []
         base["clip"] = clip
         motion = gltf.sample_clip(asset, clip, args.fps, args.frames)
         motion = ease_in_from_rest(motion, max(2, min(8, motion.n_frames // 4)))
@@ -294,7 +329,7 @@ def run_asset(path: Path, out_dir: Path, cfg: Config, args) -> list:
         base["frames"] = T
         from ..render import camera as C
 
-        cam = C.frame_object(true_T.reshape(-1, 3), args.res, args.res, azimuth_deg=args.azimuth)
+        cam = C.frame_object(true_T.reshape(-1, 3), args.res, args.res, azimuth_deg=azimuth)
         center = true_T[0].mean(0)
         # the canonical view's background (a flat colour far from the object's): the video starts from it
         from ..perceive.canonical import canonical_view
@@ -304,7 +339,7 @@ def run_asset(path: Path, out_dir: Path, cfg: Config, args) -> list:
         # the input: the same camera at the frames' own resolution (metrics stay at --res)
         frame_cam = cam if frame_res == args.res else reference_mod.scale_camera(cam, frame_res, frame_res)
         in_rgb = ref_rgb if frame_cam is cam else render_frames(true_T, mesh, frame_cam, device, background=bg)[0]
-        asset_dir = out_dir / path.stem
+        asset_dir = out_dir / (path.stem + case)
         frames_dir = asset_dir / "frames"
         frames_io.save_frames(in_rgb, str(frames_dir))
         (asset_dir / "camera.json").write_text(json.dumps(frame_cam.to_dict()))
@@ -346,7 +381,7 @@ def run_asset(path: Path, out_dir: Path, cfg: Config, args) -> list:
                     ref_v = perfect_perception(reference, true_T, mesh, device)
                 key = (vcfg.stage1.weights.rgb, vcfg.stage1.weights.mask, vcfg.stage1.weights.track,
                        vcfg.stage1.weights.depth, ref_v.depth is not None,
-                       variant if variant in ("oracle_perception", "oracle_3d") else "")
+                       variant if variant in ("oracle_perception", "oracle_3d") or variant in ABLATIONS else "")
                 if key not in stage1_cache:
                     t0 = time.perf_counter()
                     oracle = TrueVertexLoss(true_T, mesh.diagonal(), device) if variant == "oracle_3d" else None
@@ -377,7 +412,7 @@ def run_asset(path: Path, out_dir: Path, cfg: Config, args) -> list:
                                              device, args.fps, truth_novel, bg, blend_mask)
             row["metrics"] = metrics
             if variant == "full" or (variant == args.variants[0] and "full" not in args.variants):
-                contact_sheet(str(out_dir / f"{path.stem}_contact.png"), ref_rgb, rgb, views[0], views[1])
+                contact_sheet(str(out_dir / f"{path.stem}{case}_contact.png"), ref_rgb, rgb, views[0], views[1])
         except Exception as e:  # noqa: BLE001
             if args.debug:
                 traceback.print_exc()
@@ -387,7 +422,7 @@ def run_asset(path: Path, out_dir: Path, cfg: Config, args) -> list:
         row["peak_mem_mb"] = _peak_mem_mb(device)
         rows.append(row)
         torch.cuda.empty_cache() if torch.cuda.is_available() else None
-    print(f"[bench] {path.stem}: {time.perf_counter() - t_all:.1f} s", flush=True)
+    print(f"[bench] {path.stem}{case}: {time.perf_counter() - t_all:.1f} s", flush=True)
     return rows
 
 
@@ -395,20 +430,32 @@ def results_markdown(runs: list, machine: dict) -> str:
     keys = ["vertex_err_pct_diag", "input_mask_iou", "novel_mask_iou", "input_ssim", "input_psnr",
             "novel_ssim", "jitter", "track_err_px", "blend_area_distortion", "self_intersections"]
     lines = [f"# AnimaMimic benchmark ({machine['date']}, {machine['machine']})", "",
-             "| asset | clip | variant | " + " | ".join(keys) + " | s total | status |",
-             "|" + "---|" * (len(keys) + 5)]
+             "| asset | clip | azimuth | variant | " + " | ".join(keys) + " | s stage 1 | s total | status |",
+             "|" + "---|" * (len(keys) + 7)]
     for r in runs:
         m = r.get("metrics") or {}
         vals = [("" if m.get(k) is None else f"{m[k]:.3f}") for k in keys]
-        lines.append(f"| {r['asset']} | {r.get('clip') or ''} | {r['variant']} | " + " | ".join(vals) +
-                     f" | {r.get('seconds', {}).get('total', 0):.1f} | {r['status']}"
+        sec = r.get("seconds", {})
+        lines.append(f"| {r['asset']} | {r.get('clip') or ''} | {r.get('azimuth', '')} | {r['variant']} | "
+                     + " | ".join(vals) + f" | {sec.get('stage1', 0):.1f} | {sec.get('total', 0):.1f} | {r['status']}"
                      + (f": {r['error']}" if r.get("error") else "") + " |")
-    ok = [r for r in runs if r["status"] == "ok" and r["variant"] == "full"]
-    if ok:
-        lines += ["", f"Mean over {len(ok)} assets (full): vertex error "
-                      f"{np.mean([r['metrics']['vertex_err_pct_diag'] for r in ok]):.2f} % of diagonal, "
-                      f"novel-view mask IoU {np.mean([r['metrics']['novel_mask_iou'] for r in ok]):.3f}."]
+    groups: dict = {}
+    for r in runs:  # means per clip entry, azimuth and variant, reported separately
+        if r["status"] == "ok" and r["variant"] != "rest":
+            groups.setdefault((r.get("clip_request", ""), r.get("azimuth", ""), r["variant"]), []).append(r)
+    if groups:
+        lines += ["", "| clip | azimuth | variant | assets | vertex err % | input IoU | novel IoU | input SSIM | s stage 1 |",
+                  "|---|---|---|---|---|---|---|---|---|"]
+        for (clip, az, variant), rs in groups.items():
+            mean = lambda k: np.mean([x["metrics"][k] for x in rs])  # noqa: E731
+            lines.append(f"| {clip} | {az} | {variant} | {len(rs)} | {mean('vertex_err_pct_diag'):.2f} | "
+                         f"{mean('input_mask_iou'):.3f} | {mean('novel_mask_iou'):.3f} | {mean('input_ssim'):.3f} | "
+                         f"{np.mean([x['seconds']['stage1'] for x in rs]):.1f} |")
     return "\n".join(lines) + "\n"
+
+
+def _as_list(v) -> list:
+    return list(v) if isinstance(v, (list, tuple)) else [v]
 
 
 def machine_info(device: str) -> dict:
@@ -426,14 +473,16 @@ def main(argv=None) -> int:
                                 description="Benchmark AnimaMimic against rigged, animated glTF ground truth.")
     p.add_argument("--assets", required=True, help="folder of skinned, animated .glb/.gltf files")
     p.add_argument("--out", required=True, help="output folder (results.json, results.md, contact sheets)")
-    p.add_argument("--clip", default="auto", help="clip name, or auto (the one that moves most)")
+    p.add_argument("--clip", nargs="+", default=["auto"],
+                   help="clip names or words (run, jump, attack, idle: the matching clip that moves most), or auto "
+                        "(the clip that moves most); each is run and reported separately, assets without a match skip it")
     p.add_argument("--frames", type=int, default=49)
     p.add_argument("--fps", type=float, default=24.0)
     p.add_argument("--res", type=int, default=256, help="the fit's and the metrics' image size (px)")
     p.add_argument("--frame-res", type=int, default=None,
                    help="the input frames' size (px; default: --res); the camera is the same, scaled")
-    p.add_argument("--azimuth", type=float, default=60.0,
-                   help="input-view azimuth about +Z in degrees (0 = front, 90 = side)")
+    p.add_argument("--azimuth", type=float, nargs="+", default=[60.0],
+                   help="input-view azimuths about +Z in degrees (0 = front, 90 = side), each reported separately")
     p.add_argument("--quick", action="store_true", help="small settings that finish on CPU in minutes per asset")
     p.add_argument("--variants", nargs="+", default=["rest", "full"], choices=VARIANTS)
     p.add_argument("--truth", default="lbs", choices=["lbs", "physics"],
@@ -470,9 +519,12 @@ def main(argv=None) -> int:
     from ..pipeline import resolve_device
 
     device = resolve_device(cfg.device)
-    for a in assets:
-        runs += run_asset(a, out_dir, cfg, args)
-        _write(out_dir, runs, machine_info(device))
+    cases = [(c, float(az)) for c in args.clip for az in args.azimuth]
+    for clip, az in cases:
+        case = "" if len(cases) == 1 else f"_{clip}_az{az:g}".replace("|", "_").replace(" ", "_")
+        for a in assets:
+            runs += run_asset(a, out_dir, cfg, args, clip, az, case)
+            _write(out_dir, runs, machine_info(device))
     _write(out_dir, runs, machine_info(device))
     print((out_dir / "results.md").read_text())
     return 0
