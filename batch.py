@@ -100,10 +100,13 @@ def build_config(am, args):
 
 def import_mesh(bpy, path: str, keep_armature: bool, InputError):
     """Import a mesh file into an empty scene and return (mesh object, armature object or None)."""
+    from animamimic.animamimic_addon.io import confine
+
     p = Path(path)
     if not p.is_file():
         raise InputError(path, "mesh file not found")
     ext = p.suffix.lower()
+    confine.check_mesh_file(p)  # no file outside the mesh's folder reaches Blender's importer
     bpy.ops.wm.read_factory_settings(use_empty=True)
     try:
         if ext in (".glb", ".gltf"):

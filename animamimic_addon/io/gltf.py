@@ -67,6 +67,7 @@ import numpy as np
 
 from ..errors import InputError
 from ..records import Mesh, Motion, Rig, VertexMotion
+from . import confine
 
 __all__ = ["Asset", "ClipInfo", "load_asset", "sample_clip", "sample_vertices", "sample_morph_weights",
            "clip_motion_amount", "clip_index",
@@ -244,6 +245,7 @@ class _Reader:
         self._accessors: dict = {}
         self.glb_bin: Optional[bytes] = None
         self.doc = self._read()
+        confine.check_gltf_doc(self.doc, self.folder, self.name)  # every uri, not only the ones read here
 
     def fail(self, problem: str):
         raise InputError(self.name, problem)

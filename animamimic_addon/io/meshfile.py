@@ -9,8 +9,9 @@
   ``color``; a texture (the one covering most faces) becomes ``texture`` with per-corner ``uv``
   (OBJ/PLY UVs are already v-up, texture row 0 = top).  Faces without that texture point at a
   white strip appended to it when the UVs allow (as in the glTF reader).
-* Material/texture files named by the mesh must lie in the mesh's folder (absolute paths or
-  ``..`` are refused).  Errors are one-line errors.InputError naming the file.
+* Material/texture files named by the mesh must lie in the mesh's folder: any reference that is
+  absolute, escapes it (``..``, symlinks) or is not a regular file is refused (io/confine.py).
+  Errors are one-line errors.InputError naming the file.
 """
 from __future__ import annotations
 
@@ -21,7 +22,7 @@ import numpy as np
 
 from ..errors import InputError
 from ..records import Mesh
-from . import gltf
+from . import confine, gltf
 
 __all__ = ["load_mesh", "MESH_EXTS"]
 
@@ -44,6 +45,7 @@ def load_mesh(path, up: str = "Z") -> Mesh:
         raise InputError(path, f"unsupported mesh format {ext or '(none)'}; use one of {', '.join(MESH_EXTS)}")
     if os.path.getsize(path) > gltf.MAX_FILE_BYTES:
         raise InputError(path, f"file exceeds the {gltf.MAX_FILE_BYTES >> 20} MiB limit")
+    confine.check_mesh_file(path)  # every mtllib / map_* / TextureFile inside the file's folder
     return _load_trimesh(path, up)
 
 

@@ -84,8 +84,13 @@ class UniRigRigger:
     def _root(self) -> Path | None:
         return Path(self.cfg.path).expanduser() if self.cfg.path else None
 
-    def missing(self) -> list:
-        """Everything UniRig needs that is not here, as plain phrases."""
+    def missing(self, probe: bool = False) -> list:
+        """Everything UniRig needs that is not here, as plain phrases.
+
+        Only files are looked at unless ``probe``: then, and only once the checkout with its
+        scripts and checkpoints is verified, the configured ``rig.unirig_python`` is run to list
+        its packages (a program named by config runs only when UniRig itself was asked for).
+        """
         root = self._root()
         if root is None:
             return ["rig.path: the folder of a local UniRig checkout (git clone of VAST-AI-Research/UniRig)"]
@@ -97,19 +102,8 @@ class UniRigRigger:
         if py:
             if not Path(py).is_file():
                 out.append(f"UniRig Python interpreter {py}")
-            else:
-                probe = ("import importlib.util as u, sys\n"
-                         f"m=[p for p in {UNIRIG_PACKAGES!r} if u.find_spec(p) is None]\n"
-                         "import torch\nm += [] if torch.cuda.is_available() else ['CUDA (torch.cuda.is_available() is False)']\n"
-                         "print(';'.join(m))")
-                try:
-                    r = subprocess.run([py, "-c", probe], capture_output=True, text=True, timeout=120)
-                    got = r.stdout.strip()
-                    out += [f"Python package {p}" if not p.startswith("CUDA") else p for p in got.split(";") if got]
-                    if r.returncode:
-                        out.append(f"a working torch in {py} ({r.stderr.strip().splitlines()[-1:]})")
-                except (OSError, subprocess.TimeoutExpired) as e:
-                    out.append(f"a runnable UniRig Python ({e})")
+            elif probe and not out:
+                out += self._probe(py)
         else:
             out += [f"Python package {p}" for p in UNIRIG_PACKAGES if importlib.util.find_spec(p) is None]
             if importlib.util.find_spec("torch") is not None:
@@ -119,12 +113,29 @@ class UniRigRigger:
                     out.append("CUDA (torch.cuda.is_available() is False; UniRig needs a GPU)")
         return out
 
+    @staticmethod
+    def _probe(py: str) -> list:
+        probe = ("import importlib.util as u, sys\n"
+                 f"m=[p for p in {UNIRIG_PACKAGES!r} if u.find_spec(p) is None]\n"
+                 "import torch\nm += [] if torch.cuda.is_available() else ['CUDA (torch.cuda.is_available() is False)']\n"
+                 "print(';'.join(m))")
+        out = []
+        try:
+            r = subprocess.run([py, "-c", probe], capture_output=True, text=True, timeout=120)
+            got = r.stdout.strip()
+            out += [f"Python package {p}" if not p.startswith("CUDA") else p for p in got.split(";") if got]
+            if r.returncode:
+                out.append(f"a working torch in {py} ({r.stderr.strip().splitlines()[-1:]})")
+        except (OSError, subprocess.TimeoutExpired) as e:
+            out.append(f"a runnable UniRig Python ({e})")
+        return out
+
     def available(self) -> tuple[bool, str]:
         m = self.missing()
         return (not m, "ready" if not m else "missing: " + "; ".join(m))
 
     def _require(self):
-        m = self.missing()
+        m = self.missing(probe=True)
         if m:
             raise MissingWeights("UniRig rigger", "needs " + "; ".join(m) + " (nothing is downloaded)")
 
