@@ -91,11 +91,11 @@ def build_config(am, args):
         cfg.rig.source = args.rig
     if args.rig_file:
         cfg.rig.path = args.rig_file
-    if args.iterations:
+    if args.iterations is not None:
         cfg.stage1.iterations = args.iterations
     if args.stage2 == "off":
         cfg.stage2.enabled = False
-    return cfgmod.with_settings(cfg, args.set)
+    return cfgmod.with_settings(cfg, args.set)  # re-read through from_dict: every key's range checked
 
 
 def import_mesh(bpy, path: str, keep_armature: bool, InputError):

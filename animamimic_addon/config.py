@@ -2,16 +2,20 @@
 
 Each stage owns its section (``rig/config.py``, ``render/config.py`` ...); this module
 composes them and validates user input: an unknown key is an error that names the
-closest valid key.
+closest valid key; every numeric key has a valid range (the ``RANGES`` table of its section),
+checked wherever a config is loaded (TOML, ``--set``, presets, CLI flags) with the key named, and
+NaN / infinity are refused.
 """
 from __future__ import annotations
 
 import dataclasses
 import difflib
 import tomllib
+import math
 import typing
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import ClassVar
 
 from .errors import InputError
 from .fit.config import LossWeights, Stage1Config
@@ -21,12 +25,15 @@ from .render.config import RenderConfig
 from .rig.config import RigConfig
 
 __all__ = ["Config", "LossWeights", "Stage1Config", "Stage2Config", "PerceiveConfig", "RenderConfig",
-           "RigConfig", "load_toml", "from_dict", "to_dict", "preset"]
+           "RigConfig", "load_toml", "from_dict", "to_dict", "preset", "check_ranges", "key_range"]
 
 
 @dataclass
 class Config:
     """Everything the pipeline needs besides its inputs."""
+
+    RANGES: ClassVar[dict] = {"threads": (0, 1024), "seed": (0, 2**63 - 1), "fps": (0.0, 1000.0),
+                              "max_fit_faces": (4, 100_000_000)}
 
     device: str = "auto"  # auto | cpu | cuda
     threads: int = 0  # torch CPU threads, 0 = torch's default
@@ -59,6 +66,8 @@ def _coerce(value, typ, where: str):
     if typ is float:
         if isinstance(value, bool) or not isinstance(value, (int, float)):
             raise InputError(where, f"expected a number, got {value!r}")
+        if not math.isfinite(float(value)):
+            raise InputError(where, f"expected a finite number, got {value!r}")
         return float(value)
     if typ is str:
         if not isinstance(value, str):
@@ -88,7 +97,35 @@ def _fill(cls, data: dict, where: str):
             kwargs[key] = _fill(typ, value, path)
         else:
             kwargs[key] = _coerce(value, typ, f"config key {path!r}")
+            _check_range(cls, key, kwargs[key], path)
     return cls(**kwargs)
+
+
+def key_range(cls, key: str):
+    """(lo, hi) of a numeric key of a config section, or None."""
+    return getattr(cls, "RANGES", {}).get(key)
+
+
+def _check_range(cls, key: str, value, path: str) -> None:
+    rng = key_range(cls, key)
+    if rng is None or isinstance(value, bool) or not isinstance(value, (int, float)):
+        return
+    lo, hi = rng
+    if not math.isfinite(value) or not lo <= value <= hi:
+        raise InputError(f"config key {path!r}", f"{value!r} is outside its valid range [{lo:g}, {hi:g}]")
+
+
+def check_ranges(cfg, where: str = "") -> None:
+    """Raise InputError naming the first key of ``cfg`` (a config dataclass) outside its range or not finite."""
+    for f in dataclasses.fields(cfg):
+        v = getattr(cfg, f.name)
+        path = f"{where}.{f.name}" if where else f.name
+        if dataclasses.is_dataclass(v):
+            check_ranges(v, path)
+        elif isinstance(v, float) and not math.isfinite(v):
+            raise InputError(f"config key {path!r}", f"expected a finite number, got {v!r}")
+        else:
+            _check_range(type(cfg), f.name, v, path)
 
 
 def from_dict(data: dict) -> Config:
@@ -150,4 +187,5 @@ def preset(name: str) -> Config:
         cfg.stage2.levels = 3
     elif name != "default":
         raise InputError(f"preset {name!r}", "unknown preset; use quick, default or high")
+    check_ranges(cfg)
     return cfg

@@ -1,8 +1,15 @@
 from dataclasses import dataclass, field
+from typing import ClassVar
 
 
 @dataclass
 class LossWeights:
+    # valid range of every numeric key (inclusive), checked at load (config.py check_ranges)
+    RANGES: ClassVar[dict] = {
+        "rgb": (0.0, 1e4), "mask": (0.0, 1e4), "track": (0.0, 1e4), "depth": (0.0, 1e4), "smooth1": (0.0, 1e4),
+        "smooth2": (0.0, 1e4), "reg": (0.0, 1e4), "cover": (0.0, 1e4), "hinge": (0.0, 1e4),
+    }
+
     rgb: float = 1.0
     mask: float = 0.3  # 1.0 before: keyed masks ~3 % too large pull the fit; harness --quick mean error 4.52 -> 4.22 % (RESULTS.md)
     track: float = 1.0
@@ -20,6 +27,17 @@ class LossWeights:
 @dataclass
 class Stage1Config:
     """Joint-motion fit (Adam on per-frame 6D rotations and translations)."""
+
+    # valid range of every numeric key (inclusive), checked at load (config.py check_ranges)
+    RANGES: ClassVar[dict] = {
+        "iterations": (1, 100000), "lr": (1e-9, 10.0), "lr_decay": (0.0, 1.0), "batch_frames": (1, 10000),
+        "theta_hat_deg": (0.0, 180.0), "pre_iterations": (0, 100000), "cover_margin_px": (0.0, 1000.0),
+        "track_robust": (0.0, 10.0), "depth_anchor_free": (0.0, 10.0), "lateral_prior": (0.0, 1e4),
+        "lateral_mirror_tol": (0.0, 1.0), "lateral_unique_tol": (0.0, 1.0), "lateral_min_view": (0.0, 1.0),
+        "lateral_max_upright": (0.0, 1000.0), "depth_anchor": (0.0, 1e4), "track_occlusion_every": (0, 100000),
+        "track_occlusion_tol": (0.0, 1.0), "warmup": (0, 100000), "trans_lr_scale": (0.0, 1000.0),
+        "child_trans_scale": (0.0, 1000.0), "max_rejects": (1, 100000), "time_budget_s": (0.0, 1e7),
+    }
 
     iterations: int = 300
     lr: float = 1e-2  # the paper uses 1e-3; too slow for 300 iterations (benchmarks/RESULTS.md)

@@ -1,9 +1,20 @@
 from dataclasses import dataclass
+from typing import ClassVar
 
 
 @dataclass
 class PerceiveConfig:
     """Masks, tracks and depth extracted from the reference frames."""
+
+    # valid range of every numeric key (inclusive), checked at load (config.py check_ranges)
+    RANGES: ClassVar[dict] = {
+        "n_tracks": (0, 100000), "misalign_warn_px": (0.0, 1e4), "max_size": (16, 16384), "aspect_tol": (0.0, 1.0),
+        "key_threshold": (0.0, 1000.0), "key_softness": (0.0, 1000.0), "shadow_weight": (0.0, 1.0),
+        "grabcut_iters": (0, 100), "grabcut_band_px": (0, 1000), "mask_window": (0, 100), "matte_window": (1, 1001),
+        "min_component_frac": (0.0, 1.0), "track_fb_px": (0.0, 1000.0), "lk_window": (3, 255), "lk_levels": (0, 10),
+        "track_mask_margin_px": (0, 1000), "seed": (0, 2**63 - 1), "max_frames": (1, 1000000),
+        "max_frame_pixels": (1, 1 << 34),
+    }
 
     mask: str = "key"  # key (background keying + GrabCut) | sam2
     # flow (chained DIS dense flow) | lk (pyramidal Lucas-Kanade), both forward-backward checked;
@@ -14,6 +25,9 @@ class PerceiveConfig:
     weights_dir: str = ""  # local folder of learned plug-in checkpoints (never downloaded)
     misalign_warn_px: float = 4.0
     # -- frames ------------------------------------------------------------------------------
+    # caps checked from the files' headers before anything is decoded (io/frames.py); raise them to load more
+    max_frames: int = 1000  # frames of one clip (after --fps resampling)
+    max_frame_pixels: int = 40_000_000  # width x height of one decoded frame (8K UHD is 33 M)
     max_size: int = 640  # longest working side; larger cameras/frames are scaled down (camera K too)
     aspect: str = "auto"  # auto | letterbox | crop | stretch: how frames unlike the camera's aspect are fitted
     aspect_tol: float = 0.01  # relative aspect-ratio difference tolerated silently

@@ -1,9 +1,24 @@
 from dataclasses import dataclass
+from typing import ClassVar
 
 
 @dataclass
 class Stage2Config:
     """Warp FEM soft-tissue refinement and material fitting."""
+
+    # valid range of every numeric key (inclusive), checked at load (config.py check_ranges)
+    RANGES: ClassVar[dict] = {
+        "edge_length_fac": (1e-4, 0.99), "envelope": (1e-6, 0.099), "youngs": (1.0, 1e12), "poisson": (0.0, 0.49),
+        "density": (1e-3, 1e6), "substeps": (1, 1000), "newton_iters": (1, 1000), "newton_tol": (1e-12, 1.0),
+        "fit_iterations": (0, 10000), "fit_lr": (0.0, 100.0), "global_search": (0, 1000),
+        "global_search_factor": (1.0, 1000.0), "levels": (1, 20), "boundary_frac": (0.0, 1.0),
+        "boundary_min_weight": (0.0, 1.0), "cg_tol": (1e-15, 1.0), "cg_max_iter": (1, 100000),
+        "line_search_max": (0, 100), "youngs_min": (0.001, 1e12), "youngs_max": (0.001, 1e12),
+        "max_faces": (4, 10000000), "min_cluster_tets": (1, 10000000), "reference_size": (0.0, 1e6),
+        "keep_loss_tolerance": (0.0, 10.0), "keep_loss_gain": (0.0, 1.0), "keep_iou_drop": (-1.0, 1.0),
+        "silhouette_margin_px": (0.0, 1000.0), "shading_tolerance": (0.0, 100.0), "keep_check_every": (1, 10000),
+        "time_budget_s": (0.0, 1e7),
+    }
 
     enabled: bool = True
     edge_length_fac: float = 0.08  # pytetwild target edge length (fraction of bbox diagonal)

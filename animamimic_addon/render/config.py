@@ -1,9 +1,16 @@
 from dataclasses import dataclass
+from typing import ClassVar
 
 
 @dataclass
 class RenderConfig:
     """Differentiable rasteriser settings."""
+
+    # valid range of every numeric key (inclusive), checked at load (config.py check_ranges)
+    RANGES: ClassVar[dict] = {
+        "resolution": (16, 8192), "sigma": (1e-6, 1000.0), "gamma": (0.0, 1.0), "novel_view_deg": (0.0, 180.0),
+        "eps": (1e-12, 0.5), "ambient": (0.0, 1.0), "diffuse": (0.0, 1.0), "max_pairs": (1024, 1 << 34),
+    }
 
     resolution: int = 256  # longest image side used for fitting
     sigma: float = 0.5  # soft-edge width in pixels^2 (SoftRas sigma): D = sigmoid(+-d^2 / sigma)

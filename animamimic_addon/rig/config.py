@@ -1,9 +1,20 @@
 from dataclasses import dataclass
+from typing import ClassVar
 
 
 @dataclass
 class RigConfig:
     """Where the skeleton and weights come from, and the heuristic rigger's knobs."""
+
+    # valid range of every numeric key (inclusive), checked at load (config.py check_ranges)
+    RANGES: ClassVar[dict] = {
+        "voxel_pitch_frac": (1e-5, 0.5), "max_faces": (4, 100000000), "max_influences": (1, 16),
+        "time_budget_s": (0.0, 1e7), "max_voxels": (1000, 1 << 34), "max_inside_voxels": (100, 1 << 34),
+        "ball_scale": (0.0, 100.0), "ball_const": (0.0, 100.0), "prune_factor": (0.0, 100.0),
+        "min_chain_frac": (0.0, 1.0), "merge_factor": (0.0, 100.0), "rdp_factor": (0.0, 100.0),
+        "split_factor": (0.0, 1000.0), "min_bone_frac": (0.0, 1.0), "max_joints": (2, 1000),
+        "socket_factor": (0.0, 100.0), "min_weight": (0.0, 0.5), "rigid_piece_frac": (0.0, 1.0),
+    }
 
     source: str = "heuristic"  # heuristic | armature | file | unirig | rignet
     path: str = ""  # rig file (glTF/FBX/UniRig npz/RigNet txt) or learned rigger checkpoint
