@@ -9,7 +9,13 @@
   averaging.  A memory cap (``max_bytes``) turns a huge load into an InputError that says how
   to shrink it instead of exhausting RAM.
 * Errors (errors.InputError, one line naming the path): missing path, empty folder, unreadable
-  files (named), mixed image sizes (the odd files named), unopenable/empty video.
+  files (named), mixed image sizes (the odd files named), unopenable/empty video, names that are
+  not regular files (dangling symlinks, FIFOs, devices, folders: named, never skipped silently).
+* Caps, from the headers before anything is decoded (decompression bombs): every image's size is
+  read from its header (PNG, JPEG, EXR, BMP, TIFF, WebP: io/imagesize.py; a file whose size cannot
+  be read is refused) and a video's from its container; ``max_pixels`` per frame and ``frame_cap``
+  frames (after resampling) turn into InputErrors naming the config key that raises the cap
+  (``perceive.max_frame_pixels``, ``perceive.max_frames``).
   Warnings (``Frames.warnings``): a single frame, all-black frames (named), unknown video fps.
 """
 from __future__ import annotations
@@ -34,6 +40,9 @@ IMAGE_EXTS = (".png", ".jpg", ".jpeg", ".exr", ".bmp", ".tif", ".tiff", ".webp")
 VIDEO_EXTS = (".mp4", ".mov", ".avi", ".mkv", ".webm", ".m4v", ".mpg", ".mpeg", ".wmv", ".gif", ".ogv")
 DEFAULT_FPS = 24.0
 DEFAULT_MAX_BYTES = 6 << 30  # float32 frames in RAM
+DEFAULT_MAX_PIXELS = 40_000_000  # one decoded frame (perceive.max_frame_pixels)
+DEFAULT_FRAME_CAP = 1000  # frames of one clip (perceive.max_frames)
+_WORKERS = 4
 _BLACK = 1.0 / 255.0
 
 
@@ -49,9 +58,25 @@ def natural_key(name: str):
 
 
 def _list_folder(folder: str) -> list:
-    names = [n for n in os.listdir(folder) if not n.startswith(".") and n.lower().endswith(IMAGE_EXTS)
-             and os.path.isfile(os.path.join(folder, n))]
+    names = [n for n in os.listdir(folder) if not n.startswith(".") and n.lower().endswith(IMAGE_EXTS)]
+    odd = [n for n in names if not os.path.isfile(os.path.join(folder, n))]
+    if odd:
+        kinds = [f"{n} ({_kind(os.path.join(folder, n))})" for n in sorted(odd, key=natural_key)]
+        raise InputError(folder, f"{len(odd)} frame name(s) are not regular files: {_name_list(kinds)}")
     return sorted(names, key=natural_key)
+
+
+def _kind(p: str) -> str:
+    import stat
+
+    if os.path.islink(p) and not os.path.exists(p):
+        return "dangling symlink"
+    try:
+        m = os.stat(p).st_mode
+    except OSError as e:
+        return e.strerror or "unreadable"
+    return ("folder" if stat.S_ISDIR(m) else "FIFO" if stat.S_ISFIFO(m) else "device" if stat.S_ISCHR(m)
+            or stat.S_ISBLK(m) else "socket" if stat.S_ISSOCK(m) else "special file")
 
 
 def _to_float_rgb(img: np.ndarray, is_exr: bool) -> np.ndarray:
@@ -103,8 +128,14 @@ def _resize(f: np.ndarray, wh: Optional[tuple]) -> np.ndarray:
     return cv2.resize(f, tuple(wh), interpolation=interp)
 
 
-def _check_bytes(path: str, n: int, w: int, h: int, max_bytes: int) -> None:
-    need = n * w * h * 3 * 4
+def frames_bytes(n: int, w: int, h: int, decoded_wh: Optional[tuple] = None) -> int:
+    """Peak bytes of loading n frames as float32 RGB at (w, h): the array plus each decoder's transient copies."""
+    dw, dh = decoded_wh or (w, h)
+    return n * w * h * 12 + min(n, _WORKERS) * dw * dh * (8 + 3 * 12)
+
+
+def _check_bytes(path: str, n: int, w: int, h: int, max_bytes: int, decoded_wh: Optional[tuple] = None) -> None:
+    need = frames_bytes(n, w, h, decoded_wh)
     if need > max_bytes:
         raise InputError(path, f"{n} frames of {w}x{h} need {need / 2**30:.1f} GiB in memory (limit "
                                f"{max_bytes / 2**30:.1f} GiB); pass a smaller size or max_frames")
@@ -116,9 +147,26 @@ def _name_list(names: Sequence[str], k: int = 5) -> str:
     return ", ".join(names[:k]) + more
 
 
+def _check_pixels(what: str, w: int, h: int, max_pixels: int) -> None:
+    if w * h > max_pixels:
+        raise InputError(what, f"a frame of {w}x{h} is {w * h / 1e6:.0f} M pixels, over the cap of "
+                               f"{max_pixels / 1e6:g} M (perceive.max_frame_pixels; raise it with "
+                               f"--set perceive.max_frame_pixels={w * h} if this is intended)")
+
+
+def _check_count(what: str, n: int, frame_cap: Optional[int], note: str = "") -> None:
+    if frame_cap is not None and n > int(frame_cap):
+        raise InputError(what, f"{n} frames{note} exceed the cap of {int(frame_cap)} (perceive.max_frames; "
+                               f"raise it with --set perceive.max_frames={n}, or pass fewer frames / a lower --fps)")
+
+
 def load_frames(path, fps: Optional[float] = None, max_frames: Optional[int] = None,
-                size: Union[int, tuple, None] = None, max_bytes: int = DEFAULT_MAX_BYTES) -> Frames:
-    """Frames (T, H, W, 3) float32 in [0, 1] from an image folder or a video file."""
+                size: Union[int, tuple, None] = None, max_bytes: int = DEFAULT_MAX_BYTES,
+                max_pixels: int = DEFAULT_MAX_PIXELS, frame_cap: Optional[int] = DEFAULT_FRAME_CAP) -> Frames:
+    """Frames (T, H, W, 3) float32 in [0, 1] from an image folder or a video file.
+
+    ``max_frames`` keeps only the first frames; ``frame_cap`` refuses a clip with more (InputError).
+    """
     path = os.fspath(path)
     if fps is not None and (not np.isfinite(fps) or fps <= 0):
         raise InputError("fps", f"must be a positive number, got {fps!r}")
@@ -126,18 +174,21 @@ def load_frames(path, fps: Optional[float] = None, max_frames: Optional[int] = N
         raise InputError("max_frames", f"must be at least 1, got {max_frames!r}")
     if not os.path.exists(path):
         raise InputError(path, "not found (expected a folder of frames or a video file)")
+    caps = (int(max_pixels), frame_cap)
     if os.path.isdir(path):
-        frames = _load_folder(path, fps, max_frames, size, max_bytes)
+        frames = _load_folder(path, fps, max_frames, size, max_bytes, caps)
+    elif not os.path.isfile(path):
+        raise InputError(path, f"not a regular file ({_kind(path)}); expected a folder of frames or a video file")
     elif path.lower().endswith(IMAGE_EXTS):
-        frames = _load_files(path, [path], fps, size, max_bytes)
+        frames = _load_files(path, [path], fps, size, max_bytes, caps)
     else:
-        frames = _load_video(path, fps, max_frames, size, max_bytes)
+        frames = _load_video(path, fps, max_frames, size, max_bytes, caps)
     if frames.n_frames == 1:
         frames.warnings.append(f"{path}: only 1 frame; motion cannot be recovered from a single image")
     return frames
 
 
-def _load_folder(folder, fps, max_frames, size, max_bytes) -> Frames:
+def _load_folder(folder, fps, max_frames, size, max_bytes, caps) -> Frames:
     names = _list_folder(folder)
     if not names:
         others = [n for n in os.listdir(folder) if not n.startswith(".")]
@@ -145,19 +196,18 @@ def _load_folder(folder, fps, max_frames, size, max_bytes) -> Frames:
         raise InputError(folder, f"no image files ({', '.join(IMAGE_EXTS)}){hint}")
     if max_frames is not None:
         names = names[: int(max_frames)]
-    return _load_files(folder, [os.path.join(folder, n) for n in names], fps, size, max_bytes)
+    _check_count(folder, len(names), caps[1])
+    return _load_files(folder, [os.path.join(folder, n) for n in names], fps, size, max_bytes, caps)
 
 
 def _header_size(p: str) -> Optional[tuple]:
-    """(w, h) of a PNG/JPEG from its first bytes, without decoding; None for other formats."""
-    from .gltf import image_size
+    """(w, h) from the image header, without decoding; None when unreadable or of unknown format."""
+    from .imagesize import file_image_size
 
     try:
-        with open(p, "rb") as fh:
-            head = fh.read(1 << 16)
+        return file_image_size(p)
     except OSError:
         return None
-    return image_size(head)
 
 
 def _check_sizes(what: str, files: list, sizes: list) -> None:
@@ -169,16 +219,19 @@ def _check_sizes(what: str, files: list, sizes: list) -> None:
                                f"but: {_name_list(odd)}")
 
 
-def _load_files(what, files, fps, size, max_bytes) -> Frames:
+def _load_files(what, files, fps, size, max_bytes, caps=(DEFAULT_MAX_PIXELS, None)) -> Frames:
     cv2 = _cv2()
-    # 1) sizes from headers (PNG/JPEG) so a mixed or huge folder fails before anything is decoded
+    # 1) sizes from headers so a mixed, huge or bomb folder fails before anything is decoded
     heads = [_header_size(p) for p in files]
-    known = [(p, s) for p, s in zip(files, heads) if s is not None]
-    if known:
-        _check_sizes(what, [p for p, _ in known], [s for _, s in known])
-        w, h = known[0][1]
-        wh = _target_size(w, h, size)
-        _check_bytes(what, len(files), *(wh or (w, h)), max_bytes)
+    unknown = [os.path.basename(p) for p, s in zip(files, heads) if s is None or min(s) < 1]
+    if unknown:
+        raise InputError(what, f"cannot read the image size from the header of {len(unknown)} file(s) "
+                               f"(damaged or not the format its name says): {_name_list(unknown)}")
+    _check_sizes(what, files, heads)
+    w, h = heads[0]
+    _check_pixels(what, w, h, caps[0])
+    wh = _target_size(w, h, size)
+    _check_bytes(what, len(files), *(wh or (w, h)), max_bytes, (w, h))
 
     # 2) decode in a few threads (OpenCV releases the GIL), each straight into float
     def read(p):
@@ -200,7 +253,8 @@ def _load_files(what, files, fps, size, max_bytes) -> Frames:
             shapes[i] = (img.shape[1], img.shape[0])
             wh = _target_size(shapes[i][0], shapes[i][1], size)
             ow, oh = wh or shapes[i]
-            _check_bytes(what, len(files), ow, oh, max_bytes)
+            _check_pixels(what, shapes[i][0], shapes[i][1], caps[0])
+            _check_bytes(what, len(files), ow, oh, max_bytes, shapes[i])
             images = np.empty((len(files), oh, ow, 3), np.float32)
             images[i] = _resize(_to_float_rgb(img, p.lower().endswith(".exr")), wh)
             break
@@ -215,7 +269,7 @@ def _load_files(what, files, fps, size, max_bytes) -> Frames:
             if shapes[i] == ref:
                 images[i] = _resize(_to_float_rgb(img, files[i].lower().endswith(".exr")), wh)
 
-        with ThreadPoolExecutor(max_workers=min(4, os.cpu_count() or 1)) as ex:
+        with ThreadPoolExecutor(max_workers=min(_WORKERS, os.cpu_count() or 1)) as ex:
             list(ex.map(work, range(first + 1, len(files))))
     bad = [os.path.basename(p) for p, sh in zip(files, shapes) if sh is None]
     if bad:
@@ -240,8 +294,20 @@ def _nearest(x: float) -> int:
     return int(np.floor(x + 0.5 + 1e-9))
 
 
-def _load_video(path, fps, max_frames, size, max_bytes) -> Frames:
+def _gif_size(path: str) -> Optional[tuple]:
+    from .imagesize import file_image_size
+
+    try:
+        return file_image_size(path)
+    except OSError:
+        return None
+
+
+def _load_video(path, fps, max_frames, size, max_bytes, caps=(DEFAULT_MAX_PIXELS, None)) -> Frames:
     cv2 = _cv2()
+    head = _gif_size(path)  # GIF (and any image format under a video name): the header's canvas
+    if head is not None:
+        _check_pixels(path, head[0], head[1], caps[0])
     cap = cv2.VideoCapture(path)
     try:
         if not cap.isOpened():
@@ -254,6 +320,15 @@ def _load_video(path, fps, max_frames, size, max_bytes) -> Frames:
         out_fps = float(fps) if fps else src_fps
         limit = int(max_frames) if max_frames is not None else None
         est = int(cap.get(cv2.CAP_PROP_FRAME_COUNT) or 0)
+        vw, vh = int(cap.get(cv2.CAP_PROP_FRAME_WIDTH) or 0), int(cap.get(cv2.CAP_PROP_FRAME_HEIGHT) or 0)
+        if vw < 1 or vh < 1:
+            if head is None:
+                raise InputError(path, "cannot read the frame size from the video's header")
+            vw, vh = head
+        _check_pixels(path, vw, vh, caps[0])
+        if est > 0:
+            n_est = max(1, int(est * out_fps / src_fps))
+            _check_count(path, n_est if limit is None else min(limit, n_est), caps[1], f" (at {out_fps:g} fps)")
         frames, idx_out, wh, k, i = [], [], None, 0, 0
         while limit is None or len(frames) < limit:
             if not cap.grab():  # grab() skips decoding frames that resampling drops
@@ -266,6 +341,7 @@ def _load_video(path, fps, max_frames, size, max_bytes) -> Frames:
             if not ok or img is None:
                 break
             if wh is None:
+                _check_pixels(path, img.shape[1], img.shape[0], caps[0])
                 wh = _target_size(img.shape[1], img.shape[0], size) or (img.shape[1], img.shape[0])
                 if est > 0:
                     n_est = max(1, int(est * out_fps / src_fps))
@@ -278,6 +354,7 @@ def _load_video(path, fps, max_frames, size, max_bytes) -> Frames:
                 target = _nearest(k * src_fps / out_fps)
                 if len(frames) * wh[0] * wh[1] * 12 > max_bytes:
                     _check_bytes(path, len(frames) + 1, wh[0], wh[1], max_bytes)
+                _check_count(path, len(frames), caps[1], f" (at {out_fps:g} fps)")
             i += 1
     finally:
         cap.release()

@@ -67,7 +67,7 @@ import numpy as np
 
 from ..errors import InputError
 from ..records import Mesh, Motion, Rig, VertexMotion
-from . import confine
+from . import confine, imagesize
 
 __all__ = ["Asset", "ClipInfo", "load_asset", "sample_clip", "sample_vertices", "sample_morph_weights",
            "clip_motion_amount", "clip_index",
@@ -894,25 +894,8 @@ def _uv_transform(uv: np.ndarray, tt: Optional[dict]) -> np.ndarray:
 
 
 def image_size(data: bytes) -> Optional[tuple]:
-    """(width, height) from a PNG or JPEG header without decoding, else None."""
-    if data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) >= 24:
-        return struct.unpack(">II", data[16:24])
-    if data[:2] == b"\xff\xd8":
-        i = 2
-        while i + 9 < len(data):
-            if data[i] != 0xFF:
-                i += 1
-                continue
-            marker = data[i + 1]
-            if marker in (0xD8, 0x01) or 0xD0 <= marker <= 0xD7:
-                i += 2
-                continue
-            seg = struct.unpack(">H", data[i + 2:i + 4])[0]
-            if 0xC0 <= marker <= 0xCF and marker not in (0xC4, 0xC8, 0xCC):
-                h, w = struct.unpack(">HH", data[i + 5:i + 9])
-                return w, h
-            i += 2 + seg
-    return None
+    """(width, height) from an image header without decoding (PNG, JPEG, GIF, BMP, WebP, EXR), else None."""
+    return imagesize.image_size(data)
 
 
 def _decode_image(r: _Reader, src: int) -> Optional[np.ndarray]:
@@ -922,11 +905,14 @@ def _decode_image(r: _Reader, src: int) -> Optional[np.ndarray]:
     data = r.image_bytes(src)
     flag = cv2.IMREAD_UNCHANGED
     wh = image_size(data)
-    if wh is not None and max(wh) > MAX_TEXTURE_SIDE:  # decode big images reduced (memory)
+    if wh is None:  # a decoder given a header it cannot size may allocate anything (decompression bomb)
+        r.warnings.append(f"image {src}: could not decode ({len(data)} bytes, no readable size in its header); texture ignored")
+        return None
+    if wh[0] * wh[1] > MAX_TEXTURE_SIDE ** 2:  # big: decoded reduced (JPEG) or whole and shrunk
         red = max(wh) / MAX_TEXTURE_SIDE
         flag = (cv2.IMREAD_REDUCED_COLOR_2 if red <= 2 else cv2.IMREAD_REDUCED_COLOR_4 if red <= 4
                 else cv2.IMREAD_REDUCED_COLOR_8)
-        if max(wh) > 8 * 8 * MAX_TEXTURE_SIDE:
+        if wh[0] * wh[1] > (64 if data[:2] == b"\xff\xd8" else 4) * MAX_TEXTURE_SIDE ** 2:
             r.warnings.append(f"image {src}: {wh[0]}x{wh[1]} is too large to decode; texture ignored")
             return None
     img = cv2.imdecode(np.frombuffer(data, np.uint8), flag)

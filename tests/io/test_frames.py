@@ -157,7 +157,9 @@ def test_memory_cap(tmp_path):
         _write(tmp_path, f"m{k}.png", _solid(90, 100, 100))
     with pytest.raises(InputError, match="GiB"):
         F.load_frames(str(tmp_path), max_bytes=100 * 100 * 3 * 4 * 2)
-    assert F.load_frames(str(tmp_path), size=10, max_bytes=100 * 100 * 3 * 4 * 2).n_frames == 3
+    # the estimate counts the decoders' transient full-size copies too
+    assert F.frames_bytes(3, 10, 10, (100, 100)) > 3 * 10 * 10 * 12
+    assert F.load_frames(str(tmp_path), size=10, max_bytes=F.frames_bytes(3, 10, 10, (100, 100))).n_frames == 3
 
 
 def test_resample_frames():

@@ -402,11 +402,18 @@ def test_motion_convention_records(tmp_path):
 def test_texture_limits_and_undecodable(tmp_path, monkeypatch):
     img = np.zeros((16, 32, 3), np.uint8)
     img[:, :16] = [255, 255, 255]
-    monkeypatch.setattr(gltf, "MAX_TEXTURE_SIDE", 8)
+    monkeypatch.setattr(gltf, "MAX_TEXTURE_SIDE", 16)
     b = Builder()
     _textured_doc(b, _png(img))
     a = gltf.load_asset(b.write_glb(tmp_path / "big.glb"))
-    assert max(a.mesh.texture.shape[:2]) <= 8 + 2 and any("downscaled" in w for w in a.warnings)
+    assert max(a.mesh.texture.shape[:2]) <= 16 + 2 and any("downscaled" in w for w in a.warnings)
+    # a PNG whose header claims far more pixels than the cap is never handed to the decoder (bomb)
+    bomb = bytearray(_png(img))
+    bomb[16:24] = (100000).to_bytes(4, "big") * 2
+    b = Builder()
+    _textured_doc(b, bytes(bomb))
+    a = gltf.load_asset(b.write_glb(tmp_path / "bomb.glb"))
+    assert a.mesh.texture is None and any("too large to decode" in w for w in a.warnings)
     b = Builder()
     _textured_doc(b, b"\x89PNG not really")
     a = gltf.load_asset(b.write_glb(tmp_path / "junk.glb"))
