@@ -15,7 +15,6 @@ import argparse
 import importlib.util
 import json
 import os
-import shutil
 import sys
 import time
 import traceback
@@ -189,45 +188,27 @@ def write_preview(out: Path, reference_rgb, result_rgb):
         cv2.imwrite(str(d / f"preview_{i + 1:04d}.png"), cv2.cvtColor(img, cv2.COLOR_RGB2BGR))
 
 
-def finalize_out(tmp: Path, out: Path):
-    """Move the finished temp folder's files into OUT (replacing earlier results of ours)."""
-    out.mkdir(parents=True, exist_ok=True)
-    for item in tmp.iterdir():
-        dest = out / item.name
-        if dest.is_dir() and not dest.is_symlink():
-            shutil.rmtree(dest)
-        elif dest.exists():
-            dest.unlink()
-        os.replace(item, dest)
-    tmp.rmdir()
-
-
 def run(args) -> int:
     am = load_extension_package()
     import bpy
 
+    from animamimic.animamimic_addon import estimate, outdir, pipeline
     from animamimic.animamimic_addon import job as job_mod
-    from animamimic.animamimic_addon import pipeline
     from animamimic.animamimic_addon.errors import InputError
     from animamimic.animamimic_addon.io import frames as frames_io
     from animamimic.animamimic_addon.records import Camera
     from animamimic.ops import bridge
 
     t_start = time.time()
-    out = Path(args.out).resolve()
+    # --- life cycle: config first (no side effects), then lock OUT, temp sibling, signals -> cancel
+    cfg = build_config(am, args)
+    od = outdir.OutDir(args.out, cfg.cache_dir)
+    out, tmp = od.out, od.tmp
+    job_ref = [None]
+    signals = outdir.cancel_on_signals(job_ref)
+    signals.__enter__()
     try:
-        out.parent.mkdir(parents=True, exist_ok=True)
-        probe = out.parent / f".animamimic-write-test-{os.getpid()}"
-        probe.write_text("x")
-        probe.unlink()
-    except OSError as e:
-        raise InputError(str(out), f"output folder is not writable ({e.strerror or e})") from None
-    tmp = out.parent / f".{out.name}.partial-{os.getpid()}"
-    if tmp.exists():
-        shutil.rmtree(tmp)
-    tmp.mkdir(parents=True)
-    try:
-        cfg = build_config(am, args)
+        od.open()
         if args.mesh:
             mesh_obj, arm_obj = import_mesh(bpy, args.mesh, cfg.rig.source == "armature", InputError)
         else:
@@ -236,7 +217,12 @@ def run(args) -> int:
                 raise InputError(f"object {args.object!r}", "not found in the scene")
             arm_obj = mesh_obj.find_armature() if mesh_obj.type == "MESH" else None
         mesh = bridge.mesh_from_object(mesh_obj)
-        frames = frames_io.load_frames(args.frames, fps=args.fps)
+        frames = frames_io.load_frames(args.frames, fps=args.fps, max_pixels=cfg.perceive.max_frame_pixels,
+                                       frame_cap=cfg.perceive.max_frames)
+        est = estimate.estimate_run(mesh.n_vertices, mesh.n_faces, frames.n_frames, frames.images.shape[2:0:-1], cfg,
+                                    gpu=cfg.device.startswith("cuda"))
+        print(f"[animamimic] {est.line()}", flush=True)
+        estimate.check(est, od.parent, what=str(args.frames))
         scene = bpy.context.scene
         if args.camera:
             try:
@@ -254,10 +240,11 @@ def run(args) -> int:
         policy = {"auto": "if_better", "on": "always", "off": "never"}[args.stage2]
 
         def work(ctx):
-            return pipeline.run_pipeline(mesh, frames, cfg, camera=cam, rig=rig, cache_dir=str(out / ".cache"),
+            return pipeline.run_pipeline(mesh, frames, cfg, camera=cam, rig=rig, cache_dir=str(od.cache),
                                          ctx=ctx, stage2_policy=policy)
 
         job = job_mod.Job(work, name="batch")
+        job_ref[0] = job
         last = [0.0, ""]
 
         def on_progress(p):
@@ -269,6 +256,7 @@ def run(args) -> int:
 
         job.on_progress = on_progress
         result = job.run()
+        job_ref[0] = None
 
         # --- write back on the main thread --------------------------------------------------
         t0 = time.perf_counter()
@@ -314,14 +302,19 @@ def run(args) -> int:
                   "reports": _jsonable(result.reports), "warnings": result.warnings, "exports": exports,
                   "config": am.animamimic_addon.config.to_dict(cfg)}
         (tmp / "report.json").write_text(json.dumps(report, indent=2))
-        finalize_out(tmp, out)
+        od.finish()
         for w in result.warnings:
             print(f"warning: {w}")
         print(f"[animamimic] done in {time.time() - t_start:.1f} s -> {out}")
         return 0
+    except (OSError, RuntimeError) as e:  # a full or read-only disk is the environment, not a bug: exit 2
+        why = outdir.disk_error(e, od.parent)
+        if why:
+            raise InputError(str(out), f"cannot write the results ({why})") from None
+        raise
     finally:
-        if tmp.exists():
-            shutil.rmtree(tmp, ignore_errors=True)
+        od.close()
+        signals.__exit__(None, None, None)
 
 
 def _jsonable(obj):
@@ -346,6 +339,9 @@ def main(argv=None) -> int:
     args = parse_args(argv)
     try:
         rc = run(args)
+    except KeyboardInterrupt:  # SIGINT before the handlers are installed (imports): same as a cancel
+        print("cancelled", file=sys.stderr)
+        rc = 3
     except Exception as e:  # noqa: BLE001
         from animamimic.animamimic_addon.errors import Cancelled, InputError
 

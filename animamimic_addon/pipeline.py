@@ -191,7 +191,11 @@ def run_pipeline(mesh: Mesh, frames: Frames, cfg: Config, *, camera: Camera | No
     t0 = time.perf_counter()
     if reference is None:
         step("perceive", 0.1)
+        cached = cache_dir and (Path(cache_dir) / "perceive-{}.npz".format(
+            reference_mod.cache_key(frames, mesh, camera, cfg.perceive, {"background": None}))).is_file()
         reference = reference_mod.process(frames, mesh, camera, cfg.perceive, cache_dir, ctx)
+        if cached:
+            reports["resumed"] = reports.get("resumed", []) + ["perceive"]
     warnings += list(reference.warnings)
     seconds["perceive"] = time.perf_counter() - t0
 

@@ -116,9 +116,9 @@ def test_batch_bad_inputs_exit_2(tmp_path, frames4, capfd):
         r = _inproc(capfd, *argv, "--out", out)
         try:
             check_exit2(r, needle)
-            leftovers = [p.name for p in out.iterdir()] if out.exists() else []
-            assert not [n for n in leftovers if n != ".cache"], leftovers
+            assert not out.exists(), sorted(p.name for p in out.iterdir())  # OUT not even created
             assert not list(tmp_path.glob(f".{out.name}.partial-*")), "temp folder left behind"
+            assert not list(tmp_path.glob(f".{out.name}.lock")), "lock file left behind"
         except AssertionError as e:
             failures.append(f"{name}: {e}")
     assert not failures, "\n".join(failures)
@@ -157,8 +157,8 @@ def test_batch_unwritable_output(tmp_path, frames4):
 # ------------------------------------------------------------------ atomic outputs
 
 def test_failure_mid_way_leaves_nothing_partial(tmp_path, frames4, capfd, monkeypatch, tiny_toml):
-    """Stages and the .blend done, then the exporter fails: OUT keeps only what was there (and the
-    resume cache), the temp sibling is gone, rc 1 with a one-line message."""
+    """Stages and the .blend done, then the exporter fails: OUT keeps only what was there (the resume
+    cache lives beside it), the temp sibling is gone, rc 1 with a one-line message."""
     import batch
 
     out = tmp_path / "out"
@@ -177,9 +177,10 @@ def test_failure_mid_way_leaves_nothing_partial(tmp_path, frames4, capfd, monkey
     assert r.returncode == 1, r.stderr[-2000:]
     one_line(r.stderr.strip().splitlines()[-1])
     assert "disk full" in r.stderr
-    assert sorted(p.name for p in out.iterdir()) == [".cache", "old_result.txt"]
+    assert sorted(p.name for p in out.iterdir()) == ["old_result.txt"]
     assert (out / "old_result.txt").read_text() == "from an earlier run"
-    assert not list(tmp_path.glob(".out.partial-*"))
+    assert not list(tmp_path.glob(".out.partial-*")) and not (tmp_path / ".out.lock").exists()
+    assert list((tmp_path / ".out.cache" / "checkpoints").glob("rig-*.npz"))  # the next run resumes
 
 
 # ------------------------------------------------------------------ resume after SIGKILL
@@ -187,7 +188,7 @@ def test_failure_mid_way_leaves_nothing_partial(tmp_path, frames4, capfd, monkey
 def _motion_of(out: Path):
     from animamimic_addon import checkpoint
 
-    (ck,) = sorted((out / ".cache" / "checkpoints").glob("stage1-*.npz"))
+    (ck,) = sorted((out.parent / f".{out.name}.cache" / "checkpoints").glob("stage1-*.npz"))
     m, _ = checkpoint.load_motion(ck)
     return ck.name, m
 
@@ -214,16 +215,16 @@ def test_kill_and_resume_matches_uninterrupted(tmp_path, frames4, tiny_toml):
     finally:
         p.wait(30)
     assert p.returncode == -signal.SIGKILL, "".join(seen)[-2000:]
-    assert list((out / ".cache" / "checkpoints").glob("rig-*.npz"))
-    # the killed run left no result in OUT
-    assert not [q.name for q in out.iterdir() if q.name != ".cache"]
-    for q in tmp_path.glob(".out.partial-*"):  # a killed process cannot clean its temp sibling...
-        shutil.rmtree(q)  # ...but it is never inside OUT
+    assert list((tmp_path / ".out.cache" / "checkpoints").glob("rig-*.npz"))
+    assert not out.exists()  # the killed run left no result (OUT not even created)
+    stale = list(tmp_path.glob(".out.partial-*"))  # a killed process cannot clean its temp sibling...
+    assert stale
 
     r2 = run_batch(*args, "--out", out)
     assert r2.returncode == 0, r2.stderr[-2000:]
+    assert not [q for q in stale if q.exists()]  # ...the next run into OUT removes it
     rep = json.loads((out / "report.json").read_text())
-    assert "rig" in rep["reports"].get("resumed", []), rep["reports"].get("resumed")
+    assert {"rig", "perceive"} <= set(rep["reports"].get("resumed", [])), rep["reports"].get("resumed")
     ref_rep = json.loads((ref / "report.json").read_text())
     assert "resumed" not in ref_rep["reports"]
     name_a, ma = _motion_of(ref)
