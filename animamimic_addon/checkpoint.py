@@ -114,3 +114,71 @@ def _plain(obj):
     if isinstance(obj, (str, int, float, bool)) or obj is None:
         return obj
     return str(obj)
+
+
+class Stage1Progress:
+    """Stage 1's state inside the stage (parameters, Adam moments, best-so-far, loss curve), saved every
+    ``every`` iterations of the rendered phase so that a killed run continues instead of restarting.
+
+    Saved only at iterations where the track-visibility update is due (it is recomputed from the saved
+    parameters, so a resumed run takes the same steps as an uninterrupted one).  Arrays in .npz, the
+    rest as JSON: nothing is unpickled.  ``clear()`` once the stage's final checkpoint is written.
+    """
+
+    def __init__(self, path, every: int = 25):
+        self.path, self.every = Path(path), int(every)
+
+    def due(self, i: int, start: int, occ_every: int) -> bool:
+        return self.every > 0 and i > start and i % self.every == 0 and (occ_every <= 0 or i % occ_every == 0)
+
+    def save(self, i, params, adam, best, curve, state, warnings) -> None:
+        arrays = {"rot6d": _np(params[0]), "trans": _np(params[1]), "best_rot6d": _np(best[1][0]),
+                  "best_trans": _np(best[1][1])}
+        moments = {}
+        for k, st in adam["state"].items():
+            for name, v in st.items():
+                arrays[f"adam_{k}_{name}"] = _np(v)
+                moments.setdefault(str(k), []).append(name)
+        meta = {"kind": "stage1_progress", "i": int(i), "adam_groups": _plain(adam["param_groups"]),
+                "adam_moments": moments, "best": [_finite_or_none(best[0]), int(best[2]), _plain(best[3])],
+                "curve": _plain(curve), "state": _plain(state), "warnings": _plain(warnings)}
+        _save_npz(self.path, arrays, meta)
+
+    def load(self) -> Optional[dict]:
+        """The saved state (torch tensors on the CPU), or None when there is none or it is unreadable."""
+        import math
+
+        import torch
+
+        if not self.path.is_file():
+            return None
+        try:
+            a, meta = _load_npz(self.path)
+            if meta.get("kind") != "stage1_progress":
+                return None
+            state = {int(k): {n: torch.from_numpy(a[f"adam_{k}_{n}"]) for n in names}
+                     for k, names in meta["adam_moments"].items()}
+            adam = {"state": state, "param_groups": meta["adam_groups"]}
+            b = meta["best"]
+            best = (math.inf if b[0] is None else float(b[0]),
+                    (torch.from_numpy(a["best_rot6d"]), torch.from_numpy(a["best_trans"])), int(b[1]), b[2])
+            return {"i": int(meta["i"]), "params": (torch.from_numpy(a["rot6d"]), torch.from_numpy(a["trans"])),
+                    "adam": adam, "best": best, "curve": list(meta["curve"]), "state": dict(meta["state"]),
+                    "warnings": list(meta["warnings"])}
+        except (OSError, ValueError, KeyError, TypeError, IndexError):
+            return None
+
+    def clear(self) -> None:
+        try:
+            self.path.unlink()
+        except OSError:
+            pass
+
+
+def _np(t) -> np.ndarray:
+    return t.detach().cpu().numpy() if hasattr(t, "detach") else np.asarray(t)
+
+
+def _finite_or_none(x):
+    x = float(x)
+    return x if np.isfinite(x) else None

@@ -209,9 +209,15 @@ def run_pipeline(mesh: Mesh, frames: Frames, cfg: Config, *, camera: Camera | No
         reports["resumed"] = reports.get("resumed", []) + ["stage1"]
     else:
         step("stage1", 0.25)
-        motion, rep1 = stage1_mod.fit_motion(mesh, rig, reference, cfg, ctx)
+        progress = (checkpoint.Stage1Progress(ck / f"stage1-{s1_key}.progress.npz", cfg.stage1.checkpoint_every)
+                    if ck and cfg.stage1.checkpoint_every > 0 else None)
+        motion, rep1 = stage1_mod.fit_motion(mesh, rig, reference, cfg, ctx, resume=progress)
+        if "resumed_from" in rep1:
+            reports["resumed"] = reports.get("resumed", []) + [f"stage1 (from iteration {rep1['resumed_from']})"]
         if path is not None:
             checkpoint.save_motion(path, motion, rep1)
+        if progress is not None:
+            progress.clear()
     reports["stage1"] = rep1
     warnings += list(rep1.get("warnings", []))
     seconds["stage1"] = time.perf_counter() - t0

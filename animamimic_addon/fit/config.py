@@ -37,6 +37,7 @@ class Stage1Config:
         "lateral_max_upright": (0.0, 1000.0), "depth_anchor": (0.0, 1e4), "track_occlusion_every": (0, 100000),
         "track_occlusion_tol": (0.0, 1.0), "warmup": (0, 100000), "trans_lr_scale": (0.0, 1000.0),
         "child_trans_scale": (0.0, 1000.0), "max_rejects": (1, 100000), "time_budget_s": (0.0, 1e7),
+        "checkpoint_every": (0, 100000),
     }
 
     iterations: int = 300
@@ -71,3 +72,4 @@ class Stage1Config:
     child_trans_scale: float = 0.0  # extra factor on non-root translations (0 = fixed bone lengths)
     max_rejects: int = 20  # stop after this many non-finite steps
     time_budget_s: float = 0.0  # stop early after this many seconds (0 = no limit)
+    checkpoint_every: int = 25  # with a cache folder: save the fit's state every N iterations (0 = off), resume there

@@ -265,12 +265,14 @@ def evaluate(model: RigModel, params: JointParams, loss_fn: VertexLoss, parents,
 
 
 def fit_motion(mesh: Mesh, rig: Rig, reference: Reference, cfg=None, ctx=None, init: Motion | None = None,
-               loss_fn: VertexLoss | None = None):
+               loss_fn: VertexLoss | None = None, resume=None):
     """Fit a records.Motion driving ``rig`` so the skinned ``mesh`` matches ``reference`` in its camera.
 
     Returns (motion, report) with report keys: iterations, seconds, seconds_per_iteration,
     device, final (unweighted terms of the returned motion), loss (its total), loss_curve,
-    best_iteration, batches, warnings.
+    best_iteration, batches, warnings (and resumed_from when ``resume`` restored a run).
+    ``resume``: a checkpoint.Stage1Progress; the rendered phase saves its full state there every
+    ``resume.every`` iterations and a later call with the same inputs continues from the last one.
     """
     from ..config import Config
     from ..pipeline import resolve_device
@@ -331,15 +333,22 @@ def fit_motion(mesh: Mesh, rig: Rig, reference: Reference, cfg=None, ctx=None, i
         return frac
 
     state = {"rejects": 0, "lr_scale": 1.0, "stop": False}
+    saved = resume.load() if resume is not None else None
 
-    def run_phase(n_it: int, offset: int, render_terms: bool):
+    def run_phase(n_it: int, offset: int, render_terms: bool, start: int = 0, restored=None):
         lr = float(s1.lr)
         tlr = lr * s1.trans_lr_scale * diag
         opt = torch.optim.Adam([{"params": [params.rot6d], "base": lr}, {"params": [params.trans], "base": tlr}],
                                lr=lr, betas=(0.9, 0.99))
         best = (math.inf, params.state(), offset - 1, {})
-        for i in range(n_it):
+        if restored is not None:
+            opt.load_state_dict(restored["adam"])
+            best = restored["best"]
+        for i in range(start, n_it):
             it = offset + i
+            if resume is not None and render_terms and resume.due(i, start, occ_every):
+                resume.save(i=i, params=params.state(), adam=opt.state_dict(), best=best, curve=curve,
+                            state=state, warnings=warnings)
             if s1.time_budget_s > 0 and time.perf_counter() - t_start > s1.time_budget_s:
                 warnings.append(f"stage 1 stopped at iteration {it}/{n_all}: time budget of "
                                 f"{s1.time_budget_s:g} s spent")
@@ -384,10 +393,16 @@ def fit_motion(mesh: Mesh, rig: Rig, reference: Reference, cfg=None, ctx=None, i
         return final[0], final[1], offset + n_it
 
     final_total, final_terms, best_it = math.nan, {}, -1
-    if n_pre:
-        final_total, final_terms, best_it = run_phase(n_pre, 0, False)
-    if not state["stop"] or not n_pre:
-        final_total, final_terms, best_it = run_phase(n_main, n_pre, True)
+    if saved is not None:  # continue the rendered phase where a killed run last saved it
+        params.load_state(saved["params"])
+        curve[:], warnings[:] = saved["curve"], saved["warnings"]
+        state.update(saved["state"])
+        final_total, final_terms, best_it = run_phase(n_main, n_pre, True, saved["i"], saved)
+    else:
+        if n_pre:
+            final_total, final_terms, best_it = run_phase(n_pre, 0, False)
+        if not state["stop"] or not n_pre:
+            final_total, final_terms, best_it = run_phase(n_main, n_pre, True)
     rejects = state["rejects"]
     iterations = len(curve)
     motion = motion_from_params(params, reference.frames.fps or cfg.fps or 24.0, names=rig.names)
@@ -411,6 +426,8 @@ def fit_motion(mesh: Mesh, rig: Rig, reference: Reference, cfg=None, ctx=None, i
         "depth_anchor_mode": anchor_mode,
         "warnings": warnings,
     }
+    if saved is not None:
+        report["resumed_from"] = int(saved["i"]) + n_pre
     return motion, report
 
 

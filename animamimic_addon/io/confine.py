@@ -61,7 +61,8 @@ def resolve_inside(folder: str, ref: str, source: str, what: str) -> Optional[st
     found = None
     for c in _candidates(ref.strip()):
         if _SCHEME.match(c) and not _DRIVE.match(c):
-            raise InputError(source, f"{what}: refusing URI {ref!r} (only files inside the file's folder and data: URIs)")
+            raise InputError(source, f"{what}: refusing URI {ref!r} (only files inside the file's folder "
+                                     "and data: URIs)")
         if c.startswith(("/", "\\")) or _DRIVE.match(c) or os.path.isabs(c):
             raise InputError(source, f"{what} {ref!r}: refusing an absolute path (only files inside the file's folder)")
         full = os.path.realpath(os.path.join(root, c))

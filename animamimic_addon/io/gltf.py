@@ -906,7 +906,8 @@ def _decode_image(r: _Reader, src: int) -> Optional[np.ndarray]:
     flag = cv2.IMREAD_UNCHANGED
     wh = image_size(data)
     if wh is None:  # a decoder given a header it cannot size may allocate anything (decompression bomb)
-        r.warnings.append(f"image {src}: could not decode ({len(data)} bytes, no readable size in its header); texture ignored")
+        r.warnings.append(f"image {src}: could not decode ({len(data)} bytes, no readable size in its header); "
+                          "texture ignored")
         return None
     if wh[0] * wh[1] > MAX_TEXTURE_SIDE ** 2:  # big: decoded reduced (JPEG) or whole and shrunk
         red = max(wh) / MAX_TEXTURE_SIDE

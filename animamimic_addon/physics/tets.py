@@ -4,7 +4,12 @@ pytetwild quirks handled here (see shared/research/stack.md §3): ``import pytet
 needs pyvista only for an accessor, so a stub module is registered first; fTetWild's tets
 have the opposite orientation, so ``vtk_ordering=True``; it writes
 ``__tracked_surface.stl`` into the CWD, so it runs inside a temporary directory; and it is
-non-deterministic (tet counts vary run to run).
+non-deterministic (tet counts vary run to run, even single-threaded and without optimisation).
+
+Repeatability: ``tetrahedralize`` caches its result under a content hash of the input surface and
+every setting (``tet_cache_dir()``: ``$ANIMAMIMIC_TET_CACHE``, else ``$XDG_CACHE_HOME/animamimic/tets``
+or ``~/.cache/animamimic/tets``; ``ANIMAMIMIC_TET_CACHE=off`` disables it), so identical input gives
+the identical tet mesh on this machine, and stage 2 the identical result and keep decision.
 """
 from __future__ import annotations
 
@@ -20,6 +25,40 @@ from ..errors import InputError
 
 MAX_FACES = 20000  # surfaces above this are decimated before tetrahedralisation
 _CWD_LOCK = threading.Lock()
+TET_CACHE_VERSION = 1
+
+
+def tet_cache_dir() -> str:
+    """Folder of the content-hashed tet cache ('' = off)."""
+    env = os.environ.get("ANIMAMIMIC_TET_CACHE")
+    if env is not None:
+        return "" if env.strip().lower() in ("", "off", "0", "none") else env
+    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    return os.path.join(base, "animamimic", "tets")
+
+
+def _cache_load(path: str):
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            tv, tt = np.asarray(z["verts"], np.float64), np.asarray(z["tets"], np.int64)
+    except (OSError, KeyError, ValueError, EOFError):
+        return None
+    if tv.ndim != 2 or tv.shape[1] != 3 or tt.ndim != 2 or tt.shape[1] != 4 or not len(tt):
+        return None
+    if tt.min() < 0 or tt.max() >= len(tv) or not np.all(np.isfinite(tv)) or not np.all(tet_volumes(tv, tt) > 0):
+        return None
+    return tv, tt
+
+
+def _cache_save(path: str, tv: np.ndarray, tt: np.ndarray) -> None:
+    try:
+        os.makedirs(os.path.dirname(path), exist_ok=True)
+        tmp = f"{path}.{os.getpid()}.{threading.get_ident()}.tmp"
+        with open(tmp, "wb") as fh:
+            np.savez(fh, verts=tv, tets=tt)
+        os.replace(tmp, path)
+    except OSError:
+        pass  # a cache that cannot be written only costs repeatability
 
 
 def tet_volumes(verts: np.ndarray, tets: np.ndarray) -> np.ndarray:
@@ -64,6 +103,31 @@ def tetrahedralize(mesh, edge_length_fac: float = 0.08, *, max_faces: int = MAX_
         raise InputError("stage2.edge_length_fac", f"must be in (0, 1), got {edge_length_fac}")
     if not (0.0 < envelope < 0.1):
         raise InputError("stage2.envelope", f"must be in (0, 0.1), got {envelope}")
+    from ..checkpoint import content_key
+
+    cache = tet_cache_dir()
+    key = content_key(f"tets-v{TET_CACHE_VERSION}", V, Fc, float(edge_length_fac), float(envelope), bool(optimize),
+                      int(max_faces), _pytetwild_version())
+    path = os.path.join(cache, f"tets-{key}.npz") if cache else ""
+    hit = _cache_load(path) if path and os.path.isfile(path) else None
+    if hit is not None:
+        return hit
+    tv, tt = _tetrahedralize(V, Fc, name, edge_length_fac, max_faces, threads, optimize, envelope)
+    if path:
+        _cache_save(path, tv, tt)
+    return tv, tt
+
+
+def _pytetwild_version() -> str:
+    try:
+        from importlib.metadata import version
+
+        return version("pytetwild")
+    except Exception:  # noqa: BLE001 - unknown version: still a stable key
+        return "?"
+
+
+def _tetrahedralize(V, Fc, name, edge_length_fac, max_faces, threads, optimize, envelope):
     if Fc.shape[0] > max_faces:
         import fast_simplification
 

@@ -140,7 +140,8 @@ def test_gltf_inside_folder_still_loads(layout):
 
 # ------------------------------------------------------------------------------------------- OBJ / MTL / PLY
 
-TRI = "v 0 0 0\nv 1 0 0\nv 0 1 0\nv 0 0 1\nvt 0 0\nvt 1 0\nvt 0 1\nusemtl m\nf 1/1 2/2 3/3\nf 1/1 2/2 4/3\nf 1/1 3/2 4/3\nf 2/1 3/2 4/3\n"
+TRI = ("v 0 0 0\nv 1 0 0\nv 0 1 0\nv 0 0 1\nvt 0 0\nvt 1 0\nvt 0 1\nusemtl m\n"
+       "f 1/1 2/2 3/3\nf 1/1 2/2 4/3\nf 1/1 3/2 4/3\nf 2/1 3/2 4/3\n")
 
 
 def obj_with(folder, mtl_lines, mtllib="m.mtl"):
