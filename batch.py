@@ -7,7 +7,8 @@ Runs both ways:
 ARGS (see --help): --mesh FILE | --object NAME, --frames DIR|VIDEO, --out DIR, plus rig source,
 stages and settings.  --demo runs the bundled CC0 demo.  Writes OUT/result.blend, OUT/result.glb,
 OUT/result.fbx, OUT/report.json and OUT/preview/ (reference | result); exit code 0 on success, 2 on
-bad input with a one-line message, 1 on an internal error; nothing partial is left in OUT.
+bad input (or a full disk, a locked OUT) with a one-line message, 1 on an internal error, 3 when cancelled
+(SIGINT / SIGTERM); nothing partial is left in OUT (life cycle: animamimic_addon/outdir.py).
 """
 from __future__ import annotations
 
