@@ -14,7 +14,6 @@ from robustness_kit import one_line, write_png
 from animamimic_addon import config as cfgmod
 from animamimic_addon.errors import InputError
 from animamimic_addon.io import frames as frames_io
-from animamimic_addon.io.imagesize import file_image_size, image_size
 
 
 def _chunk(kind: bytes, data: bytes) -> bytes:
@@ -43,6 +42,8 @@ def refused(fn, *a, needle="", **kw):
 
 @pytest.mark.parametrize("ext", [".png", ".jpg", ".bmp", ".tif", ".webp", ".exr"])
 def test_header_size_of_every_frame_format(tmp_path, ext):
+    from animamimic_addon.io.imagesize import file_image_size
+
     img = np.zeros((37, 53, 3), np.float32 if ext == ".exr" else np.uint8)
     p = tmp_path / f"a{ext}"
     assert cv2.imwrite(str(p), img)
@@ -50,6 +51,8 @@ def test_header_size_of_every_frame_format(tmp_path, ext):
 
 
 def test_header_size_of_gif_and_junk():
+    from animamimic_addon.io.imagesize import image_size
+
     assert image_size(b"GIF89a" + struct.pack("<HH", 640, 480) + b"\0" * 8) == (640, 480)
     assert image_size(b"\x89PNG but not really") is None and image_size(b"") is None
 

@@ -12,7 +12,7 @@ import pytest
 from robustness_kit import DEMO, have_bpy, one_line, run_batch, write_png
 
 from animamimic_addon.errors import InputError
-from animamimic_addon.io import confine, gltf, meshfile
+from animamimic_addon.io import gltf, meshfile
 
 GLB = (DEMO / "horse.glb").read_bytes()
 
@@ -73,6 +73,12 @@ def add_texture(j, uri, slot="normalTexture", ext=None):
         m[slot] = {"index": ti}
 
 
+def _confine():
+    from animamimic_addon.io import confine
+
+    return confine
+
+
 def refused(fn, *args, needle=""):
     with pytest.raises(InputError) as ei:
         fn(*args)
@@ -93,7 +99,7 @@ def test_gltf_any_material_slot_refused(layout, slot, uri):
     p = gltf_with(layout, lambda j: add_texture(j, uri, slot))
     refused(gltf.load_asset, str(p), needle=str(p))
     refused(meshfile.load_mesh, str(p))
-    refused(confine.check_mesh_file, str(p))
+    refused(_confine().check_mesh_file, str(p))
 
 
 @pytest.mark.parametrize("ext", ["KHR_texture_basisu", "EXT_texture_webp", "MSFT_texture_dds"])
@@ -159,7 +165,7 @@ def obj_with(folder, mtl_lines, mtllib="m.mtl"):
 def test_obj_every_mtl_map_refused(layout, stmt):
     p = obj_with(layout, [stmt])
     refused(meshfile.load_mesh, str(p), needle=str(p))
-    refused(confine.check_mesh_file, str(p))
+    refused(_confine().check_mesh_file, str(p))
 
 
 @pytest.mark.parametrize("lib", ["../secret/x.mtl", "/etc/passwd", "sub/../../secret/x.mtl"])
@@ -185,7 +191,7 @@ def test_ply_texturefile_outside_refused(layout):
 def test_fbx_mesh_refused(layout):
     p = layout / "m.fbx"
     p.write_bytes(b"Kaydara FBX Binary  \x00")
-    refused(confine.check_mesh_file, str(p), needle="FBX")
+    refused(_confine().check_mesh_file, str(p), needle="FBX")
 
 
 # ------------------------------------------------------------------------------------------- batch

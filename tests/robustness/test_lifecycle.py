@@ -16,7 +16,6 @@ from pathlib import Path
 import pytest
 from robustness_kit import DEMO, ROOT, batch_cmd, have_bpy, one_line
 
-from animamimic_addon import outdir
 from animamimic_addon.errors import InputError
 
 pytestmark = pytest.mark.skipif(not have_bpy(), reason="batch.py needs the bpy module")
@@ -86,6 +85,8 @@ def test_users_own_preview_folder_is_never_deleted(tmp_path, frames4, capfd, tin
 
 
 def test_finish_replaces_only_what_an_earlier_run_wrote(tmp_path):
+    from animamimic_addon import outdir
+
     out = tmp_path / "out"
     for k in range(2):
         with outdir.OutDir(out) as od:
@@ -103,6 +104,8 @@ def test_finish_replaces_only_what_an_earlier_run_wrote(tmp_path):
 
 
 def test_second_run_into_a_locked_out_refuses(tmp_path, frames4, capfd, tiny_toml):
+    from animamimic_addon import outdir
+
     out = tmp_path / "out"
     with outdir.OutDir(out):  # another run holds OUT
         _exit2(_inproc(capfd, *SAFE(tiny_toml), "--frames", frames4, "--out", out), "another AnimaMimic run")
