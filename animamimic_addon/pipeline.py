@@ -60,22 +60,13 @@ def setup_torch(cfg: Config) -> str:
 
 def default_camera(mesh: Mesh, cfg: Config, frames: Frames | None = None) -> Camera:
     """The canonical camera used when none is given: auto-framed, image size from the frames."""
-    from .render import camera as cam_mod
+    from .camera import frame_object
 
     if frames is not None:
         h, w = frames.images.shape[1:3]
     else:
         w = h = cfg.render.resolution
-    return cam_mod.frame_object(mesh.vertices, int(w), int(h))
-
-
-def fit_camera(cam: Camera, width: int, height: int) -> Camera:
-    """The same camera at another image size (intrinsics scaled)."""
-    sx, sy = width / cam.width, height / cam.height
-    K = cam.K.copy()
-    K[0] *= sx
-    K[1] *= sy
-    return Camera(K, cam.world_to_cam.copy(), width, height, cam.near, cam.far)
+    return frame_object(mesh.vertices, int(w), int(h))
 
 
 def working_frames(frames: Frames, cam: Camera, resolution: int) -> tuple[Frames, Camera]:
@@ -86,9 +77,7 @@ def working_frames(frames: Frames, cam: Camera, resolution: int) -> tuple[Frames
     """
     import cv2
 
-    s = min(1.0, resolution / max(cam.width, cam.height))
-    if s < 1.0:
-        cam = fit_camera(cam, max(8, int(round(cam.width * s))), max(8, int(round(cam.height * s))))
+    cam = cam.at_most(resolution)
     h, w = frames.images.shape[1:3]
     if abs(w / h - cam.width / cam.height) <= 0.01 * (cam.width / cam.height):
         size = (cam.width, cam.height)

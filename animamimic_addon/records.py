@@ -11,8 +11,8 @@ convert to torch tensors on their device themselves.  Conventions:
   ``matrix_basis``: ``local_posed = rest_local @ [R | T]``, ``rest_local =
   inv(rest[parent]) @ rest[j]`` (``rest[j]`` for roots).  Skinning matrix of joint j
   is ``global_posed[j] @ inv(rest[j])``.
-* Camera: OpenCV convention (x right, y down, z forward), pixel centres at
-  integer + 0.5, images indexed ``[row, col]`` = ``[y, x]``.
+* Camera: :class:`animamimic_addon.camera.Camera` (re-exported here), OpenCV convention (x right,
+  y down, z forward), pixel centres at integer + 0.5, images indexed ``[row, col]`` = ``[y, x]``.
 """
 from __future__ import annotations
 
@@ -20,6 +20,8 @@ from dataclasses import dataclass, field, replace
 from typing import Optional
 
 import numpy as np
+
+from .camera import Camera  # noqa: F401  (the camera record, re-exported)
 
 
 def _f32(a):
@@ -172,36 +174,6 @@ class VertexMotion:
     @property
     def n_frames(self) -> int:
         return int(self.positions.shape[0])
-
-
-@dataclass
-class Camera:
-    """Pinhole camera, OpenCV convention: x right, y down, z forward."""
-
-    K: np.ndarray  # (3, 3) intrinsics in pixels
-    world_to_cam: np.ndarray  # (4, 4)
-    width: int
-    height: int
-    near: float = 0.01
-    far: float = 1000.0
-
-    def __post_init__(self):
-        self.K = np.asarray(self.K, np.float64).reshape(3, 3)
-        self.world_to_cam = np.asarray(self.world_to_cam, np.float64).reshape(4, 4)
-        self.width, self.height = int(self.width), int(self.height)
-
-    @property
-    def position(self) -> np.ndarray:
-        return np.linalg.inv(self.world_to_cam)[:3, 3]
-
-    def to_dict(self) -> dict:
-        return {"K": self.K.tolist(), "world_to_cam": self.world_to_cam.tolist(), "width": self.width,
-                "height": self.height, "near": self.near, "far": self.far}
-
-    @staticmethod
-    def from_dict(d: dict) -> "Camera":
-        return Camera(np.array(d["K"]), np.array(d["world_to_cam"]), d["width"], d["height"],
-                      d.get("near", 0.01), d.get("far", 1000.0))
 
 
 @dataclass

@@ -25,7 +25,8 @@ import trimesh
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from animamimic_addon.bench.report import emit, machine, sync  # noqa: E402
-from animamimic_addon.render import RenderConfig, frame_object, render, render_preview  # noqa: E402
+from animamimic_addon.camera import frame_object  # noqa: E402
+from animamimic_addon.render import RenderConfig, render, render_preview  # noqa: E402
 
 
 class PeakRSS:

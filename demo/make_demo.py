@@ -21,7 +21,7 @@ def main():
     from animamimic_addon.bench.harness import ease_in_from_rest, pick_clip, render_frames
     from animamimic_addon.io import frames as frames_io
     from animamimic_addon.io import gltf
-    from animamimic_addon.render import camera as C
+    from animamimic_addon import camera as C
 
     p = argparse.ArgumentParser()
     p.add_argument("--asset", default=str(HERE.parent.parent / "shared" / "assets" / "quaternius_Horse.glb"))

@@ -803,8 +803,6 @@ def vertex_motion_to_shape_keys(mesh_obj, vmotion: records.VertexMotion, name: s
 
 def camera_from_blender(cam_obj, scene=None) -> records.Camera:
     """records.Camera (OpenCV convention) of a Blender perspective camera at the scene's current frame."""
-    from ..animamimic_addon.render import camera as rcam
-
     scene = scene or bpy.context.scene
     if cam_obj is None or cam_obj.type != "CAMERA":
         raise InputError(f"camera {_name(cam_obj)!r}", "is not a camera object")
@@ -814,19 +812,17 @@ def camera_from_blender(cam_obj, scene=None) -> records.Camera:
     r = scene.render
     w = int(round(r.resolution_x * r.resolution_percentage / 100))
     h = int(round(r.resolution_y * r.resolution_percentage / 100))
-    return rcam.from_blender(_mat(cam_obj.matrix_world), cd.lens, cd.sensor_width, cd.sensor_height, cd.sensor_fit,
-                             cd.shift_x, cd.shift_y, cd.clip_start, cd.clip_end, w, h,
-                             r.pixel_aspect_x / r.pixel_aspect_y)
+    return records.Camera.from_blender(_mat(cam_obj.matrix_world), cd.lens, cd.sensor_width, cd.sensor_height,
+                                       cd.sensor_fit, cd.shift_x, cd.shift_y, cd.clip_start, cd.clip_end, w, h,
+                                       r.pixel_aspect_x / r.pixel_aspect_y)
 
 
 def camera_to_blender(cam: records.Camera, name: str = "AnimaMimicCamera", scene=None):
     """A new Blender camera object matching cam, linked to the scene; sets the scene's resolution and pixel aspect."""
-    from ..animamimic_addon.render import camera as rcam
-
     scene = scene or bpy.context.scene
     if not (np.isfinite(cam.K).all() and np.isfinite(cam.world_to_cam).all()) or cam.width < 1 or cam.height < 1:
         raise InputError("camera", "has non-finite intrinsics/extrinsics or an empty image size")
-    s = rcam.to_blender(cam)
+    s = cam.to_blender()
     data = bpy.data.cameras.new(name)
     try:
         data.type, data.lens = "PERSP", s["lens_mm"]

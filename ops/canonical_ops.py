@@ -8,14 +8,6 @@ from . import state
 from .runner import JobOperator, Plan
 
 
-def scaled_camera(cam, longest: int):
-    """The camera with its image resized so the longest side is ``longest`` pixels (same field of view)."""
-    from ..animamimic_addon.pipeline import fit_camera
-
-    s = longest / max(cam.width, cam.height)
-    return fit_camera(cam, max(8, int(round(cam.width * s))), max(8, int(round(cam.height * s))))
-
-
 def _canonical_job(ctx, mesh, cam, res, out_dir, name, action):
     """Worker: render the canonical view (auto-framed when ``cam`` is None) on a flat background far
     from the object's colours (easy to key in the video), and write its files. No bpy."""
@@ -52,7 +44,7 @@ class AMM_OT_render_canonical(JobOperator, bpy.types.Operator):
         mesh = state.rest_mesh(mesh_obj)
         cam_obj = props.camera or scene.camera
         size = int(props.canonical_size)
-        cam = scaled_camera(bridge.camera_from_blender(cam_obj, scene), size) if cam_obj is not None else None
+        cam = bridge.camera_from_blender(cam_obj, scene).scaled(size) if cam_obj is not None else None
         out_dir = state.output_dir(context, mesh_obj)
         action = props.prompt_motion.strip() or "moves naturally"
         mesh_name = mesh_obj.name

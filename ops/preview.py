@@ -7,7 +7,6 @@ small flat-shaded painter's rasteriser in OpenCV, so no GPU or render engine is 
 from __future__ import annotations
 
 import json
-import math
 import os
 
 import bpy
@@ -20,25 +19,6 @@ from .runner import JobOperator, Plan
 
 BG = (0.93, 0.93, 0.93)
 LIGHT = np.array([0.35, -0.45, 0.82])
-
-
-def orbit_world_to_cam(world_to_cam: np.ndarray, center: np.ndarray, degrees: float) -> np.ndarray:
-    """World-to-camera matrix of the same camera orbited by ``degrees`` about the world Z axis through ``center``."""
-    a = math.radians(degrees)
-    Rz = np.array([[math.cos(a), -math.sin(a), 0], [math.sin(a), math.cos(a), 0], [0, 0, 1]])
-    M = np.eye(4)
-    M[:3, :3] = Rz
-    M[:3, 3] = center - Rz @ center  # rotate the world about center
-    return world_to_cam @ np.linalg.inv(M)  # camera moves by M, i.e. the world moves by inv(M)
-
-
-def project(vertices: np.ndarray, K: np.ndarray, world_to_cam: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """(V, 2) pixel positions and (V,) camera depths of world points (OpenCV camera)."""
-    pc = vertices @ world_to_cam[:3, :3].T + world_to_cam[:3, 3]
-    z = pc[:, 2]
-    zs = np.where(np.abs(z) < 1e-9, 1e-9, z)
-    uv = (pc[:, :2] / zs[:, None]) @ K[:2, :2].T + K[:2, 2]
-    return uv, z
 
 
 def face_shade(vertices: np.ndarray, faces: np.ndarray, world_to_cam: np.ndarray) -> np.ndarray:
@@ -60,7 +40,9 @@ def render_mesh(vertices, faces, K, world_to_cam, width: int, height: int, color
     ss = 3  # 3x3 supersampling, then area-averaged: anti-aliased edges with exact coverage
     img = np.empty((height * ss, width * ss, 3), np.uint8)
     img[:] = (np.array(background) * 255).astype(np.uint8)
-    uv, z = project(np.asarray(vertices, np.float64), np.asarray(K, np.float64), np.asarray(world_to_cam, np.float64))
+    from ..animamimic_addon.camera import project
+
+    uv, z = project(vertices, K, world_to_cam)
     f = np.asarray(faces)
     zf = z[f]
     ok = (zf > 1e-6).all(1)
@@ -174,7 +156,9 @@ def _preview_job(ctx, verts_T, faces, K, w2c, size, frames_path, fps, report, ou
         ref = load_frames(frames_path, fps=fps).images
     os.makedirs(out_dir, exist_ok=True)
     center = 0.5 * (verts_T[0].min(0) + verts_T[0].max(0))
-    cams = [("result", w2c)] + [(f"{d:+g} deg", orbit_world_to_cam(w2c, center, d)) for d in views_deg]
+    from ..animamimic_addon.camera import orbit_matrix
+
+    cams = [("result", w2c)] + [(f"{d:+g} deg", orbit_matrix(w2c, d, center)) for d in views_deg]
     paths = []
     T = len(verts_T)
     for t in range(T):
@@ -262,10 +246,8 @@ class AMM_OT_write_preview(JobOperator, bpy.types.Operator):
         f0, f1 = (int(round(v)) for v in action.frame_range)
         frames = list(range(f0, f1 + 1))[: max_frames or None]
         verts_T, faces = evaluated_vertices(context, mesh_obj, frames)
-        s = height / cam.height
-        K = cam.K.copy()
-        K[:2] *= s
-        size = (max(8, int(round(cam.width * s))), int(height))
+        small = cam.scaled((max(8, int(round(cam.width * height / cam.height))), int(height)))
+        K, size = small.K, (small.width, small.height)
         fps = scene.render.fps / scene.render.fps_base
         out_dir = os.path.join(state.output_dir(context, mesh_obj), "preview")
         prefix = f"{bpy.path.clean_name(action.name)}_"

@@ -6,7 +6,7 @@ from animamimic_addon.bench.harness import ease_in_from_rest, render_frames
 from animamimic_addon.io import gltf
 from animamimic_addon.pipeline import run_pipeline
 from animamimic_addon.records import Frames
-from animamimic_addon.render import camera as C
+from animamimic_addon import camera as C
 
 
 def _scene(assets_dir, n=6, res=64):

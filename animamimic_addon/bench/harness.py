@@ -128,19 +128,17 @@ def render_depth(vertices_T: np.ndarray, mesh: Mesh, cam: Camera, device: str = 
 def perfect_perception(reference, true_T: np.ndarray, mesh: Mesh, device: str = "cpu"):
     """The reference as perfect perception would give it: every track point at its true place in every frame
     (tracked through occlusion) and the true depth maps (variant ``oracle_perception``)."""
-    from ..perceive.tracks import project_points, surface_points
+    from ..perceive.tracks import surface_points
 
     cam = reference.camera
-    xy = np.stack([project_points(surface_points(v, mesh.faces, reference.track_face, reference.track_bary), cam)[0]
+    xy = np.stack([cam.project(surface_points(v, mesh.faces, reference.track_face, reference.track_bary))[0]
                    for v in true_T])
     return dataclasses.replace(reference, tracks=xy.astype(np.float32), track_vis=np.ones(xy.shape[:2], np.float32),
                                depth=render_depth(true_T, mesh, cam, device))
 
 
 def novel_cameras(cam: Camera, center: np.ndarray, degrees: float) -> list:
-    from ..render import camera as C
-
-    return [C.orbit(cam, -degrees, center), C.orbit(cam, degrees, center)]
+    return [cam.orbit(-degrees, center), cam.orbit(degrees, center)]
 
 
 def contact_sheet(path: str, ref: np.ndarray, ours: np.ndarray, left: np.ndarray, right: np.ndarray,
@@ -292,9 +290,9 @@ def run_asset(path: Path, out_dir: Path, cfg: Config, args) -> list:
             true_T, base["truth_physics"] = physics_truth(mesh, asset.rig, motion, cfg, args.truth_youngs, device)
         T = true_T.shape[0]
         base["frames"] = T
-        from ..render import camera as C
+        from ..camera import frame_object
 
-        cam = C.frame_object(true_T.reshape(-1, 3), args.res, args.res, azimuth_deg=args.azimuth)
+        cam = frame_object(true_T.reshape(-1, 3), args.res, args.res, azimuth_deg=args.azimuth)
         center = true_T[0].mean(0)
         # the canonical view's background (a flat colour far from the object's): the video starts from it
         from ..perceive.canonical import canonical_view
@@ -302,7 +300,7 @@ def run_asset(path: Path, out_dir: Path, cfg: Config, args) -> list:
         bg = tuple(float(c) for c in canonical_view(mesh, cam, background="auto", device=device)[0][0, 0])
         ref_rgb, ref_alpha = render_frames(true_T, mesh, cam, device, background=bg)  # the metrics' truth
         # the input: the same camera at the frames' own resolution (metrics stay at --res)
-        frame_cam = cam if frame_res == args.res else reference_mod.scale_camera(cam, frame_res, frame_res)
+        frame_cam = cam if frame_res == args.res else cam.scaled((frame_res, frame_res))
         in_rgb = ref_rgb if frame_cam is cam else render_frames(true_T, mesh, frame_cam, device, background=bg)[0]
         asset_dir = out_dir / path.stem
         frames_dir = asset_dir / "frames"

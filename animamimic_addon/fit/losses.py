@@ -77,6 +77,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
+from .. import camera
 from ..errors import InputError
 
 
@@ -272,32 +273,7 @@ def hinge_from_rotations(R, parents):
 
 
 # --------------------------------------------------------------------------------------------
-# projection
-
-
-def project_pinhole(points, K, world_to_cam):
-    """(..., 3) world points -> pixel xy (..., 2) and camera depth z (...), OpenCV pinhole."""
-    Rw, tw = world_to_cam[:3, :3], world_to_cam[:3, 3]
-    pc = points @ Rw.T + tw
-    z = pc[..., 2]
-    zs = torch.where(z.abs() < 1e-6, torch.full_like(z, 1e-6), z)
-    uv = pc[..., :2] / zs[..., None]
-    xy = uv @ K[:2, :2].T + K[:2, 2]
-    return xy, z
-
-
-def scaled_camera(cam, max_side: int):
-    """The same camera at a longest image side of at most ``max_side`` (intrinsics scaled)."""
-    from ..records import Camera
-
-    s = min(1.0, max_side / max(cam.width, cam.height))
-    if s >= 1.0:
-        return cam
-    w, h = max(8, int(round(cam.width * s))), max(8, int(round(cam.height * s)))
-    K = cam.K.copy()
-    K[0] *= w / cam.width
-    K[1] *= h / cam.height
-    return Camera(K, cam.world_to_cam.copy(), w, h, cam.near, cam.far)
+# images
 
 
 def background_colours(images: np.ndarray, masks: np.ndarray, thresh: float = 0.05) -> np.ndarray:
@@ -477,7 +453,7 @@ class VertexLoss:
         self.use_rgb = self.weights.rgb > 0 and appearance
         if self.weights.rgb > 0 and not appearance:
             self.warnings.append("the mesh has no colours or texture: the rgb loss is off")
-        self.render_cam = scaled_camera(self.cam, int(rcfg.resolution))
+        self.render_cam = self.cam.at_most(int(rcfg.resolution))
         self.render_size = float(max(self.render_cam.width, self.render_cam.height))
         if self.use_mask or self.use_rgb or self.use_depth:
             masks = np.asarray(reference.masks, np.float32)
@@ -556,7 +532,7 @@ class VertexLoss:
             render_project = None
         if render_project is not None:
             return render_project(points, self.cam)
-        return project_pinhole(points, self.cam_K, self.cam_w2c)
+        return camera.project(points, self.cam_K, self.cam_w2c, eps=1e-6)
 
     def render(self, vertices: torch.Tensor, frame_index=None) -> dict:
         """alpha / rgb / depth of posed vertices at the render resolution (only what is needed).

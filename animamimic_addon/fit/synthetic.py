@@ -11,23 +11,14 @@ from __future__ import annotations
 import numpy as np
 import torch
 
+from .. import camera
 from .. import kinematics as kin
 from ..records import Camera, Frames, Mesh, Motion, Reference, Rig
 
 
 def look_at(eye, target, width: int, height: int, fov_deg: float = 40.0, up=(0.0, 0.0, 1.0)) -> Camera:
     """OpenCV camera at ``eye`` looking at ``target`` (world Z up), square pixels, centred."""
-    eye, target, up = (np.asarray(v, np.float64) for v in (eye, target, up))
-    f = target - eye
-    f /= np.linalg.norm(f)
-    r = np.cross(f, up)
-    r /= np.linalg.norm(r)
-    d = np.cross(f, r)
-    w2c = np.eye(4)
-    w2c[:3, :3] = np.stack([r, d, f])
-    w2c[:3, 3] = -w2c[:3, :3] @ eye
-    fpx = 0.5 * max(width, height) / np.tan(np.radians(fov_deg) / 2)
-    K = np.array([[fpx, 0, width / 2], [0, fpx, height / 2], [0, 0, 1]])
+    K, w2c = camera.intrinsics(width, height, fov_deg), camera.look_at(eye, target, up)
     return Camera(K, w2c, width, height, 0.01, 100.0)
 
 
@@ -106,13 +97,6 @@ def sample_surface(mesh: Mesh, n: int, seed=0):
     return face.astype(np.int64), np.stack([1 - u - v, u, v], 1).astype(np.float32)
 
 
-def project_np(points: np.ndarray, cam: Camera):
-    """numpy pinhole projection: (..., 3) -> xy (..., 2), depth (...)."""
-    pc = points @ cam.world_to_cam[:3, :3].T + cam.world_to_cam[:3, 3]
-    xy = pc[..., :2] / pc[..., 2:3] @ cam.K[:2, :2].T + cam.K[:2, 2]
-    return xy.astype(np.float32), pc[..., 2].astype(np.float32)
-
-
 def reference_from_vertices(mesh: Mesh, verts: np.ndarray, cam: Camera, n_tracks=200, fps=24.0, render=True,
                             render_cfg=None, seed=0, with_depth=False) -> Reference:
     """Perfect-perception Reference for posed vertices (T, V, 3) seen by ``cam``."""
@@ -120,7 +104,7 @@ def reference_from_vertices(mesh: Mesh, verts: np.ndarray, cam: Camera, n_tracks
     face, bary = sample_surface(mesh, n_tracks, seed)
     tri = verts[:, mesh.faces[face]]  # (T, N, 3, 3)
     pts = (bary[None, :, :, None] * tri).sum(2)
-    xy, z = project_np(pts, cam)
+    xy, z = (a.astype(np.float32) for a in cam.project(pts))
     n = np.cross(tri[:, :, 1] - tri[:, :, 0], tri[:, :, 2] - tri[:, :, 0])
     view = pts - cam.position[None, None]
     vis = ((n * view).sum(-1) < 0).astype(np.float32)  # front-facing

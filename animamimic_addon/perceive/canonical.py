@@ -35,7 +35,8 @@ def canonical_view(mesh: Mesh, cam: Camera | None = None, res: int = 512, backgr
     """
     import torch  # noqa: PLC0415
 
-    from ..render import frame_object, render_preview  # noqa: PLC0415
+    from ..camera import frame_object  # noqa: PLC0415
+    from ..render import render_preview  # noqa: PLC0415
 
     if not isinstance(mesh, Mesh) or mesh.n_faces == 0:
         raise InputError("mesh", "expected a Mesh with at least one triangle")

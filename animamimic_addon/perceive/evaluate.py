@@ -18,7 +18,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..records import Camera, Frames, Mesh
-from .tracks import project_points, surface_points
+from .tracks import surface_points
 
 
 @dataclass
@@ -43,7 +43,7 @@ def render_clip(asset_path: str, n_frames: int = 20, res: int = 160, fps: float 
     from ..bench.harness import ease_in_from_rest, pick_clip, render_frames  # noqa: PLC0415
     from ..io import gltf  # noqa: PLC0415
     from ..kinematics import motion_vertices  # noqa: PLC0415
-    from ..render import frame_object  # noqa: PLC0415
+    from ..camera import frame_object  # noqa: PLC0415
 
     asset = gltf.load_asset(asset_path)
     name = pick_clip(asset, fps, clip)
@@ -95,7 +95,7 @@ def true_tracks(gt: GroundTruth, face: np.ndarray, bary: np.ndarray, cam: Camera
     f = torch.as_tensor(gt.mesh.faces, device=device)
     for t in range(T):
         p = surface_points(gt.vertices[t], gt.mesh.faces, face, bary)
-        xy[t], z = project_points(p, cam)
+        xy[t], z = cam.project(p)
         fr = rasterize(torch.as_tensor(gt.vertices[t:t + 1], device=device), f, cam)
         zb = fr.depth[0].cpu().numpy()
         xi, yi = np.floor(xy[t, :, 0]).astype(int), np.floor(xy[t, :, 1]).astype(int)

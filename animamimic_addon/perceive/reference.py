@@ -30,7 +30,7 @@ from ..records import Camera, Frames, Mesh, Reference
 from . import align
 from .depth import make_depth, normalise_depth_np
 from .masks import make_masker
-from .tracks import make_tracker, project_points, queries_from_fragments, surface_points
+from .tracks import make_tracker, queries_from_fragments, surface_points
 
 CACHE_VERSION = 2
 
@@ -143,22 +143,6 @@ def prepare_images(frames: Frames, cam: Camera, cfg, canon_alpha=None, backgroun
 
 
 # -- geometry helpers ------------------------------------------------------------------------------
-def scale_camera(cam: Camera, width: int, height: int) -> Camera:
-    """The same camera at another image size (intrinsics scaled)."""
-    K = cam.K.copy()
-    K[0] *= width / cam.width
-    K[1] *= height / cam.height
-    return Camera(K, cam.world_to_cam.copy(), int(width), int(height), cam.near, cam.far)
-
-
-def working_camera(cam: Camera, max_size: int) -> Camera:
-    """``cam`` scaled down so its longest side is at most ``max_size`` (unchanged when smaller)."""
-    s = max_size / max(cam.width, cam.height)
-    if max_size <= 0 or s >= 1.0:
-        return cam
-    return scale_camera(cam, max(8, int(round(cam.width * s))), max(8, int(round(cam.height * s))))
-
-
 def rasterize_rest(mesh: Mesh, cam: Camera, device: str = "cpu"):
     """(face_id (H, W) int, bary (H, W, 3), alpha (H, W)) of the rest mesh seen by ``cam`` (no grad)."""
     import torch  # noqa: PLC0415
@@ -217,7 +201,7 @@ def process(frames: Frames, mesh: Mesh, cam: Camera, cfg, cache_dir: str | None 
     T = frames.n_frames
     if T == 1:
         warnings.append("reference has only 1 frame: there is no motion to fit")
-    wcam = working_camera(cam, cfg.max_size)
+    wcam = cam.at_most(cfg.max_size)
 
     # Frames fitted to the (working) camera.
     progress("rasterising the rest mesh", 0.0)
@@ -259,7 +243,7 @@ def process(frames: Frames, mesh: Mesh, cam: Camera, cfg, cache_dir: str | None 
     qmask = masks[0] if al["iou"] > 0.5 else None
     track_face, track_bary = queries_from_fragments(face_id, bary, qmask, cfg.n_tracks, images[0], cfg.seed)
     p3 = surface_points(mesh.vertices, mesh.faces, track_face, track_bary)
-    pts0, _z = project_points(p3, wcam)
+    pts0, _z = wcam.project(p3)
     if al["message"] and np.isfinite(al["misalign_px"]):
         from .canonical import canonical_view  # noqa: PLC0415
 

@@ -111,16 +111,6 @@ def surface_points(vertices: np.ndarray, faces: np.ndarray, face: np.ndarray, ba
     return np.einsum("nk,nkc->nc", bary.astype(np.float64), tri.astype(np.float64))
 
 
-def project_points(points: np.ndarray, cam) -> tuple[np.ndarray, np.ndarray]:
-    """World points (..., 3) -> pixel (x, y) (records convention) and camera depth z."""
-    P = np.asarray(points, np.float64)
-    Xc = P @ cam.world_to_cam[:3, :3].T + cam.world_to_cam[:3, 3]
-    z = Xc[..., 2]
-    uv = Xc @ cam.K.T
-    xy = uv[..., :2] / np.where(np.abs(uv[..., 2:3]) < 1e-12, 1e-12, uv[..., 2:3])
-    return xy, z
-
-
 def queries_from_fragments(face_id: np.ndarray, bary: np.ndarray, mask: np.ndarray | None, n: int,
                            image: np.ndarray | None = None, seed: int = 0):
     """(face (N,), bary (N, 3)) of query points from rasterised face-id / barycentric maps."""

@@ -47,8 +47,8 @@ import numpy as np
 import torch
 import torch.nn.functional as Fn
 
+from ..camera import Camera, pinhole
 from ..errors import InputError
-from ..records import Camera
 from .config import RenderConfig
 
 __all__ = ["project", "render", "render_preview", "rasterize", "Fragments", "face_adjacency", "soft_radius",
@@ -101,21 +101,11 @@ def project(points: torch.Tensor, cam):
         shp = points.shape
         p = points.reshape(B, -1, 3)
         c = torch.einsum("bij,bnj->bni", R, p) + t[:, None]
-        xy, z = _pinhole(c, K[:, None])
+        xy, z = pinhole(c, K[:, None])
         return xy.reshape(*shp[:-1], 2), z.reshape(shp[:-1])
     K, R, t, _, _, _, _ = _cams(cam, 1, points.dtype, points.device)
     c = points @ R[0].T + t[0]
-    return _pinhole(c, K[0])
-
-
-def _pinhole(c: torch.Tensor, K: torch.Tensor):
-    """Pinhole projection of camera-space points c (..., 3) with K broadcastable to (..., 3, 3)."""
-    z = c[..., 2]
-    zs = torch.where(z.abs() > 1e-12, z, torch.full_like(z, 1e-12))
-    X, Y = c[..., 0] / zs, c[..., 1] / zs
-    x = K[..., 0, 0] * X + K[..., 0, 1] * Y + K[..., 0, 2]
-    y = K[..., 1, 1] * Y + K[..., 1, 2]
-    return torch.stack([x, y], -1), z
+    return pinhole(c, K[0])
 
 
 _ADJ_CACHE: dict = {}

@@ -92,7 +92,6 @@ def test_perfect_perception_puts_every_point_where_the_truth_has_it_in_every_fra
     from animamimic_addon.config import preset
     from animamimic_addon.perceive import reference as reference_mod
     from animamimic_addon.perceive.evaluate import render_clip
-    from animamimic_addon.perceive.tracks import project_points
 
     gt = render_clip(str(assets_dir / "khronos_RiggedSimple.glb"), n_frames=6, res=64)
     cfg = preset("quick").perceive
@@ -109,7 +108,7 @@ def test_perfect_perception_puts_every_point_where_the_truth_has_it_in_every_fra
     assert perfect.tracks.shape == ref.tracks.shape and (perfect.track_vis == 1).all()
     assert perfect.depth.shape == (6, 64, 64) and (perfect.depth > 0).any()
     corner = gt.mesh.faces[ref.track_face[0], 0]
-    assert np.allclose(perfect.tracks[:, 0], project_points(gt.vertices[:, corner], gt.cam)[0], atol=1e-3)
+    assert np.allclose(perfect.tracks[:, 0], gt.cam.project(gt.vertices[:, corner])[0], atol=1e-3)
     assert np.abs(perfect.tracks[-1] - perfect.tracks[0]).max() > 0.5  # the points move with the clip
 
 

@@ -345,7 +345,7 @@ def test_shape_key_cache_bad_input(empty_scene):
 def test_camera_round_trip_and_projection(empty_scene):
     from bpy_extras.object_utils import world_to_camera_view
 
-    from animamimic.animamimic_addon.render import camera as rcam
+    from animamimic.animamimic_addon import camera as rcam
 
     K = np.array([[700.0, 0, 300.0], [0, 700.0, 250.0], [0, 0, 1]])
     w2c = rcam.look_at(np.array([3.0, -4.0, 2.0]), np.array([0.0, 0.0, 0.5]))
@@ -356,7 +356,7 @@ def test_camera_round_trip_and_projection(empty_scene):
     assert np.allclose(back.K, cam.K, atol=1e-4) and np.allclose(back.world_to_cam, cam.world_to_cam, atol=1e-6)
     assert (back.width, back.height) == (640, 480)
     pts = np.random.default_rng(0).normal(size=(20, 3)) * 0.5
-    uv, z = rcam.project_np(pts, cam)
+    uv, z = cam.project(pts)
     from mathutils import Vector
     for p, (u, v) in zip(pts, uv):
         ndc = world_to_camera_view(empty_scene, obj, Vector(p))

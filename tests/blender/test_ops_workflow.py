@@ -447,13 +447,15 @@ def test_preview_rasteriser_covers_the_projected_area():
     # orbiting moves the camera on a circle about the vertical (world Z) through the centre
     from scipy.spatial.transform import Rotation
 
+    from animamimic_addon.camera import orbit_matrix
+
     c = np.array([0.3, -0.2, 0.7])
     M = np.eye(4)
     M[:3, :3] = Rotation.from_euler("xyz", [80, 10, 30], degrees=True).as_matrix()
     M[:3, 3] = (1.0, -4.0, 1.5)
     w2c2 = np.linalg.inv(M)
     for deg in (45.0, -45.0):
-        o = np.linalg.inv(P.orbit_world_to_cam(w2c2, c, deg))
+        o = np.linalg.inv(orbit_matrix(w2c2, deg, c))
         Rz = Rotation.from_euler("z", deg, degrees=True).as_matrix()
         np.testing.assert_allclose(o[:3, 3], c + Rz @ (M[:3, 3] - c), atol=1e-9)
         np.testing.assert_allclose(o[:3, :3], Rz @ M[:3, :3], atol=1e-9)

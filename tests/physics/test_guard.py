@@ -123,8 +123,8 @@ def test_silhouette_hold_keeps_the_displacement_along_the_camera_rays():
 def test_changed_silhouette_pixels_are_reverted_until_the_outline_is_skinnings():
     import torch
 
-    from animamimic_addon.render import intrinsics, look_at, render
-    from animamimic_addon.records import Camera
+    from animamimic_addon.camera import Camera, intrinsics, look_at
+    from animamimic_addon.render import render
 
     v, f = _sheets()
     v, f = v[: len(v) // 2], f[: len(f) // 2]  # one sheet, z = 0, seen from above

@@ -13,7 +13,8 @@ from mathutils import Euler, Matrix, Vector  # noqa: E402
 import torch  # noqa: E402
 import trimesh  # noqa: E402
 
-from animamimic_addon.render import from_blender, frame_object, project, rasterize, to_blender  # noqa: E402
+from animamimic_addon.camera import Camera, frame_object  # noqa: E402
+from animamimic_addon.render import project, rasterize  # noqa: E402
 
 VARIANTS = [
     # lens, sensor_w, sensor_h, fit, shift_x, shift_y, res_x, res_y, pixel_aspect_x, pixel_aspect_y
@@ -50,9 +51,9 @@ def _make_camera(scene, lens, sw, sh, fit, sx, sy, W, H, pax, pay, loc=(0.4, -6.
 
 def _engine_camera(scene, obj):
     d, r = obj.data, scene.render
-    return from_blender(np.array(obj.matrix_world), d.lens, d.sensor_width, d.sensor_height, d.sensor_fit,
-                        d.shift_x, d.shift_y, d.clip_start, d.clip_end, r.resolution_x, r.resolution_y,
-                        r.pixel_aspect_x / r.pixel_aspect_y)
+    return Camera.from_blender(np.array(obj.matrix_world), d.lens, d.sensor_width, d.sensor_height, d.sensor_fit,
+                               d.shift_x, d.shift_y, d.clip_start, d.clip_end, r.resolution_x, r.resolution_y,
+                               r.pixel_aspect_x / r.pixel_aspect_y)
 
 
 def _blender_pixels(scene, obj, pts):
@@ -91,7 +92,7 @@ def test_scaled_camera_object_and_round_trip():
     ecam.K[0, 2] += 3.0  # off-centre principal point -> shift
     ecam.K[1, 2] -= 2.0
     ecam.K[1, 1] *= 1.25  # non-square pixels
-    p = to_blender(ecam)
+    p = ecam.to_blender()
     scene = _new_scene()
     data = bpy.data.cameras.new("cam2")
     data.lens, data.sensor_width, data.sensor_height, data.sensor_fit = (p["lens_mm"], p["sensor_width"],

@@ -7,9 +7,8 @@ import torch
 import trimesh
 
 from animamimic_addon.errors import InputError
-from animamimic_addon.records import Camera
-from animamimic_addon.render import (RenderConfig, frame_object, intrinsics, look_at, orbit, project, project_np,
-                                     rasterize, render, render_preview, soft_radius)
+from animamimic_addon.camera import Camera, frame_object, intrinsics, look_at
+from animamimic_addon.render import RenderConfig, project, rasterize, render, render_preview, soft_radius
 
 
 def _sphere(sub=2, dtype=torch.float64):
@@ -55,7 +54,7 @@ def test_frame_object_keeps_object_in_view():
     v = m.vertices * np.array([0.5, 0.3, 1.8]) + np.array([3.0, -2.0, 1.0])
     for az, el, (W, H) in [(0, 10, (160, 120)), (90, 30, (64, 128)), (-45, -20, (100, 100))]:
         cam = frame_object(v, W, H, azimuth_deg=az, elevation_deg=el, margin=1.15)
-        uv, z = project_np(v, cam)
+        uv, z = cam.project(v)
         assert (z > cam.near).all() and (z < cam.far).all()
         half = np.array([W, H]) / 2
         rel = np.abs(uv - half) / half
@@ -71,16 +70,16 @@ def test_orbit_about_vertical_axis():
     cam = frame_object(m.vertices, 64, 64, elevation_deg=0.0)
     c = np.zeros(3)
     for deg in (45.0, -45.0, 90.0):
-        cam2 = orbit(cam, deg, c)
+        cam2 = cam.orbit(deg, c)
         p0, p1 = cam.position, cam2.position
         assert np.linalg.norm(p1 - c) == pytest.approx(np.linalg.norm(p0 - c))
         assert p1[2] == pytest.approx(p0[2])
         ang = math.degrees(math.atan2(p1[1], p1[0]) - math.atan2(p0[1], p0[0]))
         assert (ang - deg + 180) % 360 - 180 == pytest.approx(0.0, abs=1e-9)
-        uv, _ = project_np(c[None], cam2)  # still looks at the centre
+        uv, _ = cam2.project(c[None])  # still looks at the centre
         assert np.allclose(uv[0], [32, 32], atol=1e-9)
     # orbit by azimuth == frame_object at that azimuth (same orientation and view axis; distance is refit)
-    a = orbit(cam, 30.0, 0.5 * (m.vertices.min(0) + m.vertices.max(0)))
+    a = cam.orbit(30.0, 0.5 * (m.vertices.min(0) + m.vertices.max(0)))
     b = frame_object(m.vertices, 64, 64, azimuth_deg=30.0, elevation_deg=0.0)
     assert np.allclose(a.world_to_cam[:3, :3], b.world_to_cam[:3, :3], atol=1e-9)
     assert abs(a.world_to_cam[0, 3]) < 1e-9 and abs(b.world_to_cam[0, 3]) < 1e-9
@@ -90,12 +89,33 @@ def test_project_matches_numpy_and_batched():
     _, _, m = _sphere(1)
     cam = frame_object(m.vertices, 80, 60, azimuth_deg=20)
     pts = np.random.default_rng(0).normal(size=(50, 3))
-    uv, z = project_np(pts, cam)
+    uv, z = cam.project(pts)
     xy, d = project(torch.tensor(pts), cam)
     assert np.allclose(xy.numpy(), uv) and np.allclose(d.numpy(), z)
-    cams = [cam, orbit(cam, 45, (0, 0, 0))]
+    cams = [cam, cam.orbit(45, (0, 0, 0))]
     xyb, _ = project(torch.tensor(pts)[None].repeat(2, 1, 1), cams)
-    assert np.allclose(xyb[1].numpy(), project_np(pts, cams[1])[0])
+    assert np.allclose(xyb[1].numpy(), cams[1].project(pts)[0])
+    # the camera's own projection: torch in (differentiable) equals numpy in
+    tp = torch.tensor(pts, requires_grad=True)
+    xt, zt = cam.project(tp)
+    assert np.allclose(xt.detach().numpy(), uv) and np.allclose(zt.detach().numpy(), z)
+    xt.sum().backward()
+    assert torch.isfinite(tp.grad).all() and tp.grad.abs().sum() > 0
+
+
+def test_camera_scaled_and_at_most_keep_the_view():
+    _, _, m = _sphere(1)
+    cam = frame_object(m.vertices, 80, 60, azimuth_deg=20)
+    pts = np.random.default_rng(1).normal(size=(30, 3))
+    uv = cam.project(pts)[0]
+    small = cam.scaled(40)  # longest side 40: 40 x 30, every pixel coordinate halved
+    assert (small.width, small.height) == (40, 30)
+    assert np.allclose(small.project(pts)[0], uv / 2) and np.allclose(small.world_to_cam, cam.world_to_cam)
+    big = cam.scaled((160, 90))  # an explicit size scales x and y on their own
+    assert np.allclose(big.project(pts)[0], uv * [2.0, 1.5])
+    assert cam.at_most(100) is cam and cam.at_most(0) is cam
+    assert (cam.at_most(40).width, cam.at_most(40).height) == (40, 30)
+    assert cam.scaled(4).width == 8  # never below 8 px
 
 
 # ---------------------------------------------------------------- hard fragments
@@ -178,7 +198,7 @@ def test_batch_equals_single_frames_and_camera_list():
         oi = render(vb[i:i + 1], f, cam)
         for k in ob:
             assert torch.allclose(ob[k][i], oi[k][0], atol=1e-10), k
-    cams = [cam, orbit(cam, 45, (0, 0, 0)), orbit(cam, -45, (0, 0, 0))]
+    cams = [cam, cam.orbit(45, (0, 0, 0)), cam.orbit(-45, (0, 0, 0))]
     oc = render(v[None].repeat(3, 1, 1), f, cams)
     o1 = render(v[None], f, cams[1])
     assert torch.allclose(oc["rgb"][1], o1["rgb"][0], atol=1e-10)
@@ -225,7 +245,7 @@ def test_texture_orientation():
     cam = Camera(intrinsics(32, 32, 60), look_at((0, -4, 0), (0, 0, 0)), 32, 32)
     o = render(v[None], f, cam, uv=uvv[f], texture=tex, lights={"ambient": 1.0, "directional": []})
     rgb = o["rgb"][0]
-    (xt, yt), (xb, yb) = project_np([[0, 0, 0.5], [0, 0, -0.5]], cam)[0].astype(int)
+    (xt, yt), (xb, yb) = cam.project([[0, 0, 0.5], [0, 0, -0.5]])[0].astype(int)
     assert rgb[yt, xt, 0] > 0.95 and rgb[yb, xb, 2] > 0.95
 
 

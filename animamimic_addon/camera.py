@@ -1,25 +1,140 @@
-"""Pinhole cameras (numpy): intrinsics, look-at, auto framing, orbits, Blender conversion.
+"""The pinhole camera: one type (:class:`Camera`) with its image rescaling, projection (numpy and torch),
+orbits and Blender conversion, plus the constructors (intrinsics, look-at, auto framing).
 
-Convention (records.Camera): OpenCV, x right, y down, z forward; pixel (col, row) covers
-[col, col+1) x [row, row+1), so its centre is at (col + 0.5, row + 0.5) and the image
-centre is at (width / 2, height / 2).  World space is Blender's (Z up, metres).
+Convention: OpenCV, x right, y down, z forward; pixel (col, row) covers [col, col+1) x [row, row+1), so its
+centre is at (col + 0.5, row + 0.5) and the image centre is at (width / 2, height / 2).  World space is
+Blender's (Z up, metres).  Images are indexed ``[row, col]`` = ``[y, x]``.
 
-A Blender camera looks down its local -Z with +Y up; the OpenCV camera frame is that
-frame rotated 180 degrees about X: ``cv_from_blender_cam = diag(1, -1, -1)``.
+A Blender camera looks down its local -Z with +Y up; the OpenCV camera frame is that frame rotated
+180 degrees about X: ``cv_from_blender_cam = diag(1, -1, -1)``.  The bpy side (reading and writing camera
+objects) is ops/bridge.py; it calls :meth:`Camera.from_blender` and :meth:`Camera.to_blender`.
 """
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 
 import numpy as np
 
-from ..errors import InputError
-from ..records import Camera
+from .errors import InputError
 
-__all__ = ["intrinsics", "look_at", "frame_object", "orbit", "rotation_about", "from_blender", "to_blender",
-           "project_np", "CV_FROM_BLENDER"]
+__all__ = ["Camera", "intrinsics", "look_at", "view_direction", "frame_object", "rotation_about", "orbit_matrix",
+           "project", "pinhole", "CV_FROM_BLENDER"]
 
 CV_FROM_BLENDER = np.diag([1.0, -1.0, -1.0, 1.0])
+
+
+def _is_torch(a) -> bool:
+    return type(a).__module__.split(".")[0] == "torch"
+
+
+def pinhole(c, K, eps: float = 1e-12):
+    """Camera-space points c (..., 3) -> pixel xy (..., 2) and camera z (...); K broadcastable to (..., 3, 3).
+
+    numpy or torch (differentiable); |z| <= eps is replaced by eps before the division.
+    """
+    z = c[..., 2]
+    if _is_torch(c):
+        import torch
+
+        zs = torch.where(z.abs() > eps, z, torch.full_like(z, eps))
+        stack = torch.stack
+    else:
+        zs = np.where(np.abs(z) > eps, z, eps)
+        stack = np.stack
+    X, Y = c[..., 0] / zs, c[..., 1] / zs
+    x = K[..., 0, 0] * X + K[..., 0, 1] * Y + K[..., 0, 2]
+    y = K[..., 1, 1] * Y + K[..., 1, 2]
+    return stack([x, y], -1), z
+
+
+def project(points, K, world_to_cam, eps: float = 1e-12):
+    """World points (..., 3) -> pixel xy (..., 2) and camera z (...) for intrinsics K and a (4, 4) world_to_cam.
+
+    A torch tensor in gives differentiable tensors out (its dtype and device; K and world_to_cam may be
+    tensors or arrays); anything else is projected in float64 numpy.
+    """
+    if _is_torch(points):
+        import torch
+
+        K = torch.as_tensor(K, dtype=points.dtype, device=points.device)
+        M = torch.as_tensor(world_to_cam, dtype=points.dtype, device=points.device)
+    else:
+        points = np.asarray(points, np.float64)
+        K, M = np.asarray(K, np.float64), np.asarray(world_to_cam, np.float64)
+    return pinhole(points @ M[:3, :3].T + M[:3, 3], K, eps)
+
+
+@dataclass
+class Camera:
+    """Pinhole camera, OpenCV convention: x right, y down, z forward."""
+
+    K: np.ndarray  # (3, 3) intrinsics in pixels
+    world_to_cam: np.ndarray  # (4, 4)
+    width: int
+    height: int
+    near: float = 0.01
+    far: float = 1000.0
+
+    def __post_init__(self):
+        self.K = np.asarray(self.K, np.float64).reshape(3, 3)
+        self.world_to_cam = np.asarray(self.world_to_cam, np.float64).reshape(4, 4)
+        self.width, self.height = int(self.width), int(self.height)
+
+    @property
+    def position(self) -> np.ndarray:
+        return np.linalg.inv(self.world_to_cam)[:3, 3]
+
+    def scaled(self, size) -> "Camera":
+        """The same camera (pose, field of view) at another image size: ``size`` is (width, height), or the longest
+        side in pixels (the other side rounded, at least 8)."""
+        if isinstance(size, (tuple, list)):
+            w, h = int(size[0]), int(size[1])
+        else:
+            s = float(size) / max(self.width, self.height)
+            w, h = max(8, int(round(self.width * s))), max(8, int(round(self.height * s)))
+        K = self.K.copy()
+        K[0] *= w / self.width
+        K[1] *= h / self.height
+        return Camera(K, self.world_to_cam.copy(), w, h, self.near, self.far)
+
+    def at_most(self, max_side: int) -> "Camera":
+        """Shrunk (:meth:`scaled`) so its longest side is at most ``max_side``; itself when it already is (or
+        ``max_side`` <= 0)."""
+        if max_side <= 0 or max_side >= max(self.width, self.height):
+            return self
+        return self.scaled(int(max_side))
+
+    def project(self, points, eps: float = 1e-12):
+        """Pixel xy (..., 2) and camera z (...) of world points (..., 3): numpy (float64) or torch (differentiable)."""
+        return project(points, self.K, self.world_to_cam, eps)
+
+    def orbit(self, degrees: float, center, axis=(0.0, 0.0, 1.0)) -> "Camera":
+        """The camera moved rigidly by a rotation of ``degrees`` about ``axis`` through ``center`` (novel views)."""
+        return Camera(self.K.copy(), orbit_matrix(self.world_to_cam, degrees, center, axis), self.width, self.height,
+                      self.near, self.far)
+
+    @staticmethod
+    def from_blender(matrix_world, lens_mm: float, sensor_width: float, sensor_height: float, sensor_fit: str,
+                     shift_x: float, shift_y: float, clip_start: float, clip_end: float, res_x: int, res_y: int,
+                     pixel_aspect: float = 1.0) -> "Camera":
+        """Camera equal to a Blender perspective camera (res_* are final pixel counts, pixel_aspect = aspect_x /
+        aspect_y)."""
+        return _from_blender(matrix_world, lens_mm, sensor_width, sensor_height, sensor_fit, shift_x, shift_y,
+                             clip_start, clip_end, res_x, res_y, pixel_aspect)
+
+    def to_blender(self, sensor_width: float = 36.0) -> dict:
+        """Blender camera parameters (HORIZONTAL fit) reproducing this camera: keys as from_blender's arguments."""
+        return _to_blender(self, sensor_width)
+
+    def to_dict(self) -> dict:
+        return {"K": self.K.tolist(), "world_to_cam": self.world_to_cam.tolist(), "width": self.width,
+                "height": self.height, "near": self.near, "far": self.far}
+
+    @staticmethod
+    def from_dict(d: dict) -> "Camera":
+        return Camera(np.array(d["K"]), np.array(d["world_to_cam"]), d["width"], d["height"],
+                      d.get("near", 0.01), d.get("far", 1000.0))
 
 
 def intrinsics(width: int, height: int, fov_deg: float, sensor_fit: str = "auto") -> np.ndarray:
@@ -108,19 +223,9 @@ def rotation_about(degrees: float, axis=(0.0, 0.0, 1.0), center=(0.0, 0.0, 0.0))
     return T
 
 
-def orbit(cam: Camera, degrees: float, center, axis=(0.0, 0.0, 1.0)) -> Camera:
-    """The camera moved rigidly by a rotation of ``degrees`` about ``axis`` through ``center`` (novel views)."""
-    T = rotation_about(degrees, axis, center)
-    return Camera(cam.K.copy(), cam.world_to_cam @ np.linalg.inv(T), cam.width, cam.height, cam.near, cam.far)
-
-
-def project_np(points, cam: Camera):
-    """Numpy projection: (N, 2) pixel coordinates and (N,) camera z of world points."""
-    p = np.asarray(points, np.float64).reshape(-1, 3)
-    c = p @ cam.world_to_cam[:3, :3].T + cam.world_to_cam[:3, 3]
-    z = c[:, 2]
-    uv = (c @ cam.K.T)[:, :2] / np.where(np.abs(z) > 1e-12, z, 1e-12)[:, None]
-    return uv, z
+def orbit_matrix(world_to_cam, degrees: float, center, axis=(0.0, 0.0, 1.0)) -> np.ndarray:
+    """(4, 4) world_to_cam of a camera moved rigidly by ``degrees`` about ``axis`` through ``center``."""
+    return np.asarray(world_to_cam, np.float64) @ np.linalg.inv(rotation_about(degrees, axis, center))
 
 
 def _fit_name(fit: str) -> str:
@@ -130,7 +235,7 @@ def _fit_name(fit: str) -> str:
     return f
 
 
-def from_blender(matrix_world, lens_mm: float, sensor_width: float, sensor_height: float, sensor_fit: str,
+def _from_blender(matrix_world, lens_mm: float, sensor_width: float, sensor_height: float, sensor_fit: str,
                  shift_x: float, shift_y: float, clip_start: float, clip_end: float, res_x: int, res_y: int,
                  pixel_aspect: float = 1.0) -> Camera:
     """Camera equal to a Blender perspective camera (res_* are final pixel counts, pixel_aspect = aspect_x / aspect_y)."""
@@ -160,7 +265,7 @@ def from_blender(matrix_world, lens_mm: float, sensor_width: float, sensor_heigh
     return Camera(K, world_to_cam, res_x, res_y, near=float(clip_start), far=float(clip_end))
 
 
-def to_blender(cam: Camera, sensor_width: float = 36.0) -> dict:
+def _to_blender(cam: Camera, sensor_width: float = 36.0) -> dict:
     """Blender camera parameters (HORIZONTAL fit) reproducing ``cam``: keys as from_blender's arguments."""
     K = cam.K
     W, H = cam.width, cam.height
