@@ -296,6 +296,7 @@ def run(args) -> int:
 
         from animamimic.animamimic_addon import kinematics
         from animamimic.animamimic_addon.bench.harness import render_frames
+        from animamimic.animamimic_addon.io.atomic import jsonable
 
         if result.vertex_motion is not None:
             verts = result.vertex_motion.positions
@@ -308,7 +309,7 @@ def run(args) -> int:
                   "n_frames": int(result.motion.n_frames), "fps": float(result.motion.fps),
                   "joints": result.rig.n_joints, "stage2_used": result.vertex_motion is not None,
                   "seconds": dict(result.seconds, export=t_export, wall=time.time() - t_start),
-                  "reports": _jsonable(result.reports), "warnings": result.warnings, "exports": exports,
+                  "reports": jsonable(result.reports), "warnings": result.warnings, "exports": exports,
                   "config": am.animamimic_addon.config.to_dict(cfg)}
         (tmp / "report.json").write_text(json.dumps(report, indent=2))
         finalize_out(tmp, out)
@@ -319,22 +320,6 @@ def run(args) -> int:
     finally:
         if tmp.exists():
             shutil.rmtree(tmp, ignore_errors=True)
-
-
-def _jsonable(obj):
-    import numpy as np
-
-    if isinstance(obj, dict):
-        return {str(k): _jsonable(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [_jsonable(v) for v in obj]
-    if isinstance(obj, np.ndarray):
-        return obj.tolist()
-    if isinstance(obj, (np.floating, np.integer)):
-        return obj.item()
-    if isinstance(obj, (str, int, float, bool)) or obj is None:
-        return obj
-    return str(obj)
 
 
 def main(argv=None) -> int:

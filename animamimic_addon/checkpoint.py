@@ -15,6 +15,7 @@ from typing import Optional
 
 import numpy as np
 
+from .io.atomic import atomic_path, jsonable
 from .records import Motion, Rig, VertexMotion
 
 
@@ -50,15 +51,9 @@ def content_key(*parts) -> str:
 
 
 def _save_npz(path: Path, arrays: dict, meta: dict) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    try:
+    with atomic_path(path) as tmp:
         with open(tmp, "wb") as f:
             np.savez(f, __meta__=np.frombuffer(json.dumps(meta).encode(), np.uint8), **arrays)
-        os.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
 
 
 def _load_npz(path: Path):
@@ -71,7 +66,7 @@ def save_rig(path, rig: Rig) -> None:
     arrays = {"parents": rig.parents, "rest": rig.rest, "skin_index": rig.skin_index, "skin_weight": rig.skin_weight}
     if rig.tails is not None:
         arrays["tails"] = rig.tails
-    _save_npz(Path(path), arrays, {"kind": "rig", "names": rig.names, "meta": _plain(rig.meta)})
+    _save_npz(Path(path), arrays, {"kind": "rig", "names": rig.names, "meta": jsonable(rig.meta)})
 
 
 def load_rig(path) -> Rig:
@@ -83,7 +78,7 @@ def load_rig(path) -> Rig:
 def save_motion(path, motion: Motion, report: Optional[dict] = None) -> None:
     _save_npz(Path(path), {"rotations": motion.rotations, "translations": motion.translations},
               {"kind": "motion", "fps": motion.fps, "names": motion.names, "name": motion.name,
-               "report": _plain(report or {})})
+               "report": jsonable(report or {})})
 
 
 def load_motion(path) -> tuple[Motion, dict]:
@@ -94,23 +89,9 @@ def load_motion(path) -> tuple[Motion, dict]:
 
 def save_vertex_motion(path, vm: VertexMotion, report: Optional[dict] = None) -> None:
     _save_npz(Path(path), {"positions": vm.positions}, {"kind": "vertex_motion", "fps": vm.fps, "name": vm.name,
-                                                          "report": _plain(report or {})})
+                                                          "report": jsonable(report or {})})
 
 
 def load_vertex_motion(path) -> tuple[VertexMotion, dict]:
     a, meta = _load_npz(Path(path))
     return VertexMotion(meta["fps"], a["positions"], meta.get("name", "AnimaMimicCache")), meta.get("report", {})
-
-
-def _plain(obj):
-    if isinstance(obj, dict):
-        return {str(k): _plain(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [_plain(v) for v in obj]
-    if isinstance(obj, np.ndarray):
-        return obj.tolist()
-    if isinstance(obj, (np.floating, np.integer, np.bool_)):
-        return obj.item()
-    if isinstance(obj, (str, int, float, bool)) or obj is None:
-        return obj
-    return str(obj)

@@ -1,4 +1,5 @@
-"""Rotations, forward kinematics and linear blend skinning: pure batched torch functions.
+"""Rotations, forward kinematics and linear blend skinning: pure batched torch functions, and the numpy
+quaternion conversions (the one home of rotation helpers).
 
 Conventions match :mod:`animamimic_addon.records`: a pose is, per joint, a rotation R and
 translation t in the joint's rest-local frame, ``local = rest_local @ [R | t]``.
@@ -40,10 +41,48 @@ def skew(v: torch.Tensor) -> torch.Tensor:
                        dim=-1).reshape(v.shape[:-1] + (3, 3))
 
 
+def rotation_sine_vector(R: torch.Tensor) -> torch.Tensor:
+    """(..., 3, 3) rotations -> (..., 3) axis x sin(angle) (the skew part; smooth at the identity)."""
+    return 0.5 * torch.stack([R[..., 2, 1] - R[..., 1, 2], R[..., 0, 2] - R[..., 2, 0], R[..., 1, 0] - R[..., 0, 1]], -1)
+
+
 def rotation_angle(R: torch.Tensor) -> torch.Tensor:
-    """(..., 3, 3) -> (...) rotation angle in radians."""
-    cos = ((R.diagonal(dim1=-2, dim2=-1).sum(-1) - 1) / 2).clamp(-1 + 1e-7, 1 - 1e-7)
-    return torch.arccos(cos)
+    """(..., 3, 3) -> (...) angle in [0, pi] by atan2 (finite gradient away from the identity)."""
+    s = torch.sqrt((rotation_sine_vector(R) ** 2).sum(-1) + 0.25e-12)
+    c = (R.diagonal(dim1=-2, dim2=-1).sum(-1) - 1) / 2
+    return torch.atan2(s, c)
+
+
+# numpy quaternions (Blender's (w, x, y, z) order; glTF's xyzw is reordered by its reader)
+
+def matrix_to_quaternion(R: np.ndarray) -> np.ndarray:
+    """(..., 3, 3) rotations -> (..., 4) unit quaternions (w, x, y, z), w >= 0 (Shepperd's method, numpy)."""
+    R = np.asarray(R, np.float64)
+    m00, m11, m22 = R[..., 0, 0], R[..., 1, 1], R[..., 2, 2]
+    tr = m00 + m11 + m22
+    cand = np.stack([
+        np.stack([1 + tr, R[..., 2, 1] - R[..., 1, 2], R[..., 0, 2] - R[..., 2, 0], R[..., 1, 0] - R[..., 0, 1]], -1),
+        np.stack([R[..., 2, 1] - R[..., 1, 2], 1 + m00 - m11 - m22, R[..., 0, 1] + R[..., 1, 0], R[..., 0, 2] + R[..., 2, 0]], -1),
+        np.stack([R[..., 0, 2] - R[..., 2, 0], R[..., 0, 1] + R[..., 1, 0], 1 - m00 + m11 - m22, R[..., 1, 2] + R[..., 2, 1]], -1),
+        np.stack([R[..., 1, 0] - R[..., 0, 1], R[..., 0, 2] + R[..., 2, 0], R[..., 1, 2] + R[..., 2, 1], 1 - m00 - m11 + m22], -1),
+    ], -2)  # (..., 4, 4): row i is 4 q_i q
+    best = np.argmax(np.stack([tr, m00, m11, m22], -1), -1)
+    q = np.take_along_axis(cand, best[..., None, None], -2)[..., 0, :]
+    q = q / np.linalg.norm(q, axis=-1, keepdims=True)
+    return q * np.where(q[..., :1] < 0, -1.0, 1.0)
+
+
+def quaternion_to_matrix(q: np.ndarray) -> np.ndarray:
+    """(..., 4) quaternions (w, x, y, z), normalised here (zero: the identity) -> (..., 3, 3) rotations (numpy)."""
+    q = np.asarray(q, np.float64)
+    n = np.linalg.norm(q, axis=-1, keepdims=True)
+    q = np.where(n > 1e-12, q / np.maximum(n, 1e-12), np.array([1.0, 0.0, 0.0, 0.0]))  # zero -> identity
+    w, x, y, z = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
+    return np.stack([
+        np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)], -1),
+        np.stack([2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)], -1),
+        np.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], -1),
+    ], -2)
 
 
 def compose(R: torch.Tensor, t: torch.Tensor) -> torch.Tensor:

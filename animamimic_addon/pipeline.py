@@ -16,6 +16,7 @@ import numpy as np
 
 from . import checkpoint
 from .config import Config
+from .device import resolve_device
 from .errors import InputError
 from .records import Camera, Frames, Mesh, Motion, Reference, Rig, VertexMotion
 
@@ -32,19 +33,6 @@ class PipelineResult:
     reports: dict = field(default_factory=dict)
     seconds: dict = field(default_factory=dict)
     warnings: list = field(default_factory=list)
-
-
-def resolve_device(name: str) -> str:
-    """'auto' -> 'cuda' when torch sees a GPU, else 'cpu'; validates explicit names."""
-    import torch
-
-    if name in ("", "auto"):
-        return "cuda" if torch.cuda.is_available() else "cpu"
-    if name.startswith("cuda") and not torch.cuda.is_available():
-        raise InputError(f"device {name!r}", "CUDA is not available to torch on this machine; use cpu")
-    if name != "cpu" and not name.startswith("cuda"):
-        raise InputError(f"device {name!r}", "unknown device; use auto, cpu or cuda")
-    return name
 
 
 def setup_torch(cfg: Config) -> str:

@@ -36,28 +36,6 @@ class SubContext:
                            fraction=f, losses=losses)
 
 
-def json_safe(x):
-    """Report -> JSON-able (numpy scalars/arrays to lists, NaN/inf to None)."""
-    import math
-
-    import numpy as np
-
-    if isinstance(x, dict):
-        return {str(k): json_safe(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [json_safe(v) for v in x]
-    if isinstance(x, np.ndarray):
-        return json_safe(x.tolist())
-    if isinstance(x, (np.floating, float)):
-        v = float(x)
-        return v if math.isfinite(v) else None
-    if isinstance(x, (np.integer,)):
-        return int(x)
-    if isinstance(x, (int, str, bool)) or x is None:
-        return x
-    return str(x)
-
-
 def report_path(out_dir: str, action_name: str) -> str:
     return os.path.join(out_dir, f"{bpy.path.clean_name(action_name)}_report.json")
 
@@ -205,13 +183,13 @@ class AMM_OT_animate(JobOperator, bpy.types.Operator):
             sc = context.scene
             sc.frame_start = frame_start
             sc.frame_end = frame_start + results[0]["motion"].n_frames - 1
-            os.makedirs(out_dir, exist_ok=True)
+            from ..animamimic_addon.io.atomic import atomic_write_text, jsonable
+
             parts = []
             for r, act in zip(results, actions):
                 rep = dict(action=act.name, frames=r["path"], reports=r["report"], seconds=r["seconds"],
                            warnings=r["warnings"])
-                with open(report_path(out_dir, act.name), "w", encoding="utf-8") as f:
-                    json.dump(json_safe(rep), f, indent=1)
+                atomic_write_text(report_path(out_dir, act.name), json.dumps(jsonable(rep, finite=True), indent=1))
                 s1 = r["report"].get("stage1", {})
                 terms = format_losses(s1.get("final") or {})
                 parts.append(f"{act.name} ({r['motion'].n_frames} frames, loss {s1.get('loss', float('nan')):.4g}"

@@ -10,43 +10,6 @@ from dataclasses import replace
 import numpy as np
 
 
-def matrix_to_quat(R: np.ndarray) -> np.ndarray:
-    """(..., 3, 3) rotation matrices -> (..., 4) unit quaternions (w, x, y, z), w >= 0."""
-    R = np.asarray(R, np.float64)
-    m = R.reshape(-1, 3, 3)
-    tr = m[:, 0, 0] + m[:, 1, 1] + m[:, 2, 2]
-    cand = np.stack([1 + tr, 1 + m[:, 0, 0] - m[:, 1, 1] - m[:, 2, 2],
-                     1 - m[:, 0, 0] + m[:, 1, 1] - m[:, 2, 2], 1 - m[:, 0, 0] - m[:, 1, 1] + m[:, 2, 2]], 1)
-    k = cand.argmax(1)
-    q = np.empty((m.shape[0], 4))
-    s = np.sqrt(np.maximum(cand[np.arange(len(k)), k], 1e-12)) * 2  # s = 4 * |component|
-    w = (m[:, 2, 1] - m[:, 1, 2], m[:, 0, 2] - m[:, 2, 0], m[:, 1, 0] - m[:, 0, 1])
-    xyz = (m[:, 0, 1] + m[:, 1, 0], m[:, 0, 2] + m[:, 2, 0], m[:, 1, 2] + m[:, 2, 1])
-    for i in range(len(k)):
-        c = k[i]
-        if c == 0:
-            q[i] = (s[i] / 4, w[0][i] / s[i], w[1][i] / s[i], w[2][i] / s[i])
-        elif c == 1:
-            q[i] = (w[0][i] / s[i], s[i] / 4, xyz[0][i] / s[i], xyz[1][i] / s[i])
-        elif c == 2:
-            q[i] = (w[1][i] / s[i], xyz[0][i] / s[i], s[i] / 4, xyz[2][i] / s[i])
-        else:
-            q[i] = (w[2][i] / s[i], xyz[1][i] / s[i], xyz[2][i] / s[i], s[i] / 4)
-    q /= np.linalg.norm(q, axis=1, keepdims=True)
-    q *= np.where(q[:, :1] < 0, -1.0, 1.0)
-    return q.reshape(R.shape[:-2] + (4,))
-
-
-def quat_to_matrix(q: np.ndarray) -> np.ndarray:
-    """(..., 4) quaternions (w, x, y, z) -> (..., 3, 3) rotation matrices."""
-    q = np.asarray(q, np.float64)
-    q = q / np.linalg.norm(q, axis=-1, keepdims=True)
-    w, x, y, z = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
-    return np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y),
-                     2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x),
-                     2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], -1).reshape(q.shape[:-1] + (3, 3))
-
-
 def slerp(q0: np.ndarray, q1: np.ndarray, t) -> np.ndarray:
     """Spherical interpolation of (..., 4) unit quaternions by t in [0, 1] (shortest arc)."""
     q0, q1 = np.asarray(q0, np.float64), np.asarray(q1, np.float64)
@@ -80,10 +43,12 @@ def make_loop(motion, blend: int):
     w = loop_weights(T, blend)
     if T < 2 or not (w > 0).any():
         return motion
-    q = matrix_to_quat(motion.rotations)  # (T, J, 4)
+    from ..animamimic_addon.kinematics import matrix_to_quaternion, quaternion_to_matrix
+
+    q = matrix_to_quaternion(motion.rotations)  # (T, J, 4)
     q_first = np.broadcast_to(q[:1], q.shape)
     wj = np.broadcast_to(w[:, None], q.shape[:2])
-    R = quat_to_matrix(slerp(q, q_first, wj)).astype(np.float32)
+    R = quaternion_to_matrix(slerp(q, q_first, wj)).astype(np.float32)
     t = motion.translations.astype(np.float64)
     t = (1 - w[:, None, None]) * t + w[:, None, None] * t[:1]
     return replace(motion, rotations=R, translations=t.astype(np.float32))

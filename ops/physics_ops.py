@@ -49,7 +49,8 @@ def _save_physics_report(out_dir: str, action_name: str, report: dict) -> None:
     """Add the stage 2 report to the Action's report file (the preview plots its loss curve)."""
     import json
 
-    from .animate_ops import json_safe, report_path
+    from ..animamimic_addon.io.atomic import atomic_write_text, jsonable
+    from .animate_ops import report_path
 
     path = report_path(out_dir, action_name)
     data = {}
@@ -59,12 +60,8 @@ def _save_physics_report(out_dir: str, action_name: str, report: dict) -> None:
                 data = json.load(f)
         except (OSError, ValueError):
             data = {}
-    data.setdefault("reports", {})["stage2"] = json_safe(report)
-    os.makedirs(out_dir, exist_ok=True)
-    tmp = f"{path}.partial-{os.getpid()}"
-    with open(tmp, "w", encoding="utf-8") as f:
-        json.dump(data, f, indent=1)
-    os.replace(tmp, path)
+    data.setdefault("reports", {})["stage2"] = jsonable(report, finite=True)
+    atomic_write_text(path, json.dumps(data, indent=1))
 
 
 class AMM_OT_refine_physics(JobOperator, bpy.types.Operator):

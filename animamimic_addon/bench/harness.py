@@ -465,7 +465,7 @@ def main(argv=None) -> int:
     out_dir = Path(args.out)
     out_dir.mkdir(parents=True, exist_ok=True)
     runs = []
-    from ..pipeline import resolve_device
+    from ..device import resolve_device
 
     device = resolve_device(cfg.device)
     for a in assets:

@@ -78,6 +78,7 @@ import torch
 import torch.nn.functional as F
 
 from .. import camera
+from ..kinematics import rotation_angle, rotation_sine_vector
 from ..errors import InputError
 
 
@@ -222,13 +223,6 @@ def sideways_drift_loss(centroids, axes, start, scale: float):
     return (torch.sqrt(drift ** 2 + 1e-12) - 1e-6).mean(0)
 
 
-def rotation_angle(R: torch.Tensor) -> torch.Tensor:
-    """(..., 3, 3) -> (...) angle in [0, pi] by atan2 (finite gradient away from the identity)."""
-    s = torch.sqrt((rotation_sine_vector(R) ** 2).sum(-1) + 0.25e-12)
-    c = (R.diagonal(dim1=-2, dim2=-1).sum(-1) - 1) / 2
-    return torch.atan2(s, c)
-
-
 def reg_loss(theta, theta_hat, joint_mask=None, reduction="mean"):
     """Per frame || theta - clip(theta, -theta_hat, theta_hat) ||_2 over joints: theta (T, J) radians.
 
@@ -247,11 +241,6 @@ def reg_from_rotations(R, theta_hat, parents, reduction="mean"):
     """:func:`reg_loss` of (T, J, 3, 3) joint rotations, non-root joints only."""
     mask = torch.as_tensor(np.asarray(parents) >= 0, device=R.device)
     return reg_loss(rotation_angle(R), theta_hat, mask, reduction)
-
-
-def rotation_sine_vector(R: torch.Tensor) -> torch.Tensor:
-    """(..., 3, 3) rotations -> (..., 3) axis x sin(angle) (the skew part; smooth at the identity)."""
-    return 0.5 * torch.stack([R[..., 2, 1] - R[..., 1, 2], R[..., 0, 2] - R[..., 2, 0], R[..., 1, 0] - R[..., 0, 1]], -1)
 
 
 def off_axis_energy(R: torch.Tensor, joint_mask=None) -> torch.Tensor:
@@ -402,7 +391,7 @@ class VertexLoss:
         s1, rcfg = self.cfg.stage1, self.cfg.render
         self.weights = s1.weights
         if device is None:
-            from ..pipeline import resolve_device
+            from ..device import resolve_device
 
             device = resolve_device(self.cfg.device)
         self.device, self.dtype = torch.device(device), dtype

@@ -273,7 +273,7 @@ def fit_motion(mesh: Mesh, rig: Rig, reference: Reference, cfg=None, ctx=None, i
     best_iteration, batches, warnings.
     """
     from ..config import Config
-    from ..pipeline import resolve_device
+    from ..device import resolve_device
 
     cfg = cfg if cfg is not None else Config()
     s1 = cfg.stage1

@@ -8,11 +8,12 @@ from __future__ import annotations
 
 import contextlib
 import json
+import math
 import os
 import shutil
 import uuid
 
-__all__ = ["atomic_path", "atomic_write_bytes", "atomic_write_text", "atomic_write_json", "atomic_dir"]
+__all__ = ["atomic_path", "atomic_write_bytes", "atomic_write_text", "atomic_write_json", "atomic_dir", "jsonable"]
 
 
 def _tmp_name(path: str, suffix: str = "") -> str:
@@ -88,6 +89,22 @@ def atomic_write_json(path, obj, indent: int = 2) -> None:
     """Write ``obj`` as JSON atomically; numpy scalars/arrays become numbers/lists; NaN refused."""
     text = json.dumps(obj, indent=indent, default=_json_default, allow_nan=False, sort_keys=False)
     atomic_write_text(path, text + "\n")
+
+
+def jsonable(obj, finite: bool = False):
+    """``obj`` in plain JSON types: dict keys as str, tuples as lists, numpy arrays and scalars as lists and
+    numbers, anything else as its str; ``finite``: NaN and infinities become None (strict JSON)."""
+    if isinstance(obj, dict):
+        return {str(k): jsonable(v, finite) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [jsonable(v, finite) for v in obj]
+    if hasattr(obj, "tolist") and type(obj).__module__ == "numpy":  # arrays and numpy scalars
+        return jsonable(obj.tolist(), finite)
+    if isinstance(obj, float):
+        return None if finite and not math.isfinite(obj) else obj
+    if isinstance(obj, (str, int, bool)) or obj is None:
+        return obj
+    return str(obj)
 
 
 def _json_default(o):

@@ -159,35 +159,6 @@ def motion_from_basis(X: np.ndarray, D: np.ndarray) -> tuple[np.ndarray, np.ndar
     return M[..., :3, :3], M[..., :3, 3]
 
 
-def matrix_to_quaternion(R: np.ndarray) -> np.ndarray:
-    """(..., 3, 3) rotations -> (..., 4) unit quaternions (w, x, y, z), w >= 0 (Shepperd's method)."""
-    R = np.asarray(R, np.float64)
-    m00, m11, m22 = R[..., 0, 0], R[..., 1, 1], R[..., 2, 2]
-    tr = m00 + m11 + m22
-    cand = np.stack([
-        np.stack([1 + tr, R[..., 2, 1] - R[..., 1, 2], R[..., 0, 2] - R[..., 2, 0], R[..., 1, 0] - R[..., 0, 1]], -1),
-        np.stack([R[..., 2, 1] - R[..., 1, 2], 1 + m00 - m11 - m22, R[..., 0, 1] + R[..., 1, 0], R[..., 0, 2] + R[..., 2, 0]], -1),
-        np.stack([R[..., 0, 2] - R[..., 2, 0], R[..., 0, 1] + R[..., 1, 0], 1 - m00 + m11 - m22, R[..., 1, 2] + R[..., 2, 1]], -1),
-        np.stack([R[..., 1, 0] - R[..., 0, 1], R[..., 0, 2] + R[..., 2, 0], R[..., 1, 2] + R[..., 2, 1], 1 - m00 - m11 + m22], -1),
-    ], -2)  # (..., 4, 4): row i is 4 q_i q
-    best = np.argmax(np.stack([tr, m00, m11, m22], -1), -1)
-    q = np.take_along_axis(cand, best[..., None, None], -2)[..., 0, :]
-    q = q / np.linalg.norm(q, axis=-1, keepdims=True)
-    return q * np.where(q[..., :1] < 0, -1.0, 1.0)
-
-
-def quaternion_to_matrix(q: np.ndarray) -> np.ndarray:
-    """(..., 4) quaternions (w, x, y, z) -> (..., 3, 3) rotations."""
-    q = np.asarray(q, np.float64)
-    q = q / np.linalg.norm(q, axis=-1, keepdims=True)
-    w, x, y, z = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
-    return np.stack([
-        np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)], -1),
-        np.stack([2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)], -1),
-        np.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], -1),
-    ], -2)
-
-
 def quaternion_continuity(q: np.ndarray) -> np.ndarray:
     """(T, ..., 4) -> the same rotations with signs flipped so consecutive frames stay in one hemisphere."""
     q = np.array(q, np.float64)
@@ -206,11 +177,15 @@ def decompose(X: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     scale[..., 0] *= np.where(det < 0, -1.0, 1.0)
     R = L / np.maximum(np.abs(scale), 1e-12)[..., None, :] * np.sign(scale + (scale == 0))[..., None, :]
     R = orthonormalize(rigid(R, np.zeros(R.shape[:-1])))[..., :3, :3]
+    from ..kinematics import matrix_to_quaternion
+
     return X[..., :3, 3].copy(), matrix_to_quaternion(R), scale
 
 
 def compose_loc_quat_scale(loc: np.ndarray, quat: np.ndarray, scale: np.ndarray) -> np.ndarray:
     """Inverse of :func:`decompose`: (..., 4, 4) = T(loc) @ R(quat) @ S(scale)."""
+    from ..kinematics import quaternion_to_matrix
+
     R = quaternion_to_matrix(quat) * np.asarray(scale, np.float64)[..., None, :]
     return rigid(R, loc)
 

@@ -9,13 +9,13 @@ from __future__ import annotations
 import json
 import os
 import re
-import tempfile
 from pathlib import Path
 
 import cv2
 import numpy as np
 
 from ..errors import InputError
+from ..io.atomic import atomic_write_bytes
 from ..records import Camera, Mesh
 from .masks import BACKGROUND_CANDIDATES, suggest_background
 
@@ -103,20 +103,6 @@ def motion_prompt(mesh_name: str, template: str = DEFAULT_TEMPLATE, action: str 
         raise InputError("prompt template", f"bad placeholder ({e}); use {{name}}, {{action}}, {{background}}") from None
 
 
-def _atomic_write(path: Path, data: bytes) -> None:
-    fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=str(path.parent))
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            fh.write(data)
-        os.replace(tmp, path)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except OSError:
-            pass
-        raise
-
-
 def save_canonical(folder, image: np.ndarray, cam: Camera, prompt: str) -> dict:
     """Write canonical.png (8-bit sRGB), camera.json and prompt.txt atomically; returns their paths."""
     d = Path(folder)
@@ -134,9 +120,9 @@ def save_canonical(folder, image: np.ndarray, cam: Camera, prompt: str) -> dict:
     if not ok:
         raise InputError("canonical image", "PNG encoding failed")
     paths = {"image": d / "canonical.png", "camera": d / "camera.json", "prompt": d / "prompt.txt"}
-    _atomic_write(paths["image"], png.tobytes())
-    _atomic_write(paths["camera"], json.dumps(cam.to_dict(), indent=1).encode())
-    _atomic_write(paths["prompt"], (str(prompt).strip() + "\n").encode())
+    atomic_write_bytes(paths["image"], png.tobytes())
+    atomic_write_bytes(paths["camera"], json.dumps(cam.to_dict(), indent=1).encode())
+    atomic_write_bytes(paths["prompt"], (str(prompt).strip() + "\n").encode())
     return {k: str(v) for k, v in paths.items()}
 
 

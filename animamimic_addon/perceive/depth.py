@@ -23,6 +23,7 @@ import cv2
 import numpy as np
 import torch
 
+from ..device import torch_device
 from ..errors import InputError, MissingWeights
 from .masks import LocalWeightsPlugin
 
@@ -47,12 +48,6 @@ def normalise_depth_np(depth: np.ndarray, mask: np.ndarray) -> np.ndarray:
     """numpy wrapper of :func:`normalise_depth` (float32)."""
     return normalise_depth(torch.as_tensor(depth, dtype=torch.float32),
                            torch.as_tensor(mask, dtype=torch.float32)).numpy()
-
-
-def _device(device: str) -> torch.device:
-    if device in ("", "auto"):
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    return torch.device(device)
 
 
 class DepthAnythingV2(LocalWeightsPlugin):
@@ -86,7 +81,7 @@ class DepthAnythingV2(LocalWeightsPlugin):
         feats, outs = self._configs[enc]
         model = Net(encoder=enc, features=feats, out_channels=outs)
         model.load_state_dict(torch.load(str(self.checkpoint), map_location="cpu", weights_only=True))
-        self._model = model.to(_device(self.device)).eval()
+        self._model = model.to(torch_device(self.device)).eval()
         return self._model
 
     def __call__(self, images: np.ndarray, ctx=None) -> np.ndarray:
@@ -130,13 +125,13 @@ class VGGTDepth(LocalWeightsPlugin):
 
         model = VGGT()
         model.load_state_dict(torch.load(str(self.checkpoint), map_location="cpu", weights_only=True))
-        self._model = model.to(_device(self.device)).eval()
+        self._model = model.to(torch_device(self.device)).eval()
         return self._model
 
     def __call__(self, images: np.ndarray, ctx=None) -> np.ndarray:
         """(T, H, W) depth (up to scale) for the whole clip in one pass."""
         model = self._load()
-        dev = _device(self.device)
+        dev = torch_device(self.device)
         T, H, W = images.shape[:3]
         w = 518
         h = max(14, int(round(H * w / W / 14)) * 14)

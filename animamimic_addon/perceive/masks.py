@@ -24,6 +24,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from ..device import resolve_device
 from ..errors import InputError, MissingWeights
 
 
@@ -362,9 +363,7 @@ class Sam2Masker:
         os.environ.setdefault("HF_HUB_OFFLINE", "1")
         from sam2.build_sam import build_sam2_video_predictor  # noqa: PLC0415 - optional plug-in
 
-        import torch  # noqa: PLC0415
-
-        dev = ("cuda" if torch.cuda.is_available() else "cpu") if self.device in ("", "auto") else self.device
+        dev = resolve_device(self.device)
         self._predictor = build_sam2_video_predictor(self.config, str(self.checkpoint), device=dev)
         return self._predictor
 

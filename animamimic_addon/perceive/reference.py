@@ -19,13 +19,13 @@ import dataclasses
 import hashlib
 import json
 import os
-import tempfile
 import time
 from pathlib import Path
 
 import numpy as np
 
 from ..errors import InputError, MissingWeights
+from ..io.atomic import atomic_path
 from ..records import Camera, Frames, Mesh, Reference
 from . import align
 from .depth import make_depth, normalise_depth_np
@@ -92,21 +92,6 @@ def cache_key(frames: Frames, mesh: Mesh, cam: Camera, cfg, extra=None) -> str:
     return h.hexdigest()
 
 
-def _atomic_savez(path: Path, **arrays) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=str(path.parent))
-    try:
-        with os.fdopen(fd, "wb") as f:
-            np.savez_compressed(f, **arrays)
-        os.replace(tmp, path)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except OSError:
-            pass
-        raise
-
-
 def save_reference(path, ref: Reference, policy: str = "same") -> None:
     """Write a Reference's derived arrays (not the frames: only how they were fitted) to a compressed npz, atomically."""
     arrays = dict(masks=ref.masks.astype(np.float32), track_face=ref.track_face.astype(np.int64),
@@ -115,7 +100,9 @@ def save_reference(path, ref: Reference, policy: str = "same") -> None:
                   camera=np.array(json.dumps(ref.camera.to_dict())), warnings=np.array(json.dumps(ref.warnings)))
     if ref.depth is not None:
         arrays["depth"] = ref.depth.astype(np.float32)
-    _atomic_savez(Path(path), **arrays)
+    with atomic_path(path) as tmp:
+        with open(tmp, "wb") as f:
+            np.savez_compressed(f, **arrays)
 
 
 def load_reference(path, frames: Frames, cfg, background=None) -> Reference:

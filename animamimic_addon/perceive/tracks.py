@@ -47,6 +47,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from ..device import torch_device
 from ..errors import InputError, MissingWeights
 from .masks import LocalWeightsPlugin, dis_flow, resolve_weights, to_gray_u8
 
@@ -349,14 +350,6 @@ class ClassicalTracker:
 
 
 # -- learned plug-ins ----------------------------------------------------------------------------
-def _torch_device(device: str):
-    import torch  # noqa: PLC0415
-
-    if device in ("", "auto"):
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    return torch.device(device)
-
-
 class CoTracker3Tracker(LocalWeightsPlugin):
     """CoTracker3 offline model from a local ``scaled_offline.pth`` (code: a local co-tracker install)."""
 
@@ -390,14 +383,14 @@ class CoTracker3Tracker(LocalWeightsPlugin):
         if "offline" in params:
             kw.update(offline=True, window_len=60)
         self._model = CoTrackerPredictor(**kw)
-        self._model = self._model.to(_torch_device(self.device)).eval()
+        self._model = self._model.to(torch_device(self.device)).eval()
         return self._model
 
     def __call__(self, images, pts0, masks=None, ctx=None):
         import torch  # noqa: PLC0415
 
         model = self._load()
-        dev = _torch_device(self.device)
+        dev = torch_device(self.device)
         video = torch.from_numpy(np.ascontiguousarray(images.transpose(0, 3, 1, 2)) * 255.0)[None].float().to(dev)
         q = np.concatenate([np.zeros((len(pts0), 1)), pts0 - 0.5], 1)  # (t, x, y), integer pixel centres
         queries = torch.from_numpy(q).float()[None].to(dev)
@@ -450,14 +443,14 @@ class AllTrackerTracker:
         model = Net(16, use_basicencoder=True, no_split=True) if tiny else Net(16)
         state = torch.load(str(self.checkpoint), map_location="cpu", weights_only=True)
         model.load_state_dict(state.get("model", state), strict=True)
-        self._model = model.to(_torch_device(self.device)).eval()
+        self._model = model.to(torch_device(self.device)).eval()
         return self._model
 
     def __call__(self, images, pts0, masks=None, ctx=None):
         import torch  # noqa: PLC0415
 
         model = self._load()
-        dev = _torch_device(self.device)
+        dev = torch_device(self.device)
         T, H, W = images.shape[:3]
         H8, W8 = -(-H // 8) * 8, -(-W // 8) * 8
         pad = np.pad(images, ((0, 0), (0, H8 - H), (0, W8 - W), (0, 0)), mode="edge")

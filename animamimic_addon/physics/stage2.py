@@ -43,6 +43,7 @@ import numpy as np
 import torch
 
 from .. import kinematics as kin
+from ..device import torch_device
 from ..errors import InputError
 from ..records import VertexMotion
 from . import boundary as bnd
@@ -109,13 +110,6 @@ def bracket_min(f, x0: float, f0: float, step: float, lo: float, hi: float, max_
     return x, v, len(seen) - 1
 
 
-def _resolve_device(device) -> torch.device:
-    d = str(device)
-    if d == "auto":
-        d = "cuda" if torch.cuda.is_available() else "cpu"
-    return torch.device(d)
-
-
 def _validate(mesh, rig, motion, cfg):
     if motion.n_frames < 2:
         raise InputError("motion", f"stage 2 needs at least 2 frames, got {motion.n_frames}")
@@ -141,7 +135,7 @@ class Scene:
     """Everything stage 2 simulates: tet mesh, embedding, clusters, boundary and skinned targets."""
 
     def __init__(self, mesh, rig, motion, cfg, device="cpu", tet_mesh=None):
-        dev = _resolve_device(device)
+        dev = torch_device(device)
         self.device = dev
         if tet_mesh is None:
             tv, tt = tetmod.tetrahedralize(mesh, cfg.edge_length_fac, max_faces=cfg.max_faces, envelope=cfg.envelope)

@@ -128,7 +128,9 @@ def cylinder(scene, rings=12, seg=10, height=3.0, radius=0.3):
 
 
 def random_rotation(rng, n):
-    return bm.quaternion_to_matrix(rng.normal(size=(n, 4)))
+    from animamimic_addon.kinematics import quaternion_to_matrix
+
+    return quaternion_to_matrix(rng.normal(size=(n, 4)))
 
 
 def cylinder_rig(obj, rng, odd_frames=True):

@@ -4,13 +4,15 @@ from __future__ import annotations
 import numpy as np
 
 try:  # inside the Blender test package the engine is reached through the alias
+    from animamimic.animamimic_addon import kinematics as kin
     from animamimic.animamimic_addon.io import blender_math as bm
-except ImportError:  # no bpy: the module itself needs only numpy
+except ImportError:  # no bpy: the module itself needs no Blender
+    from animamimic_addon import kinematics as kin
     from animamimic_addon.io import blender_math as bm
 
 
 def _rot(rng, n):
-    return bm.quaternion_to_matrix(rng.normal(size=(n, 4)))
+    return kin.quaternion_to_matrix(rng.normal(size=(n, 4)))
 
 
 def _fk(parents, local):
@@ -55,13 +57,13 @@ def test_basis_conjugation_reproduces_engine_skinning():
 def test_quaternions_decompose_and_continuity():
     rng = np.random.default_rng(1)
     R = _rot(rng, 200)
-    q = bm.matrix_to_quaternion(R)
+    q = kin.matrix_to_quaternion(R)
     assert np.allclose(np.linalg.norm(q, axis=1), 1) and (q[:, 0] >= 0).all()
-    assert np.allclose(bm.quaternion_to_matrix(q), R, atol=1e-12)
+    assert np.allclose(kin.quaternion_to_matrix(q), R, atol=1e-12)
     # near-180-degree rotations take the other branches of Shepperd's method
     for axis in np.eye(3):
-        Rx = bm.quaternion_to_matrix(np.r_[1e-9, axis][None])
-        assert np.allclose(bm.quaternion_to_matrix(bm.matrix_to_quaternion(Rx)), Rx)
+        Rx = kin.quaternion_to_matrix(np.r_[1e-9, axis][None])
+        assert np.allclose(kin.quaternion_to_matrix(kin.matrix_to_quaternion(Rx)), Rx)
     X = bm.compose_loc_quat_scale(rng.normal(size=(7, 3)), rng.normal(size=(7, 4)), rng.uniform(0.3, 3, (7, 3)))
     loc, quat, scale = bm.decompose(X)
     assert np.allclose(bm.compose_loc_quat_scale(loc, quat, scale), X)

@@ -121,7 +121,7 @@ def test_smooth_and_reg():
     aa[:, 2, 1] = 2.0
     reg2 = L.reg_from_rotations(kin.axis_angle_to_matrix(aa), math.radians(90), parents)
     assert math.isclose(float(reg2), 2.0 - math.pi / 2, rel_tol=1e-3)
-    ang = L.rotation_angle(kin.axis_angle_to_matrix(torch.tensor([[0.3, 0, 0], [0, 2.5, 0]])))
+    ang = kin.rotation_angle(kin.axis_angle_to_matrix(torch.tensor([[0.3, 0, 0], [0, 2.5, 0]])))
     assert torch.allclose(ang, torch.tensor([0.3, 2.5]), atol=1e-5)
 
 
@@ -144,7 +144,7 @@ def test_hinge_term_is_zero_for_one_axis_per_joint_and_grows_off_it():
     rest = torch.eye(3).expand(4, 3, 3, 3).clone().requires_grad_(True)  # all at rest: no axis yet, finite gradient
     L.hinge_from_rotations(rest, parents).backward()
     assert torch.isfinite(rest.grad).all()
-    sv = L.rotation_sine_vector(kin.axis_angle_to_matrix(torch.tensor([[0.0, 0.0, 0.5]])))
+    sv = kin.rotation_sine_vector(kin.axis_angle_to_matrix(torch.tensor([[0.0, 0.0, 0.5]])))
     assert torch.allclose(sv, torch.tensor([[0.0, 0.0, math.sin(0.5)]]), atol=1e-6)
 
 

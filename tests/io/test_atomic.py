@@ -77,3 +77,19 @@ def test_atomic_dir(tmp_path):
             pass
     assert (tmp_path / "file").read_text() == "x"
     assert sorted(os.listdir(tmp_path)) == ["file", "result"]
+
+
+def test_jsonable_makes_plain_json():
+    import json
+
+    import numpy as np
+
+    from animamimic_addon.io.atomic import jsonable
+
+    obj = {1: (np.float32(0.5), np.int64(3), np.bool_(True)), "a": np.arange(3), "nan": float("nan"), "p": object}
+    out = jsonable(obj)
+    assert out["1"] == [0.5, 3, True] and out["a"] == [0, 1, 2] and out["p"] == str(object)
+    assert out["nan"] != out["nan"]  # kept as NaN unless asked
+    strict = jsonable({"x": [np.float64("inf"), 1.0]}, finite=True)
+    assert strict == {"x": [None, 1.0]}
+    json.dumps(strict, allow_nan=False)

@@ -397,6 +397,6 @@ def test_config_bad_toml(tmp_path):
 
 
 def test_config_bad_device(demo):
-    from animamimic_addon import pipeline
+    from animamimic_addon.device import resolve_device
 
-    expect_input_error(pipeline.resolve_device, "tpu", names="tpu")
+    expect_input_error(resolve_device, "tpu", names="tpu")
