@@ -295,7 +295,7 @@ def run(args) -> int:
         import numpy as np
 
         from animamimic.animamimic_addon import kinematics
-        from animamimic.animamimic_addon.bench.harness import render_frames
+        from animamimic.animamimic_addon.render.clips import render_frames
         from animamimic.animamimic_addon.io.atomic import jsonable
 
         if result.vertex_motion is not None:

@@ -88,7 +88,7 @@ def silhouette_iou(verts_a, verts_b, faces, cam, device="cpu") -> float:
 def perceived_scene(asset, clip, n_frames, res, azimuth, device):
     """The same clip eased in from the rest pose (frame 0 = rest, as the pipeline assumes), rendered
     over white, then masks and tracks from the engine's own perception front-end (perceive.process)."""
-    from animamimic_addon.bench.harness import ease_in_from_rest
+    from animamimic_addon.render.clips import ease_in_from_rest
     from animamimic_addon.perceive.reference import process
     from animamimic_addon.records import Frames
     from animamimic_addon.render import render

@@ -18,7 +18,7 @@ sys.path.insert(0, str(HERE.parent))
 
 def main():
     from animamimic_addon import kinematics
-    from animamimic_addon.bench.harness import ease_in_from_rest, pick_clip, render_frames
+    from animamimic_addon.render.clips import ease_in_from_rest, pick_clip, render_frames
     from animamimic_addon.io import frames as frames_io
     from animamimic_addon.io import gltf
     from animamimic_addon import camera as C

@@ -2,7 +2,7 @@
 import numpy as np
 
 from animamimic_addon import config, kinematics
-from animamimic_addon.bench.harness import ease_in_from_rest, render_frames
+from animamimic_addon.render.clips import ease_in_from_rest, render_frames
 from animamimic_addon.io import gltf
 from animamimic_addon.pipeline import run_pipeline
 from animamimic_addon.records import Frames

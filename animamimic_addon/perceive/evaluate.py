@@ -40,7 +40,7 @@ def render_clip(asset_path: str, n_frames: int = 20, res: int = 160, fps: float 
                 azimuth_deg: float = 60.0, elevation_deg: float = 15.0, background="auto",
                 device: str = "cpu") -> GroundTruth:
     """Render a shared asset's clip (eased in from rest) from a fixed camera framing all frames."""
-    from ..bench.harness import ease_in_from_rest, pick_clip, render_frames  # noqa: PLC0415
+    from ..render.clips import ease_in_from_rest, pick_clip, render_frames  # noqa: PLC0415
     from ..io import gltf  # noqa: PLC0415
     from ..kinematics import motion_vertices  # noqa: PLC0415
     from ..camera import frame_object  # noqa: PLC0415
