@@ -71,6 +71,13 @@ def _coerce(value, typ, where: str):
     return value
 
 
+# keys that were removed, with what to set instead (old TOML files get this, not "unknown key")
+REMOVED_KEYS = {
+    "perceive.max_size": "was merged into render.resolution, the one working image size (the pipeline scales the "
+                         "camera and frames to it once); set render.resolution instead",
+}
+
+
 def _fill(cls, data: dict, where: str):
     if not isinstance(data, dict):
         raise InputError(where or "config", f"expected a table, got {data!r}")
@@ -79,6 +86,8 @@ def _fill(cls, data: dict, where: str):
     kwargs = {}
     for key, value in data.items():
         path = f"{where}.{key}" if where else key
+        if path in REMOVED_KEYS:
+            raise InputError(f"config key {path!r}", REMOVED_KEYS[path])
         if key not in names:
             close = difflib.get_close_matches(key, names, n=1, cutoff=0.5)
             hint = f"; did you mean {close[0]!r}?" if close else f"; valid keys: {', '.join(names)}"

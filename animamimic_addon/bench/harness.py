@@ -192,7 +192,7 @@ def run_asset(path: Path, out_dir: Path, cfg: Config, args) -> list:
     from ..io import frames as frames_io
     from ..io import gltf
     from ..perceive import reference as reference_mod
-    from ..pipeline import setup_torch
+    from ..pipeline import setup_torch, working_frames
     from ..rig import make_rig
 
     device = setup_torch(cfg)
@@ -239,7 +239,8 @@ def run_asset(path: Path, out_dir: Path, cfg: Config, args) -> list:
         rig = make_rig(mesh, cfg.rig)
         t_rig = time.perf_counter() - t0
         t0 = time.perf_counter()
-        reference = reference_mod.process(frames, mesh, frame_cam, cfg.perceive, str(asset_dir / "cache"))
+        frames, work_cam = working_frames(frames, frame_cam, cfg.render.resolution)
+        reference = reference_mod.process(frames, mesh, work_cam, cfg.perceive, str(asset_dir / "cache"))
         t_perc = time.perf_counter() - t0
         from ..physics import metrics as PM
 

@@ -275,12 +275,12 @@ def background_colours(images: np.ndarray, masks: np.ndarray, thresh: float = 0.
     return out
 
 
-def _resize_stack(a: np.ndarray, w: int, h: int) -> np.ndarray:
-    import cv2
-
-    if a.shape[1:3] == (h, w):
-        return np.ascontiguousarray(a, np.float32)
-    return np.stack([cv2.resize(np.asarray(x, np.float32), (w, h), interpolation=cv2.INTER_AREA) for x in a])
+def _at_size(a: np.ndarray, w: int, h: int, what: str) -> np.ndarray:
+    """``a`` (T, h, w, ...) as float32; the working size is the pipeline's choice, so another size is an error."""
+    if a.shape[1:3] != (h, w):
+        raise InputError(what, f"are {a.shape[2]}x{a.shape[1]} px but the camera is {w}x{h} px "
+                         "(bring frames and camera to one working size first, as pipeline.working_frames does)")
+    return np.ascontiguousarray(a, np.float32)
 
 
 def edge_distance(binary: np.ndarray) -> np.ndarray:
@@ -388,7 +388,7 @@ class VertexLoss:
         from ..config import Config
 
         self.cfg = cfg if cfg is not None else Config()
-        s1, rcfg = self.cfg.stage1, self.cfg.render
+        s1 = self.cfg.stage1
         self.weights = s1.weights
         if device is None:
             from ..device import resolve_device
@@ -442,14 +442,14 @@ class VertexLoss:
         self.use_rgb = self.weights.rgb > 0 and appearance
         if self.weights.rgb > 0 and not appearance:
             self.warnings.append("the mesh has no colours or texture: the rgb loss is off")
-        self.render_cam = self.cam.at_most(int(rcfg.resolution))
+        self.render_cam = self.cam  # the working size is decided once, by the pipeline
         self.render_size = float(max(self.render_cam.width, self.render_cam.height))
         if self.use_mask or self.use_rgb or self.use_depth:
             masks = np.asarray(reference.masks, np.float32)
             if not np.isfinite(masks).all():
                 raise InputError("reference masks", "contain NaN or infinite values")
             rw, rh = self.render_cam.width, self.render_cam.height
-            masks = np.clip(_resize_stack(masks, rw, rh), 0, 1)
+            masks = np.clip(_at_size(masks, rw, rh, "reference masks"), 0, 1)
             self.mask_shift = None
             if self.use_mask and s1.mask_calibration:
                 masks, self.mask_shift = self._calibrated(mesh, masks)
@@ -458,12 +458,12 @@ class VertexLoss:
                 imgs = np.asarray(reference.frames.images, np.float32)
                 if imgs.shape[0] != T:
                     raise InputError("reference frames", f"{imgs.shape[0]} images for {T} masks")
-                imgs = np.clip(np.nan_to_num(_resize_stack(imgs, rw, rh)), 0, 1)
+                imgs = np.clip(np.nan_to_num(_at_size(imgs, rw, rh, "reference frames")), 0, 1)
                 self.images = tt(imgs)
                 self.background = tt(background_colours(imgs, masks=self.masks.cpu().numpy()))  # (T, 3)
             if self.use_depth:
                 depth = np.nan_to_num(np.asarray(reference.depth, np.float32))
-                self.ref_depth = tt(_resize_stack(depth, rw, rh))
+                self.ref_depth = tt(_at_size(depth, rw, rh, "reference depth maps"))
             self.color = tt(mesh.color) if mesh.color is not None else None
             self.uv = tt(mesh.uv) if mesh.uv is not None and mesh.texture is not None else None
             self.texture = tt(mesh.texture) if self.uv is not None else None

@@ -14,7 +14,6 @@ class PerceiveConfig:
     weights_dir: str = ""  # local folder of learned plug-in checkpoints (never downloaded)
     misalign_warn_px: float = 4.0
     # -- frames ------------------------------------------------------------------------------
-    max_size: int = 640  # longest working side; larger cameras/frames are scaled down (camera K too)
     aspect: str = "auto"  # auto | letterbox | crop | stretch: how frames unlike the camera's aspect are fitted
     aspect_tol: float = 0.01  # relative aspect-ratio difference tolerated silently
     background: str = "auto"  # auto (frame border median) | canonical (the render's background colour)

@@ -1,8 +1,8 @@
 """Reference processing: frames + rest mesh + camera -> masks, surface tracks, depth (cached).
 
 ``process`` validates its inputs (bad input -> one-line InputError), fits the frames to the
-camera (aspect policy in :mod:`.align`; cameras larger than ``cfg.max_size`` are scaled
-down, K included, and the returned ``Reference.camera`` is that working camera), compares
+camera it is given (aspect policy in :mod:`.align`; the working size is the caller's choice, made once by
+``pipeline.working_frames``, and ``Reference.camera`` is that camera), compares
 frame 0 with the canonical render, computes masks (:mod:`.masks`), samples surface points
 on the rest mesh's visible surface and tracks them (:mod:`.tracks`), optionally estimates
 normalised depth (:mod:`.depth`), and collects warnings that name the frames concerned.
@@ -188,7 +188,7 @@ def process(frames: Frames, mesh: Mesh, cam: Camera, cfg, cache_dir: str | None 
     T = frames.n_frames
     if T == 1:
         warnings.append("reference has only 1 frame: there is no motion to fit")
-    wcam = cam.at_most(cfg.max_size)
+    wcam = cam  # the working size is the caller's (pipeline.working_frames); frames are fitted to it
 
     # Frames fitted to the (working) camera.
     progress("rasterising the rest mesh", 0.0)

@@ -7,6 +7,7 @@ import torch
 
 from animamimic_addon import kinematics as kin
 from animamimic_addon.config import Config
+from animamimic_addon.errors import InputError
 from animamimic_addon.fit import losses as L
 from animamimic_addon.fit import synthetic as syn
 from animamimic_addon.fit.params import (RigModel, blend_vertices, init_params, motion_from_params,
@@ -346,3 +347,16 @@ def test_vertex_loss_coverage_is_small_at_the_truth_and_a_step_down_it_moves_a_s
     step = shifted.detach() - 0.05 * float(mesh.diagonal()) * shifted.grad / shifted.grad.norm()
     assert float(loss.image_terms(step, idx)[1].sum()) < float(away.sum())
     assert float((shifted.grad @ right).sum()) > 0  # the pull is back toward the unshifted mask, against x
+
+
+def test_loss_takes_the_working_size_it_is_given():
+    """The pipeline decides the working size once: masks at another size than the camera are an error, not
+    resized here, and render.resolution does not shrink the camera the loss renders with."""
+    cfg = Config()
+    cfg.render.resolution = 32
+    mesh, rig, motion, verts, ref = syn.cylinder_scene(2, 3, 48, n_tracks=10, render=True)
+    loss = L.VertexLoss(mesh, ref, None, cfg, device="cpu")
+    assert (loss.render_cam.width, loss.render_cam.height) == (48, 48)
+    bad = dataclasses.replace(ref, masks=ref.masks[:, :40, :40])
+    with pytest.raises(InputError, match="40x40 px but the camera is 48x48"):
+        L.VertexLoss(mesh, bad, None, cfg, device="cpu")

@@ -200,8 +200,10 @@ def test_frames_and_camera_are_brought_to_one_working_size(fox_gt):
     ref = R.process(big, fox_gt.mesh, fox_gt.cam, PerceiveConfig(n_tracks=60), None, background=fox_gt.background)
     assert ref.masks.shape == (3, 144, 144) and ref.camera.width == 144 and not ref.warnings
     assert E.mask_ious(ref.masks, fox_gt.alpha[:3]).min() > 0.88
-    small = R.process(_small(fox_gt, 3), fox_gt.mesh, fox_gt.cam, PerceiveConfig(n_tracks=60, max_size=100), None,
-                      background=fox_gt.background)
+    from animamimic_addon.pipeline import working_frames
+
+    frames100, cam100 = working_frames(_small(fox_gt, 3), fox_gt.cam, 100)  # the one working size
+    small = R.process(frames100, fox_gt.mesh, cam100, PerceiveConfig(n_tracks=60), None, background=fox_gt.background)
     assert small.masks.shape == (3, 100, 100) and (small.camera.width, small.camera.height) == (100, 100)
     assert np.isclose(small.camera.K[0, 0], fox_gt.cam.K[0, 0] * 100 / 144)
     xy, _ = E.true_tracks(fox_gt, small.track_face, small.track_bary, cam=small.camera)

@@ -386,6 +386,12 @@ def test_config_unknown_section_names_closest():
     expect_input_error(cfgmod.from_dict, {"stage_1": {"iterations": 5}}, pattern="did you mean 'stage1'")
 
 
+def test_config_removed_key_says_what_replaced_it():
+    expect_input_error(cfgmod.from_dict, {"perceive": {"max_size": 320}}, names="perceive.max_size",
+                       pattern="render.resolution")
+    expect_input_error(cfgmod.with_settings, cfgmod.Config(), ["perceive.max_size=320"], names="perceive.max_size")
+
+
 def test_config_wrong_type():
     expect_input_error(cfgmod.from_dict, {"render": {"resolution": "big"}}, names="render.resolution")
 
