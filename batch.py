@@ -91,19 +91,22 @@ def build_config(am, args):
         cfg.rig.source = args.rig
     if args.rig_file:
         cfg.rig.path = args.rig_file
-    if args.iterations:
+    if args.iterations is not None:
         cfg.stage1.iterations = args.iterations
     if args.stage2 == "off":
         cfg.stage2.enabled = False
-    return cfgmod.with_settings(cfg, args.set)
+    return cfgmod.with_settings(cfg, args.set)  # re-read through from_dict: every key's range checked
 
 
 def import_mesh(bpy, path: str, keep_armature: bool, InputError):
     """Import a mesh file into an empty scene and return (mesh object, armature object or None)."""
+    from animamimic.animamimic_addon.io import confine
+
     p = Path(path)
     if not p.is_file():
         raise InputError(path, "mesh file not found")
     ext = p.suffix.lower()
+    confine.check_mesh_file(p)  # no file outside the mesh's folder reaches Blender's importer
     bpy.ops.wm.read_factory_settings(use_empty=True)
     try:
         if ext in (".glb", ".gltf"):
