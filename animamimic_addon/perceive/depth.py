@@ -56,6 +56,10 @@ class DepthAnythingV2(LocalWeightsPlugin):
     name = "depth_anything_v2"
     licence = "Small: Apache-2.0; Base/Large: CC-BY-NC-4.0"
     default_file = "depth_anything_v2_vits.pth"
+
+    @classmethod
+    def from_config(cls, cfg, device: str = "cpu"):
+        return cls(cfg.depth_checkpoint, cfg.weights_dir, device)
     _configs = {"vits": (64, [48, 96, 192, 384]), "vitb": (128, [96, 192, 384, 768]),
                 "vitl": (256, [256, 512, 1024, 1024])}
 
@@ -104,6 +108,10 @@ class VGGTDepth(LocalWeightsPlugin):
     licence = "VGGT-1B: non-commercial (a commercial checkpoint exists; check)"
     default_file = "model.pt"
 
+    @classmethod
+    def from_config(cls, cfg, device: str = "cpu"):
+        return cls(cfg.depth_checkpoint, cfg.weights_dir, device)
+
     def available(self) -> tuple[bool, str]:
         if not self.checkpoint.is_file():
             return False, (f"VGGT checkpoint not found at {self.checkpoint}; download model.pt "
@@ -147,20 +155,11 @@ class VGGTDepth(LocalWeightsPlugin):
         return np.stack([cv2.resize(di, (W, H), interpolation=cv2.INTER_LINEAR) for di in d]).astype(np.float32)
 
 
-def make_depth(cfg, device: str = "cpu"):
-    """The depth plug-in named by ``cfg.depth`` (None for 'none')."""
-    if cfg.depth == "none":
-        return None
-    if cfg.depth == "depth_anything_v2":
-        return DepthAnythingV2(cfg.depth_checkpoint, cfg.weights_dir, device)
-    if cfg.depth == "vggt":
-        return VGGTDepth(cfg.depth_checkpoint, cfg.weights_dir, device)
-    raise InputError("perceive.depth", f"unknown depth plug-in {cfg.depth!r}; use none, depth_anything_v2 or vggt")
-
-
 def estimate_depth(images: np.ndarray, masks: np.ndarray, cfg, device: str = "cpu", ctx=None):
     """(T, H, W) normalised depth (module doc) or None when depth is off."""
-    est = make_depth(cfg, device)
+    from .. import plugins
+
+    est = plugins.get("depth", cfg.depth, cfg, device)
     if est is None:
         return None
     raw = est(images, ctx)

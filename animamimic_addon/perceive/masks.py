@@ -272,6 +272,10 @@ class KeyMasker:
     def __init__(self, cfg):
         self.cfg = cfg
 
+    @classmethod
+    def from_config(cls, cfg, device: str = "cpu") -> "KeyMasker":
+        return cls(cfg)
+
     def available(self) -> tuple[bool, str]:
         return True, "built in (OpenCV)"
 
@@ -344,6 +348,10 @@ class Sam2Masker:
         self.config, self.device = config, device
         self._predictor = None
 
+    @classmethod
+    def from_config(cls, cfg, device: str = "cpu") -> "Sam2Masker":
+        return cls(cfg.sam2_checkpoint, cfg.sam2_config, cfg.weights_dir, device)
+
     def available(self) -> tuple[bool, str]:
         if not self.checkpoint.is_file():
             return False, (f"SAM 2 checkpoint not found at {self.checkpoint}; download "
@@ -391,12 +399,3 @@ class Sam2Masker:
                     if ctx is not None:
                         ctx.progress("perceive", int(idx) + 1, T, message="masks: SAM 2")
         return out
-
-
-def make_masker(cfg, device: str = "cpu"):
-    """The masker named by ``cfg.mask``."""
-    if cfg.mask == "key":
-        return KeyMasker(cfg)
-    if cfg.mask == "sam2":
-        return Sam2Masker(cfg.sam2_checkpoint, cfg.sam2_config, cfg.weights_dir, device)
-    raise InputError("perceive.mask", f"unknown mask method {cfg.mask!r}; use key or sam2")

@@ -28,9 +28,9 @@ from ..errors import InputError, MissingWeights
 from ..io.atomic import atomic_path
 from ..records import Camera, Frames, Mesh, Reference
 from . import align
-from .depth import make_depth, normalise_depth_np
-from .masks import make_masker
-from .tracks import make_tracker, queries_from_fragments, surface_points
+from .. import plugins
+from .depth import normalise_depth_np
+from .tracks import queries_from_fragments, surface_points
 
 CACHE_VERSION = 2
 
@@ -172,7 +172,8 @@ def process(frames: Frames, mesh: Mesh, cam: Camera, cfg, cache_dir: str | None 
     warnings: list = []
     plug_dev = device or "auto"
     device = device or "cpu"
-    masker, tracker, depth_est = make_masker(cfg, plug_dev), make_tracker(cfg, plug_dev), make_depth(cfg, plug_dev)
+    masker, tracker, depth_est = (plugins.get(kind, name, cfg, plug_dev) for kind, name in
+                                  (("mask", cfg.mask), ("tracks", cfg.tracks), ("depth", cfg.depth)))
     for plug in (masker, tracker, depth_est):  # fail before any work when a plug-in cannot run
         if plug is not None:
             ok, why = plug.available()

@@ -342,11 +342,27 @@ class ClassicalTracker:
     def __init__(self, cfg, method: str):
         self.cfg, self.name = cfg, method
 
+    @classmethod
+    def from_config(cls, cfg, device: str = "cpu") -> "ClassicalTracker":
+        return cls(cfg, cls.name)
+
     def available(self) -> tuple[bool, str]:
         return True, "built in (OpenCV)"
 
     def __call__(self, images, pts0, masks=None, ctx=None):
         return track_points(images, pts0, masks, self.cfg, self.name, ctx)
+
+
+class FlowTracker(ClassicalTracker):
+    """Chained DIS dense optical flow, forward-backward checked (OpenCV, no learned weights)."""
+
+    name = "flow"
+
+
+class LKTracker(ClassicalTracker):
+    """Pyramidal Lucas-Kanade, forward-backward checked (OpenCV, no learned weights)."""
+
+    name = "lk"
 
 
 # -- learned plug-ins ----------------------------------------------------------------------------
@@ -356,6 +372,10 @@ class CoTracker3Tracker(LocalWeightsPlugin):
     name = "cotracker3"
     licence = "CC-BY-NC-4.0 (CoTracker3 code and weights)"
     default_file = "scaled_offline.pth"
+
+    @classmethod
+    def from_config(cls, cfg, device: str = "cpu") -> "CoTracker3Tracker":
+        return cls(cfg.cotracker_checkpoint, cfg.weights_dir, device)
 
     def available(self) -> tuple[bool, str]:
         if not self.checkpoint.is_file():
@@ -415,6 +435,10 @@ class AllTrackerTracker:
         self.code = Path(os.path.expanduser(code)) if code else None
         self.device = device
         self._model = None
+
+    @classmethod
+    def from_config(cls, cfg, device: str = "cpu") -> "AllTrackerTracker":
+        return cls(cfg.alltracker_checkpoint, cfg.alltracker_code, cfg.weights_dir, device)
 
     def available(self) -> tuple[bool, str]:
         if not self.checkpoint.is_file():
@@ -477,14 +501,3 @@ def _mask_membership(tracks: np.ndarray, masks: np.ndarray, margin: int = 3) -> 
     return np.stack([_inside_mask(tracks[t].astype(np.float64),
                                   cv2.dilate((masks[t] > 0.5).astype(np.uint8), k).astype(bool))
                      for t in range(len(tracks))]).astype(np.float32)
-
-
-def make_tracker(cfg, device: str = "cpu"):
-    """The tracker named by ``cfg.tracks``."""
-    if cfg.tracks in ("lk", "flow"):
-        return ClassicalTracker(cfg, cfg.tracks)
-    if cfg.tracks == "cotracker3":
-        return CoTracker3Tracker(cfg.cotracker_checkpoint, cfg.weights_dir, device)
-    if cfg.tracks == "alltracker":
-        return AllTrackerTracker(cfg.alltracker_checkpoint, cfg.alltracker_code, cfg.weights_dir, device)
-    raise InputError("perceive.tracks", f"unknown tracker {cfg.tracks!r}; use lk, flow, cotracker3 or alltracker")

@@ -1,8 +1,8 @@
 """Rigging: the heuristic rigger (no weights), rig importers and rigger plug-ins.
 
-``make_rig(mesh, cfg, ctx)`` dispatches on ``cfg.source``:
-heuristic (built-in) | file (a rigged .glb/.gltf, or a UniRig .npz / RigNet .txt by extension) |
-unirig (``cfg.path`` an .npz to import, or a local UniRig checkout to run) | rignet (a ``*_rig.txt``).
+``make_rig(mesh, cfg, ctx)`` dispatches on ``cfg.source``: a rig file -- file (a rigged .glb/.gltf, or a
+UniRig .npz / RigNet .txt by extension) | rignet (a ``*_rig.txt``) -- or a rigger plug-in (animamimic_addon/plugins.py):
+heuristic (built-in) | unirig (``cfg.path`` an .npz to import, or a local UniRig checkout to run).
 'armature' (an Armature already in the Blender scene) is read by the Blender bridge, not here.
 """
 from __future__ import annotations
@@ -38,9 +38,7 @@ def make_rig(mesh: Mesh, cfg: RigConfig | None = None, ctx=None) -> Rig:
 
     cfg = cfg or RigConfig()
     src = cfg.source
-    if src == "heuristic":
-        rig = heuristic_rig(mesh, cfg, ctx)
-    elif src == "armature":
+    if src == "armature":
         raise InputError("rig.source 'armature'", "an Armature in the scene is read by the Blender bridge, "
                                                   "not by the engine; pick it in Blender or export it as .glb")
     elif src == "file":
@@ -56,19 +54,14 @@ def make_rig(mesh: Mesh, cfg: RigConfig | None = None, ctx=None) -> Rig:
             raise InputError(str(p), "FBX rigs are imported in Blender (rig source 'armature') or convert to .glb")
         else:
             raise InputError(str(p), f"unknown rig file type {ext!r}; use .glb, .gltf, .npz or .txt")
-    elif src == "unirig":
-        if cfg.path and Path(cfg.path).suffix.lower() == ".npz":
-            rig = importers.rig_from_unirig(_need_file(cfg, "UniRig .npz"), mesh, cfg)
-        else:
-            from .plugins import UniRigRigger
-
-            r = UniRigRigger(cfg)
-            if ctx is not None:
-                ctx.progress("rig", 0, 2, message="UniRig skeleton")
-            rig = r.skin(mesh, r.skeleton(mesh, cfg), cfg)
     elif src == "rignet":
         rig = importers.rig_from_rignet(_need_file(cfg, "RigNet *_rig.txt"), mesh, cfg)
-    else:
-        raise InputError(f"rig.source {src!r}", "unknown; use heuristic, armature, file, unirig or rignet")
+    else:  # a rigger plug-in (heuristic, unirig or one registered with plugins.register("rigger", ...))
+        from .. import plugins
+
+        if src not in plugins.names("rigger"):
+            raise InputError(f"rig.source {src!r}",
+                             f"unknown; use {', '.join(plugins.names('rigger') + ['armature', 'file', 'rignet'])}")
+        rig = plugins.get("rigger", src, cfg).rig(mesh, cfg, ctx)
     rig.validate(mesh.n_vertices)
     return rig

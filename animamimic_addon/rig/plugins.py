@@ -1,10 +1,11 @@
-"""Rigger plug-ins: a small protocol, a registry, the built-in heuristic rigger and a UniRig adapter.
+"""Rigger plug-ins (the contract and registry: animamimic_addon/plugins.py): the built-in heuristic rigger and a
+UniRig adapter.
 
 A rigger has two separate steps so they can be mixed (e.g. UniRig skeleton + bone-heat skin):
 ``skeleton(mesh, cfg) -> Rig`` with joints/parents/rest/tails and *empty* weights
 (``meta['skinned'] is False``; such a rig does not pass ``validate(n_vertices)``), and
-``skin(mesh, rig, cfg) -> Rig`` which adds the weights.  ``available()`` only looks at local
-files and imports; it never downloads anything.
+``skin(mesh, rig, cfg) -> Rig`` which adds the weights; ``rig(mesh, cfg, ctx)`` does both.  ``available()`` only
+looks at local files and imports; it never downloads anything.
 """
 from __future__ import annotations
 
@@ -33,6 +34,8 @@ class Rigger(Protocol):
 
     def skin(self, mesh: Mesh, rig: Rig, cfg: RigConfig) -> Rig: ...
 
+    def rig(self, mesh: Mesh, cfg: RigConfig, ctx=None) -> Rig: ...
+
 
 class HeuristicRigger:
     """Winding-number voxels + TEASAR + joint rules + bone heat (no weights, always available)."""
@@ -41,6 +44,15 @@ class HeuristicRigger:
 
     def __init__(self, cfg: RigConfig | None = None):
         self.cfg = cfg or RigConfig()
+
+    @classmethod
+    def from_config(cls, cfg: RigConfig, device: str = "cpu") -> "HeuristicRigger":
+        return cls(cfg)
+
+    def rig(self, mesh: Mesh, cfg: RigConfig | None = None, ctx=None) -> Rig:
+        from .heuristic import heuristic_rig
+
+        return heuristic_rig(mesh, cfg or self.cfg, ctx)
 
     def available(self) -> tuple[bool, str]:
         return True, "built in"
@@ -80,6 +92,24 @@ class UniRigRigger:
 
     def __init__(self, cfg: RigConfig | None = None):
         self.cfg = cfg or RigConfig(source="unirig")
+
+    @classmethod
+    def from_config(cls, cfg: RigConfig, device: str = "cpu") -> "UniRigRigger":
+        return cls(cfg)
+
+    def rig(self, mesh: Mesh, cfg: RigConfig | None = None, ctx=None) -> Rig:
+        """A UniRig .npz in ``rig.path`` is imported; otherwise the checkout runs (skeleton, then skin)."""
+        from .importers import rig_from_unirig
+
+        cfg = cfg or self.cfg
+        if cfg.path and Path(cfg.path).suffix.lower() == ".npz":
+            p = Path(cfg.path).expanduser()
+            if not p.exists():
+                raise InputError(str(p), "rig file does not exist")
+            return rig_from_unirig(p, mesh, cfg)
+        if ctx is not None:
+            ctx.progress("rig", 0, 2, message="UniRig skeleton")
+        return self.skin(mesh, self.skeleton(mesh, cfg), cfg)
 
     def _root(self) -> Path | None:
         return Path(self.cfg.path).expanduser() if self.cfg.path else None
@@ -209,22 +239,3 @@ class UniRigRigger:
             out = rig_from_unirig(self._find(td, "predict_skin.npz", t0), mesh, cfg)
         out.meta["source"] = "unirig"
         return out
-
-_REGISTRY = {"heuristic": HeuristicRigger, "unirig": UniRigRigger}
-
-
-def register_rigger(name: str, cls) -> None:
-    """Add a rigger class (constructed with a RigConfig) under ``name``."""
-    _REGISTRY[name] = cls
-
-
-def list_riggers() -> list:
-    """Names of the registered riggers."""
-    return sorted(_REGISTRY)
-
-
-def get_rigger(name: str, cfg: RigConfig | None = None) -> Rigger:
-    """The rigger registered as ``name`` (InputError naming the valid ones otherwise)."""
-    if name not in _REGISTRY:
-        raise InputError(f"rigger {name!r}", f"unknown; use one of {', '.join(list_riggers())}")
-    return _REGISTRY[name](cfg)

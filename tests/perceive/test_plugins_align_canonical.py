@@ -9,9 +9,10 @@ import torch
 from animamimic_addon.errors import InputError, MissingWeights
 from animamimic_addon.perceive import align, canonical
 from animamimic_addon.perceive.config import PerceiveConfig
-from animamimic_addon.perceive.depth import DepthAnythingV2, VGGTDepth, make_depth, normalise_depth
-from animamimic_addon.perceive.masks import Sam2Masker, make_masker, suggest_background
-from animamimic_addon.perceive.tracks import AllTrackerTracker, CoTracker3Tracker, make_tracker
+from animamimic_addon import plugins
+from animamimic_addon.perceive.depth import DepthAnythingV2, VGGTDepth, normalise_depth
+from animamimic_addon.perceive.masks import KeyMasker, Sam2Masker, suggest_background
+from animamimic_addon.perceive.tracks import AllTrackerTracker, CoTracker3Tracker, LKTracker
 from animamimic_addon.records import Camera
 
 from .synth import textured_disc
@@ -46,10 +47,45 @@ def test_present_checkpoint_without_package_is_a_plain_input_error(tmp_path):
 
 
 def test_factories_reject_unknown_names():
-    for f, kw in [(make_masker, dict(mask="magic")), (make_tracker, dict(tracks="magic")), (make_depth, dict(depth="x"))]:
-        with pytest.raises(InputError):
-            f(PerceiveConfig(**kw))
-    assert make_depth(PerceiveConfig()) is None  # off by default
+    for kind, key in [("mask", "perceive.mask"), ("tracks", "perceive.tracks"), ("depth", "perceive.depth")]:
+        with pytest.raises(InputError, match=key):
+            plugins.get(kind, "magic", PerceiveConfig())
+    assert plugins.get("depth", PerceiveConfig().depth, PerceiveConfig()) is None  # off by default
+
+
+def test_one_registry_for_every_plugin_kind(tmp_path):
+    cfg = PerceiveConfig(weights_dir=str(tmp_path), sam2_checkpoint="sam.pt")
+    assert isinstance(plugins.get("mask", "key", cfg), KeyMasker)
+    assert isinstance(plugins.get("tracks", "lk", cfg), LKTracker) and plugins.get("tracks", "lk", cfg).name == "lk"
+    sam = plugins.get("mask", "sam2", cfg, "cpu")
+    assert isinstance(sam, Sam2Masker) and sam.checkpoint == tmp_path / "sam.pt"  # settings from the config
+    ok, why = plugins.available("mask", "sam2", cfg)
+    assert not ok and "sam.pt" in why  # a plain missing-weights message
+    assert plugins.available("tracks", "flow") == (True, "built in (OpenCV)")
+    assert plugins.available("depth", "none") == (True, "off")
+    assert not plugins.available("depth", "magic")[0]
+    for kind in plugins.KINDS:  # every built-in has a panel entry, and listing them imports nothing new
+        items = plugins.enum_items(kind)
+        assert [i[0] for i in items] == plugins.names(kind) and all(len(i) == 3 and i[2] for i in items)
+
+    class Echo:
+        """Echo masker (test)."""
+
+        name = "echo"
+
+        @classmethod
+        def from_config(cls, cfg, device="cpu"):
+            return cls()
+
+        def available(self):
+            return True, "ready"
+
+    plugins.register("mask", "echo", Echo)
+    try:
+        assert isinstance(plugins.get("mask", "echo", cfg), plugins.Plugin)
+        assert ("echo", "Echo", "Echo masker (test).") in plugins.enum_items("mask")
+    finally:
+        del plugins._REGISTRY["mask"]["echo"]
 
 
 def test_depth_normalisation_is_shift_scale_invariant_and_masked():

@@ -12,8 +12,8 @@ from animamimic_addon.errors import InputError, MissingWeights  # noqa: E402
 from animamimic_addon.records import Mesh  # noqa: E402
 from animamimic_addon.rig import RigConfig, make_rig  # noqa: E402
 from animamimic_addon.rig.importers import rig_from_gltf, rig_from_rignet, rig_from_unirig  # noqa: E402
-from animamimic_addon.rig.plugins import (HeuristicRigger, Rigger, UniRigRigger, get_rigger,  # noqa: E402
-                                          list_riggers)
+from animamimic_addon import plugins  # noqa: E402
+from animamimic_addon.rig.plugins import HeuristicRigger, Rigger, UniRigRigger  # noqa: E402
 
 # a hand-made skeleton for the procedural creature (Z up): hips, spine, head, tail, 4 legs
 JOINTS = {
@@ -168,8 +168,8 @@ def test_unirig_missing_weights(tmp_path, mesh):
 
 
 def test_registry_and_two_step(mesh):
-    assert {"heuristic", "unirig"} <= set(list_riggers())
-    h = get_rigger("heuristic")
+    assert {"heuristic", "unirig"} <= set(plugins.names("rigger"))
+    h = plugins.get("rigger", "heuristic", RigConfig())
     assert isinstance(h, HeuristicRigger) and isinstance(h, Rigger) and h.available()[0]
     sk = h.skeleton(mesh)
     assert sk.meta["skinned"] is False and sk.skin_index.shape[0] == 0
@@ -179,4 +179,4 @@ def test_registry_and_two_step(mesh):
     rig.validate(mesh.n_vertices)
     assert rig.names == sk.names
     with pytest.raises(InputError, match="unknown"):
-        get_rigger("nope")
+        plugins.get("rigger", "nope", RigConfig())
