@@ -16,6 +16,7 @@ import bpy
 from bpy.props import (BoolProperty, CollectionProperty, EnumProperty, FloatProperty, IntProperty,
                        PointerProperty, StringProperty)
 
+from ..animamimic_addon import plugins
 from ..animamimic_addon.fit.config import LossWeights
 
 _LW = LossWeights()
@@ -88,6 +89,11 @@ class AMM_Settings(bpy.types.PropertyGroup):
     prompt_motion: StringProperty(name="Motion", default="walks forward",
                                   description="Motion asked for in the suggested image-to-video prompt")
     rig_source: EnumProperty(name="Rig source", items=RIG_SOURCES, default="heuristic")
+    perceive_mask: EnumProperty(name="Masks", items=plugins.enum_items("mask"), default="key")
+    perceive_tracks: EnumProperty(name="Tracks", items=plugins.enum_items("tracks"), default="flow")
+    perceive_depth: EnumProperty(name="Depth", items=plugins.enum_items("depth"), default="none")
+    weights_dir: StringProperty(name="Model weights", subtype='DIR_PATH',
+                                description="Local folder of the learned plug-ins' checkpoints (never downloaded)")
     rig_path: StringProperty(name="Rig file", subtype='FILE_PATH',
                              description="Rig file (.glb/.gltf, UniRig .npz, RigNet .txt) or a local UniRig checkpoint")
     preset: EnumProperty(name="Quality", items=PRESETS, default="quick")
@@ -220,6 +226,8 @@ def config_dict_from_props(props, prefs=None) -> dict:
             d["cache_dir"] = _abspath(prefs.cache_dir)
     d["rig"]["source"] = props.rig_source
     d["rig"]["path"] = _abspath(props.rig_path)
+    d["perceive"]["mask"], d["perceive"]["tracks"] = props.perceive_mask, props.perceive_tracks
+    d["perceive"]["depth"], d["perceive"]["weights_dir"] = props.perceive_depth, _abspath(props.weights_dir)
     if props.iterations > 0:
         d["stage1"]["iterations"] = int(props.iterations)
     if props.track_iterations >= 0 and "pre_iterations" in d["stage1"]:

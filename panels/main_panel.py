@@ -165,6 +165,9 @@ class VIEW3D_PT_animamimic_animate(_Base, bpy.types.Panel):
             for n in WEIGHT_NAMES:
                 box.prop(props.weights, n)
             box.prop(props, "depth_prior")
+            box.label(text="Perception plug-ins")
+            for name in ("perceive_mask", "perceive_tracks", "perceive_depth", "weights_dir"):
+                box.prop(props, name)
             box.prop(props, "track_iterations")
             box.prop(props, "time_limit")
             box.prop(props, "output_dir")

@@ -94,7 +94,11 @@ def test_config_from_props_maps_every_setting(scene):
     props.track_iterations = 5
     props.time_limit = 30.0
     props.depth_prior = "anchor"
+    assert props.perceive_mask == "key" and props.perceive_tracks == "flow" and props.perceive_depth == "none"
+    props.perceive_tracks, props.perceive_depth, props.weights_dir = "cotracker3", "vggt", "/tmp/amm-weights"
     cfg = P.config_from_props(props)
+    assert cfg.perceive.tracks == "cotracker3" and cfg.perceive.depth == "vggt" and cfg.perceive.mask == "key"
+    assert cfg.perceive.weights_dir == "/tmp/amm-weights"
     assert cfg.stage1.pre_iterations == 5 and cfg.stage1.time_budget_s == 30.0
     assert cfg.stage1.depth_prior == "anchor" and C.Config().stage1.depth_prior == "auto"
     assert cfg.stage1.iterations == 37 and cfg.device == "cpu"
