@@ -54,21 +54,54 @@ def compose(R: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
     return torch.cat((top, bottom), dim=-2)
 
 
+def depth_levels(parents) -> list:
+    """Joints grouped by tree depth: [(joints (n,) long, their parents (n,) long)], roots first (parents -1)."""
+    parents = [int(p) for p in parents]
+    depth = []
+    for j, p in enumerate(parents):
+        if p >= j:
+            raise ValueError(f"parents[{j}] = {p}: a parent must come before its child")
+        depth.append(0 if p < 0 else depth[p] + 1)
+    levels = []
+    for d in range(max(depth, default=-1) + 1):
+        js = [j for j in range(len(parents)) if depth[j] == d]
+        levels.append((torch.tensor(js, dtype=torch.long), torch.tensor([parents[j] for j in js], dtype=torch.long)))
+    return levels
+
+
+_LEVELS: dict = {}
+
+
+def _levels_on(parents, device) -> list:
+    """:func:`depth_levels` on ``device``, memoised per parent list."""
+    key = (tuple(int(p) for p in parents), str(device))
+    hit = _LEVELS.get(key)
+    if hit is None:
+        if len(_LEVELS) > 64:
+            _LEVELS.clear()
+        hit = _LEVELS[key] = [(j.to(device), p.to(device)) for j, p in depth_levels(parents)]
+    return hit
+
+
 def forward_kinematics(parents, rest_local: torch.Tensor, R: torch.Tensor, t: torch.Tensor,
                        root: torch.Tensor | None = None) -> torch.Tensor:
     """Global joint transforms (..., J, 4, 4) from rest-local frames and per-joint [R | t].
 
     ``parents`` is a sequence with parents[j] < j; ``root`` optionally pre-multiplies roots.
+    All joints of one tree depth go through one batched matmul (a few launches per level,
+    not per joint); the products are the same as joint by joint.
     """
     local = rest_local @ compose(R, t)
-    out = []
-    for j, p in enumerate(parents):
-        p = int(p)
-        if p < 0:
-            out.append(local[..., j, :, :] if root is None else root @ local[..., j, :, :])
-        else:
-            out.append(out[p] @ local[..., j, :, :])
-    return torch.stack(out, dim=-3)
+    levels = _levels_on(parents, local.device)
+    if not levels:
+        return local
+    G = local
+    if root is not None:
+        js, _ = levels[0]
+        G = G.index_copy(-3, js, root[..., None, :, :] @ local.index_select(-3, js))
+    for js, ps in levels[1:]:
+        G = G.index_copy(-3, js, G.index_select(-3, ps) @ local.index_select(-3, js))
+    return G
 
 
 def skinning_matrices(global_posed: torch.Tensor, rest_global: torch.Tensor) -> torch.Tensor:

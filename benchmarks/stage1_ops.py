@@ -47,6 +47,7 @@ class OpCounter(TorchDispatchMode):
         self.ops = collections.Counter()
         self.syncs = collections.Counter()
         self.where = collections.Counter()
+        self.sync_where = collections.Counter()
         self.attribute = attribute
         self.main = threading.get_ident()
 
@@ -54,14 +55,18 @@ class OpCounter(TorchDispatchMode):
         kwargs = kwargs or {}
         name = func.overloadpacket.__name__
         self.ops[name] += 1
-        if name in SYNC_OPS:
-            self.syncs[name] += 1
-        elif name == "repeat_interleave" and kwargs.get("output_size") is None:
-            self.syncs["repeat_interleave"] += 1
+        sync = name if name in SYNC_OPS else None
+        if name == "repeat_interleave" and kwargs.get("output_size") is None:
+            sync = "repeat_interleave"
         elif _is_bool_index(func, args):
-            self.syncs["bool_index"] += 1
+            sync = "bool_index"
+        if sync:
+            self.syncs[sync] += 1
         if self.attribute:
-            self.where[self._origin()] += 1
+            origin, line = self._origin()
+            self.where[origin] += 1
+            if sync:
+                self.sync_where[f"{origin}:{line} {sync}"] += 1
         return func(*args, **kwargs)
 
     @staticmethod
@@ -70,15 +75,15 @@ class OpCounter(TorchDispatchMode):
         while f is not None:
             fn = f.f_code.co_filename
             if "animamimic_addon" in fn and "torch" not in fn:
-                return f"{Path(fn).parent.name}/{Path(fn).name}:{f.f_code.co_name}"
+                return f"{Path(fn).parent.name}/{Path(fn).name}:{f.f_code.co_name}", f.f_lineno
             f = f.f_back
-        return "backward"  # the autograd engine: no engine frame on the stack
+        return "backward", 0  # the autograd engine: no engine frame on the stack
 
     def summary(self) -> dict:
         return {"ops": int(sum(self.ops.values())), "syncs": int(sum(self.syncs.values())),
                 "syncs_by_kind": dict(self.syncs.most_common()),
                 "top_ops": dict(self.ops.most_common(15)),
-                "by_origin": dict(self.where.most_common(20))}
+                "by_origin": dict(self.where.most_common(20)), "syncs_by_origin": dict(self.sync_where.most_common())}
 
 
 def scene(asset: str, n_frames: int, res: int, device: str = "cpu"):
