@@ -337,10 +337,21 @@ def _jsonable(obj):
     return str(obj)
 
 
+def prepare_threads() -> dict:
+    """Thread environment (passive OpenMP wait, pool sizes from the load) before torch, numpy and cv2 load.
+
+    Loads animamimic_addon/threads.py on its own: importing the extension package would import bpy first."""
+    spec = importlib.util.spec_from_file_location("animamimic_threads_env", ROOT / "animamimic_addon" / "threads.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod.prepare_env()
+
+
 def main(argv=None) -> int:
     if argv is None:
         argv = sys.argv[sys.argv.index("--") + 1:] if "--" in sys.argv else sys.argv[1:]
     args = parse_args(argv)
+    prepare_threads()
     try:
         rc = run(args)
     except Exception as e:  # noqa: BLE001

@@ -29,7 +29,7 @@ class Config:
     """Everything the pipeline needs besides its inputs."""
 
     device: str = "auto"  # auto | cpu | cuda
-    threads: int = 0  # torch CPU threads, 0 = torch's default
+    threads: int = 0  # CPU compute threads, 0 = the cores the machine's load leaves free (animamimic_addon/threads.py)
     seed: int = 0
     fps: float = 0.0  # 0 = the frames' own fps (or 24)
     cache_dir: str = ""  # "" = a folder next to the output

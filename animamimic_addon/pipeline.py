@@ -48,11 +48,13 @@ def resolve_device(name: str) -> str:
 
 
 def setup_torch(cfg: Config) -> str:
-    """Apply seed/threads from the config and return the resolved device."""
+    """Apply seed and CPU threads (animamimic_addon/threads.py: ``cfg.threads``, 0 = from the cores and the load)
+    from the config and return the resolved device."""
     import torch
 
-    if cfg.threads > 0:
-        torch.set_num_threads(cfg.threads)
+    from . import threads
+
+    threads.apply(cfg.threads)
     torch.manual_seed(cfg.seed)
     np.random.seed(cfg.seed % (2 ** 32))
     return resolve_device(cfg.device)
@@ -142,7 +144,9 @@ def run_pipeline(mesh: Mesh, frames: Frames, cfg: Config, *, camera: Camera | No
 
     device = setup_torch(cfg)
     seconds: dict = {}
-    reports: dict = {"device": device}
+    from .threads import CHOSEN
+
+    reports: dict = {"device": device, "threads": dict(CHOSEN)}
     warnings: list = []
 
     def step(name, frac):

@@ -82,7 +82,9 @@ def frame_batches(n_frames: int, batch: int, overlap: int = 2) -> list:
 
 
 def _grads_finite(params) -> bool:
-    return all(p.grad is None or bool(torch.isfinite(p.grad).all()) for p in params)
+    """Every gradient finite (one host sync for all parameters)."""
+    ok = [torch.isfinite(p.grad).all() for p in params if p.grad is not None]
+    return bool(torch.stack(ok).all()) if ok else True
 
 
 def _check_inputs(mesh: Mesh, rig: Rig, reference: Reference):
@@ -228,7 +230,7 @@ def evaluate(model: RigModel, params: JointParams, loss_fn: VertexLoss, parents,
     ``priors`` are evaluated per batch on its posed vertices; ``clip_priors`` couple all frames,
     so they are evaluated once on the whole clip's rotations and skinning matrices (no rendering).
     """
-    total, terms = 0.0, {}
+    total, terms = [], {}  # detached 0-d tensors, read back with one host sync at the end
     if clip_priors:
         with torch.set_grad_enabled(backward):
             R = params.rotations()
@@ -237,8 +239,9 @@ def evaluate(model: RigModel, params: JointParams, loss_fn: VertexLoss, parents,
             loss = sum(p.weight * values[p.name] for p in clip_priors)
         if backward:
             loss.backward()
-        total = float(loss.detach())
-        terms.update({k: float(v.detach()) for k, v in values.items()})
+        total.append(loss.detach())
+        for k, v in values.items():
+            terms.setdefault(k, []).append(v.detach())
     for s, e, c in batches:
         if ctx is not None and hasattr(ctx, "check_cancel"):
             ctx.check_cancel()
@@ -258,10 +261,28 @@ def evaluate(model: RigModel, params: JointParams, loss_fn: VertexLoss, parents,
                 loss = loss + prior.weight * pv
         if backward:
             loss.backward()
-        total += float(loss.detach())
+        total.append(loss.detach())
         for k, v in bt.items():
-            terms[k] = terms.get(k, 0.0) + float(v)
-    return total, terms
+            terms.setdefault(k, []).append(torch.as_tensor(v, device=loss.device).reshape(()))
+    return _read_back(total, terms)
+
+
+def _read_back(total: list, terms: dict):
+    """(float sum of ``total``, {name: float sum}) from lists of 0-d tensors, in one device-to-host copy.
+
+    The sums run in Python floats in list order, exactly as reading each term with ``float()`` would."""
+    names = list(terms)
+    flat = total + [v for k in names for v in terms[k]]
+    if not flat:
+        return 0.0, {}
+    vals = torch.stack([v.reshape(()).to(torch.float64) for v in flat]).tolist()
+    out_total = sum(vals[:len(total)], 0.0)
+    out_terms, i = {}, len(total)
+    for k in names:
+        n = len(terms[k])
+        out_terms[k] = sum(vals[i:i + n], 0.0)
+        i += n
+    return out_total, out_terms
 
 
 def fit_motion(mesh: Mesh, rig: Rig, reference: Reference, cfg=None, ctx=None, init: Motion | None = None,
