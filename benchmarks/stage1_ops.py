@@ -5,8 +5,8 @@
 Each aten op is at least one kernel launch on CUDA; a host synchronisation is an op whose
 result the host must wait for there: a scalar read (``aten::_local_scalar_dense``: ``.item()``,
 ``float(t)``, ``bool(t)``), a data-dependent shape (``nonzero``, ``masked_select``, ``unique``,
-``repeat_interleave`` without ``output_size``) or a boolean-mask index (``t[mask]``, which
-calls ``nonzero``).  A ``TorchDispatchMode`` counts them for one full stage-1 iteration
+``repeat_interleave`` without ``output_size``), a boolean-mask index (``t[mask]``, which
+calls ``nonzero``) or a ``Tensor.tolist()`` read (several values in one copy).  A ``TorchDispatchMode`` counts them for one full stage-1 iteration
 (``fit.stage1.evaluate`` with backward, every batch, default settings: 49 frames, 256 px,
 all loss terms) and for one visibility refresh (``update_track_visibility``, every 10th
 iteration), split into forward / backward and by the engine module that issued the op.
@@ -50,6 +50,24 @@ class OpCounter(TorchDispatchMode):
         self.sync_where = collections.Counter()
         self.attribute = attribute
         self.main = threading.get_ident()
+
+    def __enter__(self):
+        real, counter = torch.Tensor.tolist, self
+
+        def tolist(t):  # a device-to-host read that dispatches no aten op on the CPU
+            counter.syncs["tolist"] += 1
+            if counter.attribute:
+                origin, line = counter._origin()
+                counter.sync_where[f"{origin}:{line} tolist"] += 1
+            return real(t)
+
+        self._real_tolist = real
+        torch.Tensor.tolist = tolist
+        return super().__enter__()
+
+    def __exit__(self, *exc):
+        torch.Tensor.tolist = self._real_tolist
+        return super().__exit__(*exc)
 
     def __torch_dispatch__(self, func, types, args=(), kwargs=None):
         kwargs = kwargs or {}

@@ -544,8 +544,8 @@ class VertexLoss:
                 self.track_vis = self.track_vis_ref.clone()
             self.track_vis[sl] = torch.where(hidden, torch.zeros_like(self.track_vis_ref[sl]), self.track_vis_ref[sl])
             seen = self.track_vis_ref > 0
-            dropped = float((seen & (self.track_vis == 0)).sum())
-        self.track_occluded_fraction = dropped / max(1.0, float(seen.sum()))
+            dropped, n_seen = torch.stack([(seen & (self.track_vis == 0)).sum(), seen.sum()]).tolist()  # one read
+        self.track_occluded_fraction = float(dropped) / max(1.0, float(n_seen))
         return self.track_occluded_fraction
 
     def project(self, points: torch.Tensor):

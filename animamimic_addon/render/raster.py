@@ -72,9 +72,32 @@ def soft_radius(cfg: RenderConfig) -> float:
     return math.sqrt(max(cfg.sigma, 1e-12) * math.log(1.0 / min(max(cfg.eps, 1e-12), 0.5)))
 
 
+_CAM_CACHE: dict = {}
+
+
 def _cams(cam, B: int, dtype, device):
-    """Per-frame K (B,3,3), R (B,3,3), t (B,3), near (B,), far (B,) tensors and the image size."""
+    """Per-frame K (B,3,3), R (B,3,3), t (B,3), near (B,), far (B,) tensors and the image size.
+
+    Memoised on the cameras' values (a host-side key): a fit renders the same cameras every
+    iteration, so their tensors are made (and copied to the device) once."""
     cams = list(cam) if isinstance(cam, (list, tuple)) else [cam]
+    try:
+        key = (B, str(dtype), str(device)) + tuple(
+            (np.asarray(c.K, np.float64).tobytes(), np.asarray(c.world_to_cam, np.float64).tobytes(), float(c.near),
+             float(c.far), int(c.width), int(c.height)) for c in cams)
+    except (AttributeError, TypeError, ValueError):
+        key = None  # not cameras: _cams_uncached names the problem
+    hit = _CAM_CACHE.get(key) if key is not None else None
+    if hit is None:
+        hit = _cams_uncached(cams, B, dtype, device)
+        if key is not None:
+            if len(_CAM_CACHE) > 32:
+                _CAM_CACHE.clear()
+            _CAM_CACHE[key] = hit
+    return hit
+
+
+def _cams_uncached(cams: list, B: int, dtype, device):
     if len(cams) == 0 or not all(isinstance(c, Camera) for c in cams):
         raise InputError("cam", "expected a records.Camera or a list of them")
     if len(cams) not in (1, B):
@@ -120,6 +143,7 @@ def _pinhole(c: torch.Tensor, K: torch.Tensor):
 
 _ADJ_CACHE: dict = {}
 _WELD_CACHE: dict = {}
+_RANGE_CACHE: dict = {}
 
 
 def _faces_cached(cache: dict, faces: torch.Tensor, extra: tuple, compute):
@@ -147,6 +171,8 @@ def welded_faces(faces: torch.Tensor, verts: torch.Tensor, tol: float = 1e-6) ->
     def weld():
         with torch.no_grad():
             v = verts.detach().reshape(-1, verts.shape[-2], 3)[0].double()
+            if v.numel() and not bool(torch.isfinite(v).all()):  # once per mesh: the weld is cached
+                raise InputError("verts", "contains NaN or inf")
             ext = float((v.amax(0) - v.amin(0)).max().clamp_min(1e-12)) if v.numel() else 1.0
             q = torch.round((v - v.amin(0)) / (ext * tol)).long() if v.numel() else v.long()
             _, inv = torch.unique(q, dim=0, return_inverse=True)
@@ -321,12 +347,13 @@ class _Setup:
         return shade
 
 
-def _coverage(S: _Setup, cfg: RenderConfig, need_z: bool):
+def _coverage(S: _Setup, cfg: RenderConfig, need_z: bool, finite: torch.Tensor | None = None):
     """No-grad scanline pass over drawn faces: (B*H*W,) packed z-buffer key (-1 = empty; or None) and coverage.
 
     Per (face, pixel row) the triangle's span at the row centre is intersected with its three
     edges, then only the pixel centres inside the span are enumerated (inclusive, +-1e-5 px,
-    so shared edges never leave gaps).
+    so shared edges never leave gaps).  ``finite`` (a 0-d bool: all vertices finite) is read
+    back with the row count, in the same host sync; InputError when it is false.
     """
     B, F, W, H = S.B, S.F, S.W, S.H
     dev = S.P.device
@@ -334,33 +361,32 @@ def _coverage(S: _Setup, cfg: RenderConfig, need_z: bool):
     zbuf = torch.full((n_pix,), -1, dtype=torch.long, device=dev) if need_z else None
     covered = torch.zeros(n_pix, dtype=torch.bool, device=dev)
     with torch.no_grad():
-        ny_all = S.ny.reshape(-1)
-        ids = (ny_all > 0).nonzero().squeeze(1)  # global bf
-        if ids.numel() == 0:
+        ny = S.ny.reshape(-1)  # rows per face (0: not drawn); faces with none enumerate nothing
+        ok = torch.ones((), dtype=torch.bool, device=dev) if finite is None else finite
+        nrow, fin = torch.stack([ny.sum(), ok.to(ny.dtype)]).tolist()
+        if not fin:
+            raise InputError("verts", "contains NaN or inf")
+        if nrow == 0:
             return zbuf, covered
-        ny = ny_all[ids]
-        nrow = int(ny.sum().item())
-        pf = torch.repeat_interleave(torch.arange(ids.numel(), device=dev), ny, output_size=nrow)
+        pf = torch.repeat_interleave(torch.arange(ny.numel(), device=dev), ny, output_size=nrow)  # global bf
         excl = torch.cumsum(ny, 0) - ny
-        row = S.j0.reshape(-1)[ids][pf] + torch.arange(nrow, device=dev) - excl[pf]
-        P = S.P.reshape(-1, 6).index_select(0, ids[pf])  # (R, 6) float
+        row = S.j0.reshape(-1)[pf] + torch.arange(nrow, device=dev) - excl[pf]
+        P = S.P.reshape(-1, 6).index_select(0, pf)  # (R, 6) float
         yc = row.to(P.dtype) + 0.5
-        xl = torch.full_like(yc, float("inf"))
-        xr = torch.full_like(yc, -float("inf"))
-        for k in range(3):
-            k1 = (k + 1) % 3
-            xa, ya, xb, yb = P[:, 2 * k], P[:, 2 * k + 1], P[:, 2 * k1], P[:, 2 * k1 + 1]
-            dy = yb - ya
-            ok = (yc >= torch.minimum(ya, yb)) & (yc <= torch.maximum(ya, yb)) & (dy != 0)
-            xi = xa + (yc - ya) * (xb - xa) / torch.where(dy != 0, dy, torch.ones_like(dy))
-            xl = torch.where(ok, torch.minimum(xl, xi), xl)
-            xr = torch.where(ok, torch.maximum(xr, xi), xr)
+        ycc = yc[:, None]
+        xa, ya = P[:, 0::2], P[:, 1::2]  # (R, 3) corners k; the edge k -> k + 1
+        xb, yb = xa.roll(-1, 1), ya.roll(-1, 1)
+        dy = yb - ya
+        ok = (ycc >= torch.minimum(ya, yb)) & (ycc <= torch.maximum(ya, yb)) & (dy != 0)
+        xi = xa + (ycc - ya) * (xb - xa) / torch.where(dy != 0, dy, torch.ones_like(dy))
+        xl = torch.where(ok, xi, float("inf")).amin(1)  # the span: min / max over the edges the row crosses
+        xr = torch.where(ok, xi, -float("inf")).amax(1)
         good = xl <= xr
         lim = float(W + 2)
         c0 = torch.ceil(xl.clamp(-2, lim) - 0.5 - 1e-5).long().clamp(0, W)
         c1 = torch.floor(xr.clamp(-2, lim) - 0.5 + 1e-5).long().clamp(-1, W - 1)
         nx = ((c1 - c0 + 1).clamp_min(0)) * good
-        bf_row = ids[pf]
+        bf_row = pf
         brow = row + torch.div(bf_row, F, rounding_mode="floor") * H  # batch-stacked row
         excl = torch.cumsum(nx, 0) - nx
         itab = torch.stack([brow * W + c0 - excl, c0 - excl, bf_row], 1)  # pixel = k + [0], column = k + [1]
@@ -433,6 +459,12 @@ def _silhouette_edges(S: _Setup, covered: torch.Tensor, cfg: RenderConfig):
         etab = torch.stack([A[:, 0], A[:, 1], Bp[:, 0], Bp[:, 1], nxo, nyo], 1)
         ro = [r + 0.75, r + 1.75]  # probe distances outside the edge (bilinear: 4 pixel centres beyond a straight edge)
         n_probe = len(ro)
+        ro_t = torch.tensor(ro, dtype=etab.dtype, device=dev)[None]  # (1, probes)
+        # bilinear corners (0,0), (1,0), (0,1), (1,1): weight (cx_w + cx_s tx)(cy_w + cy_s ty), offsets c_dx, c_dy
+        cx_w, cx_s = (torch.tensor(v, dtype=etab.dtype, device=dev) for v in ([1.0, 0.0, 1.0, 0.0], [-1.0, 1.0, -1.0, 1.0]))
+        cy_w, cy_s = (torch.tensor(v, dtype=etab.dtype, device=dev) for v in ([1.0, 1.0, 0.0, 0.0], [-1.0, -1.0, 1.0, 1.0]))
+        c_dx = torch.tensor([0, 1, 0, 1], device=dev)
+        c_dy = torch.tensor([0, 0, 1, 1], device=dev)
         r2 = r * r
         kp_pix, kp_key, kp_w = [], [], []
         for a, b, n in _chunks(cnt, cfg.max_pairs):
@@ -448,33 +480,32 @@ def _silhouette_edges(S: _Setup, covered: torch.Tensor, cfg: RenderConfig):
             cov = covered[pix]
             base = py - row
             # covered pixels: weight = background fraction (bilinear in the hard mask) at probes beyond the edge
-            w = torch.zeros_like(d2)
-            for dist in ro:
-                sx = qx + et[:, 4] * dist - 0.5
-                sy = qy + et[:, 5] * dist - 0.5
-                x0f, y0f = torch.floor(sx), torch.floor(sy)
-                tx, ty = sx - x0f, sy - y0f
-                x0, y0 = x0f.long(), y0f.long()
-                for ddx, ddy, wt in ((0, 0, (1 - tx) * (1 - ty)), (1, 0, tx * (1 - ty)), (0, 1, (1 - tx) * ty),
-                                     (1, 1, tx * ty)):
-                    ox, oy = x0 + ddx, y0 + ddy
-                    inimg = (ox >= 0) & (ox < W) & (oy >= 0) & (oy < H)
-                    opix = (base + oy.clamp(0, H - 1)) * W + ox.clamp(0, W - 1)
-                    w += wt * (~inimg | ~covered[opix]).to(w.dtype)
+            # all probes x 4 bilinear corners at once: (N, probes, 4); summed in the order probe, corner
+            sx = qx[:, None] + et[:, 4:5] * ro_t - 0.5
+            sy = qy[:, None] + et[:, 5:6] * ro_t - 0.5
+            x0f, y0f = torch.floor(sx), torch.floor(sy)
+            tx, ty = (sx - x0f)[..., None], (sy - y0f)[..., None]
+            wt = (cx_w + cx_s * tx) * (cy_w + cy_s * ty)  # (1-tx)(1-ty), tx(1-ty), (1-tx)ty, tx ty
+            ox = x0f.long()[..., None] + c_dx
+            oy = y0f.long()[..., None] + c_dy
+            inimg = (ox >= 0) & (ox < W) & (oy >= 0) & (oy < H)
+            opix = (base[:, None, None] + oy.clamp(0, H - 1)) * W + ox.clamp(0, W - 1)
+            terms = (wt * (~inimg | ~covered[opix]).to(wt.dtype)).reshape(len(d2), -1)
+            w = terms[:, 0]
+            for c in range(1, terms.shape[1]):
+                w = w + terms[:, c]
             w = torch.where(cov, w / n_probe, torch.ones_like(w))
-            keep = (w > 0).nonzero().squeeze(1)
-            d2k, wk, ck = d2[keep], w[keep], cov[keep]
-            sg = torch.sigmoid(d2k / sigma)
-            amount = torch.where(ck, wk * (1 - sg), 1 - sg)  # alpha deficit (covered) or alpha (background)
-            key = (_bits(amount) << 32) | pe[keep]
-            _scatter_amax_(ebuf, pix[keep], key)
-            kp_pix.append(pix[keep])
+            sg = torch.sigmoid(d2 / sigma)
+            amount = torch.where(cov, w * (1 - sg), 1 - sg)  # alpha deficit (covered) or alpha (background)
+            key = torch.where(w > 0, (_bits(amount) << 32) | pe, -1)  # -1: no effect (the buffer starts at -1)
+            _scatter_amax_(ebuf, pix, key)
+            kp_pix.append(pix)
             kp_key.append(key)
-            kp_w.append(wk)
+            kp_w.append(w)
     wbuf = torch.zeros(n_pix, dtype=S.P.dtype, device=dev)
-    for pk, kk, wk in zip(kp_pix, kp_key, kp_w):
-        m = ebuf.index_select(0, pk) == kk
-        wbuf.index_copy_(0, pk[m], wk[m])
+    for pk, kk, wk in zip(kp_pix, kp_key, kp_w):  # the winner's weight: one (pixel, edge) key wins per pixel
+        win_k = (ebuf.index_select(0, pk) == kk) & (kk >= 0)
+        wbuf.index_add_(0, pk, torch.where(win_k, wk, torch.zeros_like(wk)))
     win = torch.where(ebuf >= 0, ebuf & _LOW32, torch.full_like(ebuf, -1))
     return win, wbuf, e_bf, e_k
 
@@ -540,11 +571,12 @@ def _validate(verts, faces):
     if not torch.is_tensor(faces) or faces.dim() != 2 or (faces.numel() and faces.shape[1] != 3):
         raise InputError("faces", f"expected an (F, 3) tensor, got {getattr(faces, 'shape', type(faces))}")
     faces = faces.reshape(-1, 3).to(device=verts.device, dtype=torch.long)
-    if faces.numel() and (int(faces.min()) < 0 or int(faces.max()) >= verts.shape[1]):
-        raise InputError("faces", f"vertex index out of range 0..{verts.shape[1] - 1}")
-    if verts.numel() and not bool(torch.isfinite(verts).all()):
-        raise InputError("verts", "contains NaN or inf")
-    return faces
+    V = int(verts.shape[1])
+    in_range = _faces_cached(_RANGE_CACHE, faces, (V,), lambda: not faces.numel() or bool(
+        (faces.min() >= 0) & (faces.max() < V)))  # one check per faces tensor, not per render
+    if not in_range:
+        raise InputError("faces", f"vertex index out of range 0..{V - 1}")
+    return faces  # finiteness of verts: checked by _coverage, in the same host sync as its row count
 
 
 def _background(background, B, H, W, dt, dev):
@@ -578,7 +610,7 @@ def _render(verts, faces, cam, color, uv, texture, outputs, cfg, background, lig
     W, H = S.W, S.H
     n_pix = B * H * W
     need_sel = any(o in outputs for o in ("rgb", "depth", "face_id", "bary"))
-    zbuf, covered = _coverage(S, cfg, need_sel)
+    zbuf, covered = _coverage(S, cfg, need_sel, torch.isfinite(verts).all() if verts.numel() else None)
     out = {}
     if soft:
         win, wbuf, e_bf, e_k = _silhouette_edges(S, covered, cfg)
@@ -591,11 +623,13 @@ def _render(verts, faces, cam, color, uv, texture, outputs, cfg, background, lig
     if "alpha" in outputs:
         out["alpha"] = alpha.reshape(B, H, W)
     if need_sel:
-        pc = covered.nonzero().squeeze(1)
-        pa, bf = pc, zbuf.index_select(0, pc) & _LOW32  # amax of (1/z bits, face): the nearest face
-        if win is not None:  # soft band just outside the silhouette: the face of the nearest silhouette edge
-            ps = ((win >= 0) & ~covered).nonzero().squeeze(1)
-            pa, bf = torch.cat([pa, ps]), torch.cat([bf, e_bf.index_select(0, win.index_select(0, ps))])
+        if win is not None and e_bf.numel():  # and the soft band just outside: the face of the nearest silhouette edge
+            pa = (covered | (win >= 0)).nonzero().squeeze(1)
+            bf = torch.where(covered.index_select(0, pa), zbuf.index_select(0, pa) & _LOW32,
+                             e_bf.index_select(0, win.index_select(0, pa).clamp_min(0)))
+        else:
+            pa = covered.nonzero().squeeze(1)
+            bf = zbuf.index_select(0, pa) & _LOW32  # amax of (1/z bits, face): the nearest face
         b = torch.div(bf, F, rounding_mode="floor") if F else bf
         fl = bf - b * F
         if "face_id" in outputs:
