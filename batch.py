@@ -318,10 +318,21 @@ def run(args) -> int:
         signals.__exit__(None, None, None)
 
 
+def prepare_threads() -> dict:
+    """Thread environment (passive OpenMP wait, pool sizes from the load) before torch, numpy and cv2 load.
+
+    Loads animamimic_addon/threads.py on its own: importing the extension package would import bpy first."""
+    spec = importlib.util.spec_from_file_location("animamimic_threads_env", ROOT / "animamimic_addon" / "threads.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod.prepare_env()
+
+
 def main(argv=None) -> int:
     if argv is None:
         argv = sys.argv[sys.argv.index("--") + 1:] if "--" in sys.argv else sys.argv[1:]
     args = parse_args(argv)
+    prepare_threads()
     try:
         rc = run(args)
     except KeyboardInterrupt:  # SIGINT before the handlers are installed (imports): same as a cancel
