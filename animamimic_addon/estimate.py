@@ -53,7 +53,7 @@ def estimate_run(n_vertices: int, n_faces: int, n_frames: int, frame_wh: tuple, 
     px = rw * rh
     s1 = cfg.stage1
     t1 = T * px * S1_SECONDS_PER_PIXEL_ITER * (s1.iterations + S1_PRE_FRACTION * s1.pre_iterations)
-    tp = T * PERCEIVE_SECONDS_PER_FRAME * max(1.0, (min(max(w, h), cfg.perceive.max_size) / 640.0) ** 2)
+    tp = T * PERCEIVE_SECONDS_PER_FRAME * max(1.0, (max(rw, rh) / 640.0) ** 2)  # perception runs at the working size
     t2 = 0.0
     s2 = cfg.stage2
     if s2.enabled and T >= 2:
