@@ -287,7 +287,8 @@ def run(args) -> int:
         import numpy as np
 
         from animamimic.animamimic_addon import kinematics
-        from animamimic.animamimic_addon.bench.harness import render_frames
+        from animamimic.animamimic_addon.render.clips import render_frames
+        from animamimic.animamimic_addon.io.atomic import jsonable
 
         if result.vertex_motion is not None:
             verts = result.vertex_motion.positions
@@ -300,7 +301,7 @@ def run(args) -> int:
                   "n_frames": int(result.motion.n_frames), "fps": float(result.motion.fps),
                   "joints": result.rig.n_joints, "stage2_used": result.vertex_motion is not None,
                   "seconds": dict(result.seconds, export=t_export, wall=time.time() - t_start),
-                  "reports": _jsonable(result.reports), "warnings": result.warnings, "exports": exports,
+                  "reports": jsonable(result.reports), "warnings": result.warnings, "exports": exports,
                   "config": am.animamimic_addon.config.to_dict(cfg)}
         (tmp / "report.json").write_text(json.dumps(report, indent=2))
         od.finish()
@@ -318,26 +319,21 @@ def run(args) -> int:
         signals.__exit__(None, None, None)
 
 
-def _jsonable(obj):
-    import numpy as np
+def prepare_threads() -> dict:
+    """Thread environment (passive OpenMP wait, pool sizes from the load) before torch, numpy and cv2 load.
 
-    if isinstance(obj, dict):
-        return {str(k): _jsonable(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [_jsonable(v) for v in obj]
-    if isinstance(obj, np.ndarray):
-        return obj.tolist()
-    if isinstance(obj, (np.floating, np.integer)):
-        return obj.item()
-    if isinstance(obj, (str, int, float, bool)) or obj is None:
-        return obj
-    return str(obj)
+    Loads animamimic_addon/threads.py on its own: importing the extension package would import bpy first."""
+    spec = importlib.util.spec_from_file_location("animamimic_threads_env", ROOT / "animamimic_addon" / "threads.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod.prepare_env()
 
 
 def main(argv=None) -> int:
     if argv is None:
         argv = sys.argv[sys.argv.index("--") + 1:] if "--" in sys.argv else sys.argv[1:]
     args = parse_args(argv)
+    prepare_threads()
     try:
         rc = run(args)
     except KeyboardInterrupt:  # SIGINT before the handlers are installed (imports): same as a cancel

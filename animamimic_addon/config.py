@@ -36,7 +36,7 @@ class Config:
                               "max_fit_faces": (4, 100_000_000)}
 
     device: str = "auto"  # auto | cpu | cuda
-    threads: int = 0  # torch CPU threads, 0 = torch's default
+    threads: int = 0  # CPU compute threads, 0 = the cores the machine's load leaves free (animamimic_addon/threads.py)
     seed: int = 0
     fps: float = 0.0  # 0 = the frames' own fps (or 24)
     cache_dir: str = ""  # "" = a folder next to the output
@@ -80,6 +80,13 @@ def _coerce(value, typ, where: str):
     return value
 
 
+# keys that were removed, with what to set instead (old TOML files get this, not "unknown key")
+REMOVED_KEYS = {
+    "perceive.max_size": "was merged into render.resolution, the one working image size (the pipeline scales the "
+                         "camera and frames to it once); set render.resolution instead",
+}
+
+
 def _fill(cls, data: dict, where: str):
     if not isinstance(data, dict):
         raise InputError(where or "config", f"expected a table, got {data!r}")
@@ -88,6 +95,8 @@ def _fill(cls, data: dict, where: str):
     kwargs = {}
     for key, value in data.items():
         path = f"{where}.{key}" if where else key
+        if path in REMOVED_KEYS:
+            raise InputError(f"config key {path!r}", REMOVED_KEYS[path])
         if key not in names:
             close = difflib.get_close_matches(key, names, n=1, cutoff=0.5)
             hint = f"; did you mean {close[0]!r}?" if close else f"; valid keys: {', '.join(names)}"

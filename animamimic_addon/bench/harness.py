@@ -21,6 +21,7 @@ import numpy as np
 from . import metrics as M
 from ..config import Config, preset
 from ..records import Camera, Mesh, Motion
+from ..render.clips import ease_in_from_rest, pick_clip, render_depth, render_frames  # noqa: F401 (used by tests)
 
 VARIANTS = ("rest", "full", "no_track", "no_mask", "no_rgb", "no_depth", "stage1", "stage1+2", "oracle_depth",
             "oracle_perception", "oracle_3d")
@@ -49,98 +50,20 @@ class TrueVertexLoss:
         return loss, {"vertex_3d": loss.detach()}
 
 
-LOCOMOTION_WORDS = ("walk", "run", "gallop", "trot", "fly", "attack", "jump", "dance", "wave", "swim", "punch")
-IDLE_WORDS = ("idle", "tpose", "t-pose", "pose", "death", "sit", "survey")
-
-
-def ease_in_from_rest(motion: Motion, n_ease: int) -> Motion:
-    """Blend the first ``n_ease`` frames from the rest pose into the clip (frame 0 = rest)."""
-    from scipy.spatial.transform import Rotation
-
-    R, t = motion.rotations.copy(), motion.translations.copy()
-    T, J = R.shape[:2]
-    n = min(n_ease, T)
-    for f in range(n):
-        s = (f / max(n, 1)) ** 2 * (3 - 2 * f / max(n, 1))  # smoothstep, 0 at frame 0
-        rv = Rotation.from_matrix(R[f].reshape(-1, 3, 3).astype(np.float64)).as_rotvec()
-        R[f] = Rotation.from_rotvec(rv * s).as_matrix().reshape(J, 3, 3)
-        t[f] = t[f] * s
-    return Motion(motion.fps, R, t, names=motion.names, name=motion.name)
-
-
-def pick_clip(asset, fps: float, requested: str = "auto") -> str:
-    """The clip that moves most, preferring locomotion/action clips over idles."""
-    from ..io import gltf
-
-    names = [c.name for c in asset.clips]
-    if not names:
-        raise ValueError("asset has no animation clips")
-    if requested not in ("", "auto"):
-        if requested not in names:
-            raise ValueError(f"clip {requested!r} not found; clips: {', '.join(names)}")
-        return requested
-    scored = []
-    for n in names:
-        amt = gltf.clip_motion_amount(asset, n, fps)
-        low = n.lower()
-        bonus = 2.0 if any(w in low for w in LOCOMOTION_WORDS) else (0.3 if any(w in low for w in IDLE_WORDS) else 1.0)
-        scored.append((amt * bonus, n))
-    return max(scored)[1]
-
-
-def _render_batched(vertices_T: np.ndarray, mesh: Mesh, cam: Camera, device: str, outputs: tuple,
-                    background=1.0, batch: int = 8) -> dict:
-    """{output: (T, ...) array} of a vertex trajectory rendered in batches with the mesh's look, no grad."""
-    import torch
-
-    from .. import render as R
-
-    faces = torch.as_tensor(mesh.faces, device=device)
-    kw = {}
-    if mesh.color is not None:
-        kw["color"] = torch.as_tensor(mesh.color, device=device)
-    if mesh.uv is not None and mesh.texture is not None:
-        kw["uv"] = torch.as_tensor(mesh.uv, device=device)
-        kw["texture"] = torch.as_tensor(mesh.texture, device=device)
-    parts: dict = {k: [] for k in outputs}
-    with torch.no_grad():
-        for s in range(0, vertices_T.shape[0], batch):
-            v = torch.as_tensor(vertices_T[s:s + batch], device=device)
-            bgt = torch.as_tensor(background, dtype=v.dtype, device=device)
-            out = R.render(v, faces, cam, outputs=outputs, background=bgt, **kw)
-            for k in outputs:
-                parts[k].append(out[k].cpu().numpy())
-    return {k: np.concatenate(v) for k, v in parts.items()}
-
-
-def render_frames(vertices_T: np.ndarray, mesh: Mesh, cam: Camera, device: str = "cpu",
-                  background=1.0, batch: int = 8) -> tuple[np.ndarray, np.ndarray]:
-    """(T,H,W,3) RGB and (T,H,W) alpha of a vertex trajectory, no grad, in batches."""
-    out = _render_batched(vertices_T, mesh, cam, device, ("alpha", "rgb"), background, batch)
-    return np.clip(out["rgb"], 0, 1), np.clip(out["alpha"], 0, 1)
-
-
-def render_depth(vertices_T: np.ndarray, mesh: Mesh, cam: Camera, device: str = "cpu", batch: int = 8) -> np.ndarray:
-    """(T,H,W) camera-space depth of a vertex trajectory (0 off the object), no grad."""
-    return _render_batched(vertices_T, mesh, cam, device, ("alpha", "depth"), batch=batch)["depth"].astype(np.float32)
-
-
 def perfect_perception(reference, true_T: np.ndarray, mesh: Mesh, device: str = "cpu"):
     """The reference as perfect perception would give it: every track point at its true place in every frame
     (tracked through occlusion) and the true depth maps (variant ``oracle_perception``)."""
-    from ..perceive.tracks import project_points, surface_points
+    from ..perceive.tracks import surface_points
 
     cam = reference.camera
-    xy = np.stack([project_points(surface_points(v, mesh.faces, reference.track_face, reference.track_bary), cam)[0]
+    xy = np.stack([cam.project(surface_points(v, mesh.faces, reference.track_face, reference.track_bary))[0]
                    for v in true_T])
     return dataclasses.replace(reference, tracks=xy.astype(np.float32), track_vis=np.ones(xy.shape[:2], np.float32),
                                depth=render_depth(true_T, mesh, cam, device))
 
 
 def novel_cameras(cam: Camera, center: np.ndarray, degrees: float) -> list:
-    from ..render import camera as C
-
-    return [C.orbit(cam, -degrees, center), C.orbit(cam, degrees, center)]
+    return [cam.orbit(-degrees, center), cam.orbit(degrees, center)]
 
 
 def contact_sheet(path: str, ref: np.ndarray, ours: np.ndarray, left: np.ndarray, right: np.ndarray,
@@ -269,7 +192,7 @@ def run_asset(path: Path, out_dir: Path, cfg: Config, args) -> list:
     from ..io import frames as frames_io
     from ..io import gltf
     from ..perceive import reference as reference_mod
-    from ..pipeline import setup_torch
+    from ..pipeline import setup_torch, working_frames
     from ..rig import make_rig
 
     device = setup_torch(cfg)
@@ -292,9 +215,9 @@ def run_asset(path: Path, out_dir: Path, cfg: Config, args) -> list:
             true_T, base["truth_physics"] = physics_truth(mesh, asset.rig, motion, cfg, args.truth_youngs, device)
         T = true_T.shape[0]
         base["frames"] = T
-        from ..render import camera as C
+        from ..camera import frame_object
 
-        cam = C.frame_object(true_T.reshape(-1, 3), args.res, args.res, azimuth_deg=args.azimuth)
+        cam = frame_object(true_T.reshape(-1, 3), args.res, args.res, azimuth_deg=args.azimuth)
         center = true_T[0].mean(0)
         # the canonical view's background (a flat colour far from the object's): the video starts from it
         from ..perceive.canonical import canonical_view
@@ -302,7 +225,7 @@ def run_asset(path: Path, out_dir: Path, cfg: Config, args) -> list:
         bg = tuple(float(c) for c in canonical_view(mesh, cam, background="auto", device=device)[0][0, 0])
         ref_rgb, ref_alpha = render_frames(true_T, mesh, cam, device, background=bg)  # the metrics' truth
         # the input: the same camera at the frames' own resolution (metrics stay at --res)
-        frame_cam = cam if frame_res == args.res else reference_mod.scale_camera(cam, frame_res, frame_res)
+        frame_cam = cam if frame_res == args.res else cam.scaled((frame_res, frame_res))
         in_rgb = ref_rgb if frame_cam is cam else render_frames(true_T, mesh, frame_cam, device, background=bg)[0]
         asset_dir = out_dir / path.stem
         frames_dir = asset_dir / "frames"
@@ -316,7 +239,8 @@ def run_asset(path: Path, out_dir: Path, cfg: Config, args) -> list:
         rig = make_rig(mesh, cfg.rig)
         t_rig = time.perf_counter() - t0
         t0 = time.perf_counter()
-        reference = reference_mod.process(frames, mesh, frame_cam, cfg.perceive, str(asset_dir / "cache"))
+        frames, work_cam = working_frames(frames, frame_cam, cfg.render.resolution)
+        reference = reference_mod.process(frames, mesh, work_cam, cfg.perceive, str(asset_dir / "cache"))
         t_perc = time.perf_counter() - t0
         from ..physics import metrics as PM
 
@@ -467,7 +391,7 @@ def main(argv=None) -> int:
     out_dir = Path(args.out)
     out_dir.mkdir(parents=True, exist_ok=True)
     runs = []
-    from ..pipeline import resolve_device
+    from ..device import resolve_device
 
     device = resolve_device(cfg.device)
     for a in assets:
