@@ -36,7 +36,7 @@ __all__ = ["OutDir", "OUTPUT_NAMES", "MANIFEST", "cancel_on_signals", "disk_erro
 
 OUTPUT_NAMES = ("result.blend", "result.glb", "result.fbx", "report.json", "preview")
 MANIFEST = ".animamimic-outputs.json"
-DISK_ERRNOS = (errno.ENOSPC, errno.EDQUOT, errno.EROFS, errno.EACCES, errno.EPERM)
+DISK_ERRNOS = (errno.ENOSPC, errno.EDQUOT, errno.EROFS)  # (a denied read of an input stays an internal error)
 LOW_SPACE_BYTES = 64 << 20  # a failure with less free than this is reported as a full disk
 
 
@@ -45,7 +45,7 @@ def _why(e: OSError) -> str:
 
 
 def disk_error(e: BaseException, folder: Path) -> str:
-    """A one-line reason when ``e`` is a disk problem (full, read-only, denied) at ``folder``, else ''."""
+    """A one-line reason when ``e`` is a disk problem (full, over quota, read-only) at ``folder``, else ''."""
     if isinstance(e, OSError) and e.errno in DISK_ERRNOS:
         return _why(e)
     try:

@@ -15,6 +15,7 @@ ROOT = Path(__file__).resolve().parents[1]
 ASSETS = ROOT.parent / "shared" / "assets"
 os.environ.setdefault("BLENDER_USER_RESOURCES", tempfile.mkdtemp(prefix="animamimic-blender-"))
 os.environ.setdefault("ANIMAMIMIC_WARP_CACHE", str(Path(tempfile.gettempdir()) / "animamimic-warp-cache"))
+os.environ.setdefault("ANIMAMIMIC_TET_CACHE", str(Path(tempfile.gettempdir()) / "animamimic-tet-cache"))
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 

@@ -222,7 +222,8 @@ def test_kill_and_resume_matches_uninterrupted(tmp_path, frames4, tiny_toml):
 
     r2 = run_batch(*args, "--out", out)
     assert r2.returncode == 0, r2.stderr[-2000:]
-    assert not [q for q in stale if q.exists()]  # ...the next run into OUT removes it
+    assert not [q for q in stale if q.exists()]  # ...the next run into OUT removes it (and the lock file)
+    assert not (tmp_path / ".out.lock").exists()
     rep = json.loads((out / "report.json").read_text())
     assert {"rig", "perceive"} <= set(rep["reports"].get("resumed", [])), rep["reports"].get("resumed")
     ref_rep = json.loads((ref / "report.json").read_text())
