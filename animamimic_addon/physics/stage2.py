@@ -210,304 +210,356 @@ class Scene:
                        self.x_skin, stats, ctx)
 
 
+def keep_rule(loss_s2: float, loss_skin: float, artifact_s2: float, artifact_skin: float,
+              crossings_s2: float = 0.0, crossings_skin: float = 0.0, iou_s2=None, iou_skin=None,
+              loss_tolerance: float = 0.05, loss_gain: float = 0.05, iou_drop: float = 1e-4) -> dict:
+    """Whether stage 2's trajectory beats pure skinning (module docstring), from the measured evidence.
+
+    ``improved`` = (fewer artifacts at an equal fit, or a clearly lower loss) and the input view's silhouette IoU
+    held.  Crossings need counting only where the blend-zone distortion is lower, the IoU only where the first half
+    holds (:meth:`_Refinement.keep`); ``None`` IoUs mean not measured (held).
+    """
+    fewer_artifacts = (artifact_s2 < artifact_skin and crossings_s2 <= crossings_skin
+                       and loss_s2 <= loss_skin * (1.0 + loss_tolerance))
+    clearly_better = loss_s2 <= loss_skin * (1.0 - loss_gain)
+    silhouette_held = iou_s2 is None or iou_s2 >= iou_skin - iou_drop
+    return {"fewer_artifacts": bool(fewer_artifacts), "clearly_better": bool(clearly_better),
+            "silhouette_held": bool(silhouette_held), "better_fit": bool(loss_s2 < loss_skin),
+            "improved": bool((fewer_artifacts or clearly_better) and silhouette_held)}
+
+
+class _Refinement:
+    """The state of one :func:`refine` run; each method is one named step of it."""
+
+    def __init__(self, mesh, rig, motion, loss_fn, cfg, ctx, device, tet_mesh):
+        self.t_start = time.perf_counter()
+        _validate(mesh, rig, motion, cfg)
+        if ctx is not None:
+            ctx.progress("stage2", 0, 0, message="tetrahedralising")
+        self.mesh, self.rig, self.motion, self.loss_fn, self.cfg, self.ctx = mesh, rig, motion, loss_fn, cfg, ctx
+        self.scene = Scene(mesh, rig, motion, cfg, device, tet_mesh)
+        self.dev = self.scene.device
+        self.opt = SolverOptions.from_config(cfg)
+        self.frame_index = torch.arange(motion.n_frames, device=self.dev)
+        self.warnings: list = []
+        self.t_setup = time.perf_counter() - self.t_start
+        with torch.no_grad():
+            self.y_skin = self.scene.y_skin.float()
+            self.loss_skin = float(loss_value(loss_fn, self.y_skin, self.frame_index))
+        self.labels = np.unique(self.scene.tet_joint, return_inverse=True)[1].reshape(-1)
+        self.cent = self.scene.tet_verts[self.scene.tets].mean(1)
+        self.lo, self.hi = math.log(cfg.youngs_min), math.log(cfg.youngs_max)
+        self.logc = torch.full((self.labels.max() + 1,), math.log(cfg.youngs), dtype=torch.float64, device=self.dev)
+        self.history, self.rejected = [], 0
+        self.best = {"loss": math.inf, "Y": None, "logc": None, "labels": None}
+        self.sim_stats = {"newton_iters": 0, "steps": 0, "max_residual": 0.0, "unconverged_steps": 0,
+                          "adjoint_cg_iters": 0, "sim_seconds": 0.0, "adjoint_projected_steps": 0}
+        self.total = cfg.global_search + cfg.levels * cfg.fit_iterations + 1
+        self.it_global = self.it_search = 0
+        self.level = 0
+        self.lr = float(cfg.fit_lr)
+        self.budget_hit = False
+        self.budget_warning = f"stage 2 stopped at its time budget ({cfg.time_budget_s:g} s)"
+        self.last_seconds = {False: 0.0, True: 0.0}  # duration of the last evaluation without / with gradient
+        self.search = {"evaluations": 0, "youngs": float(cfg.youngs), "loss": None}
+        self.hold = self.guard = None
+
+    def progress(self, it, loss, message, losses=None):
+        if self.ctx is not None:
+            self.ctx.progress("stage2", it, self.total, loss, message=message, losses=losses)
+
+    def over_budget(self, with_grad) -> bool:
+        """True when the next evaluation would end past the time budget (judged by the last one)."""
+        if self.cfg.time_budget_s <= 0:
+            return False
+        last = self.last_seconds
+        est = last[with_grad] or (2.0 * last[False] if with_grad else 0.0)
+        return time.perf_counter() - self.t_start + est > self.cfg.time_budget_s
+
+    def evaluate(self, logc, labels, with_grad):
+        """(loss, surface trajectory) of a simulation with per-cluster log E ``logc``; (None, None) if it failed."""
+        lab = torch.as_tensor(labels, device=self.dev)
+        st = {}
+        t0 = time.perf_counter()
+        try:
+            X = self.scene.simulate(logc[lab], self.opt, self.cfg.substeps, st, self.ctx)
+            Y = self.scene.surface(X).to(torch.float32)
+            L = loss_value(self.loss_fn, Y, self.frame_index)
+            if with_grad and torch.isfinite(L):
+                L.backward()
+        except FloatingPointError as e:
+            self.warnings.append(f"stage 2 solve failed ({e}); step rejected")
+            return None, None
+        ss = self.sim_stats
+        for k in ("newton_iters", "steps", "unconverged_steps", "adjoint_cg_iters", "adjoint_projected_steps"):
+            ss[k] += st.get(k, 0)
+        ss["max_residual"] = max(ss["max_residual"], st.get("max_residual", 0.0))
+        self.last_seconds[with_grad] = time.perf_counter() - t0
+        ss["sim_seconds"] += self.last_seconds[with_grad]
+        return L, Y
+
+    def offer(self, lv: float, Y, logc, labels) -> None:
+        """Keep (loss, trajectory, parameters) as the best when the loss is lower."""
+        if lv < self.best["loss"]:
+            self.best.update(loss=lv, Y=Y.detach(), logc=logc, labels=labels.copy())
+
+    def search_common_stiffness(self) -> None:
+        """1-D search of one E for the whole body (forward simulations only)."""
+        cfg = self.cfg
+        if cfg.global_search <= 0:
+            return
+
+        def common(x):
+            if self.over_budget(False):
+                self.budget_hit = True
+                return math.inf
+            with torch.no_grad():
+                L, Y = self.evaluate(torch.full_like(self.logc, x), self.labels, False)
+            self.it_global += 1
+            self.search["evaluations"] += 1
+            lv = float(L) if L is not None and torch.isfinite(L) else math.inf
+            self.offer(lv, Y, torch.full_like(self.logc, x), self.labels)
+            self.progress(self.it_global, lv if math.isfinite(lv) else None,
+                          f"common stiffness: E = {math.exp(x):.3g} Pa", {"stage2": lv, "skinning": self.loss_skin})
+            return lv
+
+        x0 = float(self.logc[0])
+        x, fx, _ = bracket_min(common, x0, common(x0), math.log(cfg.global_search_factor), self.lo, self.hi,
+                               cfg.global_search - 1)
+        if math.isfinite(fx):
+            self.logc = torch.full_like(self.logc, x)
+        self.search.update(youngs=math.exp(x), loss=fx if math.isfinite(fx) else None)
+
+    def fit_levels(self) -> None:
+        """Adam on per-cluster log E, coarse to fine (each level splits every cluster in two)."""
+        cfg = self.cfg
+        self.it_search = self.it_global
+        for level in range(cfg.levels):
+            self.level = level
+            if level > 0:
+                self.labels, parent = split_clusters(self.labels, self.cent, cfg.min_cluster_tets)
+                self.logc = self.logc[torch.as_tensor(parent, device=self.dev)].clone()
+            param = self.logc.clone().requires_grad_(True)
+            adam = torch.optim.Adam([param], lr=self.lr)
+            for _ in range(cfg.fit_iterations):
+                if self.over_budget(True):
+                    self.budget_hit = True
+                    break
+                self.adam_step(adam, param, level)
+            self.logc = param.detach().clone()
+            if self.budget_hit:
+                self.warnings.append(self.budget_warning)
+                break
+
+    def adam_step(self, adam, param, level: int) -> None:
+        """One evaluation with gradient and Adam step; a non-finite loss or gradient is rejected and halves lr."""
+        adam.zero_grad()
+        prev = param.detach().clone()
+        L, Y = self.evaluate(param, self.labels, True)
+        ok = L is not None and bool(torch.isfinite(L)) and param.grad is not None \
+            and bool(torch.isfinite(param.grad).all())
+        self.it_global += 1
+        if not ok:
+            self.rejected += 1
+            self.lr *= 0.5
+            for g in adam.param_groups:
+                g["lr"] = self.lr
+            with torch.no_grad():
+                param.copy_(prev)
+            self.warnings.append(f"stage 2 iteration {self.it_global}: non-finite loss or gradient; step rejected, "
+                                 f"lr -> {self.lr:g}")
+            self.history.append(None)
+            self.progress(self.it_global, None, f"level {level + 1}: step rejected")
+            return
+        lv = float(L.detach())
+        self.history.append(lv)
+        self.offer(lv, Y, prev, self.labels)
+        self.progress(self.it_global, lv, f"level {level + 1}/{self.cfg.levels}, {len(prev)} clusters",
+                      {"stage2": lv, "skinning": self.loss_skin})
+        adam.step()
+        with torch.no_grad():
+            param.clamp_(self.lo, self.hi)
+
+    def evaluate_final(self) -> None:
+        """The parameters after the last Adam step are evaluated too, unless no Adam step ran (they are then the
+        search's best, already evaluated) or that would overrun the budget."""
+        L = None
+        adam_ran = self.it_global > self.it_search
+        if self.best["Y"] is None or (adam_ran and not self.over_budget(False)):
+            with torch.no_grad():
+                L, Y = self.evaluate(self.logc, self.labels, False)
+        elif adam_ran and not self.budget_hit:
+            self.budget_hit = True
+            self.warnings.append(self.budget_warning)
+        if L is not None and torch.isfinite(L):
+            lv = float(L)
+            self.history.append(lv)
+            self.offer(lv, Y, self.logc.clone(), self.labels)
+        self.progress(self.total, self.best["loss"], "done")
+        if self.best["Y"] is None:
+            raise InputError("stage 2", "every simulation failed (non-finite); check the mesh scale and stage2 "
+                                        "settings")
+
+    def adopt(self, Y: np.ndarray, info: dict) -> None:
+        """The best trajectory becomes ``Y`` (a guard's output) with its loss, unless the guard kept everything."""
+        if info["displacement_kept"] < 1.0:
+            Yt = torch.as_tensor(Y, dtype=torch.float32, device=self.dev)
+            with torch.no_grad():
+                self.best.update(Y=Yt, loss=float(loss_value(self.loss_fn, Yt, self.frame_index)))
+
+    def hold_silhouette(self, y_ref: np.ndarray) -> None:
+        """The reference frames pin the input view's silhouette (stage 1 fitted it); physics fills in the rest."""
+        cfg, loss_fn, mesh = self.cfg, self.loss_fn, self.mesh
+        if not (cfg.silhouette_hold and hasattr(loss_fn, "contour_distance")):
+            return
+        from .guard import silhouette_hold
+
+        self.progress(self.total, self.best["loss"], "holding the input view's silhouette")
+        t0 = time.perf_counter()
+        pix_skin, contour = loss_fn.contour_distance(self.y_skin)
+        move = np.linalg.norm(loss_fn.pixels(self.best["Y"]) - pix_skin, axis=-1)
+        eye = loss_fn.render_cam.position if cfg.hold_keeps_depth and hasattr(loss_fn, "render_cam") else None
+        Yh, self.hold = silhouette_hold(self.best["Y"].double().cpu().numpy(), y_ref, move, contour,
+                                        mesh.vertices, mesh.faces, cfg.silhouette_margin_px, eye=eye)
+        self.adopt(Yh, self.hold)
+        self.hold["seconds"] = time.perf_counter() - t0
+
+    def revert_faults(self, y_ref: np.ndarray) -> None:
+        """Undo the displacement where it adds crossings (no contact in the solve), still changes the input view's
+        outline, or moves a frame's colours away from the video."""
+        cfg, loss_fn, y_skin = self.cfg, self.loss_fn, self.y_skin
+        faults = {}
+
+        def first_frame(images, pose, *args):
+            """A loss method's per-frame images of one (V, 3) numpy pose, as its single frame's."""
+            pose_t = torch.as_tensor(pose[None], dtype=y_skin.dtype, device=y_skin.device)
+            return tuple(x[0] for x in images(pose_t, *args))
+
+        if cfg.crossing_guard:
+            from .guard import new_crossings
+
+            faults["crossings"] = new_crossings(y_ref, self.mesh.faces)
+        if cfg.silhouette_hold and hasattr(loss_fn, "coverage"):
+            from .guard import changed_silhouette
+
+            faults["silhouette"] = changed_silhouette(lambda t, pose: first_frame(loss_fn.coverage, pose), y_ref)
+        if cfg.shading_hold and getattr(loss_fn, "use_rgb", False) and hasattr(loss_fn, "shading_error"):
+            from .guard import worse_shading
+
+            def shading(t, pose):
+                return first_frame(loss_fn.shading_error, pose, self.frame_index[t:t + 1])
+
+            faults["shading"] = worse_shading(shading, y_ref, cfg.shading_tolerance)
+        if not faults:
+            return
+        from .guard import revert_where
+
+        self.progress(self.total, self.best["loss"],
+                      "removing new self-intersections" if "crossings" in faults else "checking the outline")
+        t0 = time.perf_counter()
+        Yg, self.guard = revert_where(self.best["Y"].double().cpu().numpy(), y_ref, self.mesh.vertices,
+                                      self.mesh.faces, faults,
+                                      check=self.ctx.check_cancel if self.ctx is not None else None)
+        self.adopt(Yg, self.guard)
+        self.guard["seconds"] = time.perf_counter() - t0
+
+    def keep(self, y_ref: np.ndarray) -> dict:
+        """The evidence for :func:`keep_rule`, measured only where it can change the decision, and the decision."""
+        from . import metrics as PM
+
+        cfg, mesh, loss_fn = self.cfg, self.mesh, self.loss_fn
+        blend = PM.blend_faces(self.rig, mesh.faces)
+        rest = np.asarray(mesh.vertices, np.float64)
+        traj_s2 = self.best["Y"].double().cpu().numpy()  # both as fitted (float32)
+        ev = {"loss_s2": self.best["loss"], "loss_skin": self.loss_skin,
+              "artifact_skin": PM.area_distortion(y_ref, rest, mesh.faces, blend),
+              "artifact_s2": PM.area_distortion(traj_s2, rest, mesh.faces, blend)}
+        if ev["artifact_s2"] < ev["artifact_skin"]:  # counting crossings costs ~0.1-0.5 s a frame: only if it decides
+            ev["crossings_skin"] = PM.mean_self_intersections(y_ref, mesh.faces, cfg.keep_check_every)
+            ev["crossings_s2"] = PM.mean_self_intersections(traj_s2, mesh.faces, cfg.keep_check_every)
+        limits = dict(loss_tolerance=cfg.keep_loss_tolerance, loss_gain=cfg.keep_loss_gain, iou_drop=cfg.keep_iou_drop)
+        rule = keep_rule(**ev, **limits)
+        if (rule["fewer_artifacts"] or rule["clearly_better"]) and cfg.keep_iou_drop >= 0 \
+                and hasattr(loss_fn, "silhouette_iou"):
+            # the input view's silhouettes must hold (fit.losses.VertexLoss: against the reference masks)
+            self.progress(self.total, self.best["loss"], "comparing silhouettes")
+            ev["iou_skin"], ev["iou_s2"] = loss_fn.silhouette_iou(self.y_skin), loss_fn.silhouette_iou(self.best["Y"])
+            rule = keep_rule(**ev, **limits)
+        if not rule["improved"]:
+            self.warnings.append(
+                f"stage 2 does not beat pure skinning (loss {ev['loss_s2']:.6g} vs {ev['loss_skin']:.6g}, "
+                f"blend-zone area distortion {ev['artifact_s2']:.4f} vs {ev['artifact_skin']:.4f}, "
+                f"self-intersections {ev.get('crossings_s2', 0.0):.1f} vs {ev.get('crossings_skin', 0.0):.1f}"
+                + ("" if rule["silhouette_held"] else f", silhouette IoU {ev['iou_s2']:.4f} vs {ev['iou_skin']:.4f}")
+                + ")")
+        return dict(ev, **rule)
+
+    def report(self, kept: dict) -> dict:
+        names = list(self.rig.names)
+        logc_best, lab_best = self.best["logc"].cpu().numpy(), self.best["labels"]
+        joint_of = np.zeros(len(logc_best), np.int64)  # joint of each best cluster
+        for c in range(len(logc_best)):
+            joint_of[c] = np.bincount(self.scene.tet_joint[lab_best == c]).argmax()
+        ss, scene, dev, cfg = self.sim_stats, self.scene, self.dev, self.cfg
+        steps = max(1, ss["steps"])
+        return {
+            "loss_skinning": self.loss_skin,
+            "loss_initial": next((h for h in self.history if h is not None), None),
+            "loss_final": self.best["loss"],
+            "loss_per_iteration": self.history,
+            "improved": kept["improved"],
+            "better_fit": kept["better_fit"],
+            "artifact_skinning": kept["artifact_skin"],
+            "artifact_stage2": kept["artifact_s2"],
+            "self_intersections_skinning": kept.get("crossings_skin", 0.0),
+            "self_intersections_stage2": kept.get("crossings_s2", 0.0),
+            "silhouette_iou_skinning": kept.get("iou_skin"),
+            "silhouette_iou_stage2": kept.get("iou_s2"),
+            "worse_than_skinning": not kept["improved"],
+            "youngs_per_cluster": np.exp(logc_best).tolist(),
+            "cluster_joint": [names[j] for j in joint_of],
+            "cluster_tets": np.bincount(lab_best, minlength=len(logc_best)).tolist(),
+            "levels_run": self.level + 1,
+            "iterations": self.it_global - self.it_search,
+            "search_evaluations": self.search["evaluations"],
+            "search_youngs": self.search["youngs"],
+            "search_loss": self.search["loss"],
+            "silhouette_hold": self.hold,
+            "crossing_guard": self.guard,  # new crossings and, with the holds, input-view outline and colour changes
+            "rejected_steps": self.rejected,
+            "lr_final": self.lr,
+            "n_tets": int(scene.system.n_tets),
+            "n_tet_verts": int(scene.system.n_verts),
+            "n_boundary": int(len(scene.b_idx)),
+            "sim_scale": float(scene.scale),
+            "newton_iters": int(ss["newton_iters"]),
+            "newton_per_step": ss["newton_iters"] / steps,
+            "max_residual": ss["max_residual"],
+            "unconverged_steps": int(ss["unconverged_steps"]),
+            "adjoint_cg_iters": int(ss["adjoint_cg_iters"]),
+            "adjoint_projected_steps": int(ss["adjoint_projected_steps"]),
+            "cg_cuda_graph": (None if dev.type != "cuda" or not cfg.cg_cuda_graph
+                              else scene.system._pcg_cache.get("graph_failed", "on")),
+            "seconds_setup": self.t_setup,
+            "seconds_sim": ss["sim_seconds"],
+            "seconds": time.perf_counter() - self.t_start,
+            "device": str(dev),
+            "warnings": self.warnings,
+        }
+
+
 def refine(mesh, rig, motion, loss_fn, cfg, ctx=None, device="cpu", tet_mesh=None):
     """(records.VertexMotion of the refined surface, report dict); see the module docstring.
 
     ``tet_mesh`` optionally gives (tet_verts, tets) instead of tetrahedralising ``mesh``.
     """
-    t_start = time.perf_counter()
-    _validate(mesh, rig, motion, cfg)
-    if ctx is not None:
-        ctx.progress("stage2", 0, 0, message="tetrahedralising")
-    scene = Scene(mesh, rig, motion, cfg, device, tet_mesh)
-    dev = scene.device
-    opt = SolverOptions.from_config(cfg)
-    T = motion.n_frames
-    frame_index = torch.arange(T, device=dev)
-    warnings: list = []
-    t_setup = time.perf_counter() - t_start
-
-    with torch.no_grad():
-        y_skin = scene.y_skin.float()
-        loss_skin = float(loss_value(loss_fn, y_skin, frame_index))
-
-    labels = np.unique(scene.tet_joint, return_inverse=True)[1].reshape(-1)
-    cluster_joint = np.unique(scene.tet_joint)
-    cent = scene.tet_verts[scene.tets].mean(1)
-    lo, hi = math.log(cfg.youngs_min), math.log(cfg.youngs_max)
-    logc = torch.full((labels.max() + 1,), math.log(cfg.youngs), dtype=torch.float64, device=dev)
-
-    history, rejected = [], 0
-    best = {"loss": math.inf, "Y": None, "logc": None, "labels": None}
-    sim_stats = {"newton_iters": 0, "steps": 0, "max_residual": 0.0, "unconverged_steps": 0, "adjoint_cg_iters": 0,
-                 "sim_seconds": 0.0, "adjoint_projected_steps": 0}
-    total = cfg.global_search + cfg.levels * cfg.fit_iterations + 1
-    it_global = 0
-    lr = float(cfg.fit_lr)
-    budget_hit = False
-    budget_warning = f"stage 2 stopped at its time budget ({cfg.time_budget_s:g} s)"
-
-    last_seconds = {False: 0.0, True: 0.0}  # duration of the last evaluation without / with gradient
-
-    def over_budget(with_grad) -> bool:
-        """True when the next evaluation would end past the time budget (judged by the last one)."""
-        if cfg.time_budget_s <= 0:
-            return False
-        est = last_seconds[with_grad] or (2.0 * last_seconds[False] if with_grad else 0.0)
-        return time.perf_counter() - t_start + est > cfg.time_budget_s
-
-    def evaluate(logc_, labels_, with_grad):
-        lab = torch.as_tensor(labels_, device=dev)
-        st = {}
-        t0 = time.perf_counter()
-        try:
-            X = scene.simulate(logc_[lab], opt, cfg.substeps, st, ctx)
-            Y = scene.surface(X).to(torch.float32)
-            L = loss_value(loss_fn, Y, frame_index)
-            if with_grad and torch.isfinite(L):
-                L.backward()
-        except FloatingPointError as e:
-            warnings.append(f"stage 2 solve failed ({e}); step rejected")
-            return None, None
-        sim_stats["newton_iters"] += st.get("newton_iters", 0)
-        sim_stats["steps"] += st.get("steps", 0)
-        sim_stats["max_residual"] = max(sim_stats["max_residual"], st.get("max_residual", 0.0))
-        sim_stats["unconverged_steps"] += st.get("unconverged_steps", 0)
-        sim_stats["adjoint_cg_iters"] += st.get("adjoint_cg_iters", 0)
-        sim_stats["adjoint_projected_steps"] += st.get("adjoint_projected_steps", 0)
-        last_seconds[with_grad] = time.perf_counter() - t0
-        sim_stats["sim_seconds"] += last_seconds[with_grad]
-        return L, Y
-
-    search = {"evaluations": 0, "youngs": float(cfg.youngs), "loss": None}
-    if cfg.global_search > 0:
-        def common(x):
-            nonlocal it_global, budget_hit
-            if over_budget(False):
-                budget_hit = True
-                return math.inf
-            with torch.no_grad():
-                L, Y = evaluate(torch.full_like(logc, x), labels, False)
-            it_global += 1
-            search["evaluations"] += 1
-            lv = float(L) if L is not None and torch.isfinite(L) else math.inf
-            if lv < best["loss"]:
-                best.update(loss=lv, Y=Y.detach(), logc=torch.full_like(logc, x), labels=labels.copy())
-            if ctx is not None:
-                ctx.progress("stage2", it_global, total, lv if math.isfinite(lv) else None,
-                             message=f"common stiffness: E = {math.exp(x):.3g} Pa",
-                             losses={"stage2": lv, "skinning": loss_skin})
-            return lv
-
-        x0 = float(logc[0])
-        f0 = common(x0)
-        x, fx, _ = bracket_min(common, x0, f0, math.log(cfg.global_search_factor), lo, hi, cfg.global_search - 1)
-        if math.isfinite(fx):
-            logc = torch.full_like(logc, x)
-        search.update(youngs=math.exp(x), loss=fx if math.isfinite(fx) else None)
-    it_search = it_global
-
-    for level in range(cfg.levels):
-        if level > 0:
-            labels, parent = split_clusters(labels, cent, cfg.min_cluster_tets)
-            logc = logc[torch.as_tensor(parent, device=dev)].clone()
-            cluster_joint = cluster_joint[parent]
-        param = logc.clone().requires_grad_(True)
-        adam = torch.optim.Adam([param], lr=lr)
-        for it in range(cfg.fit_iterations):
-            if over_budget(True):
-                budget_hit = True
-                break
-            adam.zero_grad()
-            prev = param.detach().clone()
-            L, Y = evaluate(param, labels, True)
-            ok = L is not None and bool(torch.isfinite(L)) and param.grad is not None \
-                and bool(torch.isfinite(param.grad).all())
-            it_global += 1
-            if not ok:
-                rejected += 1
-                lr *= 0.5
-                for g in adam.param_groups:
-                    g["lr"] = lr
-                with torch.no_grad():
-                    param.copy_(prev)
-                warnings.append(f"stage 2 iteration {it_global}: non-finite loss or gradient; step rejected, lr -> {lr:g}")
-                history.append(None)
-                if ctx is not None:
-                    ctx.progress("stage2", it_global, total, None, message=f"level {level + 1}: step rejected")
-                continue
-            lv = float(L.detach())
-            history.append(lv)
-            if lv < best["loss"]:
-                best.update(loss=lv, Y=Y.detach(), logc=prev, labels=labels.copy())
-            if ctx is not None:
-                ctx.progress("stage2", it_global, total, lv, message=f"level {level + 1}/{cfg.levels}, "
-                             f"{len(prev)} clusters", losses={"stage2": lv, "skinning": loss_skin})
-            adam.step()
-            with torch.no_grad():
-                param.clamp_(lo, hi)
-        logc = param.detach().clone()
-        if budget_hit:
-            warnings.append(budget_warning)
-            break
-
-    # final parameters (after the last Adam step) are evaluated too, unless no Adam step ran (they are
-    # then the search's best, already evaluated) or that would overrun the budget
-    L = None
-    adam_ran = it_global > it_search
-    if best["Y"] is None or (adam_ran and not over_budget(False)):
-        with torch.no_grad():
-            L, Y = evaluate(logc, labels, False)
-    elif adam_ran and not budget_hit:
-        budget_hit = True
-        warnings.append(budget_warning)
-    if L is not None and torch.isfinite(L):
-        lv = float(L)
-        history.append(lv)
-        if lv < best["loss"]:
-            best.update(loss=lv, Y=Y.detach(), logc=logc.clone(), labels=labels.copy())
-    if ctx is not None:
-        ctx.progress("stage2", total, total, best["loss"], message="done")
-    if best["Y"] is None:
-        raise InputError("stage 2", "every simulation failed (non-finite); check the mesh scale and stage2 settings")
-
-    def adopt(Y: np.ndarray, info: dict) -> None:
-        """The best trajectory becomes ``Y`` (a guard's output) with its loss, unless the guard kept everything."""
-        if info["displacement_kept"] < 1.0:
-            Yt = torch.as_tensor(Y, dtype=torch.float32, device=dev)
-            with torch.no_grad():
-                best.update(Y=Yt, loss=float(loss_value(loss_fn, Yt, frame_index)))
-
-    y_ref = y_skin.double().cpu().numpy()  # what the guards compare with
-    hold = None
-    if cfg.silhouette_hold and hasattr(loss_fn, "contour_distance"):
-        # the reference frames pin the input view's silhouette: stage 1 fitted it; physics fills in the rest
-        from .guard import silhouette_hold
-
-        if ctx is not None:
-            ctx.progress("stage2", total, total, best["loss"], message="holding the input view's silhouette")
-        t0 = time.perf_counter()
-        pix_skin, contour = loss_fn.contour_distance(y_skin)
-        move = np.linalg.norm(loss_fn.pixels(best["Y"]) - pix_skin, axis=-1)
-        eye = loss_fn.render_cam.position if cfg.hold_keeps_depth and hasattr(loss_fn, "render_cam") else None
-        Yh, hold = silhouette_hold(best["Y"].double().cpu().numpy(), y_ref, move, contour,
-                                   mesh.vertices, mesh.faces, cfg.silhouette_margin_px, eye=eye)
-        adopt(Yh, hold)
-        hold["seconds"] = time.perf_counter() - t0
-
-    faults = {}
-
-    def first_frame(images, pose, *args):
-        """A loss method's per-frame images of one (V, 3) numpy pose, as its single frame's."""
-        return tuple(x[0] for x in images(torch.as_tensor(pose[None], dtype=y_skin.dtype, device=y_skin.device), *args))
-
-    if cfg.crossing_guard:  # no contact handling in the solve: undo its displacement where it adds crossings
-        from .guard import new_crossings
-
-        faults["crossings"] = new_crossings(y_ref, mesh.faces)
-    if cfg.silhouette_hold and hasattr(loss_fn, "coverage"):  # ... wherever the input view's outline still changes
-        from .guard import changed_silhouette
-
-        faults["silhouette"] = changed_silhouette(lambda t, pose: first_frame(loss_fn.coverage, pose), y_ref)
-    if cfg.shading_hold and getattr(loss_fn, "use_rgb", False) and hasattr(loss_fn, "shading_error"):
-        from .guard import worse_shading  # ... and wherever a frame's colours move away from the video
-
-        def shading(t, pose):
-            return first_frame(loss_fn.shading_error, pose, frame_index[t:t + 1])
-
-        faults["shading"] = worse_shading(shading, y_ref, cfg.shading_tolerance)
-    guard = None
-    if faults:
-        from .guard import revert_where
-
-        if ctx is not None:
-            ctx.progress("stage2", total, total, best["loss"],
-                         message="removing new self-intersections" if "crossings" in faults else "checking the outline")
-        t0 = time.perf_counter()
-        Yg, guard = revert_where(best["Y"].double().cpu().numpy(), y_ref, mesh.vertices, mesh.faces, faults,
-                                 check=ctx.check_cancel if ctx is not None else None)
-        adopt(Yg, guard)
-        guard["seconds"] = time.perf_counter() - t0
-
-    names = list(rig.names)
-    logc_best = best["logc"].cpu().numpy()
-    lab_best = best["labels"]
-    # joint of each best cluster
-    joint_of = np.zeros(len(logc_best), np.int64)
-    for c in range(len(logc_best)):
-        joint_of[c] = np.bincount(scene.tet_joint[lab_best == c]).argmax()
-    from . import metrics as PM
-
-    blend = PM.blend_faces(rig, mesh.faces)
-    rest = np.asarray(mesh.vertices, np.float64)
-    traj_skin, traj_s2 = y_ref, best["Y"].double().cpu().numpy()  # both as fitted (float32)
-    art_skin = PM.area_distortion(traj_skin, rest, mesh.faces, blend)
-    art_s2 = PM.area_distortion(traj_s2, rest, mesh.faces, blend)
-    better_fit = best["loss"] < loss_skin
-    isect_skin = isect_s2 = 0.0
-    if art_s2 < art_skin:  # counting crossings costs ~0.1-0.5 s a frame: only when it decides
-        isect_skin = PM.mean_self_intersections(traj_skin, mesh.faces, cfg.keep_check_every)
-        isect_s2 = PM.mean_self_intersections(traj_s2, mesh.faces, cfg.keep_check_every)
-    fewer_artifacts = (art_s2 < art_skin and isect_s2 <= isect_skin
-                       and best["loss"] <= loss_skin * (1.0 + cfg.keep_loss_tolerance))
-    iou_skin = iou_s2 = None
-    clearly_better = best["loss"] <= loss_skin * (1.0 - cfg.keep_loss_gain)
-    if (fewer_artifacts or clearly_better) and cfg.keep_iou_drop >= 0 and hasattr(loss_fn, "silhouette_iou"):
-        # the input view's silhouettes must hold (fit.losses.VertexLoss: against the reference masks)
-        if ctx is not None:
-            ctx.progress("stage2", total, total, best["loss"], message="comparing silhouettes")
-        iou_skin, iou_s2 = loss_fn.silhouette_iou(y_skin), loss_fn.silhouette_iou(best["Y"])
-    silhouette_held = iou_s2 is None or iou_s2 >= iou_skin - cfg.keep_iou_drop
-    improved = (fewer_artifacts or clearly_better) and silhouette_held
-    if not improved:
-        warnings.append(f"stage 2 does not beat pure skinning (loss {best['loss']:.6g} vs {loss_skin:.6g}, "
-                        f"blend-zone area distortion {art_s2:.4f} vs {art_skin:.4f}, "
-                        f"self-intersections {isect_s2:.1f} vs {isect_skin:.1f}"
-                        + ("" if silhouette_held else f", silhouette IoU {iou_s2:.4f} vs {iou_skin:.4f}") + ")")
-    steps = max(1, sim_stats["steps"])
-    report = {
-        "loss_skinning": loss_skin,
-        "loss_initial": next((h for h in history if h is not None), None),
-        "loss_final": best["loss"],
-        "loss_per_iteration": history,
-        "improved": bool(improved),
-        "better_fit": bool(better_fit),
-        "artifact_skinning": art_skin,
-        "artifact_stage2": art_s2,
-        "self_intersections_skinning": isect_skin,
-        "self_intersections_stage2": isect_s2,
-        "silhouette_iou_skinning": iou_skin,
-        "silhouette_iou_stage2": iou_s2,
-        "worse_than_skinning": bool(not improved),
-        "youngs_per_cluster": np.exp(logc_best).tolist(),
-        "cluster_joint": [names[j] for j in joint_of],
-        "cluster_tets": np.bincount(lab_best, minlength=len(logc_best)).tolist(),
-        "levels_run": level + 1,
-        "iterations": it_global - it_search,
-        "search_evaluations": search["evaluations"],
-        "search_youngs": search["youngs"],
-        "search_loss": search["loss"],
-        "silhouette_hold": hold,
-        "crossing_guard": guard,  # the guard: new crossings and, with the holds, input-view outline and colour changes
-        "rejected_steps": rejected,
-        "lr_final": lr,
-        "n_tets": int(scene.system.n_tets),
-        "n_tet_verts": int(scene.system.n_verts),
-        "n_boundary": int(len(scene.b_idx)),
-        "sim_scale": float(scene.scale),
-        "newton_iters": int(sim_stats["newton_iters"]),
-        "newton_per_step": sim_stats["newton_iters"] / steps,
-        "max_residual": sim_stats["max_residual"],
-        "unconverged_steps": int(sim_stats["unconverged_steps"]),
-        "adjoint_cg_iters": int(sim_stats["adjoint_cg_iters"]),
-        "adjoint_projected_steps": int(sim_stats["adjoint_projected_steps"]),
-        "cg_cuda_graph": (None if dev.type != "cuda" or not cfg.cg_cuda_graph
-                          else scene.system._pcg_cache.get("graph_failed", "on")),
-        "seconds_setup": t_setup,
-        "seconds_sim": sim_stats["sim_seconds"],
-        "seconds": time.perf_counter() - t_start,
-        "device": str(dev),
-        "warnings": warnings,
-    }
-    vm = VertexMotion(motion.fps, best["Y"].cpu().numpy(), name=f"{getattr(motion, 'name', 'AnimaMimic')}Physics")
-    return vm, report
+    run = _Refinement(mesh, rig, motion, loss_fn, cfg, ctx, device, tet_mesh)
+    run.search_common_stiffness()
+    run.fit_levels()
+    run.evaluate_final()
+    y_ref = run.y_skin.double().cpu().numpy()  # what the guards compare with
+    run.hold_silhouette(y_ref)
+    run.revert_faults(y_ref)
+    kept = run.keep(y_ref)
+    vm = VertexMotion(motion.fps, run.best["Y"].cpu().numpy(), name=f"{getattr(motion, 'name', 'AnimaMimic')}Physics")
+    return vm, run.report(kept)

@@ -390,3 +390,20 @@ def test_stage2_makes_no_frame_of_the_input_view_further_from_the_video():
     free = stage2.refine(mesh, rig, motion, loss, cfg.stage2, None, "cpu")[0]
     e_free = loss.shading_error(torch.as_tensor(free.positions).float(), fi)[0]
     assert (e_free.reshape(4, -1).sum(1) > per_frame).any()
+
+
+def test_keep_rule_is_fewer_artifacts_at_an_equal_fit_or_a_clearly_lower_loss_with_the_silhouette_held():
+    rule = stage2.keep_rule
+    base = dict(loss_tolerance=0.05, loss_gain=0.05, iou_drop=1e-4)
+    # fewer artifacts, no more crossings, loss up by 4 % (< 5 %): kept
+    r = rule(1.04, 1.0, 0.9, 1.0, 2.0, 2.0, **base)
+    assert r["improved"] and r["fewer_artifacts"] and not r["clearly_better"] and not r["better_fit"]
+    assert not rule(1.06, 1.0, 0.9, 1.0, **base)["improved"]  # the loss rose too much
+    assert not rule(1.0, 1.0, 0.9, 1.0, 3.0, 2.0, **base)["improved"]  # more crossings
+    assert not rule(1.0, 1.0, 1.0, 1.0, **base)["improved"]  # artifacts not lower
+    r = rule(0.94, 1.0, 1.2, 1.0, **base)  # worse artifacts but the loss fell by 6 %: kept
+    assert r["improved"] and r["clearly_better"] and r["better_fit"]
+    assert not rule(0.96, 1.0, 1.2, 1.0, **base)["improved"]  # a barely lower loss alone is not enough
+    # either way the input view's silhouette IoU must hold
+    assert not rule(0.9, 1.0, 0.9, 1.0, iou_s2=0.80, iou_skin=0.81, **base)["improved"]
+    assert rule(0.9, 1.0, 0.9, 1.0, iou_s2=0.80995, iou_skin=0.81, **base)["improved"]
