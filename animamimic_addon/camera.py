@@ -179,7 +179,8 @@ def view_direction(azimuth_deg: float, elevation_deg: float) -> np.ndarray:
 
 def frame_object(vertices, width: int, height: int, fov_deg: float = 40.0, azimuth_deg: float = 0.0,
                  elevation_deg: float = 10.0, margin: float = 1.15) -> Camera:
-    """Camera looking at the bbox centre from (azimuth, elevation), as close as keeps every vertex in view with ``margin``."""
+    """Camera looking at the bbox centre from (azimuth, elevation), as close as keeps every vertex in view with
+    ``margin``."""
     v = np.asarray(vertices, np.float64).reshape(-1, 3)
     v = v[np.isfinite(v).all(1)]
     if v.shape[0] == 0:
@@ -238,7 +239,8 @@ def _fit_name(fit: str) -> str:
 def _from_blender(matrix_world, lens_mm: float, sensor_width: float, sensor_height: float, sensor_fit: str,
                  shift_x: float, shift_y: float, clip_start: float, clip_end: float, res_x: int, res_y: int,
                  pixel_aspect: float = 1.0) -> Camera:
-    """Camera equal to a Blender perspective camera (res_* are final pixel counts, pixel_aspect = aspect_x / aspect_y)."""
+    """Camera equal to a Blender perspective camera (res_* are final pixel counts, pixel_aspect = aspect_x /
+    aspect_y)."""
     fit = _fit_name(sensor_fit)
     res_x, res_y = int(res_x), int(res_y)
     if res_x < 1 or res_y < 1 or lens_mm <= 0 or sensor_width <= 0 or sensor_height <= 0 or pixel_aspect <= 0:

@@ -124,7 +124,8 @@ def run_case(device, n_frames, res, subdiv, outputs, repeats):
     return {
         "frames": n_frames, "res": res, "faces": int(f.shape[0]), "outputs": list(outputs),
         "forward_s": statistics.median(times_f), "backward_s": statistics.median(times_b),
-        "fwd_bwd_s": statistics.median(tot), "fwd_bwd_min_s": min(tot), "fwd_bwd_process_cpu_s": statistics.median(cpu), "preview_s": t_prev,
+        "fwd_bwd_s": statistics.median(tot), "fwd_bwd_min_s": min(tot),
+        "fwd_bwd_process_cpu_s": statistics.median(cpu), "preview_s": t_prev,
         "peak_mem_mib": max(peaks) / 2 ** 20, "peak_kind": "cuda_allocated" if device.type == "cuda" else "rss_delta",
         "repeats": repeats, **stats,
     }
@@ -165,7 +166,8 @@ def main(argv=None):
             r = run_case(device, a.frames, res, sub, outs, repeats)
         else:  # a fresh process per case: clean peak-memory figures
             cmd = [sys.executable, __file__, "--device", a.device, "--frames", str(a.frames), "--repeats",
-                   str(repeats), "--threads", str(a.threads), "--one", f"{res}:{sub}:{'sil' if outs == sil else 'full'}"]
+                   str(repeats), "--threads", str(a.threads),
+                   "--one", f"{res}:{sub}:{'sil' if outs == sil else 'full'}"]
             p = subprocess.run(cmd, capture_output=True, text=True)
             if p.returncode != 0:
                 print(p.stderr[-2000:], file=sys.stderr)
@@ -173,7 +175,8 @@ def main(argv=None):
             r = json.loads(p.stdout.strip().splitlines()[-1])
         results.append(r)
         print(f"{r['frames']} x {res}px x {r['faces']} faces {'+'.join(outs):16s} fwd {r['forward_s']:.3f}s "
-              f"bwd {r['backward_s']:.3f}s total {r['fwd_bwd_s']:.3f}s (cpu {r['fwd_bwd_process_cpu_s']:.2f}s) peak {r['peak_mem_mib']:.0f} MiB",
+              f"bwd {r['backward_s']:.3f}s total {r['fwd_bwd_s']:.3f}s (cpu {r['fwd_bwd_process_cpu_s']:.2f}s) "
+              f"peak {r['peak_mem_mib']:.0f} MiB",
               file=sys.stderr, flush=True)
     doc = {"benchmark": "render", "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
            "machine": machine(device), "results": results,

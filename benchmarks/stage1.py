@@ -23,9 +23,8 @@ import torch
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
-from animamimic_addon.bench.report import emit, machine, sync  # noqa: E402
-
 from animamimic_addon import kinematics as kin  # noqa: E402
+from animamimic_addon.bench.report import emit, machine, sync  # noqa: E402
 from animamimic_addon.config import Config  # noqa: E402
 from animamimic_addon.fit import stage1 as S  # noqa: E402
 from animamimic_addon.fit import synthetic as syn  # noqa: E402
@@ -88,10 +87,10 @@ def silhouette_iou(verts_a, verts_b, faces, cam, device="cpu") -> float:
 def perceived_scene(asset, clip, n_frames, res, azimuth, device):
     """The same clip eased in from the rest pose (frame 0 = rest, as the pipeline assumes), rendered
     over white, then masks and tracks from the engine's own perception front-end (perceive.process)."""
-    from animamimic_addon.render.clips import ease_in_from_rest
     from animamimic_addon.perceive.reference import process
     from animamimic_addon.records import Frames
     from animamimic_addon.render import render
+    from animamimic_addon.render.clips import ease_in_from_rest
 
     mesh, rig, motion, verts, ref = syn.asset_scene(asset, clip, n_frames=n_frames, size=res, n_tracks=10,
                                                     render=False, azimuth_deg=azimuth)

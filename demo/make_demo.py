@@ -17,11 +17,11 @@ sys.path.insert(0, str(HERE.parent))
 
 
 def main():
+    from animamimic_addon import camera as C
     from animamimic_addon import kinematics
-    from animamimic_addon.render.clips import ease_in_from_rest, pick_clip, render_frames
     from animamimic_addon.io import frames as frames_io
     from animamimic_addon.io import gltf
-    from animamimic_addon import camera as C
+    from animamimic_addon.render.clips import ease_in_from_rest, pick_clip, render_frames
 
     p = argparse.ArgumentParser()
     p.add_argument("--asset", default=str(HERE.parent.parent / "shared" / "assets" / "quaternius_Horse.glb"))

@@ -1,12 +1,12 @@
 """The engine pipeline end to end on a real asset, as batch and the benchmark drive it."""
 import numpy as np
 
+from animamimic_addon import camera as C
 from animamimic_addon import config, kinematics
-from animamimic_addon.render.clips import ease_in_from_rest, render_frames
 from animamimic_addon.io import gltf
 from animamimic_addon.pipeline import run_pipeline
 from animamimic_addon.records import Frames
-from animamimic_addon import camera as C
+from animamimic_addon.render.clips import ease_in_from_rest, render_frames
 
 
 def _scene(assets_dir, n=6, res=64):

@@ -18,10 +18,10 @@ from pathlib import Path
 
 import numpy as np
 
-from . import metrics as M
 from ..config import Config, preset
 from ..records import Camera, Mesh, Motion
 from ..render.clips import ease_in_from_rest, pick_clip, render_depth, render_frames  # noqa: F401 (used by tests)
+from . import metrics as M
 
 VARIANTS = ("rest", "full", "no_track", "no_mask", "no_rgb", "no_depth", "stage1", "stage1+2", "oracle_depth",
             "oracle_perception", "oracle_3d")

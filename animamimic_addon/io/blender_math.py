@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import numpy as np
 
+
 def orthonormalize(M: np.ndarray) -> np.ndarray:
     """(..., 4, 4) -> the nearest rigid transform (polar rotation, same translation)."""
     M = np.asarray(M, np.float64)

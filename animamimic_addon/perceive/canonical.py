@@ -7,7 +7,6 @@ it (``camera.json``, :meth:`records.Camera.to_dict`).  The background is a flat 
 from __future__ import annotations
 
 import json
-import os
 import re
 from pathlib import Path
 
@@ -100,7 +99,8 @@ def motion_prompt(mesh_name: str, template: str = DEFAULT_TEMPLATE, action: str 
     try:
         return template.format(name=name or "object", action=action, background=_colour_name(background))
     except (KeyError, IndexError, ValueError) as e:
-        raise InputError("prompt template", f"bad placeholder ({e}); use {{name}}, {{action}}, {{background}}") from None
+        raise InputError("prompt template",
+                         f"bad placeholder ({e}); use {{name}}, {{action}}, {{background}}") from None
 
 
 def save_canonical(folder, image: np.ndarray, cam: Camera, prompt: str) -> dict:
@@ -114,7 +114,8 @@ def save_canonical(folder, image: np.ndarray, cam: Camera, prompt: str) -> dict:
     if img.ndim != 3 or img.shape[2] != 3 or not np.isfinite(img).all():
         raise InputError("canonical image", f"expected a finite (H, W, 3) image, got {img.shape}")
     if (img.shape[0], img.shape[1]) != (cam.height, cam.width):
-        raise InputError("canonical image", f"is {img.shape[1]}x{img.shape[0]} but the camera is {cam.width}x{cam.height}")
+        raise InputError("canonical image",
+                         f"is {img.shape[1]}x{img.shape[0]} but the camera is {cam.width}x{cam.height}")
     bgr = (np.clip(img[..., ::-1], 0, 1) * 255 + 0.5).astype(np.uint8)
     ok, png = cv2.imencode(".png", bgr)
     if not ok:

@@ -68,7 +68,8 @@ class DepthAnythingV2(LocalWeightsPlugin):
             return False, (f"Depth Anything V2 checkpoint not found at {self.checkpoint}; download "
                            f"{self.checkpoint.name} (github.com/DepthAnything/Depth-Anything-V2) and put it there")
         if importlib.util.find_spec("depth_anything_v2") is None:
-            return False, "the 'depth_anything_v2' module is not installed (pip install jkp-depth-anything-v2, or a clone)"
+            return False, ("the 'depth_anything_v2' module is not installed "
+                           "(pip install jkp-depth-anything-v2, or a clone)")
         return True, f"Depth Anything V2 from {self.checkpoint}"
 
     def _load(self):

@@ -40,10 +40,10 @@ def render_clip(asset_path: str, n_frames: int = 20, res: int = 160, fps: float 
                 azimuth_deg: float = 60.0, elevation_deg: float = 15.0, background="auto",
                 device: str = "cpu") -> GroundTruth:
     """Render a shared asset's clip (eased in from rest) from a fixed camera framing all frames."""
-    from ..render.clips import ease_in_from_rest, pick_clip, render_frames  # noqa: PLC0415
+    from ..camera import frame_object  # noqa: PLC0415
     from ..io import gltf  # noqa: PLC0415
     from ..kinematics import motion_vertices  # noqa: PLC0415
-    from ..camera import frame_object  # noqa: PLC0415
+    from ..render.clips import ease_in_from_rest, pick_clip, render_frames  # noqa: PLC0415
 
     asset = gltf.load_asset(asset_path)
     name = pick_clip(asset, fps, clip)

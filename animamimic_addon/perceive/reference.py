@@ -18,17 +18,16 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
-import os
 import time
 from pathlib import Path
 
 import numpy as np
 
+from .. import plugins
 from ..errors import InputError, MissingWeights
 from ..io.atomic import atomic_path
 from ..records import Camera, Frames, Mesh, Reference
 from . import align
-from .. import plugins
 from .depth import normalise_depth_np
 from .tracks import queries_from_fragments, surface_points
 
@@ -93,7 +92,8 @@ def cache_key(frames: Frames, mesh: Mesh, cam: Camera, cfg, extra=None) -> str:
 
 
 def save_reference(path, ref: Reference, policy: str = "same") -> None:
-    """Write a Reference's derived arrays (not the frames: only how they were fitted) to a compressed npz, atomically."""
+    """Write a Reference's derived arrays (not the frames: only how they were fitted) to a compressed npz,
+    atomically."""
     arrays = dict(masks=ref.masks.astype(np.float32), track_face=ref.track_face.astype(np.int64),
                   track_bary=ref.track_bary.astype(np.float32), tracks=ref.tracks.astype(np.float32),
                   track_vis=ref.track_vis.astype(np.float32), policy=np.array(policy),

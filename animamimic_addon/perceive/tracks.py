@@ -27,8 +27,8 @@ being chained.  With ``cfg.track_reacquire`` it is searched for again in every l
 its position is predicted by the affine motion (frame 0 -> t) of its 8 nearest visible
 neighbours, refined by Lucas-Kanade from its frame-0 appearance and accepted under the same
 forward-backward, mask and distance checks; otherwise (and without re-acquisition) it stays
-lost.  Only points valid in frame 0 can be re-acquired.  A lost point's position is the neighbour prediction (always finite), with
-visibility 0, so consumers must weight by ``track_vis``.
+lost.  Only points valid in frame 0 can be re-acquired.  A lost point's position is the neighbour prediction
+(always finite), with visibility 0, so consumers must weight by ``track_vis``.
 
 Coordinates follow :mod:`animamimic_addon.records`: (x, y) with pixel centres at
 integer + 0.5 (OpenCV's calls use integer centres; the conversion is done here).
@@ -96,12 +96,14 @@ def sample_query_pixels(valid: np.ndarray, n: int, image: np.ndarray | None = No
     first[1:] = key[order][1:] != key[order][:-1]
     pick = order[first]
     if len(pick) > n:  # keep the best-scoring cells, spread (random among equals)
-        pick = pick[np.argsort(-s[pick], kind="stable")[:n]] if image is not None else rng.choice(pick, n, replace=False)
+        pick = (pick[np.argsort(-s[pick], kind="stable")[:n]] if image is not None
+                else rng.choice(pick, n, replace=False))
     return np.stack([ys[pick], xs[pick]], 1).astype(np.int64)
 
 
 def part_half_width(dist: np.ndarray, window: int) -> np.ndarray:
-    """(H, W) local half-width of a region: the largest distance to its border within ``window`` px (``dist`` from cv2.distanceTransform)."""
+    """(H, W) local half-width of a region: the largest distance to its border within ``window`` px (``dist`` from
+    cv2.distanceTransform)."""
     k = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (window, window))
     return cv2.dilate(dist, k)
 

@@ -384,7 +384,8 @@ def _seg_d2(ax, ay, bx, by, fx, fy):
 
 
 def _silhouette_edges(S: _Setup, covered: torch.Tensor, cfg: RenderConfig):
-    """No-grad: per pixel the nearest visible silhouette edge within the soft radius ((B*H*W,) edge id or -1), edge list."""
+    """No-grad: per pixel the nearest visible silhouette edge within the soft radius ((B*H*W,) edge id or -1), edge
+    list."""
     B, F, W, H = S.B, S.F, S.W, S.H
     dev = S.P.device
     n_pix = B * H * W
@@ -641,7 +642,8 @@ def _render(verts, faces, cam, color, uv, texture, outputs, cfg, background, lig
 
 
 def _persp_bary(cor, iz, px, py):
-    """Perspective-correct barycentrics (3 x (A,)), screen ones clamped to the triangle, and depth (A,) at pixel centres."""
+    """Perspective-correct barycentrics (3 x (A,)), screen ones clamped to the triangle, and depth (A,) at pixel
+    centres."""
     b0, b1, b2, depth = _PerspBary.apply(*cor, *iz, px, py)
     return (b0, b1, b2), depth
 
@@ -707,7 +709,8 @@ def _sample_texture(texture, uv, fl, bary, dt, dev):
     if uvt.dim() != 3 or tuple(uvt.shape[1:]) != (3, 2):
         raise InputError("uv", f"expected (F, 3, 2), got {tuple(uvt.shape)}")
     u = uvt.reshape(-1, 6).index_select(0, fl).t()
-    st = torch.stack([bary[0] * u[0] + bary[1] * u[2] + bary[2] * u[4], bary[0] * u[1] + bary[1] * u[3] + bary[2] * u[5]], 1)
+    st = torch.stack([bary[0] * u[0] + bary[1] * u[2] + bary[2] * u[4],
+                      bary[0] * u[1] + bary[1] * u[3] + bary[2] * u[5]], 1)
     st = st - torch.floor(st.detach())
     grid = torch.stack([2 * st[:, 0] - 1, 1 - 2 * st[:, 1]], -1).reshape(1, -1, 1, 2)
     s = Fn.grid_sample(tex.permute(2, 0, 1)[None], grid, mode="bilinear", padding_mode="border", align_corners=False)
@@ -716,7 +719,8 @@ def _sample_texture(texture, uv, fl, bary, dt, dev):
 
 def render(verts, faces, cam, *, color=None, uv=None, texture=None, outputs=("alpha", "rgb", "depth"),
            cfg: RenderConfig = RenderConfig(), background=0.0, lights=None) -> dict:
-    """Differentiable soft render of B frames: dict of (B,H,W) alpha, (B,H,W,3) rgb, (B,H,W) depth (+ face_id, mask, bary).
+    """Differentiable soft render of B frames: dict of (B,H,W) alpha, (B,H,W,3) rgb, (B,H,W) depth
+    (+ face_id, mask, bary).
 
     verts (B,V,3) world-space tensor on any device (float32 or float64); faces (F,3) long;
     cam a records.Camera or a list of B cameras of one image size (image = cam.width x cam.height).
@@ -752,7 +756,8 @@ def rasterize(verts, faces, cam, cfg: RenderConfig = RenderConfig()) -> Fragment
 
 
 def surface_points(frags: Fragments, verts: torch.Tensor, faces: torch.Tensor) -> torch.Tensor:
-    """(B,H,W,3) surface point under each pixel centre from hard fragments (0 on background); differentiable in verts."""
+    """(B,H,W,3) surface point under each pixel centre from hard fragments (0 on background); differentiable in
+    verts."""
     faces = faces.to(device=verts.device, dtype=torch.long)
     B, V, _ = verts.shape
     fid = frags.face_id.clamp_min(0)

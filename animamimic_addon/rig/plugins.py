@@ -147,7 +147,8 @@ class UniRigRigger:
     def _probe(py: str) -> list:
         probe = ("import importlib.util as u, sys\n"
                  f"m=[p for p in {UNIRIG_PACKAGES!r} if u.find_spec(p) is None]\n"
-                 "import torch\nm += [] if torch.cuda.is_available() else ['CUDA (torch.cuda.is_available() is False)']\n"
+                 "import torch\n"
+                 "m += [] if torch.cuda.is_available() else ['CUDA (torch.cuda.is_available() is False)']\n"
                  "print(';'.join(m))")
         out = []
         try:

@@ -126,7 +126,8 @@ def test_frames_at_their_own_resolution(assets_dir, tmp_path):
     cam = json.loads((out / "khronos_RiggedSimple" / "camera.json").read_text())
     assert (cam["width"], cam["height"]) == (96, 96)
     by = {r["variant"]: r["metrics"] for r in runs}
-    assert by["full"]["input_mask_iou"] > by["rest"]["input_mask_iou"]  # the 96 px frames, brought to the 48 px working size, drove the fit
+    # the 96 px frames, brought to the 48 px working size, drove the fit
+    assert by["full"]["input_mask_iou"] > by["rest"]["input_mask_iou"]
 
 
 def test_physics_truth_is_not_skinning(assets_dir):

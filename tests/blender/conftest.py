@@ -43,7 +43,6 @@ if bpy is not None:
     load_package()
     import numpy as np
     import torch
-
     from animamimic.animamimic_addon import kinematics, records
     from animamimic.animamimic_addon.io import blender_math as bm
 
@@ -140,7 +139,6 @@ def cylinder_rig(obj, rng, odd_frames=True):
     rest = np.tile(np.eye(4), (3, 1, 1))
     rest[:, :3, :3] = random_rotation(rng, 3) if odd_frames else M[:3, :3]
     rest[:, :3, 3] = axis_pts[:3]
-    V = len(obj.data.vertices)
     h = np.array([v.co.z for v in obj.data.vertices])
     w = np.stack([np.clip(1.0 - np.abs(h - c), 0, None) for c in (0.0, 1.5, 3.0)], 1) + 1e-3
     k = np.argsort(-w, 1)[:, :2]

@@ -6,7 +6,6 @@ import math
 import bpy
 import numpy as np
 import pytest
-
 from animamimic.animamimic_addon import records
 from animamimic.animamimic_addon.errors import InputError
 from animamimic.animamimic_addon.io import blender_math as bm
@@ -149,7 +148,8 @@ def test_mesh_to_object_round_trip(empty_scene):
     obj = bridge.mesh_to_object(records.Mesh(v, f, uv=uv, color=col, name="soup"))
     back = bridge.mesh_from_object(obj)
     assert np.allclose(back.vertices, v, atol=1e-6) and (back.faces == f).all()
-    assert np.allclose(back.uv, uv, atol=1e-6) and np.allclose(back.color, col, atol=2e-4)  # Blender converts sRGB through its colour pipeline
+    # Blender converts sRGB through its colour pipeline
+    assert np.allclose(back.uv, uv, atol=1e-6) and np.allclose(back.color, col, atol=2e-4)
     with pytest.raises(InputError, match="out of range"):
         bridge.mesh_to_object(records.Mesh(v, f + 30))
     with pytest.raises(InputError, match="no faces"):
@@ -343,9 +343,8 @@ def test_shape_key_cache_bad_input(empty_scene):
 # ----------------------------------------------------------------------------- cameras
 
 def test_camera_round_trip_and_projection(empty_scene):
-    from bpy_extras.object_utils import world_to_camera_view
-
     from animamimic.animamimic_addon import camera as rcam
+    from bpy_extras.object_utils import world_to_camera_view
 
     K = np.array([[700.0, 0, 300.0], [0, 700.0, 250.0], [0, 0, 1]])
     w2c = rcam.look_at(np.array([3.0, -4.0, 2.0]), np.array([0.0, 0.0, 0.5]))

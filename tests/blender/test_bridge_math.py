@@ -51,7 +51,8 @@ def test_basis_conjugation_reproduces_engine_skinning():
     assert np.allclose(R, M[..., :3, :3]) and np.allclose(t, M[..., :3, 3])
     # and the identity conjugation is wrong whenever the frames differ (the test can fail)
     P_wrong = _fk(parents, Bl[None] @ M)
-    assert np.abs(A[None, None] @ P_wrong @ np.linalg.inv(B)[None] @ np.linalg.inv(A)[None, None] - S_engine).max() > 1e-2
+    S_wrong = A[None, None] @ P_wrong @ np.linalg.inv(B)[None] @ np.linalg.inv(A)[None, None]
+    assert np.abs(S_wrong - S_engine).max() > 1e-2
 
 
 def test_quaternions_decompose_and_continuity():

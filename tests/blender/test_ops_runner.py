@@ -290,9 +290,8 @@ def test_undo_restores_scene_after_operator(scene):
 # -- motion edits ------------------------------------------------------------------------------------
 
 def _random_motion(T=20, J=3, seed=0):
-    from scipy.spatial.transform import Rotation
-
     from animamimic.animamimic_addon.records import Motion
+    from scipy.spatial.transform import Rotation
 
     rng = np.random.default_rng(seed)
     R = Rotation.from_rotvec(rng.normal(0, 0.6, (T * J, 3))).as_matrix().reshape(T, J, 3, 3)

@@ -90,7 +90,7 @@ def test_export_gltf_and_fbx_keep_armature_actions_and_shape_keys(scene, tmp_pat
     act1.use_fake_user = True
     S.ops("animate_ops").stash_action(arm, act1, 1)
     arm.animation_data.action = None
-    act2 = S.animate_by_hand(arm, frames=(1, 6), name="Wave")
+    S.animate_by_hand(arm, frames=(1, 6), name="Wave")
     obj.shape_key_add(name="Basis")
     kb = obj.shape_key_add(name="Bulge")
     kb.data[0].co.x += 0.1
@@ -406,7 +406,7 @@ def test_write_preview_sequence_and_loss_plot(scene, tmp_path):
 
     obj = S.column_mesh("Bar")
     arm = S.rig_by_hand(obj)
-    cam = S.add_camera()
+    S.add_camera()
     scene.render.resolution_x, scene.render.resolution_y = 160, 120
     frames = _write_frames(tmp_path / "ref", [np.full((120, 160, 3), 0.5)] * 5)
     act = S.animate_by_hand(arm, frames=(1, 5), name="Bend")

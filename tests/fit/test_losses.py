@@ -10,8 +10,7 @@ from animamimic_addon.config import Config
 from animamimic_addon.errors import InputError
 from animamimic_addon.fit import losses as L
 from animamimic_addon.fit import synthetic as syn
-from animamimic_addon.fit.params import (RigModel, blend_vertices, init_params, motion_from_params,
-                                         params_from_motion)
+from animamimic_addon.fit.params import RigModel, blend_vertices, init_params, motion_from_params, params_from_motion
 
 
 def test_params_roundtrip_and_rest():

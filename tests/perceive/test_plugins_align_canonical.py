@@ -6,10 +6,10 @@ import numpy as np
 import pytest
 import torch
 
+from animamimic_addon import plugins
 from animamimic_addon.errors import InputError, MissingWeights
 from animamimic_addon.perceive import align, canonical
 from animamimic_addon.perceive.config import PerceiveConfig
-from animamimic_addon import plugins
 from animamimic_addon.perceive.depth import DepthAnythingV2, VGGTDepth, normalise_depth
 from animamimic_addon.perceive.masks import KeyMasker, Sam2Masker, suggest_background
 from animamimic_addon.perceive.tracks import AllTrackerTracker, CoTracker3Tracker, LKTracker

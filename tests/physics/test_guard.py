@@ -18,7 +18,8 @@ def _sheets(n=12):
 
 
 def _push(v, T=9, dip_frame=4, depth=0.3):
-    """(T, V, 3): every vertex drifts +0.01 x per frame; at ``dip_frame`` the top sheet's centre dips through the bottom."""
+    """(T, V, 3): every vertex drifts +0.01 x per frame; at ``dip_frame`` the top sheet's centre dips through the
+    bottom."""
     traj = np.repeat(v[None], T, 0).astype(np.float64)
     traj[..., 0] += 0.01 * np.arange(T)[:, None]
     top = v[:, 2] > 0.05

@@ -7,11 +7,10 @@ import numpy as np
 import pytest
 
 bpy = pytest.importorskip("bpy")
-from bpy_extras.object_utils import world_to_camera_view  # noqa: E402
-from mathutils import Euler, Matrix, Vector  # noqa: E402
-
 import torch  # noqa: E402
 import trimesh  # noqa: E402
+from bpy_extras.object_utils import world_to_camera_view  # noqa: E402
+from mathutils import Euler, Matrix, Vector  # noqa: E402
 
 from animamimic_addon.camera import Camera, frame_object  # noqa: E402
 from animamimic_addon.render import project, rasterize  # noqa: E402

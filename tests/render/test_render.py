@@ -6,8 +6,8 @@ import pytest
 import torch
 import trimesh
 
-from animamimic_addon.errors import InputError
 from animamimic_addon.camera import Camera, frame_object, intrinsics, look_at
+from animamimic_addon.errors import InputError
 from animamimic_addon.render import RenderConfig, project, rasterize, render, render_preview, soft_radius
 
 

@@ -8,11 +8,11 @@ import pytest
 sys.path.insert(0, str(Path(__file__).parent))
 import creature  # noqa: E402
 
+from animamimic_addon import plugins  # noqa: E402
 from animamimic_addon.errors import InputError, MissingWeights  # noqa: E402
 from animamimic_addon.records import Mesh  # noqa: E402
 from animamimic_addon.rig import RigConfig, make_rig  # noqa: E402
 from animamimic_addon.rig.importers import rig_from_gltf, rig_from_rignet, rig_from_unirig  # noqa: E402
-from animamimic_addon import plugins  # noqa: E402
 from animamimic_addon.rig.plugins import HeuristicRigger, Rigger, UniRigRigger  # noqa: E402
 
 # a hand-made skeleton for the procedural creature (Z up): hips, spine, head, tail, 4 legs

@@ -4,12 +4,11 @@ operators are covered in test_batch_inputs.py / test_blender_inputs.py.)"""
 from __future__ import annotations
 
 import json
-import pickle
 import struct
 
 import numpy as np
 import pytest
-from robustness_kit import DEMO, demo_inputs, one_line, tiny_config, write_png
+from robustness_kit import DEMO, one_line, tiny_config, write_png
 
 from animamimic_addon import config as cfgmod
 from animamimic_addon.errors import InputError

@@ -17,9 +17,9 @@ def test_million_face_mesh_rig_perceive_render(demo):
     import trimesh
 
     from animamimic_addon import pipeline
-    from animamimic_addon.render.clips import render_frames
     from animamimic_addon.perceive import reference as reference_mod
     from animamimic_addon.records import Frames, Mesh
+    from animamimic_addon.render.clips import render_frames
     from animamimic_addon.rig import make_rig
 
     mesh, fr, cam = demo
