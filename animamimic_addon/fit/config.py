@@ -11,15 +11,14 @@ class LossWeights:
     }
 
     rgb: float = 1.0
-    mask: float = 0.3  # 1.0 before: keyed masks ~3 % too large pull the fit; harness --quick mean error 4.52 -> 4.22 % (RESULTS.md)
+    mask: float = 0.3  # keyed masks a few % too large pull the fit at weight 1 (benchmarks/RESULTS.md, stage 1)
     track: float = 1.0
-    depth: float = 0.3  # used only when a depth plug-in ran; with true depth maps: Fox 4.45 -> 3.95 %, novel IoU 0.76 -> 0.81 (RESULTS.md)
+    depth: float = 0.3  # used only when a depth plug-in ran (a stronger weight was worse with true depth maps)
     smooth1: float = 0.1
     smooth2: float = 0.1
     reg: float = 0.1
-    # mask pixels the render leaves empty pull the nearest projected vertex (fit/losses.py coverage_loss); off: at 3,
-    # --quick over 3 seeds 2.96 -> 2.80 %, but default settings 2.96 -> 3.00 % (RobotExpressive 4.93 -> 5.72;
-    # RESULTS.md, twelfth session)
+    # mask pixels the render leaves empty pull the nearest projected vertex (fit/losses.py coverage_loss); off: no
+    # better on average at default settings and slower (benchmarks/RESULTS.md, "Stage 1 options")
     cover: float = 0.0
     hinge: float = 0.0  # each non-root joint's rotation off its main axis over the clip (fit/losses.py off_axis_energy)
 
@@ -48,7 +47,8 @@ class Stage1Config:
     pre_iterations: int = 100  # cheap tracks-only iterations before the rendered ones (skipped without tracks)
     cover_margin_px: float = 1.0  # the coverage term ignores empty mask pixels this close to a projected vertex
     track_robust: float = 0.0  # Cauchy scale of the track loss, fraction of the image size (0 = plain distance)
-    mask_calibration: bool = False  # move mask edges so frame 0 matches the rendered rest mesh (fit/losses.py); no gain with the anchor on (RESULTS.md)
+    # move mask edges so frame 0 matches the rendered rest mesh (fit/losses.py); no gain with the depth anchor on
+    mask_calibration: bool = False
     # mean: posed vertices' mean depth; rigid: rest centroid moved by the root only; auto: mean where the mesh has one
     # mirror plane (paired limbs), rigid where it has none (a bending column moves its mean depth; RESULTS.md)
     depth_anchor_mode: str = "auto"
