@@ -36,11 +36,13 @@ class PipelineResult:
 
 
 def setup_torch(cfg: Config) -> str:
-    """Apply seed/threads from the config and return the resolved device."""
+    """Apply seed and CPU threads (animamimic_addon/threads.py: ``cfg.threads``, 0 = from the cores and the load)
+    from the config and return the resolved device."""
     import torch
 
-    if cfg.threads > 0:
-        torch.set_num_threads(cfg.threads)
+    from . import threads
+
+    threads.apply(cfg.threads)
     torch.manual_seed(cfg.seed)
     np.random.seed(cfg.seed % (2 ** 32))
     return resolve_device(cfg.device)
@@ -119,7 +121,9 @@ def run_pipeline(mesh: Mesh, frames: Frames, cfg: Config, *, camera: Camera | No
 
     device = setup_torch(cfg)
     seconds: dict = {}
-    reports: dict = {"device": device}
+    from .threads import CHOSEN
+
+    reports: dict = {"device": device, "threads": dict(CHOSEN)}
     warnings: list = []
 
     def step(name, frac):
@@ -168,7 +172,11 @@ def run_pipeline(mesh: Mesh, frames: Frames, cfg: Config, *, camera: Camera | No
     t0 = time.perf_counter()
     if reference is None:
         step("perceive", 0.1)
+        cached = cache_dir and (Path(cache_dir) / "perceive-{}.npz".format(
+            reference_mod.cache_key(frames, mesh, camera, cfg.perceive, {"background": None}))).is_file()
         reference = reference_mod.process(frames, mesh, camera, cfg.perceive, cache_dir, ctx)
+        if cached:
+            reports["resumed"] = reports.get("resumed", []) + ["perceive"]
     warnings += list(reference.warnings)
     seconds["perceive"] = time.perf_counter() - t0
 
