@@ -906,7 +906,8 @@ def _decode_image(r: _Reader, src: int) -> Optional[np.ndarray]:
     flag = cv2.IMREAD_UNCHANGED
     wh = image_size(data)
     if wh is None:  # a decoder given a header it cannot size may allocate anything (decompression bomb)
-        r.warnings.append(f"image {src}: could not decode ({len(data)} bytes, no readable size in its header); texture ignored")
+        r.warnings.append(f"image {src}: could not decode ({len(data)} bytes, no readable size in its header); "
+                          "texture ignored")
         return None
     if wh[0] * wh[1] > MAX_TEXTURE_SIDE ** 2:  # big: decoded reduced (JPEG) or whole and shrunk
         red = max(wh) / MAX_TEXTURE_SIDE
@@ -973,44 +974,9 @@ def load_asset(path) -> Asset:
         raise InputError(path, f"malformed glTF ({type(e).__name__}: {str(e)[:120]})") from None
 
 
-def _build(r: _Reader) -> Asset:
-    doc = r.doc
-    nodes = doc.get("nodes") or []
-    meshes = doc.get("meshes") or []
-    if not meshes:
-        r.fail("contains no meshes")
-    parents, order, trs, local, world = _node_locals(r)
-    scene_nodes = _scene_nodes(r, parents, order)
-    mesh_nodes = [n for n in scene_nodes if isinstance(nodes[n].get("mesh"), int)]
-    if not mesh_nodes:
-        r.fail("no node of the scene instances a mesh")
-    inst = [n for n in mesh_nodes if "EXT_mesh_gpu_instancing" in (nodes[n].get("extensions") or {})]
-    if inst:
-        r.warnings.append(f"{len(inst)} node(s) use EXT_mesh_gpu_instancing; only the node itself is loaded, "
-                          "not its instances")
-    skins = doc.get("skins") or []
-    def n_targets_of(n):
-        mi = nodes[n].get("mesh")
-        if not isinstance(mi, int) or not 0 <= mi < len(meshes):
-            return 0
-        return max((len(p.get("targets") or []) for p in meshes[mi].get("primitives") or []), default=0)
-
-    clips = _read_clips(r, len(nodes), n_targets_of)
-    for c in clips:
-        bad = [ch for ch in c.channels if trs[ch.node] is None]
-        if bad:
-            r.warnings.append(f"clip {c.name!r}: {len(bad)} channel(s) target nodes given by a matrix; ignored (glTF spec)")
-            c.channels = [ch for ch in c.channels if trs[ch.node] is not None]
-    animated = {ch.node for c in clips for ch in c.channels}
-
-    def under_animated(n):
-        while n >= 0:
-            if n in animated:
-                return True
-            n = int(parents[n])
-        return False
-
-    # --- skins: IBMs and the bind frame of every joint -----------------------------------------
+def _skins(r: _Reader, mesh_nodes: list):
+    """({mesh node: skin}, {skin: joint nodes}, {skin: (J, 4, 4) inverse bind matrices}) of the skinned meshes."""
+    nodes, skins = r.doc.get("nodes") or [], r.doc.get("skins") or []
     skin_of = {}
     for n in mesh_nodes:
         s = nodes[n].get("skin")
@@ -1037,9 +1003,16 @@ def _build(r: _Reader) -> Asset:
             ibm = np.broadcast_to(np.eye(4), (len(jl), 4, 4)).copy()  # spec default: identity
         skin_joints[si] = list(jl)
         skin_ibm[si] = ibm
-    # bind frame B_j = M @ inv(IBM_j): M = the common N_j @ IBM_j when the nodes' rest TRS is a
-    # bind pose (then B_j = N_j, and the bind mesh is what a spec viewer shows unanimated),
-    # otherwise M = the mesh node's world matrix (the IBMs alone define the bind pose).
+    return skin_of, skin_joints, skin_ibm
+
+
+def _bind_frames(r: _Reader, mesh_nodes: list, skin_of: dict, skin_joints: dict, skin_ibm: dict, world) -> dict:
+    """{joint node: (4, 4) bind frame}.
+
+    B_j = M @ inv(IBM_j): M = the common N_j @ IBM_j when the nodes' rest TRS is a bind pose (then B_j = N_j, and the
+    bind mesh is what a spec viewer shows unanimated), otherwise M = the mesh node's world matrix (the IBMs alone
+    define the bind pose).
+    """
     bind_of_node: dict = {}
     conflict = False
     for n in mesh_nodes:
@@ -1064,6 +1037,20 @@ def _build(r: _Reader) -> Asset:
                 bind_of_node[jn] = B
     if conflict:
         r.warnings.append("skins disagree on a joint's bind frame; the first one is used")
+    return bind_of_node
+
+
+def _rigid_targets(r: _Reader, mesh_nodes: list, skin_of: dict, bind_of_node: dict, parents, order, animated: set,
+                   world) -> dict:
+    """{unskinned mesh node: the joint node it moves with rigidly}; nodes that become joints join ``bind_of_node``."""
+
+    def under_animated(n):
+        while n >= 0:
+            if n in animated:
+                return True
+            n = int(parents[n])
+        return False
+
     joint_set = set(bind_of_node)
     # unskinned meshes below an animated node or a joint move rigidly with the nearest one
     rigid_target = {}
@@ -1098,6 +1085,12 @@ def _build(r: _Reader) -> Asset:
                     bind_of_node[top] = world[top]
             r.warnings.append(f"{len(static)} static mesh node(s) bound to their own static top-level "
                               "node (added as a joint) because the skeleton root is animated")
+    return rigid_target
+
+
+def _joint_tree(r: _Reader, order, parents, bind_of_node: dict):
+    """(joint nodes in topological order, {node: joint index}, rig parents, rigid bind frames, inverse bind scales)."""
+    joint_set = set(bind_of_node)
     has_rig = bool(joint_set)
     joint_nodes = [n for n in order if n in joint_set]
     jindex = {n: j for j, n in enumerate(joint_nodes)}
@@ -1122,104 +1115,120 @@ def _build(r: _Reader) -> Asset:
     bind_rigid[:, :3, :3] = Rb
     if has_rig and not (np.isfinite(bind_rigid).all() and np.abs(bind_rigid[:, :3, 3]).max() < MAX_COORDINATE):
         r.fail("joint bind frames are not finite or absurdly far away")
+    return joint_nodes, jindex, rig_parents, bind_rigid, S_inv
 
-    # --- primitives ----------------------------------------------------------------------------
-    acc = _Prims()
-    wstats = {"bad": 0, "zero": 0, "sum": [], "orphan": 0}
-    for n in mesh_nodes:
-        mi = nodes[n]["mesh"]
-        if not 0 <= mi < len(meshes):
-            r.fail(f"node {n}: mesh {mi} does not exist")
-        for pi, prim in enumerate(meshes[mi].get("primitives") or []):
-            where = f"mesh {mi} ({meshes[mi].get('name', '')!r}) primitive {pi}"
-            attrs = prim.get("attributes") or {}
-            if "POSITION" not in attrs:
-                r.warnings.append(f"{where}: no POSITION; skipped")
-                continue
-            P = r.accessor(attrs["POSITION"]).astype(np.float64)
-            if P.shape[1] != 3:
-                r.fail(f"{where}: POSITION must be VEC3")
-            nv = P.shape[0]
-            f = _triangles(r, prim, nv, where)
-            if f is None:
-                r.warnings.append(f"{where}: mode {prim.get('mode')} (points/lines) skipped")
-                continue
-            Nrm = r.accessor(attrs["NORMAL"]).astype(np.float64) if "NORMAL" in attrs else None
-            if Nrm is not None and Nrm.shape != (nv, 3):
-                Nrm = None
-            factor, src, tc, tt = _material_info(r, prim.get("material"))
-            uv = None
-            if src is not None and f"TEXCOORD_{tc}" in attrs:
-                uv = r.accessor(attrs[f"TEXCOORD_{tc}"]).astype(np.float64)
-                uv = np.nan_to_num(_uv_transform(uv, tt), nan=0.0, posinf=0.0, neginf=0.0) if uv.shape == (nv, 2) else None
-            col = np.broadcast_to(factor[:3], (nv, 3)).copy()
-            if "COLOR_0" in attrs:
-                c0 = r.accessor(attrs["COLOR_0"]).astype(np.float64)
-                if c0.shape[0] == nv and c0.shape[1] in (3, 4):
-                    col = col * np.clip(np.nan_to_num(c0[:, :3], nan=1.0), 0, None)
-            sj = sw = None
-            if n in skin_of:
-                si = skin_of[n]
-                jl = skin_joints[si]
-                jj, ww = _weights_sets(r, attrs, nv, where)
-                if jj is None:
-                    r.warnings.append(f"{where}: skinned without JOINTS_0/WEIGHTS_0; bound to the skin's first joint")
-                    jj, ww = np.zeros((nv, 1), np.int64), np.ones((nv, 1))
-                jj, ww = _clean_weights(r, P, jj, ww, len(jl), where, wstats)
-                rj = np.array([jindex[x] for x in jl], np.int64)[jj]
-                K = np.stack([bind_of_node[x] for x in jl]) @ skin_ibm[si]  # bind skin matrices
-                Mv = np.einsum("vk,vkab->vab", ww, K[jj])
-                sj, sw = rj, ww
-            else:
-                if n in rigid_target:
-                    a = rigid_target[n]
-                    # keep the part's offset to its joint: bind = B_a @ inv(rest node a) @ world[n]
-                    Mn = bind_of_node[a] @ np.linalg.inv(world[a]) @ world[n]
-                    sj, sw = np.full((nv, 1), jindex[a], np.int64), np.ones((nv, 1))
-                else:
-                    Mn = world[n]  # no rig at all
-                Mv = np.broadcast_to(Mn, (nv, 4, 4))
-            if nv and np.abs(Mv - Mv[:1]).max() <= 1e-12 * (1 + np.abs(Mv[0]).max()):
-                Mv = Mv[:1]  # one matrix for the whole primitive (rigid, or a skin at its bind)
-            A3 = Mv[:, :3, :3]
-            Pw = P @ A3[0].T + Mv[0, :3, 3] if len(Mv) == 1 else np.einsum("vab,vb->va", A3, P) + Mv[:, :3, 3]
-            det = np.linalg.det(A3)
-            if Nrm is not None:
-                okd = np.abs(det) > 1e-30
-                Nw = np.full_like(Nrm, np.nan)
-                if len(Mv) == 1:
-                    if okd[0]:
-                        Nw = Nrm @ np.linalg.inv(A3[0])  # inverse transpose, applied to row vectors
-                elif okd.any():
-                    Nw[okd] = np.einsum("vab,vb->va", np.linalg.inv(A3[okd]).swapaxes(-1, -2), Nrm[okd])
-                Nrm = Nw / np.maximum(np.linalg.norm(Nw, axis=1, keepdims=True), 1e-20)
-            if f.shape[0] and np.median(det) < 0:
-                f = f[:, [0, 2, 1]]
-            acc.add(Pw, f, Nrm, uv, col, src, sj, sw)
-            acc.origin.append((n, mi, pi))
-            nt = n_targets_of(n)
-            if nt:
-                D = np.zeros((nt, nv, 3))
-                for k, tg in enumerate((prim.get("targets") or [])[:nt]):
-                    if isinstance(tg, dict) and "POSITION" in tg:
-                        d = r.accessor(tg["POSITION"]).astype(np.float64)
-                        if d.shape != (nv, 3):
-                            r.fail(f"{where}: morph target {k} POSITION must be VEC3 with one per vertex")
-                        D[k] = np.nan_to_num(d @ A3[0].T if len(Mv) == 1 else np.einsum("vab,vb->va", A3, d))
-                acc.morph.append(D)
-            else:
-                acc.morph.append(None)
+
+def _primitive_skin(r: _Reader, n: int, P, nv: int, where: str, attrs: dict, skel: dict, wstats: dict):
+    """(per-vertex (4, 4) bind matrices, or one for the whole primitive; skin joints; skin weights) of a primitive."""
+    skin_of, skin_joints, skin_ibm = skel["skin_of"], skel["skin_joints"], skel["skin_ibm"]
+    bind_of_node, jindex = skel["bind_of_node"], skel["jindex"]
+    rigid_target, world = skel["rigid_target"], skel["world"]
+    sj = sw = None
+    if n in skin_of:
+        si = skin_of[n]
+        jl = skin_joints[si]
+        jj, ww = _weights_sets(r, attrs, nv, where)
+        if jj is None:
+            r.warnings.append(f"{where}: skinned without JOINTS_0/WEIGHTS_0; bound to the skin's first joint")
+            jj, ww = np.zeros((nv, 1), np.int64), np.ones((nv, 1))
+        jj, ww = _clean_weights(r, P, jj, ww, len(jl), where, wstats)
+        rj = np.array([jindex[x] for x in jl], np.int64)[jj]
+        K = np.stack([bind_of_node[x] for x in jl]) @ skin_ibm[si]  # bind skin matrices
+        Mv = np.einsum("vk,vkab->vab", ww, K[jj])
+        sj, sw = rj, ww
+    else:
+        if n in rigid_target:
+            a = rigid_target[n]
+            # keep the part's offset to its joint: bind = B_a @ inv(rest node a) @ world[n]
+            Mn = bind_of_node[a] @ np.linalg.inv(world[a]) @ world[n]
+            sj, sw = np.full((nv, 1), jindex[a], np.int64), np.ones((nv, 1))
+        else:
+            Mn = world[n]  # no rig at all
+        Mv = np.broadcast_to(Mn, (nv, 4, 4))
+    if nv and np.abs(Mv - Mv[:1]).max() <= 1e-12 * (1 + np.abs(Mv[0]).max()):
+        Mv = Mv[:1]  # one matrix for the whole primitive (rigid, or a skin at its bind)
+    return Mv, sj, sw
+
+
+def _add_primitive(r: _Reader, acc, n: int, mi: int, pi: int, prim: dict, skel: dict, wstats: dict,
+                   nt: int) -> None:
+    """One triangle primitive of mesh node ``n`` in world space (bind pose), with its look, skin and ``nt`` morph
+    targets' deltas."""
+    meshes = r.doc.get("meshes") or []
+    where = f"mesh {mi} ({meshes[mi].get('name', '')!r}) primitive {pi}"
+    attrs = prim.get("attributes") or {}
+    if "POSITION" not in attrs:
+        r.warnings.append(f"{where}: no POSITION; skipped")
+        return
+    P = r.accessor(attrs["POSITION"]).astype(np.float64)
+    if P.shape[1] != 3:
+        r.fail(f"{where}: POSITION must be VEC3")
+    nv = P.shape[0]
+    f = _triangles(r, prim, nv, where)
+    if f is None:
+        r.warnings.append(f"{where}: mode {prim.get('mode')} (points/lines) skipped")
+        return
+    Nrm = r.accessor(attrs["NORMAL"]).astype(np.float64) if "NORMAL" in attrs else None
+    if Nrm is not None and Nrm.shape != (nv, 3):
+        Nrm = None
+    factor, src, tc, tt = _material_info(r, prim.get("material"))
+    uv = None
+    if src is not None and f"TEXCOORD_{tc}" in attrs:
+        uv = r.accessor(attrs[f"TEXCOORD_{tc}"]).astype(np.float64)
+        uv = np.nan_to_num(_uv_transform(uv, tt), nan=0.0, posinf=0.0, neginf=0.0) if uv.shape == (nv, 2) else None
+    col = np.broadcast_to(factor[:3], (nv, 3)).copy()
+    if "COLOR_0" in attrs:
+        c0 = r.accessor(attrs["COLOR_0"]).astype(np.float64)
+        if c0.shape[0] == nv and c0.shape[1] in (3, 4):
+            col = col * np.clip(np.nan_to_num(c0[:, :3], nan=1.0), 0, None)
+    Mv, sj, sw = _primitive_skin(r, n, P, nv, where, attrs, skel, wstats)
+    A3 = Mv[:, :3, :3]
+    Pw = P @ A3[0].T + Mv[0, :3, 3] if len(Mv) == 1 else np.einsum("vab,vb->va", A3, P) + Mv[:, :3, 3]
+    det = np.linalg.det(A3)
+    if Nrm is not None:
+        okd = np.abs(det) > 1e-30
+        Nw = np.full_like(Nrm, np.nan)
+        if len(Mv) == 1:
+            if okd[0]:
+                Nw = Nrm @ np.linalg.inv(A3[0])  # inverse transpose, applied to row vectors
+        elif okd.any():
+            Nw[okd] = np.einsum("vab,vb->va", np.linalg.inv(A3[okd]).swapaxes(-1, -2), Nrm[okd])
+        Nrm = Nw / np.maximum(np.linalg.norm(Nw, axis=1, keepdims=True), 1e-20)
+    if f.shape[0] and np.median(det) < 0:
+        f = f[:, [0, 2, 1]]
+    acc.add(Pw, f, Nrm, uv, col, src, sj, sw)
+    acc.origin.append((n, mi, pi))
+    if nt:
+        D = np.zeros((nt, nv, 3))
+        for k, tg in enumerate((prim.get("targets") or [])[:nt]):
+            if isinstance(tg, dict) and "POSITION" in tg:
+                d = r.accessor(tg["POSITION"]).astype(np.float64)
+                if d.shape != (nv, 3):
+                    r.fail(f"{where}: morph target {k} POSITION must be VEC3 with one per vertex")
+                D[k] = np.nan_to_num(d @ A3[0].T if len(Mv) == 1 else np.einsum("vab,vb->va", A3, d))
+        acc.morph.append(D)
+    else:
+        acc.morph.append(None)
+
+
+def _weight_warnings(r: _Reader, wstats: dict) -> None:
     if wstats["bad"]:
         r.warnings.append(f"{wstats['bad']} vertex/vertices had NaN/Inf/negative skin weights; zeroed")
     if wstats["zero"]:
         r.warnings.append(f"{wstats['zero']} vertex/vertices had no usable skin weight; copied from the "
                           "nearest weighted vertex")
     if wstats["orphan"]:
-        r.warnings.append(f"{wstats['orphan']} vertex/vertices had no weighted neighbour; bound to the skin's first joint")
+        r.warnings.append(f"{wstats['orphan']} vertex/vertices had no weighted neighbour; bound to the skin's "
+                          "first joint")
     if wstats["sum"]:
         s = np.concatenate(wstats["sum"])
         r.warnings.append(f"{s.size} vertex/vertices had skin weights summing to "
                           f"{float(s.min()):.3g}..{float(s.max()):.3g}; renormalised")
+
+
+def _merged_vertices(r: _Reader, acc):
+    """(all vertices, faces renumbered to the used ones, used vertex indices, primitive of each face): degenerate
+    faces and unused vertices dropped, the rest checked."""
     if not acc.V:
         r.fail("contains no triangle primitives")
     V = np.concatenate(acc.V)
@@ -1253,6 +1262,104 @@ def _build(r: _Reader) -> Asset:
     if not diag > 0:
         r.fail("mesh has zero size (all vertices coincide)")
 
+    return V, F, keep, prim_of_face
+
+
+def _skin_arrays(acc, keep):
+    """(V, 4) skin joints and weights of the kept vertices, weights normalised."""
+    V = sum(len(v) for v in acc.V)
+    SJ = np.zeros((V, 4), np.int64)
+    SW = np.zeros((V, 4))
+    off = 0
+    for sj, sw, v in zip(acc.SJ, acc.SW, acc.V):
+        k = sj.shape[1]
+        SJ[off:off + len(v), :k], SW[off:off + len(v), :k] = sj, sw
+        off += len(v)
+    SJ, SW = SJ[keep], SW[keep]
+    SW = SW / SW.sum(1, keepdims=True)
+    SJ = np.where(SW > 0, SJ, 0)
+    return SJ, SW
+
+
+def _morph_targets(r: _Reader, acc, mesh_nodes: list, keep, n_targets_of):
+    """(target names, {node: (first target, count, default weights)}, (K, V, 3) deltas in Blender world or None)."""
+    nodes, meshes = r.doc.get("nodes") or [], r.doc.get("meshes") or []
+    V = sum(len(v) for v in acc.V)
+    morphs, morph_nodes, K = [], {}, 0
+    for n in mesh_nodes:
+        nt = n_targets_of(n)
+        if not nt:
+            continue
+        me = meshes[nodes[n]["mesh"]]
+        tn = (me.get("extras") or {}).get("targetNames") or []
+        dw = np.asarray(nodes[n].get("weights", me.get("weights", [0.0] * nt)), np.float64).reshape(-1)
+        dw = np.nan_to_num(np.resize(dw, nt) if dw.size else np.zeros(nt))
+        morph_nodes[n] = (K, nt, dw)
+        morphs += [str(tn[k]) if k < len(tn) else f"{me.get('name') or f'node{n}'}.target{k}" for k in range(nt)]
+        K += nt
+    morph_deltas = None
+    if K:
+        Dall = np.zeros((K, V, 3), np.float32)
+        off = 0
+        for (n, _, _), D, v in zip(acc.origin, acc.morph, acc.V):
+            if D is not None:
+                k0, nt, _ = morph_nodes[n]
+                Dall[k0:k0 + nt, off:off + len(v)] = D
+            off += len(v)
+        morph_deltas = np.ascontiguousarray((Dall[:, keep] @ GLTF_TO_BLENDER.T).astype(np.float32))
+    return morphs, morph_nodes, morph_deltas
+
+
+def _build(r: _Reader) -> Asset:
+    doc = r.doc
+    nodes = doc.get("nodes") or []
+    meshes = doc.get("meshes") or []
+    if not meshes:
+        r.fail("contains no meshes")
+    parents, order, trs, local, world = _node_locals(r)
+    scene_nodes = _scene_nodes(r, parents, order)
+    mesh_nodes = [n for n in scene_nodes if isinstance(nodes[n].get("mesh"), int)]
+    if not mesh_nodes:
+        r.fail("no node of the scene instances a mesh")
+    inst = [n for n in mesh_nodes if "EXT_mesh_gpu_instancing" in (nodes[n].get("extensions") or {})]
+    if inst:
+        r.warnings.append(f"{len(inst)} node(s) use EXT_mesh_gpu_instancing; only the node itself is loaded, "
+                          "not its instances")
+
+    def n_targets_of(n):
+        mi = nodes[n].get("mesh")
+        if not isinstance(mi, int) or not 0 <= mi < len(meshes):
+            return 0
+        return max((len(p.get("targets") or []) for p in meshes[mi].get("primitives") or []), default=0)
+
+    clips = _read_clips(r, len(nodes), n_targets_of)
+    for c in clips:
+        bad = [ch for ch in c.channels if trs[ch.node] is None]
+        if bad:
+            r.warnings.append(f"clip {c.name!r}: {len(bad)} channel(s) target nodes given by a matrix; "
+                              "ignored (glTF spec)")
+            c.channels = [ch for ch in c.channels if trs[ch.node] is not None]
+    animated = {ch.node for c in clips for ch in c.channels}
+
+    skin_of, skin_joints, skin_ibm = _skins(r, mesh_nodes)
+    bind_of_node = _bind_frames(r, mesh_nodes, skin_of, skin_joints, skin_ibm, world)
+    rigid_target = _rigid_targets(r, mesh_nodes, skin_of, bind_of_node, parents, order, animated, world)
+    joint_nodes, jindex, rig_parents, bind_rigid, S_inv = _joint_tree(r, order, parents, bind_of_node)
+    has_rig = bool(bind_of_node)
+
+    acc = _Prims()
+    wstats = {"bad": 0, "zero": 0, "sum": [], "orphan": 0}
+    skel = dict(skin_of=skin_of, skin_joints=skin_joints, skin_ibm=skin_ibm, bind_of_node=bind_of_node,
+                jindex=jindex, rigid_target=rigid_target, world=world)
+    for n in mesh_nodes:
+        mi = nodes[n]["mesh"]
+        if not 0 <= mi < len(meshes):
+            r.fail(f"node {n}: mesh {mi} does not exist")
+        for pi, prim in enumerate(meshes[mi].get("primitives") or []):
+            _add_primitive(r, acc, n, mi, pi, prim, skel, wstats, n_targets_of(n))
+    _weight_warnings(r, wstats)
+    V, F, keep, prim_of_face = _merged_vertices(r, acc)
+    Vk = V[keep]
     normals = np.concatenate([x if x is not None else np.full((len(v), 3), np.nan)
                               for x, v in zip(acc.N, acc.V)])[keep]
     ok = np.all(np.isfinite(normals), 1)
@@ -1271,42 +1378,11 @@ def _build(r: _Reader) -> Asset:
 
     rig = None
     if has_rig:
-        SJ = np.zeros((len(V), 4), np.int64)
-        SW = np.zeros((len(V), 4))
-        off = 0
-        for sj, sw, v in zip(acc.SJ, acc.SW, acc.V):
-            k = sj.shape[1]
-            SJ[off:off + len(v), :k], SW[off:off + len(v), :k] = sj, sw
-            off += len(v)
-        SJ, SW = SJ[keep], SW[keep]
-        SW = SW / SW.sum(1, keepdims=True)
-        SJ = np.where(SW > 0, SJ, 0)
+        SJ, SW = _skin_arrays(acc, keep)
         names = _unique_names([nodes[n].get("name") or f"node{n}" for n in joint_nodes])
         rest_b = np.einsum("ab,jbc->jac", _C4, bind_rigid)
         rig = Rig(names, rig_parents, rest_b, SJ, SW, meta={"source": "gltf", "nodes": list(joint_nodes)})
-    # morph targets: one global target per (mesh node, target); deltas in the bind, Blender world
-    morphs, morph_nodes, K = [], {}, 0
-    for n in mesh_nodes:
-        nt = n_targets_of(n)
-        if not nt:
-            continue
-        me = meshes[nodes[n]["mesh"]]
-        tn = (me.get("extras") or {}).get("targetNames") or []
-        dw = np.asarray(nodes[n].get("weights", me.get("weights", [0.0] * nt)), np.float64).reshape(-1)
-        dw = np.nan_to_num(np.resize(dw, nt) if dw.size else np.zeros(nt))
-        morph_nodes[n] = (K, nt, dw)
-        morphs += [str(tn[k]) if k < len(tn) else f"{me.get('name') or f'node{n}'}.target{k}" for k in range(nt)]
-        K += nt
-    morph_deltas = None
-    if K:
-        Dall = np.zeros((K, len(V), 3), np.float32)
-        off = 0
-        for (n, _, _), D, v in zip(acc.origin, acc.morph, acc.V):
-            if D is not None:
-                k0, nt, _ = morph_nodes[n]
-                Dall[k0:k0 + nt, off:off + len(v)] = D
-            off += len(v)
-        morph_deltas = np.ascontiguousarray((Dall[:, keep] @ GLTF_TO_BLENDER.T).astype(np.float32))
+    morphs, morph_nodes, morph_deltas = _morph_targets(r, acc, mesh_nodes, keep, n_targets_of)
     sc = _Scene(parents, order, trs, local, joint_nodes, rig_parents, bind_rigid, S_inv, clips,
                 morph_nodes, morph_deltas)
     keep_clips = [c for c in clips if has_rig or (c.morph and morph_nodes)]
@@ -1410,7 +1486,8 @@ def _assemble_texture(r, F, keep, prim_of_face, UV_list, V_list, texinfo_of):
             uvc[..., 1] = uvc[..., 1] * (H / Hn)
             uvc[~textured] = np.array([0.5, (H + strip * 0.5) / Hn])
         else:
-            r.warnings.append("untextured faces share the texture (textured UVs leave [0, 1]); they sample it at (0, 0)")
+            r.warnings.append("untextured faces share the texture (textured UVs leave [0, 1]); "
+                              "they sample it at (0, 0)")
             uvc = uvc.copy()
             uvc[~textured] = 0
     out = uvc.copy()
