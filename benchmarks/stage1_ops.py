@@ -1,6 +1,6 @@
 """Stage-1 launch and sync count: aten ops and host synchronisations of one iteration, counted on the CPU.
 
-    python benchmarks/stage1_ops.py --out stage1_ops.json [--asset FILE.glb] [--frames 49] [--res 256]
+    python benchmarks/stage1_ops.py --out stage1_ops.json [--asset FILE.glb] [--frames 49] [--res 256] [--tree DIR]
 
 Each aten op is at least one kernel launch on CUDA; a host synchronisation is an op whose
 result the host must wait for there: a scalar read (``aten::_local_scalar_dense``: ``.item()``,
@@ -24,6 +24,13 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 from animamimic_addon.bench.opcount import OpCounter  # noqa: E402
 from animamimic_addon.bench.report import emit, machine  # noqa: E402
+
+if "--tree" in sys.argv:  # count another checkout's engine (e.g. main's) with this counter
+    _tree = str(Path(sys.argv[sys.argv.index("--tree") + 1]).resolve())
+    for _m in [m for m in sys.modules if m == "animamimic_addon" or m.startswith("animamimic_addon.")]:
+        if _m != "animamimic_addon.bench.opcount":
+            del sys.modules[_m]
+    sys.path.insert(0, _tree)
 
 DEFAULT_ASSET = ROOT.parent / "shared" / "assets" / "khronos_Fox.glb"
 def scene(asset: str, n_frames: int, res: int, device: str = "cpu"):
@@ -82,9 +89,11 @@ def main(argv=None):
     ap.add_argument("--frames", type=int, default=49)
     ap.add_argument("--res", type=int, default=256)
     ap.add_argument("--out", default="")
+    ap.add_argument("--tree", default="", help="count the engine of another checkout (e.g. main's)")
     a = ap.parse_args(argv)
     torch.set_num_threads(1)
     res = count(a.asset, a.frames, a.res)
+    res["tree"] = a.tree or str(ROOT)
     res["machine"] = machine("cpu")
     emit(res, a.out)
 
