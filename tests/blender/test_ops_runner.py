@@ -94,7 +94,11 @@ def test_config_from_props_maps_every_setting(scene):
     props.track_iterations = 5
     props.time_limit = 30.0
     props.depth_prior = "anchor"
+    assert props.perceive_mask == "key" and props.perceive_tracks == "flow" and props.perceive_depth == "none"
+    props.perceive_tracks, props.perceive_depth, props.weights_dir = "cotracker3", "vggt", "/tmp/amm-weights"
     cfg = P.config_from_props(props)
+    assert cfg.perceive.tracks == "cotracker3" and cfg.perceive.depth == "vggt" and cfg.perceive.mask == "key"
+    assert cfg.perceive.weights_dir == "/tmp/amm-weights"
     assert cfg.stage1.pre_iterations == 5 and cfg.stage1.time_budget_s == 30.0
     assert cfg.stage1.depth_prior == "anchor" and C.Config().stage1.depth_prior == "auto"
     assert cfg.stage1.iterations == 37 and cfg.device == "cpu"
@@ -299,13 +303,15 @@ def _random_motion(T=20, J=3, seed=0):
 def test_quaternion_helpers_match_scipy():
     from scipy.spatial.transform import Rotation, Slerp
 
+    from animamimic_addon.kinematics import matrix_to_quaternion, quaternion_to_matrix
+
     M = S.ops("motion_post")
     m = _random_motion()
-    q = M.matrix_to_quat(m.rotations)
-    np.testing.assert_allclose(M.quat_to_matrix(q), m.rotations, atol=1e-5)
+    q = matrix_to_quaternion(m.rotations)
+    np.testing.assert_allclose(quaternion_to_matrix(q), m.rotations, atol=1e-5)
     a, b = Rotation.from_matrix(m.rotations[0, 0]), Rotation.from_matrix(m.rotations[5, 1])
     ref = Slerp([0, 1], Rotation.concatenate([a, b]))([0.3]).as_matrix()[0]
-    got = M.quat_to_matrix(M.slerp(M.matrix_to_quat(a.as_matrix()), M.matrix_to_quat(b.as_matrix()), 0.3))
+    got = quaternion_to_matrix(M.slerp(matrix_to_quaternion(a.as_matrix()), matrix_to_quaternion(b.as_matrix()), 0.3))
     np.testing.assert_allclose(got, ref, atol=1e-5)
 
 

@@ -7,6 +7,7 @@ import torch
 
 from animamimic_addon import kinematics as kin
 from animamimic_addon.config import Config
+from animamimic_addon.errors import InputError
 from animamimic_addon.fit import losses as L
 from animamimic_addon.fit import synthetic as syn
 from animamimic_addon.fit.params import (RigModel, blend_vertices, init_params, motion_from_params,
@@ -121,7 +122,7 @@ def test_smooth_and_reg():
     aa[:, 2, 1] = 2.0
     reg2 = L.reg_from_rotations(kin.axis_angle_to_matrix(aa), math.radians(90), parents)
     assert math.isclose(float(reg2), 2.0 - math.pi / 2, rel_tol=1e-3)
-    ang = L.rotation_angle(kin.axis_angle_to_matrix(torch.tensor([[0.3, 0, 0], [0, 2.5, 0]])))
+    ang = kin.rotation_angle(kin.axis_angle_to_matrix(torch.tensor([[0.3, 0, 0], [0, 2.5, 0]])))
     assert torch.allclose(ang, torch.tensor([0.3, 2.5]), atol=1e-5)
 
 
@@ -144,7 +145,7 @@ def test_hinge_term_is_zero_for_one_axis_per_joint_and_grows_off_it():
     rest = torch.eye(3).expand(4, 3, 3, 3).clone().requires_grad_(True)  # all at rest: no axis yet, finite gradient
     L.hinge_from_rotations(rest, parents).backward()
     assert torch.isfinite(rest.grad).all()
-    sv = L.rotation_sine_vector(kin.axis_angle_to_matrix(torch.tensor([[0.0, 0.0, 0.5]])))
+    sv = kin.rotation_sine_vector(kin.axis_angle_to_matrix(torch.tensor([[0.0, 0.0, 0.5]])))
     assert torch.allclose(sv, torch.tensor([[0.0, 0.0, math.sin(0.5)]]), atol=1e-6)
 
 
@@ -346,3 +347,16 @@ def test_vertex_loss_coverage_is_small_at_the_truth_and_a_step_down_it_moves_a_s
     step = shifted.detach() - 0.05 * float(mesh.diagonal()) * shifted.grad / shifted.grad.norm()
     assert float(loss.image_terms(step, idx)[1].sum()) < float(away.sum())
     assert float((shifted.grad @ right).sum()) > 0  # the pull is back toward the unshifted mask, against x
+
+
+def test_loss_takes_the_working_size_it_is_given():
+    """The pipeline decides the working size once: masks at another size than the camera are an error, not
+    resized here, and render.resolution does not shrink the camera the loss renders with."""
+    cfg = Config()
+    cfg.render.resolution = 32
+    mesh, rig, motion, verts, ref = syn.cylinder_scene(2, 3, 48, n_tracks=10, render=True)
+    loss = L.VertexLoss(mesh, ref, None, cfg, device="cpu")
+    assert (loss.render_cam.width, loss.render_cam.height) == (48, 48)
+    bad = dataclasses.replace(ref, masks=ref.masks[:, :40, :40])
+    with pytest.raises(InputError, match="40x40 px but the camera is 48x48"):
+        L.VertexLoss(mesh, bad, None, cfg, device="cpu")
