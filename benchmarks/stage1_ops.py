@@ -2,14 +2,13 @@
 
     python benchmarks/stage1_ops.py --out stage1_ops.json [--asset FILE.glb] [--frames 49] [--res 256] [--tree DIR]
 
-Each aten op is at least one kernel launch on CUDA; a host synchronisation is an op whose
-result the host must wait for there: a scalar read (``aten::_local_scalar_dense``: ``.item()``,
-``float(t)``, ``bool(t)``), a data-dependent shape (``nonzero``, ``masked_select``, ``unique``,
-``repeat_interleave`` without ``output_size``), a boolean-mask index (``t[mask]``, which
-calls ``nonzero``) or a ``Tensor.tolist()`` read (several values in one copy).  A ``TorchDispatchMode`` counts them for one full stage-1 iteration
-(``fit.stage1.evaluate`` with backward, every batch, default settings: 49 frames, 256 px,
-all loss terms) and for one visibility refresh (``update_track_visibility``, every 10th
-iteration), split into forward / backward and by the engine module that issued the op.
+Each aten op is at least one kernel launch on CUDA; host synchronisations are counted as
+animamimic_addon/bench/opcount.py defines them (scalar reads, data-dependent shapes, boolean-mask
+indexing, ``Tensor.tolist()`` reads), for one full stage-1 iteration (``fit.stage1.evaluate``
+with backward, every batch, default settings: 49 frames, 256 px, all loss terms) and for one
+visibility refresh (``update_track_visibility``, every 10th iteration), split into forward /
+backward and by the engine function that issued them.  ``--tree DIR`` counts another
+checkout's engine (e.g. main's) with the same counter.
 No GPU needed; plain Python (no bpy, no warp).
 """
 from __future__ import annotations

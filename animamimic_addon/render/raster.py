@@ -451,8 +451,9 @@ def _silhouette_edges(S: _Setup, covered: torch.Tensor, cfg: RenderConfig):
         n_probe = len(ro)
         ro_t = torch.tensor(ro, dtype=etab.dtype, device=dev)[None]  # (1, probes)
         # bilinear corners (0,0), (1,0), (0,1), (1,1): weight (cx_w + cx_s tx)(cy_w + cy_s ty), offsets c_dx, c_dy
-        cx_w, cx_s = (torch.tensor(v, dtype=etab.dtype, device=dev) for v in ([1.0, 0.0, 1.0, 0.0], [-1.0, 1.0, -1.0, 1.0]))
-        cy_w, cy_s = (torch.tensor(v, dtype=etab.dtype, device=dev) for v in ([1.0, 1.0, 0.0, 0.0], [-1.0, -1.0, 1.0, 1.0]))
+        cw = torch.tensor([[1.0, 0.0, 1.0, 0.0], [-1.0, 1.0, -1.0, 1.0], [1.0, 1.0, 0.0, 0.0], [-1.0, -1.0, 1.0, 1.0]],
+                          dtype=etab.dtype, device=dev)
+        cx_w, cx_s, cy_w, cy_s = cw.unbind(0)
         c_dx = torch.tensor([0, 1, 0, 1], device=dev)
         c_dy = torch.tensor([0, 0, 1, 1], device=dev)
         r2 = r * r
