@@ -44,7 +44,10 @@ def parse_args(argv):
     p.add_argument("--frames", help="folder of reference frames (PNG/JPG/EXR) or a video file")
     p.add_argument("--out", required=True, help="output folder")
     p.add_argument("--demo", action="store_true", help="run the bundled demo (CC0 horse, walk clip)")
-    p.add_argument("--rig", default=None, help="rig source: heuristic | armature | file | unirig | rignet")
+    p.add_argument("--rig", default=None, choices=["heuristic", "armature", "file", "unirig", "rignet"],
+                   type=lambda s: "armature" if s == "existing" else s, metavar="{heuristic,existing,file,unirig,rignet}",
+                   help="rig source: heuristic | existing (the Armature the mesh has; 'armature' is the same) | file | "
+                        "unirig | rignet")
     p.add_argument("--rig-file", default=None, help="rig file or learned-rigger checkpoint (with --rig file/unirig/rignet)")
     p.add_argument("--camera", default=None, help="camera.json written by 'Render canonical view'")
     p.add_argument("--camera-object", default=None, help="camera object in the scene (default: the scene camera)")
@@ -155,6 +158,9 @@ def prepare_imported(bpy, keep_armature: bool):
         for act in list(bpy.data.actions):
             bpy.data.actions.remove(act)
         arms = []
+        # the stripped rig's bone-tip and root empties: nothing is left for them to hold
+        for o in [o for o in bpy.context.scene.objects if o.type == "EMPTY"]:
+            bpy.data.objects.remove(o, do_unlink=True)
     if len(meshes) > 1:
         with bpy.context.temp_override(active_object=meshes[0], selected_editable_objects=meshes,
                                        selected_objects=meshes, object=meshes[0]):
@@ -172,18 +178,6 @@ def remove_armature(bpy, mesh_obj, arm_obj):
     mesh_obj.parent = None
     mesh_obj.matrix_world = mw
     bpy.data.objects.remove(arm_obj, do_unlink=True)
-
-
-def write_preview(out: Path, reference_rgb, result_rgb):
-    """OUT/preview/preview_####.png: reference | result side by side."""
-    import cv2
-    import numpy as np
-
-    d = out / "preview"
-    d.mkdir(parents=True, exist_ok=True)
-    for i, (a, b) in enumerate(zip(reference_rgb, result_rgb)):
-        img = (np.clip(np.concatenate([a, b], axis=1), 0, 1) * 255).astype(np.uint8)
-        cv2.imwrite(str(d / f"preview_{i + 1:04d}.png"), cv2.cvtColor(img, cv2.COLOR_RGB2BGR))
 
 
 def finalize_out(tmp: Path, out: Path):
@@ -267,20 +261,20 @@ def run(args) -> int:
         job.on_progress = on_progress
         result = job.run()
 
-        # --- write back on the main thread --------------------------------------------------
+        # --- write back on the main thread (the same module the panel's operators use) ----------
         t0 = time.perf_counter()
+        from animamimic.ops import writeback
+
+        am.register()  # the add-on's properties, so result.blend carries what the panel reads
         if arm_obj is not None and cfg.rig.source != "armature":
             remove_armature(bpy, mesh_obj, arm_obj)
             arm_obj = None
-        if arm_obj is None:
-            arm_obj = bridge.rig_to_armature(result.rig, mesh_obj, name=f"{mesh_obj.name}_rig")
-        bridge.motion_to_action(result.rig, result.motion, arm_obj, args.action_name, frame_start=1)
-        if result.vertex_motion is not None:
-            bridge.vertex_motion_to_shape_keys(mesh_obj, result.vertex_motion, f"{args.action_name}_cache",
-                                               frame_start=1, mode=args.shape_keys)
-        bridge.camera_to_blender(result.camera, "AnimaMimic_Camera")
-        scene.frame_start, scene.frame_end = 1, result.motion.n_frames
-        scene.render.fps = max(1, int(round(result.motion.fps)))
+        source = str(Path(args.frames).resolve())
+        arm_obj, action, _cam, warnings = writeback.write_result(
+            bpy.context, mesh_obj, result, args.action_name, source=source,
+            arm_obj=arm_obj if cfg.rig.source == "armature" else None, shape_mode=args.shape_keys, frame_start=1,
+            in_place=getattr(args, "in_place", False), loop=getattr(args, "loop", False))
+        result.warnings.extend(warnings)
         bpy.ops.wm.save_as_mainfile(filepath=str(tmp / "result.blend"), check_existing=False)
         exports = {}
         if not args.no_export:
@@ -290,20 +284,9 @@ def run(args) -> int:
             if not exports.get("glb_valid", True):
                 result.warnings.append(f"result.glb: {exports.get('glb_validation')}")
         t_export = time.perf_counter() - t0
+        writeback.write_preview(bpy.context, mesh_obj, out_dir=str(tmp / "preview"), prefix="preview_")
 
-        # --- preview + report -----------------------------------------------------------------
-        import numpy as np
-
-        from animamimic.animamimic_addon import kinematics
-        from animamimic.animamimic_addon.bench.harness import render_frames
-
-        if result.vertex_motion is not None:
-            verts = result.vertex_motion.positions
-        else:
-            verts = kinematics.motion_vertices(result.rig, result.motion, mesh.vertices)
-        ref = result.reference.frames.images
-        ours, _ = render_frames(verts, mesh, result.camera, "cpu")
-        write_preview(tmp, ref, ours)
+        # --- report -------------------------------------------------------------------------------
         report = {"version": 1, "status": "ok", "mesh": args.mesh or args.object, "frames": args.frames,
                   "n_frames": int(result.motion.n_frames), "fps": float(result.motion.fps),
                   "joints": result.rig.n_joints, "stage2_used": result.vertex_motion is not None,

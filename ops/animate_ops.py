@@ -7,7 +7,8 @@ import os
 import bpy
 
 from . import state
-from .motion_post import make_loop, root_in_place, root_travel
+from . import writeback
+from .motion_post import edit_motion
 from .properties import config_from_props
 from .runner import JobOperator, Plan, format_losses
 
@@ -75,53 +76,12 @@ def _animate_job(ctx, mesh, rig, cam, clips, cfg, cache_dir, fps, post):
         frames = load_frames(path, fps=fps)
         res = pipeline.run_pipeline(mesh, frames, cfg, camera=cam, rig=rig, cache_dir=cache_dir, ctx=sub,
                                     stages=("perceive", "stage1"), stage2_policy="never")
-        motion = res.motion
-        warnings = list(res.warnings)
-        if post["in_place"]:
-            travel = root_travel(motion, rig)
-            motion = root_in_place(motion, rig)
-            if travel > 0.05 * mesh.diagonal():
-                warnings.append(f"{name}: root motion removed (in place; it travelled {travel:.3g} m)")
-        if post["loop"]:
-            motion = make_loop(motion, post["loop_frames"])
-        motion.name = name
+        motion, edits = edit_motion(res.motion, rig, name, in_place=post["in_place"], loop=post["loop"],
+                                    loop_frames=post["loop_frames"], diagonal=mesh.diagonal())
+        warnings = list(res.warnings) + edits
         out.append(dict(name=name, path=path, motion=motion, report=res.reports, seconds=res.seconds,
                         warnings=warnings))
     return out
-
-
-def _set_active_action(arm, action) -> None:
-    ad = arm.animation_data or arm.animation_data_create()
-    ad.action = action
-    if hasattr(ad, "action_slot") and ad.action_slot is None and len(getattr(action, "slots", ())):
-        ad.action_slot = action.slots[0]
-
-
-def stash_action(arm, action, frame_start: int) -> None:
-    """Keep an Action on a muted NLA track (like Blender's Stash) so exporters and the artist find it."""
-    ad = arm.animation_data or arm.animation_data_create()
-    for tr in ad.nla_tracks:
-        if any(s.action == action for s in tr.strips):
-            return
-    track = ad.nla_tracks.new()
-    track.name = action.name
-    strip = track.strips.new(action.name, int(frame_start), action)
-    if hasattr(strip, "action_slot") and strip.action_slot is None and len(getattr(action, "slots", ())):
-        strip.action_slot = action.slots[0]
-    track.mute = True
-
-
-def replace_action(arm, old) -> None:
-    """Take an earlier Action out of the armature's NLA tracks and the file (it is being replaced)."""
-    ad = arm.animation_data
-    if ad is not None:
-        for tr in list(ad.nla_tracks):
-            if any(st.action == old for st in tr.strips):
-                ad.nla_tracks.remove(tr)
-        if ad.action == old:
-            ad.action = None
-    old.use_fake_user = False
-    bpy.data.actions.remove(old)
 
 
 class AMM_OT_animate(JobOperator, bpy.types.Operator):
@@ -179,32 +139,9 @@ class AMM_OT_animate(JobOperator, bpy.types.Operator):
 
         def apply(context, results):
             arm_obj = bpy.data.objects[arm_name]
-            actions = []
-            for r in results:
-                act = bridge.motion_to_action(rig, r["motion"], arm_obj, r["name"], frame_start=frame_start)
-                act.animamimic_source = r["path"]
-                act.use_fake_user = True
-                actions.append(act)
-            # commit: the new Actions take over the names of earlier ones (re-animating replaces, not .001)
-            for r, act in zip(results, actions):
-                old = bpy.data.actions.get(r["name"])
-                if old is not None and old != act:
-                    replace_action(arm_obj, old)
-                    act.name = r["name"]
-                stale = [k.name for k in (bpy.data.objects[mesh_name].data.shape_keys.key_blocks
-                                          if bpy.data.objects[mesh_name].data.shape_keys else ())
-                         if k.name.startswith(f"{act.name}_physics_")]
-                if stale:
-                    plan.info.setdefault("warnings", []).append(
-                        f"the shape-key cache {act.name}_physics was made for the previous motion: "
-                        "run Refine physics again")
-            first = actions[0]
-            for act in actions[1:]:
-                stash_action(arm_obj, act, frame_start)
-            _set_active_action(arm_obj, first)
-            sc = context.scene
-            sc.frame_start = frame_start
-            sc.frame_end = frame_start + results[0]["motion"].n_frames - 1
+            clips_out = [writeback.ClipMotion(r["name"], r["motion"], r["path"]) for r in results]
+            actions, warnings = writeback.write_actions(arm_obj, rig, clips_out, frame_start, context.scene)
+            plan.info.setdefault("warnings", []).extend(warnings)
             os.makedirs(out_dir, exist_ok=True)
             parts = []
             for r, act in zip(results, actions):

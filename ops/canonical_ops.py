@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import bpy
 
-from . import state
+from . import state, writeback
 from .runner import JobOperator, Plan
 
 
@@ -63,13 +63,9 @@ class AMM_OT_render_canonical(JobOperator, bpy.types.Operator):
             obj = bpy.data.objects[mesh_name]
             if cam_name is not None:
                 cam_o = bpy.data.objects[cam_name]
+                writeback.use_camera(cam_o, obj, context.scene)
             else:
-                cam_o = bridge.camera_to_blender(cam_rec, f"{mesh_name}_canonical")
-                if cam_o.name not in context.scene.collection.all_objects:
-                    context.scene.collection.objects.link(cam_o)
-                if context.scene.camera is None:
-                    context.scene.camera = cam_o
-            obj.animamimic.camera = cam_o
+                cam_o = writeback.write_camera(cam_rec, obj, context.scene)
             obj.animamimic.canonical_dir = out_dir
             return (f"canonical.png ({cam_rec.width}x{cam_rec.height}), camera.json, prompt.txt in {out_dir}; "
                     f"camera {cam_o.name!r}")

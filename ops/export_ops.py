@@ -69,24 +69,159 @@ def validate_gltf(path: str, timeout: float = 120.0) -> tuple[bool, str]:
     return True, f"structural check passed ({_describe_asset(asset)})"
 
 
+def _operator_has(op, name: str) -> bool:
+    return name in op.get_rna_type().properties.keys()
+
+
 def write_gltf(path: str) -> None:
-    """Blender's glTF exporter on the selection, keeping the Armature, every Action and shape keys."""
+    """Blender's glTF exporter on the selection: one animation per clip, skeleton and morph weights together.
+
+    Each clip is an NLA track of the Armature named after the clip, and the clip's shape-key cache
+    a track of the same name on the mesh's Key (:class:`ClipLayout` arranges it for the export),
+    so 'merge by NLA track name' gives one glTF animation per clip carrying both.  Only the
+    exported Armature's own clips are written: other Actions in the file (an imported rig's) are not.
+    """
     fmt = "GLB" if path.lower().endswith(".glb") else "GLTF_SEPARATE"
-    bpy.ops.export_scene.gltf(
-        filepath=path, export_format=fmt, use_selection=True, export_yup=True, export_apply=False,
-        export_skins=True, export_animations=True, export_animation_mode='ACTIONS',
-        export_morph=True, export_morph_animation=True, export_def_bones=False,
-        export_force_sampling=True)
+    op = bpy.ops.export_scene.gltf
+    kw = dict(filepath=path, export_format=fmt, use_selection=True, export_yup=True, export_apply=False,
+              export_skins=True, export_animations=True, export_animation_mode='ACTIONS',
+              export_morph=True, export_morph_animation=True, export_def_bones=False,
+              export_force_sampling=True)
+    for name, value in (("export_merge_animation", 'NLA_TRACK'), ("export_anim_single_armature", False)):
+        if _operator_has(op, name):
+            kw[name] = value
+    objs = [o for o in bpy.context.selected_objects]
+    with ClipLayout(objs, tracks_play=False):
+        op(**kw)
 
 
 def write_fbx(path: str) -> None:
-    """Blender's FBX exporter on the selection: Armature, every Action as a take, shape keys."""
-    bpy.ops.export_scene.fbx(
-        filepath=path, use_selection=True, object_types={'ARMATURE', 'MESH'},
-        use_mesh_modifiers=False, add_leaf_bones=False, use_armature_deform_only=False,
-        bake_anim=True, bake_anim_use_all_actions=True, bake_anim_use_nla_strips=False,
-        bake_anim_use_all_bones=True, bake_anim_force_startend_keying=True,
-        bake_anim_simplify_factor=0.0)
+    """Blender's FBX exporter on the selection: Armature, one take per clip (its NLA strip), shape keys."""
+    objs = [o for o in bpy.context.selected_objects]
+    with ClipLayout(objs, tracks_play=True):
+        bpy.ops.export_scene.fbx(
+            filepath=path, use_selection=True, object_types={'ARMATURE', 'MESH'},
+            use_mesh_modifiers=False, add_leaf_bones=False, use_armature_deform_only=False,
+            bake_anim=True, bake_anim_use_all_actions=False, bake_anim_use_nla_strips=True,
+            bake_anim_use_all_bones=True, bake_anim_force_startend_keying=True,
+            bake_anim_simplify_factor=0.0)
+
+
+def export_clips(arm) -> list:
+    """The Actions an export of ``arm`` carries: AnimaMimic's clips (Actions with a frames source) when it
+    has any, else every Action it plays or holds on its NLA tracks (a hand-animated rig)."""
+    ad = arm.animation_data
+    if ad is None:
+        return []
+    acts = []
+    for a in [ad.action] + [st.action for tr in ad.nla_tracks for st in tr.strips]:
+        if a is not None and a not in acts:
+            acts.append(a)
+    ours = [a for a in acts if getattr(a, "animamimic_source", "")]
+    return ours or acts
+
+
+class ClipLayout:
+    """For the exporters: each clip alone on an NLA track named after it (Armature and mesh Key), no
+    active Action, every other strip muted; everything is put back afterwards.
+
+    ``tracks_play``: the clips' tracks unmuted (the FBX exporter skips muted tracks; the glTF one
+    samples strips one at a time and needs them muted so they do not blend).
+    """
+
+    def __init__(self, objs, tracks_play: bool):
+        self.objs, self.tracks_play = list(objs), tracks_play
+        self.undo = []
+
+    def _set(self, obj, attr, value):
+        old = getattr(obj, attr)
+        if old != value:
+            self.undo.append(lambda o=obj, a=attr, v=old: setattr(o, a, v))
+            setattr(obj, attr, value)
+
+    def _track(self, owner, name, action, frame_start):
+        ad = owner.animation_data
+        tr = ad.nla_tracks.new()
+        tr.name = name
+        st = tr.strips.new(name, int(frame_start), action)
+        if hasattr(st, "action_slot") and st.action_slot is None and len(getattr(action, "slots", ())):
+            st.action_slot = action.slots[0]
+        self.undo.append(lambda ad=ad, tr=tr: ad.nla_tracks.remove(tr))
+        return tr
+
+    def _clear_active(self, ad):
+        if ad.action is None:
+            return
+        act, slot = ad.action, getattr(ad, "action_slot", None)
+
+        def restore(ad=ad, act=act, slot=slot):
+            ad.action = act
+            if slot is not None and hasattr(ad, "action_slot"):
+                ad.action_slot = slot
+        self.undo.append(restore)
+        ad.action = None
+
+    def _arrange(self, owner, keep: dict):
+        """keep: {track name: action} the owner's export carries; others' strips are muted."""
+        ad = owner.animation_data
+        have = {}
+        for tr in ad.nla_tracks:
+            acts = [st.action for st in tr.strips]
+            if len(acts) == 1 and keep.get(tr.name) == acts[0]:
+                have[tr.name] = tr
+        for name, act in keep.items():
+            if name not in have:
+                have[name] = self._track(owner, name, act, act.frame_range[0])
+        self._clear_active(ad)
+        for tr in ad.nla_tracks:
+            ours = have.get(tr.name) == tr
+            self._set(tr, "mute", not (ours and self.tracks_play))
+            for st in tr.strips:
+                self._set(st, "mute", not ours)
+
+    def __enter__(self):
+        try:
+            clip_names = {}
+            for arm in [o for o in self.objs if o.type == 'ARMATURE' and o.animation_data is not None]:
+                if arm.animation_data.use_tweak_mode:
+                    self._set(arm.animation_data, "use_tweak_mode", False)
+                active = arm.animation_data.action
+                clips = export_clips(arm)
+                names = {}
+                for a in clips:
+                    tr = next((tr for tr in arm.animation_data.nla_tracks
+                               if [st.action for st in tr.strips] == [a]), None)
+                    names[tr.name if tr is not None else a.name] = a
+                self._arrange(arm, names)
+                for n, a in names.items():
+                    clip_names[a.name] = n
+                if active is not None and active.name in clip_names:
+                    clip_names.setdefault("", clip_names[active.name])
+            for obj in [o for o in self.objs if o.type == 'MESH' and o.data.shape_keys is not None]:
+                key = obj.data.shape_keys
+                ad = key.animation_data
+                if ad is None:
+                    continue
+                keep = {}
+                for tr in ad.nla_tracks:
+                    acts = [st.action for st in tr.strips]
+                    if len(acts) == 1 and tr.name in clip_names.values():
+                        keep[tr.name] = acts[0]
+                if ad.action is not None:
+                    clip = ad.action.get("animamimic_clip", "")
+                    name = clip_names.get(clip) or clip_names.get("")
+                    if name and name not in keep:
+                        keep[name] = ad.action
+                self._arrange(key, keep)
+        except BaseException:
+            self.__exit__()
+            raise
+        return self
+
+    def __exit__(self, *exc):
+        while self.undo:
+            self.undo.pop()()
+        return False
 
 
 def export_objects(objs, glb_path: str | None = None, fbx_path: str | None = None) -> dict:

@@ -116,3 +116,18 @@ def root_travel(motion, rig, up_axis: int = 2) -> float:
         h = np.delete(d - d[:1], up_axis, axis=1)
         best = max(best, float(np.linalg.norm(h, axis=1).max()))
     return best
+
+
+def edit_motion(motion, rig, name: str, in_place: bool = False, loop: bool = False, loop_frames: int = 6,
+                diagonal: float = 0.0):
+    """The artist's edits of a fitted motion, in order (in place, then loop); returns (motion, warnings)."""
+    warnings = []
+    if in_place:
+        travel = root_travel(motion, rig)
+        motion = root_in_place(motion, rig)
+        if travel > 0.05 * diagonal:
+            warnings.append(f"{name}: root motion removed (in place; it travelled {travel:.3g} m)")
+    if loop:
+        motion = make_loop(motion, loop_frames)
+    motion.name = name
+    return motion, warnings

@@ -5,7 +5,7 @@ import os
 
 import bpy
 
-from . import state
+from . import state, writeback
 from .properties import config_from_props
 from .runner import JobOperator, Plan
 
@@ -120,8 +120,7 @@ class AMM_OT_refine_physics(JobOperator, bpy.types.Operator):
         def apply(context, result):
             vm, report, warnings = result
             _save_physics_report(out_dir, act_name, report)
-            obj = bpy.data.objects[mesh_name]
-            bridge.vertex_motion_to_shape_keys(obj, vm, f"{act_name}_physics", frame_start=f0, mode=mode)
+            writeback.write_shape_cache(bpy.data.objects[mesh_name], vm, bpy.data.actions[act_name], f0, mode)
             plan.info.setdefault("warnings", []).extend(list(warnings) + list(report.get("warnings", [])))
             loss, skin = report.get("loss_final"), report.get("loss_skinning")
             tail = f", loss {loss:.4g}" if isinstance(loss, (int, float)) else ""

@@ -251,7 +251,8 @@ class AMM_OT_write_preview(JobOperator, bpy.types.Operator):
         return None
 
     @classmethod
-    def build_plan(cls, context, max_frames: int = 0, height: int = 256) -> Plan:
+    def build_plan(cls, context, max_frames: int = 0, height: int = 256, out_dir: str | None = None,
+                   prefix: str | None = None) -> Plan:
         from . import bridge
 
         scene = context.scene
@@ -267,8 +268,8 @@ class AMM_OT_write_preview(JobOperator, bpy.types.Operator):
         K[:2] *= s
         size = (max(8, int(round(cam.width * s))), int(height))
         fps = scene.render.fps / scene.render.fps_base
-        out_dir = os.path.join(state.output_dir(context, mesh_obj), "preview")
-        prefix = f"{bpy.path.clean_name(action.name)}_"
+        out_dir = out_dir or os.path.join(state.output_dir(context, mesh_obj), "preview")
+        prefix = f"{bpy.path.clean_name(action.name)}_" if prefix is None else prefix
         rp = report_path(state.output_dir(context, mesh_obj), action.name)
         report = {}
         if os.path.isfile(rp):

@@ -5,11 +5,10 @@ import os
 
 import bpy
 
-from . import state
+from . import state, writeback
 from .properties import config_from_props
 from .runner import JobOperator, Plan
 
-OURS = "animamimic_rig"  # custom property on Armature data we built (user custom props survive 5.0)
 
 
 def depth_first_order(parents) -> list:
@@ -58,33 +57,6 @@ def _check_rig_job(ctx, rig, n_vertices):
     return rig
 
 
-def remove_our_armature(mesh_obj) -> list:
-    """Remove an Armature AnimaMimic built earlier for ``mesh_obj`` (modifier, groups, object); returns warnings."""
-    warnings = []
-    arm = state.find_armature(mesh_obj)
-    while arm is not None and arm.data.get(OURS):
-        bones = {b.name for b in arm.data.bones}
-        for m in [m for m in mesh_obj.modifiers if m.type == 'ARMATURE' and m.object == arm]:
-            mesh_obj.modifiers.remove(m)
-        for g in [g for g in mesh_obj.vertex_groups if g.name in bones]:
-            mesh_obj.vertex_groups.remove(g)
-        if mesh_obj.parent == arm:
-            mw = mesh_obj.matrix_world.copy()
-            mesh_obj.parent = None
-            mesh_obj.matrix_world = mw
-        data = arm.data
-        bpy.data.objects.remove(arm, do_unlink=True)
-        if data.users == 0:
-            bpy.data.armatures.remove(data)
-        mesh_obj.animamimic.armature = None
-        arm = state.find_armature(mesh_obj)
-    for m in mesh_obj.modifiers:
-        if m.type == 'ARMATURE' and m.object is not None and m.show_viewport:
-            m.show_viewport = m.show_render = False
-            warnings.append(f"disabled the existing Armature modifier {m.name!r} (a new rig replaces it)")
-    return warnings
-
-
 class AMM_OT_rig(JobOperator, bpy.types.Operator):
     """Build a skeleton and skin weights for the selected mesh as a native Armature (editable before animating)"""
 
@@ -121,18 +93,14 @@ class AMM_OT_rig(JobOperator, bpy.types.Operator):
             arm_name = arm.name
 
             def apply(context, rig):
-                obj = bpy.data.objects[mesh_name]
-                obj.animamimic.armature = bpy.data.objects[arm_name]
+                writeback.use_armature(bpy.data.objects[mesh_name], bpy.data.objects[arm_name])
                 return f"using Armature {arm_name!r} ({rig.n_joints} bones)"
 
             return Plan("Rig", _check_rig_job, (rig, mesh.n_vertices), apply, targets=(mesh_name,))
 
         def apply(context, rig):
             obj = bpy.data.objects[mesh_name]
-            warnings = remove_our_armature(obj)
-            arm = bridge.rig_to_armature(rig, obj, f"{mesh_name}_rig")
-            arm.data[OURS] = True
-            obj.animamimic.armature = arm
+            arm, warnings = writeback.write_armature(rig, obj, f"{mesh_name}_rig")
             context.view_layer.objects.active = obj
             src = rig.meta.get("source", props.rig_source) if isinstance(rig.meta, dict) else props.rig_source
             plan.info.setdefault("warnings", []).extend(warnings)

@@ -98,6 +98,7 @@ class Snapshot:
         sc = bpy.context.scene
         self.frame_range = (sc.frame_start, sc.frame_end)
         self.scene_camera = sc.camera.name if sc.camera is not None else None
+        self.field_camera = sc.animamimic.camera
         r = sc.render
         self.render = (r.resolution_x, r.resolution_y, r.resolution_percentage, r.pixel_aspect_x, r.pixel_aspect_y)
 
@@ -106,6 +107,7 @@ class Snapshot:
         sc = bpy.context.scene
         sc.frame_start, sc.frame_end = self.frame_range
         sc.camera = bpy.data.objects.get(self.scene_camera) if self.scene_camera else None
+        sc.animamimic.camera = self.field_camera
         r = sc.render
         r.resolution_x, r.resolution_y, r.resolution_percentage, r.pixel_aspect_x, r.pixel_aspect_y = self.render
         for rec in self.objects:

@@ -76,9 +76,13 @@ def find_armature(mesh_obj):
 
 
 def camera_for(context, mesh_obj):
-    """Camera the fit uses: the mesh's canonical camera, else the chosen camera, else the scene camera."""
+    """Camera the fit uses: the panel's Camera field, else the mesh's canonical camera, else the scene camera.
+
+    The field comes first so that the camera shown is the camera used, also when it is set after
+    the canonical view was rendered (rendering it fills the field in).
+    """
     st = getattr(mesh_obj, "animamimic", None) if mesh_obj is not None else None
-    for cam in ((st.camera if st is not None else None), settings(context).camera, context.scene.camera):
+    for cam in (settings(context).camera, (st.camera if st is not None else None), context.scene.camera):
         if cam is not None and cam.type == 'CAMERA' and cam.name in bpy.data.objects:
             return cam
     return None

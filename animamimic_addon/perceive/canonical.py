@@ -7,17 +7,21 @@ it (``camera.json``, :meth:`records.Camera.to_dict`).  The background is a flat 
 from __future__ import annotations
 
 import json
-import os
 import re
-import tempfile
 from pathlib import Path
 
 import cv2
 import numpy as np
 
 from ..errors import InputError
+from ..io.atomic import atomic_write_bytes
 from ..records import Camera, Mesh
 from .masks import BACKGROUND_CANDIDATES, suggest_background
+
+# The auto camera's 3/4 view: stage 1's depth priors (no sidestep across the mirror plane) need a view at
+# least ~20 degrees off the front; a dead-front view leaves the depth of every motion unobserved.
+AUTO_AZIMUTH_DEG = 35.0
+AUTO_ELEVATION_DEG = 15.0
 
 DEFAULT_TEMPLATE = ("A {name} {action}. Static camera, the camera does not move, no cuts, no zoom. "
                     "Plain flat {background} background, even soft lighting, the whole {name} stays in frame.")
@@ -29,7 +33,8 @@ def canonical_view(mesh: Mesh, cam: Camera | None = None, res: int = 512, backgr
     """(image (H, W, 3) float in [0, 1], camera): the rest mesh rendered (no grad) on a flat background.
 
     ``cam``: the scene camera when set; otherwise the object is framed automatically at
-    ``res`` x ``res`` from the front (azimuth 0, elevation 10 degrees).  ``background="auto"``
+    ``res`` x ``res`` from a 3/4 view (:data:`AUTO_AZIMUTH_DEG` from the front (-Y),
+    :data:`AUTO_ELEVATION_DEG` up), which stage 1's depth priors need.  ``background="auto"``
     picks the flat colour farthest from the object's colours (:func:`masks.suggest_background`),
     which makes keying reliable (white objects on white are not).
     """
@@ -53,7 +58,8 @@ def canonical_view(mesh: Mesh, cam: Camera | None = None, res: int = 512, backgr
     if cam is None:
         if int(res) < 16:
             raise InputError("canonical resolution", f"must be at least 16 px, got {res}")
-        cam = frame_object(mesh.vertices, int(res), int(res), margin=margin)
+        cam = frame_object(mesh.vertices, int(res), int(res), azimuth_deg=AUTO_AZIMUTH_DEG,
+                           elevation_deg=AUTO_ELEVATION_DEG, margin=margin)
     dev = torch.device(device)
     kw = {}
     if mesh.color is not None:
@@ -102,20 +108,6 @@ def motion_prompt(mesh_name: str, template: str = DEFAULT_TEMPLATE, action: str 
         raise InputError("prompt template", f"bad placeholder ({e}); use {{name}}, {{action}}, {{background}}") from None
 
 
-def _atomic_write(path: Path, data: bytes) -> None:
-    fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=str(path.parent))
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            fh.write(data)
-        os.replace(tmp, path)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except OSError:
-            pass
-        raise
-
-
 def save_canonical(folder, image: np.ndarray, cam: Camera, prompt: str) -> dict:
     """Write canonical.png (8-bit sRGB), camera.json and prompt.txt atomically; returns their paths."""
     d = Path(folder)
@@ -133,9 +125,9 @@ def save_canonical(folder, image: np.ndarray, cam: Camera, prompt: str) -> dict:
     if not ok:
         raise InputError("canonical image", "PNG encoding failed")
     paths = {"image": d / "canonical.png", "camera": d / "camera.json", "prompt": d / "prompt.txt"}
-    _atomic_write(paths["image"], png.tobytes())
-    _atomic_write(paths["camera"], json.dumps(cam.to_dict(), indent=1).encode())
-    _atomic_write(paths["prompt"], (str(prompt).strip() + "\n").encode())
+    atomic_write_bytes(paths["image"], png.tobytes())
+    atomic_write_bytes(paths["camera"], json.dumps(cam.to_dict(), indent=1).encode())
+    atomic_write_bytes(paths["prompt"], (str(prompt).strip() + "\n").encode())
     return {k: str(v) for k, v in paths.items()}
 
 

@@ -88,7 +88,7 @@ def test_export_gltf_and_fbx_keep_armature_actions_and_shape_keys(scene, tmp_pat
     arm = S.rig_by_hand(obj)
     act1 = S.animate_by_hand(arm, name="Walk")
     act1.use_fake_user = True
-    S.ops("animate_ops").stash_action(arm, act1, 1)
+    S.ops("writeback").stash_action(arm, act1, 1)
     arm.animation_data.action = None
     act2 = S.animate_by_hand(arm, frames=(1, 6), name="Wave")
     obj.shape_key_add(name="Basis")
