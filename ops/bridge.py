@@ -692,7 +692,8 @@ def vertex_motion_to_shape_keys(mesh_obj, vmotion: records.VertexMotion, name: s
     """Write vmotion (world positions per frame) as one shape key per frame, keyed 0/1/0, on mesh_obj.
 
     Keys are relative to Basis; key t is 1 on frame ``frame_start + t`` and 0 on its
-    neighbours, so exactly one is active on each whole frame (linear blends between).
+    neighbours inside the clip, so exactly one is active on each whole frame (linear blends
+    between) and the cache's keyframes span the clip's frames exactly.
     ``mode='add'`` plays on top of the Armature modifier: shape keys act before the
     modifier, which maps a rest offset d to ``A_v d`` (A_v = the vertex's blended skinning
     matrix at that frame), so each key stores ``inv(A_v) (target - deformed)`` with
@@ -768,9 +769,11 @@ def vertex_motion_to_shape_keys(mesh_obj, vmotion: records.VertexMotion, name: s
         action = bpy.data.actions.new(f"{name}Action")
         new, finish = keyframe_container(key, action)
         for i, kb in enumerate(new_blocks):
-            f = frames[i]
+            # 0 / 1 / 0 around its frame, but no key outside the clip (the cache spans exactly its frames)
+            kf, kv = np.array([frames[i] - 1, frames[i], frames[i] + 1]), np.array([0.0, 1.0, 0.0])
+            inside = slice(0 if i > 0 else 1, 3 if i < T - 1 else 2)
             write_keys(new(f'key_blocks["{bpy.utils.escape_identifier(kb.name)}"].value', 0, name),
-                       np.array([f - 1, f, f + 1]), np.array([0.0, 1.0, 0.0]))
+                       kf[inside], kv[inside])
         finish()
     except BaseException:
         if action is not None:
