@@ -254,8 +254,7 @@ def run(args) -> int:
         def on_progress(p):
             now = time.time()
             if p.stage != last[1] or now - last[0] > 5:
-                loss = "" if p.loss is None else f" loss {p.loss:.4g}"
-                print(f"[animamimic] {p.stage} {p.iteration}/{p.total}{loss} {p.message}", flush=True)
+                print(f"[animamimic] {p.line()}", flush=True)  # stage, iteration, loss, elapsed, ETA
                 last[:] = [now, p.stage]
 
         job.on_progress = on_progress

@@ -17,6 +17,23 @@ from typing import Any, Callable, Optional
 from .errors import Cancelled
 
 
+def eta_seconds(elapsed: float, fraction: float, min_fraction: float = 0.02) -> Optional[float]:
+    """Seconds left if the rest goes as fast as the part done so far (None before ``min_fraction``)."""
+    if not (fraction >= min_fraction) or elapsed <= 0:
+        return None
+    return max(0.0, elapsed * (1.0 - min(fraction, 1.0)) / fraction)
+
+
+def format_seconds(s: Optional[float]) -> str:
+    """'0:42', '12:05', '1:02:03' ('?' for None)."""
+    if s is None:
+        return "?"
+    s = int(round(s))
+    h, m = divmod(s, 3600)
+    m, sec = divmod(m, 60)
+    return f"{h}:{m:02d}:{sec:02d}" if h else f"{m}:{sec:02d}"
+
+
 @dataclass
 class Progress:
     stage: str = ""
@@ -26,6 +43,24 @@ class Progress:
     message: str = ""
     fraction: float = 0.0  # overall 0..1
     losses: dict = field(default_factory=dict)  # latest named loss terms
+    elapsed: float = 0.0  # seconds since the job started
+
+    def eta(self) -> Optional[float]:
+        """Seconds left (None until enough is done to tell): the one estimate batch and the panel show."""
+        return eta_seconds(self.elapsed, self.fraction)
+
+    def timing(self) -> str:
+        """'0:12 elapsed, about 0:40 left'."""
+        eta = self.eta()
+        left = f", about {format_seconds(eta)} left" if eta is not None else ""
+        return f"{format_seconds(self.elapsed)} elapsed{left}"
+
+    def line(self) -> str:
+        """One progress line: stage, iteration, loss, elapsed and ETA, message."""
+        it = f" {self.iteration}/{self.total}" if self.total else ""
+        loss = "" if self.loss is None else f" loss {self.loss:.4g}"
+        msg = f" {self.message}" if self.message else ""
+        return f"{self.stage}{it}{loss} ({self.timing()}){msg}"
 
 
 class JobContext:
@@ -51,6 +86,7 @@ class JobContext:
                 p.fraction = float(fraction)
             if losses is not None:
                 p.losses = dict(losses)
+            p.elapsed = time.time() - self._job.started_at if self._job.started_at else 0.0
         if self._job.on_progress is not None:
             self._job.on_progress(self._job.progress)
         self.check_cancel()
@@ -123,7 +159,8 @@ class Job:
     def progress(self) -> Progress:
         with self._lock:
             p = self._progress
-            return Progress(p.stage, p.iteration, p.total, p.loss, p.message, p.fraction, dict(p.losses))
+            elapsed = time.time() - self.started_at if (self.started_at and not self.finished_at) else p.elapsed
+            return Progress(p.stage, p.iteration, p.total, p.loss, p.message, p.fraction, dict(p.losses), elapsed)
 
     @property
     def seconds(self) -> float:

@@ -74,4 +74,45 @@ class AMM_OT_render_canonical(JobOperator, bpy.types.Operator):
                     targets=(mesh_obj.name,), info={"out_dir": out_dir})
 
 
-CLASSES = (AMM_OT_render_canonical,)
+class AMM_OT_import_camera(bpy.types.Operator):
+    """Import a camera.json (written by Render canonical view or batch) as the camera the fit uses"""
+
+    bl_idname = "animamimic.import_camera"
+    bl_label = "Import camera.json"
+    bl_options = {'REGISTER', 'UNDO'}
+
+    filepath: bpy.props.StringProperty(subtype='FILE_PATH', default="")
+    filter_glob: bpy.props.StringProperty(default="*.json", options={'HIDDEN'})
+
+    def invoke(self, context, event):
+        if bpy.app.background:
+            return self.execute(context)
+        context.window_manager.fileselect_add(self)
+        return {'RUNNING_MODAL'}
+
+    def execute(self, context):
+        import json
+
+        from ..animamimic_addon.records import Camera
+
+        path = bpy.path.abspath(self.filepath)
+        try:
+            with open(path, encoding="utf-8") as fh:
+                cam = Camera.from_dict(json.load(fh))
+        except (OSError, ValueError, KeyError, TypeError) as e:
+            self.report({'ERROR'}, f"{path}: not a camera.json ({type(e).__name__}: {e})")
+            return {'CANCELLED'}
+        mesh_obj = state.active_mesh(context)
+        name = f"{mesh_obj.name}_camera" if mesh_obj is not None else "AnimaMimic_camera"
+        try:
+            cam_o = writeback.write_camera(cam, mesh_obj, context.scene, name=name)
+        except Exception as e:  # noqa: BLE001 - bad intrinsics etc.: one line
+            self.report({'ERROR'}, f"{path}: {e}")
+            return {'CANCELLED'}
+        msg = f"Import camera: {cam_o.name!r} ({cam.width}x{cam.height}) from {path}"
+        state.settings(context).last_result = msg
+        self.report({'INFO'}, msg)
+        return {'FINISHED'}
+
+
+CLASSES = (AMM_OT_render_canonical, AMM_OT_import_camera)

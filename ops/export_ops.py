@@ -14,12 +14,39 @@ from . import state
 ADDON_ROOT = Path(__file__).resolve().parents[1]
 
 
-def gltf_transform_exe() -> str | None:
-    """The Khronos validator CLI (gltf-transform) when installed next to the add-on or on PATH."""
-    for p in (ADDON_ROOT / "node_modules" / ".bin" / "gltf-transform",):
+def validator_folders(deps_dir: str | None = None) -> list:
+    """Where the Khronos validator CLI (gltf-transform) is looked for, in order: next to the add-on, then
+    the Dependencies folder of the preferences (its node_modules/.bin, its bin/ and the folder itself, and
+    the same beside a venv's site-packages), like the Python dependencies; then PATH."""
+    if deps_dir is None:
+        from .properties import addon_preferences
+
+        prefs = addon_preferences()
+        deps_dir = bpy.path.abspath(prefs.deps_dir) if prefs is not None and getattr(prefs, "deps_dir", "") else ""
+    out = [ADDON_ROOT / "node_modules" / ".bin"]
+    if deps_dir:
+        d = Path(deps_dir)
+        for base in (d, *list(d.parents)[:3]):
+            out += [base / "node_modules" / ".bin", base / "bin"]
+        out.insert(1, d)
+    return out
+
+
+def gltf_transform_exe(deps_dir: str | None = None) -> str | None:
+    """The Khronos validator CLI (gltf-transform), found as :func:`validator_folders` says, else None."""
+    for folder in validator_folders(deps_dir):
+        p = folder / "gltf-transform"
         if p.is_file() and os.access(p, os.X_OK):
             return str(p)
     return shutil.which("gltf-transform")
+
+
+def validity_check(deps_dir: str | None = None) -> str:
+    """Which check an export gets, in words, for the panel."""
+    exe = gltf_transform_exe(deps_dir)
+    if exe is not None:
+        return f"Khronos glTF validator ({exe})"
+    return "structural check only (no gltf-transform next to the add-on, in the Dependencies folder or on PATH)"
 
 
 def parse_validator_csv(text: str) -> dict:

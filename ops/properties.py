@@ -21,13 +21,17 @@ from ..animamimic_addon.fit.config import LossWeights
 _LW = LossWeights()
 WEIGHT_NAMES = ("rgb", "mask", "track", "depth", "cover", "smooth1", "smooth2", "reg")
 
+# (identifier, name, description, icon, number): the numbers keep saved files' choices when the order changes
 RIG_SOURCES = (
-    ("heuristic", "Automatic", "Build a skeleton and skin weights from the mesh (no model weights needed)"),
-    ("armature", "Existing Armature", "Use the Armature already on the mesh (modifier or parent)"),
+    ("armature", "Use existing Armature", "Animate the Armature the mesh already has (modifier or parent), "
+                                          "e.g. an imported rigged asset", 'ARMATURE_DATA', 1),
+    ("heuristic", "Automatic", "Build a skeleton and skin weights from the mesh (no model weights needed); an "
+                               "existing Armature is kept but switched off", 'NONE', 0),
     ("file", "Rig file", "Take the rig from a rigged .glb/.gltf, a UniRig .npz or a RigNet .txt "
-                         "(an FBX rig: import it and use Existing Armature)"),
-    ("unirig", "UniRig output", "Take the rig from UniRig's output file, or run UniRig from a local checkpoint"),
-    ("rignet", "RigNet output", "Take the rig from RigNet's output file"),
+                         "(an FBX rig: import it and use the existing Armature)", 'NONE', 2),
+    ("unirig", "UniRig output", "Take the rig from UniRig's output file, or run UniRig from a local checkpoint",
+     'NONE', 3),
+    ("rignet", "RigNet output", "Take the rig from RigNet's output file", 'NONE', 4),
 )
 PRESETS = (
     ("quick", "Quick", "Low resolution, few iterations (CPU, minutes)"),
@@ -82,7 +86,10 @@ class AMM_Settings(bpy.types.PropertyGroup):
     clips: CollectionProperty(type=AMM_Clip, name="Reference clips")
     clip_index: IntProperty(name="Active clip", default=0, min=0)
     camera: PointerProperty(type=bpy.types.Object, poll=_is_camera, name="Camera",
-                            description="Camera for the canonical view (empty: the scene camera, else auto-framed)")
+                            description="The camera the canonical view, the fit and the preview use, always "
+                                        "(empty: the scene camera, else an auto-framed 3/4 view, 35 degrees round "
+                                        "from the front and 15 up: stage 1's depth priors need a view at least "
+                                        "about 20 degrees off the front)")
     canonical_size: IntProperty(name="Image size", default=512, min=64, max=4096,
                                 description="Longest side of the canonical image in pixels")
     prompt_motion: StringProperty(name="Motion", default="walks forward",
@@ -163,6 +170,7 @@ class AMM_Status(bpy.types.PropertyGroup):
     fraction: FloatProperty(default=0.0, min=0.0, max=1.0, subtype='FACTOR')
     message: StringProperty(default="")
     terms: StringProperty(default="", description="Latest named loss terms")
+    timing: StringProperty(default="", description="Elapsed time and the estimated time left")
 
 
 CLASSES = (AMM_LossWeights, AMM_Clip, AMM_Settings, AMM_ObjectState, AMM_Status)

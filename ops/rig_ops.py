@@ -63,6 +63,9 @@ class AMM_OT_rig(JobOperator, bpy.types.Operator):
     bl_idname = "animamimic.rig"
     bl_label = "Rig"
 
+    source: bpy.props.StringProperty(name="Rig source", default="", options={'SKIP_SAVE'},
+                                     description="Rig source for this run (empty: the panel's Rig source)")
+
     @classmethod
     def reason(cls, context):
         mesh_obj = state.active_mesh(context)
@@ -78,8 +81,11 @@ class AMM_OT_rig(JobOperator, bpy.types.Operator):
             return f"rig file not found: {bpy.path.abspath(props.rig_path)}"
         return None
 
+    def plan_for(self, context) -> Plan:
+        return self.build_plan(context, self.source)
+
     @classmethod
-    def build_plan(cls, context) -> Plan:
+    def build_plan(cls, context, source: str = "") -> Plan:
         from . import bridge
 
         mesh_obj = state.active_mesh(context)
@@ -87,8 +93,14 @@ class AMM_OT_rig(JobOperator, bpy.types.Operator):
         cfg = config_from_props(props)
         mesh = state.rest_mesh(mesh_obj)
         mesh_name = mesh_obj.name
-        if props.rig_source == "armature":
-            arm = state.find_armature(mesh_obj)
+        if (source or props.rig_source) == "armature":
+            foreign = writeback.foreign_armatures(mesh_obj)
+            arm = foreign[0] if (source and foreign) else state.find_armature(mesh_obj)
+            if arm is None:
+                from ..animamimic_addon.errors import InputError
+
+                raise InputError(f"mesh {mesh_name!r}", "has no Armature (modifier or parent) to use")
+            writeback.use_armature(mesh_obj, arm)
             rig = bridge.armature_to_rig(arm, mesh_obj)
             arm_name = arm.name
 

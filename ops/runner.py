@@ -48,6 +48,22 @@ def current_run() -> Optional["Run"]:
     return run if run is not None and not run.finished else None
 
 
+def missing_dependencies() -> list:
+    """Python packages the engine needs that cannot be imported now (see the add-on preferences)."""
+    try:
+        from .. import missing_modules
+    except ImportError:  # loaded without the extension's entry point
+        return []
+    return list(missing_modules())
+
+
+def dependency_reason() -> Optional[str]:
+    missing = missing_dependencies()
+    if not missing:
+        return None
+    return f"missing Python packages: {', '.join(missing)} (install them in the add-on's preferences)"
+
+
 def busy_reason() -> Optional[str]:
     run = current_run()
     return f"{run.plan.label} is running: wait or press Cancel" if run is not None else None
@@ -166,6 +182,7 @@ def publish(context, label: str, prog, running: bool = True) -> None:
     st.fraction = max(0.0, min(1.0, float(prog.fraction)))
     st.message = prog.message
     st.terms = format_losses(prog.losses or {})
+    st.timing = prog.timing()
 
 
 def clear_status(context) -> None:
@@ -272,7 +289,7 @@ class JobOperator:
 
     @classmethod
     def disabled_reason(cls, context) -> Optional[str]:
-        return busy_reason() or cls.reason(context)
+        return busy_reason() or dependency_reason() or cls.reason(context)
 
     @classmethod
     def poll(cls, context):

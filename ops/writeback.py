@@ -106,8 +106,14 @@ def write_armature(rig, mesh_obj, name: str | None = None):
 
 
 def use_armature(mesh_obj, arm) -> None:
-    """Animate an Armature the mesh already has (imported rig data): remembered on the mesh."""
+    """Animate an Armature the mesh already has (imported rig data): remembered on the mesh, its
+    modifier switched on and any other Armature modifier off."""
     mesh_obj.animamimic.armature = arm
+    for m in mesh_obj.modifiers:
+        if m.type == 'ARMATURE':
+            on = m.object == arm
+            if m.show_viewport != on or m.show_render != on:
+                m.show_viewport = m.show_render = on
 
 
 # ----------------------------------------------------------------------------- actions

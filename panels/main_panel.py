@@ -10,9 +10,13 @@ import bpy
 
 from ..ops import state
 from ..ops.properties import WEIGHT_NAMES
-from ..ops.runner import current_run
+from ..ops.runner import current_run, missing_dependencies
 
 CATEGORY = "AnimaMimic"
+ADDON = __package__.rsplit(".", 1)[0]  # the extension's module name (for its preferences page)
+# a warning, not an error: the triangle icon where Blender has it (4.3+), else ERROR's
+WARNING_ICON = 'WARNING_LARGE' if 'WARNING_LARGE' in {
+    i.identifier for i in bpy.types.UILayout.bl_rna.functions["label"].parameters["icon"].enum_items} else 'ERROR'
 
 
 _OPS: dict = {}
@@ -55,6 +59,14 @@ class VIEW3D_PT_animamimic(_Base, bpy.types.Panel):
         layout = self.layout
         props = state.settings(context)
         mesh = state.active_mesh(context)
+        missing = missing_dependencies()
+        if missing:
+            box = layout.box()
+            box.alert = True
+            box.label(text=f"Missing Python packages: {', '.join(missing)}", icon='ERROR')
+            box.label(text="Install them (or set the Dependencies folder) in the preferences")
+            op = box.operator("preferences.addon_show", text="Open AnimaMimic preferences", icon='PREFERENCES')
+            op.module = ADDON
         col = layout.column(align=True)
         col.label(text=f"Mesh: {mesh.name}" if mesh else "Select a mesh object", icon='MESH_DATA')
         st = context.window_manager.animamimic_status
@@ -69,6 +81,8 @@ class VIEW3D_PT_animamimic(_Base, bpy.types.Panel):
             box.label(text=line)
             if st.terms:
                 box.label(text=st.terms)
+            if st.timing:
+                box.label(text=st.timing, icon='TIME')
             box.prop(st, "fraction", text="Progress", slider=True)
             op_cancel = box.row()
             op_cancel.enabled = run is not None
@@ -79,7 +93,7 @@ class VIEW3D_PT_animamimic(_Base, bpy.types.Panel):
             box.label(text=res, icon='ERROR' if "failed" in res else ('CANCEL' if "cancelled" in res else 'CHECKMARK'))
             if props.last_warnings:
                 for w in props.last_warnings.split("; ")[:3]:
-                    box.label(text=w, icon='ERROR')
+                    box.label(text=w, icon=WARNING_ICON)
         row = layout.row()
         row.prop(props, "preset")
         row.prop(props, "device", text="")
@@ -93,7 +107,9 @@ class VIEW3D_PT_animamimic_canonical(_Base, bpy.types.Panel):
         layout = self.layout
         props = state.settings(context)
         mesh = state.active_mesh(context)
-        layout.prop(props, "camera")
+        row = layout.row(align=True)
+        row.prop(props, "camera")
+        row.operator("animamimic.import_camera", text="", icon='IMPORT')
         layout.prop(props, "canonical_size")
         layout.prop(props, "prompt_motion")
         op_button(layout, context, "animamimic.render_canonical", text="Render canonical view", icon='RENDER_STILL')
@@ -110,6 +126,15 @@ class VIEW3D_PT_animamimic_rig(_Base, bpy.types.Panel):
     def draw(self, context):
         layout = self.layout
         props = state.settings(context)
+        mesh = state.active_mesh(context)
+        from ..ops import writeback
+
+        foreign = writeback.foreign_armatures(mesh) if mesh is not None else []
+        if foreign and mesh.animamimic.armature != foreign[0]:
+            # imported rig data: animating the rig the mesh already has comes first
+            op_button(layout, context, "animamimic.rig", text=f"Use existing Armature {foreign[0].name!r}",
+                      icon='ARMATURE_DATA', source="armature")
+            layout.label(text="or build a new rig (the existing one is kept, switched off):")
         layout.prop(props, "rig_source")
         if props.rig_source in ("file", "unirig", "rignet"):
             layout.prop(props, "rig_path")
@@ -204,6 +229,9 @@ class VIEW3D_PT_animamimic_export(_Base, bpy.types.Panel):
         row = layout.row(align=True)
         op_button(row, context, "animamimic.export_gltf", text="Export glTF", icon='EXPORT')
         op_button(row, context, "animamimic.export_fbx", text="Export FBX", icon='EXPORT')
+        from ..ops.export_ops import validity_check
+
+        layout.label(text=f"Check: {validity_check()}", icon='CHECKMARK')
 
 
 CLASSES = (VIEW3D_PT_animamimic, VIEW3D_PT_animamimic_canonical, VIEW3D_PT_animamimic_rig,
