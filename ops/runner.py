@@ -357,9 +357,7 @@ class JobOperator:
         prog = run.job.progress
         publish(context, run.plan.label, prog)
         context.window_manager.progress_update(int(round(100 * prog.fraction)))
-        extra = f" loss {prog.loss:.4g}" if prog.loss is not None else ""
-        context.workspace.status_text_set(
-            f"AnimaMimic {run.plan.label}: {prog.stage} {prog.iteration}/{prog.total}{extra} (ESC cancels)")
+        context.workspace.status_text_set(f"AnimaMimic {run.plan.label}: {prog.line()} (ESC cancels)")
         _redraw(context)
         if not run.job.done:
             return {'RUNNING_MODAL'}

@@ -188,28 +188,21 @@ def write_actions(arm_obj, rig, clips, frame_start: int = 1, scene=None):
     return actions, warnings
 
 
-def clip_actions(arm_obj) -> list:
-    """AnimaMimic's Actions on ``arm_obj`` (active first, then its NLA tracks), each once."""
-    out = []
-    ad = arm_obj.animation_data if arm_obj is not None else None
-    if ad is None:
-        return out
-    for a in [ad.action] + [s.action for tr in ad.nla_tracks for s in tr.strips]:
-        if a is not None and a not in out and getattr(a, "animamimic_source", ""):
-            out.append(a)
-    return out
-
-
 # ----------------------------------------------------------------------------- shape-key cache
 
 def write_shape_cache(mesh_obj, vmotion, action, frame_start: int = 1, mode: str = "add") -> list:
     """The shape-key cache of ``action`` (keys ``<action>_physics_####``) on ``mesh_obj``; returns the key names."""
     from . import bridge
 
+    older = [a for a in bpy.data.actions if a.get("animamimic_clip") == action.name]
     names = bridge.vertex_motion_to_shape_keys(mesh_obj, vmotion, cache_name(action.name), frame_start=frame_start,
                                                mode=mode)
     key = mesh_obj.data.shape_keys
     sk_action = key.animation_data.action
+    for a in older:  # the previous cache of this clip: its keys are gone, so is its Action
+        if a != sk_action:
+            a.use_fake_user = False
+            bpy.data.actions.remove(a)
     sk_action.animamimic_source = getattr(action, "animamimic_source", "")
     sk_action["animamimic_clip"] = action.name
     sk_action.use_fake_user = True

@@ -239,12 +239,49 @@ def test_validator_found_in_the_dependencies_folder(scene, tmp_path, monkeypatch
     assert any(t.startswith("Check: ") for t in UI.labels(UI.draw_all()))
 
 
+def test_readme_says_where_blender_comes_from_and_what_install_does():
+    text = (S.ROOT / "README.md").read_text()
+    assert "bash .ci/install && .venv/bin/python batch.py --demo --out out/demo" in text
+    assert "bash .ci/install && .venv/bin/python -m pytest" in text
+    assert "blender.org" in text and "3.4" in text and ("snap" in text or "Flathub" in text)
+    assert "What `.ci/install` does" in text and "`.venv/bin/python`" in text
+    install = (S.ROOT / ".ci" / "install").read_text()
+    assert "three@0.170.0" in install and "@gltf-transform/cli" in install
+
+
 # -- one scene format -----------------------------------------------------------------------------------
 
+def test_write_result_is_a_panel_result(scene):
+    """batch.py's write-back (writeback.write_result): the names and properties the panel's operators use."""
+    from types import SimpleNamespace
+
+    from animamimic.animamimic_addon import records
+    from animamimic_blender_testkit import cylinder, cylinder_rig, lbs, random_motion
+
+    writeback, state = S.ops("writeback"), S.ops("state")
+    rng = np.random.default_rng(5)
+    obj = cylinder(scene)
+    rig = cylinder_rig(obj, rng)
+    motion = random_motion(rng, 5, 3, names=rig.names, amount=0.3)
+    rest = S.ops("bridge").mesh_from_object(obj, rest=True).vertices
+    vm = records.VertexMotion(24.0, lbs(rig, motion, rest) + 0.01)
+    res = SimpleNamespace(rig=rig, motion=motion, vertex_motion=vm, camera=_camera_record())
+    arm, act, cam_o, warnings = writeback.write_result(bpy.context, obj, res, "AnimaMimic", source="/frames/x")
+    assert obj.animamimic.armature == arm and writeback.is_ours(arm)
+    assert act.animamimic_source == "/frames/x" and arm.animation_data.action == act
+    keys = [k.name for k in obj.data.shape_keys.key_blocks[1:]]
+    assert keys[0] == "AnimaMimic_physics_0000" and len(keys) == 5
+    assert keys[0].startswith(writeback.cache_name(act.name))
+    assert scene.camera == cam_o == scene.animamimic.camera == obj.animamimic.camera
+    assert state.camera_for(bpy.context, obj) == cam_o
+    assert (scene.frame_start, scene.frame_end) == (1, 5)
+    S.select_only(obj)
+    assert state.stage(bpy.context) == "animated"
+    assert S.ops("physics_ops").action_clip_path(bpy.context, act) == "/frames/x"
+
+
 @pytest.mark.slow  # batch on the demo with tiny settings (~40 s on 2 contended cores)
-def test_batch_result_continues_in_the_panel(tmp_path, monkeypatch):
-    if not os.environ.get("ANIMAMIMIC_SLOW"):
-        pytest.skip("slow: set ANIMAMIMIC_SLOW=1 to run")
+def test_batch_result_continues_in_the_panel(tmp_path):
     sys.path.insert(0, str(S.ROOT))
     try:
         import batch
