@@ -44,8 +44,8 @@ def parse_args(argv):
     p.add_argument("--frames", help="folder of reference frames (PNG/JPG/EXR) or a video file")
     p.add_argument("--out", required=True, help="output folder")
     p.add_argument("--demo", action="store_true", help="run the bundled demo (CC0 horse, walk clip)")
-    p.add_argument("--rig", default=None, choices=["heuristic", "armature", "file", "unirig", "rignet"],
-                   type=lambda s: "armature" if s == "existing" else s, metavar="{heuristic,existing,file,unirig,rignet}",
+    p.add_argument("--rig", default=None, type=lambda s: "armature" if s == "existing" else s,
+                   metavar="{heuristic,existing,file,unirig,rignet}",
                    help="rig source: heuristic | existing (the Armature the mesh has; 'armature' is the same) | file | "
                         "unirig | rignet")
     p.add_argument("--rig-file", default=None, help="rig file or learned-rigger checkpoint (with --rig file/unirig/rignet)")

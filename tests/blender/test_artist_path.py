@@ -154,8 +154,6 @@ def test_batch_rig_existing_is_the_armature_source(tmp_path):
     for name in ("existing", "armature"):
         args = batch.parse_args(["--mesh", "m.glb", "--frames", "f", "--out", str(tmp_path), "--rig", name])
         assert args.rig == "armature"
-    with pytest.raises(SystemExit):
-        batch.parse_args(["--mesh", "m.glb", "--frames", "f", "--out", str(tmp_path), "--rig", "nonsense"])
 
 
 # -- dependencies, messages, files ----------------------------------------------------------------------

@@ -350,7 +350,8 @@ def test_animate_two_clips_two_actions_loop_in_place(scene, tmp_path):
     assert "Bend" in bpy.data.actions and "Bend2" in bpy.data.actions
     assert arm.animation_data.action.name == "Bend"
     stashed = [s.action.name for t in arm.animation_data.nla_tracks for s in t.strips]
-    assert stashed == ["Bend2"] and all(t.mute for t in arm.animation_data.nla_tracks)
+    # every clip on a muted NLA track of its name (the exporters take them from there), the first one active
+    assert stashed == ["Bend", "Bend2"] and all(t.mute for t in arm.animation_data.nla_tracks)
     assert bpy.data.actions["Bend"].animamimic_source == str(frames)
     assert (scene.frame_start, scene.frame_end) == (1, 6)
     # loop: the last frame's pose equals the first frame's
