@@ -94,19 +94,22 @@ def build_config(am, args):
         cfg.rig.source = args.rig
     if args.rig_file:
         cfg.rig.path = args.rig_file
-    if args.iterations:
+    if args.iterations is not None:
         cfg.stage1.iterations = args.iterations
     if args.stage2 == "off":
         cfg.stage2.enabled = False
-    return cfgmod.with_settings(cfg, args.set)
+    return cfgmod.with_settings(cfg, args.set)  # re-read through from_dict: every key's range checked
 
 
 def import_mesh(bpy, path: str, keep_armature: bool, InputError):
     """Import a mesh file into an empty scene and return (mesh object, armature object or None)."""
+    from animamimic.animamimic_addon.io import confine
+
     p = Path(path)
     if not p.is_file():
         raise InputError(path, "mesh file not found")
     ext = p.suffix.lower()
+    confine.check_mesh_file(p)  # no file outside the mesh's folder reaches Blender's importer
     bpy.ops.wm.read_factory_settings(use_empty=True)
     try:
         if ext in (".glb", ".gltf"):
@@ -286,11 +289,13 @@ def run(args) -> int:
         writeback.write_preview(bpy.context, mesh_obj, out_dir=str(tmp / "preview"), prefix="preview_")
 
         # --- report -------------------------------------------------------------------------------
+        from animamimic.animamimic_addon.io.atomic import jsonable
+
         report = {"version": 1, "status": "ok", "mesh": args.mesh or args.object, "frames": args.frames,
                   "n_frames": int(result.motion.n_frames), "fps": float(result.motion.fps),
                   "joints": result.rig.n_joints, "stage2_used": result.vertex_motion is not None,
                   "seconds": dict(result.seconds, export=t_export, wall=time.time() - t_start),
-                  "reports": _jsonable(result.reports), "warnings": result.warnings, "exports": exports,
+                  "reports": jsonable(result.reports), "warnings": result.warnings, "exports": exports,
                   "config": am.animamimic_addon.config.to_dict(cfg)}
         (tmp / "report.json").write_text(json.dumps(report, indent=2))
         finalize_out(tmp, out)
@@ -301,22 +306,6 @@ def run(args) -> int:
     finally:
         if tmp.exists():
             shutil.rmtree(tmp, ignore_errors=True)
-
-
-def _jsonable(obj):
-    import numpy as np
-
-    if isinstance(obj, dict):
-        return {str(k): _jsonable(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [_jsonable(v) for v in obj]
-    if isinstance(obj, np.ndarray):
-        return obj.tolist()
-    if isinstance(obj, (np.floating, np.integer)):
-        return obj.item()
-    if isinstance(obj, (str, int, float, bool)) or obj is None:
-        return obj
-    return str(obj)
 
 
 def main(argv=None) -> int:
