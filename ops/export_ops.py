@@ -152,8 +152,9 @@ class ClipLayout:
     """For the exporters: each clip alone on an NLA track named after it (Armature and mesh Key), no
     active Action, every other strip muted; everything is put back afterwards.
 
-    ``tracks_play``: the clips' tracks unmuted (the FBX exporter skips muted tracks; the glTF one
-    samples strips one at a time and needs them muted so they do not blend).
+    ``tracks_play``: the clips' tracks unmuted (the FBX exporter skips muted tracks and reads only the
+    Armature's tracks, so the mesh's Key is left as it is; the glTF one samples strips one at a time
+    with the NLA off and merges the Key's track of a clip's name into that clip).
     """
 
     def __init__(self, objs, tracks_play: bool):
@@ -224,7 +225,9 @@ class ClipLayout:
                     clip_names[a.name] = n
                 if active is not None and active.name in clip_names:
                     clip_names.setdefault("", clip_names[active.name])
-            for obj in [o for o in self.objs if o.type == 'MESH' and o.data.shape_keys is not None]:
+            # the FBX exporter bakes shape keys as they play (the Key's active Action), not per NLA track
+            for obj in [o for o in self.objs if o.type == 'MESH' and o.data.shape_keys is not None
+                        and not self.tracks_play]:
                 key = obj.data.shape_keys
                 ad = key.animation_data
                 if ad is None:

@@ -187,7 +187,8 @@ def test_threejs_plays_the_clip_as_blender_does(result_scene, tmp_path):
                        capture_output=True, text=True, timeout=120)
     assert r.returncode == 0, r.stderr[-2000:] + r.stdout[-2000:]
     got = json.loads(r.stdout)
-    assert [c["name"] for c in got["clips"]] == sorted(c["name"] for c in got["clips"])
+    assert got["warnings"] == [], got["warnings"][:3]
+    assert [c["name"] for c in got["clips"]] == ["Run", "Walk"]
     walk = next(c for c in got["clips"] if c["name"] == "Walk")
     assert walk["morph_tracks"] >= 1, "the clip carries the morph weights itself"
     assert abs(got["t0"] - 1 / FPS) < 1e-6 and abs(walk["duration"] - 6 / FPS) < 1e-6, \
@@ -206,3 +207,32 @@ def test_threejs_plays_the_clip_as_blender_does(result_scene, tmp_path):
     print(f"three.js vs Blender over {len(frames)} frames: skinning rotation max {err_R:.2e}, translation max "
           f"{err_t:.2e} of the diagonal, morph weight max {err_w:.2e}")
     assert err_R < 1e-4 and err_t < 1e-4 and err_w < 1e-5
+
+
+def test_imported_rigged_asset_exports_only_our_clip(empty_scene, assets_dir, tmp_path, capfd):
+    """The Fox's own three animations stay in the file, switched off; the export holds our clip alone."""
+    from animamimic_blender_testkit import load_package
+
+    load_package().register()
+    bpy.ops.import_scene.gltf(filepath=str(assets_dir / "khronos_Fox.glb"))
+    obj = next(o for o in bpy.data.objects if o.type == "MESH" and o.find_armature() is not None)
+    old_actions = set(bpy.data.actions.keys())
+    assert len(old_actions) >= 3
+    rest = bridge.mesh_from_object(obj, rest=True).vertices
+    lo, hi = rest.min(0), rest.max(0)
+    R = np.tile(np.eye(4), (2, 1, 1))
+    R[:, :3, 3] = [0.5 * (lo + hi), 0.5 * (lo + hi) + [0, 0, 0.25 * (hi - lo)[2]]]
+    V = len(obj.data.vertices)
+    up = (rest[:, 2] > 0.5 * (lo + hi)[2]).astype(np.int64)[:, None]
+    rig = records.Rig(["body", "head"], [-1, 0], R, up, np.ones((V, 1)))
+    arm, _ = writeback.write_armature(rig, obj)
+    motion = random_motion(np.random.default_rng(1), 4, 2, fps=FPS, names=rig.names, amount=0.2)
+    writeback.write_actions(arm, rig, [writeback.ClipMotion("AnimaMimic", motion, "/frames")], 1)
+    capfd.readouterr()
+    path = _export(dict(obj=obj, arm=arm), tmp_path)
+    out, err = capfd.readouterr()
+    assert "not found" not in out + err
+    doc = _doc(path)
+    assert [a["name"] for a in doc["animations"]] == ["AnimaMimic"]
+    assert {doc["nodes"][j]["name"] for s in doc["skins"] for j in s["joints"]} == {"body", "head"}
+    assert old_actions <= set(bpy.data.actions.keys()), "the imported rig's Actions are kept in the file"

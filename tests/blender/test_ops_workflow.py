@@ -366,12 +366,13 @@ def test_animate_two_clips_two_actions_loop_in_place(scene, tmp_path):
     assert s1["iterations"] == n_it and len(s1["loss_curve"]) == n_it
     assert "Animate: Actions Bend" in props.last_result and "mask" in props.last_result  # final loss terms
     assert S.ops("state").stage(bpy.context) == "animated"
-    # animating again replaces the Actions (same names, no .001 copies, one stash track)
+    # animating again replaces the Actions (same names, no .001 copies, one track per clip)
     props.iterations = 1
     props.clips[1].enabled = False
     assert bpy.ops.animamimic.animate() == {'FINISHED'}, props.last_result
     assert sorted(a.name for a in bpy.data.actions) == ["Bend", "Bend2"]
-    assert arm.animation_data.action.name == "Bend" and len(arm.animation_data.nla_tracks) == 1
+    assert arm.animation_data.action.name == "Bend"
+    assert sorted(t.name for t in arm.animation_data.nla_tracks) == ["Bend", "Bend2"]
     # undo takes the whole operator back: no Actions, no NLA tracks, the frame range as before
     bpy.ops.ed.undo()
     scene = bpy.context.scene

@@ -1,12 +1,13 @@
 // Load a .glb with three.js's GLTFLoader (as a web game would), play one clip with an
-// AnimationMixer and print, at given frame offsets, every bone's skinning matrix
+// AnimationMixer and print, at given frames, every bone's skinning matrix
 // (bone.matrixWorld * boneInverse: rest world point -> posed world point, glTF Y-up) and every
 // morph target's weight, as JSON on stdout.
 //
 //   node tests/io/threejs_check.mjs RESULT.glb FPS FRAMES [CLIP]
 //
 // FRAMES: comma-separated Blender frames (1,3,6), sampled at time frame / FPS (Blender's exporter
-// writes key times that way); CLIP: the clip's name (default: the first clip).  Node has no DOM: images are not decoded (textures load as null).
+// writes key times that way); CLIP: the clip's name (default: the first clip).
+// Node has no DOM: images are not decoded (textures load as null).
 import { readFileSync } from "node:fs";
 
 globalThis.self = globalThis;
