@@ -48,6 +48,22 @@ def current_run() -> Optional["Run"]:
     return run if run is not None and not run.finished else None
 
 
+def missing_dependencies() -> list:
+    """Python packages the engine needs that cannot be imported now (see the add-on preferences)."""
+    try:
+        from .. import missing_modules
+    except ImportError:  # loaded without the extension's entry point
+        return []
+    return list(missing_modules())
+
+
+def dependency_reason() -> Optional[str]:
+    missing = missing_dependencies()
+    if not missing:
+        return None
+    return f"missing Python packages: {', '.join(missing)} (install them in the add-on's preferences)"
+
+
 def busy_reason() -> Optional[str]:
     run = current_run()
     return f"{run.plan.label} is running: wait or press Cancel" if run is not None else None
@@ -98,6 +114,7 @@ class Snapshot:
         sc = bpy.context.scene
         self.frame_range = (sc.frame_start, sc.frame_end)
         self.scene_camera = sc.camera.name if sc.camera is not None else None
+        self.field_camera = sc.animamimic.camera
         r = sc.render
         self.render = (r.resolution_x, r.resolution_y, r.resolution_percentage, r.pixel_aspect_x, r.pixel_aspect_y)
 
@@ -106,6 +123,7 @@ class Snapshot:
         sc = bpy.context.scene
         sc.frame_start, sc.frame_end = self.frame_range
         sc.camera = bpy.data.objects.get(self.scene_camera) if self.scene_camera else None
+        sc.animamimic.camera = self.field_camera
         r = sc.render
         r.resolution_x, r.resolution_y, r.resolution_percentage, r.pixel_aspect_x, r.pixel_aspect_y = self.render
         for rec in self.objects:
@@ -164,6 +182,7 @@ def publish(context, label: str, prog, running: bool = True) -> None:
     st.fraction = max(0.0, min(1.0, float(prog.fraction)))
     st.message = prog.message
     st.terms = format_losses(prog.losses or {})
+    st.timing = prog.timing()
 
 
 def clear_status(context) -> None:
@@ -270,7 +289,7 @@ class JobOperator:
 
     @classmethod
     def disabled_reason(cls, context) -> Optional[str]:
-        return busy_reason() or cls.reason(context)
+        return busy_reason() or dependency_reason() or cls.reason(context)
 
     @classmethod
     def poll(cls, context):
@@ -338,9 +357,7 @@ class JobOperator:
         prog = run.job.progress
         publish(context, run.plan.label, prog)
         context.window_manager.progress_update(int(round(100 * prog.fraction)))
-        extra = f" loss {prog.loss:.4g}" if prog.loss is not None else ""
-        context.workspace.status_text_set(
-            f"AnimaMimic {run.plan.label}: {prog.stage} {prog.iteration}/{prog.total}{extra} (ESC cancels)")
+        context.workspace.status_text_set(f"AnimaMimic {run.plan.label}: {prog.line()} (ESC cancels)")
         _redraw(context)
         if not run.job.done:
             return {'RUNNING_MODAL'}

@@ -18,6 +18,11 @@ from ..io.atomic import atomic_write_bytes
 from ..records import Camera, Mesh
 from .masks import BACKGROUND_CANDIDATES, suggest_background
 
+# The auto camera's 3/4 view: stage 1's depth priors (no sidestep across the mirror plane) need a view at
+# least ~20 degrees off the front; a dead-front view leaves the depth of every motion unobserved.
+AUTO_AZIMUTH_DEG = 35.0
+AUTO_ELEVATION_DEG = 15.0
+
 DEFAULT_TEMPLATE = ("A {name} {action}. Static camera, the camera does not move, no cuts, no zoom. "
                     "Plain flat {background} background, even soft lighting, the whole {name} stays in frame.")
 
@@ -28,7 +33,8 @@ def canonical_view(mesh: Mesh, cam: Camera | None = None, res: int = 512, backgr
     """(image (H, W, 3) float in [0, 1], camera): the rest mesh rendered (no grad) on a flat background.
 
     ``cam``: the scene camera when set; otherwise the object is framed automatically at
-    ``res`` x ``res`` from the front (azimuth 0, elevation 10 degrees).  ``background="auto"``
+    ``res`` x ``res`` from a 3/4 view (:data:`AUTO_AZIMUTH_DEG` from the front (-Y),
+    :data:`AUTO_ELEVATION_DEG` up), which stage 1's depth priors need.  ``background="auto"``
     picks the flat colour farthest from the object's colours (:func:`masks.suggest_background`),
     which makes keying reliable (white objects on white are not).
     """
@@ -53,7 +59,8 @@ def canonical_view(mesh: Mesh, cam: Camera | None = None, res: int = 512, backgr
     if cam is None:
         if int(res) < 16:
             raise InputError("canonical resolution", f"must be at least 16 px, got {res}")
-        cam = frame_object(mesh.vertices, int(res), int(res), margin=margin)
+        cam = frame_object(mesh.vertices, int(res), int(res), azimuth_deg=AUTO_AZIMUTH_DEG,
+                           elevation_deg=AUTO_ELEVATION_DEG, margin=margin)
     dev = torch.device(device)
     kw = {}
     if mesh.color is not None:
