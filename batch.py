@@ -36,11 +36,12 @@ def load_extension_package(name: str = "animamimic"):
     return mod
 
 
-def parse_args(argv):
+def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="batch.py", description=__doc__.split("\n\n")[0])
     src = p.add_mutually_exclusive_group()
     src.add_argument("--mesh", help="mesh file to import (GLB/glTF/OBJ/PLY)")
     src.add_argument("--object", help="name of a mesh object in the opened scene")
+    p.add_argument("--scene", default=None, help="a .blend file to open first (with --object; scripts in it never run)")
     p.add_argument("--frames", help="folder of reference frames (PNG/JPG/EXR) or a video file")
     p.add_argument("--out", required=True, help="output folder")
     p.add_argument("--demo", action="store_true", help="run the bundled demo (CC0 horse, walk clip)")
@@ -63,7 +64,25 @@ def parse_args(argv):
     p.add_argument("--action-name", default="AnimaMimic")
     p.add_argument("--no-export", action="store_true", help="skip the FBX/glTF exports")
     p.add_argument("--debug", action="store_true", help="show tracebacks")
+    m = p.add_argument_group("many jobs", "a manifest of jobs (animamimic_addon/manifest.py), a folder each in OUT")
+    m.add_argument("--manifest", default=None, help="JSONL file, one job per line: batch options without dashes + name")
+    m.add_argument("--shard", default=None, metavar="I/N", help="run only shard I of N of the manifest's jobs")
+    m.add_argument("--ray", default=None, metavar="auto|ADDRESS",
+                   help="run the jobs as Ray tasks: auto = a local Ray instance sized to this machine")
+    m.add_argument("--workers", type=int, default=None, help="jobs at once with --ray auto (default: GPUs, else cores)")
+    m.add_argument("--job-threads", type=int, default=1, help="CPU threads per job in its own process (default 1)")
+    m.add_argument("--job-timeout", type=float, default=None, metavar="SECONDS",
+                   help="per-job time limit; each job then runs in its own process (always so with --ray)")
+    return p
+
+
+def parse_args(argv):
+    p = build_parser()
     args = p.parse_args(argv)
+    if args.manifest:
+        return args
+    if args.shard or args.ray or args.workers or args.job_timeout:
+        p.error("--shard, --ray, --workers and --job-timeout need --manifest")
     if args.demo:
         args.mesh = args.mesh or str(DEMO / "horse.glb")
         args.frames = args.frames or str(DEMO / "frames")
@@ -73,6 +92,8 @@ def parse_args(argv):
         p.error("--frames is required (or --demo)")
     if not args.mesh and not args.object:
         p.error("give --mesh FILE or --object NAME (or --demo)")
+    if args.scene and not args.object:
+        p.error("--scene goes with --object NAME (the mesh object in it)")
     return args
 
 
@@ -125,6 +146,29 @@ def import_mesh(bpy, path: str, keep_armature: bool, InputError):
     if "FINISHED" not in res:
         raise InputError(path, "Blender could not import it")
     return prepare_imported(bpy, keep_armature=keep_armature)
+
+
+def open_scene(bpy, path: str, InputError):
+    """Open a .blend (for --object), never running the scripts it holds."""
+    p = Path(path)
+    if not p.is_file():
+        raise InputError(path, "scene file not found")
+    if p.suffix.lower() != ".blend":
+        raise InputError(path, "not a .blend file")
+    try:
+        bpy.ops.wm.open_mainfile(filepath=str(p), load_ui=False, use_scripts=False)
+    except RuntimeError as e:
+        raise InputError(path, f"Blender could not open it ({str(e).strip().splitlines()[-1]})") from None
+
+
+def worker_command() -> list:
+    """How to start batch.py in a fresh process: the bpy module's Python, or Blender itself."""
+    import bpy
+
+    binary = bpy.app.binary_path
+    if binary and Path(binary).name.lower().startswith("blender"):
+        return [binary, "-b", "--factory-startup", "--python", str(ROOT / "batch.py"), "--"]
+    return [sys.executable, str(ROOT / "batch.py")]
 
 
 def prepare_imported(bpy, keep_armature: bool):
@@ -228,6 +272,8 @@ def run(args) -> int:
         if args.mesh:
             mesh_obj, arm_obj = import_mesh(bpy, args.mesh, cfg.rig.source == "armature", InputError)
         else:
+            if args.scene:
+                open_scene(bpy, args.scene, InputError)
             mesh_obj = bpy.data.objects.get(args.object)
             if mesh_obj is None:
                 raise InputError(f"object {args.object!r}", "not found in the scene")
@@ -341,6 +387,12 @@ def main(argv=None) -> int:
     if argv is None:
         argv = sys.argv[sys.argv.index("--") + 1:] if "--" in sys.argv else sys.argv[1:]
     args = parse_args(argv)
+    if args.manifest:
+        load_extension_package()
+        from animamimic.animamimic_addon import manifest
+
+        return manifest.main(args, build_parser(), run_one=main, worker_command=worker_command,
+                             parse_args=parse_args)
     try:
         rc = run(args)
     except Exception as e:  # noqa: BLE001
