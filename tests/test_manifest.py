@@ -240,6 +240,62 @@ def test_summary_table():
     assert mf.summary_path(Path("o"), (1, 2)).name == "summary-shard-1-of-2.json"
 
 
+# ------------------------------------------------------------------ the Ray runner with a small stand-in job program
+
+needs_ray = pytest.mark.skipif(not have("ray"), reason="Ray is not installed (pip install ray==2.61.0: the ray extra)")
+
+# stands in for batch.py: same arguments, same report/exit-code contract; frames 'bad' -> exit 2, 'hang' -> sleeps
+JOB_PROGRAM = """
+import json, os, sys, time
+a = sys.argv[1:]
+out, frames = a[a.index("--out") + 1], a[a.index("--frames") + 1]
+os.makedirs(out, exist_ok=True)
+open(os.path.join(out, "start.txt"), "w").write(repr(time.time()))
+if frames.endswith("hang"):
+    time.sleep(600)
+if frames.endswith("bad"):
+    print("error: " + frames + ": not found", file=sys.stderr)
+    sys.exit(2)
+time.sleep(3)
+rep = {"status": "ok", "threads": os.environ["OMP_NUM_THREADS"], "argv": a, "pid": os.getpid()}
+json.dump(rep, open(os.path.join(out, "report.json"), "w"))
+"""
+
+
+@needs_ray
+def test_ray_runner_parallel_jobs_time_limit_and_errors(tmp_path):
+    prog = tmp_path / "job_program.py"
+    prog.write_text(JOB_PROGRAM)
+    m = write_manifest(tmp_path / "jobs.jsonl", *({"name": n, "mesh": "m.glb", "frames": n} for n in
+                                                  ("a", "hang", "bad", "b")))
+    out = tmp_path / "out"
+    log = __import__("io").StringIO()
+    os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
+    rc, s = mf.run_manifest(m, out, OPTIONS, worker_command=[sys.executable, str(prog)], ray="auto", workers=2,
+                            threads=1, timeout=12, stream=log)
+    text = log.getvalue()
+    assert rc == 1 and s["counts"] == {"ok": 2, "failed": 2, "skipped": 0} and s["failed"] == ["hang", "bad"], text
+    jobs = {j["name"]: j for j in s["jobs"]}
+    assert jobs["hang"]["error"] == "timed out after 12 s (job killed)" and jobs["hang"]["rc"] == 124
+    assert jobs["bad"]["error"].endswith("bad: not found") and jobs["bad"]["rc"] == 2
+    reps = {n: json.loads((out / n / "report.json").read_text()) for n in ("a", "b")}
+    assert reps["a"]["pid"] != reps["b"]["pid"] and {r["threads"] for r in reps.values()} == {"1"}
+    assert all("threads=1" in r["argv"] for r in reps.values())
+    # two at a time: the others ran while 'hang' waited out its limit
+    start = {n: float((out / n / "start.txt").read_text()) for n in jobs}
+    span = [(start[n], start[n] + jobs[n]["seconds"]) for n in jobs]
+    overlap = max(min(e1, e2) - max(s1, s2) for i, (s1, e1) in enumerate(span) for (s2, e2) in span[i + 1:])
+    assert overlap > 2.0, (span, text)
+    assert (out / "hang" / "error.txt").read_text().startswith("timed out") and "2 running" in text
+    # rerun without Ray, each job in its own process under the limit: the two finished ones are skipped
+    stamps = {n: (out / n / "report.json").stat().st_mtime_ns for n in ("a", "b")}
+    (out / "hang").joinpath("start.txt").unlink()
+    rc, s = mf.run_manifest(m, out, OPTIONS, worker_command=[sys.executable, str(prog)], timeout=5, stream=log)
+    assert rc == 1 and s["counts"] == {"ok": 0, "failed": 2, "skipped": 2}, log.getvalue()
+    assert {n: (out / n / "report.json").stat().st_mtime_ns for n in ("a", "b")} == stamps
+    assert (out / "hang" / "start.txt").exists() and s["jobs"][1]["error"] == "timed out after 5 s (job killed)"
+
+
 # ------------------------------------------------------------------ whole runs (bpy)
 
 needs_bpy = pytest.mark.skipif(not have("bpy"), reason="batch.py needs the bpy module")
@@ -257,6 +313,7 @@ def three_jobs(tmp_path):
     (d / "tiny.toml").write_text(TINY)
     import bpy
 
+    batch.load_extension_package()
     mesh_obj, _ = batch.import_mesh(bpy, str(d / "horse.glb"), False, InputError)
     mesh_obj.name = "Creature"
     bpy.ops.wm.save_as_mainfile(filepath=str(d / "scene.blend"), check_existing=False)
@@ -313,7 +370,8 @@ def test_sequential_three_jobs_one_broken_then_rerun_skips(three_jobs, tmp_path,
 
 
 @needs_bpy
-@pytest.mark.skipif(not have("ray"), reason="Ray is not installed (pip install 'ray==2.61.0', the 'ray' extra)")
+@needs_ray
+@pytest.mark.slow  # about 1 min on an idle 2-core machine, 3 under load (two Ray starts, five batch processes)
 def test_ray_three_jobs_one_broken_then_rerun_skips(three_jobs, tmp_path):
     out = tmp_path / "out"
     cmd = ["--manifest", str(three_jobs), "--out", str(out), "--ray", "auto", "--workers", "2", "--job-threads", "1",
