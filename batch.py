@@ -70,7 +70,8 @@ def build_parser() -> argparse.ArgumentParser:
     m.add_argument("--ray", default=None, metavar="auto|ADDRESS",
                    help="run the jobs as Ray tasks: auto = a local Ray instance sized to this machine")
     m.add_argument("--workers", type=int, default=None, help="jobs at once with --ray auto (default: GPUs, else cores)")
-    m.add_argument("--job-threads", type=int, default=1, help="CPU threads per job in its own process (default 1)")
+    m.add_argument("--job-threads", type=int, default=None,
+                   help="threads per job in its own process (default: 1 on CPU, the cores / GPUs with GPUs)")
     m.add_argument("--job-timeout", type=float, default=None, metavar="SECONDS",
                    help="per-job time limit; each job then runs in its own process (always so with --ray)")
     return p

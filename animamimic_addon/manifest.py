@@ -220,9 +220,11 @@ def error_line(text: str, rc: int) -> str:
     return f"exit code {rc}"
 
 
-def with_threads(argv, threads: int) -> list:
-    """``argv`` with ``threads=N`` first in its --set list (a job's own threads setting still wins)."""
+def with_threads(argv, threads: Optional[int]) -> list:
+    """``argv`` with ``threads=N`` first in its --set list (a job's own threads setting still wins); None: as is."""
     argv = list(argv)
+    if threads is None:
+        return argv
     if "--set" in argv:
         k = argv.index("--set")
         return argv[:k + 1] + [f"threads={threads}"] + argv[k + 1:]
@@ -305,10 +307,30 @@ def run_inprocess(run_one: Callable, argv: list) -> tuple:
     return rc, ("" if rc == 0 else error_line(buf.getvalue(), rc))
 
 
-def run_subprocess(cmd: list, log: str, timeout: Optional[float], threads: int) -> dict:
+def _die_with_parent():
+    """A pre-exec hook (Linux) that SIGKILLs the child when its parent dies (a Ray worker shut down), or None.
+
+    Resolved here, before the fork, so the child only makes one C call (no imports, no locks).
+    """
+    import ctypes
+    import signal as _signal
+    import sys as _sys
+
+    if not _sys.platform.startswith("linux"):
+        return None
+    try:
+        prctl = ctypes.CDLL(None, use_errno=True).prctl
+    except (OSError, AttributeError):
+        return None
+    sig = int(_signal.SIGKILL)
+    return lambda: prctl(1, sig)  # PR_SET_PDEATHSIG
+
+
+def run_subprocess(cmd: list, log: str, timeout: Optional[float], threads: Optional[int]) -> dict:
     """One job in its own process group with a time limit; output into ``log``.  Stdlib only (runs on Ray workers).
 
-    Returns {'rc', 'error', 'seconds'}; a timed-out job's whole process group is killed.
+    ``threads`` sets the OpenMP/BLAS thread counts (None: inherited).  Returns {'rc', 'error', 'seconds'};
+    a timed-out job's whole process group is killed.
     """
     import os as _os
     import signal as _signal
@@ -316,11 +338,14 @@ def run_subprocess(cmd: list, log: str, timeout: Optional[float], threads: int) 
     import time as _time
 
     env = dict(_os.environ)
-    for var in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS", "NUMEXPR_NUM_THREADS"):
-        env[var] = str(threads)
+    if threads is not None:
+        for var in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS", "NUMEXPR_NUM_THREADS"):
+            env[var] = str(threads)
+    pre = _die_with_parent()
     t0 = _time.time()
     with open(log, "w") as f:
-        p = _sp.Popen(cmd, stdout=f, stderr=_sp.STDOUT, stdin=_sp.DEVNULL, env=env, start_new_session=True)
+        p = _sp.Popen(cmd, stdout=f, stderr=_sp.STDOUT, stdin=_sp.DEVNULL, env=env, start_new_session=True,
+                      preexec_fn=pre)
         try:
             rc = p.wait(timeout=timeout)
             timed_out = False
@@ -350,7 +375,8 @@ def _result(job: ManifestJob, rc: int, error: str, seconds: float) -> JobResult:
 
 
 def run_sequential(jobs: list, out: Path, run_one: Optional[Callable] = None, worker_command: Optional[list] = None,
-                   timeout: Optional[float] = None, threads: int = 1, progress: Optional[Progress] = None) -> list:
+                   timeout: Optional[float] = None, threads: Optional[int] = None,
+                   progress: Optional[Progress] = None) -> list:
     """Jobs one after another: in this process (``run_one``) or each in its own process (``worker_command``)."""
     results = []
     for job in jobs:
@@ -373,59 +399,76 @@ def run_sequential(jobs: list, out: Path, run_one: Optional[Callable] = None, wo
     return results
 
 
-def ray_resources(address: str, workers: Optional[int], threads: int) -> dict:
-    """What to start (local) and what each task asks for: one GPU per job where GPUs exist, else ``threads`` CPUs."""
-    if address != "auto":
-        return {"init": {"address": address}, "task": None, "slots": workers}
+def _cores() -> int:
     try:
-        cores = len(os.sched_getaffinity(0))
+        return len(os.sched_getaffinity(0))
     except AttributeError:
-        cores = os.cpu_count() or 1
-    gpus = 0
+        return os.cpu_count() or 1
+
+
+def _local_gpus() -> int:
     with contextlib.suppress(Exception):
         import torch
 
-        gpus = int(torch.cuda.device_count())
+        return int(torch.cuda.device_count())
+    return 0
+
+
+def plan_resources(cpus: float, gpus: float, workers: Optional[int], threads: Optional[int]) -> dict:
+    """Jobs at once ('slots'), threads per job and each Ray task's ask, for ``cpus`` cores and ``gpus`` cards.
+
+    With GPUs: one card per job and the cores shared among the cards' jobs; without: ``threads`` cores per job
+    (default 1), as many jobs as fit.
+    """
+    cpus, gpus = max(1, int(cpus)), int(gpus)
     if gpus:
-        slots = min(workers or gpus, gpus)
-        task = {"num_gpus": 1, "num_cpus": max(1, min(threads, cores // slots))}
-        init_cpus = max(task["num_cpus"] * slots, 1)
-    else:
-        slots = workers or max(1, cores // threads)
-        task = {"num_gpus": 0, "num_cpus": threads}
-        init_cpus = slots * threads
-    init = {"address": "local", "num_cpus": init_cpus, "num_gpus": gpus, "include_dashboard": False,
-            "_node_ip_address": "127.0.0.1", "object_store_memory": 100 * 1024 * 1024}
-    return {"init": init, "task": task, "slots": slots}
+        slots = max(1, min(workers or gpus, gpus))
+        threads = threads or max(1, cpus // slots)
+        return {"slots": slots, "threads": threads, "task": {"num_gpus": 1, "num_cpus": min(threads, cpus)}}
+    threads = threads or 1
+    slots = workers or max(1, cpus // threads)
+    return {"slots": slots, "threads": threads, "task": {"num_gpus": 0, "num_cpus": threads}}
+
+
+def local_ray_init(plan: dict, gpus: int) -> dict:
+    """ray.init arguments of a local, loopback-only instance holding exactly the plan's slots."""
+    return {"address": "local", "num_cpus": plan["slots"] * plan["task"]["num_cpus"], "num_gpus": gpus,
+            "include_dashboard": False, "_node_ip_address": "127.0.0.1", "object_store_memory": 100 * 1024 * 1024}
 
 
 def run_ray(jobs: list, out: Path, address: str, worker_command: list, workers: Optional[int] = None,
-            threads: int = 1, timeout: Optional[float] = None, progress: Optional[Progress] = None) -> list:
+            threads: Optional[int] = None, timeout: Optional[float] = None,
+            progress: Optional[Progress] = None) -> list:
     """Each job a Ray task that runs batch.py in its own process (a crash or a hang costs only that job)."""
     try:
         import ray
     except ImportError:
-        raise InputError("--ray", "Ray is not installed; pip install 'ray==2.61.0' (the 'ray' extra)") from None
+        raise InputError("--ray", "Ray is not installed; pip install ray==2.61.0 (the 'ray' extra)") from None
     os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
-    plan = ray_resources(address, workers, threads)
     started_here = not ray.is_initialized()
+    if address == "auto":
+        gpus = _local_gpus()
+        plan = plan_resources(_cores(), gpus, workers, threads)
+        init = local_ray_init(plan, gpus)
+    else:
+        plan, init = None, {"address": address}
     if started_here:
         try:
-            ray.init(**plan["init"], log_to_driver=False, logging_level="warning")
+            ray.init(**init, log_to_driver=False, logging_level="warning")
         except (ConnectionError, RuntimeError, ValueError) as e:
             raise InputError(f"--ray {address}", f"cannot start or reach Ray ({str(e).strip().splitlines()[0]})") \
                 from None
     try:
-        task = plan["task"]
-        if task is None:  # an existing cluster: ask for a GPU where it has any
-            has_gpu = ray.cluster_resources().get("GPU", 0) > 0
-            task = {"num_gpus": 1 if has_gpu else 0, "num_cpus": threads}
-            slots = plan["slots"] or max(1, int(ray.cluster_resources().get("GPU" if has_gpu else "CPU", 1)
-                                                // (1 if has_gpu else threads)))
-        else:
-            slots = plan["slots"]
+        if plan is None:  # an existing cluster: one GPU per job where it has any
+            res = ray.cluster_resources()
+            n_gpu = int(res.get("GPU", 0))
+            plan = plan_resources(res.get("CPU", 1), n_gpu, workers, threads)
+        task, slots, threads = plan["task"], plan["slots"], plan["threads"]
         if progress:
             progress.slots = slots
+        print(f"[manifest] Ray: {slots} jobs at once, {threads} threads each"
+              f"{', one GPU each' if task['num_gpus'] else ''}", file=progress.stream if progress else sys.stdout,
+              flush=True)
         # shipped by value: Ray's workers need not import this package (run_subprocess uses the stdlib only)
         ray.cloudpickle.register_pickle_by_value(sys.modules[__name__])
         remote = ray.remote(max_retries=0, **task)(run_subprocess)
@@ -497,14 +540,14 @@ def _check_with(parser: argparse.ArgumentParser, parse_args: Optional[Callable])
 
 
 def run_manifest(manifest, out, options: dict, *, check=None, run_one=None, worker_command=None, shard_of=None,
-                 ray=None, workers=None, threads=1, timeout=None, stream=None) -> tuple:
+                 ray=None, workers=None, threads=None, timeout=None, stream=None) -> tuple:
     """Run (or resume) a manifest; returns (exit code, summary dict).  Raises InputError on a bad manifest."""
     t0 = time.time()
     stream = stream or sys.stdout
     jobs = parse_manifest(manifest, options, check)
     if shard_of is not None:
         jobs = shard(jobs, *shard_of)
-    if threads < 1:
+    if threads is not None and threads < 1:
         raise InputError("--job-threads", f"must be at least 1, got {threads}")
     if workers is not None and workers < 1:
         raise InputError("--workers", f"must be at least 1, got {workers}")

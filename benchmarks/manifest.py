@@ -1,9 +1,9 @@
 """Benchmark: throughput of a manifest of quick demo jobs, one after another in one process vs on local Ray.
 
-    python benchmarks/manifest.py --jobs 4 --workers 2 --job-threads 1 --out manifest.json
+    python benchmarks/manifest.py --jobs 4 --workers 2 --job-threads 1 --frames 12 --out manifest.json
 
 Both runs use the same manifest (the bundled demo, ``--preset quick --stage2 off --no-export``, a different seed per
-job) into fresh folders, in one invocation, so the ratio compares like with like on the same machine state.
+job, the first ``--frames`` frames of its clip) into fresh folders, in one invocation, so the ratio compares like with like on the same machine state.
 The sequential run is today's batch (one process, torch's default threads); the Ray run starts a local
 instance with ``--workers`` jobs at once, each in its own process with ``--job-threads`` threads.
 Extra batch options for every job: ``--set stage1.iterations=50`` etc.
@@ -38,6 +38,7 @@ def main(argv=None) -> dict:
     p.add_argument("--workers", type=int, default=2)
     p.add_argument("--job-threads", type=int, default=1)
     p.add_argument("--preset", default="quick")
+    p.add_argument("--frames", type=int, default=0, help="use the demo clip's first N frames (0: all 49)")
     p.add_argument("--set", nargs="*", default=[], help="config settings for every job")
     p.add_argument("--work", default="", help="folder for the runs (default: a temp folder, removed after)")
     p.add_argument("--out", default="")
@@ -46,7 +47,14 @@ def main(argv=None) -> dict:
     work = Path(args.work) if args.work else Path(tempfile.mkdtemp(prefix="animamimic-manifest-bench-"))
     work.mkdir(parents=True, exist_ok=True)
     demo = ROOT / "demo"
-    jobs = [{"name": f"q{k + 1}", "mesh": str(demo / "horse.glb"), "frames": str(demo / "frames"),
+    frames = demo / "frames"
+    if args.frames:
+        frames = work / "frames"
+        shutil.rmtree(frames, ignore_errors=True)
+        frames.mkdir()
+        for f in sorted((demo / "frames").glob("*.png"))[:args.frames]:
+            shutil.copy(f, frames / f.name)
+    jobs = [{"name": f"q{k + 1}", "mesh": str(demo / "horse.glb"), "frames": str(frames),
              "camera": str(demo / "camera.json"), "preset": args.preset, "stage2": "off", "no_export": True,
              "set": [f"seed={k + 1}", *args.set]} for k in range(args.jobs)]
     mpath = work / "jobs.jsonl"
@@ -72,7 +80,7 @@ def main(argv=None) -> dict:
     except ImportError:
         ray_version = None
     result = {"benchmark": "manifest", "jobs": args.jobs, "workers": args.workers, "job_threads": args.job_threads,
-              "preset": args.preset, "set": args.set, "ray": ray_version,
+              "preset": args.preset, "frames": args.frames or 49, "set": args.set, "ray": ray_version,
               "machine": machine("cpu", loadavg_start=load_before), "runs": runs,
               "speedup_ray_over_sequential": round(runs["sequential"]["wall_s"] / runs["ray"]["wall_s"], 3)}
     if not args.work:

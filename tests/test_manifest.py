@@ -192,6 +192,18 @@ def test_threads_go_first_in_the_set_list():
                                                                           "--mesh", "m"]
 
 
+def test_resources_one_gpu_per_job_or_fixed_cpu_threads():
+    cpu = mf.plan_resources(16, 0, None, None)
+    assert cpu == {"slots": 16, "threads": 1, "task": {"num_gpus": 0, "num_cpus": 1}}
+    assert mf.plan_resources(16, 0, None, 4)["slots"] == 4 and mf.plan_resources(2, 0, 2, 1)["slots"] == 2
+    gpu = mf.plan_resources(16, 2, None, None)
+    assert gpu == {"slots": 2, "threads": 8, "task": {"num_gpus": 1, "num_cpus": 8}}
+    assert mf.plan_resources(16, 4, 8, None)["slots"] == 4  # never more jobs than cards
+    init = mf.local_ray_init(mf.plan_resources(2, 0, 2, 1), 0)
+    assert init["num_cpus"] == 2 and init["_node_ip_address"] == "127.0.0.1" and not init["include_dashboard"]
+    assert init["address"] == "local"
+
+
 def test_own_process_time_limit_kills_the_job(tmp_path):
     log = tmp_path / "log.txt"
     t0 = time.time()
@@ -207,6 +219,42 @@ def test_own_process_time_limit_kills_the_job(tmp_path):
     r = mf.run_subprocess([sys.executable, "-c", "import os, signal; os.kill(os.getpid(), signal.SIGSEGV)"],
                           str(log), timeout=30, threads=1)
     assert r["rc"] < 0 and r["error"] == "killed by signal SIGSEGV"
+
+
+def test_job_process_dies_with_the_worker_that_started_it(tmp_path):
+    """A Ray worker killed (shutdown, lost node) takes its job process with it: no orphaned batch runs."""
+    import signal
+    import subprocess
+
+    pidfile = tmp_path / "child.pid"
+    child = f"import os, time; open({str(pidfile)!r}, 'w').write(str(os.getpid())); time.sleep(120)"
+    parent = (f"import sys; sys.path.insert(0, {str(ROOT)!r}); from animamimic_addon import manifest as mf; "
+              f"mf.run_subprocess([sys.executable, '-c', {child!r}], {str(tmp_path / 'log.txt')!r}, 300, 1)")
+    p = subprocess.Popen([sys.executable, "-c", parent])
+    t0 = time.time()
+    while not (pidfile.exists() and pidfile.read_text()) and time.time() - t0 < 60:
+        time.sleep(0.1)
+    pid = int(pidfile.read_text())
+    p.send_signal(signal.SIGKILL)
+    p.wait()
+
+    def alive():
+        try:
+            os.kill(pid, 0)
+        except ProcessLookupError:
+            return False
+        try:  # a zombie not yet reaped by init counts as gone
+            return Path(f"/proc/{pid}/stat").read_text().split(") ")[1][0] != "Z"
+        except OSError:
+            return False
+
+    t0 = time.time()
+    while alive() and time.time() - t0 < 10:
+        time.sleep(0.1)
+    dead = not alive()
+    if not dead:
+        os.kill(pid, signal.SIGKILL)
+    assert dead
 
 
 def test_progress_counts_and_eta():
