@@ -415,6 +415,13 @@ def test_sequential_three_jobs_one_broken_then_rerun_skips(three_jobs, tmp_path,
     o, e = capfd.readouterr()
     s = json.loads((out / "summary-shard-2-of-2.json").read_text())
     assert rc == 1 and [j["name"] for j in s["jobs"]] == ["broken"] and s["shard"] == [2, 2], o + e
+    # an interrupted job (its checkpoints there, no report yet) runs again and resumes; shard 1/2 has no failure
+    (out / "horse" / "report.json").unlink()
+    rc = batch.main(["--manifest", str(three_jobs), "--out", str(out), "--shard", "1/2"])
+    o, e = capfd.readouterr()
+    s = json.loads((out / "summary-shard-1-of-2.json").read_text())
+    assert rc == 0 and [(j["name"], j["status"]) for j in s["jobs"]] == [("horse", "ok"), ("creature", "skipped")]
+    assert "rig" in json.loads((out / "horse" / "report.json").read_text())["reports"].get("resumed", []), o + e
 
 
 @needs_bpy
