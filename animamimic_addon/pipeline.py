@@ -16,6 +16,7 @@ import numpy as np
 
 from . import checkpoint
 from .config import Config
+from .device import resolve_device
 from .errors import InputError
 from .records import Camera, Frames, Mesh, Motion, Reference, Rig, VertexMotion
 
@@ -34,19 +35,6 @@ class PipelineResult:
     warnings: list = field(default_factory=list)
 
 
-def resolve_device(name: str) -> str:
-    """'auto' -> 'cuda' when torch sees a GPU, else 'cpu'; validates explicit names."""
-    import torch
-
-    if name in ("", "auto"):
-        return "cuda" if torch.cuda.is_available() else "cpu"
-    if name.startswith("cuda") and not torch.cuda.is_available():
-        raise InputError(f"device {name!r}", "CUDA is not available to torch on this machine; use cpu")
-    if name != "cpu" and not name.startswith("cuda"):
-        raise InputError(f"device {name!r}", "unknown device; use auto, cpu or cuda")
-    return name
-
-
 def setup_torch(cfg: Config) -> str:
     """Apply seed/threads from the config and return the resolved device."""
     import torch
@@ -60,22 +48,13 @@ def setup_torch(cfg: Config) -> str:
 
 def default_camera(mesh: Mesh, cfg: Config, frames: Frames | None = None) -> Camera:
     """The canonical camera used when none is given: auto-framed, image size from the frames."""
-    from .render import camera as cam_mod
+    from .camera import frame_object
 
     if frames is not None:
         h, w = frames.images.shape[1:3]
     else:
         w = h = cfg.render.resolution
-    return cam_mod.frame_object(mesh.vertices, int(w), int(h))
-
-
-def fit_camera(cam: Camera, width: int, height: int) -> Camera:
-    """The same camera at another image size (intrinsics scaled)."""
-    sx, sy = width / cam.width, height / cam.height
-    K = cam.K.copy()
-    K[0] *= sx
-    K[1] *= sy
-    return Camera(K, cam.world_to_cam.copy(), width, height, cam.near, cam.far)
+    return frame_object(mesh.vertices, int(w), int(h))
 
 
 def working_frames(frames: Frames, cam: Camera, resolution: int) -> tuple[Frames, Camera]:
@@ -86,9 +65,7 @@ def working_frames(frames: Frames, cam: Camera, resolution: int) -> tuple[Frames
     """
     import cv2
 
-    s = min(1.0, resolution / max(cam.width, cam.height))
-    if s < 1.0:
-        cam = fit_camera(cam, max(8, int(round(cam.width * s))), max(8, int(round(cam.height * s))))
+    cam = cam.at_most(resolution)
     h, w = frames.images.shape[1:3]
     if abs(w / h - cam.width / cam.height) <= 0.01 * (cam.width / cam.height):
         size = (cam.width, cam.height)
