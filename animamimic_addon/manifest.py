@@ -20,15 +20,14 @@ import io
 import json
 import os
 import re
-import shutil
 import signal
-import subprocess
 import sys
 import time
 from pathlib import Path
 from typing import Callable, Optional
 
 from .errors import InputError
+from .io.atomic import atomic_write_json, atomic_write_text
 
 #: batch options that belong to the whole manifest run, not to one job
 RUN_KEYS = ("out", "manifest", "shard", "ray", "workers", "job-threads", "job-timeout", "help")
@@ -194,14 +193,14 @@ def is_finished(out: Path, job: ManifestJob) -> bool:
 def start_record(out: Path, job: ManifestJob) -> None:
     d = job_dir(out, job)
     d.mkdir(parents=True, exist_ok=True)
-    (d / "job.json").write_text(json.dumps({"name": job.name, "line": job.line, "argv": list(job.argv)}, indent=1))
+    atomic_write_json(d / "job.json", {"name": job.name, "line": job.line, "argv": list(job.argv)})
     if (d / "error.txt").exists():
         (d / "error.txt").unlink()
 
 
 def finish_record(out: Path, job: ManifestJob, res: JobResult) -> None:
     if res.status == "failed":
-        (job_dir(out, job) / "error.txt").write_text(res.error + "\n")
+        atomic_write_text(job_dir(out, job) / "error.txt", res.error + "\n")
 
 
 def error_line(text: str, rc: int) -> str:
@@ -386,7 +385,7 @@ def run_sequential(jobs: list, out: Path, run_one: Optional[Callable] = None, wo
         argv = full_argv(job, out)
         if worker_command is None:
             t0 = time.time()
-            rc, err = run_inprocess(run_one, argv)
+            rc, err = run_inprocess(run_one, with_threads(argv, threads))
             res = _result(job, rc, err, time.time() - t0)
         else:
             r = run_subprocess([*worker_command, *with_threads(argv, threads)], str(job_dir(out, job) / "log.txt"),
@@ -472,14 +471,18 @@ def run_ray(jobs: list, out: Path, address: str, worker_command: list, workers: 
         # shipped by value: Ray's workers need not import this package (run_subprocess uses the stdlib only)
         ray.cloudpickle.register_pickle_by_value(sys.modules[__name__])
         remote = ray.remote(max_retries=0, **task)(run_subprocess)
-        pending = {}
-        for job in jobs:
-            start_record(out, job)
-            cmd = [*worker_command, *with_threads(full_argv(job, out), threads)]
-            pending[remote.remote(cmd, str(job_dir(out, job) / "log.txt"), timeout, threads)] = job
-        if progress:
-            progress.started(len(pending))
-        results = {}
+        pending, queue, results = {}, list(jobs), {}
+
+        def submit():  # at most `slots` tasks in flight, so --workers holds on a cluster too
+            while queue and len(pending) < slots:
+                job = queue.pop(0)
+                start_record(out, job)
+                cmd = [*worker_command, *with_threads(full_argv(job, out), threads)]
+                pending[remote.remote(cmd, str(job_dir(out, job) / "log.txt"), timeout, threads)] = job
+                if progress:
+                    progress.started()
+
+        submit()
         while pending:
             ready, _ = ray.wait(list(pending), num_returns=1)
             ref = ready[0]
@@ -494,6 +497,7 @@ def run_ray(jobs: list, out: Path, address: str, worker_command: list, workers: 
             if progress:
                 progress.finished(res)
             results[job.name] = res
+            submit()
         return [results[j.name] for j in jobs]
     finally:
         if started_here:
@@ -574,14 +578,12 @@ def run_manifest(manifest, out, options: dict, *, check=None, run_one=None, work
             ran = run_sequential(todo, out, worker_command=worker_command() if callable(worker_command)
                                  else worker_command, timeout=timeout, threads=threads, progress=progress)
         else:
-            ran = run_sequential(todo, out, run_one=run_one, progress=progress)
+            ran = run_sequential(todo, out, run_one=run_one, threads=threads, progress=progress)
         results.update({r.name: r for r in ran})
     ordered = [results[j.name] for j in jobs]
     summ = summary(ordered, time.time() - t0, str(manifest), shard_of)
     path = summary_path(out, shard_of)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    tmp.write_text(json.dumps(summ, indent=2))
-    os.replace(tmp, path)
+    atomic_write_json(path, summ)
     print(table(ordered), file=stream)
     c = summ["counts"]
     print(f"[manifest] {c['ok']} ok, {c['failed']} failed, {c['skipped']} skipped in {_hms(summ['wall_seconds'])}"
