@@ -81,6 +81,9 @@ def parse_args(argv):
     p = build_parser()
     args = p.parse_args(argv)
     if args.manifest:
+        given = [o for o in ("mesh", "object", "scene", "frames", "camera", "demo") if getattr(args, o)]
+        if given:
+            p.error(f"--manifest takes its jobs from the file; set --{given[0]} there (a key of each job)")
         return args
     if args.shard or args.ray or args.workers or args.job_timeout:
         p.error("--shard, --ray, --workers and --job-timeout need --manifest")

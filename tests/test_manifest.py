@@ -169,6 +169,9 @@ def test_run_wide_options_need_a_manifest(capsys):
     with pytest.raises(SystemExit) as e:
         batch.parse_args(["--mesh", "m.glb", "--frames", "f", "--out", "o", "--shard", "1/2"])
     assert e.value.code == 2 and "need --manifest" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as e:
+        batch.parse_args(["--manifest", "j.jsonl", "--frames", "f", "--out", "o"])
+    assert e.value.code == 2 and "set --frames there" in capsys.readouterr().err
 
 
 def test_finished_means_an_ok_report_from_the_same_arguments(tmp_path):
