@@ -7,7 +7,8 @@ Runs both ways:
 ARGS (see --help): --mesh FILE | --object NAME, --frames DIR|VIDEO, --out DIR, plus rig source,
 stages and settings.  --demo runs the bundled CC0 demo.  Writes OUT/result.blend, OUT/result.glb,
 OUT/result.fbx, OUT/report.json and OUT/preview/ (reference | result); exit code 0 on success, 2 on
-bad input with a one-line message, 1 on an internal error; nothing partial is left in OUT.
+bad input (or a full disk, a locked OUT) with a one-line message, 1 on an internal error, 3 when cancelled
+(SIGINT / SIGTERM); nothing partial is left in OUT (life cycle: animamimic_addon/outdir.py).
 """
 from __future__ import annotations
 
@@ -15,7 +16,6 @@ import argparse
 import importlib.util
 import json
 import os
-import shutil
 import sys
 import time
 import traceback
@@ -36,15 +36,19 @@ def load_extension_package(name: str = "animamimic"):
     return mod
 
 
-def parse_args(argv):
+def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="batch.py", description=__doc__.split("\n\n")[0])
     src = p.add_mutually_exclusive_group()
     src.add_argument("--mesh", help="mesh file to import (GLB/glTF/OBJ/PLY)")
     src.add_argument("--object", help="name of a mesh object in the opened scene")
+    p.add_argument("--scene", default=None, help="a .blend file to open first (with --object; scripts in it never run)")
     p.add_argument("--frames", help="folder of reference frames (PNG/JPG/EXR) or a video file")
     p.add_argument("--out", required=True, help="output folder")
     p.add_argument("--demo", action="store_true", help="run the bundled demo (CC0 horse, walk clip)")
-    p.add_argument("--rig", default=None, help="rig source: heuristic | armature | file | unirig | rignet")
+    p.add_argument("--rig", default=None, type=lambda s: "armature" if s == "existing" else s,
+                   metavar="{heuristic,existing,file,unirig,rignet}",
+                   help="rig source: heuristic | existing (the Armature the mesh has; 'armature' is the same) | file | "
+                        "unirig | rignet")
     p.add_argument("--rig-file", default=None, help="rig file or learned-rigger checkpoint (with --rig file/unirig/rignet)")
     p.add_argument("--camera", default=None, help="camera.json written by 'Render canonical view'")
     p.add_argument("--camera-object", default=None, help="camera object in the scene (default: the scene camera)")
@@ -63,7 +67,29 @@ def parse_args(argv):
     p.add_argument("--action-name", default="AnimaMimic")
     p.add_argument("--no-export", action="store_true", help="skip the FBX/glTF exports")
     p.add_argument("--debug", action="store_true", help="show tracebacks")
+    m = p.add_argument_group("many jobs", "a manifest of jobs (animamimic_addon/manifest.py), a folder each in OUT")
+    m.add_argument("--manifest", default=None, help="JSONL file, one job per line: batch options without dashes + name")
+    m.add_argument("--shard", default=None, metavar="I/N", help="run only shard I of N of the manifest's jobs")
+    m.add_argument("--ray", default=None, metavar="auto|ADDRESS",
+                   help="run the jobs as Ray tasks: auto = a local Ray instance sized to this machine")
+    m.add_argument("--workers", type=int, default=None, help="jobs at once with --ray auto (default: GPUs, else cores)")
+    m.add_argument("--job-threads", type=int, default=None,
+                   help="threads per job in its own process (default: 1 on CPU, the cores / GPUs with GPUs)")
+    m.add_argument("--job-timeout", type=float, default=None, metavar="SECONDS",
+                   help="per-job time limit; each job then runs in its own process (always so with --ray)")
+    return p
+
+
+def parse_args(argv):
+    p = build_parser()
     args = p.parse_args(argv)
+    if args.manifest:
+        given = [o for o in ("mesh", "object", "scene", "frames", "camera", "demo") if getattr(args, o)]
+        if given:
+            p.error(f"--manifest takes its jobs from the file; set --{given[0]} there (a key of each job)")
+        return args
+    if args.shard or args.ray or args.workers or args.job_timeout:
+        p.error("--shard, --ray, --workers and --job-timeout need --manifest")
     if args.demo:
         args.mesh = args.mesh or str(DEMO / "horse.glb")
         args.frames = args.frames or str(DEMO / "frames")
@@ -73,6 +99,8 @@ def parse_args(argv):
         p.error("--frames is required (or --demo)")
     if not args.mesh and not args.object:
         p.error("give --mesh FILE or --object NAME (or --demo)")
+    if args.scene and not args.object:
+        p.error("--scene goes with --object NAME (the mesh object in it)")
     return args
 
 
@@ -91,19 +119,22 @@ def build_config(am, args):
         cfg.rig.source = args.rig
     if args.rig_file:
         cfg.rig.path = args.rig_file
-    if args.iterations:
+    if args.iterations is not None:
         cfg.stage1.iterations = args.iterations
     if args.stage2 == "off":
         cfg.stage2.enabled = False
-    return cfgmod.with_settings(cfg, args.set)
+    return cfgmod.with_settings(cfg, args.set)  # re-read through from_dict: every key's range checked
 
 
 def import_mesh(bpy, path: str, keep_armature: bool, InputError):
     """Import a mesh file into an empty scene and return (mesh object, armature object or None)."""
+    from animamimic.animamimic_addon.io import confine
+
     p = Path(path)
     if not p.is_file():
         raise InputError(path, "mesh file not found")
     ext = p.suffix.lower()
+    confine.check_mesh_file(p)  # no file outside the mesh's folder reaches Blender's importer
     bpy.ops.wm.read_factory_settings(use_empty=True)
     try:
         if ext in (".glb", ".gltf"):
@@ -125,6 +156,29 @@ def import_mesh(bpy, path: str, keep_armature: bool, InputError):
     if "FINISHED" not in res:
         raise InputError(path, "Blender could not import it")
     return prepare_imported(bpy, keep_armature=keep_armature)
+
+
+def open_scene(bpy, path: str, InputError):
+    """Open a .blend (for --object), never running the scripts it holds."""
+    p = Path(path)
+    if not p.is_file():
+        raise InputError(path, "scene file not found")
+    if p.suffix.lower() != ".blend":
+        raise InputError(path, "not a .blend file")
+    try:
+        bpy.ops.wm.open_mainfile(filepath=str(p), load_ui=False, use_scripts=False)
+    except RuntimeError as e:
+        raise InputError(path, f"Blender could not open it ({str(e).strip().splitlines()[-1]})") from None
+
+
+def worker_command() -> list:
+    """How to start batch.py in a fresh process: the bpy module's Python, or Blender itself."""
+    import bpy
+
+    binary = bpy.app.binary_path
+    if binary and Path(binary).name.lower().startswith("blender"):
+        return [binary, "-b", "--factory-startup", "--python", str(ROOT / "batch.py"), "--"]
+    return [sys.executable, str(ROOT / "batch.py")]
 
 
 def prepare_imported(bpy, keep_armature: bool):
@@ -155,6 +209,9 @@ def prepare_imported(bpy, keep_armature: bool):
         for act in list(bpy.data.actions):
             bpy.data.actions.remove(act)
         arms = []
+        # the stripped rig's bone-tip and root empties: nothing is left for them to hold
+        for o in [o for o in bpy.context.scene.objects if o.type == "EMPTY"]:
+            bpy.data.objects.remove(o, do_unlink=True)
     if len(meshes) > 1:
         with bpy.context.temp_override(active_object=meshes[0], selected_editable_objects=meshes,
                                        selected_objects=meshes, object=meshes[0]):
@@ -174,66 +231,43 @@ def remove_armature(bpy, mesh_obj, arm_obj):
     bpy.data.objects.remove(arm_obj, do_unlink=True)
 
 
-def write_preview(out: Path, reference_rgb, result_rgb):
-    """OUT/preview/preview_####.png: reference | result side by side."""
-    import cv2
-    import numpy as np
-
-    d = out / "preview"
-    d.mkdir(parents=True, exist_ok=True)
-    for i, (a, b) in enumerate(zip(reference_rgb, result_rgb)):
-        img = (np.clip(np.concatenate([a, b], axis=1), 0, 1) * 255).astype(np.uint8)
-        cv2.imwrite(str(d / f"preview_{i + 1:04d}.png"), cv2.cvtColor(img, cv2.COLOR_RGB2BGR))
-
-
-def finalize_out(tmp: Path, out: Path):
-    """Move the finished temp folder's files into OUT (replacing earlier results of ours)."""
-    out.mkdir(parents=True, exist_ok=True)
-    for item in tmp.iterdir():
-        dest = out / item.name
-        if dest.is_dir() and not dest.is_symlink():
-            shutil.rmtree(dest)
-        elif dest.exists():
-            dest.unlink()
-        os.replace(item, dest)
-    tmp.rmdir()
-
-
 def run(args) -> int:
     am = load_extension_package()
     import bpy
 
+    from animamimic.animamimic_addon import estimate, outdir, pipeline
     from animamimic.animamimic_addon import job as job_mod
-    from animamimic.animamimic_addon import pipeline
     from animamimic.animamimic_addon.errors import InputError
     from animamimic.animamimic_addon.io import frames as frames_io
     from animamimic.animamimic_addon.records import Camera
     from animamimic.ops import bridge
 
     t_start = time.time()
-    out = Path(args.out).resolve()
+    # --- life cycle: config first (no side effects), then lock OUT, temp sibling, signals -> cancel
+    cfg = build_config(am, args)
+    od = outdir.OutDir(args.out, cfg.cache_dir)
+    out, tmp = od.out, od.tmp
+    job_ref = [None]
+    signals = outdir.cancel_on_signals(job_ref)
+    signals.__enter__()
     try:
-        out.parent.mkdir(parents=True, exist_ok=True)
-        probe = out.parent / f".animamimic-write-test-{os.getpid()}"
-        probe.write_text("x")
-        probe.unlink()
-    except OSError as e:
-        raise InputError(str(out), f"output folder is not writable ({e.strerror or e})") from None
-    tmp = out.parent / f".{out.name}.partial-{os.getpid()}"
-    if tmp.exists():
-        shutil.rmtree(tmp)
-    tmp.mkdir(parents=True)
-    try:
-        cfg = build_config(am, args)
+        od.open()
         if args.mesh:
             mesh_obj, arm_obj = import_mesh(bpy, args.mesh, cfg.rig.source == "armature", InputError)
         else:
+            if args.scene:
+                open_scene(bpy, args.scene, InputError)
             mesh_obj = bpy.data.objects.get(args.object)
             if mesh_obj is None:
                 raise InputError(f"object {args.object!r}", "not found in the scene")
             arm_obj = mesh_obj.find_armature() if mesh_obj.type == "MESH" else None
         mesh = bridge.mesh_from_object(mesh_obj)
-        frames = frames_io.load_frames(args.frames, fps=args.fps)
+        frames = frames_io.load_frames(args.frames, fps=args.fps, max_pixels=cfg.perceive.max_frame_pixels,
+                                       frame_cap=cfg.perceive.max_frames)
+        est = estimate.estimate_run(mesh.n_vertices, mesh.n_faces, frames.n_frames, frames.images.shape[2:0:-1], cfg,
+                                    gpu=cfg.device.startswith("cuda"))
+        print(f"[animamimic] {est.line()}", flush=True)
+        estimate.check(est, od.parent, what=str(args.frames))
         scene = bpy.context.scene
         if args.camera:
             try:
@@ -251,36 +285,37 @@ def run(args) -> int:
         policy = {"auto": "if_better", "on": "always", "off": "never"}[args.stage2]
 
         def work(ctx):
-            return pipeline.run_pipeline(mesh, frames, cfg, camera=cam, rig=rig, cache_dir=str(out / ".cache"),
+            return pipeline.run_pipeline(mesh, frames, cfg, camera=cam, rig=rig, cache_dir=str(od.cache),
                                          ctx=ctx, stage2_policy=policy)
 
         job = job_mod.Job(work, name="batch")
+        job_ref[0] = job
         last = [0.0, ""]
 
         def on_progress(p):
             now = time.time()
             if p.stage != last[1] or now - last[0] > 5:
-                loss = "" if p.loss is None else f" loss {p.loss:.4g}"
-                print(f"[animamimic] {p.stage} {p.iteration}/{p.total}{loss} {p.message}", flush=True)
+                print(f"[animamimic] {p.line()}", flush=True)  # stage, iteration, loss, elapsed, ETA
                 last[:] = [now, p.stage]
 
         job.on_progress = on_progress
         result = job.run()
+        job_ref[0] = None
 
-        # --- write back on the main thread --------------------------------------------------
+        # --- write back on the main thread (the same module the panel's operators use) ----------
         t0 = time.perf_counter()
+        from animamimic.ops import writeback
+
+        am.register()  # the add-on's properties, so result.blend carries what the panel reads
         if arm_obj is not None and cfg.rig.source != "armature":
             remove_armature(bpy, mesh_obj, arm_obj)
             arm_obj = None
-        if arm_obj is None:
-            arm_obj = bridge.rig_to_armature(result.rig, mesh_obj, name=f"{mesh_obj.name}_rig")
-        bridge.motion_to_action(result.rig, result.motion, arm_obj, args.action_name, frame_start=1)
-        if result.vertex_motion is not None:
-            bridge.vertex_motion_to_shape_keys(mesh_obj, result.vertex_motion, f"{args.action_name}_cache",
-                                               frame_start=1, mode=args.shape_keys)
-        bridge.camera_to_blender(result.camera, "AnimaMimic_Camera")
-        scene.frame_start, scene.frame_end = 1, result.motion.n_frames
-        scene.render.fps = max(1, int(round(result.motion.fps)))
+        source = str(Path(args.frames).resolve())
+        arm_obj, action, _cam, warnings = writeback.write_result(
+            bpy.context, mesh_obj, result, args.action_name, source=source,
+            arm_obj=arm_obj if cfg.rig.source == "armature" else None, shape_mode=args.shape_keys, frame_start=1,
+            in_place=getattr(args, "in_place", False), loop=getattr(args, "loop", False))
+        result.warnings.extend(warnings)
         bpy.ops.wm.save_as_mainfile(filepath=str(tmp / "result.blend"), check_existing=False)
         exports = {}
         if not args.no_export:
@@ -290,59 +325,59 @@ def run(args) -> int:
             if not exports.get("glb_valid", True):
                 result.warnings.append(f"result.glb: {exports.get('glb_validation')}")
         t_export = time.perf_counter() - t0
+        writeback.write_preview(bpy.context, mesh_obj, out_dir=str(tmp / "preview"), prefix="preview_")
 
-        # --- preview + report -----------------------------------------------------------------
-        import numpy as np
+        # --- report -------------------------------------------------------------------------------
+        from animamimic.animamimic_addon.io.atomic import jsonable
 
-        from animamimic.animamimic_addon import kinematics
-        from animamimic.animamimic_addon.bench.harness import render_frames
-
-        if result.vertex_motion is not None:
-            verts = result.vertex_motion.positions
-        else:
-            verts = kinematics.motion_vertices(result.rig, result.motion, mesh.vertices)
-        ref = result.reference.frames.images
-        ours, _ = render_frames(verts, mesh, result.camera, "cpu")
-        write_preview(tmp, ref, ours)
         report = {"version": 1, "status": "ok", "mesh": args.mesh or args.object, "frames": args.frames,
                   "n_frames": int(result.motion.n_frames), "fps": float(result.motion.fps),
                   "joints": result.rig.n_joints, "stage2_used": result.vertex_motion is not None,
                   "seconds": dict(result.seconds, export=t_export, wall=time.time() - t_start),
-                  "reports": _jsonable(result.reports), "warnings": result.warnings, "exports": exports,
+                  "reports": jsonable(result.reports), "warnings": result.warnings, "exports": exports,
                   "config": am.animamimic_addon.config.to_dict(cfg)}
         (tmp / "report.json").write_text(json.dumps(report, indent=2))
-        finalize_out(tmp, out)
+        od.finish()
         for w in result.warnings:
             print(f"warning: {w}")
         print(f"[animamimic] done in {time.time() - t_start:.1f} s -> {out}")
         return 0
+    except (OSError, RuntimeError) as e:  # a full or read-only disk is the environment, not a bug: exit 2
+        why = outdir.disk_error(e, od.parent)
+        if why:
+            raise InputError(str(out), f"cannot write the results ({why})") from None
+        raise
     finally:
-        if tmp.exists():
-            shutil.rmtree(tmp, ignore_errors=True)
+        od.close()
+        signals.__exit__(None, None, None)
 
 
-def _jsonable(obj):
-    import numpy as np
+def prepare_threads() -> dict:
+    """Thread environment (passive OpenMP wait, pool sizes from the load) before torch, numpy and cv2 load.
 
-    if isinstance(obj, dict):
-        return {str(k): _jsonable(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [_jsonable(v) for v in obj]
-    if isinstance(obj, np.ndarray):
-        return obj.tolist()
-    if isinstance(obj, (np.floating, np.integer)):
-        return obj.item()
-    if isinstance(obj, (str, int, float, bool)) or obj is None:
-        return obj
-    return str(obj)
+    Loads animamimic_addon/threads.py on its own: importing the extension package would import bpy first."""
+    spec = importlib.util.spec_from_file_location("animamimic_threads_env", ROOT / "animamimic_addon" / "threads.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod.prepare_env()
 
 
 def main(argv=None) -> int:
     if argv is None:
         argv = sys.argv[sys.argv.index("--") + 1:] if "--" in sys.argv else sys.argv[1:]
     args = parse_args(argv)
+    prepare_threads()
+    if args.manifest:
+        load_extension_package()
+        from animamimic.animamimic_addon import manifest
+
+        return manifest.main(args, build_parser(), run_one=main, worker_command=worker_command,
+                             parse_args=parse_args)
     try:
         rc = run(args)
+    except KeyboardInterrupt:  # SIGINT before the handlers are installed (imports): same as a cancel
+        print("cancelled", file=sys.stderr)
+        rc = 3
     except Exception as e:  # noqa: BLE001
         from animamimic.animamimic_addon.errors import Cancelled, InputError
 

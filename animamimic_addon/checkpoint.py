@@ -9,12 +9,12 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
-import os
 from pathlib import Path
 from typing import Optional
 
 import numpy as np
 
+from .io.atomic import atomic_path, jsonable
 from .records import Motion, Rig, VertexMotion
 
 
@@ -50,15 +50,9 @@ def content_key(*parts) -> str:
 
 
 def _save_npz(path: Path, arrays: dict, meta: dict) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    try:
+    with atomic_path(path) as tmp:
         with open(tmp, "wb") as f:
             np.savez(f, __meta__=np.frombuffer(json.dumps(meta).encode(), np.uint8), **arrays)
-        os.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
 
 
 def _load_npz(path: Path):
@@ -71,7 +65,7 @@ def save_rig(path, rig: Rig) -> None:
     arrays = {"parents": rig.parents, "rest": rig.rest, "skin_index": rig.skin_index, "skin_weight": rig.skin_weight}
     if rig.tails is not None:
         arrays["tails"] = rig.tails
-    _save_npz(Path(path), arrays, {"kind": "rig", "names": rig.names, "meta": _plain(rig.meta)})
+    _save_npz(Path(path), arrays, {"kind": "rig", "names": rig.names, "meta": jsonable(rig.meta)})
 
 
 def load_rig(path) -> Rig:
@@ -83,7 +77,7 @@ def load_rig(path) -> Rig:
 def save_motion(path, motion: Motion, report: Optional[dict] = None) -> None:
     _save_npz(Path(path), {"rotations": motion.rotations, "translations": motion.translations},
               {"kind": "motion", "fps": motion.fps, "names": motion.names, "name": motion.name,
-               "report": _plain(report or {})})
+               "report": jsonable(report or {})})
 
 
 def load_motion(path) -> tuple[Motion, dict]:
@@ -94,7 +88,7 @@ def load_motion(path) -> tuple[Motion, dict]:
 
 def save_vertex_motion(path, vm: VertexMotion, report: Optional[dict] = None) -> None:
     _save_npz(Path(path), {"positions": vm.positions}, {"kind": "vertex_motion", "fps": vm.fps, "name": vm.name,
-                                                          "report": _plain(report or {})})
+                                                          "report": jsonable(report or {})})
 
 
 def load_vertex_motion(path) -> tuple[VertexMotion, dict]:
@@ -102,15 +96,72 @@ def load_vertex_motion(path) -> tuple[VertexMotion, dict]:
     return VertexMotion(meta["fps"], a["positions"], meta.get("name", "AnimaMimicCache")), meta.get("report", {})
 
 
-def _plain(obj):
-    if isinstance(obj, dict):
-        return {str(k): _plain(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [_plain(v) for v in obj]
-    if isinstance(obj, np.ndarray):
-        return obj.tolist()
-    if isinstance(obj, (np.floating, np.integer, np.bool_)):
-        return obj.item()
-    if isinstance(obj, (str, int, float, bool)) or obj is None:
-        return obj
-    return str(obj)
+class Stage1Progress:
+    """Stage 1's state inside the stage (parameters, Adam moments, best-so-far, loss curve), saved every
+    ``every`` iterations of the rendered phase so that a killed run continues instead of restarting.
+
+    Saved only at iterations where the track-visibility update is due (it is recomputed from the saved
+    parameters, so a resumed run takes the same steps as an uninterrupted one).  Arrays in .npz, the
+    rest as JSON: nothing is unpickled.  ``clear()`` once the stage's final checkpoint is written.
+    """
+
+    def __init__(self, path, every: int = 25):
+        self.path, self.every = Path(path), int(every)
+
+    def due(self, i: int, start: int, occ_every: int) -> bool:
+        return self.every > 0 and i > start and i % self.every == 0 and (occ_every <= 0 or i % occ_every == 0)
+
+    def save(self, i, params, adam, best, curve, state, warnings) -> None:
+        arrays = {"rot6d": _np(params[0]), "trans": _np(params[1]), "best_rot6d": _np(best[1][0]),
+                  "best_trans": _np(best[1][1])}
+        if len(params) > 2:  # bounded joints' angles (fit/params.py)
+            arrays.update(bounded_u=_np(params[2]), best_bounded_u=_np(best[1][2]))
+        moments = {}
+        for k, st in adam["state"].items():
+            for name, v in st.items():
+                arrays[f"adam_{k}_{name}"] = _np(v)
+                moments.setdefault(str(k), []).append(name)
+        meta = {"kind": "stage1_progress", "i": int(i), "adam_groups": jsonable(adam["param_groups"]),
+                "adam_moments": moments, "best": [_finite_or_none(best[0]), int(best[2]), jsonable(best[3])],
+                "curve": jsonable(curve), "state": jsonable(state), "warnings": jsonable(warnings)}
+        _save_npz(self.path, arrays, meta)
+
+    def load(self) -> Optional[dict]:
+        """The saved state (torch tensors on the CPU), or None when there is none or it is unreadable."""
+        import math
+
+        import torch
+
+        if not self.path.is_file():
+            return None
+        try:
+            a, meta = _load_npz(self.path)
+            if meta.get("kind") != "stage1_progress":
+                return None
+            state = {int(k): {n: torch.from_numpy(a[f"adam_{k}_{n}"]) for n in names}
+                     for k, names in meta["adam_moments"].items()}
+            adam = {"state": state, "param_groups": meta["adam_groups"]}
+            b = meta["best"]
+            extra = ("bounded_u",) if "bounded_u" in a else ()
+            best = (math.inf if b[0] is None else float(b[0]),
+                    tuple(torch.from_numpy(a[f"best_{k}"]) for k in ("rot6d", "trans") + extra), int(b[1]), b[2])
+            return {"i": int(meta["i"]), "params": tuple(torch.from_numpy(a[k]) for k in ("rot6d", "trans") + extra),
+                    "adam": adam, "best": best, "curve": list(meta["curve"]), "state": dict(meta["state"]),
+                    "warnings": list(meta["warnings"])}
+        except (OSError, ValueError, KeyError, TypeError, IndexError):
+            return None
+
+    def clear(self) -> None:
+        try:
+            self.path.unlink()
+        except OSError:
+            pass
+
+
+def _np(t) -> np.ndarray:
+    return t.detach().cpu().numpy() if hasattr(t, "detach") else np.asarray(t)
+
+
+def _finite_or_none(x):
+    x = float(x)
+    return x if np.isfinite(x) else None

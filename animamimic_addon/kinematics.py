@@ -1,4 +1,5 @@
-"""Rotations, forward kinematics and linear blend skinning: pure batched torch functions.
+"""Rotations, forward kinematics and linear blend skinning: pure batched torch functions, and the numpy
+quaternion conversions (the one home of rotation helpers).
 
 Conventions match :mod:`animamimic_addon.records`: a pose is, per joint, a rotation R and
 translation t in the joint's rest-local frame, ``local = rest_local @ [R | t]``.
@@ -40,10 +41,52 @@ def skew(v: torch.Tensor) -> torch.Tensor:
                        dim=-1).reshape(v.shape[:-1] + (3, 3))
 
 
+def rotation_sine_vector(R: torch.Tensor) -> torch.Tensor:
+    """(..., 3, 3) rotations -> (..., 3) axis x sin(angle) (the skew part; smooth at the identity)."""
+    return 0.5 * torch.stack([R[..., 2, 1] - R[..., 1, 2], R[..., 0, 2] - R[..., 2, 0], R[..., 1, 0] - R[..., 0, 1]],
+                             -1)
+
+
 def rotation_angle(R: torch.Tensor) -> torch.Tensor:
-    """(..., 3, 3) -> (...) rotation angle in radians."""
-    cos = ((R.diagonal(dim1=-2, dim2=-1).sum(-1) - 1) / 2).clamp(-1 + 1e-7, 1 - 1e-7)
-    return torch.arccos(cos)
+    """(..., 3, 3) -> (...) angle in [0, pi] by atan2 (finite gradient away from the identity)."""
+    s = torch.sqrt((rotation_sine_vector(R) ** 2).sum(-1) + 0.25e-12)
+    c = (R.diagonal(dim1=-2, dim2=-1).sum(-1) - 1) / 2
+    return torch.atan2(s, c)
+
+
+# numpy quaternions (Blender's (w, x, y, z) order; glTF's xyzw is reordered by its reader)
+
+def matrix_to_quaternion(R: np.ndarray) -> np.ndarray:
+    """(..., 3, 3) rotations -> (..., 4) unit quaternions (w, x, y, z), w >= 0 (Shepperd's method, numpy)."""
+    R = np.asarray(R, np.float64)
+    m00, m11, m22 = R[..., 0, 0], R[..., 1, 1], R[..., 2, 2]
+    tr = m00 + m11 + m22
+    cand = np.stack([
+        np.stack([1 + tr, R[..., 2, 1] - R[..., 1, 2], R[..., 0, 2] - R[..., 2, 0], R[..., 1, 0] - R[..., 0, 1]], -1),
+        np.stack([R[..., 2, 1] - R[..., 1, 2], 1 + m00 - m11 - m22, R[..., 0, 1] + R[..., 1, 0],
+                  R[..., 0, 2] + R[..., 2, 0]], -1),
+        np.stack([R[..., 0, 2] - R[..., 2, 0], R[..., 0, 1] + R[..., 1, 0], 1 - m00 + m11 - m22,
+                  R[..., 1, 2] + R[..., 2, 1]], -1),
+        np.stack([R[..., 1, 0] - R[..., 0, 1], R[..., 0, 2] + R[..., 2, 0], R[..., 1, 2] + R[..., 2, 1],
+                  1 - m00 - m11 + m22], -1),
+    ], -2)  # (..., 4, 4): row i is 4 q_i q
+    best = np.argmax(np.stack([tr, m00, m11, m22], -1), -1)
+    q = np.take_along_axis(cand, best[..., None, None], -2)[..., 0, :]
+    q = q / np.linalg.norm(q, axis=-1, keepdims=True)
+    return q * np.where(q[..., :1] < 0, -1.0, 1.0)
+
+
+def quaternion_to_matrix(q: np.ndarray) -> np.ndarray:
+    """(..., 4) quaternions (w, x, y, z), normalised here (zero: the identity) -> (..., 3, 3) rotations (numpy)."""
+    q = np.asarray(q, np.float64)
+    n = np.linalg.norm(q, axis=-1, keepdims=True)
+    q = np.where(n > 1e-12, q / np.maximum(n, 1e-12), np.array([1.0, 0.0, 0.0, 0.0]))  # zero -> identity
+    w, x, y, z = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
+    return np.stack([
+        np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)], -1),
+        np.stack([2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)], -1),
+        np.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], -1),
+    ], -2)
 
 
 def compose(R: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
@@ -54,21 +97,54 @@ def compose(R: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
     return torch.cat((top, bottom), dim=-2)
 
 
+def depth_levels(parents) -> list:
+    """Joints grouped by tree depth: [(joints (n,) long, their parents (n,) long)], roots first (parents -1)."""
+    parents = [int(p) for p in parents]
+    depth = []
+    for j, p in enumerate(parents):
+        if p >= j:
+            raise ValueError(f"parents[{j}] = {p}: a parent must come before its child")
+        depth.append(0 if p < 0 else depth[p] + 1)
+    levels = []
+    for d in range(max(depth, default=-1) + 1):
+        js = [j for j in range(len(parents)) if depth[j] == d]
+        levels.append((torch.tensor(js, dtype=torch.long), torch.tensor([parents[j] for j in js], dtype=torch.long)))
+    return levels
+
+
+_LEVELS: dict = {}
+
+
+def _levels_on(parents, device) -> list:
+    """:func:`depth_levels` on ``device``, memoised per parent list."""
+    key = (tuple(int(p) for p in parents), str(device))
+    hit = _LEVELS.get(key)
+    if hit is None:
+        if len(_LEVELS) > 64:
+            _LEVELS.clear()
+        hit = _LEVELS[key] = [(j.to(device), p.to(device)) for j, p in depth_levels(parents)]
+    return hit
+
+
 def forward_kinematics(parents, rest_local: torch.Tensor, R: torch.Tensor, t: torch.Tensor,
                        root: torch.Tensor | None = None) -> torch.Tensor:
     """Global joint transforms (..., J, 4, 4) from rest-local frames and per-joint [R | t].
 
     ``parents`` is a sequence with parents[j] < j; ``root`` optionally pre-multiplies roots.
+    All joints of one tree depth go through one batched matmul (a few launches per level,
+    not per joint); the products are the same as joint by joint.
     """
     local = rest_local @ compose(R, t)
-    out = []
-    for j, p in enumerate(parents):
-        p = int(p)
-        if p < 0:
-            out.append(local[..., j, :, :] if root is None else root @ local[..., j, :, :])
-        else:
-            out.append(out[p] @ local[..., j, :, :])
-    return torch.stack(out, dim=-3)
+    levels = _levels_on(parents, local.device)
+    if not levels:
+        return local
+    G = local
+    if root is not None:
+        js, _ = levels[0]
+        G = G.index_copy(-3, js, root[..., None, :, :] @ local.index_select(-3, js))
+    for js, ps in levels[1:]:
+        G = G.index_copy(-3, js, G.index_select(-3, ps) @ local.index_select(-3, js))
+    return G
 
 
 def skinning_matrices(global_posed: torch.Tensor, rest_global: torch.Tensor) -> torch.Tensor:

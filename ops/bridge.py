@@ -692,7 +692,8 @@ def vertex_motion_to_shape_keys(mesh_obj, vmotion: records.VertexMotion, name: s
     """Write vmotion (world positions per frame) as one shape key per frame, keyed 0/1/0, on mesh_obj.
 
     Keys are relative to Basis; key t is 1 on frame ``frame_start + t`` and 0 on its
-    neighbours, so exactly one is active on each whole frame (linear blends between).
+    neighbours inside the clip, so exactly one is active on each whole frame (linear blends
+    between) and the cache's keyframes span the clip's frames exactly.
     ``mode='add'`` plays on top of the Armature modifier: shape keys act before the
     modifier, which maps a rest offset d to ``A_v d`` (A_v = the vertex's blended skinning
     matrix at that frame), so each key stores ``inv(A_v) (target - deformed)`` with
@@ -768,9 +769,11 @@ def vertex_motion_to_shape_keys(mesh_obj, vmotion: records.VertexMotion, name: s
         action = bpy.data.actions.new(f"{name}Action")
         new, finish = keyframe_container(key, action)
         for i, kb in enumerate(new_blocks):
-            f = frames[i]
+            # 0 / 1 / 0 around its frame, but no key outside the clip (the cache spans exactly its frames)
+            kf, kv = np.array([frames[i] - 1, frames[i], frames[i] + 1]), np.array([0.0, 1.0, 0.0])
+            inside = slice(0 if i > 0 else 1, 3 if i < T - 1 else 2)
             write_keys(new(f'key_blocks["{bpy.utils.escape_identifier(kb.name)}"].value', 0, name),
-                       np.array([f - 1, f, f + 1]), np.array([0.0, 1.0, 0.0]))
+                       kf[inside], kv[inside])
         finish()
     except BaseException:
         if action is not None:
@@ -803,8 +806,6 @@ def vertex_motion_to_shape_keys(mesh_obj, vmotion: records.VertexMotion, name: s
 
 def camera_from_blender(cam_obj, scene=None) -> records.Camera:
     """records.Camera (OpenCV convention) of a Blender perspective camera at the scene's current frame."""
-    from ..animamimic_addon.render import camera as rcam
-
     scene = scene or bpy.context.scene
     if cam_obj is None or cam_obj.type != "CAMERA":
         raise InputError(f"camera {_name(cam_obj)!r}", "is not a camera object")
@@ -814,19 +815,17 @@ def camera_from_blender(cam_obj, scene=None) -> records.Camera:
     r = scene.render
     w = int(round(r.resolution_x * r.resolution_percentage / 100))
     h = int(round(r.resolution_y * r.resolution_percentage / 100))
-    return rcam.from_blender(_mat(cam_obj.matrix_world), cd.lens, cd.sensor_width, cd.sensor_height, cd.sensor_fit,
-                             cd.shift_x, cd.shift_y, cd.clip_start, cd.clip_end, w, h,
-                             r.pixel_aspect_x / r.pixel_aspect_y)
+    return records.Camera.from_blender(_mat(cam_obj.matrix_world), cd.lens, cd.sensor_width, cd.sensor_height,
+                                       cd.sensor_fit, cd.shift_x, cd.shift_y, cd.clip_start, cd.clip_end, w, h,
+                                       r.pixel_aspect_x / r.pixel_aspect_y)
 
 
 def camera_to_blender(cam: records.Camera, name: str = "AnimaMimicCamera", scene=None):
     """A new Blender camera object matching cam, linked to the scene; sets the scene's resolution and pixel aspect."""
-    from ..animamimic_addon.render import camera as rcam
-
     scene = scene or bpy.context.scene
     if not (np.isfinite(cam.K).all() and np.isfinite(cam.world_to_cam).all()) or cam.width < 1 or cam.height < 1:
         raise InputError("camera", "has non-finite intrinsics/extrinsics or an empty image size")
-    s = rcam.to_blender(cam)
+    s = cam.to_blender()
     data = bpy.data.cameras.new(name)
     try:
         data.type, data.lens = "PERSP", s["lens_mm"]

@@ -16,18 +16,23 @@ import bpy
 from bpy.props import (BoolProperty, CollectionProperty, EnumProperty, FloatProperty, IntProperty,
                        PointerProperty, StringProperty)
 
+from ..animamimic_addon import plugins
 from ..animamimic_addon.fit.config import LossWeights
 
 _LW = LossWeights()
 WEIGHT_NAMES = ("rgb", "mask", "track", "depth", "cover", "smooth1", "smooth2", "reg")
 
+# (identifier, name, description, icon, number): the numbers keep saved files' choices when the order changes
 RIG_SOURCES = (
-    ("heuristic", "Automatic", "Build a skeleton and skin weights from the mesh (no model weights needed)"),
-    ("armature", "Existing Armature", "Use the Armature already on the mesh (modifier or parent)"),
+    ("armature", "Use existing Armature", "Animate the Armature the mesh already has (modifier or parent), "
+                                          "e.g. an imported rigged asset", 'ARMATURE_DATA', 1),
+    ("heuristic", "Automatic", "Build a skeleton and skin weights from the mesh (no model weights needed); an "
+                               "existing Armature is kept but switched off", 'NONE', 0),
     ("file", "Rig file", "Take the rig from a rigged .glb/.gltf, a UniRig .npz or a RigNet .txt "
-                         "(an FBX rig: import it and use Existing Armature)"),
-    ("unirig", "UniRig output", "Take the rig from UniRig's output file, or run UniRig from a local checkpoint"),
-    ("rignet", "RigNet output", "Take the rig from RigNet's output file"),
+                         "(an FBX rig: import it and use the existing Armature)", 'NONE', 2),
+    ("unirig", "UniRig output", "Take the rig from UniRig's output file, or run UniRig from a local checkpoint",
+     'NONE', 3),
+    ("rignet", "RigNet output", "Take the rig from RigNet's output file", 'NONE', 4),
 )
 PRESETS = (
     ("quick", "Quick", "Low resolution, few iterations (CPU, minutes)"),
@@ -82,12 +87,20 @@ class AMM_Settings(bpy.types.PropertyGroup):
     clips: CollectionProperty(type=AMM_Clip, name="Reference clips")
     clip_index: IntProperty(name="Active clip", default=0, min=0)
     camera: PointerProperty(type=bpy.types.Object, poll=_is_camera, name="Camera",
-                            description="Camera for the canonical view (empty: the scene camera, else auto-framed)")
+                            description="The camera the canonical view, the fit and the preview use, always "
+                                        "(empty: the scene camera, else an auto-framed 3/4 view, 35 degrees round "
+                                        "from the front and 15 up: stage 1's depth priors need a view at least "
+                                        "about 20 degrees off the front)")
     canonical_size: IntProperty(name="Image size", default=512, min=64, max=4096,
                                 description="Longest side of the canonical image in pixels")
     prompt_motion: StringProperty(name="Motion", default="walks forward",
                                   description="Motion asked for in the suggested image-to-video prompt")
     rig_source: EnumProperty(name="Rig source", items=RIG_SOURCES, default="heuristic")
+    perceive_mask: EnumProperty(name="Masks", items=plugins.enum_items("mask"), default="key")
+    perceive_tracks: EnumProperty(name="Tracks", items=plugins.enum_items("tracks"), default="flow")
+    perceive_depth: EnumProperty(name="Depth", items=plugins.enum_items("depth"), default="none")
+    weights_dir: StringProperty(name="Model weights", subtype='DIR_PATH',
+                                description="Local folder of the learned plug-ins' checkpoints (never downloaded)")
     rig_path: StringProperty(name="Rig file", subtype='FILE_PATH',
                              description="Rig file (.glb/.gltf, UniRig .npz, RigNet .txt) or a local UniRig checkpoint")
     preset: EnumProperty(name="Quality", items=PRESETS, default="quick")
@@ -163,6 +176,7 @@ class AMM_Status(bpy.types.PropertyGroup):
     fraction: FloatProperty(default=0.0, min=0.0, max=1.0, subtype='FACTOR')
     message: StringProperty(default="")
     terms: StringProperty(default="", description="Latest named loss terms")
+    timing: StringProperty(default="", description="Elapsed time and the estimated time left")
 
 
 CLASSES = (AMM_LossWeights, AMM_Clip, AMM_Settings, AMM_ObjectState, AMM_Status)
@@ -220,6 +234,8 @@ def config_dict_from_props(props, prefs=None) -> dict:
             d["cache_dir"] = _abspath(prefs.cache_dir)
     d["rig"]["source"] = props.rig_source
     d["rig"]["path"] = _abspath(props.rig_path)
+    d["perceive"]["mask"], d["perceive"]["tracks"] = props.perceive_mask, props.perceive_tracks
+    d["perceive"]["depth"], d["perceive"]["weights_dir"] = props.perceive_depth, _abspath(props.weights_dir)
     if props.iterations > 0:
         d["stage1"]["iterations"] = int(props.iterations)
     if props.track_iterations >= 0 and "pre_iterations" in d["stage1"]:

@@ -1,18 +1,24 @@
 from dataclasses import dataclass, field
+from typing import ClassVar
 
 
 @dataclass
 class LossWeights:
+    # valid range of every numeric key (inclusive), checked at load (config.py check_ranges)
+    RANGES: ClassVar[dict] = {
+        "rgb": (0.0, 1e4), "mask": (0.0, 1e4), "track": (0.0, 1e4), "depth": (0.0, 1e4), "smooth1": (0.0, 1e4),
+        "smooth2": (0.0, 1e4), "reg": (0.0, 1e4), "cover": (0.0, 1e4), "hinge": (0.0, 1e4),
+    }
+
     rgb: float = 1.0
-    mask: float = 0.3  # 1.0 before: keyed masks ~3 % too large pull the fit; harness --quick mean error 4.52 -> 4.22 % (RESULTS.md)
+    mask: float = 0.3  # keyed masks a few % too large pull the fit at weight 1 (benchmarks/RESULTS.md, stage 1)
     track: float = 1.0
-    depth: float = 0.3  # used only when a depth plug-in ran; with true depth maps: Fox 4.45 -> 3.95 %, novel IoU 0.76 -> 0.81 (RESULTS.md)
+    depth: float = 0.3  # used only when a depth plug-in ran (a stronger weight was worse with true depth maps)
     smooth1: float = 0.1
     smooth2: float = 0.1
     reg: float = 0.1
-    # mask pixels the render leaves empty pull the nearest projected vertex (fit/losses.py coverage_loss); off: at 3,
-    # --quick over 3 seeds 2.96 -> 2.80 %, but default settings 2.96 -> 3.00 % (RobotExpressive 4.93 -> 5.72;
-    # RESULTS.md, twelfth session)
+    # mask pixels the render leaves empty pull the nearest projected vertex (fit/losses.py coverage_loss); off: no
+    # better on average at default settings and slower (benchmarks/RESULTS.md, "Stage 1 options")
     cover: float = 0.0
     hinge: float = 0.0  # each non-root joint's rotation off its main axis over the clip (fit/losses.py off_axis_energy)
 
@@ -82,6 +88,18 @@ class GroundConfig:
 class Stage1Config:
     """Joint-motion fit (Adam on per-frame 6D rotations and translations)."""
 
+    # valid range of every numeric key (inclusive), checked at load (config.py check_ranges)
+    RANGES: ClassVar[dict] = {
+        "iterations": (1, 100000), "lr": (1e-9, 10.0), "lr_decay": (0.0, 1.0), "batch_frames": (1, 10000),
+        "theta_hat_deg": (0.0, 180.0), "pre_iterations": (0, 100000), "cover_margin_px": (0.0, 1000.0),
+        "track_robust": (0.0, 10.0), "depth_anchor_free": (0.0, 10.0), "lateral_prior": (0.0, 1e4),
+        "lateral_mirror_tol": (0.0, 1.0), "lateral_unique_tol": (0.0, 1.0), "lateral_min_view": (0.0, 1.0),
+        "lateral_max_upright": (0.0, 1000.0), "depth_anchor": (0.0, 1e4), "track_occlusion_every": (0, 100000),
+        "track_occlusion_tol": (0.0, 1.0), "warmup": (0, 100000), "trans_lr_scale": (0.0, 1000.0),
+        "child_trans_scale": (0.0, 1000.0), "max_rejects": (1, 100000), "time_budget_s": (0.0, 1e7),
+        "checkpoint_every": (0, 100000),
+    }
+
     iterations: int = 300
     lr: float = 1e-2  # the paper uses 1e-3; too slow for 300 iterations (benchmarks/RESULTS.md)
     lr_decay: float = 0.1  # final lr = lr * lr_decay (cosine)
@@ -91,7 +109,8 @@ class Stage1Config:
     pre_iterations: int = 100  # cheap tracks-only iterations before the rendered ones (skipped without tracks)
     cover_margin_px: float = 1.0  # the coverage term ignores empty mask pixels this close to a projected vertex
     track_robust: float = 0.0  # Cauchy scale of the track loss, fraction of the image size (0 = plain distance)
-    mask_calibration: bool = False  # move mask edges so frame 0 matches the rendered rest mesh (fit/losses.py); no gain with the anchor on (RESULTS.md)
+    # move mask edges so frame 0 matches the rendered rest mesh (fit/losses.py); no gain with the depth anchor on
+    mask_calibration: bool = False
     # mean: posed vertices' mean depth; rigid: rest centroid moved by the root only; auto: mean where the mesh has one
     # mirror plane (paired limbs), rigid where it has none (a bending column moves its mean depth; RESULTS.md)
     depth_anchor_mode: str = "auto"
@@ -114,5 +133,6 @@ class Stage1Config:
     child_trans_scale: float = 0.0  # extra factor on non-root translations (0 = fixed bone lengths)
     max_rejects: int = 20  # stop after this many non-finite steps
     time_budget_s: float = 0.0  # stop early after this many seconds (0 = no limit)
+    checkpoint_every: int = 25  # with a cache folder: save the fit's state every N iterations (0 = off), resume there
     articulation: ArticulationConfig = field(default_factory=ArticulationConfig)
     ground: GroundConfig = field(default_factory=GroundConfig)

@@ -77,6 +77,8 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
+from .. import camera
+from ..kinematics import rotation_angle, rotation_sine_vector
 from ..errors import InputError
 
 
@@ -257,13 +259,6 @@ def stance_loss(feet: torch.Tensor, stance: torch.Tensor, targets: torch.Tensor,
     return (slide + ray) / (T * float(scale))
 
 
-def rotation_angle(R: torch.Tensor) -> torch.Tensor:
-    """(..., 3, 3) -> (...) angle in [0, pi] by atan2 (finite gradient away from the identity)."""
-    s = torch.sqrt((rotation_sine_vector(R) ** 2).sum(-1) + 0.25e-12)
-    c = (R.diagonal(dim1=-2, dim2=-1).sum(-1) - 1) / 2
-    return torch.atan2(s, c)
-
-
 def reg_loss(theta, theta_hat, joint_mask=None, reduction="mean"):
     """Per frame || theta - clip(theta, -theta_hat, theta_hat) ||_2 over joints: theta (T, J) radians.
 
@@ -282,11 +277,6 @@ def reg_from_rotations(R, theta_hat, parents, reduction="mean"):
     """:func:`reg_loss` of (T, J, 3, 3) joint rotations, non-root joints only."""
     mask = torch.as_tensor(np.asarray(parents) >= 0, device=R.device)
     return reg_loss(rotation_angle(R), theta_hat, mask, reduction)
-
-
-def rotation_sine_vector(R: torch.Tensor) -> torch.Tensor:
-    """(..., 3, 3) rotations -> (..., 3) axis x sin(angle) (the skew part; smooth at the identity)."""
-    return 0.5 * torch.stack([R[..., 2, 1] - R[..., 1, 2], R[..., 0, 2] - R[..., 2, 0], R[..., 1, 0] - R[..., 0, 1]], -1)
 
 
 def off_axis_energy(R: torch.Tensor, joint_mask=None) -> torch.Tensor:
@@ -308,32 +298,7 @@ def hinge_from_rotations(R, parents):
 
 
 # --------------------------------------------------------------------------------------------
-# projection
-
-
-def project_pinhole(points, K, world_to_cam):
-    """(..., 3) world points -> pixel xy (..., 2) and camera depth z (...), OpenCV pinhole."""
-    Rw, tw = world_to_cam[:3, :3], world_to_cam[:3, 3]
-    pc = points @ Rw.T + tw
-    z = pc[..., 2]
-    zs = torch.where(z.abs() < 1e-6, torch.full_like(z, 1e-6), z)
-    uv = pc[..., :2] / zs[..., None]
-    xy = uv @ K[:2, :2].T + K[:2, 2]
-    return xy, z
-
-
-def scaled_camera(cam, max_side: int):
-    """The same camera at a longest image side of at most ``max_side`` (intrinsics scaled)."""
-    from ..records import Camera
-
-    s = min(1.0, max_side / max(cam.width, cam.height))
-    if s >= 1.0:
-        return cam
-    w, h = max(8, int(round(cam.width * s))), max(8, int(round(cam.height * s)))
-    K = cam.K.copy()
-    K[0] *= w / cam.width
-    K[1] *= h / cam.height
-    return Camera(K, cam.world_to_cam.copy(), w, h, cam.near, cam.far)
+# images
 
 
 def background_colours(images: np.ndarray, masks: np.ndarray, thresh: float = 0.05) -> np.ndarray:
@@ -346,12 +311,12 @@ def background_colours(images: np.ndarray, masks: np.ndarray, thresh: float = 0.
     return out
 
 
-def _resize_stack(a: np.ndarray, w: int, h: int) -> np.ndarray:
-    import cv2
-
-    if a.shape[1:3] == (h, w):
-        return np.ascontiguousarray(a, np.float32)
-    return np.stack([cv2.resize(np.asarray(x, np.float32), (w, h), interpolation=cv2.INTER_AREA) for x in a])
+def _at_size(a: np.ndarray, w: int, h: int, what: str) -> np.ndarray:
+    """``a`` (T, h, w, ...) as float32; the working size is the pipeline's choice, so another size is an error."""
+    if a.shape[1:3] != (h, w):
+        raise InputError(what, f"are {a.shape[2]}x{a.shape[1]} px but the camera is {w}x{h} px "
+                         "(bring frames and camera to one working size first, as pipeline.working_frames does)")
+    return np.ascontiguousarray(a, np.float32)
 
 
 def edge_distance(binary: np.ndarray) -> np.ndarray:
@@ -459,10 +424,10 @@ class VertexLoss:
         from ..config import Config
 
         self.cfg = cfg if cfg is not None else Config()
-        s1, rcfg = self.cfg.stage1, self.cfg.render
+        s1 = self.cfg.stage1
         self.weights = s1.weights
         if device is None:
-            from ..pipeline import resolve_device
+            from ..device import resolve_device
 
             device = resolve_device(self.cfg.device)
         self.device, self.dtype = torch.device(device), dtype
@@ -513,14 +478,14 @@ class VertexLoss:
         self.use_rgb = self.weights.rgb > 0 and appearance
         if self.weights.rgb > 0 and not appearance:
             self.warnings.append("the mesh has no colours or texture: the rgb loss is off")
-        self.render_cam = scaled_camera(self.cam, int(rcfg.resolution))
+        self.render_cam = self.cam  # the working size is decided once, by the pipeline
         self.render_size = float(max(self.render_cam.width, self.render_cam.height))
         if self.use_mask or self.use_rgb or self.use_depth:
             masks = np.asarray(reference.masks, np.float32)
             if not np.isfinite(masks).all():
                 raise InputError("reference masks", "contain NaN or infinite values")
             rw, rh = self.render_cam.width, self.render_cam.height
-            masks = np.clip(_resize_stack(masks, rw, rh), 0, 1)
+            masks = np.clip(_at_size(masks, rw, rh, "reference masks"), 0, 1)
             self.mask_shift = None
             if self.use_mask and s1.mask_calibration:
                 masks, self.mask_shift = self._calibrated(mesh, masks)
@@ -529,12 +494,12 @@ class VertexLoss:
                 imgs = np.asarray(reference.frames.images, np.float32)
                 if imgs.shape[0] != T:
                     raise InputError("reference frames", f"{imgs.shape[0]} images for {T} masks")
-                imgs = np.clip(np.nan_to_num(_resize_stack(imgs, rw, rh)), 0, 1)
+                imgs = np.clip(np.nan_to_num(_at_size(imgs, rw, rh, "reference frames")), 0, 1)
                 self.images = tt(imgs)
                 self.background = tt(background_colours(imgs, masks=self.masks.cpu().numpy()))  # (T, 3)
             if self.use_depth:
                 depth = np.nan_to_num(np.asarray(reference.depth, np.float32))
-                self.ref_depth = tt(_resize_stack(depth, rw, rh))
+                self.ref_depth = tt(_at_size(depth, rw, rh, "reference depth maps"))
             self.color = tt(mesh.color) if mesh.color is not None else None
             self.uv = tt(mesh.uv) if mesh.uv is not None and mesh.texture is not None else None
             self.texture = tt(mesh.texture) if self.uv is not None else None
@@ -580,8 +545,8 @@ class VertexLoss:
                 self.track_vis = self.track_vis_ref.clone()
             self.track_vis[sl] = torch.where(hidden, torch.zeros_like(self.track_vis_ref[sl]), self.track_vis_ref[sl])
             seen = self.track_vis_ref > 0
-            dropped = float((seen & (self.track_vis == 0)).sum())
-        self.track_occluded_fraction = dropped / max(1.0, float(seen.sum()))
+            dropped, n_seen = torch.stack([(seen & (self.track_vis == 0)).sum(), seen.sum()]).tolist()  # one read
+        self.track_occluded_fraction = float(dropped) / max(1.0, float(n_seen))
         return self.track_occluded_fraction
 
     def project(self, points: torch.Tensor):
@@ -592,7 +557,7 @@ class VertexLoss:
             render_project = None
         if render_project is not None:
             return render_project(points, self.cam)
-        return project_pinhole(points, self.cam_K, self.cam_w2c)
+        return camera.project(points, self.cam_K, self.cam_w2c, eps=1e-6)
 
     def render(self, vertices: torch.Tensor, frame_index=None) -> dict:
         """alpha / rgb / depth of posed vertices at the render resolution (only what is needed).

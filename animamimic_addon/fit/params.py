@@ -113,13 +113,16 @@ class JointParams:
     def parameters(self) -> list:
         return self.rotation_parameters() + [self.trans]
 
+    def _state_tensors(self) -> list:
+        return [self.rot6d, self.trans] + ([self.bounded.u] if self.bounded is not None else [])
+
     def state(self) -> tuple:
-        """Detached copies (for best-so-far snapshots)."""
-        return tuple(p.detach().clone() for p in self.parameters())
+        """Detached copies (for best-so-far snapshots): (rot6d, trans) and, with bounded joints, their angles."""
+        return tuple(p.detach().clone() for p in self._state_tensors())
 
     def load_state(self, state) -> None:
         with torch.no_grad():
-            for p, s in zip(self.parameters(), state):
+            for p, s in zip(self._state_tensors(), state):
                 p.copy_(s)
 
 

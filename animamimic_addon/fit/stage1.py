@@ -82,7 +82,9 @@ def frame_batches(n_frames: int, batch: int, overlap: int = 2) -> list:
 
 
 def _grads_finite(params) -> bool:
-    return all(p.grad is None or bool(torch.isfinite(p.grad).all()) for p in params)
+    """Every gradient finite (one host sync for all parameters)."""
+    ok = [torch.isfinite(p.grad).all() for p in params if p.grad is not None]
+    return bool(torch.stack(ok).all()) if ok else True
 
 
 def _check_inputs(mesh: Mesh, rig: Rig, reference: Reference):
@@ -299,7 +301,7 @@ def evaluate(model: RigModel, params: JointParams, loss_fn: VertexLoss, parents,
     ``priors`` are evaluated per batch on its posed vertices; ``clip_priors`` couple all frames,
     so they are evaluated once on the whole clip's rotations and skinning matrices (no rendering).
     """
-    total, terms = 0.0, {}
+    total, terms = [], {}  # detached 0-d tensors, read back with one host sync at the end
     if clip_priors:
         with torch.set_grad_enabled(backward):
             R = params.rotations()
@@ -308,8 +310,9 @@ def evaluate(model: RigModel, params: JointParams, loss_fn: VertexLoss, parents,
             loss = sum(p.weight * values[p.name] for p in clip_priors)
         if backward:
             loss.backward()
-        total = float(loss.detach())
-        terms.update({k: float(v.detach()) for k, v in values.items()})
+        total.append(loss.detach())
+        for k, v in values.items():
+            terms.setdefault(k, []).append(v.detach())
     for s, e, c in batches:
         if ctx is not None and hasattr(ctx, "check_cancel"):
             ctx.check_cancel()
@@ -329,10 +332,28 @@ def evaluate(model: RigModel, params: JointParams, loss_fn: VertexLoss, parents,
                 loss = loss + prior.weight * pv
         if backward:
             loss.backward()
-        total += float(loss.detach())
+        total.append(loss.detach())
         for k, v in bt.items():
-            terms[k] = terms.get(k, 0.0) + float(v)
-    return total, terms
+            terms.setdefault(k, []).append(torch.as_tensor(v, device=loss.device).reshape(()))
+    return _read_back(total, terms)
+
+
+def _read_back(total: list, terms: dict):
+    """(float sum of ``total``, {name: float sum}) from lists of 0-d tensors, in one device-to-host copy.
+
+    The sums run in Python floats in list order, exactly as reading each term with ``float()`` would."""
+    names = list(terms)
+    flat = total + [v for k in names for v in terms[k]]
+    if not flat:
+        return 0.0, {}
+    vals = torch.stack([v.reshape(()).to(torch.float64) for v in flat]).tolist()
+    out_total = sum(vals[:len(total)], 0.0)
+    out_terms, i = {}, len(total)
+    for k in names:
+        n = len(terms[k])
+        out_terms[k] = sum(vals[i:i + n], 0.0)
+        i += n
+    return out_total, out_terms
 
 
 def articulation_of(rig: Rig, mesh: Mesh, s1, lateral):
@@ -353,15 +374,17 @@ def articulation_of(rig: Rig, mesh: Mesh, s1, lateral):
 
 
 def fit_motion(mesh: Mesh, rig: Rig, reference: Reference, cfg=None, ctx=None, init: Motion | None = None,
-               loss_fn: VertexLoss | None = None):
+               loss_fn: VertexLoss | None = None, resume=None):
     """Fit a records.Motion driving ``rig`` so the skinned ``mesh`` matches ``reference`` in its camera.
 
     Returns (motion, report) with report keys: iterations, seconds, seconds_per_iteration,
     device, final (unweighted terms of the returned motion), loss (its total), loss_curve,
-    best_iteration, batches, warnings.
+    best_iteration, batches, warnings (and resumed_from when ``resume`` restored a run).
+    ``resume``: a checkpoint.Stage1Progress; the rendered phase saves its full state there every
+    ``resume.every`` iterations and a later call with the same inputs continues from the last one.
     """
     from ..config import Config
-    from ..pipeline import resolve_device
+    from ..device import resolve_device
 
     cfg = cfg if cfg is not None else Config()
     s1 = cfg.stage1
@@ -422,8 +445,9 @@ def fit_motion(mesh: Mesh, rig: Rig, reference: Reference, cfg=None, ctx=None, i
         return frac
 
     state = {"rejects": 0, "lr_scale": 1.0, "stop": False}
+    saved = resume.load() if resume is not None else None
 
-    def run_phase(n_it: int, offset: int, render_terms: bool):
+    def run_phase(n_it: int, offset: int, render_terms: bool, start: int = 0, restored=None):
         lr = float(s1.lr)
         tlr = lr * s1.trans_lr_scale * diag
         groups = [{"params": [params.rot6d], "base": lr}, {"params": [params.trans], "base": tlr}]
@@ -432,8 +456,14 @@ def fit_motion(mesh: Mesh, rig: Rig, reference: Reference, cfg=None, ctx=None, i
         opt = torch.optim.Adam(groups,
                                lr=lr, betas=(0.9, 0.99))
         best = (math.inf, params.state(), offset - 1, {})
-        for i in range(n_it):
+        if restored is not None:
+            opt.load_state_dict(restored["adam"])
+            best = restored["best"]
+        for i in range(start, n_it):
             it = offset + i
+            if resume is not None and render_terms and resume.due(i, start, occ_every):
+                resume.save(i=i, params=params.state(), adam=opt.state_dict(), best=best, curve=curve,
+                            state=state, warnings=warnings)
             if s1.time_budget_s > 0 and time.perf_counter() - t_start > s1.time_budget_s:
                 warnings.append(f"stage 1 stopped at iteration {it}/{n_all}: time budget of "
                                 f"{s1.time_budget_s:g} s spent")
@@ -478,10 +508,16 @@ def fit_motion(mesh: Mesh, rig: Rig, reference: Reference, cfg=None, ctx=None, i
         return final[0], final[1], offset + n_it
 
     final_total, final_terms, best_it = math.nan, {}, -1
-    if n_pre:
-        final_total, final_terms, best_it = run_phase(n_pre, 0, False)
-    if not state["stop"] or not n_pre:
-        final_total, final_terms, best_it = run_phase(n_main, n_pre, True)
+    if saved is not None:  # continue the rendered phase where a killed run last saved it
+        params.load_state(saved["params"])
+        curve[:], warnings[:] = saved["curve"], saved["warnings"]
+        state.update(saved["state"])
+        final_total, final_terms, best_it = run_phase(n_main, n_pre, True, saved["i"], saved)
+    else:
+        if n_pre:
+            final_total, final_terms, best_it = run_phase(n_pre, 0, False)
+        if not state["stop"] or not n_pre:
+            final_total, final_terms, best_it = run_phase(n_main, n_pre, True)
     rejects = state["rejects"]
     iterations = len(curve)
     motion = motion_from_params(params, reference.frames.fps or cfg.fps or 24.0, names=rig.names)
@@ -508,6 +544,8 @@ def fit_motion(mesh: Mesh, rig: Rig, reference: Reference, cfg=None, ctx=None, i
         "ground_note": ground_note,
         "warnings": warnings,
     }
+    if saved is not None:
+        report["resumed_from"] = int(saved["i"]) + n_pre
     return motion, report
 
 

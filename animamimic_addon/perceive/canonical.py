@@ -7,17 +7,21 @@ it (``camera.json``, :meth:`records.Camera.to_dict`).  The background is a flat 
 from __future__ import annotations
 
 import json
-import os
 import re
-import tempfile
 from pathlib import Path
 
 import cv2
 import numpy as np
 
 from ..errors import InputError
+from ..io.atomic import atomic_write_bytes
 from ..records import Camera, Mesh
 from .masks import BACKGROUND_CANDIDATES, suggest_background
+
+# The auto camera's 3/4 view: stage 1's depth priors (no sidestep across the mirror plane) need a view at
+# least ~20 degrees off the front; a dead-front view leaves the depth of every motion unobserved.
+AUTO_AZIMUTH_DEG = 35.0
+AUTO_ELEVATION_DEG = 15.0
 
 DEFAULT_TEMPLATE = ("A {name} {action}. Static camera, the camera does not move, no cuts, no zoom. "
                     "Plain flat {background} background, even soft lighting, the whole {name} stays in frame.")
@@ -29,13 +33,15 @@ def canonical_view(mesh: Mesh, cam: Camera | None = None, res: int = 512, backgr
     """(image (H, W, 3) float in [0, 1], camera): the rest mesh rendered (no grad) on a flat background.
 
     ``cam``: the scene camera when set; otherwise the object is framed automatically at
-    ``res`` x ``res`` from the front (azimuth 0, elevation 10 degrees).  ``background="auto"``
+    ``res`` x ``res`` from a 3/4 view (:data:`AUTO_AZIMUTH_DEG` from the front (-Y),
+    :data:`AUTO_ELEVATION_DEG` up), which stage 1's depth priors need.  ``background="auto"``
     picks the flat colour farthest from the object's colours (:func:`masks.suggest_background`),
     which makes keying reliable (white objects on white are not).
     """
     import torch  # noqa: PLC0415
 
-    from ..render import frame_object, render_preview  # noqa: PLC0415
+    from ..camera import frame_object  # noqa: PLC0415
+    from ..render import render_preview  # noqa: PLC0415
 
     if not isinstance(mesh, Mesh) or mesh.n_faces == 0:
         raise InputError("mesh", "expected a Mesh with at least one triangle")
@@ -53,7 +59,8 @@ def canonical_view(mesh: Mesh, cam: Camera | None = None, res: int = 512, backgr
     if cam is None:
         if int(res) < 16:
             raise InputError("canonical resolution", f"must be at least 16 px, got {res}")
-        cam = frame_object(mesh.vertices, int(res), int(res), margin=margin)
+        cam = frame_object(mesh.vertices, int(res), int(res), azimuth_deg=AUTO_AZIMUTH_DEG,
+                           elevation_deg=AUTO_ELEVATION_DEG, margin=margin)
     dev = torch.device(device)
     kw = {}
     if mesh.color is not None:
@@ -99,21 +106,8 @@ def motion_prompt(mesh_name: str, template: str = DEFAULT_TEMPLATE, action: str 
     try:
         return template.format(name=name or "object", action=action, background=_colour_name(background))
     except (KeyError, IndexError, ValueError) as e:
-        raise InputError("prompt template", f"bad placeholder ({e}); use {{name}}, {{action}}, {{background}}") from None
-
-
-def _atomic_write(path: Path, data: bytes) -> None:
-    fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=str(path.parent))
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            fh.write(data)
-        os.replace(tmp, path)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except OSError:
-            pass
-        raise
+        raise InputError("prompt template",
+                         f"bad placeholder ({e}); use {{name}}, {{action}}, {{background}}") from None
 
 
 def save_canonical(folder, image: np.ndarray, cam: Camera, prompt: str) -> dict:
@@ -127,15 +121,16 @@ def save_canonical(folder, image: np.ndarray, cam: Camera, prompt: str) -> dict:
     if img.ndim != 3 or img.shape[2] != 3 or not np.isfinite(img).all():
         raise InputError("canonical image", f"expected a finite (H, W, 3) image, got {img.shape}")
     if (img.shape[0], img.shape[1]) != (cam.height, cam.width):
-        raise InputError("canonical image", f"is {img.shape[1]}x{img.shape[0]} but the camera is {cam.width}x{cam.height}")
+        raise InputError("canonical image",
+                         f"is {img.shape[1]}x{img.shape[0]} but the camera is {cam.width}x{cam.height}")
     bgr = (np.clip(img[..., ::-1], 0, 1) * 255 + 0.5).astype(np.uint8)
     ok, png = cv2.imencode(".png", bgr)
     if not ok:
         raise InputError("canonical image", "PNG encoding failed")
     paths = {"image": d / "canonical.png", "camera": d / "camera.json", "prompt": d / "prompt.txt"}
-    _atomic_write(paths["image"], png.tobytes())
-    _atomic_write(paths["camera"], json.dumps(cam.to_dict(), indent=1).encode())
-    _atomic_write(paths["prompt"], (str(prompt).strip() + "\n").encode())
+    atomic_write_bytes(paths["image"], png.tobytes())
+    atomic_write_bytes(paths["camera"], json.dumps(cam.to_dict(), indent=1).encode())
+    atomic_write_bytes(paths["prompt"], (str(prompt).strip() + "\n").encode())
     return {k: str(v) for k, v in paths.items()}
 
 

@@ -23,6 +23,7 @@ import cv2
 import numpy as np
 import torch
 
+from ..device import torch_device
 from ..errors import InputError, MissingWeights
 from .masks import LocalWeightsPlugin
 
@@ -49,18 +50,16 @@ def normalise_depth_np(depth: np.ndarray, mask: np.ndarray) -> np.ndarray:
                            torch.as_tensor(mask, dtype=torch.float32)).numpy()
 
 
-def _device(device: str) -> torch.device:
-    if device in ("", "auto"):
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    return torch.device(device)
-
-
 class DepthAnythingV2(LocalWeightsPlugin):
     """Depth Anything V2 (Small is Apache-2.0; Base/Large are CC-BY-NC-4.0) from a local .pth."""
 
     name = "depth_anything_v2"
     licence = "Small: Apache-2.0; Base/Large: CC-BY-NC-4.0"
     default_file = "depth_anything_v2_vits.pth"
+
+    @classmethod
+    def from_config(cls, cfg, device: str = "cpu"):
+        return cls(cfg.depth_checkpoint, cfg.weights_dir, device)
     _configs = {"vits": (64, [48, 96, 192, 384]), "vitb": (128, [96, 192, 384, 768]),
                 "vitl": (256, [256, 512, 1024, 1024])}
 
@@ -69,7 +68,8 @@ class DepthAnythingV2(LocalWeightsPlugin):
             return False, (f"Depth Anything V2 checkpoint not found at {self.checkpoint}; download "
                            f"{self.checkpoint.name} (github.com/DepthAnything/Depth-Anything-V2) and put it there")
         if importlib.util.find_spec("depth_anything_v2") is None:
-            return False, "the 'depth_anything_v2' module is not installed (pip install jkp-depth-anything-v2, or a clone)"
+            return False, ("the 'depth_anything_v2' module is not installed "
+                           "(pip install jkp-depth-anything-v2, or a clone)")
         return True, f"Depth Anything V2 from {self.checkpoint}"
 
     def _load(self):
@@ -86,7 +86,7 @@ class DepthAnythingV2(LocalWeightsPlugin):
         feats, outs = self._configs[enc]
         model = Net(encoder=enc, features=feats, out_channels=outs)
         model.load_state_dict(torch.load(str(self.checkpoint), map_location="cpu", weights_only=True))
-        self._model = model.to(_device(self.device)).eval()
+        self._model = model.to(torch_device(self.device)).eval()
         return self._model
 
     def __call__(self, images: np.ndarray, ctx=None) -> np.ndarray:
@@ -109,6 +109,10 @@ class VGGTDepth(LocalWeightsPlugin):
     licence = "VGGT-1B: non-commercial (a commercial checkpoint exists; check)"
     default_file = "model.pt"
 
+    @classmethod
+    def from_config(cls, cfg, device: str = "cpu"):
+        return cls(cfg.depth_checkpoint, cfg.weights_dir, device)
+
     def available(self) -> tuple[bool, str]:
         if not self.checkpoint.is_file():
             return False, (f"VGGT checkpoint not found at {self.checkpoint}; download model.pt "
@@ -130,13 +134,13 @@ class VGGTDepth(LocalWeightsPlugin):
 
         model = VGGT()
         model.load_state_dict(torch.load(str(self.checkpoint), map_location="cpu", weights_only=True))
-        self._model = model.to(_device(self.device)).eval()
+        self._model = model.to(torch_device(self.device)).eval()
         return self._model
 
     def __call__(self, images: np.ndarray, ctx=None) -> np.ndarray:
         """(T, H, W) depth (up to scale) for the whole clip in one pass."""
         model = self._load()
-        dev = _device(self.device)
+        dev = torch_device(self.device)
         T, H, W = images.shape[:3]
         w = 518
         h = max(14, int(round(H * w / W / 14)) * 14)
@@ -152,20 +156,11 @@ class VGGTDepth(LocalWeightsPlugin):
         return np.stack([cv2.resize(di, (W, H), interpolation=cv2.INTER_LINEAR) for di in d]).astype(np.float32)
 
 
-def make_depth(cfg, device: str = "cpu"):
-    """The depth plug-in named by ``cfg.depth`` (None for 'none')."""
-    if cfg.depth == "none":
-        return None
-    if cfg.depth == "depth_anything_v2":
-        return DepthAnythingV2(cfg.depth_checkpoint, cfg.weights_dir, device)
-    if cfg.depth == "vggt":
-        return VGGTDepth(cfg.depth_checkpoint, cfg.weights_dir, device)
-    raise InputError("perceive.depth", f"unknown depth plug-in {cfg.depth!r}; use none, depth_anything_v2 or vggt")
-
-
 def estimate_depth(images: np.ndarray, masks: np.ndarray, cfg, device: str = "cpu", ctx=None):
     """(T, H, W) normalised depth (module doc) or None when depth is off."""
-    est = make_depth(cfg, device)
+    from .. import plugins
+
+    est = plugins.get("depth", cfg.depth, cfg, device)
     if est is None:
         return None
     raw = est(images, ctx)

@@ -24,6 +24,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from ..device import resolve_device
 from ..errors import InputError, MissingWeights
 
 
@@ -271,6 +272,10 @@ class KeyMasker:
     def __init__(self, cfg):
         self.cfg = cfg
 
+    @classmethod
+    def from_config(cls, cfg, device: str = "cpu") -> "KeyMasker":
+        return cls(cfg)
+
     def available(self) -> tuple[bool, str]:
         return True, "built in (OpenCV)"
 
@@ -343,6 +348,10 @@ class Sam2Masker:
         self.config, self.device = config, device
         self._predictor = None
 
+    @classmethod
+    def from_config(cls, cfg, device: str = "cpu") -> "Sam2Masker":
+        return cls(cfg.sam2_checkpoint, cfg.sam2_config, cfg.weights_dir, device)
+
     def available(self) -> tuple[bool, str]:
         if not self.checkpoint.is_file():
             return False, (f"SAM 2 checkpoint not found at {self.checkpoint}; download "
@@ -362,9 +371,7 @@ class Sam2Masker:
         os.environ.setdefault("HF_HUB_OFFLINE", "1")
         from sam2.build_sam import build_sam2_video_predictor  # noqa: PLC0415 - optional plug-in
 
-        import torch  # noqa: PLC0415
-
-        dev = ("cuda" if torch.cuda.is_available() else "cpu") if self.device in ("", "auto") else self.device
+        dev = resolve_device(self.device)
         self._predictor = build_sam2_video_predictor(self.config, str(self.checkpoint), device=dev)
         return self._predictor
 
@@ -392,12 +399,3 @@ class Sam2Masker:
                     if ctx is not None:
                         ctx.progress("perceive", int(idx) + 1, T, message="masks: SAM 2")
         return out
-
-
-def make_masker(cfg, device: str = "cpu"):
-    """The masker named by ``cfg.mask``."""
-    if cfg.mask == "key":
-        return KeyMasker(cfg)
-    if cfg.mask == "sam2":
-        return Sam2Masker(cfg.sam2_checkpoint, cfg.sam2_config, cfg.weights_dir, device)
-    raise InputError("perceive.mask", f"unknown mask method {cfg.mask!r}; use key or sam2")

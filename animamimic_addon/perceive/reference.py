@@ -1,8 +1,8 @@
 """Reference processing: frames + rest mesh + camera -> masks, surface tracks, depth (cached).
 
 ``process`` validates its inputs (bad input -> one-line InputError), fits the frames to the
-camera (aspect policy in :mod:`.align`; cameras larger than ``cfg.max_size`` are scaled
-down, K included, and the returned ``Reference.camera`` is that working camera), compares
+camera it is given (aspect policy in :mod:`.align`; the working size is the caller's choice, made once by
+``pipeline.working_frames``, and ``Reference.camera`` is that camera), compares
 frame 0 with the canonical render, computes masks (:mod:`.masks`), samples surface points
 on the rest mesh's visible surface and tracks them (:mod:`.tracks`), optionally estimates
 normalised depth (:mod:`.depth`), and collects warnings that name the frames concerned.
@@ -18,19 +18,18 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
-import os
-import tempfile
 import time
 from pathlib import Path
 
 import numpy as np
 
+from .. import plugins
 from ..errors import InputError, MissingWeights
+from ..io.atomic import atomic_path
 from ..records import Camera, Frames, Mesh, Reference
 from . import align
-from .depth import make_depth, normalise_depth_np
-from .masks import make_masker
-from .tracks import make_tracker, project_points, queries_from_fragments, surface_points
+from .depth import normalise_depth_np
+from .tracks import queries_from_fragments, surface_points
 
 CACHE_VERSION = 2
 
@@ -92,30 +91,18 @@ def cache_key(frames: Frames, mesh: Mesh, cam: Camera, cfg, extra=None) -> str:
     return h.hexdigest()
 
 
-def _atomic_savez(path: Path, **arrays) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=str(path.parent))
-    try:
-        with os.fdopen(fd, "wb") as f:
-            np.savez_compressed(f, **arrays)
-        os.replace(tmp, path)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except OSError:
-            pass
-        raise
-
-
 def save_reference(path, ref: Reference, policy: str = "same") -> None:
-    """Write a Reference's derived arrays (not the frames: only how they were fitted) to a compressed npz, atomically."""
+    """Write a Reference's derived arrays (not the frames: only how they were fitted) to a compressed npz,
+    atomically."""
     arrays = dict(masks=ref.masks.astype(np.float32), track_face=ref.track_face.astype(np.int64),
                   track_bary=ref.track_bary.astype(np.float32), tracks=ref.tracks.astype(np.float32),
                   track_vis=ref.track_vis.astype(np.float32), policy=np.array(policy),
                   camera=np.array(json.dumps(ref.camera.to_dict())), warnings=np.array(json.dumps(ref.warnings)))
     if ref.depth is not None:
         arrays["depth"] = ref.depth.astype(np.float32)
-    _atomic_savez(Path(path), **arrays)
+    with atomic_path(path) as tmp:
+        with open(tmp, "wb") as f:
+            np.savez_compressed(f, **arrays)
 
 
 def load_reference(path, frames: Frames, cfg, background=None) -> Reference:
@@ -143,22 +130,6 @@ def prepare_images(frames: Frames, cam: Camera, cfg, canon_alpha=None, backgroun
 
 
 # -- geometry helpers ------------------------------------------------------------------------------
-def scale_camera(cam: Camera, width: int, height: int) -> Camera:
-    """The same camera at another image size (intrinsics scaled)."""
-    K = cam.K.copy()
-    K[0] *= width / cam.width
-    K[1] *= height / cam.height
-    return Camera(K, cam.world_to_cam.copy(), int(width), int(height), cam.near, cam.far)
-
-
-def working_camera(cam: Camera, max_size: int) -> Camera:
-    """``cam`` scaled down so its longest side is at most ``max_size`` (unchanged when smaller)."""
-    s = max_size / max(cam.width, cam.height)
-    if max_size <= 0 or s >= 1.0:
-        return cam
-    return scale_camera(cam, max(8, int(round(cam.width * s))), max(8, int(round(cam.height * s))))
-
-
 def rasterize_rest(mesh: Mesh, cam: Camera, device: str = "cpu"):
     """(face_id (H, W) int, bary (H, W, 3), alpha (H, W)) of the rest mesh seen by ``cam`` (no grad)."""
     import torch  # noqa: PLC0415
@@ -201,7 +172,8 @@ def process(frames: Frames, mesh: Mesh, cam: Camera, cfg, cache_dir: str | None 
     warnings: list = []
     plug_dev = device or "auto"
     device = device or "cpu"
-    masker, tracker, depth_est = make_masker(cfg, plug_dev), make_tracker(cfg, plug_dev), make_depth(cfg, plug_dev)
+    masker, tracker, depth_est = (plugins.get(kind, name, cfg, plug_dev) for kind, name in
+                                  (("mask", cfg.mask), ("tracks", cfg.tracks), ("depth", cfg.depth)))
     for plug in (masker, tracker, depth_est):  # fail before any work when a plug-in cannot run
         if plug is not None:
             ok, why = plug.available()
@@ -217,7 +189,7 @@ def process(frames: Frames, mesh: Mesh, cam: Camera, cfg, cache_dir: str | None 
     T = frames.n_frames
     if T == 1:
         warnings.append("reference has only 1 frame: there is no motion to fit")
-    wcam = working_camera(cam, cfg.max_size)
+    wcam = cam  # the working size is the caller's (pipeline.working_frames); frames are fitted to it
 
     # Frames fitted to the (working) camera.
     progress("rasterising the rest mesh", 0.0)
@@ -259,7 +231,7 @@ def process(frames: Frames, mesh: Mesh, cam: Camera, cfg, cache_dir: str | None 
     qmask = masks[0] if al["iou"] > 0.5 else None
     track_face, track_bary = queries_from_fragments(face_id, bary, qmask, cfg.n_tracks, images[0], cfg.seed)
     p3 = surface_points(mesh.vertices, mesh.faces, track_face, track_bary)
-    pts0, _z = project_points(p3, wcam)
+    pts0, _z = wcam.project(p3)
     if al["message"] and np.isfinite(al["misalign_px"]):
         from .canonical import canonical_view  # noqa: PLC0415
 

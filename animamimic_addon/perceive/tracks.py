@@ -27,8 +27,8 @@ being chained.  With ``cfg.track_reacquire`` it is searched for again in every l
 its position is predicted by the affine motion (frame 0 -> t) of its 8 nearest visible
 neighbours, refined by Lucas-Kanade from its frame-0 appearance and accepted under the same
 forward-backward, mask and distance checks; otherwise (and without re-acquisition) it stays
-lost.  Only points valid in frame 0 can be re-acquired.  A lost point's position is the neighbour prediction (always finite), with
-visibility 0, so consumers must weight by ``track_vis``.
+lost.  Only points valid in frame 0 can be re-acquired.  A lost point's position is the neighbour prediction
+(always finite), with visibility 0, so consumers must weight by ``track_vis``.
 
 Coordinates follow :mod:`animamimic_addon.records`: (x, y) with pixel centres at
 integer + 0.5 (OpenCV's calls use integer centres; the conversion is done here).
@@ -47,6 +47,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from ..device import torch_device
 from ..errors import InputError, MissingWeights
 from .masks import LocalWeightsPlugin, dis_flow, resolve_weights, to_gray_u8
 
@@ -95,12 +96,14 @@ def sample_query_pixels(valid: np.ndarray, n: int, image: np.ndarray | None = No
     first[1:] = key[order][1:] != key[order][:-1]
     pick = order[first]
     if len(pick) > n:  # keep the best-scoring cells, spread (random among equals)
-        pick = pick[np.argsort(-s[pick], kind="stable")[:n]] if image is not None else rng.choice(pick, n, replace=False)
+        pick = (pick[np.argsort(-s[pick], kind="stable")[:n]] if image is not None
+                else rng.choice(pick, n, replace=False))
     return np.stack([ys[pick], xs[pick]], 1).astype(np.int64)
 
 
 def part_half_width(dist: np.ndarray, window: int) -> np.ndarray:
-    """(H, W) local half-width of a region: the largest distance to its border within ``window`` px (``dist`` from cv2.distanceTransform)."""
+    """(H, W) local half-width of a region: the largest distance to its border within ``window`` px (``dist`` from
+    cv2.distanceTransform)."""
     k = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (window, window))
     return cv2.dilate(dist, k)
 
@@ -109,16 +112,6 @@ def surface_points(vertices: np.ndarray, faces: np.ndarray, face: np.ndarray, ba
     """(N, 3) points at barycentric coordinates ``bary`` of faces ``face``."""
     tri = vertices[faces[face]]  # N, 3, 3
     return np.einsum("nk,nkc->nc", bary.astype(np.float64), tri.astype(np.float64))
-
-
-def project_points(points: np.ndarray, cam) -> tuple[np.ndarray, np.ndarray]:
-    """World points (..., 3) -> pixel (x, y) (records convention) and camera depth z."""
-    P = np.asarray(points, np.float64)
-    Xc = P @ cam.world_to_cam[:3, :3].T + cam.world_to_cam[:3, 3]
-    z = Xc[..., 2]
-    uv = Xc @ cam.K.T
-    xy = uv[..., :2] / np.where(np.abs(uv[..., 2:3]) < 1e-12, 1e-12, uv[..., 2:3])
-    return xy, z
 
 
 def queries_from_fragments(face_id: np.ndarray, bary: np.ndarray, mask: np.ndarray | None, n: int,
@@ -351,6 +344,10 @@ class ClassicalTracker:
     def __init__(self, cfg, method: str):
         self.cfg, self.name = cfg, method
 
+    @classmethod
+    def from_config(cls, cfg, device: str = "cpu") -> "ClassicalTracker":
+        return cls(cfg, cls.name)
+
     def available(self) -> tuple[bool, str]:
         return True, "built in (OpenCV)"
 
@@ -358,21 +355,29 @@ class ClassicalTracker:
         return track_points(images, pts0, masks, self.cfg, self.name, ctx)
 
 
+class FlowTracker(ClassicalTracker):
+    """Chained DIS dense optical flow, forward-backward checked (OpenCV, no learned weights)."""
+
+    name = "flow"
+
+
+class LKTracker(ClassicalTracker):
+    """Pyramidal Lucas-Kanade, forward-backward checked (OpenCV, no learned weights)."""
+
+    name = "lk"
+
+
 # -- learned plug-ins ----------------------------------------------------------------------------
-def _torch_device(device: str):
-    import torch  # noqa: PLC0415
-
-    if device in ("", "auto"):
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    return torch.device(device)
-
-
 class CoTracker3Tracker(LocalWeightsPlugin):
     """CoTracker3 offline model from a local ``scaled_offline.pth`` (code: a local co-tracker install)."""
 
     name = "cotracker3"
     licence = "CC-BY-NC-4.0 (CoTracker3 code and weights)"
     default_file = "scaled_offline.pth"
+
+    @classmethod
+    def from_config(cls, cfg, device: str = "cpu") -> "CoTracker3Tracker":
+        return cls(cfg.cotracker_checkpoint, cfg.weights_dir, device)
 
     def available(self) -> tuple[bool, str]:
         if not self.checkpoint.is_file():
@@ -400,14 +405,14 @@ class CoTracker3Tracker(LocalWeightsPlugin):
         if "offline" in params:
             kw.update(offline=True, window_len=60)
         self._model = CoTrackerPredictor(**kw)
-        self._model = self._model.to(_torch_device(self.device)).eval()
+        self._model = self._model.to(torch_device(self.device)).eval()
         return self._model
 
     def __call__(self, images, pts0, masks=None, ctx=None):
         import torch  # noqa: PLC0415
 
         model = self._load()
-        dev = _torch_device(self.device)
+        dev = torch_device(self.device)
         video = torch.from_numpy(np.ascontiguousarray(images.transpose(0, 3, 1, 2)) * 255.0)[None].float().to(dev)
         q = np.concatenate([np.zeros((len(pts0), 1)), pts0 - 0.5], 1)  # (t, x, y), integer pixel centres
         queries = torch.from_numpy(q).float()[None].to(dev)
@@ -432,6 +437,10 @@ class AllTrackerTracker:
         self.code = Path(os.path.expanduser(code)) if code else None
         self.device = device
         self._model = None
+
+    @classmethod
+    def from_config(cls, cfg, device: str = "cpu") -> "AllTrackerTracker":
+        return cls(cfg.alltracker_checkpoint, cfg.alltracker_code, cfg.weights_dir, device)
 
     def available(self) -> tuple[bool, str]:
         if not self.checkpoint.is_file():
@@ -460,14 +469,14 @@ class AllTrackerTracker:
         model = Net(16, use_basicencoder=True, no_split=True) if tiny else Net(16)
         state = torch.load(str(self.checkpoint), map_location="cpu", weights_only=True)
         model.load_state_dict(state.get("model", state), strict=True)
-        self._model = model.to(_torch_device(self.device)).eval()
+        self._model = model.to(torch_device(self.device)).eval()
         return self._model
 
     def __call__(self, images, pts0, masks=None, ctx=None):
         import torch  # noqa: PLC0415
 
         model = self._load()
-        dev = _torch_device(self.device)
+        dev = torch_device(self.device)
         T, H, W = images.shape[:3]
         H8, W8 = -(-H // 8) * 8, -(-W // 8) * 8
         pad = np.pad(images, ((0, 0), (0, H8 - H), (0, W8 - W), (0, 0)), mode="edge")
@@ -494,14 +503,3 @@ def _mask_membership(tracks: np.ndarray, masks: np.ndarray, margin: int = 3) -> 
     return np.stack([_inside_mask(tracks[t].astype(np.float64),
                                   cv2.dilate((masks[t] > 0.5).astype(np.uint8), k).astype(bool))
                      for t in range(len(tracks))]).astype(np.float32)
-
-
-def make_tracker(cfg, device: str = "cpu"):
-    """The tracker named by ``cfg.tracks``."""
-    if cfg.tracks in ("lk", "flow"):
-        return ClassicalTracker(cfg, cfg.tracks)
-    if cfg.tracks == "cotracker3":
-        return CoTracker3Tracker(cfg.cotracker_checkpoint, cfg.weights_dir, device)
-    if cfg.tracks == "alltracker":
-        return AllTrackerTracker(cfg.alltracker_checkpoint, cfg.alltracker_code, cfg.weights_dir, device)
-    raise InputError("perceive.tracks", f"unknown tracker {cfg.tracks!r}; use lk, flow, cotracker3 or alltracker")

@@ -88,9 +88,9 @@ def test_export_gltf_and_fbx_keep_armature_actions_and_shape_keys(scene, tmp_pat
     arm = S.rig_by_hand(obj)
     act1 = S.animate_by_hand(arm, name="Walk")
     act1.use_fake_user = True
-    S.ops("animate_ops").stash_action(arm, act1, 1)
+    S.ops("writeback").stash_action(arm, act1, 1)
     arm.animation_data.action = None
-    act2 = S.animate_by_hand(arm, frames=(1, 6), name="Wave")
+    S.animate_by_hand(arm, frames=(1, 6), name="Wave")
     obj.shape_key_add(name="Basis")
     kb = obj.shape_key_add(name="Bulge")
     kb.data[0].co.x += 0.1
@@ -350,7 +350,8 @@ def test_animate_two_clips_two_actions_loop_in_place(scene, tmp_path):
     assert "Bend" in bpy.data.actions and "Bend2" in bpy.data.actions
     assert arm.animation_data.action.name == "Bend"
     stashed = [s.action.name for t in arm.animation_data.nla_tracks for s in t.strips]
-    assert stashed == ["Bend2"] and all(t.mute for t in arm.animation_data.nla_tracks)
+    # every clip on a muted NLA track of its name (the exporters take them from there), the first one active
+    assert stashed == ["Bend", "Bend2"] and all(t.mute for t in arm.animation_data.nla_tracks)
     assert bpy.data.actions["Bend"].animamimic_source == str(frames)
     assert (scene.frame_start, scene.frame_end) == (1, 6)
     # loop: the last frame's pose equals the first frame's
@@ -365,12 +366,13 @@ def test_animate_two_clips_two_actions_loop_in_place(scene, tmp_path):
     assert s1["iterations"] == n_it and len(s1["loss_curve"]) == n_it
     assert "Animate: Actions Bend" in props.last_result and "mask" in props.last_result  # final loss terms
     assert S.ops("state").stage(bpy.context) == "animated"
-    # animating again replaces the Actions (same names, no .001 copies, one stash track)
+    # animating again replaces the Actions (same names, no .001 copies, one track per clip)
     props.iterations = 1
     props.clips[1].enabled = False
     assert bpy.ops.animamimic.animate() == {'FINISHED'}, props.last_result
     assert sorted(a.name for a in bpy.data.actions) == ["Bend", "Bend2"]
-    assert arm.animation_data.action.name == "Bend" and len(arm.animation_data.nla_tracks) == 1
+    assert arm.animation_data.action.name == "Bend"
+    assert sorted(t.name for t in arm.animation_data.nla_tracks) == ["Bend", "Bend2"]
     # undo takes the whole operator back: no Actions, no NLA tracks, the frame range as before
     bpy.ops.ed.undo()
     scene = bpy.context.scene
@@ -406,7 +408,7 @@ def test_write_preview_sequence_and_loss_plot(scene, tmp_path):
 
     obj = S.column_mesh("Bar")
     arm = S.rig_by_hand(obj)
-    cam = S.add_camera()
+    S.add_camera()
     scene.render.resolution_x, scene.render.resolution_y = 160, 120
     frames = _write_frames(tmp_path / "ref", [np.full((120, 160, 3), 0.5)] * 5)
     act = S.animate_by_hand(arm, frames=(1, 5), name="Bend")
@@ -447,13 +449,15 @@ def test_preview_rasteriser_covers_the_projected_area():
     # orbiting moves the camera on a circle about the vertical (world Z) through the centre
     from scipy.spatial.transform import Rotation
 
+    from animamimic_addon.camera import orbit_matrix
+
     c = np.array([0.3, -0.2, 0.7])
     M = np.eye(4)
     M[:3, :3] = Rotation.from_euler("xyz", [80, 10, 30], degrees=True).as_matrix()
     M[:3, 3] = (1.0, -4.0, 1.5)
     w2c2 = np.linalg.inv(M)
     for deg in (45.0, -45.0):
-        o = np.linalg.inv(P.orbit_world_to_cam(w2c2, c, deg))
+        o = np.linalg.inv(orbit_matrix(w2c2, deg, c))
         Rz = Rotation.from_euler("z", deg, degrees=True).as_matrix()
         np.testing.assert_allclose(o[:3, 3], c + Rz @ (M[:3, 3] - c), atol=1e-9)
         np.testing.assert_allclose(o[:3, :3], Rz @ M[:3, :3], atol=1e-9)

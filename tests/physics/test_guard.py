@@ -18,7 +18,8 @@ def _sheets(n=12):
 
 
 def _push(v, T=9, dip_frame=4, depth=0.3):
-    """(T, V, 3): every vertex drifts +0.01 x per frame; at ``dip_frame`` the top sheet's centre dips through the bottom."""
+    """(T, V, 3): every vertex drifts +0.01 x per frame; at ``dip_frame`` the top sheet's centre dips through the
+    bottom."""
     traj = np.repeat(v[None], T, 0).astype(np.float64)
     traj[..., 0] += 0.01 * np.arange(T)[:, None]
     top = v[:, 2] > 0.05
@@ -123,8 +124,8 @@ def test_silhouette_hold_keeps_the_displacement_along_the_camera_rays():
 def test_changed_silhouette_pixels_are_reverted_until_the_outline_is_skinnings():
     import torch
 
-    from animamimic_addon.render import intrinsics, look_at, render
-    from animamimic_addon.records import Camera
+    from animamimic_addon.camera import Camera, intrinsics, look_at
+    from animamimic_addon.render import render
 
     v, f = _sheets()
     v, f = v[: len(v) // 2], f[: len(f) // 2]  # one sheet, z = 0, seen from above

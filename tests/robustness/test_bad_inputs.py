@@ -4,12 +4,11 @@ operators are covered in test_batch_inputs.py / test_blender_inputs.py.)"""
 from __future__ import annotations
 
 import json
-import pickle
 import struct
 
 import numpy as np
 import pytest
-from robustness_kit import DEMO, demo_inputs, one_line, tiny_config, write_png
+from robustness_kit import DEMO, one_line, tiny_config, write_png
 
 from animamimic_addon import config as cfgmod
 from animamimic_addon.errors import InputError
@@ -386,6 +385,12 @@ def test_config_unknown_section_names_closest():
     expect_input_error(cfgmod.from_dict, {"stage_1": {"iterations": 5}}, pattern="did you mean 'stage1'")
 
 
+def test_config_removed_key_says_what_replaced_it():
+    expect_input_error(cfgmod.from_dict, {"perceive": {"max_size": 320}}, names="perceive.max_size",
+                       pattern="render.resolution")
+    expect_input_error(cfgmod.with_settings, cfgmod.Config(), ["perceive.max_size=320"], names="perceive.max_size")
+
+
 def test_config_wrong_type():
     expect_input_error(cfgmod.from_dict, {"render": {"resolution": "big"}}, names="render.resolution")
 
@@ -397,6 +402,6 @@ def test_config_bad_toml(tmp_path):
 
 
 def test_config_bad_device(demo):
-    from animamimic_addon import pipeline
+    from animamimic_addon.device import resolve_device
 
-    expect_input_error(pipeline.resolve_device, "tpu", names="tpu")
+    expect_input_error(resolve_device, "tpu", names="tpu")
