@@ -356,6 +356,27 @@ def _read_back(total: list, terms: dict):
     return out_total, out_terms
 
 
+def objective_terms(loss_fn, s1, priors, clip_priors, bounded: bool) -> list:
+    """The stage-1 objective as it runs, one (term, weight) per line, data terms first, then the priors:
+
+    E = w_track E_track + w_mask E_mask + w_rgb E_rgb + w_depth E_depth + w_cover E_cover  (data, fit/losses.py)
+      + w_smooth1 E_smooth1 + w_smooth2 E_smooth2 + w_reg E_reg                            (motion regularity)
+      + w_anchor E_anchor | w_lateral E_lateral                                             (depth from one view)
+      + w_floor E_floor + w_stance E_stance                                                 (ground and contact)
+      + w_hinge E_hinge
+    subject to the articulation model (bounded joint angles, fit/params.py: a reparametrisation, weight "hard").
+    """
+    w = s1.weights
+    out = [("track", w.track)] if getattr(loss_fn, "use_track", False) else []
+    names = loss_fn.image_term_names() if hasattr(loss_fn, "image_term_names") else []
+    out += [(n, getattr(w, n)) for n in names]
+    out += [(n, getattr(w, n)) for n in ("smooth1", "smooth2", "reg") if getattr(w, n) > 0]
+    out += [(p.name, p.weight) for p in list(priors) + list(clip_priors)]
+    if bounded:
+        out.append(("articulation", "hard"))
+    return out
+
+
 def articulation_of(rig: Rig, mesh: Mesh, s1, lateral):
     """The rig's articulation model (rig/articulation.py) over ``mesh`` with the mirror-plane normal ``lateral``
     (None: no mirror plane), or None when ``stage1.articulation`` is off."""
@@ -542,6 +563,7 @@ def fit_motion(mesh: Mesh, rig: Rig, reference: Reference, cfg=None, ctx=None, i
         "articulation": art.counts() if art is not None else None,
         "articulation_note": art.note if art is not None else "off (stage1.articulation.enabled = false)",
         "ground_note": ground_note,
+        "objective": objective_terms(loss_fn, s1, priors, clip_priors, params.bounded is not None),
         "warnings": warnings,
     }
     if saved is not None:

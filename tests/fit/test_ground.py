@@ -81,3 +81,18 @@ def test_ground_priors_on_for_feet_off_without():
     assert float(floor(model, None, M)) == 0.0
     M[1, :, 2, 3] = -0.1  # everything 0.1 down in frame 1
     assert float(floor(model, None, M)) > 0.0
+
+
+def test_objective_lists_its_terms_and_priors():
+    from animamimic_addon.config import Config
+
+    s1 = Config().stage1
+    loss_fn = type("L", (), {"use_track": True, "image_term_names": lambda self: ["mask", "rgb"]})()
+    mesh, rig = quadruped()
+    art = classify(rig, mesh.vertices, np.array([0.0, 1.0, 0.0]), ArticulationConfig())
+    cam = type("Cam", (), {"world_to_cam": np.eye(4)})()
+    ground, _ = S.ground_priors(art, cam, GroundConfig(), 1.0, "cpu")
+    terms = S.objective_terms(loss_fn, s1, [], ground, True)
+    names = [n for n, _ in terms]
+    assert names[:3] == ["track", "mask", "rgb"] and names[-3:] == ["floor", "stance", "articulation"]
+    assert dict(terms)["floor"] == GroundConfig().floor
