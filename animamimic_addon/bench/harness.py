@@ -25,8 +25,9 @@ from ..render.clips import (ClipNotFound, ease_in_from_rest, pick_clip, render_d
 from . import metrics as M
 
 VARIANTS = ("rest", "full", "no_track", "no_mask", "no_rgb", "no_depth", "stage1", "stage1+2", "oracle_depth",
-            "oracle_perception", "oracle_3d", "no_articulation", "no_ground", "plain")
-# stage-1 ablations of the anatomy priors (stage 2 off): plain = articulation and ground both off
+            "oracle_perception", "oracle_3d", "no_articulation", "no_ground", "plain", "ground")
+# stage-1 ablations of the anatomy priors (stage 2 off): plain = articulation and ground both off; ground = the
+# ground and contact priors on (off by default)
 ABLATIONS = {"no_articulation": ("articulation",), "no_ground": ("ground",), "plain": ("articulation", "ground")}
 
 
@@ -121,6 +122,8 @@ def variant_config(base: Config, variant: str) -> Config:
         w.depth = 0.0
     for part in ABLATIONS.get(variant, ()):
         setattr(cfg.stage1, part, dataclasses.replace(getattr(cfg.stage1, part), enabled=False))
+    if variant == "ground":
+        cfg.stage1.ground = dataclasses.replace(cfg.stage1.ground, enabled=True)
     if variant not in ("full", "stage1+2"):  # stage 2 runs in these two only
         cfg.stage2.enabled = False
     if variant == "oracle_perception":  # every point is seen: no visibility from the fitted mesh's z-buffer
@@ -282,7 +285,7 @@ def run_asset(path: Path, out_dir: Path, cfg: Config, args, clip_request: str | 
                     ref_v = perfect_perception(reference, true_T, mesh, device)
                 key = (vcfg.stage1.weights.rgb, vcfg.stage1.weights.mask, vcfg.stage1.weights.track,
                        vcfg.stage1.weights.depth, ref_v.depth is not None,
-                       variant if variant in ("oracle_perception", "oracle_3d") or variant in ABLATIONS else "")
+                       variant if variant in ("oracle_perception", "oracle_3d", "ground") or variant in ABLATIONS else "")
                 if key not in stage1_cache:
                     t0 = time.perf_counter()
                     oracle = TrueVertexLoss(true_T, mesh.diagonal(), device) if variant == "oracle_3d" else None

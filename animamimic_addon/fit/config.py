@@ -69,10 +69,12 @@ class GroundConfig:
 
     Feet (rig/articulation.py) do not go below it (``floor``); a foot in stance (within ``contact_height`` of the
     plane and moving less than ``contact_speed`` per frame, from the current fit) does not slide and lies where its
-    pixel ray meets the plane (``stance``).  Off where the rig has no feet on the rest ground.
+    pixel ray meets the plane (``stance``).  Off where the rig has no feet on the rest ground, and off by default.
     """
 
-    enabled: bool = True
+    # off by default: on the Fox Run (CPU, --quick) it raised the vertex error 3.12 -> 4.51 % and cut the input IoU
+    # 0.885 -> 0.842 (benchmarks/results/bench_cpu_quick_priors_ablation_fox.json, variants no_ground vs stage1)
+    enabled: bool = False
     floor: float = 10.0  # weight of the feet's mean depth below the plane / diagonal
     stance: float = 1.0  # weight of stance feet's slide plus their distance to their ray's point on the plane
     contact_height: float = 0.02  # x diagonal

@@ -65,13 +65,15 @@ def test_ground_priors_on_for_feet_off_without():
     lat = np.array([0.0, 1.0, 0.0])
     art = classify(rig, mesh.vertices, lat, ArticulationConfig())
     cam = type("Cam", (), {"world_to_cam": np.eye(4)})()
-    priors, note = S.ground_priors(art, cam, GroundConfig(), mesh.diagonal(), "cpu")
+    assert S.ground_priors(art, cam, GroundConfig(), mesh.diagonal(), "cpu")[0] == []  # off by default
+    on = GroundConfig(enabled=True)
+    priors, note = S.ground_priors(art, cam, on, mesh.diagonal(), "cpu")
     assert [p.name for p in priors] == ["floor", "stance"] and "4 feet" in note
     assert S.ground_priors(art, cam, GroundConfig(enabled=False), 1.0, "cpu")[0] == []
     flying = mesh.vertices.copy()
     flying[flying[:, 0] < -0.5, 2] -= 0.8  # a tail hanging below the legs: no leg ends on the rest ground
     art2 = classify(rig, flying, lat, ArticulationConfig())
-    assert S.ground_priors(art2, cam, GroundConfig(), 1.0, "cpu")[0] == []
+    assert S.ground_priors(art2, cam, on, 1.0, "cpu")[0] == []
     # the floor prior sees a foot pushed through the ground
     from animamimic_addon.fit.params import RigModel
 
@@ -91,7 +93,7 @@ def test_objective_lists_its_terms_and_priors():
     mesh, rig = quadruped()
     art = classify(rig, mesh.vertices, np.array([0.0, 1.0, 0.0]), ArticulationConfig())
     cam = type("Cam", (), {"world_to_cam": np.eye(4)})()
-    ground, _ = S.ground_priors(art, cam, GroundConfig(), 1.0, "cpu")
+    ground, _ = S.ground_priors(art, cam, GroundConfig(enabled=True), 1.0, "cpu")
     terms = S.objective_terms(loss_fn, s1, [], ground, True)
     names = [n for n, _ in terms]
     assert names[:3] == ["track", "mask", "rgb"] and names[-3:] == ["floor", "stance", "articulation"]
