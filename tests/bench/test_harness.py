@@ -147,3 +147,24 @@ def test_physics_truth_is_not_skinning(assets_dir):
     # the material matters (a stiff body keeps its shape in the bend instead of lagging)
     Ys, _ = harness.physics_truth(asset.mesh, asset.rig, motion, cfg, 5e6)
     assert np.abs(Ys - Y).max() > 1e-3 * asset.mesh.diagonal()
+
+
+def test_clip_words_ablation_variants_and_grouped_means():
+    from animamimic_addon.config import Config
+    from animamimic_addon.render.clips import clip_matches
+
+    assert clip_matches(["Survey", "Walk", "Run"], "run") == ["Run"]
+    assert clip_matches(["Idle", "Running", "Punch"], "attack") == ["Punch"]
+    assert clip_matches(["A|Gallop", "A|Gallop_Jump", "A|Jump_toIdle"], "jump") == ["A|Gallop_Jump", "A|Jump_toIdle"]
+    assert clip_matches(["A|Gallop", "A|Walk"], "run") == ["A|Gallop"] and clip_matches(["Walk"], "fly") == []
+    base = Config()
+    plain, no_ground, ground = (harness.variant_config(base, v) for v in ("plain", "no_ground", "ground"))
+    assert not plain.stage1.articulation.enabled and not plain.stage1.ground.enabled
+    assert no_ground.stage1.articulation.enabled and not no_ground.stage1.ground.enabled
+    assert ground.stage1.ground.enabled and not base.stage1.ground.enabled and base.stage1.articulation.enabled
+    m = {"vertex_err_pct_diag": 1.0, "input_mask_iou": 0.9, "novel_mask_iou": 0.8, "input_ssim": 0.95}
+    runs = [dict(asset=a, clip="Run", clip_request="run", azimuth=az, variant="stage1", status="ok", error=None,
+                 metrics=dict(m, vertex_err_pct_diag=e), seconds={"stage1": 2.0, "total": 3.0})
+            for a, az, e in (("A", 30.0, 1.0), ("B", 30.0, 3.0), ("A", 90.0, 5.0))]
+    md = harness.results_markdown(runs, {"date": "d", "machine": "m"})
+    assert "| run | 30.0 | stage1 | 2 | 2.00 |" in md and "| run | 90.0 | stage1 | 1 | 5.00 |" in md
