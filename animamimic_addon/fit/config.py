@@ -23,16 +23,6 @@ class LossWeights:
     hinge: float = 0.0  # each non-root joint's rotation off its main axis over the clip (fit/losses.py off_axis_energy)
 
 
-def _check_ranges(obj, ranges: dict, where: str) -> None:
-    """Raise InputError for a field of ``obj`` outside its (lo, hi) range (inclusive)."""
-    from ..errors import InputError
-
-    for name, (lo, hi) in ranges.items():
-        v = getattr(obj, name)
-        if not (lo <= v <= hi):
-            raise InputError(f"config key '{where}.{name}'", f"{v!r} is outside [{lo}, {hi}]")
-
-
 @dataclass
 class ArticulationConfig:
     """Joint degrees of freedom and limits from the rig's geometry (rig/articulation.py, fit/params.py).
@@ -42,6 +32,11 @@ class ArticulationConfig:
     tail, head) bend a bounded angle per segment.  Angles are ``limit * tanh(u / limit)`` of free parameters u
     (a reparametrisation, not a penalty); an off-axis limit of 0 removes that axis.
     """
+
+    RANGES: ClassVar[dict] = {"flex_deg": (0.0, 180.0), "upper_abduction_deg": (0.0, 180.0),
+                              "upper_twist_deg": (0.0, 180.0), "hinge_off_axis_deg": (0.0, 180.0),
+                              "body_bend_deg": (0.0, 180.0), "body_twist_deg": (0.0, 180.0), "upper_joints": (0, 8),
+                              "off_plane": (0.0, 1.0), "foot_tol": (0.0, 0.5), "lr_scale": (0.0, 100.0)}
 
     enabled: bool = True
     flex_deg: float = 150.0  # flexion about the hinge axis (legs)
@@ -55,12 +50,6 @@ class ArticulationConfig:
     foot_tol: float = 0.02  # a leg's lowest vertex this close (x diagonal) to the rest ground is a foot
     lr_scale: float = 2.0  # the bounded angles' lr = stage1.lr x this
 
-    def check(self) -> None:
-        _check_ranges(self, {"flex_deg": (0.0, 180.0), "upper_abduction_deg": (0.0, 180.0),
-                             "upper_twist_deg": (0.0, 180.0), "hinge_off_axis_deg": (0.0, 180.0),
-                             "body_bend_deg": (0.0, 180.0), "body_twist_deg": (0.0, 180.0), "upper_joints": (0, 8),
-                             "off_plane": (0.0, 1.0), "foot_tol": (0.0, 0.5),
-                             "lr_scale": (0.0, 100.0)}, "stage1.articulation")
 
 
 @dataclass
@@ -72,6 +61,9 @@ class GroundConfig:
     pixel ray meets the plane (``stance``).  Off where the rig has no feet on the rest ground, and off by default.
     """
 
+    RANGES: ClassVar[dict] = {"floor": (0.0, 1e4), "stance": (0.0, 1e4), "contact_height": (0.0, 0.5),
+                              "contact_speed": (0.0, 0.5), "min_grazing_deg": (0.0, 45.0)}
+
     # off by default: on the Fox Run (CPU, --quick) it raised the vertex error 3.12 -> 4.51 % and cut the input IoU
     # 0.885 -> 0.842 (benchmarks/results/bench_cpu_quick_priors_ablation_fox.json, variants no_ground vs stage1)
     enabled: bool = False
@@ -81,9 +73,6 @@ class GroundConfig:
     contact_speed: float = 0.01  # x diagonal per frame
     min_grazing_deg: float = 3.0  # no ray term where the pixel ray meets the plane flatter than this
 
-    def check(self) -> None:
-        _check_ranges(self, {"floor": (0.0, 1e4), "stance": (0.0, 1e4), "contact_height": (0.0, 0.5),
-                             "contact_speed": (0.0, 0.5), "min_grazing_deg": (0.0, 45.0)}, "stage1.ground")
 
 
 @dataclass

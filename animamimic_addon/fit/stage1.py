@@ -380,8 +380,6 @@ def objective_terms(loss_fn, s1, priors, clip_priors, bounded: bool) -> list:
 def articulation_of(rig: Rig, mesh: Mesh, s1, lateral):
     """The rig's articulation model (rig/articulation.py) over ``mesh`` with the mirror-plane normal ``lateral``
     (None: no mirror plane), or None when ``stage1.articulation`` is off."""
-    s1.articulation.check()
-    s1.ground.check()
     if not s1.articulation.enabled and not s1.ground.enabled:
         return None
     from ..rig.articulation import classify
