@@ -54,13 +54,10 @@ def canonical_view(mesh: Mesh, cam: Camera | None = None, res: int = 512, backgr
         if int(res) < 16:
             raise InputError("canonical resolution", f"must be at least 16 px, got {res}")
         cam = frame_object(mesh.vertices, int(res), int(res), margin=margin)
+    from ..render.clips import mesh_look  # noqa: PLC0415
+
     dev = torch.device(device)
-    kw = {}
-    if mesh.color is not None:
-        kw["color"] = torch.as_tensor(mesh.color, device=dev)
-    if mesh.uv is not None and mesh.texture is not None:
-        kw["uv"] = torch.as_tensor(mesh.uv, device=dev)
-        kw["texture"] = torch.as_tensor(mesh.texture, device=dev)
+    kw = mesh_look(mesh, dev)
     v = torch.as_tensor(mesh.vertices, dtype=torch.float32, device=dev)[None]
     f = torch.as_tensor(mesh.faces, dtype=torch.int64, device=dev)
     out = render_preview(v, f, cam, outputs=("alpha", "rgb"), background=torch.as_tensor(bg, device=dev), **kw)

@@ -9,7 +9,7 @@ import numpy as np
 
 from ..records import Camera, Mesh, Motion
 
-__all__ = ["pick_clip", "ease_in_from_rest", "render_frames", "render_depth"]
+__all__ = ["pick_clip", "ease_in_from_rest", "render_frames", "render_depth", "mesh_look"]
 
 LOCOMOTION_WORDS = ("walk", "run", "gallop", "trot", "fly", "attack", "jump", "dance", "wave", "swim", "punch")
 IDLE_WORDS = ("idle", "tpose", "t-pose", "pose", "death", "sit", "survey")
@@ -50,6 +50,19 @@ def pick_clip(asset, fps: float, requested: str = "auto") -> str:
     return max(scored)[1]
 
 
+def mesh_look(mesh: Mesh, device) -> dict:
+    """The render keywords (``color``; ``uv`` and ``texture``) of a mesh's own look, as tensors on ``device``."""
+    import torch
+
+    kw = {}
+    if mesh.color is not None:
+        kw["color"] = torch.as_tensor(mesh.color, device=device)
+    if mesh.uv is not None and mesh.texture is not None:
+        kw["uv"] = torch.as_tensor(mesh.uv, device=device)
+        kw["texture"] = torch.as_tensor(mesh.texture, device=device)
+    return kw
+
+
 def _render_batched(vertices_T: np.ndarray, mesh: Mesh, cam: Camera, device: str, outputs: tuple,
                     background=1.0, batch: int = 8) -> dict:
     """{output: (T, ...) array} of a vertex trajectory rendered in batches with the mesh's look, no grad."""
@@ -58,12 +71,7 @@ def _render_batched(vertices_T: np.ndarray, mesh: Mesh, cam: Camera, device: str
     from .raster import render
 
     faces = torch.as_tensor(mesh.faces, device=device)
-    kw = {}
-    if mesh.color is not None:
-        kw["color"] = torch.as_tensor(mesh.color, device=device)
-    if mesh.uv is not None and mesh.texture is not None:
-        kw["uv"] = torch.as_tensor(mesh.uv, device=device)
-        kw["texture"] = torch.as_tensor(mesh.texture, device=device)
+    kw = mesh_look(mesh, device)
     parts: dict = {k: [] for k in outputs}
     with torch.no_grad():
         for s in range(0, vertices_T.shape[0], batch):
