@@ -5,11 +5,10 @@ import os
 
 import bpy
 
-from . import state
+from . import state, writeback
 from .properties import config_from_props
 from .runner import JobOperator, Plan
 
-OURS = "animamimic_rig"  # custom property on Armature data we built (user custom props survive 5.0)
 
 
 def depth_first_order(parents) -> list:
@@ -58,38 +57,14 @@ def _check_rig_job(ctx, rig, n_vertices):
     return rig
 
 
-def remove_our_armature(mesh_obj) -> list:
-    """Remove an Armature AnimaMimic built earlier for ``mesh_obj`` (modifier, groups, object); returns warnings."""
-    warnings = []
-    arm = state.find_armature(mesh_obj)
-    while arm is not None and arm.data.get(OURS):
-        bones = {b.name for b in arm.data.bones}
-        for m in [m for m in mesh_obj.modifiers if m.type == 'ARMATURE' and m.object == arm]:
-            mesh_obj.modifiers.remove(m)
-        for g in [g for g in mesh_obj.vertex_groups if g.name in bones]:
-            mesh_obj.vertex_groups.remove(g)
-        if mesh_obj.parent == arm:
-            mw = mesh_obj.matrix_world.copy()
-            mesh_obj.parent = None
-            mesh_obj.matrix_world = mw
-        data = arm.data
-        bpy.data.objects.remove(arm, do_unlink=True)
-        if data.users == 0:
-            bpy.data.armatures.remove(data)
-        mesh_obj.animamimic.armature = None
-        arm = state.find_armature(mesh_obj)
-    for m in mesh_obj.modifiers:
-        if m.type == 'ARMATURE' and m.object is not None and m.show_viewport:
-            m.show_viewport = m.show_render = False
-            warnings.append(f"disabled the existing Armature modifier {m.name!r} (a new rig replaces it)")
-    return warnings
-
-
 class AMM_OT_rig(JobOperator, bpy.types.Operator):
     """Build a skeleton and skin weights for the selected mesh as a native Armature (editable before animating)"""
 
     bl_idname = "animamimic.rig"
     bl_label = "Rig"
+
+    source: bpy.props.StringProperty(name="Rig source", default="", options={'SKIP_SAVE'},
+                                     description="Rig source for this run (empty: the panel's Rig source)")
 
     @classmethod
     def reason(cls, context):
@@ -106,8 +81,11 @@ class AMM_OT_rig(JobOperator, bpy.types.Operator):
             return f"rig file not found: {bpy.path.abspath(props.rig_path)}"
         return None
 
+    def plan_for(self, context) -> Plan:
+        return self.build_plan(context, self.source)
+
     @classmethod
-    def build_plan(cls, context) -> Plan:
+    def build_plan(cls, context, source: str = "") -> Plan:
         from . import bridge
 
         mesh_obj = state.active_mesh(context)
@@ -115,24 +93,26 @@ class AMM_OT_rig(JobOperator, bpy.types.Operator):
         cfg = config_from_props(props)
         mesh = state.rest_mesh(mesh_obj)
         mesh_name = mesh_obj.name
-        if props.rig_source == "armature":
-            arm = state.find_armature(mesh_obj)
+        if (source or props.rig_source) == "armature":
+            foreign = writeback.foreign_armatures(mesh_obj)
+            arm = foreign[0] if (source and foreign) else state.find_armature(mesh_obj)
+            if arm is None:
+                from ..animamimic_addon.errors import InputError
+
+                raise InputError(f"mesh {mesh_name!r}", "has no Armature (modifier or parent) to use")
+            writeback.use_armature(mesh_obj, arm)
             rig = bridge.armature_to_rig(arm, mesh_obj)
             arm_name = arm.name
 
             def apply(context, rig):
-                obj = bpy.data.objects[mesh_name]
-                obj.animamimic.armature = bpy.data.objects[arm_name]
+                writeback.use_armature(bpy.data.objects[mesh_name], bpy.data.objects[arm_name])
                 return f"using Armature {arm_name!r} ({rig.n_joints} bones)"
 
             return Plan("Rig", _check_rig_job, (rig, mesh.n_vertices), apply, targets=(mesh_name,))
 
         def apply(context, rig):
             obj = bpy.data.objects[mesh_name]
-            warnings = remove_our_armature(obj)
-            arm = bridge.rig_to_armature(rig, obj, f"{mesh_name}_rig")
-            arm.data[OURS] = True
-            obj.animamimic.armature = arm
+            arm, warnings = writeback.write_armature(rig, obj, f"{mesh_name}_rig")
             context.view_layer.objects.active = obj
             src = rig.meta.get("source", props.rig_source) if isinstance(rig.meta, dict) else props.rig_source
             plan.info.setdefault("warnings", []).extend(warnings)

@@ -88,7 +88,7 @@ def test_export_gltf_and_fbx_keep_armature_actions_and_shape_keys(scene, tmp_pat
     arm = S.rig_by_hand(obj)
     act1 = S.animate_by_hand(arm, name="Walk")
     act1.use_fake_user = True
-    S.ops("animate_ops").stash_action(arm, act1, 1)
+    S.ops("writeback").stash_action(arm, act1, 1)
     arm.animation_data.action = None
     S.animate_by_hand(arm, frames=(1, 6), name="Wave")
     obj.shape_key_add(name="Basis")
@@ -350,7 +350,8 @@ def test_animate_two_clips_two_actions_loop_in_place(scene, tmp_path):
     assert "Bend" in bpy.data.actions and "Bend2" in bpy.data.actions
     assert arm.animation_data.action.name == "Bend"
     stashed = [s.action.name for t in arm.animation_data.nla_tracks for s in t.strips]
-    assert stashed == ["Bend2"] and all(t.mute for t in arm.animation_data.nla_tracks)
+    # every clip on a muted NLA track of its name (the exporters take them from there), the first one active
+    assert stashed == ["Bend", "Bend2"] and all(t.mute for t in arm.animation_data.nla_tracks)
     assert bpy.data.actions["Bend"].animamimic_source == str(frames)
     assert (scene.frame_start, scene.frame_end) == (1, 6)
     # loop: the last frame's pose equals the first frame's
@@ -365,12 +366,13 @@ def test_animate_two_clips_two_actions_loop_in_place(scene, tmp_path):
     assert s1["iterations"] == n_it and len(s1["loss_curve"]) == n_it
     assert "Animate: Actions Bend" in props.last_result and "mask" in props.last_result  # final loss terms
     assert S.ops("state").stage(bpy.context) == "animated"
-    # animating again replaces the Actions (same names, no .001 copies, one stash track)
+    # animating again replaces the Actions (same names, no .001 copies, one track per clip)
     props.iterations = 1
     props.clips[1].enabled = False
     assert bpy.ops.animamimic.animate() == {'FINISHED'}, props.last_result
     assert sorted(a.name for a in bpy.data.actions) == ["Bend", "Bend2"]
-    assert arm.animation_data.action.name == "Bend" and len(arm.animation_data.nla_tracks) == 1
+    assert arm.animation_data.action.name == "Bend"
+    assert sorted(t.name for t in arm.animation_data.nla_tracks) == ["Bend", "Bend2"]
     # undo takes the whole operator back: no Actions, no NLA tracks, the frame range as before
     bpy.ops.ed.undo()
     scene = bpy.context.scene
