@@ -340,11 +340,12 @@ class _Refinement:
                 self.labels, parent = split_clusters(self.labels, self.cent, cfg.min_cluster_tets)
                 self.logc = self.logc[torch.as_tensor(parent, device=self.dev)].clone()
             param = self.logc.clone().requires_grad_(True)
-            adam = torch.optim.Adam([param], lr=self.lr)
+            adam = None  # made at the first step: its first construction imports torch._dynamo (seconds, cold)
             for _ in range(cfg.fit_iterations):
                 if self.over_budget(True):
                     self.budget_hit = True
                     break
+                adam = adam or torch.optim.Adam([param], lr=self.lr)
                 self.adam_step(adam, param, level)
             self.logc = param.detach().clone()
             if self.budget_hit:
