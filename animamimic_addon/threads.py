@@ -3,8 +3,9 @@
 On a machine that other processes keep busy, a parallel region of N threads waits for its
 slowest thread, and every thread beyond the cores left free waits for a time slice; with
 OpenMP's default active wait the waiting threads also spin, taking cycles from the ones
-that work.  Measured on 2 cores beside two CPU-bound processes, a stage-1 iteration with
-torch's default 2 threads took 6.3x as long as with 1 thread (benchmarks/contended.py).  So:
+that work.  On a 2-core machine that other processes kept busy (load average 8-12), the demo
+with torch's default 2 threads and active wait took 10x as long as with this module's choice
+(1 thread, passive wait; benchmarks/contended.py, results/contended_demo_short.json).  So:
 
 * ``choose_threads``: ``cfg.threads`` when set, else the cores this process may run on
   (``os.sched_getaffinity``) minus the 1-minute load average of the others (the load less
