@@ -77,11 +77,11 @@ def test_toml_out_of_range_refused(tmp_path):
                                       (["--iterations", "0"], "stage1.iterations"),
                                       (["--set", "stage1.lr=nan"], "stage1.lr"),
                                       (["--set", "render.resolution=0"], "render.resolution")])
-def test_batch_cli_out_of_range_exit_2(tmp_path, capfd, argv, key):
+def test_batch_cli_out_of_range_exit_2(tmp_path, capfd, argv, key, tiny_toml):
     import batch
 
-    out = tmp_path / "out"
-    rc = batch.main(["--demo", "--out", str(out), *argv])
+    out = tmp_path / "out"  # tiny settings: a case that is not refused cannot fall through into a long run
+    rc = batch.main(["--demo", "--config", str(tiny_toml), "--no-export", "--out", str(out), *argv])
     err = capfd.readouterr().err.strip()
     assert rc == 2, err
     one_line(err)
