@@ -7,7 +7,6 @@ it (``camera.json``, :meth:`records.Camera.to_dict`).  The background is a flat 
 from __future__ import annotations
 
 import json
-import os
 import re
 from pathlib import Path
 
@@ -19,6 +18,11 @@ from ..io.atomic import atomic_write_bytes
 from ..records import Camera, Mesh
 from .masks import BACKGROUND_CANDIDATES, suggest_background
 
+# The auto camera's 3/4 view: stage 1's depth priors (no sidestep across the mirror plane) need a view at
+# least ~20 degrees off the front; a dead-front view leaves the depth of every motion unobserved.
+AUTO_AZIMUTH_DEG = 35.0
+AUTO_ELEVATION_DEG = 15.0
+
 DEFAULT_TEMPLATE = ("A {name} {action}. Static camera, the camera does not move, no cuts, no zoom. "
                     "Plain flat {background} background, even soft lighting, the whole {name} stays in frame.")
 
@@ -29,7 +33,8 @@ def canonical_view(mesh: Mesh, cam: Camera | None = None, res: int = 512, backgr
     """(image (H, W, 3) float in [0, 1], camera): the rest mesh rendered (no grad) on a flat background.
 
     ``cam``: the scene camera when set; otherwise the object is framed automatically at
-    ``res`` x ``res`` from the front (azimuth 0, elevation 10 degrees).  ``background="auto"``
+    ``res`` x ``res`` from a 3/4 view (:data:`AUTO_AZIMUTH_DEG` from the front (-Y),
+    :data:`AUTO_ELEVATION_DEG` up), which stage 1's depth priors need.  ``background="auto"``
     picks the flat colour farthest from the object's colours (:func:`masks.suggest_background`),
     which makes keying reliable (white objects on white are not).
     """
@@ -54,7 +59,8 @@ def canonical_view(mesh: Mesh, cam: Camera | None = None, res: int = 512, backgr
     if cam is None:
         if int(res) < 16:
             raise InputError("canonical resolution", f"must be at least 16 px, got {res}")
-        cam = frame_object(mesh.vertices, int(res), int(res), margin=margin)
+        cam = frame_object(mesh.vertices, int(res), int(res), azimuth_deg=AUTO_AZIMUTH_DEG,
+                           elevation_deg=AUTO_ELEVATION_DEG, margin=margin)
     dev = torch.device(device)
     kw = {}
     if mesh.color is not None:
@@ -100,7 +106,8 @@ def motion_prompt(mesh_name: str, template: str = DEFAULT_TEMPLATE, action: str 
     try:
         return template.format(name=name or "object", action=action, background=_colour_name(background))
     except (KeyError, IndexError, ValueError) as e:
-        raise InputError("prompt template", f"bad placeholder ({e}); use {{name}}, {{action}}, {{background}}") from None
+        raise InputError("prompt template",
+                         f"bad placeholder ({e}); use {{name}}, {{action}}, {{background}}") from None
 
 
 def save_canonical(folder, image: np.ndarray, cam: Camera, prompt: str) -> dict:
@@ -114,7 +121,8 @@ def save_canonical(folder, image: np.ndarray, cam: Camera, prompt: str) -> dict:
     if img.ndim != 3 or img.shape[2] != 3 or not np.isfinite(img).all():
         raise InputError("canonical image", f"expected a finite (H, W, 3) image, got {img.shape}")
     if (img.shape[0], img.shape[1]) != (cam.height, cam.width):
-        raise InputError("canonical image", f"is {img.shape[1]}x{img.shape[0]} but the camera is {cam.width}x{cam.height}")
+        raise InputError("canonical image",
+                         f"is {img.shape[1]}x{img.shape[0]} but the camera is {cam.width}x{cam.height}")
     bgr = (np.clip(img[..., ::-1], 0, 1) * 255 + 0.5).astype(np.uint8)
     ok, png = cv2.imencode(".png", bgr)
     if not ok:
