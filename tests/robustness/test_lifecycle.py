@@ -130,6 +130,14 @@ def test_unwritable_disk_leaves_no_write_test_file(tmp_path, frames4, capfd, mon
     assert sorted(p.name for p in tmp_path.iterdir()) == ["frames4", "tiny.toml"]  # not even the parents it made
 
 
+def _writeback(batch):
+    """The module batch writes the preview with (a late step: everything before it ran)."""
+    batch.load_extension_package()
+    from animamimic.ops import writeback
+
+    return writeback
+
+
 def test_full_disk_while_writing_is_exit_2(tmp_path, frames4, capfd, monkeypatch, tiny_toml):
     """Blender reports a full disk as some other error (ENOENT on its temp file): judged by the free space."""
     import batch
@@ -137,7 +145,7 @@ def test_full_disk_while_writing_is_exit_2(tmp_path, frames4, capfd, monkeypatch
     def misleading(*a, **k):
         raise RuntimeError("Error: Cannot open file for writing: No such file or directory")
 
-    monkeypatch.setattr(batch, "write_preview", misleading)
+    monkeypatch.setattr(_writeback(batch), "write_preview", misleading)
     real = shutil.disk_usage
     monkeypatch.setattr(shutil, "disk_usage", lambda p: real(p)._replace(free=1 << 20))
     monkeypatch.setattr(batch.load_extension_package().animamimic_addon.estimate, "check", lambda *a, **k: None)
@@ -152,7 +160,7 @@ def test_no_space_error_is_exit_2(tmp_path, frames4, capfd, monkeypatch, tiny_to
     def enospc(*a, **k):
         raise OSError(errno.ENOSPC, "No space left on device")
 
-    monkeypatch.setattr(batch, "write_preview", enospc)
+    monkeypatch.setattr(_writeback(batch), "write_preview", enospc)
     r = _inproc(capfd, *SAFE(tiny_toml), "--frames", frames4, "--out", tmp_path / "out")
     _exit2(r, "No space left on device")
     assert not (tmp_path / "out").exists() and not _leftovers(tmp_path, "out")
