@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import errno
 import fcntl
+import importlib
 import json
 import os
 import shutil
@@ -131,11 +132,9 @@ def test_unwritable_disk_leaves_no_write_test_file(tmp_path, frames4, capfd, mon
 
 
 def _writeback(batch):
-    """The module batch writes the preview with (a late step: everything before it ran)."""
+    """The module batch.py writes its results with (the preview is its last write before the move into OUT)."""
     batch.load_extension_package()
-    from animamimic.ops import writeback
-
-    return writeback
+    return importlib.import_module("animamimic.ops.writeback")
 
 
 def test_full_disk_while_writing_is_exit_2(tmp_path, frames4, capfd, monkeypatch, tiny_toml):
@@ -148,7 +147,7 @@ def test_full_disk_while_writing_is_exit_2(tmp_path, frames4, capfd, monkeypatch
     monkeypatch.setattr(_writeback(batch), "write_preview", misleading)
     real = shutil.disk_usage
     monkeypatch.setattr(shutil, "disk_usage", lambda p: real(p)._replace(free=1 << 20))
-    monkeypatch.setattr(batch.load_extension_package().animamimic_addon.estimate, "check", lambda *a, **k: None)
+    monkeypatch.setattr(importlib.import_module("animamimic.animamimic_addon.estimate"), "check", lambda *a, **k: None)
     r = _inproc(capfd, *SAFE(tiny_toml), "--frames", frames4, "--out", tmp_path / "out")
     _exit2(r, "disk is full")
     assert not (tmp_path / "out").exists() and not _leftovers(tmp_path, "out")
