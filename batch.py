@@ -234,7 +234,6 @@ def remove_armature(bpy, mesh_obj, arm_obj):
 def run(args) -> int:
     am = load_extension_package()
     import bpy
-
     from animamimic.animamimic_addon import estimate, outdir, pipeline
     from animamimic.animamimic_addon import job as job_mod
     from animamimic.animamimic_addon.errors import InputError

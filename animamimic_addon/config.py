@@ -10,8 +10,8 @@ from __future__ import annotations
 
 import dataclasses
 import difflib
-import tomllib
 import math
+import tomllib
 import typing
 from dataclasses import dataclass, field
 from pathlib import Path

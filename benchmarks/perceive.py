@@ -28,7 +28,6 @@ import torch
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 from animamimic_addon.bench.report import emit, machine  # noqa: E402
-
 from animamimic_addon.perceive import evaluate as E  # noqa: E402
 from animamimic_addon.perceive import reference as R  # noqa: E402
 from animamimic_addon.perceive.config import PerceiveConfig  # noqa: E402

@@ -25,8 +25,9 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from animamimic_addon.bench.report import emit, machine, sync  # noqa: E402
-
-from animamimic_addon.physics import adjoint, fem, solver as S, tets as tetmod  # noqa: E402
+from animamimic_addon.physics import adjoint, fem  # noqa: E402
+from animamimic_addon.physics import solver as S
+from animamimic_addon.physics import tets as tetmod
 
 SHAPES = {1000: (4, 4, 10), 10000: (8, 8, 26), 50000: (14, 14, 43), 200000: (22, 22, 69)}
 

@@ -30,9 +30,8 @@ import torch
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
-from animamimic_addon.bench.report import emit, machine  # noqa: E402
-
 from animamimic_addon import kinematics  # noqa: E402
+from animamimic_addon.bench.report import emit, machine  # noqa: E402
 from animamimic_addon.io import gltf  # noqa: E402
 from animamimic_addon.records import Motion, Rig  # noqa: E402
 from animamimic_addon.rig import RigConfig  # noqa: E402

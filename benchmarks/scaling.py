@@ -70,10 +70,10 @@ def subdivide(mesh, rig, levels: int):
 def scene(asset, n_frames: int, res: int, levels: int, device: str):
     import numpy as np
 
+    from animamimic_addon import kinematics as kin
     from animamimic_addon.config import Config
     from animamimic_addon.fit import synthetic as syn
     from animamimic_addon.io.gltf import load_asset, sample_clip
-    from animamimic_addon import kinematics as kin
 
     a = load_asset(str(asset))
     motion = sample_clip(a, 0, 12.0, n_frames)
@@ -144,7 +144,8 @@ def time_iteration(mesh, rig, ref, cfg, device, repeats: int, profile: bool) -> 
     if device.startswith("cuda"):
         out["peak_gpu_mib"] = torch.cuda.max_memory_allocated() / 2 ** 20
     if profile and device.startswith("cuda"):
-        from torch.profiler import ProfilerActivity, profile as prof
+        from torch.profiler import ProfilerActivity
+        from torch.profiler import profile as prof
 
         with prof(activities=[ProfilerActivity.CUDA]) as p:
             step()

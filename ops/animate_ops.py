@@ -6,8 +6,7 @@ import os
 
 import bpy
 
-from . import state
-from . import writeback
+from . import state, writeback
 from .motion_post import edit_motion
 from .properties import config_from_props
 from .runner import JobOperator, Plan, format_losses

@@ -13,8 +13,15 @@ Values are read by attribute only (Blender 5.0 removed ``id["prop"]`` access to
 from __future__ import annotations
 
 import bpy
-from bpy.props import (BoolProperty, CollectionProperty, EnumProperty, FloatProperty, IntProperty,
-                       PointerProperty, StringProperty)
+from bpy.props import (
+    BoolProperty,
+    CollectionProperty,
+    EnumProperty,
+    FloatProperty,
+    IntProperty,
+    PointerProperty,
+    StringProperty,
+)
 
 from ..animamimic_addon import plugins
 from ..animamimic_addon.fit.config import LossWeights

@@ -10,7 +10,6 @@ from .properties import config_from_props
 from .runner import JobOperator, Plan
 
 
-
 def depth_first_order(parents) -> list:
     """Joint indices in depth-first pre-order (children by index), the order Blender lists an armature's bones."""
     parents = [int(p) for p in parents]

@@ -2,7 +2,8 @@ import numpy as np
 import pytest
 import torch
 
-from animamimic_addon import config, kinematics as kin
+from animamimic_addon import config
+from animamimic_addon import kinematics as kin
 from animamimic_addon.errors import Cancelled, InputError
 from animamimic_addon.job import Job
 from animamimic_addon.records import Rig

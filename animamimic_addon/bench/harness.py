@@ -20,8 +20,7 @@ import numpy as np
 
 from ..config import Config, preset
 from ..records import Camera, Mesh, Motion
-from ..render.clips import (ClipNotFound, ease_in_from_rest, pick_clip, render_depth,  # noqa: F401 (used by tests)
-                            render_frames)
+from ..render.clips import ClipNotFound, ease_in_from_rest, pick_clip, render_depth, render_frames  # noqa: F401 (used by tests)
 from . import metrics as M
 
 VARIANTS = ("rest", "full", "no_track", "no_mask", "no_rgb", "no_depth", "stage1", "stage1+2", "oracle_depth",

@@ -78,9 +78,8 @@ import torch
 import torch.nn.functional as F
 
 from .. import camera
-from ..kinematics import rotation_angle, rotation_sine_vector
 from ..errors import InputError
-
+from ..kinematics import rotation_angle, rotation_sine_vector
 
 # --------------------------------------------------------------------------------------------
 # pure terms

@@ -22,7 +22,6 @@ import torch
 from .. import kinematics as kin
 from ..records import Motion, Rig
 
-
 KNEE = 0.5  # bounded angles equal their parameters up to this fraction of the limit
 
 

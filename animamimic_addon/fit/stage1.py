@@ -61,8 +61,18 @@ import torch
 
 from ..errors import InputError
 from ..records import Mesh, Motion, Reference, Rig
-from .losses import (VertexLoss, depth_anchor_loss, floor_loss, hinge_from_rotations, mean_camera_depth,
-                     ray_plane_points, reg_from_rotations, sideways_drift_loss, stance_loss, stance_mask)
+from .losses import (
+    VertexLoss,
+    depth_anchor_loss,
+    floor_loss,
+    hinge_from_rotations,
+    mean_camera_depth,
+    ray_plane_points,
+    reg_from_rotations,
+    sideways_drift_loss,
+    stance_loss,
+    stance_mask,
+)
 from .params import JointParams, RigModel, init_params, motion_from_params, params_from_motion
 
 

@@ -30,7 +30,6 @@ import os
 
 import numpy as np
 import torch
-
 import warp as wp
 
 HESS_NONE, HESS_PROJECTED, HESS_EXACT, HESS_ABS = 0, 1, 2, 3

@@ -7,7 +7,6 @@ import struct
 
 import bpy
 import numpy as np
-
 from animamimic.animamimic_addon import records
 from animamimic.animamimic_addon.io import gltf
 from animamimic.ops import bridge

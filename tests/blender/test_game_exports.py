@@ -12,7 +12,6 @@ from pathlib import Path
 import bpy
 import numpy as np
 import pytest
-
 from animamimic.animamimic_addon import records
 from animamimic.ops import bridge, export_ops, writeback
 from animamimic_blender_testkit import cylinder, cylinder_rig, lbs, random_motion

@@ -1,5 +1,4 @@
 """io.meshfile: glTF/OBJ/PLY/STL into records.Mesh (Z-up as stored, or up='Y'), appearance, errors."""
-import os
 
 import cv2
 import numpy as np

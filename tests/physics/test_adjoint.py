@@ -1,7 +1,9 @@
 import numpy as np
 import torch
 
-from animamimic_addon.physics import adjoint, solver as S, tets as tetmod
+from animamimic_addon.physics import adjoint
+from animamimic_addon.physics import solver as S
+from animamimic_addon.physics import tets as tetmod
 
 
 def _problem():

@@ -2,7 +2,8 @@ import numpy as np
 import torch
 import warp as wp
 
-from animamimic_addon.physics import fem, tets as tetmod
+from animamimic_addon.physics import fem
+from animamimic_addon.physics import tets as tetmod
 
 
 def _elements(seed=0, n=3):

@@ -1,7 +1,9 @@
 import numpy as np
 import torch
 
-from animamimic_addon.physics import fem, solver as S, tets as tetmod
+from animamimic_addon.physics import fem
+from animamimic_addon.physics import solver as S
+from animamimic_addon.physics import tets as tetmod
 
 
 def _bar(shape=(2, 2, 6)):

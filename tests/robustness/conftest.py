@@ -44,8 +44,9 @@ def one_line(msg: str) -> str:
 
 def tiny_config(**over):
     """The engine Config of TINY_TOML, with dotted overrides like stage1__iterations=3."""
-    from animamimic_addon import config as cfgmod
     import tomllib
+
+    from animamimic_addon import config as cfgmod
 
     data = tomllib.loads(TINY_TOML)
     for k, v in over.items():

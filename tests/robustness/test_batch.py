@@ -7,13 +7,12 @@ import os
 import shutil
 import signal
 import subprocess
-import sys
 import time
 from pathlib import Path
 
 import numpy as np
 import pytest
-from robustness_kit import DEMO, ROOT, TINY_TOML, batch_cmd, have_bpy, one_line, run_batch
+from robustness_kit import DEMO, ROOT, batch_cmd, have_bpy, one_line, run_batch
 
 pytestmark = pytest.mark.skipif(not have_bpy(), reason="batch.py needs the bpy module")
 

@@ -10,7 +10,6 @@ import sys
 import textwrap
 from pathlib import Path
 
-import pytest
 from robustness_kit import DEMO, ROOT, TINY_TOML
 
 SOURCES = sorted([*(ROOT / "animamimic_addon").rglob("*.py"), *(ROOT / "ops").rglob("*.py"),
