@@ -176,7 +176,8 @@ class AnimaMimicPreferences(_Preferences):
                ("cpu", "CPU", "Always compute on the CPU"),
                ("cuda", "CUDA", "Compute on the NVIDIA GPU (fails with a message when none is available)")),
         default="auto")
-    threads: IntProperty(name="CPU threads", description="CPU compute threads (0 = the cores the machine's load leaves free)",
+    threads: IntProperty(name="CPU threads",
+                         description="CPU compute threads (0 = the cores the machine's load leaves free)",
                          default=0, min=0, max=256)
     cache_dir: StringProperty(name="Cache folder", subtype="DIR_PATH",
                               description="Where intermediate results are cached (empty: next to the output)")

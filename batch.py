@@ -49,7 +49,8 @@ def build_parser() -> argparse.ArgumentParser:
                    metavar="{heuristic,existing,file,unirig,rignet}",
                    help="rig source: heuristic | existing (the Armature the mesh has; 'armature' is the same) | file | "
                         "unirig | rignet")
-    p.add_argument("--rig-file", default=None, help="rig file or learned-rigger checkpoint (with --rig file/unirig/rignet)")
+    p.add_argument("--rig-file", default=None,
+                   help="rig file or learned-rigger checkpoint (with --rig file/unirig/rignet)")
     p.add_argument("--camera", default=None, help="camera.json written by 'Render canonical view'")
     p.add_argument("--camera-object", default=None, help="camera object in the scene (default: the scene camera)")
     p.add_argument("--config", default=None, help="TOML config file")
@@ -187,7 +188,8 @@ def prepare_imported(bpy, keep_armature: bool):
     # the glTF importer adds bone-display shapes (an Icosphere in 'glTF_not_exported'): not part of the mesh
     shapes = {pb.custom_shape for a in arms for pb in a.pose.bones if pb.custom_shape is not None}
     for o in list(bpy.context.scene.objects):
-        if o.type == "MESH" and (o in shapes or any(c.name.startswith("glTF_not_exported") for c in o.users_collection)):
+        if o.type == "MESH" and (o in shapes
+                                 or any(c.name.startswith("glTF_not_exported") for c in o.users_collection)):
             bpy.data.objects.remove(o, do_unlink=True)
     meshes = [o for o in bpy.context.scene.objects if o.type == "MESH"]
     if not meshes:

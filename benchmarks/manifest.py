@@ -3,7 +3,8 @@
     python benchmarks/manifest.py --jobs 4 --workers 2 --job-threads 1 --frames 12 --out manifest.json
 
 Both runs use the same manifest (the bundled demo, ``--preset quick --stage2 off --no-export``, a different seed per
-job, the first ``--frames`` frames of its clip) into fresh folders, in one invocation, so the ratio compares like with like on the same machine state.
+job, the first ``--frames`` frames of its clip) into fresh folders, in one invocation, so the ratio compares like with
+like on the same machine state.
 The sequential run is today's batch (one process, torch's default threads); the Ray run starts a local
 instance with ``--workers`` jobs at once, each in its own process with ``--job-threads`` threads.
 Extra batch options for every job: ``--set stage1.iterations=50`` etc.

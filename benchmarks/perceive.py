@@ -92,8 +92,8 @@ def main(argv=None):
     for n in names:
         for bg in backgrounds:
             t0 = time.perf_counter()
-            gt = E.render_clip(str(ASSETS / n), n_frames=a.frames, res=a.res, background="auto" if bg == "auto" else 1.0,
-                               device=a.device)
+            gt = E.render_clip(str(ASSETS / n), n_frames=a.frames, res=a.res,
+                               background="auto" if bg == "auto" else 1.0, device=a.device)
             t_render = time.perf_counter() - t0
             for d in degr:
                 for row in run_case(gt, d, trackers, a.n_tracks, a.device):
@@ -115,7 +115,8 @@ def main(argv=None):
                                          "occlusion_accuracy", "process_s", "tracker_only_s")}
         summ[k]["n_assets"] = len(rows)
     out = {"benchmark": "perceive", "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
-           "machine": machine(a.device, opencv=__import__("cv2").__version__), "args": vars(a), "summary": summ, "results": results,
+           "machine": machine(a.device, opencv=__import__("cv2").__version__), "args": vars(a), "summary": summ,
+           "results": results,
            "total_s": round(time.perf_counter() - t_all, 1)}
     return emit(out, a.out, indent=1)
 

@@ -49,7 +49,8 @@ def timeit(fn, device, reps=5):
     return (time.perf_counter() - t0) / reps
 
 
-def bench_size(n_target: int, device: str, frames: int, youngs: float, adjoint_pass: bool, cg_graph: bool = True) -> dict:
+def bench_size(n_target: int, device: str, frames: int, youngs: float, adjoint_pass: bool,
+               cg_graph: bool = True) -> dict:
     shape = shape_for(n_target)
     nx, ny, nz = shape
     v, t = tetmod.box_tets(shape, (0, 0, 0), (0.1, 0.1 * ny / nx, 0.1 * nz / nx))
@@ -157,7 +158,8 @@ def main(argv=None) -> dict:
     ap.add_argument("--asset-fps", type=float, default=12.0)
     ap.add_argument("--edge-length-fac", type=float, default=0.08)
     ap.add_argument("--cg-modes", default="graph",
-                    help="PCG on CUDA, comma separated: graph (CUDA-graph blocks) and/or sync (host check per iteration)")
+                    help="PCG on CUDA, comma separated: graph (CUDA-graph blocks) and/or sync "
+                         "(host check per iteration)")
     ap.add_argument("--out", default="")
     a = ap.parse_args(argv)
     if a.device.startswith("cuda") and not torch.cuda.is_available():

@@ -152,7 +152,8 @@ class AMM_OT_clip_add(bpy.types.Operator):
         props = state.settings(context)
         clip = props.clips.add()
         clip.path = self.path
-        clip.name = self.name or (props.action_name if len(props.clips) == 1 else f"{props.action_name}.{len(props.clips) - 1:03d}")
+        clip.name = self.name or (props.action_name if len(props.clips) == 1
+                                  else f"{props.action_name}.{len(props.clips) - 1:03d}")
         props.clip_index = len(props.clips) - 1
         return {'FINISHED'}
 

@@ -125,7 +125,8 @@ class AMM_OT_refine_physics(JobOperator, bpy.types.Operator):
                 tail += f" (skinning alone {skin:.4g})"
             hold = report.get("silhouette_hold") or {}
             if hold.get("displacement_kept", 1.0) < 1.0:
-                tail += f"; {100 * (1 - hold['displacement_kept']):.0f} % of the offsets held back at the video's outline"
+                tail += (f"; {100 * (1 - hold['displacement_kept']):.0f} % of the offsets held back "
+                         "at the video's outline")
             found = (report.get("crossing_guard") or {}).get("found") or {}
             for check, why in (("crossings", "made new self-intersections"),
                                ("shading", "moved away from the video's colours"),

@@ -83,7 +83,8 @@ def plot_curves(curves: dict, width: int = 640, height: int = 360, log: bool = T
     left, right, top, bottom = 64, 16, 16, 40
     cv2.rectangle(img, (left, top), (width - right, height - bottom), (0.3, 0.3, 0.3), 1)
     series = {k: np.array([np.nan if v is None else v for v in vs], np.float64) for k, vs in curves.items() if len(vs)}
-    vals = np.concatenate([s[np.isfinite(s) & ((s > 0) | (not log))] for s in series.values()]) if series else np.array([])
+    vals = (np.concatenate([s[np.isfinite(s) & ((s > 0) | (not log))] for s in series.values()]) if series
+            else np.array([]))
     if vals.size == 0:
         cv2.putText(img, "no loss values", (left + 10, height // 2), cv2.FONT_HERSHEY_SIMPLEX, 0.6, (0, 0, 0), 1,
                     cv2.LINE_AA)
@@ -211,7 +212,8 @@ def evaluated_vertices(context, obj, frames) -> tuple[np.ndarray, np.ndarray]:
 
 
 class AMM_OT_write_preview(JobOperator, bpy.types.Operator):
-    """Write reference | result | -45 deg | +45 deg side by side as an image sequence next to the .blend, and a loss plot"""
+    ("""Write reference | result | -45 deg | +45 deg side by side as an image sequence next to the .blend, """
+     """and a loss plot""")
 
     bl_idname = "animamimic.write_preview"
     bl_label = "Write preview"

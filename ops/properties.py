@@ -71,7 +71,8 @@ class AMM_LossWeights(bpy.types.PropertyGroup):
     depth: FloatProperty(name="Depth", default=_LW.depth, min=0.0, soft_max=10.0,
                          description="Point depth vs estimated depth (needs a depth plug-in)")
     cover: FloatProperty(name="Coverage", default=_LW.cover, min=0.0, soft_max=10.0,
-                         description="Parts of the mask the mesh leaves empty pull the nearest part of the mesh (off when Mask is 0)")
+                         description="Parts of the mask the mesh leaves empty pull the nearest part of the mesh "
+                                     "(off when Mask is 0)")
     smooth1: FloatProperty(name="Smooth (velocity)", default=_LW.smooth1, min=0.0, soft_max=10.0,
                            description="First-order vertex differences across frames")
     smooth2: FloatProperty(name="Smooth (acceleration)", default=_LW.smooth2, min=0.0, soft_max=10.0,
@@ -124,13 +125,15 @@ class AMM_Settings(bpy.types.PropertyGroup):
                                  description="Allow Refine physics (stage 2, soft tissue FEM)")
     stage2_iterations: IntProperty(name="Material fit iterations", default=0, min=0, soft_max=200,
                                    description="Stage 2 material-fit iterations (0 = the quality preset's)")
-    stage2_silhouette_hold: BoolProperty(name="Keep what the video shows", default=True,
-                                         description="Hold the physics offsets back wherever they would change the mesh's "
-                                                     "outline in the reference view, or move a pixel's colour further from "
-                                                     "the frame (the frames fix those; stage 1 fitted them)")
-    stage2_crossing_guard: BoolProperty(name="No new self-intersections", default=True,
-                                        description="Undo the physics offsets where they would push the surface through "
-                                                    "itself more than the Armature does (the simulation has no contact)")
+    stage2_silhouette_hold: BoolProperty(
+        name="Keep what the video shows", default=True,
+        description="Hold the physics offsets back wherever they would change the mesh's "
+                    "outline in the reference view, or move a pixel's colour further from "
+                    "the frame (the frames fix those; stage 1 fitted them)")
+    stage2_crossing_guard: BoolProperty(
+        name="No new self-intersections", default=True,
+        description="Undo the physics offsets where they would push the surface through "
+                    "itself more than the Armature does (the simulation has no contact)")
     shape_mode: EnumProperty(name="Shape keys", default="add", items=(
         ("add", "On top of Armature", "Shape keys hold the physics offsets; the Armature still deforms"),
         ("replace", "Instead of Armature", "Shape keys hold the whole motion; the Armature modifier is off"),

@@ -182,8 +182,8 @@ class VIEW3D_PT_animamimic_animate(_Base, bpy.types.Panel):
         sub.prop(props, "loop_frames")
         layout.prop(props, "root_motion", expand=True)
         layout.prop(props, "action_name")
-        layout.prop(props, "show_advanced", icon='DISCLOSURE_TRI_DOWN' if props.show_advanced else 'DISCLOSURE_TRI_RIGHT',
-                    emboss=False)
+        layout.prop(props, "show_advanced",
+                    icon='DISCLOSURE_TRI_DOWN' if props.show_advanced else 'DISCLOSURE_TRI_RIGHT', emboss=False)
         if props.show_advanced:
             box = layout.box()
             box.label(text="Loss weights")

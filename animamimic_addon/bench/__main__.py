@@ -1,4 +1,5 @@
-"""python -m animamimic_addon.bench --assets DIR --out DIR [--clip NAME|auto] [--frames N] [--fps F] [--res R] [--quick] [--variants ...]"""
+"""python -m animamimic_addon.bench --assets DIR --out DIR [--clip NAME|auto] [--frames N] [--fps F] [--res R]
+[--quick] [--variants ...]"""
 import os
 import sys
 

@@ -284,7 +284,8 @@ def run_asset(path: Path, out_dir: Path, cfg: Config, args, clip_request: str | 
                     ref_v = perfect_perception(reference, true_T, mesh, device)
                 key = (vcfg.stage1.weights.rgb, vcfg.stage1.weights.mask, vcfg.stage1.weights.track,
                        vcfg.stage1.weights.depth, ref_v.depth is not None,
-                       variant if variant in ("oracle_perception", "oracle_3d", "ground") or variant in ABLATIONS else "")
+                       variant if variant in ("oracle_perception", "oracle_3d", "ground") or variant in ABLATIONS
+                       else "")
                 if key not in stage1_cache:
                     t0 = time.perf_counter()
                     oracle = TrueVertexLoss(true_T, mesh.diagonal(), device) if variant == "oracle_3d" else None
@@ -347,7 +348,8 @@ def results_markdown(runs: list, machine: dict) -> str:
         if r["status"] == "ok" and r["variant"] != "rest":
             groups.setdefault((r.get("clip_request", ""), r.get("azimuth", ""), r["variant"]), []).append(r)
     if groups:
-        lines += ["", "| clip | azimuth | variant | assets | vertex err % | input IoU | novel IoU | input SSIM | s stage 1 |",
+        lines += ["", "| clip | azimuth | variant | assets | vertex err % | input IoU | novel IoU | "
+                      "input SSIM | s stage 1 |",
                   "|---|---|---|---|---|---|---|---|---|"]
         for (clip, az, variant), rs in groups.items():
             mean = lambda k: np.mean([x["metrics"][k] for x in rs])  # noqa: E731
@@ -378,7 +380,8 @@ def main(argv=None) -> int:
     p.add_argument("--out", required=True, help="output folder (results.json, results.md, contact sheets)")
     p.add_argument("--clip", nargs="+", default=["auto"],
                    help="clip names or words (run, jump, attack, idle: the matching clip that moves most), or auto "
-                        "(the clip that moves most); each is run and reported separately, assets without a match skip it")
+                        "(the clip that moves most); each is run and reported separately, "
+                        "assets without a match skip it")
     p.add_argument("--frames", type=int, default=49)
     p.add_argument("--fps", type=float, default=24.0)
     p.add_argument("--res", type=int, default=256, help="the fit's and the metrics' image size (px)")

@@ -114,10 +114,13 @@ class Stage1Config:
     lateral_parts: bool = True  # every joint's skin-weighted centroid moves in the plane, not only the whole mesh's
     lateral_mirror_tol: float = 0.02  # a mirror plane: the mirrored vertices lie this close (x diagonal) to the mesh
     lateral_unique_tol: float = 0.005  # ...and no upright plane 30+ degrees away mirrors it this well
-    lateral_min_view: float = 0.35  # auto: only where |camera view direction . lateral axis| >= this (about 20 degrees off the front)
-    lateral_max_upright: float = 1.5  # auto: not where height / front-to-back length > this (upright bipeds sway sideways)
+    # auto: only where |camera view direction . lateral axis| >= this (about 20 degrees off the front)
+    lateral_min_view: float = 0.35
+    # auto: not where height / front-to-back length > this (upright bipeds sway sideways)
+    lateral_max_upright: float = 1.5
     depth_anchor: float = 1.0  # weight of |mean camera depth - rest| / bbox diagonal (0 = off; see fit/losses.py)
-    track_occlusion_every: int = 10  # re-derive track visibility from the fitted mesh's z-buffer every N iterations (0 = off)
+    # re-derive track visibility from the fitted mesh's z-buffer every N iterations (0 = off)
+    track_occlusion_every: int = 10
     track_occlusion_tol: float = 0.01  # a track point is hidden when a surface is this much nearer (x bbox diagonal)
     warmup: int = 10  # iterations of linear lr warm-up
     trans_lr_scale: float = 1.0  # translation lr = lr * this * bbox diagonal

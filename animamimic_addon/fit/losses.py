@@ -585,16 +585,19 @@ class VertexLoss:
         return kw
 
     def silhouettes(self, vertices: torch.Tensor, chunk: int = 8):
-        """Yields (first frame, vertices, rendered silhouette (t, H, W) bool) for chunks of frames 0..T'-1, without gradients."""
+        """Yields (first frame, vertices, rendered silhouette (t, H, W) bool) for chunks of frames 0..T'-1,
+        without gradients."""
         from ..render import render
 
         with torch.no_grad():
             for a in range(0, int(vertices.shape[0]), chunk):
                 v = vertices[a:a + chunk].to(self.device, self.dtype)
-                yield a, v, render(v, self.faces, self.render_cam, outputs=("alpha",), cfg=self.cfg.render)["alpha"] > 0.5
+                yield a, v, render(v, self.faces, self.render_cam, outputs=("alpha",),
+                                   cfg=self.cfg.render)["alpha"] > 0.5
 
     def silhouette_iou(self, vertices: torch.Tensor, chunk: int = 8) -> float:
-        """Mean over frames of the IoU of the rendered and the reference silhouettes (both > 0.5), for frames 0..T'-1."""
+        """Mean over frames of the IoU of the rendered and the reference silhouettes (both > 0.5),
+        for frames 0..T'-1."""
         if not hasattr(self, "masks"):
             raise ValueError("no reference masks at the render resolution (every rendered term is off)")
         per = []
@@ -609,12 +612,13 @@ class VertexLoss:
         from ..render import render
 
         with torch.no_grad():
-            out = render(vertices.to(self.device, self.dtype), self.faces, self.render_cam, outputs=("alpha", "face_id"),
-                         cfg=self.cfg.render)
+            out = render(vertices.to(self.device, self.dtype), self.faces, self.render_cam,
+                         outputs=("alpha", "face_id"), cfg=self.cfg.render)
         return (out["alpha"] > 0.5).cpu().numpy(), out["face_id"].cpu().numpy()
 
     def shading_error(self, vertices: torch.Tensor, frame_index: torch.Tensor) -> tuple[np.ndarray, np.ndarray]:
-        """((t, H, W) squared colour error (channel mean) against frames ``frame_index``, (t, H, W) face id, -1 where none), no grad."""
+        """((t, H, W) squared colour error (channel mean) against frames ``frame_index``,
+        (t, H, W) face id, -1 where none), no grad."""
         if not self.use_rgb:
             raise ValueError("the rgb term is off (weight 0, or the mesh has no colours or texture)")
         from ..render import render
@@ -633,7 +637,8 @@ class VertexLoss:
             return project(vertices.to(self.device, self.dtype), self.render_cam)[0].cpu().numpy()
 
     def contour_distance(self, vertices: torch.Tensor, chunk: int = 8) -> tuple[np.ndarray, np.ndarray]:
-        """((T', V, 2) pixel positions at the render resolution, (T', V) their distance in px to each frame's rendered silhouette contour)."""
+        """((T', V, 2) pixel positions at the render resolution,
+        (T', V) their distance in px to each frame's rendered silhouette contour)."""
         pix, dist = [], []
         for _, v, al in self.silhouettes(vertices, chunk):
             xy = self.pixels(v)

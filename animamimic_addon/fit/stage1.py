@@ -279,7 +279,8 @@ def _lateral_prior(mesh: Mesh, rig: Rig, model: RigModel, cam, s1, diag: float, 
     if s1.depth_prior == "auto" and upright > s1.lateral_max_upright:
         return None, (f"the mesh stands upright (height {upright:.1f}x its front-to-back length > "
                       f"{s1.lateral_max_upright:g}), and upright bipeds sway sideways as they walk")
-    rest = torch.eye(4, dtype=model.verts.dtype, device=model.verts.device).expand(rig.n_joints, 4, 4)  # skinning at rest
+    # skinning at rest
+    rest = torch.eye(4, dtype=model.verts.dtype, device=model.verts.device).expand(rig.n_joints, 4, 4)
     start = model.part_centroids(rest)[0] if s1.lateral_parts else model.centroids(rest)
     prior = LateralPrior(float(s1.lateral_prior), torch.as_tensor(axis, device=start.device, dtype=start.dtype), diag,
                          int(np.nonzero(rig.parents < 0)[0][0]), start, bool(s1.lateral_parts))
@@ -288,7 +289,8 @@ def _lateral_prior(mesh: Mesh, rig: Rig, model: RigModel, cam, s1, diag: float, 
 
 def _anchor_mode(mode: str, paired: bool) -> str:
     """``stage1.depth_anchor_mode`` resolved: auto is "mean" for a mesh with one mirror plane (paired limbs swing in
-    opposite phases about a steady mean depth) and "rigid" otherwise (one chain, e.g. a bending column, moves its mean)."""
+    opposite phases about a steady mean depth) and "rigid" otherwise (one chain, e.g. a bending column, moves its
+    mean)."""
     if mode not in ("auto", "mean", "rigid"):
         raise InputError("stage1.depth_anchor_mode", f"unknown mode {mode!r}; use auto, mean or rigid")
     return mode if mode != "auto" else ("mean" if paired else "rigid")
@@ -463,7 +465,8 @@ def fit_motion(mesh: Mesh, rig: Rig, reference: Reference, cfg=None, ctx=None, i
     n_pre = max(0, int(s1.pre_iterations)) if (loss_fn.use_track and loss_fn.needs_render) else 0
     n_all = n_pre + n_main
     curve: list = []
-    occ_every = int(s1.track_occlusion_every) if loss_fn.use_track and hasattr(loss_fn, "update_track_visibility") else 0
+    occ_every = (int(s1.track_occlusion_every) if loss_fn.use_track and hasattr(loss_fn, "update_track_visibility")
+                 else 0)
 
     def update_occlusion() -> float:
         frac = 0.0

@@ -70,7 +70,8 @@ def _load_trimesh(path: str, up: str) -> Mesh:
     try:
         scene = trimesh.load(path, force="scene", resolver=_resolver(folder), process=False)
     except Exception as e:  # noqa: BLE001 - any parser failure is bad input
-        raise InputError(path, f"cannot read mesh ({type(e).__name__}: {str(e).splitlines()[0][:120] if str(e) else ''})") from None
+        raise InputError(path, f"cannot read mesh ({type(e).__name__}: "
+                               f"{str(e).splitlines()[0][:120] if str(e) else ''})") from None
     parts = []
     for node in scene.graph.nodes_geometry:
         T, gname = scene.graph[node]

@@ -109,7 +109,8 @@ def appearance_alignment(canonical_image: np.ndarray, frame0: np.ndarray, pts: n
     A = A.astype(np.float64)
     A[:, 2] = A[:, 2] + 0.5 - A[:, :2] @ np.array([0.5, 0.5])
     moved = pts @ A[:, :2].T + A[:, 2]
-    out.update(A=A, inliers=float(inl.sum() / len(pts)), misalign_px=float(np.median(np.linalg.norm(moved - pts, axis=1))))
+    out.update(A=A, inliers=float(inl.sum() / len(pts)),
+               misalign_px=float(np.median(np.linalg.norm(moved - pts, axis=1))))
     return out
 
 

@@ -22,7 +22,8 @@ class Stage2Config:
 
     enabled: bool = True
     edge_length_fac: float = 0.08  # pytetwild target edge length (fraction of bbox diagonal)
-    envelope: float = 2e-3  # fTetWild epsilon: how far the tet boundary may stray from the surface (fraction of bbox diagonal)
+    # fTetWild epsilon: how far the tet boundary may stray from the surface (fraction of bbox diagonal)
+    envelope: float = 2e-3
     youngs: float = 2e4  # initial Young's modulus (Pa)
     poisson: float = 0.4
     density: float = 1000.0
@@ -36,7 +37,8 @@ class Stage2Config:
     global_search_factor: float = 4.0  # that search steps E by this factor
     levels: int = 2  # coarse-to-fine levels: 1 = one cluster per bone, each further level halves clusters
     boundary_frac: float = 0.15  # share of tets nearest each joint that follow it
-    boundary_min_weight: float = 0.9  # a tet vertex follows a joint only if that joint holds this much of its skin weight
+    # a tet vertex follows a joint only if that joint holds this much of its skin weight
+    boundary_min_weight: float = 0.9
     cg_tol: float = 1e-6  # relative PCG residual of each Newton linear solve
     cg_max_iter: int = 400
     cg_cuda_graph: bool = True  # on CUDA, PCG iterations replay as CUDA graphs (no host sync per iteration)
@@ -46,15 +48,23 @@ class Stage2Config:
     max_faces: int = 20000  # surfaces above this are decimated before tetrahedralisation
     min_cluster_tets: int = 8  # clusters smaller than 2x this are not split further
     reference_size: float = 1.5  # simulate as if the tet mesh's bbox diagonal were this many metres (0 = as is)
-    surface: str = "delta"  # 'delta': skinned surface + simulated displacement from the skinned tets; 'embedded': embedded tets
+    # 'delta': skinned surface + simulated displacement from the skinned tets; 'embedded': embedded tets
+    surface: str = "delta"
     keep_loss_tolerance: float = 0.05  # 'improved' when artifacts drop and the loss rises at most this fraction,
     keep_loss_gain: float = 0.05  # or when the loss falls by at least this fraction (motion skinning cannot show)
-    keep_iou_drop: float = 1e-4  # and never when its silhouette IoU with the reference masks is below skinning's by more than this (rounding; < 0: no check)
-    silhouette_hold: bool = True  # the physics displacement never changes the input view's rendered silhouette (scaled, then reverted)
+    # and never when its silhouette IoU with the reference masks is below skinning's by more than this
+    # (rounding; < 0: no check)
+    keep_iou_drop: float = 1e-4
+    # the physics displacement never changes the input view's rendered silhouette (scaled, then reverted)
+    silhouette_hold: bool = True
     silhouette_margin_px: float = 1.0  # (render pixels) how far short of the contour a held vertex stops
     shading_hold: bool = True  # ... nor makes a frame's colour error against the video grow (rgb term on)
     shading_tolerance: float = 0.0  # (relative) growth of a frame's summed squared colour error allowed
-    hold_keeps_depth: bool = True  # the hold scales only the displacement across the camera rays; along them nothing moves in the image
-    crossing_guard: bool = True  # remove the physics displacement where it makes self-intersections skinning does not have
+    # the hold scales only the displacement across the camera rays; along them nothing moves in the image
+    hold_keeps_depth: bool = True
+    # remove the physics displacement where it makes self-intersections skinning does not have
+    crossing_guard: bool = True
     keep_check_every: int = 4  # self-intersections for that decision are counted on every N-th frame
-    time_budget_s: float = 900.0  # no simulation starts that would end past this many seconds, judged by the last one (0 = no limit); the best so far is kept
+    # no simulation starts that would end past this many seconds, judged by the last one (0 = no limit);
+    # the best so far is kept
+    time_budget_s: float = 900.0

@@ -41,7 +41,8 @@ def welded_adjacency(rest: np.ndarray, faces: np.ndarray):
 
 
 def fade(hit: np.ndarray, adjacency, rings: int, frames: int) -> np.ndarray:
-    """(T, n) removal weight: ``hit`` (T, n; bool or in [0, 1]) spread with a linear fall-off over ``rings`` rings and ``frames`` frames."""
+    """(T, n) removal weight: ``hit`` (T, n; bool or in [0, 1]) spread with a linear fall-off over ``rings`` rings
+    and ``frames`` frames."""
     out = hit.astype(np.float64)
     if rings > 0:
         i, j = adjacency.nonzero()
@@ -60,7 +61,8 @@ def fade(hit: np.ndarray, adjacency, rings: int, frames: int) -> np.ndarray:
 
 
 def along_rays(disp: np.ndarray, points: np.ndarray, eye) -> np.ndarray:
-    """(..., 3) the part of each displacement along the camera ray from ``eye`` through its point (invisible in that view)."""
+    """(..., 3) the part of each displacement along the camera ray from ``eye`` through its point
+    (invisible in that view)."""
     r = points - np.asarray(eye, np.float64)
     r /= np.maximum(np.linalg.norm(r, axis=-1, keepdims=True), 1e-300)
     return (disp * r).sum(-1, keepdims=True) * r
@@ -69,7 +71,8 @@ def along_rays(disp: np.ndarray, points: np.ndarray, eye) -> np.ndarray:
 def silhouette_hold(traj: np.ndarray, ref: np.ndarray, move_px: np.ndarray, contour_px: np.ndarray,
                     rest: np.ndarray, faces: np.ndarray, margin: float = 1.0, rings: int = 2, frames: int = 2,
                     eye=None):
-    """((T, V, 3) trajectory, info): ``traj``'s displacement from ``ref`` scaled so no vertex crosses the input view's contour.
+    """((T, V, 3) trajectory, info): ``traj``'s displacement from ``ref`` scaled so no vertex crosses the input
+    view's contour.
 
     ``move_px`` (T, V): how far the full displacement moves each vertex in the image; ``contour_px``
     (T, V): its distance from ``ref``'s rendered silhouette contour.  A vertex keeps the share of
@@ -200,8 +203,9 @@ def changed_silhouette(coverage, ref: np.ndarray, reach: int = 2):
 
 
 def worse_shading(shading, ref: np.ndarray, tolerance: float = 0.0):
-    """Fault check for ``revert_where``: frame t's colour error against its frame may not grow (by more than ``tolerance``,
-    relative); where it does, the faces at the pixels whose error grew most, enough to cover the excess, are blamed.
+    """Fault check for ``revert_where``: frame t's colour error against its frame may not grow (by more than
+    ``tolerance``, relative); where it does, the faces at the pixels whose error grew most, enough to cover the
+    excess, are blamed.
 
     ``shading(t, pose (V, 3))`` -> ((H, W) squared colour error against reference frame t, (H, W) face id)."""
 
@@ -220,7 +224,8 @@ def worse_shading(shading, ref: np.ndarray, tolerance: float = 0.0):
 
 def without_new_crossings(traj: np.ndarray, ref: np.ndarray, rest: np.ndarray, faces: np.ndarray,
                           rings: int = 2, frames: int = 2, rounds: int = 4, check=None):
-    """((T, V, 3) trajectory, info): ``traj`` with its displacement from ``ref`` removed where it makes new crossings."""
+    """((T, V, 3) trajectory, info): ``traj`` with its displacement from ``ref`` removed where it makes new
+    crossings."""
     out, info = revert_where(traj, ref, rest, faces, {"crossings": new_crossings(ref, faces)}, rings, frames, rounds,
                              check)
     info["new_crossings_found"] = info.pop("found")["crossings"] // 2  # pairs: the check blames both faces of each

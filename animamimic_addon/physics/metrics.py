@@ -114,7 +114,8 @@ CONTACT_DEPTH = 1e-5  # of the bounding-box diagonal: shallower "crossings" are 
 
 def crossing_pairs(vertices: np.ndarray, faces: np.ndarray, chunk: int = 200000,
                    contact: float = CONTACT_DEPTH) -> np.ndarray:
-    """(P, 2) face pairs i < j (sharing no vertex) that cross deeper than ``contact`` x the diagonal, of one mesh (V, 3).
+    """(P, 2) face pairs i < j (sharing no vertex) that cross deeper than ``contact`` x the diagonal, of one mesh
+    (V, 3).
 
     An edge counts as crossing a triangle when it passes through it with both ends farther than
     that from its plane: coplanar overlapping pieces (common in generated and low-poly meshes)

@@ -14,7 +14,8 @@ dropped (``exact_retry``).  The linear solves are block-Jacobi PCG on a CSR matr
 from zero-copy Warp buffers (scipy matvecs on CPU, torch sparse CSR on CUDA, where blocks of
 PCG iterations replay as CUDA graphs, GraphPCG; warp.optim.linear.cg is avoided, it is ~30x
 slow on CPU), and Armijo backtracking on Phi
-globalises each step.  Initial guess: the lowest-Phi of x_tilde and the caller's guesses.  Convergence: the relative residual
+globalises each step.  Initial guess: the lowest-Phi of x_tilde and the caller's guesses.  Convergence: the relative
+residual
 ``||grad Phi||_inf / f_ref`` falls below ``newton_tol``, with ``f_ref = mean(m) L / h^2``
 (the force that moves an average vertex by one mean edge length L in one step).
 """

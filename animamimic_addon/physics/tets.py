@@ -140,8 +140,8 @@ def _tetrahedralize(V, Fc, name, edge_length_fac, max_faces, threads, optimize, 
         os.chdir(tmp)
         try:
             tv, tt = ptw.tetrahedralize(V, Fc.astype(np.int32), edge_length_fac=float(edge_length_fac),
-                                        optimize=optimize, epsilon=float(envelope), num_threads=int(threads), quiet=True,
-                                        vtk_ordering=True)
+                                        optimize=optimize, epsilon=float(envelope), num_threads=int(threads),
+                                        quiet=True, vtk_ordering=True)
         except Exception as e:  # noqa: BLE001 - any fTetWild failure becomes one user-facing line
             raise InputError(name, f"tetrahedralisation failed ({type(e).__name__}: {e})") from None
         finally:

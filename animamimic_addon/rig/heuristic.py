@@ -22,7 +22,8 @@ class Deadline:
     """Callable check that raises a one-line InputError once the time budget is spent."""
 
     def __init__(self, budget_s: float, what: str, ctx=None, total_steps: int = 4):
-        self.t0, self.budget, self.what, self.ctx, self.total = time.monotonic(), float(budget_s), what, ctx, total_steps
+        self.t0, self.budget, self.what, self.ctx, self.total = (time.monotonic(), float(budget_s), what, ctx,
+                                                                 total_steps)
 
     def __call__(self, step: str) -> None:
         dt = time.monotonic() - self.t0

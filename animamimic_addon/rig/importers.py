@@ -132,7 +132,8 @@ def assemble(names: list, parents: list, heads: np.ndarray, tails: np.ndarray | 
         W = np.nan_to_num(np.asarray(W, np.float64)[:, order], nan=0.0).clip(0, None)
         empty = W.sum(1) <= 1e-12
         if empty.any():  # vertices the file leaves unweighted take their nearest joint
-            W[empty, np.argmin(np.linalg.norm(mesh.vertices[empty, None].astype(np.float64) - heads[None], axis=2), 1)] = 1
+            W[empty, np.argmin(np.linalg.norm(mesh.vertices[empty, None].astype(np.float64) - heads[None], axis=2),
+                               1)] = 1
         idx, w = top_k(W / W.sum(1, keepdims=True), cfg.max_influences, 0.0)
         rig = Rig(names=rig.names, parents=rig.parents, rest=rig.rest, skin_index=idx, skin_weight=w,
                   tails=tails, meta=rig.meta)

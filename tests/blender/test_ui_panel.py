@@ -217,7 +217,8 @@ def test_rigged_then_clip_then_camera(scene):
     frames = tempfile.mkdtemp(prefix="amm-frames-")
     bpy.ops.animamimic.clip_add(path=frames, name="Walk")
     log = draw_all()
-    assert buttons(log)["animamimic.animate"] == (False, "no camera: render the canonical view first (or pick a camera)")
+    assert buttons(log)["animamimic.animate"] == (False,
+                                                  "no camera: render the canonical view first (or pick a camera)")
     assert any(e.kind == "prop" and e.prop == "path" for e in log)  # the clip row is drawn
     S.add_camera()
     b = buttons(draw_all())

@@ -323,7 +323,8 @@ def test_depth_prior_modes_pick_the_anchor_only_where_the_no_sidestep_prior_cann
 def test_auto_depth_prior_holds_the_depth_of_an_upright_figure_and_not_of_a_low_one():
     mesh, rig, verts, ref = _walker(4)
     low = type(mesh)(mesh.vertices * np.array([1.0, 1.0, 0.25], np.float32), mesh.faces, name="low")
-    assert S.upright_ratio(mesh.vertices, np.array([1.0, 0, 0])) > 1.5 > S.upright_ratio(low.vertices, np.array([1.0, 0, 0]))
+    assert (S.upright_ratio(mesh.vertices, np.array([1.0, 0, 0])) > 1.5
+            > S.upright_ratio(low.vertices, np.array([1.0, 0, 0])))
     cfg = _cfg(2)
     cfg.stage1.lateral_prior, cfg.stage1.depth_anchor = 1.0, 1.0
     _, rep = S.fit_motion(mesh, rig, ref, cfg)  # auto

@@ -94,7 +94,8 @@ class Builder:
         j = json.loads(json.dumps(self.j))
         if data_uri:
             j["buffers"] = [{"byteLength": len(self.blob),
-                             "uri": "data:application/octet-stream;base64," + base64.b64encode(bytes(self.blob)).decode()}]
+                             "uri": "data:application/octet-stream;base64,"
+                                    + base64.b64encode(bytes(self.blob)).decode()}]
         else:
             j["buffers"] = [{"byteLength": len(self.blob), "uri": bin_uri}]
             import os

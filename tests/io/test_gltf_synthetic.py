@@ -19,7 +19,8 @@ from animamimic_addon.records import Motion  # noqa: E402
 def _strip(n=12, length=3.0):
     """A thin quad strip along +y, (2n, 3) vertices and faces."""
     y = np.linspace(0, length, n)
-    v = np.concatenate([np.stack([np.full(n, -0.1), y, np.zeros(n)], 1), np.stack([np.full(n, 0.1), y, np.zeros(n)], 1)])
+    v = np.concatenate([np.stack([np.full(n, -0.1), y, np.zeros(n)], 1),
+                        np.stack([np.full(n, 0.1), y, np.zeros(n)], 1)])
     f = []
     for i in range(n - 1):
         a, b, c, d = i, i + 1, n + i, n + i + 1
@@ -362,7 +363,8 @@ def test_sparse_accessor_and_negative_scale(tmp_path):
     assert m.vertices[:, 1].min() == pytest.approx(-2.0)  # glTF z = 2 -> Blender y = -2
     # mirrored node: winding flipped so face normals still point outwards (away from the centroid)
     c = m.vertices.mean(0)
-    fn = np.cross(m.vertices[m.faces[:, 1]] - m.vertices[m.faces[:, 0]], m.vertices[m.faces[:, 2]] - m.vertices[m.faces[:, 0]])
+    fn = np.cross(m.vertices[m.faces[:, 1]] - m.vertices[m.faces[:, 0]],
+                  m.vertices[m.faces[:, 2]] - m.vertices[m.faces[:, 0]])
     fc = m.vertices[m.faces].mean(1)
     assert ((fn * (fc - c)).sum(1) > 0).all()
     assert ((m.normals * (m.vertices - c)).sum(1) > 0).all()

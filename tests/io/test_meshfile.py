@@ -58,7 +58,8 @@ def test_obj_texture_outside_folder_refused(tmp_path):
     d = tmp_path / "m"
     d.mkdir()
     cv2.imwrite(str(tmp_path / "secret.png"), np.zeros((4, 4, 3), np.uint8))
-    (d / "q.obj").write_text("mtllib q.mtl\nv 0 0 0\nv 1 0 0\nv 1 1 0\nvt 0 0\nvt 1 0\nvt 1 1\nusemtl m\nf 1/1 2/2 3/3\n")
+    (d / "q.obj").write_text("mtllib q.mtl\nv 0 0 0\nv 1 0 0\nv 1 1 0\nvt 0 0\nvt 1 0\nvt 1 1\n"
+                             "usemtl m\nf 1/1 2/2 3/3\n")
     (d / "q.mtl").write_text("newmtl m\nmap_Kd ../secret.png\n")
     with pytest.raises(InputError, match="leaves the file's folder"):  # refused, not skipped silently
         meshfile.load_mesh(d / "q.obj")

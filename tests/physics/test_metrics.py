@@ -41,7 +41,8 @@ def test_self_intersections_zero_on_sphere_positive_on_overlap():
     f2 = np.concatenate([f, f + len(v)])
     n = metrics.self_intersections(v2, f2)
     assert n > 20
-    assert metrics.self_intersections_per_frame(np.stack([v2, v2 @ np.array([[0.0, -1, 0], [1, 0, 0], [0, 0, 1]]).T + 3]), f2) == [n, n]
+    assert metrics.self_intersections_per_frame(
+        np.stack([v2, v2 @ np.array([[0.0, -1, 0], [1, 0, 0], [0, 0, 1]]).T + 3]), f2) == [n, n]
 
 
 def test_candidate_pairs_equal_brute_force_with_a_few_huge_faces():

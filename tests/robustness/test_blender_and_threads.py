@@ -150,7 +150,8 @@ def test_rig_operator_bad_mesh_reports_error_scene_unchanged(S, case):
     if case == "no faces":
         obj = _mesh_obj("Bad", [(0, 0, 0), (1, 0, 0), (0, 1, 0)], [])
     elif case == "nan vertex":
-        obj = _mesh_obj("Bad", [(0, 0, 0), (1, 0, 0), (0, 1, 0), (0, 0, 1)], [(0, 1, 2), (0, 1, 3), (0, 2, 3), (1, 2, 3)])
+        obj = _mesh_obj("Bad", [(0, 0, 0), (1, 0, 0), (0, 1, 0), (0, 0, 1)],
+                        [(0, 1, 2), (0, 1, 3), (0, 2, 3), (1, 2, 3)])
         obj.data.vertices[0].co = (float("nan"), 0.0, 0.0)
     else:
         obj = bpy.data.objects.new("Bad", None)
@@ -201,7 +202,6 @@ def test_mesh_from_object_world_space_modifiers_scale_parent(S):
     m1 = bridge.mesh_from_object(obj)
     assert m1.n_vertices == 26 and len(m1.faces) == 48  # evaluated: 24 quads -> 48 triangles
     # the subdivided cube stays inside the world-space box of the original
-    lo, hi = expect.min(0), expect.max(0)
     inv = np.linalg.inv(M)
     local = m1.vertices @ inv[:3, :3].T + inv[:3, 3]
     assert local.min() > -1e-5 and local.max() < 1 + 1e-5
