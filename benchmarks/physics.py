@@ -25,8 +25,9 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from animamimic_addon.bench.report import emit, machine, sync  # noqa: E402
-
-from animamimic_addon.physics import adjoint, fem, solver as S, tets as tetmod  # noqa: E402
+from animamimic_addon.physics import adjoint, fem  # noqa: E402
+from animamimic_addon.physics import solver as S
+from animamimic_addon.physics import tets as tetmod
 
 SHAPES = {1000: (4, 4, 10), 10000: (8, 8, 26), 50000: (14, 14, 43), 200000: (22, 22, 69)}
 
@@ -48,7 +49,8 @@ def timeit(fn, device, reps=5):
     return (time.perf_counter() - t0) / reps
 
 
-def bench_size(n_target: int, device: str, frames: int, youngs: float, adjoint_pass: bool, cg_graph: bool = True) -> dict:
+def bench_size(n_target: int, device: str, frames: int, youngs: float, adjoint_pass: bool,
+               cg_graph: bool = True) -> dict:
     shape = shape_for(n_target)
     nx, ny, nz = shape
     v, t = tetmod.box_tets(shape, (0, 0, 0), (0.1, 0.1 * ny / nx, 0.1 * nz / nx))
@@ -156,7 +158,8 @@ def main(argv=None) -> dict:
     ap.add_argument("--asset-fps", type=float, default=12.0)
     ap.add_argument("--edge-length-fac", type=float, default=0.08)
     ap.add_argument("--cg-modes", default="graph",
-                    help="PCG on CUDA, comma separated: graph (CUDA-graph blocks) and/or sync (host check per iteration)")
+                    help="PCG on CUDA, comma separated: graph (CUDA-graph blocks) and/or sync "
+                         "(host check per iteration)")
     ap.add_argument("--out", default="")
     a = ap.parse_args(argv)
     if a.device.startswith("cuda") and not torch.cuda.is_available():
