@@ -63,6 +63,48 @@ class Progress:
         return f"{self.stage}{it}{loss} ({self.timing()}){msg}"
 
 
+class SpanContext:
+    """A job context seen by one part of a job: the part's own 0..1 fraction (given, or iteration / total) is
+    mapped into [lo, hi] of the whole, so the overall fraction, and with it the ETA, moves inside the part. It never
+    goes back: a part whose sub-steps each count their own iterations holds at its furthest point."""
+
+    def __init__(self, ctx, lo: float, hi: float, prefix: str = ""):
+        self._ctx, self.lo, self.hi, self.prefix = ctx, lo, hi, prefix
+        self._furthest = lo
+
+    @property
+    def cancelled(self) -> bool:
+        return self._ctx.cancelled
+
+    def check_cancel(self) -> None:
+        self._ctx.check_cancel()
+
+    def warn(self, message: str) -> None:
+        self._ctx.warn(f"{self.prefix}{message}")
+
+    def progress(self, stage: str, iteration: int = 0, total: int = 0, loss: float | None = None,
+                 message: str = "", fraction: float | None = None, losses: dict | None = None) -> None:
+        if fraction is None and total:
+            fraction = iteration / total
+        f = None
+        if fraction is not None:
+            f = max(self._furthest, self.lo + (self.hi - self.lo) * max(0.0, min(1.0, float(fraction))))
+            self._furthest = f
+        self._ctx.progress(f"{self.prefix}{stage}", iteration, total, loss=loss, message=message, fraction=f,
+                           losses=losses)
+
+
+def stage_spans(stages, weights: dict) -> dict:
+    """{stage: (lo, hi)}: consecutive spans of 0..1, each as wide as its share of ``weights`` among ``stages``."""
+    total = sum(weights[s] for s in stages) or 1.0
+    spans, lo = {}, 0.0
+    for s in stages:
+        hi = lo + weights[s] / total
+        spans[s] = (lo, hi)
+        lo = hi
+    return spans
+
+
 class JobContext:
     """Handed to the job function: report progress, check for cancel."""
 

@@ -21,6 +21,8 @@ from .errors import InputError
 from .records import Camera, Frames, Mesh, Motion, Reference, Rig, VertexMotion
 
 STAGES = ("rig", "perceive", "stage1", "stage2")
+# rough shares of a run's time (for the progress fraction and the ETA)
+STAGE_WEIGHTS = {"rig": 0.05, "perceive": 0.05, "stage1": 0.5, "stage2": 0.4}
 
 
 @dataclass
@@ -126,9 +128,18 @@ def run_pipeline(mesh: Mesh, frames: Frames, cfg: Config, *, camera: Camera | No
     reports: dict = {"device": device, "threads": dict(CHOSEN)}
     warnings: list = []
 
-    def step(name, frac):
-        if ctx is not None:
-            ctx.progress(name, 0, 0, message=f"{name}...", fraction=frac)
+    from .job import SpanContext, stage_spans
+
+    s2_on = "stage2" in stages and cfg.stage2.enabled and stage2_policy != "never"
+    spans = stage_spans([s for s in STAGES if s in stages and (s != "stage2" or s2_on)], STAGE_WEIGHTS)
+
+    def step(name):
+        """The stage's context: its progress runs over the stage's span of the whole run."""
+        if ctx is None:
+            return None
+        sub = SpanContext(ctx, *spans.get(name, (0.0, 1.0)))
+        sub.progress(name, 0, 0, message=f"{name}...", fraction=0.0)
+        return sub
 
     if camera is None:
         camera = default_camera(mesh, cfg, frames)
@@ -148,8 +159,7 @@ def run_pipeline(mesh: Mesh, frames: Frames, cfg: Config, *, camera: Camera | No
             rig = checkpoint.load_rig(path)
             reports["resumed"] = reports.get("resumed", []) + ["rig"]
         else:
-            step("rig", 0.0)
-            rig = make_rig(mesh, cfg.rig, ctx)
+            rig = make_rig(mesh, cfg.rig, step("rig"))
             if path is not None:
                 checkpoint.save_rig(path, rig)
     try:
@@ -171,10 +181,9 @@ def run_pipeline(mesh: Mesh, frames: Frames, cfg: Config, *, camera: Camera | No
 
     t0 = time.perf_counter()
     if reference is None:
-        step("perceive", 0.1)
         cached = cache_dir and (Path(cache_dir) / "perceive-{}.npz".format(
             reference_mod.cache_key(frames, mesh, camera, cfg.perceive, {"background": None}))).is_file()
-        reference = reference_mod.process(frames, mesh, camera, cfg.perceive, cache_dir, ctx)
+        reference = reference_mod.process(frames, mesh, camera, cfg.perceive, cache_dir, step("perceive"))
         if cached:
             reports["resumed"] = reports.get("resumed", []) + ["perceive"]
     warnings += list(reference.warnings)
@@ -189,10 +198,9 @@ def run_pipeline(mesh: Mesh, frames: Frames, cfg: Config, *, camera: Camera | No
         motion, rep1 = checkpoint.load_motion(path)
         reports["resumed"] = reports.get("resumed", []) + ["stage1"]
     else:
-        step("stage1", 0.25)
         progress = (checkpoint.Stage1Progress(ck / f"stage1-{s1_key}.progress.npz", cfg.stage1.checkpoint_every)
                     if ck and cfg.stage1.checkpoint_every > 0 else None)
-        motion, rep1 = stage1_mod.fit_motion(mesh, rig, reference, cfg, ctx, resume=progress)
+        motion, rep1 = stage1_mod.fit_motion(mesh, rig, reference, cfg, step("stage1"), resume=progress)
         if "resumed_from" in rep1:
             reports["resumed"] = reports.get("resumed", []) + [f"stage1 (from iteration {rep1['resumed_from']})"]
         if path is not None:
@@ -214,12 +222,11 @@ def run_pipeline(mesh: Mesh, frames: Frames, cfg: Config, *, camera: Camera | No
         stage2_policy = "never"
     if "stage2" in stages and cfg.stage2.enabled and stage2_policy != "never":
         t0 = time.perf_counter()
-        step("stage2", 0.7)
         from .fit.losses import VertexLoss
         from .physics import stage2 as stage2_mod
 
         loss_fn = VertexLoss(mesh, reference, reference.camera, cfg)
-        vm, rep2 = stage2_mod.refine(mesh, rig, motion, loss_fn, cfg.stage2, ctx, device)
+        vm, rep2 = stage2_mod.refine(mesh, rig, motion, loss_fn, cfg.stage2, step("stage2"), device)
         reports["stage2"] = rep2
         warnings += list(rep2.get("warnings", []))
         better = rep2.get("improved", True)

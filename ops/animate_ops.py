@@ -12,30 +12,6 @@ from .properties import config_from_props
 from .runner import JobOperator, Plan, format_losses
 
 
-class SubContext:
-    """A JobContext seen by one of several sub-jobs: maps its 0..1 fraction into [lo, hi]."""
-
-    def __init__(self, ctx, lo: float, hi: float, prefix: str = ""):
-        self._ctx, self.lo, self.hi, self.prefix = ctx, lo, hi, prefix
-
-    @property
-    def cancelled(self) -> bool:
-        return self._ctx.cancelled
-
-    def check_cancel(self) -> None:
-        self._ctx.check_cancel()
-
-    def warn(self, message: str) -> None:
-        self._ctx.warn(f"{self.prefix}{message}")
-
-    def progress(self, stage, iteration=0, total=0, loss=None, message="", fraction=None, losses=None):
-        if fraction is None and total:
-            fraction = 0.25 + 0.75 * iteration / total if stage == "stage1" else None
-        f = None if fraction is None else self.lo + (self.hi - self.lo) * max(0.0, min(1.0, fraction))
-        self._ctx.progress(f"{self.prefix}{stage}", iteration, total, loss=loss, message=message,
-                           fraction=f, losses=losses)
-
-
 def report_path(out_dir: str, action_name: str) -> str:
     return os.path.join(out_dir, f"{bpy.path.clean_name(action_name)}_report.json")
 
@@ -44,11 +20,12 @@ def _animate_job(ctx, mesh, rig, cam, clips, cfg, cache_dir, fps, post):
     """Worker: perceive + stage 1 per clip, then loop / in-place edits. No bpy."""
     from ..animamimic_addon import pipeline
     from ..animamimic_addon.io.frames import load_frames
+    from ..animamimic_addon.job import SpanContext
 
     out = []
     n = len(clips)
     for i, (name, path) in enumerate(clips):
-        sub = SubContext(ctx, i / n, (i + 1) / n, prefix=f"{name}: " if n > 1 else "")
+        sub = SpanContext(ctx, i / n, (i + 1) / n, prefix=f"{name}: " if n > 1 else "")
         sub.progress("frames", 0, 0, message=f"loading {path}", fraction=0.0)
         frames = load_frames(path, fps=fps)
         res = pipeline.run_pipeline(mesh, frames, cfg, camera=cam, rig=rig, cache_dir=cache_dir, ctx=sub,

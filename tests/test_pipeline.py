@@ -47,3 +47,43 @@ def test_pipeline_fits_large_meshes_on_a_proxy(assets_dir, tmp_path):
     assert r.rig.skin_index.shape[0] == a.mesh.n_vertices  # the full rig comes back
     v = kinematics.motion_vertices(r.rig, r.motion, a.mesh.vertices)
     assert v.shape == (frames.n_frames, a.mesh.n_vertices, 3) and np.isfinite(v).all()
+
+
+def test_progress_fraction_moves_inside_each_stage_so_the_eta_shrinks(assets_dir):
+    """The overall fraction (and the ETA computed from it) advances with stage 1's iterations, not only between
+    stages: a run whose fraction stood still through stage 1 showed an ETA that grew the whole stage."""
+    from animamimic_addon.job import Job, eta_seconds
+
+    a, frames, cam = _scene(assets_dir)
+    cfg = _tiny()
+    seen = []
+    job = Job(lambda ctx: run_pipeline(a.mesh, frames, cfg, camera=cam, rig=a.rig, ctx=ctx), name="eta")
+    job.on_progress = lambda p: seen.append((p.stage, p.iteration, p.total, p.fraction))
+    job.run()
+    fr = [f for *_, f in seen]
+    assert all(b >= a_ - 1e-9 for a_, b in zip(fr, fr[1:])), fr  # never goes back
+    s1 = [(it, tot, f) for st, it, tot, f in seen if st == "stage1" and tot]
+    assert len(s1) >= 3 and s1[-1][2] > s1[0][2] + 0.3, s1  # stage 1 carries most of a run without stage 2
+    # at the same elapsed time, later iterations mean less time left
+    assert eta_seconds(10.0, s1[-1][2]) < eta_seconds(10.0, s1[1][2])
+
+
+def test_span_context_maps_a_part_into_its_span():
+    from animamimic_addon.job import SpanContext, stage_spans
+
+    got = []
+
+    class Rec:
+        cancelled = False
+
+        def progress(self, stage, iteration=0, total=0, loss=None, message="", fraction=None, losses=None):
+            got.append((stage, fraction))
+
+    sub = SpanContext(Rec(), 0.2, 0.6, prefix="Walk: ")
+    sub.progress("stage1", 5, 10)
+    sub.progress("stage1", message="no fraction, no total")
+    sub.progress("stage1", 2, 10)  # a sub-step counting its own iterations: held, not sent back
+    sub.progress("rig", fraction=2.0)  # clamped to the span
+    assert got == [("Walk: stage1", 0.4), ("Walk: stage1", None), ("Walk: stage1", 0.4), ("Walk: rig", 0.6)]
+    spans = stage_spans(["rig", "stage1"], {"rig": 1.0, "stage1": 3.0, "stage2": 4.0})
+    assert spans == {"rig": (0.0, 0.25), "stage1": (0.25, 1.0)}
