@@ -156,7 +156,11 @@ def classify(rig, vertices: np.ndarray, lateral: np.ndarray | None, cfg) -> Arti
             L = max(float(np.linalg.norm(d)), 1e-12)
             kind = "leg" if d[2] < -0.5 * L else "lateral"
         chains.append((ch, kind, limb_of[c]))
-    kinds = ["root" if p < 0 else "body" for p in parents]
+    # a body carried by legs bends little per spine segment; a limbless body (a snake, a worm, a column) moves by
+    # bending its whole length, so without legs the body joints stay free
+    n_legs = sum(1 for c, (_, k, limb) in enumerate(chains) if k == "leg" and limb == c)
+    trunk = "body" if n_legs else "free"
+    kinds = ["root" if p < 0 else trunk for p in parents]
     limits = np.full((J, 3), np.inf)
     basis = np.broadcast_to(np.eye(3), (J, 3, 3)).copy()
     rad = math.radians
@@ -167,7 +171,7 @@ def classify(rig, vertices: np.ndarray, lateral: np.ndarray | None, cfg) -> Arti
             elif kind == "lateral":
                 kinds[j] = "free"
             else:
-                kinds[j] = "body"
+                kinds[j] = trunk
     for j in range(J):
         k = kinds[j]
         if k == "limb_upper":
@@ -181,11 +185,11 @@ def classify(rig, vertices: np.ndarray, lateral: np.ndarray | None, cfg) -> Arti
     art = Articulation(kinds, basis, limits, [(ch, k) for ch, k, _ in chains], lateral=lat, ground=float(V[:, 2].min()))
     art.feet = find_feet(rig, V, chains, cfg.foot_tol * diag)
     art.twins = mirror_twins(heads, chains, lat, centre, 0.1 * diag)
-    n_legs = sum(1 for c, (_, k, limb) in enumerate(chains) if k == "leg" and limb == c)
     c = art.counts()
     art.note = (f"{n_legs} legs, {len(art.feet)} feet on the rest ground, "
                 f"{c['limb_hinge']} hinge, {c['limb_upper']} upper-limb, {c['body']} body, {c['free']} free joints"
-                + ("" if lat is not None else " (no mirror plane: no limbs)"))
+                + ("" if lat is not None else " (no mirror plane: no limbs)")
+                + ("" if n_legs else "; no legs: the body bends freely"))
     return art
 
 

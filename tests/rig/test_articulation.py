@@ -81,7 +81,11 @@ def test_quadruped_legs_feet_twins(quad):
 def test_no_mirror_plane_no_limbs(quad):
     mesh, rig, _ = quad
     art = classify(rig, mesh.vertices, None, ArticulationConfig())
-    assert all(k in ("root", "body") for k in art.kinds) and not art.feet and not art.twins
+    # no limbs: a limbless body moves by bending its whole length, so its joints are not bounded
+    assert all(k in ("root", "free") for k in art.kinds) and not art.feet and not art.twins
+    assert not np.isfinite(art.limits).all(axis=1).any()
+    with_legs = classify(rig, mesh.vertices, np.array([0.0, 1.0, 0.0]), ArticulationConfig())
+    assert "body" in with_legs.kinds  # the same spine carried by legs bends a bounded angle per segment
 
 
 def test_feet_only_on_the_rest_ground(quad):
