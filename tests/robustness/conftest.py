@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -32,6 +33,16 @@ enabled = false
 """
 
 sys.modules.setdefault("robustness_kit", sys.modules[__name__])
+
+
+@pytest.fixture()
+def frames4(tmp_path) -> Path:
+    """Four of the demo's frames in a folder of their own."""
+    d = tmp_path / "frames4"
+    d.mkdir()
+    for p in sorted((DEMO / "frames").glob("*.png"))[:4]:
+        shutil.copy(p, d / p.name)
+    return d
 
 
 def one_line(msg: str) -> str:

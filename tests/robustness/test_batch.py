@@ -17,15 +17,6 @@ from robustness_kit import DEMO, ROOT, batch_cmd, have_bpy, one_line, run_batch
 pytestmark = pytest.mark.skipif(not have_bpy(), reason="batch.py needs the bpy module")
 
 
-@pytest.fixture()
-def frames4(tmp_path) -> Path:
-    d = tmp_path / "frames4"
-    d.mkdir()
-    for p in sorted((DEMO / "frames").glob("*.png"))[:4]:
-        shutil.copy(p, d / p.name)
-    return d
-
-
 def _glb_bytes():
     return (DEMO / "horse.glb").read_bytes()
 

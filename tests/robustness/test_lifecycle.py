@@ -15,20 +15,11 @@ import time
 from pathlib import Path
 
 import pytest
-from robustness_kit import DEMO, ROOT, batch_cmd, have_bpy, one_line
+from robustness_kit import ROOT, batch_cmd, have_bpy, one_line
 
 from animamimic_addon.errors import InputError
 
 pytestmark = pytest.mark.skipif(not have_bpy(), reason="batch.py needs the bpy module")
-
-
-@pytest.fixture()
-def frames4(tmp_path) -> Path:
-    d = tmp_path / "frames4"
-    d.mkdir()
-    for p in sorted((DEMO / "frames").glob("*.png"))[:4]:
-        shutil.copy(p, d / p.name)
-    return d
 
 
 def _inproc(capfd, *argv):
