@@ -88,6 +88,18 @@ def demo():
 
 
 @pytest.fixture(scope="session")
+def reference(demo):
+    """The demo inputs perceived at the tiny config's working size."""
+    from animamimic_addon import pipeline
+    from animamimic_addon.perceive import reference as reference_mod
+
+    mesh, fr, cam = demo
+    cfg = tiny_config()
+    fr2, cam2 = pipeline.working_frames(fr, cam, cfg.render.resolution)
+    return reference_mod.process(fr2, mesh, cam2, cfg.perceive, None, None)
+
+
+@pytest.fixture(scope="session")
 def demo_rig(demo):
     from animamimic_addon.rig import make_rig
 

@@ -11,19 +11,8 @@ import pytest
 import torch
 from robustness_kit import tiny_config
 
-from animamimic_addon import pipeline
 from animamimic_addon.fit import stage1
 from animamimic_addon.fit.losses import VertexLoss
-
-
-@pytest.fixture(scope="module")
-def reference(demo):
-    from animamimic_addon.perceive import reference as reference_mod
-
-    mesh, fr, cam = demo
-    cfg = tiny_config()
-    fr2, cam2 = pipeline.working_frames(fr, cam, cfg.render.resolution)
-    return reference_mod.process(fr2, mesh, cam2, cfg.perceive, None, None)
 
 
 class Poisoned:

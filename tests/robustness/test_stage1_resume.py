@@ -11,17 +11,6 @@ from animamimic_addon.errors import Cancelled
 from animamimic_addon.fit import stage1
 
 
-@pytest.fixture(scope="module")
-def reference(demo):
-    from animamimic_addon import pipeline
-    from animamimic_addon.perceive import reference as reference_mod
-
-    mesh, fr, cam = demo
-    cfg = tiny_config()
-    fr2, cam2 = pipeline.working_frames(fr, cam, cfg.render.resolution)
-    return reference_mod.process(fr2, mesh, cam2, cfg.perceive, None, None)
-
-
 class KillAt:
     """A progress context that dies (like SIGKILL, nothing cleaned up) at a given stage-1 iteration."""
 
