@@ -3,7 +3,7 @@ from __future__ import annotations
 
 from .errors import InputError
 
-__all__ = ["resolve_device", "torch_device"]
+__all__ = ["resolve_device", "torch_device", "frames_per_batch"]
 
 
 def resolve_device(name: str) -> str:
@@ -27,3 +27,35 @@ def torch_device(name):
     if isinstance(name, torch.device):
         return name
     return torch.device(resolve_device(name))
+
+
+# Stage-1 memory per frame and pixel of a batch (rasteriser buffers, their gradients and the loss maps), measured
+# with torch.cuda.max_memory_allocated on CesiumMan at 256 and 512 px (benchmarks/scaling.py), with headroom.
+BATCH_BYTES_PER_PIXEL = 160
+BATCH_GPU_BUDGET = 8 * 2 ** 30
+CPU_BATCH_FRAMES = 16
+
+
+def frames_per_batch(requested: int, n_frames: int, device, pixels: int) -> int:
+    """Frames per stage-1 batch: ``requested`` when > 0; else (auto) every frame in one batch on a GPU while the
+    estimate fits min(8 GiB, 40 % of free memory), and 16 on the CPU.
+
+    On a GPU a stage-1 iteration costs about the same time per batch whatever its size (it is launch-bound), so
+    one batch of all frames is the fast choice; gradients of batches add up to the one-batch gradient either way.
+    """
+    n_frames = max(1, int(n_frames))
+    if int(requested) > 0:
+        return min(int(requested), n_frames)
+    dev = torch_device(device)
+    if dev.type != "cuda":
+        return min(CPU_BATCH_FRAMES, n_frames)
+    import torch
+
+    return frames_that_fit(torch.cuda.mem_get_info(dev)[0], int(pixels), n_frames)
+
+
+def frames_that_fit(free_bytes: float, pixels: int, n_frames: int) -> int:
+    """Frames of ``pixels`` each whose stage-1 batch fits min(8 GiB, 40 % of ``free_bytes``) (at least 1)."""
+    budget = min(BATCH_GPU_BUDGET, 0.4 * float(free_bytes))
+    fit = int(budget // max(1, BATCH_BYTES_PER_PIXEL * int(pixels)))
+    return max(1, min(int(n_frames), fit))

@@ -1,26 +1,43 @@
 #!/usr/bin/env bash
 # Run the benchmarks on the GPU machine (Python 3.12 + torch there; no bpy, no network).
-# The tree that travels is capped at 64 MiB, so the Warp package (warp/ + dist-info, tar | xz -9,
-# 101 MB) travels in two ignored folders beside the other cp312 wheels, one folder per
-# consecutive call while the machine stays warm (each is copied to /root, outside the repo copy):
-#   step A: copy .whlA + .assets, install the non-Warp wheels   (carry .whlA .assets)
-#   step B: copy .whlB, unpack Warp, physics benchmark           (carry .whlB)
+# The tree that travels is capped at 64 MiB, so the cp312 wheels travel in three ignored folders, one per
+# consecutive call while the machine stays warm (each is installed under /root, outside the repo copy):
+#   A: .whlA (opencv-contrib-python-headless, trimesh, fast-simplification, robust-laplacian) + .assets
+#   C: .whlC (libigl + the first part of Warp: warp/ + dist-info without warp-clang.so, tar | xz -9, split)
+#   B: .whlB (the rest of Warp); unpacks Warp, then runs what follows "B" as a command (e.g. "perf", "bench")
+# Build them on a machine with network:
+#   pip download --only-binary=:all: --python-version 3.12 --platform manylinux_2_28_x86_64 --no-deps ...
+#   unzip the warp-lang wheel, rm warp/bin/warp-clang.so (CPU code generation only), tar | xz -9 | split -b 40000000
+# Steps after B (in the same or a later call):
+#   perf: stage-1 scaling + CUDA kernel profile, then a default-settings stage 1 + stage 2 on Fox (timings alone)
 #   bench NAME [ARGS]: the ground-truth harness on the copied assets, results_NAME.json/.md to $OUT
+#   jobs: the default-settings benchmark of all 8 assets as parallel processes on one card (jobs per hour)
 set -uo pipefail
 step=$1; shift
-W=/root/amwheels; SITE=/root/amsite; A=/root/amassets
-mkdir -p "$W" "$SITE" "$A"
-export PYTHONPATH="$SITE:${PYTHONPATH:-}" PYTHONUNBUFFERED=1 ANIMAMIMIC_WARP_CACHE=/root/warpcache
-[ -d ".whl$step" ] && cp .whl$step/* "$W"/
-[ -d .assets ] && cp .assets/* "$A"/
+SITE=/root/amsite; A=/root/amassets; R=/root/res
+mkdir -p "$SITE" "$A" "$R"
+export PYTHONPATH="$SITE:${PYTHONPATH:-}" PYTHONUNBUFFERED=1 ANIMAMIMIC_WARP_CACHE=/root/warpcache OMP_NUM_THREADS=1
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader
+python -c "import torch, numpy, scipy; print('torch', torch.__version__, 'numpy', numpy.__version__, 'scipy', scipy.__version__)"
+job() { name=$1; shift; s=$(date +%s.%N)
+        timeout "${LIMIT:-540}" python -m animamimic_addon.bench --assets "$A" --out $R/$name --device cuda "$@" \
+          > $R/$name.log 2>&1; rc=$?
+        echo "$name rc=$rc wall=$(python -c "print(round($(date +%s.%N)-$s,1))")" >> $R/rc.txt; }
 case $step in
-A) python -m pip install -q --no-index --no-deps --no-compile --target "$SITE" "$W"/*.whl &&
-   python -c "import trimesh, robust_laplacian, fast_simplification, igl; print('wheels ok')" ;;
-B) cat "$W"/warpxz.part* | xz -d | tar xf - -C "$SITE" && rm -f "$W"/warpxz.part* &&
-   python -c "import warp; warp.init()" &&
-   python benchmarks/physics.py --device cuda --sizes "${SIZES:-1000,10000,50000,200000}" --cg-modes "${CG_MODES:-graph}" --out "$OUT/physics_cuda.json" ;;
-bench) name=$1; shift; B=/root/bench_$name; mkdir -p $B
-   timeout "${BENCH_TIMEOUT:-540}" python -m animamimic_addon.bench --assets "$A" --out $B --device cuda "$@"; rc=$?
-   cp $B/results.json "$OUT/results_$name.json"; cp $B/results.md "$OUT/results_$name.md"; exit $rc ;;
+A) cp .assets/* "$A"/ && python -m pip install -q --no-index --no-deps --no-compile --target "$SITE" .whlA/*.whl &&
+   python -c "import cv2, trimesh, robust_laplacian, fast_simplification; print('A ok', cv2.__version__)" ;;
+C) python -m pip install -q --no-index --no-deps --no-compile --target "$SITE" .whlC/*.whl &&
+   cp .whlC/warpxz.part* /root/ && python -c "import igl; print('C ok')" ;;
+B) cat /root/warpxz.part* .whlB/warpxz.part* | xz -d | tar xf - -C "$SITE" && rm -f /root/warpxz.part* &&
+   python -c "import warp; warp.init(); print('warp ok', warp.get_cuda_device_count())" && [ $# -gt 0 ] && "$0" "$@" ;;
+perf) python benchmarks/scaling.py --device cuda --profile --fit --grid 49:256:0,49:512:0,49:512:1,97:256:0,25:256:0,49:256:2 \
+        --out "$OUT/scaling_cuda.json" 2>&1 | tail -20
+   job fox_default --only khronos_Fox --variants stage1+2; tail -5 $R/fox_default.log
+   cp $R/fox_default/results.json "$OUT/results_fox_default.json"; cat $R/rc.txt ;;
+bench) name=$1; shift; job "$name" "$@"; tail -5 $R/$name.log
+   cp $R/$name/results.json "$OUT/results_$name.json"; cp $R/$name/results.md "$OUT/results_$name.md" ;;
+jobs) s=$(date +%s)
+   for a in $(cd "$A" && ls *.glb | sed 's/\.glb$//'); do job default_$a --only $a --variants plain stage1 & done
+   wait; echo "8 jobs wall $(( $(date +%s) - s )) s" >> $R/rc.txt; cat $R/rc.txt
+   (cd $R && tar czf "$OUT/results_jobs.tar.gz" */results.json */results.md *.log rc.txt) ;;
 esac

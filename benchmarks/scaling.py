@@ -7,7 +7,7 @@ The mesh is CesiumMan (4,672 faces, textured, 19 joints) split by midpoint subdi
 ``--levels`` times (each level x4 faces: 4.7k, 18.7k, 74.8k; skin weights and per-corner
 UVs and colours interpolated), its walk clip sampled at ``--frames`` frames, the reference at
 ``--res`` px.  One stage-1 iteration = ``fit.stage1.evaluate`` forward + backward over every
-batch at default settings (batches of 16 frames, every loss term), timed as the median of
+batch at default settings (``--batches``: frames per batch, 0 = auto; every loss term), timed as the median of
 ``--repeats`` after a warm-up, plus the visibility refresh (every 10th iteration) amortised.
 The reference images are blank (their content does not change the cost: the fitted mesh's
 render does).  ``--fit`` also runs a whole default stage 1 (100 + 300 iterations) at the
@@ -106,7 +106,10 @@ def time_iteration(mesh, rig, ref, cfg, device, repeats: int, profile: bool) -> 
     loss = VertexLoss(mesh, ref, None, cfg, device=device)
     model = RigModel(rig, mesh.vertices, device)
     params = init_params(T, rig.n_joints, device)
-    batches = S.frame_batches(T, s1.batch_frames)
+    per = s1.batch_frames
+    if hasattr(S, "frames_per_batch"):  # auto (0): all frames on a GPU, 16 on the CPU
+        per = S.frames_per_batch(per, T, device, ref.camera.width * ref.camera.height)
+    batches = S.frame_batches(T, per)
     args = (model, params, loss, rig.parents, math.radians(s1.theta_hat_deg), float(s1.weights.reg), batches, T, True)
 
     def step():
@@ -138,7 +141,8 @@ def time_iteration(mesh, rig, ref, cfg, device, repeats: int, profile: bool) -> 
         sync(device)
         rtimes.append(time.perf_counter() - t0)
     every = max(1, int(s1.track_occlusion_every))
-    out = {"frames": T, "resolution": int(cfg.render.resolution), "faces": mesh.n_faces, "vertices": mesh.n_vertices,
+    out = {"n_batches": len(batches), "frames": T,
+           "resolution": int(cfg.render.resolution), "faces": mesh.n_faces, "vertices": mesh.n_vertices,
            "joints": rig.n_joints, "iteration_s": float(np.median(times)), "refresh_s": float(np.median(rtimes))}
     out["per_iteration_s"] = out["iteration_s"] + out["refresh_s"] / every
     if device.startswith("cuda"):
@@ -167,6 +171,7 @@ def main(argv=None):
     ap.add_argument("--fit", action="store_true", help="also a whole default stage 1 at the first grid point")
     ap.add_argument("--profile", action="store_true", help="count CUDA kernels per iteration")
     ap.add_argument("--threads", type=int, default=0)
+    ap.add_argument("--batches", default="", help="stage1.batch_frames values to compare at each point (0: auto)")
     ap.add_argument("--out", default="")
     a = ap.parse_args(argv)
     sys.path.insert(0, str(Path(a.tree).resolve() if a.tree else HERE))
@@ -186,10 +191,12 @@ def main(argv=None):
     for f, r, lv in grid:
         torch.manual_seed(0)
         mesh, rig, ref, cfg = scene(Path(a.assets) / "khronos_CesiumMan.glb", f, r, lv, a.device)
-        pt = time_iteration(mesh, rig, ref, cfg, a.device, a.repeats, a.profile)
-        pt["level"] = lv
-        res["points"].append(pt)
-        print(json.dumps(pt), flush=True)
+        for b in ([int(x) for x in a.batches.split(",")] if a.batches else [cfg.stage1.batch_frames]):
+            cfg.stage1.batch_frames = b
+            pt = time_iteration(mesh, rig, ref, cfg, a.device, a.repeats, a.profile)
+            pt["level"], pt["batch_frames"] = lv, b
+            res["points"].append(pt)
+            print(json.dumps(pt), flush=True)
     if a.fit:
         from animamimic_addon.fit import stage1 as S
         from animamimic_addon.fit import synthetic as syn
@@ -205,7 +212,7 @@ def main(argv=None):
         sync(a.device)
         res["fit"] = {"asset": "khronos_Fox.glb", "frames": f, "resolution": r, "seconds": time.perf_counter() - t0,
                       "iterations": rep["iterations"], "seconds_per_iteration": rep["seconds_per_iteration"],
-                      "loss": rep["loss"]}
+                      "batches": rep.get("batches"), "loss": rep["loss"]}
         print(json.dumps(res["fit"]), flush=True)
     text = json.dumps(res, indent=2)
     if a.out:

@@ -55,7 +55,8 @@ def count(asset: str, n_frames: int, res: int) -> dict:
 
     mesh, rig, cfg, loss, model, params = scene(asset, n_frames, res)
     s1 = cfg.stage1
-    batches = S.frame_batches(n_frames, s1.batch_frames)
+    cam = loss.cam
+    batches = S.frame_batches(n_frames, S.frames_per_batch(s1.batch_frames, n_frames, "cpu", cam.width * cam.height))
     args = (model, params, loss, rig.parents, math.radians(s1.theta_hat_deg), float(s1.weights.reg), batches,
             n_frames, True)
     S.evaluate(*args)  # warm caches (face adjacency, weld): built once per fit

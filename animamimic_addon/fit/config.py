@@ -81,7 +81,7 @@ class Stage1Config:
 
     # valid range of every numeric key (inclusive), checked at load (config.py check_ranges)
     RANGES: ClassVar[dict] = {
-        "iterations": (1, 100000), "lr": (1e-9, 10.0), "lr_decay": (0.0, 1.0), "batch_frames": (1, 10000),
+        "iterations": (1, 100000), "lr": (1e-9, 10.0), "lr_decay": (0.0, 1.0), "batch_frames": (0, 10000),
         "theta_hat_deg": (0.0, 180.0), "pre_iterations": (0, 100000), "cover_margin_px": (0.0, 1000.0),
         "track_robust": (0.0, 10.0), "depth_anchor_free": (0.0, 10.0), "lateral_prior": (0.0, 1e4),
         "lateral_mirror_tol": (0.0, 1.0), "lateral_unique_tol": (0.0, 1.0), "lateral_min_view": (0.0, 1.0),
@@ -94,7 +94,7 @@ class Stage1Config:
     iterations: int = 300
     lr: float = 1e-2  # the paper uses 1e-3; too slow for 300 iterations (benchmarks/RESULTS.md)
     lr_decay: float = 0.1  # final lr = lr * lr_decay (cosine)
-    batch_frames: int = 16  # frames per optimisation batch (bounded memory)
+    batch_frames: int = 0  # frames per optimisation batch; 0: all frames on a GPU (as memory allows), 16 on CPU
     theta_hat_deg: float = 90.0  # joint rotation clip for L_reg
     weights: LossWeights = field(default_factory=LossWeights)
     pre_iterations: int = 100  # cheap tracks-only iterations before the rendered ones (skipped without tracks)

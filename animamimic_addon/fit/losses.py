@@ -78,6 +78,7 @@ import torch
 import torch.nn.functional as F
 
 from .. import camera
+from ..device import frames_per_batch
 from ..errors import InputError
 from ..kinematics import rotation_angle, rotation_sine_vector
 
@@ -702,7 +703,7 @@ class VertexLoss:
             add("track", w.track, track_loss(xy, self.tracks[data_i], self.track_vis[data_i], self.image_size,
                                              reduction="none", robust=float(self.cfg.stage1.track_robust)))
         if nd > 0 and self.needs_render and render_terms:
-            chunk = max(1, int(self.cfg.stage1.batch_frames))
+            chunk = frames_per_batch(self.cfg.stage1.batch_frames, nd, data_v.device, self.cam.width * self.cam.height)
             if nd <= chunk or not torch.is_grad_enabled() or not vertices.requires_grad:
                 per = self.image_terms(data_v, data_i)
             else:  # long clips (stage 2): render in chunks, recomputed in backward -> bounded memory

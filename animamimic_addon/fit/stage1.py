@@ -59,6 +59,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
+from ..device import frames_per_batch
 from ..errors import InputError
 from ..records import Mesh, Motion, Reference, Rig
 from .losses import (
@@ -438,7 +439,8 @@ def fit_motion(mesh: Mesh, rig: Rig, reference: Reference, cfg=None, ctx=None, i
 
     root = torch.as_tensor(rig.parents < 0, device=device)
     child_scale = torch.where(root, 1.0, float(s1.child_trans_scale)).to(params.trans.dtype)[None, :, None]
-    batches = frame_batches(T, s1.batch_frames)
+    cam = reference.camera
+    batches = frame_batches(T, frames_per_batch(s1.batch_frames, T, device, cam.width * cam.height))
     theta_hat = math.radians(s1.theta_hat_deg)
     w_reg = float(s1.weights.reg)
     n_main = max(0, int(s1.iterations))
