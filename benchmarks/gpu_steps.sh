@@ -12,6 +12,7 @@
 #   perf: stage-1 scaling + CUDA kernel profile, then a default-settings stage 1 + stage 2 on Fox (timings alone)
 #   bench NAME [ARGS]: the ground-truth harness on the copied assets, results_NAME.json/.md to $OUT
 #   jobs: the default-settings benchmark of all 8 assets as parallel processes on one card (jobs per hour)
+#   clips: the same with --clip run jump attack and --azimuth 30 90 (one process per asset and choice)
 set -uo pipefail
 step=$1; shift
 SITE=/root/amsite; A=/root/amassets; R=/root/res
@@ -40,4 +41,11 @@ jobs) s=$(date +%s)
    for a in $(cd "$A" && ls *.glb | sed 's/\.glb$//'); do job default_$a --only $a --variants plain stage1 & done
    wait; echo "8 jobs wall $(( $(date +%s) - s )) s" >> $R/rc.txt; cat $R/rc.txt
    (cd $R && tar czf "$OUT/results_jobs.tar.gz" */results.json */results.md *.log rc.txt) ;;
+clips) n=0
+   for a in $(cd "$A" && ls *.glb | sed 's/\.glb$//'); do
+     job clips_$a --only $a --clip run jump attack --variants plain stage1 &
+     job az_$a --only $a --azimuth 30 90 --variants plain stage1 &
+     n=$((n+2)); [ $n -ge "${CLIPS_PARALLEL:-8}" ] && { wait; n=0; }
+   done; wait; cat $R/rc.txt
+   (cd $R && tar czf "$OUT/results_clips.tar.gz" */results.json */results.md *.log rc.txt) ;;
 esac
