@@ -4,20 +4,25 @@
 # consecutive call while the machine stays warm (each is installed under /root, outside the repo copy):
 #   A: .whlA (opencv-contrib-python-headless, trimesh, fast-simplification, robust-laplacian) + .assets
 #   C: .whlC (libigl + the first part of Warp: warp/ + dist-info without warp-clang.so, tar | xz -9, split)
-#   B: .whlB (the rest of Warp); unpacks Warp, then runs what follows "B" as a command (e.g. "perf", "bench")
+#   B: .whlB (the rest of Warp, and tets/: fTetWild meshes of the assets from this machine's content-hashed tet
+#      cache with pytetwild's dist-info, because pytetwild needs pyvista + vtk, too large to carry: stage 2 reads
+#      the cache, ANIMAMIMIC_TET_CACHE); unpacks Warp, then runs what follows "B" as a command (e.g. "perf")
+#      Fill the cache with ANIMAMIMIC_TET_CACHE=.whlB/tets python benchmarks/tet_cache.py ../shared/assets/*.glb
 # Build them on a machine with network:
 #   pip download --only-binary=:all: --python-version 3.12 --platform manylinux_2_28_x86_64 --no-deps ...
 #   unzip the warp-lang wheel, rm warp/bin/warp-clang.so (CPU code generation only), tar | xz -9 | split -b 40000000
 # Steps after B (in the same or a later call):
 #   perf: stage-1 scaling + CUDA kernel profile, then a default-settings stage 1 + stage 2 on Fox (timings alone)
 #   bench NAME [ARGS]: the ground-truth harness on the copied assets, results_NAME.json/.md to $OUT
-#   jobs: the default-settings benchmark of all 8 assets as parallel processes on one card (jobs per hour)
+#   jobs [VARIANTS]: the default-settings benchmark of all 8 assets as parallel processes on one card (jobs per
+#      hour; variants default "plain stage1", e.g. "no_flip stage1 stage1+2" after step B)
 #   clips: the same with --clip run jump attack and --azimuth 30 90 (one process per asset and choice)
 set -uo pipefail
 step=$1; shift
 SITE=/root/amsite; A=/root/amassets; R=/root/res
 mkdir -p "$SITE" "$A" "$R"
 export PYTHONPATH="$SITE:${PYTHONPATH:-}" PYTHONUNBUFFERED=1 ANIMAMIMIC_WARP_CACHE=/root/warpcache OMP_NUM_THREADS=1
+export ANIMAMIMIC_TET_CACHE=/root/tets
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader
 python -c "import torch, numpy, scipy; print('torch', torch.__version__, 'numpy', numpy.__version__, 'scipy', scipy.__version__)"
 job() { name=$1; shift; s=$(date +%s.%N)
@@ -30,6 +35,7 @@ A) cp .assets/* "$A"/ && python -m pip install -q --no-index --no-deps --no-comp
 C) python -m pip install -q --no-index --no-deps --no-compile --target "$SITE" .whlC/*.whl &&
    cp .whlC/warpxz.part* /root/ && python -c "import igl; print('C ok')" ;;
 B) cat /root/warpxz.part* .whlB/warpxz.part* | xz -d | tar xf - -C "$SITE" && rm -f /root/warpxz.part* &&
+   mkdir -p /root/tets && cp .whlB/tets/* /root/tets/ && cp -r .whlB/pytetwild-*.dist-info "$SITE"/ &&
    python -c "import warp; warp.init(); print('warp ok', warp.get_cuda_device_count())" && [ $# -gt 0 ] && "$0" "$@" ;;
 perf) python benchmarks/scaling.py --device cuda --profile --fit --grid 49:256:0,49:512:0,49:512:1,97:256:0,25:256:0,49:256:2 \
         --out "$OUT/scaling_cuda.json" 2>&1 | tail -20
@@ -37,8 +43,8 @@ perf) python benchmarks/scaling.py --device cuda --profile --fit --grid 49:256:0
    cp $R/fox_default/results.json "$OUT/results_fox_default.json"; cat $R/rc.txt ;;
 bench) name=$1; shift; job "$name" "$@"; tail -5 $R/$name.log
    cp $R/$name/results.json "$OUT/results_$name.json"; cp $R/$name/results.md "$OUT/results_$name.md" ;;
-jobs) s=$(date +%s)
-   for a in $(cd "$A" && ls *.glb | sed 's/\.glb$//'); do job default_$a --only $a --variants plain stage1 & done
+jobs) s=$(date +%s); V=${*:-plain stage1}
+   for a in $(cd "$A" && ls *.glb | sed 's/\.glb$//'); do job default_$a --only $a --variants $V & done
    wait; echo "8 jobs wall $(( $(date +%s) - s )) s" >> $R/rc.txt; cat $R/rc.txt
    (cd $R && tar czf "$OUT/results_jobs.tar.gz" */results.json */results.md *.log rc.txt) ;;
 clips) n=0
