@@ -11,6 +11,7 @@ class Stage2Config:
         "edge_length_fac": (1e-4, 0.99), "envelope": (1e-6, 0.099), "youngs": (1.0, 1e12), "poisson": (0.0, 0.49),
         "density": (1e-3, 1e6), "substeps": (1, 1000), "newton_iters": (1, 1000), "newton_tol": (1e-12, 1.0),
         "fit_iterations": (0, 10000), "fit_lr": (0.0, 100.0), "global_search": (0, 1000),
+        "fit_patience": (0, 10000), "fit_min_gain": (0.0, 1.0),
         "global_search_factor": (1.0, 1000.0), "levels": (1, 20), "boundary_frac": (0.0, 1.0),
         "boundary_min_weight": (0.0, 1.0), "cg_tol": (1e-15, 1.0), "cg_max_iter": (1, 100000),
         "line_search_max": (0, 100), "youngs_min": (0.001, 1e12), "youngs_max": (0.001, 1e12),
@@ -33,6 +34,10 @@ class Stage2Config:
     gravity: bool = False
     fit_iterations: int = 20  # Adam iterations per level
     fit_lr: float = 0.1  # Adam lr on log E
+    # a level stops when its best loss of the last fit_patience iterations is not fit_min_gain (relative) below the
+    # best before them (0 = run every iteration): the material fit moves the loss by tenths of a percent
+    fit_patience: int = 3
+    fit_min_gain: float = 1e-3
     global_search: int = 5  # forward simulations of a 1-D search for one common E before the per-cluster fit (0 = off)
     global_search_factor: float = 4.0  # that search steps E by this factor
     levels: int = 2  # coarse-to-fine levels: 1 = one cluster per bone, each further level halves clusters

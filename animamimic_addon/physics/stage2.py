@@ -210,6 +210,18 @@ class Scene:
                        self.x_skin, stats, ctx)
 
 
+def plateaued(losses: list, patience: int, min_gain: float) -> bool:
+    """True when the best of the last ``patience`` losses is not ``min_gain`` (relative) below the best before them.
+
+    ``losses`` are one level's Adam iterations (None = a rejected step); ``patience`` <= 0 or ``min_gain`` <= 0: never.
+    """
+    vals = [x for x in losses if x is not None and math.isfinite(x)]
+    if patience <= 0 or min_gain <= 0 or len(vals) <= patience:
+        return False
+    before, recent = min(vals[:-patience]), min(vals[-patience:])
+    return recent >= before - min_gain * abs(before)
+
+
 def keep_rule(loss_s2: float, loss_skin: float, artifact_s2: float, artifact_skin: float,
               crossings_s2: float = 0.0, crossings_skin: float = 0.0, iou_s2=None, iou_skin=None,
               loss_tolerance: float = 0.05, loss_gain: float = 0.05, iou_drop: float = 1e-4) -> dict:
@@ -250,7 +262,7 @@ class _Refinement:
         self.cent = self.scene.tet_verts[self.scene.tets].mean(1)
         self.lo, self.hi = math.log(cfg.youngs_min), math.log(cfg.youngs_max)
         self.logc = torch.full((self.labels.max() + 1,), math.log(cfg.youngs), dtype=torch.float64, device=self.dev)
-        self.history, self.rejected = [], 0
+        self.history, self.rejected, self.plateau_stops = [], 0, []
         self.best = {"loss": math.inf, "Y": None, "logc": None, "labels": None}
         self.sim_stats = {"newton_iters": 0, "steps": 0, "max_residual": 0.0, "unconverged_steps": 0,
                           "adjoint_cg_iters": 0, "sim_seconds": 0.0, "adjoint_projected_steps": 0}
@@ -341,12 +353,16 @@ class _Refinement:
                 self.logc = self.logc[torch.as_tensor(parent, device=self.dev)].clone()
             param = self.logc.clone().requires_grad_(True)
             adam = None  # made at the first step: its first construction imports torch._dynamo (seconds, cold)
+            start = len(self.history)
             for _ in range(cfg.fit_iterations):
                 if self.over_budget(True):
                     self.budget_hit = True
                     break
                 adam = adam or torch.optim.Adam([param], lr=self.lr)
                 self.adam_step(adam, param, level)
+                if plateaued(self.history[start:], cfg.fit_patience, cfg.fit_min_gain):
+                    self.plateau_stops.append(len(self.history) - start)
+                    break
             self.logc = param.detach().clone()
             if self.budget_hit:
                 self.warnings.append(self.budget_warning)
@@ -522,6 +538,7 @@ class _Refinement:
             "cluster_tets": np.bincount(lab_best, minlength=len(logc_best)).tolist(),
             "levels_run": self.level + 1,
             "iterations": self.it_global - self.it_search,
+            "plateau_stops": self.plateau_stops,  # per level that stopped early: its Adam iterations
             "search_evaluations": self.search["evaluations"],
             "search_youngs": self.search["youngs"],
             "search_loss": self.search["loss"],

@@ -24,7 +24,8 @@ def _target(mesh, rig, motion, tet, cfg, youngs_per_joint):
 
 def test_material_fit_recovers_a_known_stiffness_ratio():
     mesh, rig, motion, tet = bar_scene(n_frames=8)
-    cfg = Stage2Config(levels=1, fit_iterations=16, fit_lr=0.3, youngs=1e4, reference_size=0.0, global_search=0)
+    cfg = Stage2Config(levels=1, fit_iterations=16, fit_lr=0.3, youngs=1e4, reference_size=0.0, global_search=0,
+                       fit_patience=0)
     Y = _target(mesh, rig, motion, tet, cfg, [5e3, 2e4])
 
     def loss(verts, fi):
@@ -407,3 +408,27 @@ def test_keep_rule_is_fewer_artifacts_at_an_equal_fit_or_a_clearly_lower_loss_wi
     # either way the input view's silhouette IoU must hold
     assert not rule(0.9, 1.0, 0.9, 1.0, iou_s2=0.80, iou_skin=0.81, **base)["improved"]
     assert rule(0.9, 1.0, 0.9, 1.0, iou_s2=0.80995, iou_skin=0.81, **base)["improved"]
+
+
+def test_a_level_stops_when_its_loss_no_longer_falls():
+    falling = [1.0, 0.9, 0.8, 0.7, 0.6]
+    assert not stage2.plateaued(falling, 3, 1e-3)
+    flat = [1.0, 0.9, 0.8999, 0.8998, 0.8997]  # the last three gain 0.03 % on the best before them
+    assert stage2.plateaued(flat, 3, 1e-3)
+    assert not stage2.plateaued(flat, 3, 0.0) and not stage2.plateaued(flat, 0, 1e-3)  # off
+    assert not stage2.plateaued([1.0, 1.0, 1.0], 3, 1e-3)  # too few to judge
+    assert stage2.plateaued([1.0, None, 1.2, 1.1, 1.05], 3, 1e-3)  # rejected steps and rises count as no gain
+
+
+def test_the_material_fit_stops_early_on_a_plateau_and_runs_every_iteration_without_the_rule():
+    mesh, rig, motion, tet = bar_scene(n_frames=6)
+    Y = _target(mesh, rig, motion, tet, Stage2Config(reference_size=0.0), [2e4, 2e4])
+
+    def loss(verts, fi):
+        return 1e4 * ((verts - Y[fi]) ** 2).sum(-1).mean()
+
+    common = dict(levels=1, fit_iterations=12, fit_lr=0.05, youngs=2e4, reference_size=0.0, global_search=0)
+    _, on = stage2.refine(mesh, rig, motion, loss, Stage2Config(**common), tet_mesh=tet)  # starts at the truth
+    _, off = stage2.refine(mesh, rig, motion, loss, Stage2Config(fit_patience=0, **common), tet_mesh=tet)
+    assert on["plateau_stops"] and on["iterations"] < off["iterations"] == 12 and not off["plateau_stops"]
+    assert on["loss_final"] <= off["loss_final"] * 1.01 + 1e-9
