@@ -108,6 +108,116 @@ def fit_proxy(mesh: Mesh, rig: Rig, max_faces: int) -> tuple[Mesh, Rig]:
     return pm, pr
 
 
+def _resumed(reports: dict, what: str) -> None:
+    reports["resumed"] = reports.get("resumed", []) + [what]
+
+
+def _rig_stage(mesh: Mesh, rig: Rig | None, cfg: Config, stages, ck: Path | None, mesh_key: str,
+               reports: dict, step) -> Rig:
+    """The given rig, a checkpointed one, or a new one from the rigger; validated against the mesh."""
+    if rig is None:
+        if "rig" not in stages:
+            raise InputError("rig", "no rig given and the rig stage is off")
+        from .rig import make_rig
+
+        path = ck / f"rig-{checkpoint.content_key(mesh_key, cfg.rig, cfg.seed)}.npz" if ck else None
+        if path is not None and path.is_file():
+            rig = checkpoint.load_rig(path)
+            _resumed(reports, "rig")
+        else:
+            rig = make_rig(mesh, cfg.rig, step("rig"))
+            if path is not None:
+                checkpoint.save_rig(path, rig)
+    try:
+        rig.validate(mesh.n_vertices)
+    except ValueError as e:
+        raise InputError("rig", str(e)) from None
+    return rig
+
+
+def _fit_mesh(mesh: Mesh, rig: Rig, cfg: Config, warnings: list) -> tuple[Mesh, Rig]:
+    """The mesh and rig perception and stage 1 run on: the full ones, or a decimated proxy of a mesh over
+    ``max_fit_faces``; a warning for each proxy in play."""
+    proxy = rig.meta.get("proxy_vertices") if isinstance(rig.meta, dict) else None
+    if proxy and int(proxy) < mesh.n_vertices and mesh.n_faces > cfg.rig.max_faces:
+        warnings.append(f"mesh has {len(mesh.faces)} faces (over rig.max_faces = {cfg.rig.max_faces}): skin "
+                        f"weights were solved on a decimated proxy of {int(proxy)} vertices and transferred")
+    if mesh.n_faces <= cfg.max_fit_faces:
+        return mesh, rig
+    fit_mesh, fit_rig = fit_proxy(mesh, rig, cfg.max_fit_faces)
+    warnings.append(f"mesh has {mesh.n_faces} faces (over max_fit_faces = {cfg.max_fit_faces}): "
+                    f"perception and stage 1 ran on a decimated proxy of {fit_mesh.n_faces} faces; "
+                    f"stage 2 is skipped for such meshes")
+    return fit_mesh, fit_rig
+
+
+def _perceive_stage(frames: Frames, mesh: Mesh, camera: Camera, cfg: Config, cache_dir: str | None,
+                    reports: dict, step) -> Reference:
+    """Masks, tracks and depth of the frames (from the perception cache where it holds them)."""
+    from .perceive import reference as reference_mod
+
+    cached = cache_dir and (Path(cache_dir) / "perceive-{}.npz".format(
+        reference_mod.cache_key(frames, mesh, camera, cfg.perceive, {"background": None}))).is_file()
+    reference = reference_mod.process(frames, mesh, camera, cfg.perceive, cache_dir, step("perceive"))
+    if cached:
+        _resumed(reports, "perceive")
+    return reference
+
+
+def _stage1_stage(mesh: Mesh, rig: Rig, reference: Reference, camera: Camera, cfg: Config, device: str,
+                  ck: Path | None, mesh_key: str, reports: dict, step) -> tuple[Motion, dict]:
+    """Stage 1's Motion and report: a finished checkpoint, or a fit resumed from its progress file."""
+    from .fit import stage1 as stage1_mod
+
+    s1_key = checkpoint.content_key(mesh_key, rig.rest, rig.skin_weight, rig.skin_index, reference.tracks,
+                                    reference.masks, camera.K, camera.world_to_cam, cfg.stage1, cfg.render,
+                                    cfg.seed, device)
+    path = ck / f"stage1-{s1_key}.npz" if ck else None
+    if path is not None and path.is_file():
+        motion, rep1 = checkpoint.load_motion(path)
+        _resumed(reports, "stage1")
+        return motion, rep1
+    progress = (checkpoint.Stage1Progress(ck / f"stage1-{s1_key}.progress.npz", cfg.stage1.checkpoint_every)
+                if ck and cfg.stage1.checkpoint_every > 0 else None)
+    motion, rep1 = stage1_mod.fit_motion(mesh, rig, reference, cfg, step("stage1"), resume=progress)
+    if "resumed_from" in rep1:
+        _resumed(reports, f"stage1 (from iteration {rep1['resumed_from']})")
+    if path is not None:
+        checkpoint.save_motion(path, motion, rep1)
+    if progress is not None:
+        progress.clear()
+    return motion, rep1
+
+
+def _stage2_policy(policy: str, motion: Motion, mesh: Mesh, on_proxy: bool, s2_on: bool, warnings: list) -> str:
+    """The policy stage 2 runs under: 'never' for a proxy fit or a clip stage 2 cannot refine (with a warning)."""
+    unfit = (f"needs at least 2 frames, got {motion.n_frames}" if motion.n_frames < 2 else
+             "needs at least 4 vertices and 4 faces" if min(mesh.n_vertices, len(mesh.faces)) < 4 else "")
+    if on_proxy:
+        policy = "never"
+    if unfit and policy == "if_better" and s2_on:
+        warnings.append(f"stage 2 skipped: it {unfit}; keeping the stage 1 result")
+        policy = "never"
+    return policy
+
+
+def _stage2_stage(mesh: Mesh, rig: Rig, motion: Motion, reference: Reference, cfg: Config, device: str,
+                  policy: str, reports: dict, warnings: list, step) -> VertexMotion | None:
+    """Stage 2's vertex motion, or None where the policy ('if_better') keeps the stage 1 result."""
+    from .fit.losses import VertexLoss
+    from .physics import stage2 as stage2_mod
+
+    loss_fn = VertexLoss(mesh, reference, reference.camera, cfg)
+    vm, rep2 = stage2_mod.refine(mesh, rig, motion, loss_fn, cfg.stage2, step("stage2"), device)
+    reports["stage2"] = rep2
+    warnings += list(rep2.get("warnings", []))
+    if policy == "always" or rep2.get("improved", True):
+        return vm
+    warnings.append("stage 2 neither reduced skinning artifacts at an equal fit nor clearly lowered the loss "
+                    "with the video's outline held; keeping the stage 1 result")
+    return None
+
+
 def run_pipeline(mesh: Mesh, frames: Frames, cfg: Config, *, camera: Camera | None = None,
                  rig: Rig | None = None, reference: Reference | None = None,
                  cache_dir: str | None = None, ctx=None,
@@ -118,9 +228,6 @@ def run_pipeline(mesh: Mesh, frames: Frames, cfg: Config, *, camera: Camera | No
     artifacts at a loss at most ``stage2.keep_loss_tolerance`` higher, or a loss ``keep_loss_gain``
     lower, with the input view's silhouette held: physics/stage2.py), 'always', or 'never'.
     """
-    from .fit import stage1 as stage1_mod
-    from .perceive import reference as reference_mod
-
     device = setup_torch(cfg)
     seconds: dict = {}
     from .threads import CHOSEN
@@ -130,8 +237,9 @@ def run_pipeline(mesh: Mesh, frames: Frames, cfg: Config, *, camera: Camera | No
 
     from .job import SpanContext, stage_spans
 
-    s2_on = "stage2" in stages and cfg.stage2.enabled and stage2_policy != "never"
-    spans = stage_spans([s for s in STAGES if s in stages and (s != "stage2" or s2_on)], STAGE_WEIGHTS)
+    s2_on = "stage2" in stages and cfg.stage2.enabled
+    spans = stage_spans([s for s in STAGES if s in stages and (s != "stage2" or (s2_on and stage2_policy != "never"))],
+                        STAGE_WEIGHTS)
 
     def step(name):
         """The stage's context: its progress runs over the stage's span of the whole run."""
@@ -149,92 +257,31 @@ def run_pipeline(mesh: Mesh, frames: Frames, cfg: Config, *, camera: Camera | No
     mesh_key = checkpoint.content_key(mesh.vertices, mesh.faces)
 
     t0 = time.perf_counter()
-    if rig is None:
-        if "rig" not in stages:
-            raise InputError("rig", "no rig given and the rig stage is off")
-        from .rig import make_rig
-
-        path = ck / f"rig-{checkpoint.content_key(mesh_key, cfg.rig, cfg.seed)}.npz" if ck else None
-        if path is not None and path.is_file():
-            rig = checkpoint.load_rig(path)
-            reports["resumed"] = reports.get("resumed", []) + ["rig"]
-        else:
-            rig = make_rig(mesh, cfg.rig, step("rig"))
-            if path is not None:
-                checkpoint.save_rig(path, rig)
-    try:
-        rig.validate(mesh.n_vertices)
-    except ValueError as e:
-        raise InputError("rig", str(e)) from None
-    proxy = rig.meta.get("proxy_vertices") if isinstance(rig.meta, dict) else None
-    if proxy and int(proxy) < mesh.n_vertices and mesh.n_faces > cfg.rig.max_faces:
-        warnings.append(f"mesh has {len(mesh.faces)} faces (over rig.max_faces = {cfg.rig.max_faces}): skin "
-                        f"weights were solved on a decimated proxy of {int(proxy)} vertices and transferred")
-    full_mesh, full_rig = mesh, rig
-    if mesh.n_faces > cfg.max_fit_faces:
-        mesh, rig = fit_proxy(mesh, rig, cfg.max_fit_faces)
-        warnings.append(f"mesh has {full_mesh.n_faces} faces (over max_fit_faces = {cfg.max_fit_faces}): "
-                        f"perception and stage 1 ran on a decimated proxy of {mesh.n_faces} faces; "
-                        f"stage 2 is skipped for such meshes")
-        mesh_key = checkpoint.content_key(mesh.vertices, mesh.faces)
+    full_rig = rig = _rig_stage(mesh, rig, cfg, stages, ck, mesh_key, reports, step)
+    fit_mesh, rig = _fit_mesh(mesh, rig, cfg, warnings)
+    if fit_mesh is not mesh:
+        mesh_key = checkpoint.content_key(fit_mesh.vertices, fit_mesh.faces)
     seconds["rig"] = time.perf_counter() - t0
 
     t0 = time.perf_counter()
     if reference is None:
-        cached = cache_dir and (Path(cache_dir) / "perceive-{}.npz".format(
-            reference_mod.cache_key(frames, mesh, camera, cfg.perceive, {"background": None}))).is_file()
-        reference = reference_mod.process(frames, mesh, camera, cfg.perceive, cache_dir, step("perceive"))
-        if cached:
-            reports["resumed"] = reports.get("resumed", []) + ["perceive"]
+        reference = _perceive_stage(frames, fit_mesh, camera, cfg, cache_dir, reports, step)
     warnings += list(reference.warnings)
     seconds["perceive"] = time.perf_counter() - t0
 
     t0 = time.perf_counter()
-    s1_key = checkpoint.content_key(mesh_key, rig.rest, rig.skin_weight, rig.skin_index, reference.tracks,
-                                    reference.masks, camera.K, camera.world_to_cam, cfg.stage1, cfg.render,
-                                    cfg.seed, device)
-    path = ck / f"stage1-{s1_key}.npz" if ck else None
-    if path is not None and path.is_file():
-        motion, rep1 = checkpoint.load_motion(path)
-        reports["resumed"] = reports.get("resumed", []) + ["stage1"]
-    else:
-        progress = (checkpoint.Stage1Progress(ck / f"stage1-{s1_key}.progress.npz", cfg.stage1.checkpoint_every)
-                    if ck and cfg.stage1.checkpoint_every > 0 else None)
-        motion, rep1 = stage1_mod.fit_motion(mesh, rig, reference, cfg, step("stage1"), resume=progress)
-        if "resumed_from" in rep1:
-            reports["resumed"] = reports.get("resumed", []) + [f"stage1 (from iteration {rep1['resumed_from']})"]
-        if path is not None:
-            checkpoint.save_motion(path, motion, rep1)
-        if progress is not None:
-            progress.clear()
+    motion, rep1 = _stage1_stage(fit_mesh, rig, reference, camera, cfg, device, ck, mesh_key, reports, step)
     reports["stage1"] = rep1
     warnings += list(rep1.get("warnings", []))
     seconds["stage1"] = time.perf_counter() - t0
 
     vmotion = None
     seconds["stage2"] = 0.0
-    s2_unfit = (f"needs at least 2 frames, got {motion.n_frames}" if motion.n_frames < 2 else
-                "needs at least 4 vertices and 4 faces" if min(mesh.n_vertices, len(mesh.faces)) < 4 else "")
-    if full_mesh is not mesh:
-        stage2_policy = "never"
-    if s2_unfit and stage2_policy == "if_better" and "stage2" in stages and cfg.stage2.enabled:
-        warnings.append(f"stage 2 skipped: it {s2_unfit}; keeping the stage 1 result")
-        stage2_policy = "never"
-    if "stage2" in stages and cfg.stage2.enabled and stage2_policy != "never":
+    stage2_policy = _stage2_policy(stage2_policy, motion, fit_mesh, fit_mesh is not mesh, s2_on, warnings)
+    if s2_on and stage2_policy != "never":
         t0 = time.perf_counter()
-        from .fit.losses import VertexLoss
-        from .physics import stage2 as stage2_mod
-
-        loss_fn = VertexLoss(mesh, reference, reference.camera, cfg)
-        vm, rep2 = stage2_mod.refine(mesh, rig, motion, loss_fn, cfg.stage2, step("stage2"), device)
-        reports["stage2"] = rep2
-        warnings += list(rep2.get("warnings", []))
-        better = rep2.get("improved", True)
-        if stage2_policy == "always" or better:
-            vmotion = vm
-        else:
-            warnings.append("stage 2 neither reduced skinning artifacts at an equal fit nor clearly lowered the loss "
-                            "with the video's outline held; keeping the stage 1 result")
+        vmotion = _stage2_stage(fit_mesh, rig, motion, reference, cfg, device, stage2_policy, reports, warnings,
+                                step)
         seconds["stage2"] = time.perf_counter() - t0
     seconds["total"] = sum(seconds.values())
     return PipelineResult(full_rig, reference, motion, vmotion, reference.camera, reports, seconds, warnings)
