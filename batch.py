@@ -233,14 +233,121 @@ def remove_armature(bpy, mesh_obj, arm_obj):
     bpy.data.objects.remove(arm_obj, do_unlink=True)
 
 
+def load_inputs(bpy, args, cfg, od, InputError):
+    """The mesh object (imported or from the scene), its Armature if any, the mesh record and the frames;
+    the run's size estimate printed and checked against the disk."""
+    from animamimic.animamimic_addon import estimate
+    from animamimic.animamimic_addon.io import frames as frames_io
+    from animamimic.ops import bridge
+
+    if args.mesh:
+        mesh_obj, arm_obj = import_mesh(bpy, args.mesh, cfg.rig.source == "armature", InputError)
+    else:
+        if args.scene:
+            open_scene(bpy, args.scene, InputError)
+        mesh_obj = bpy.data.objects.get(args.object)
+        if mesh_obj is None:
+            raise InputError(f"object {args.object!r}", "not found in the scene")
+        arm_obj = mesh_obj.find_armature() if mesh_obj.type == "MESH" else None
+    mesh = bridge.mesh_from_object(mesh_obj)
+    frames = frames_io.load_frames(args.frames, fps=args.fps, max_pixels=cfg.perceive.max_frame_pixels,
+                                   frame_cap=cfg.perceive.max_frames)
+    est = estimate.estimate_run(mesh.n_vertices, mesh.n_faces, frames.n_frames, frames.images.shape[2:0:-1], cfg,
+                                gpu=cfg.device.startswith("cuda"))
+    print(f"[animamimic] {est.line()}", flush=True)
+    estimate.check(est, od.parent, what=str(args.frames))
+    return mesh_obj, arm_obj, mesh, frames
+
+
+def input_camera(bpy, args, InputError):
+    """The camera of --camera (a camera.json), of --camera-object, the scene's, or None (auto-framed)."""
+    from animamimic.animamimic_addon.records import Camera
+    from animamimic.ops import bridge
+
+    scene = bpy.context.scene
+    if args.camera:
+        try:
+            return Camera.from_dict(json.loads(Path(args.camera).read_text()))
+        except (OSError, ValueError, KeyError) as e:
+            raise InputError(args.camera, f"not a camera.json ({e})") from None
+    cam_obj = bpy.data.objects.get(args.camera_object) if args.camera_object else scene.camera
+    return bridge.camera_from_blender(cam_obj, scene) if cam_obj is not None else None
+
+
+def run_job(args, cfg, od, job_ref, mesh, frames, cam, rig):
+    """The pipeline in a Job (cancelled by the signals through ``job_ref``), its progress printed."""
+    from animamimic.animamimic_addon import job as job_mod
+    from animamimic.animamimic_addon import pipeline
+
+    policy = {"auto": "if_better", "on": "always", "off": "never"}[args.stage2]
+
+    def work(ctx):
+        return pipeline.run_pipeline(mesh, frames, cfg, camera=cam, rig=rig, cache_dir=str(od.cache),
+                                     ctx=ctx, stage2_policy=policy)
+
+    job = job_mod.Job(work, name="batch")
+    job_ref[0] = job
+    last = [0.0, ""]
+
+    def on_progress(p):
+        now = time.time()
+        if p.stage != last[1] or now - last[0] > 5:
+            print(f"[animamimic] {p.line()}", flush=True)  # stage, iteration, loss, elapsed, ETA
+            last[:] = [now, p.stage]
+
+    job.on_progress = on_progress
+    result = job.run()
+    job_ref[0] = None
+    return result
+
+
+def write_back(am, bpy, args, cfg, tmp, mesh_obj, arm_obj, result):
+    """Armature, Action and shape keys into the scene (the module the panel's operators use), result.blend,
+    the exports and the preview; returns the export record and its seconds."""
+    t0 = time.perf_counter()
+    from animamimic.ops import writeback
+
+    am.register()  # the add-on's properties, so result.blend carries what the panel reads
+    if arm_obj is not None and cfg.rig.source != "armature":
+        remove_armature(bpy, mesh_obj, arm_obj)
+        arm_obj = None
+    source = str(Path(args.frames).resolve())
+    arm_obj, action, _cam, warnings = writeback.write_result(
+        bpy.context, mesh_obj, result, args.action_name, source=source,
+        arm_obj=arm_obj if cfg.rig.source == "armature" else None, shape_mode=args.shape_keys, frame_start=1,
+        in_place=getattr(args, "in_place", False), loop=getattr(args, "loop", False))
+    result.warnings.extend(warnings)
+    bpy.ops.wm.save_as_mainfile(filepath=str(tmp / "result.blend"), check_existing=False)
+    exports = {}
+    if not args.no_export:
+        from animamimic.ops import export_ops
+
+        exports = export_ops.export_objects([mesh_obj, arm_obj], str(tmp / "result.glb"), str(tmp / "result.fbx"))
+        if not exports.get("glb_valid", True):
+            result.warnings.append(f"result.glb: {exports.get('glb_validation')}")
+    t_export = time.perf_counter() - t0
+    writeback.write_preview(bpy.context, mesh_obj, out_dir=str(tmp / "preview"), prefix="preview_")
+    return exports, t_export
+
+
+def write_report(am, args, cfg, tmp, result, exports, t_export, t_start):
+    """report.json: what ran, its seconds, reports, warnings, exports and the whole config."""
+    from animamimic.animamimic_addon.io.atomic import jsonable
+
+    report = {"version": 1, "status": "ok", "mesh": args.mesh or args.object, "frames": args.frames,
+              "n_frames": int(result.motion.n_frames), "fps": float(result.motion.fps),
+              "joints": result.rig.n_joints, "stage2_used": result.vertex_motion is not None,
+              "seconds": dict(result.seconds, export=t_export, wall=time.time() - t_start),
+              "reports": jsonable(result.reports), "warnings": result.warnings, "exports": exports,
+              "config": am.animamimic_addon.config.to_dict(cfg)}
+    (tmp / "report.json").write_text(json.dumps(report, indent=2))
+
+
 def run(args) -> int:
     am = load_extension_package()
     import bpy
-    from animamimic.animamimic_addon import estimate, outdir, pipeline
-    from animamimic.animamimic_addon import job as job_mod
+    from animamimic.animamimic_addon import outdir
     from animamimic.animamimic_addon.errors import InputError
-    from animamimic.animamimic_addon.io import frames as frames_io
-    from animamimic.animamimic_addon.records import Camera
     from animamimic.ops import bridge
 
     t_start = time.time()
@@ -253,91 +360,17 @@ def run(args) -> int:
     signals.__enter__()
     try:
         od.open()
-        if args.mesh:
-            mesh_obj, arm_obj = import_mesh(bpy, args.mesh, cfg.rig.source == "armature", InputError)
-        else:
-            if args.scene:
-                open_scene(bpy, args.scene, InputError)
-            mesh_obj = bpy.data.objects.get(args.object)
-            if mesh_obj is None:
-                raise InputError(f"object {args.object!r}", "not found in the scene")
-            arm_obj = mesh_obj.find_armature() if mesh_obj.type == "MESH" else None
-        mesh = bridge.mesh_from_object(mesh_obj)
-        frames = frames_io.load_frames(args.frames, fps=args.fps, max_pixels=cfg.perceive.max_frame_pixels,
-                                       frame_cap=cfg.perceive.max_frames)
-        est = estimate.estimate_run(mesh.n_vertices, mesh.n_faces, frames.n_frames, frames.images.shape[2:0:-1], cfg,
-                                    gpu=cfg.device.startswith("cuda"))
-        print(f"[animamimic] {est.line()}", flush=True)
-        estimate.check(est, od.parent, what=str(args.frames))
-        scene = bpy.context.scene
-        if args.camera:
-            try:
-                cam = Camera.from_dict(json.loads(Path(args.camera).read_text()))
-            except (OSError, ValueError, KeyError) as e:
-                raise InputError(args.camera, f"not a camera.json ({e})") from None
-        else:
-            cam_obj = bpy.data.objects.get(args.camera_object) if args.camera_object else scene.camera
-            cam = bridge.camera_from_blender(cam_obj, scene) if cam_obj is not None else None
+        mesh_obj, arm_obj, mesh, frames = load_inputs(bpy, args, cfg, od, InputError)
+        cam = input_camera(bpy, args, InputError)
         rig = None
         if cfg.rig.source == "armature":
             if arm_obj is None:
                 raise InputError(mesh_obj.name, "rig source 'armature' but the mesh has no Armature")
             rig = bridge.armature_to_rig(arm_obj, mesh_obj)
-        policy = {"auto": "if_better", "on": "always", "off": "never"}[args.stage2]
-
-        def work(ctx):
-            return pipeline.run_pipeline(mesh, frames, cfg, camera=cam, rig=rig, cache_dir=str(od.cache),
-                                         ctx=ctx, stage2_policy=policy)
-
-        job = job_mod.Job(work, name="batch")
-        job_ref[0] = job
-        last = [0.0, ""]
-
-        def on_progress(p):
-            now = time.time()
-            if p.stage != last[1] or now - last[0] > 5:
-                print(f"[animamimic] {p.line()}", flush=True)  # stage, iteration, loss, elapsed, ETA
-                last[:] = [now, p.stage]
-
-        job.on_progress = on_progress
-        result = job.run()
-        job_ref[0] = None
-
-        # --- write back on the main thread (the same module the panel's operators use) ----------
-        t0 = time.perf_counter()
-        from animamimic.ops import writeback
-
-        am.register()  # the add-on's properties, so result.blend carries what the panel reads
-        if arm_obj is not None and cfg.rig.source != "armature":
-            remove_armature(bpy, mesh_obj, arm_obj)
-            arm_obj = None
-        source = str(Path(args.frames).resolve())
-        arm_obj, action, _cam, warnings = writeback.write_result(
-            bpy.context, mesh_obj, result, args.action_name, source=source,
-            arm_obj=arm_obj if cfg.rig.source == "armature" else None, shape_mode=args.shape_keys, frame_start=1,
-            in_place=getattr(args, "in_place", False), loop=getattr(args, "loop", False))
-        result.warnings.extend(warnings)
-        bpy.ops.wm.save_as_mainfile(filepath=str(tmp / "result.blend"), check_existing=False)
-        exports = {}
-        if not args.no_export:
-            from animamimic.ops import export_ops
-
-            exports = export_ops.export_objects([mesh_obj, arm_obj], str(tmp / "result.glb"), str(tmp / "result.fbx"))
-            if not exports.get("glb_valid", True):
-                result.warnings.append(f"result.glb: {exports.get('glb_validation')}")
-        t_export = time.perf_counter() - t0
-        writeback.write_preview(bpy.context, mesh_obj, out_dir=str(tmp / "preview"), prefix="preview_")
-
-        # --- report -------------------------------------------------------------------------------
-        from animamimic.animamimic_addon.io.atomic import jsonable
-
-        report = {"version": 1, "status": "ok", "mesh": args.mesh or args.object, "frames": args.frames,
-                  "n_frames": int(result.motion.n_frames), "fps": float(result.motion.fps),
-                  "joints": result.rig.n_joints, "stage2_used": result.vertex_motion is not None,
-                  "seconds": dict(result.seconds, export=t_export, wall=time.time() - t_start),
-                  "reports": jsonable(result.reports), "warnings": result.warnings, "exports": exports,
-                  "config": am.animamimic_addon.config.to_dict(cfg)}
-        (tmp / "report.json").write_text(json.dumps(report, indent=2))
+        result = run_job(args, cfg, od, job_ref, mesh, frames, cam, rig)
+        # --- write back on the main thread, then the report ----------------------------------------
+        exports, t_export = write_back(am, bpy, args, cfg, tmp, mesh_obj, arm_obj, result)
+        write_report(am, args, cfg, tmp, result, exports, t_export, t_start)
         od.finish()
         for w in result.warnings:
             print(f"warning: {w}")
