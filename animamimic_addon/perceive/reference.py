@@ -151,6 +151,83 @@ def _touches_border(mask: np.ndarray, min_px: int = 3) -> bool:
     return int(ring.sum()) >= min_px
 
 
+def load_plugins(cfg, device: str):
+    """(masker, tracker, depth estimator or None) named by the config; fails before any work when one cannot run."""
+    chosen = tuple(plugins.get(kind, name, cfg, device) for kind, name in
+                   (("mask", cfg.mask), ("tracks", cfg.tracks), ("depth", cfg.depth)))
+    for plug in chosen:
+        if plug is not None:
+            ok, why = plug.available()
+            if not ok:
+                what = f"perception plug-in {plug.name!r}"
+                ck = getattr(plug, "checkpoint", None)
+                raise (MissingWeights(what, why) if ck is not None and not ck.is_file() else InputError(what, why))
+    return chosen
+
+
+def _masks(masker, images, black, background, cfg, ctx) -> np.ndarray:
+    """(T, H, W) float32 masks in [0, 1] from the masker, started from frame 0's keyed silhouette; black frames 0."""
+    init = align.silhouette(images[0], background, cfg.key_threshold, cfg.key_softness)
+    masks = masker(images, background=background, init_mask=init.astype(np.float32), ctx=ctx)
+    masks = np.clip(np.nan_to_num(masks), 0, 1).astype(np.float32)
+    masks[black] = 0.0
+    return masks
+
+
+def _visibility_warnings(masks, canon_alpha, black, frames: Frames) -> list:
+    """Frames where the object cannot be found, or touches the border while the canonical view does not."""
+    T, out = len(masks), []
+    empty = [t for t in range(T) if (masks[t] > 0.5).sum() == 0 and t not in set(black.tolist())]
+    if empty:
+        out.append(f"no object found in frame(s) {_frame_list(empty, frames)}: it may have left the view")
+    if not _touches_border(canon_alpha):
+        border = [t for t in range(T) if _touches_border(masks[t])]
+        if border:
+            out.append(f"the object touches the image border in frame(s) {_frame_list(border, frames)}: "
+                       "it may be leaving the view")
+    return out
+
+
+def _track_start(mesh: Mesh, cam: Camera, image0, al: dict, pts0, background, cfg, device: str, warnings: list):
+    """Where the tracks start in frame 0: the projected query points, moved to where the content is when
+    frame 0's appearance says it is misaligned with the canonical render (a warning names what was seen)."""
+    shift_A = None
+    if al["message"] and np.isfinite(al["misalign_px"]):
+        from .canonical import canonical_view  # noqa: PLC0415
+
+        bg0 = align.estimate_background(image0, fallback=background)
+        canon_img, _ = canonical_view(mesh, cam, background=tuple(float(c) for c in bg0), device=device)
+        app = align.appearance_alignment(canon_img, image0, pts0, cfg.lk_window)
+        if app["A"] is not None and app["inliers"] > 0.4:
+            if app["misalign_px"] > cfg.misalign_warn_px:
+                shift_A = app["A"]
+                warnings.append(f"frame 0 is misaligned with the canonical render by about {app['misalign_px']:.1f} px "
+                                f"(silhouette IoU {al['iou']:.2f}); tracks start where the content is, the video "
+                                "model may have moved or cropped the first frame")
+            else:
+                warnings.append(f"frame-0 mask differs from the canonical silhouette (IoU {al['iou']:.2f}) although "
+                                "the content is aligned: shadows or background clutter in the masks?")
+        else:
+            warnings.append(al["message"])
+    elif al["message"]:  # no object in frame 0 (or an empty canonical render)
+        warnings.append(al["message"])
+    if shift_A is not None:  # start where the content really is in frame 0
+        pts0 = pts0 @ shift_A[:, :2].T + shift_A[:, 2]
+    return pts0
+
+
+def _tracks(tracker, images, pts0, masks, ctx, warnings: list):
+    """(tracks, visibility) of the points from frame 0 on, finite and clipped; a warning when few survive."""
+    tracks, vis = tracker(images, pts0, masks, ctx)
+    tracks = np.nan_to_num(tracks.astype(np.float32))
+    vis = np.clip(np.nan_to_num(vis.astype(np.float32)), 0, 1)
+    if len(images) > 1 and len(pts0):
+        surv = float((vis[-1] > 0).mean())
+        if surv < 0.3:
+            warnings.append(f"only {100 * surv:.0f}% of the tracked points survive to the last frame")
+    return tracks, vis
+
+
 # -- main entry ----------------------------------------------------------------------------------
 def process(frames: Frames, mesh: Mesh, cam: Camera, cfg, cache_dir: str | None = None, ctx=None,
             device: str | None = None, background=None) -> Reference:
@@ -170,17 +247,8 @@ def process(frames: Frames, mesh: Mesh, cam: Camera, cfg, cache_dir: str | None 
             pass  # unreadable cache entry: recompute and overwrite
     t_start = time.perf_counter()
     warnings: list = []
-    plug_dev = device or "auto"
+    masker, tracker, depth_est = load_plugins(cfg, device or "auto")
     device = device or "cpu"
-    masker, tracker, depth_est = (plugins.get(kind, name, cfg, plug_dev) for kind, name in
-                                  (("mask", cfg.mask), ("tracks", cfg.tracks), ("depth", cfg.depth)))
-    for plug in (masker, tracker, depth_est):  # fail before any work when a plug-in cannot run
-        if plug is not None:
-            ok, why = plug.available()
-            if not ok:
-                what = f"perception plug-in {plug.name!r}"
-                ck = getattr(plug, "checkpoint", None)
-                raise (MissingWeights(what, why) if ck is not None and not ck.is_file() else InputError(what, why))
 
     def progress(msg, frac):
         if ctx is not None:
@@ -205,26 +273,13 @@ def process(frames: Frames, mesh: Mesh, cam: Camera, cfg, cache_dir: str | None 
     if len(black):
         warnings.append(f"all-black frame(s) {_frame_list(black, frames)}: no object can be seen there")
 
-    # Masks.
     progress("masks", 0.05)
-    init = align.silhouette(images[0], background, cfg.key_threshold, cfg.key_softness)
-    masks = masker(images, background=background, init_mask=init.astype(np.float32), ctx=ctx)
-    masks = np.clip(np.nan_to_num(masks), 0, 1).astype(np.float32)
-    masks[black] = 0.0
-
+    masks = _masks(masker, images, black, background, cfg, ctx)
     # Frame 0 against the canonical render: silhouettes first; when they disagree, appearance decides
     # (a contact shadow or clutter in the mask must not pass for a moved object).
     al = align.compare_to_canonical(images[0], canon_alpha, frame0_mask=masks[0], background=background,
                                     warn_px=cfg.misalign_warn_px)
-    shift_A = None
-    empty = [t for t in range(T) if (masks[t] > 0.5).sum() == 0 and t not in set(black.tolist())]
-    if empty:
-        warnings.append(f"no object found in frame(s) {_frame_list(empty, frames)}: it may have left the view")
-    if not _touches_border(canon_alpha):
-        border = [t for t in range(T) if _touches_border(masks[t])]
-        if border:
-            warnings.append(f"the object touches the image border in frame(s) {_frame_list(border, frames)}: "
-                            "it may be leaving the view")
+    warnings += _visibility_warnings(masks, canon_alpha, black, frames)
 
     # Query points on the rest mesh's visible surface, then tracks.
     progress("tracks", 0.4)
@@ -232,34 +287,8 @@ def process(frames: Frames, mesh: Mesh, cam: Camera, cfg, cache_dir: str | None 
     track_face, track_bary = queries_from_fragments(face_id, bary, qmask, cfg.n_tracks, images[0], cfg.seed)
     p3 = surface_points(mesh.vertices, mesh.faces, track_face, track_bary)
     pts0, _z = wcam.project(p3)
-    if al["message"] and np.isfinite(al["misalign_px"]):
-        from .canonical import canonical_view  # noqa: PLC0415
-
-        bg0 = align.estimate_background(images[0], fallback=background)
-        canon_img, _ = canonical_view(mesh, wcam, background=tuple(float(c) for c in bg0), device=device)
-        app = align.appearance_alignment(canon_img, images[0], pts0, cfg.lk_window)
-        if app["A"] is not None and app["inliers"] > 0.4:
-            if app["misalign_px"] > cfg.misalign_warn_px:
-                shift_A = app["A"]
-                warnings.append(f"frame 0 is misaligned with the canonical render by about {app['misalign_px']:.1f} px "
-                                f"(silhouette IoU {al['iou']:.2f}); tracks start where the content is, the video "
-                                "model may have moved or cropped the first frame")
-            else:
-                warnings.append(f"frame-0 mask differs from the canonical silhouette (IoU {al['iou']:.2f}) although "
-                                "the content is aligned: shadows or background clutter in the masks?")
-        else:
-            warnings.append(al["message"])
-    elif al["message"]:  # no object in frame 0 (or an empty canonical render)
-        warnings.append(al["message"])
-    if shift_A is not None:  # start where the content really is in frame 0
-        pts0 = pts0 @ shift_A[:, :2].T + shift_A[:, 2]
-    tracks, vis = tracker(images, pts0, masks, ctx)
-    tracks = np.nan_to_num(tracks.astype(np.float32))
-    vis = np.clip(np.nan_to_num(vis.astype(np.float32)), 0, 1)
-    if T > 1 and len(pts0):
-        surv = float((vis[-1] > 0).mean())
-        if surv < 0.3:
-            warnings.append(f"only {100 * surv:.0f}% of the tracked points survive to the last frame")
+    pts0 = _track_start(mesh, wcam, images[0], al, pts0, background, cfg, device, warnings)
+    tracks, vis = _tracks(tracker, images, pts0, masks, ctx, warnings)
 
     # Depth (plug-in, off by default).
     progress("depth", 0.8)
