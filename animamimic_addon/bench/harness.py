@@ -190,19 +190,139 @@ def evaluate(pred_T: np.ndarray, true_T: np.ndarray, mesh: Mesh, cam: Camera, re
     return out, (rgb, views)
 
 
+@dataclasses.dataclass
+class BenchCase:
+    """One asset, clip and azimuth made ready to fit: the truth, its renders, and the user's inputs."""
+
+    mesh: Mesh
+    true_T: np.ndarray
+    cam: Camera  # the metrics' camera (at --res)
+    bg: tuple
+    ref_rgb: np.ndarray
+    ref_alpha: np.ndarray
+    novel: list
+    truth_novel: list
+    rig: object  # the heuristic rig, as a user gets it
+    reference: object
+    blend_mask: np.ndarray
+    t_rig: float
+    t_perc: float
+
+
+_STAGE2_KEYS = ("improved", "loss_skinning", "loss_final", "n_tets", "artifact_skinning", "artifact_stage2",
+                "self_intersections_skinning", "self_intersections_stage2", "silhouette_iou_skinning",
+                "silhouette_iou_stage2", "search_youngs", "youngs_per_cluster", "silhouette_hold", "crossing_guard")
+
+
+def make_case(path: Path, asset_dir: Path, cfg: Config, args, clip_request: str, azimuth: float, base: dict,
+              device: str) -> BenchCase | None:
+    """Sample the clip, render the truth and the input frames into ``asset_dir``, then rig and perceive as a
+    user would (a static mesh + the frames folder + the canonical camera).  Fills ``base``'s clip, frames and
+    truth fields; None when the asset has no matching clip."""
+    from .. import kinematics
+    from ..camera import frame_object
+    from ..io import frames as frames_io
+    from ..io import gltf
+    from ..perceive import reference as reference_mod
+    from ..perceive.canonical import canonical_view
+    from ..physics import metrics as PM
+    from ..pipeline import working_frames
+    from ..rig import make_rig
+
+    frame_res = base["frame_res"]
+    asset = gltf.load_asset(str(path))
+    if asset.rig is None or not asset.clips:
+        raise ValueError("not a skinned, animated glTF")
+    try:
+        clip = pick_clip(asset, args.fps, clip_request)
+    except ClipNotFound:
+        return None
+    base["clip"] = clip
+    motion = gltf.sample_clip(asset, clip, args.fps, args.frames)
+    motion = ease_in_from_rest(motion, max(2, min(8, motion.n_frames // 4)))
+    mesh = asset.mesh
+    true_T = kinematics.motion_vertices(asset.rig, motion, mesh.vertices)
+    if getattr(args, "truth", "lbs") == "physics":
+        true_T, base["truth_physics"] = physics_truth(mesh, asset.rig, motion, cfg, args.truth_youngs, device)
+    base["frames"] = true_T.shape[0]
+    cam = frame_object(true_T.reshape(-1, 3), args.res, args.res, azimuth_deg=azimuth)
+    center = true_T[0].mean(0)
+    # the canonical view's background (a flat colour far from the object's): the video starts from it
+    bg = tuple(float(c) for c in canonical_view(mesh, cam, background="auto", device=device)[0][0, 0])
+    ref_rgb, ref_alpha = render_frames(true_T, mesh, cam, device, background=bg)  # the metrics' truth
+    # the input: the same camera at the frames' own resolution (metrics stay at --res)
+    frame_cam = cam if frame_res == args.res else cam.scaled((frame_res, frame_res))
+    in_rgb = ref_rgb if frame_cam is cam else render_frames(true_T, mesh, frame_cam, device, background=bg)[0]
+    frames_dir = asset_dir / "frames"
+    frames_io.save_frames(in_rgb, str(frames_dir))
+    (asset_dir / "camera.json").write_text(json.dumps(frame_cam.to_dict()))
+    novel = novel_cameras(cam, center, cfg.render.novel_view_deg)
+    truth_novel = [render_frames(true_T, mesh, c, device, background=bg) for c in novel]
+    # --- as a user would: a static mesh + the frames folder + the canonical camera ------
+    t0 = time.perf_counter()
+    frames = frames_io.load_frames(str(frames_dir), fps=args.fps)
+    rig = make_rig(mesh, cfg.rig)
+    t_rig = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    frames, work_cam = working_frames(frames, frame_cam, cfg.render.resolution)
+    reference = reference_mod.process(frames, mesh, work_cam, cfg.perceive, str(asset_dir / "cache"))
+    t_perc = time.perf_counter() - t0
+    blend_mask = PM.blend_faces(asset.rig, mesh.faces)  # near the artist's joints
+    base["truth"] = artifact_metrics(true_T, mesh, blend_mask)
+    base["truth"]["rest_self_intersections"] = float(PM.self_intersections(mesh.vertices, mesh.faces))
+    return BenchCase(mesh, true_T, cam, bg, ref_rgb, ref_alpha, novel, truth_novel, rig, reference, blend_mask,
+                     t_rig, t_perc)
+
+
+def predict_variant(variant: str, vcfg: Config, case: BenchCase, device: str, stage1_cache: dict,
+                    stage2_cache: dict, secs: dict, row: dict) -> np.ndarray:
+    """(T, V, 3) vertices the variant predicts; fits shared between variants with the same stage-1 inputs are
+    cached (their seconds reported for each); stage 2's report goes into ``row``."""
+    from .. import kinematics
+    from ..fit import stage1 as stage1_mod
+
+    mesh, true_T, reference = case.mesh, case.true_T, case.reference
+    if variant == "rest":
+        return np.broadcast_to(mesh.vertices, true_T.shape).copy()
+    ref_v = reference
+    if variant == "oracle_depth":  # what a perfect depth plug-in would give: the true depth maps
+        ref_v = dataclasses.replace(reference, depth=render_depth(true_T, mesh, case.cam, device))
+    elif variant == "oracle_perception":
+        ref_v = perfect_perception(reference, true_T, mesh, device)
+    key = (vcfg.stage1.weights.rgb, vcfg.stage1.weights.mask, vcfg.stage1.weights.track,
+           vcfg.stage1.weights.depth, ref_v.depth is not None,
+           variant if variant in ("oracle_perception", "oracle_3d", "ground") or variant in ABLATIONS
+           else "")
+    if key not in stage1_cache:
+        t0 = time.perf_counter()
+        oracle = TrueVertexLoss(true_T, mesh.diagonal(), device) if variant == "oracle_3d" else None
+        m, rep = stage1_mod.fit_motion(mesh, case.rig, ref_v, vcfg, loss_fn=oracle)
+        stage1_cache[key] = (m, rep, time.perf_counter() - t0)
+    m, rep, secs["stage1"] = stage1_cache[key]
+    pred = kinematics.motion_vertices(case.rig, m, mesh.vertices)
+    if vcfg.stage2.enabled and variant in ("full", "stage1+2"):
+        from ..fit.losses import VertexLoss
+        from ..physics import stage2 as stage2_mod
+
+        if key not in stage2_cache:
+            t0 = time.perf_counter()
+            loss_fn = VertexLoss(mesh, reference, reference.camera, vcfg)
+            vm, rep2 = stage2_mod.refine(mesh, case.rig, m, loss_fn, vcfg.stage2, None, device)
+            stage2_cache[key] = (vm, rep2, time.perf_counter() - t0)
+        vm, rep2, secs["stage2"] = stage2_cache[key]
+        row["stage2"] = {k: rep2.get(k) for k in _STAGE2_KEYS}
+        if variant == "stage1+2" or rep2.get("improved", True):
+            pred = vm.positions
+    return pred
+
+
 def run_asset(path: Path, out_dir: Path, cfg: Config, args, clip_request: str | None = None,
               azimuth: float | None = None, case: str = "") -> list:
     """All requested variants for one asset, clip entry and input azimuth (default: ``args``' first); returns result
     rows (errors become status rows; an asset without a matching clip gives none).  ``case`` names its folder."""
     import torch
 
-    from .. import kinematics
-    from ..fit import stage1 as stage1_mod
-    from ..io import frames as frames_io
-    from ..io import gltf
-    from ..perceive import reference as reference_mod
-    from ..pipeline import setup_torch, working_frames
-    from ..rig import make_rig
+    from ..pipeline import setup_torch
 
     device = setup_torch(cfg)
     rows = []
@@ -213,54 +333,9 @@ def run_asset(path: Path, out_dir: Path, cfg: Config, args, clip_request: str | 
             "frames": args.frames, "res": args.res, "frame_res": frame_res, "device": device}
     t_all = time.perf_counter()
     try:
-        asset = gltf.load_asset(str(path))
-        if asset.rig is None or not asset.clips:
-            raise ValueError("not a skinned, animated glTF")
-        try:
-            clip = pick_clip(asset, args.fps, clip_request)
-        except ClipNotFound:
+        bc = make_case(path, out_dir / (path.stem + case), cfg, args, clip_request, azimuth, base, device)
+        if bc is None:
             return []
-        base["clip"] = clip
-        motion = gltf.sample_clip(asset, clip, args.fps, args.frames)
-        motion = ease_in_from_rest(motion, max(2, min(8, motion.n_frames // 4)))
-        mesh = asset.mesh
-        true_T = kinematics.motion_vertices(asset.rig, motion, mesh.vertices)
-        if getattr(args, "truth", "lbs") == "physics":
-            true_T, base["truth_physics"] = physics_truth(mesh, asset.rig, motion, cfg, args.truth_youngs, device)
-        T = true_T.shape[0]
-        base["frames"] = T
-        from ..camera import frame_object
-
-        cam = frame_object(true_T.reshape(-1, 3), args.res, args.res, azimuth_deg=azimuth)
-        center = true_T[0].mean(0)
-        # the canonical view's background (a flat colour far from the object's): the video starts from it
-        from ..perceive.canonical import canonical_view
-
-        bg = tuple(float(c) for c in canonical_view(mesh, cam, background="auto", device=device)[0][0, 0])
-        ref_rgb, ref_alpha = render_frames(true_T, mesh, cam, device, background=bg)  # the metrics' truth
-        # the input: the same camera at the frames' own resolution (metrics stay at --res)
-        frame_cam = cam if frame_res == args.res else cam.scaled((frame_res, frame_res))
-        in_rgb = ref_rgb if frame_cam is cam else render_frames(true_T, mesh, frame_cam, device, background=bg)[0]
-        asset_dir = out_dir / (path.stem + case)
-        frames_dir = asset_dir / "frames"
-        frames_io.save_frames(in_rgb, str(frames_dir))
-        (asset_dir / "camera.json").write_text(json.dumps(frame_cam.to_dict()))
-        novel = novel_cameras(cam, center, cfg.render.novel_view_deg)
-        truth_novel = [render_frames(true_T, mesh, c, device, background=bg) for c in novel]
-        # --- as a user would: a static mesh + the frames folder + the canonical camera ------
-        t0 = time.perf_counter()
-        frames = frames_io.load_frames(str(frames_dir), fps=args.fps)
-        rig = make_rig(mesh, cfg.rig)
-        t_rig = time.perf_counter() - t0
-        t0 = time.perf_counter()
-        frames, work_cam = working_frames(frames, frame_cam, cfg.render.resolution)
-        reference = reference_mod.process(frames, mesh, work_cam, cfg.perceive, str(asset_dir / "cache"))
-        t_perc = time.perf_counter() - t0
-        from ..physics import metrics as PM
-
-        blend_mask = PM.blend_faces(asset.rig, mesh.faces)  # near the artist's joints
-        base["truth"] = artifact_metrics(true_T, mesh, blend_mask)
-        base["truth"]["rest_self_intersections"] = float(PM.self_intersections(mesh.vertices, mesh.faces))
     except Exception as e:  # noqa: BLE001 - a failing asset is a row, the run goes on
         msg = f"{type(e).__name__}: {e}"
         if args.debug:
@@ -271,52 +346,15 @@ def run_asset(path: Path, out_dir: Path, cfg: Config, args, clip_request: str | 
     stage1_cache, stage2_cache = {}, {}
     for variant in args.variants:
         row = dict(base, variant=variant, status="ok", error=None)
-        secs = {"rig": t_rig, "perceive": t_perc, "stage1": 0.0, "stage2": 0.0, "export": 0.0}
+        secs = {"rig": bc.t_rig, "perceive": bc.t_perc, "stage1": 0.0, "stage2": 0.0, "export": 0.0}
         try:
             vcfg = variant_config(cfg, variant)
-            if variant == "rest":
-                pred = np.broadcast_to(mesh.vertices, true_T.shape).copy()
-            else:
-                ref_v = reference
-                if variant == "oracle_depth":  # what a perfect depth plug-in would give: the true depth maps
-                    ref_v = dataclasses.replace(reference, depth=render_depth(true_T, mesh, cam, device))
-                elif variant == "oracle_perception":
-                    ref_v = perfect_perception(reference, true_T, mesh, device)
-                key = (vcfg.stage1.weights.rgb, vcfg.stage1.weights.mask, vcfg.stage1.weights.track,
-                       vcfg.stage1.weights.depth, ref_v.depth is not None,
-                       variant if variant in ("oracle_perception", "oracle_3d", "ground") or variant in ABLATIONS
-                       else "")
-                if key not in stage1_cache:
-                    t0 = time.perf_counter()
-                    oracle = TrueVertexLoss(true_T, mesh.diagonal(), device) if variant == "oracle_3d" else None
-                    m, rep = stage1_mod.fit_motion(mesh, rig, ref_v, vcfg, loss_fn=oracle)
-                    stage1_cache[key] = (m, rep, time.perf_counter() - t0)
-                m, rep, secs["stage1"] = stage1_cache[key]
-                pred = kinematics.motion_vertices(rig, m, mesh.vertices)
-                if vcfg.stage2.enabled and variant in ("full", "stage1+2"):
-                    from ..fit.losses import VertexLoss
-                    from ..physics import stage2 as stage2_mod
-
-                    if key not in stage2_cache:
-                        t0 = time.perf_counter()
-                        loss_fn = VertexLoss(mesh, reference, reference.camera, vcfg)
-                        vm, rep2 = stage2_mod.refine(mesh, rig, m, loss_fn, vcfg.stage2, None, device)
-                        stage2_cache[key] = (vm, rep2, time.perf_counter() - t0)
-                    vm, rep2, secs["stage2"] = stage2_cache[key]
-                    row["stage2"] = {k: rep2.get(k) for k in ("improved", "loss_skinning", "loss_final", "n_tets",
-                                                              "artifact_skinning", "artifact_stage2",
-                                                              "self_intersections_skinning",
-                                                              "self_intersections_stage2",
-                                                              "silhouette_iou_skinning", "silhouette_iou_stage2",
-                                                              "search_youngs", "youngs_per_cluster",
-                                                              "silhouette_hold", "crossing_guard")}
-                    if variant == "stage1+2" or rep2.get("improved", True):
-                        pred = vm.positions
-            metrics, (rgb, views) = evaluate(pred, true_T, mesh, cam, ref_rgb, ref_alpha, reference, novel,
-                                             device, args.fps, truth_novel, bg, blend_mask)
+            pred = predict_variant(variant, vcfg, bc, device, stage1_cache, stage2_cache, secs, row)
+            metrics, (rgb, views) = evaluate(pred, bc.true_T, bc.mesh, bc.cam, bc.ref_rgb, bc.ref_alpha, bc.reference,
+                                             bc.novel, device, args.fps, bc.truth_novel, bc.bg, bc.blend_mask)
             row["metrics"] = metrics
             if variant == "full" or (variant == args.variants[0] and "full" not in args.variants):
-                contact_sheet(str(out_dir / f"{path.stem}{case}_contact.png"), ref_rgb, rgb, views[0], views[1])
+                contact_sheet(str(out_dir / f"{path.stem}{case}_contact.png"), bc.ref_rgb, rgb, views[0], views[1])
         except Exception as e:  # noqa: BLE001
             if args.debug:
                 traceback.print_exc()
