@@ -373,6 +373,80 @@ def _rig_matrix_check(rig):
         raise InputError("rig", "rest frames are not finite")
 
 
+def _bone_geometry(rig: records.Rig, mesh_obj, V: int):
+    """(heads, tails, rolls) of the bones: the rig's tails where long enough, else ones pointing to the children."""
+    rest = rig.rest.astype(np.float64)
+    heads = rest[:, :3, 3]
+    diag = float(np.linalg.norm(np.ptp(np.vstack([heads, bm.transform_points(
+        _mat(mesh_obj.matrix_world), _get(mesh_obj.data.vertices, "co", V, 3))]), axis=0))) or 1.0
+    min_len = 1e-3 * diag
+    tails = None if rig.tails is None else rig.tails.astype(np.float64)
+    if tails is None or not np.isfinite(tails).all() or (np.linalg.norm(tails - heads, axis=1) < min_len).any():
+        auto = bm.default_tails(rest, rig.parents, min_len)
+        if tails is None or not np.isfinite(tails).all():
+            tails = auto
+        else:
+            short = np.linalg.norm(tails - heads, axis=1) < min_len
+            tails = np.where(short[:, None], auto, tails)
+    rolls = bm.roll_for_z(heads, tails, bm.pick_z_axis(rest, tails - heads))
+    return heads, tails, rolls
+
+
+def _edit_bones(arm_data, rig: records.Rig, heads, tails, rolls) -> None:
+    """The rig's joints as edit bones (the Armature in edit mode), parented as in the rig."""
+    ebs = []
+    for j, n in enumerate(rig.names):  # loop over joints
+        eb = arm_data.edit_bones.new(n)
+        eb.head, eb.tail, eb.roll = heads[j].tolist(), tails[j].tolist(), float(rolls[j])
+        eb.use_connect = False
+        if rig.parents[j] >= 0:
+            eb.parent = ebs[rig.parents[j]]
+        ebs.append(eb)
+
+
+def _add_vertex_groups(mesh_obj, rig: records.Rig, V: int, created: list) -> None:
+    """One vertex group a joint under a temporary name (``~am~j``), appended to ``created`` as it is made."""
+    J = rig.n_joints
+    key = (np.arange(V)[:, None] * J + rig.skin_index).ravel()
+    wv = rig.skin_weight.astype(np.float64).ravel()
+    keep = wv > 0
+    uk, inv = np.unique(key[keep], return_inverse=True)
+    wsum = np.bincount(inv, weights=wv[keep])
+    vid, jid = uk // J, uk % J
+    for j in range(J):  # loop over joints; one add() per distinct weight
+        vg = mesh_obj.vertex_groups.new(name=f"~am~{j}")
+        created.append(vg)
+        sel = jid == j
+        if not sel.any():
+            continue
+        v_j, w_j = vid[sel], wsum[sel].astype(np.float32)
+        o = np.argsort(w_j, kind="stable")
+        v_j, w_j = v_j[o], w_j[o]
+        uw, start = np.unique(w_j, return_index=True)
+        ends = np.append(start[1:], len(w_j))
+        for u, s0, s1 in zip(uw.tolist(), start.tolist(), ends.tolist()):
+            vg.add(v_j[s0:s1].tolist(), float(u), "REPLACE")
+
+
+def _commit_armature(mesh_obj, arm_obj, mod, rig: records.Rig, groups: list) -> None:
+    """Only renames, removals and plain assignments: the groups take the joints' names (replacing older ones),
+    other Armature modifiers are switched off, the mesh is parented to the Armature where it stands."""
+    for n in rig.names:
+        old = mesh_obj.vertex_groups.get(n)
+        if old is not None:
+            mesh_obj.vertex_groups.remove(old)
+    for vg, n in zip(groups, rig.names):
+        vg.name = n
+    for m in mesh_obj.modifiers:
+        if m.type == "ARMATURE" and m != mod:
+            m.show_viewport = m.show_render = False
+    mw = mesh_obj.matrix_world.copy()
+    mesh_obj.parent = arm_obj
+    mesh_obj.parent_type = "OBJECT"
+    mesh_obj.matrix_parent_inverse = arm_obj.matrix_world.inverted()
+    mesh_obj.matrix_world = mw
+
+
 def rig_to_armature(rig: records.Rig, mesh_obj, name: str = "AnimaMimicRig"):
     """A new Armature object for rig, deforming mesh_obj (vertex groups + Armature modifier, parented).
 
@@ -390,20 +464,7 @@ def rig_to_armature(rig: records.Rig, mesh_obj, name: str = "AnimaMimicRig"):
     if rig.skin_index.shape[0] != V:
         raise InputError("rig", f"weights cover {rig.skin_index.shape[0]} vertices, mesh {mesh_obj.name!r} "
                                 f"has {V}")
-    rest = rig.rest.astype(np.float64)
-    heads = rest[:, :3, 3]
-    diag = float(np.linalg.norm(np.ptp(np.vstack([heads, bm.transform_points(
-        _mat(mesh_obj.matrix_world), _get(mesh_obj.data.vertices, "co", V, 3))]), axis=0))) or 1.0
-    min_len = 1e-3 * diag
-    tails = None if rig.tails is None else rig.tails.astype(np.float64)
-    if tails is None or not np.isfinite(tails).all() or (np.linalg.norm(tails - heads, axis=1) < min_len).any():
-        auto = bm.default_tails(rest, rig.parents, min_len)
-        if tails is None or not np.isfinite(tails).all():
-            tails = auto
-        else:
-            short = np.linalg.norm(tails - heads, axis=1) < min_len
-            tails = np.where(short[:, None], auto, tails)
-    rolls = bm.roll_for_z(heads, tails, bm.pick_z_axis(rest, tails - heads))
+    heads, tails, rolls = _bone_geometry(rig, mesh_obj, V)
 
     created_groups, arm_obj, arm_data = [], None, None
     ctx = bpy.context
@@ -414,42 +475,15 @@ def rig_to_armature(rig: records.Rig, mesh_obj, name: str = "AnimaMimicRig"):
         _link_like(arm_obj, mesh_obj)
         ctx.view_layer.objects.active = arm_obj
         bpy.ops.object.mode_set(mode="EDIT")
-        ebs = []
-        for j, n in enumerate(rig.names):  # loop over joints
-            eb = arm_data.edit_bones.new(n)
-            eb.head, eb.tail, eb.roll = heads[j].tolist(), tails[j].tolist(), float(rolls[j])
-            eb.use_connect = False
-            if rig.parents[j] >= 0:
-                eb.parent = ebs[rig.parents[j]]
-            ebs.append(eb)
+        _edit_bones(arm_data, rig, heads, tails, rolls)
         bpy.ops.object.mode_set(mode="OBJECT")
         # Blender stores bones depth-first, not in creation order: compare names as sets
         if sorted(b.name for b in arm_data.bones) != sorted(rig.names):
             raise InputError("rig", "joint names were changed by Blender (too long or invalid)")
         for pb in arm_obj.pose.bones:
             pb.rotation_mode = "QUATERNION"
-
         # vertex groups, under temporary names until everything else succeeded
-        J = rig.n_joints
-        key = (np.arange(V)[:, None] * J + rig.skin_index).ravel()
-        wv = rig.skin_weight.astype(np.float64).ravel()
-        keep = wv > 0
-        uk, inv = np.unique(key[keep], return_inverse=True)
-        wsum = np.bincount(inv, weights=wv[keep])
-        vid, jid = uk // J, uk % J
-        for j in range(J):  # loop over joints; one add() per distinct weight
-            vg = mesh_obj.vertex_groups.new(name=f"~am~{j}")
-            created_groups.append(vg)
-            sel = jid == j
-            if not sel.any():
-                continue
-            v_j, w_j = vid[sel], wsum[sel].astype(np.float32)
-            o = np.argsort(w_j, kind="stable")
-            v_j, w_j = v_j[o], w_j[o]
-            uw, start = np.unique(w_j, return_index=True)
-            ends = np.append(start[1:], len(w_j))
-            for u, s0, s1 in zip(uw.tolist(), start.tolist(), ends.tolist()):
-                vg.add(v_j[s0:s1].tolist(), float(u), "REPLACE")
+        _add_vertex_groups(mesh_obj, rig, V, created_groups)
         mod = mesh_obj.modifiers.new(name=name, type="ARMATURE")
         mod.object = arm_obj
         mod.use_vertex_groups, mod.use_bone_envelopes = True, False
@@ -464,21 +498,7 @@ def rig_to_armature(rig: records.Rig, mesh_obj, name: str = "AnimaMimicRig"):
             bpy.data.armatures.remove(arm_data)
         ctx.view_layer.objects.active = prev_active
         raise
-    # commit: only renames, removals and plain assignments from here on
-    for n in rig.names:
-        old = mesh_obj.vertex_groups.get(n)
-        if old is not None:
-            mesh_obj.vertex_groups.remove(old)
-    for vg, n in zip(created_groups, rig.names):
-        vg.name = n
-    for m in mesh_obj.modifiers:
-        if m.type == "ARMATURE" and m != mod:
-            m.show_viewport = m.show_render = False
-    mw = mesh_obj.matrix_world.copy()
-    mesh_obj.parent = arm_obj
-    mesh_obj.parent_type = "OBJECT"
-    mesh_obj.matrix_parent_inverse = arm_obj.matrix_world.inverted()
-    mesh_obj.matrix_world = mw
+    _commit_armature(mesh_obj, arm_obj, mod, rig, created_groups)
     ctx.view_layer.objects.active = prev_active if prev_active is not None else arm_obj
     _update()
     return arm_obj
@@ -687,6 +707,54 @@ def _posed_skinning(arm_obj, rig, dg) -> np.ndarray:
     return A[None] @ P[idx] @ np.linalg.inv(B[idx]) @ np.linalg.inv(A)[None]
 
 
+def _shape_offsets(mesh_obj, P: np.ndarray, frames: np.ndarray, basis_local: np.ndarray, arm, rig, scene):
+    """(T, V, 3) offsets in mesh-local rest space that put the evaluated mesh on ``P``, one frame at a time on
+    Blender's own evaluated pose: through the inverse skinning when ``rig`` is given, else the world matrix."""
+    T, V = len(frames), len(basis_local)
+    offsets = np.empty((T, V, 3), np.float32)
+    saved_frame = (scene.frame_current, scene.frame_subframe)
+    try:
+        for i, f in enumerate(frames):  # loop over frames
+            scene.frame_set(int(f))
+            dg = bpy.context.evaluated_depsgraph_get()
+            Mw = _mat(mesh_obj.evaluated_get(dg).matrix_world)
+            if rig is not None:
+                # final world position of a deformed vertex: A P inv(B) inv(A) @ Mobj @ x_local = S_v @ x_world
+                S = _posed_skinning(arm, rig, dg)
+                Mobj = Mw
+                Av, deformed = bm.blend_skinning(bm.transform_points(Mobj, basis_local), S, rig.skin_index,
+                                                 rig.skin_weight)
+                un = rig.meta.get("unweighted", np.zeros(0, np.int64))
+                if len(un):
+                    Av[un] = np.eye(3)
+                    deformed[un] = bm.transform_points(Mobj, basis_local[un])
+                d_world = np.linalg.solve(Av, (P[i] - deformed)[..., None])[..., 0]
+                offsets[i] = d_world @ np.linalg.inv(Mobj[:3, :3]).T
+            else:
+                offsets[i] = bm.transform_points(np.linalg.inv(Mw), P[i]) - basis_local
+    finally:
+        scene.frame_set(saved_frame[0], subframe=saved_frame[1])
+    return offsets
+
+
+def _commit_shape_keys(mesh_obj, key, new_blocks: list, name: str, mode: str) -> list:
+    """Drop the previous cache, rename the new keys (the fcurve paths follow the rename); in 'replace' mode the
+    Armature modifiers are switched off.  Returns the new names."""
+    prefix = f"{name}_"
+    for kb in list(key.key_blocks):
+        if kb.name.startswith(prefix) and kb not in new_blocks:
+            mesh_obj.shape_key_remove(kb)
+    out = []
+    for i, kb in enumerate(new_blocks):
+        kb.name = f"{prefix}{i:04d}"
+        out.append(kb.name)
+    if mode == "replace":
+        for m in mesh_obj.modifiers:
+            if m.type == "ARMATURE":
+                m.show_viewport = m.show_render = False
+    return out
+
+
 def vertex_motion_to_shape_keys(mesh_obj, vmotion: records.VertexMotion, name: str = "AnimaMimicCache",
                                 frame_start: float = 1, mode: str = "add", scene=None) -> list:
     """Write vmotion (world positions per frame) as one shape key per frame, keyed 0/1/0, on mesh_obj.
@@ -723,30 +791,7 @@ def vertex_motion_to_shape_keys(mesh_obj, vmotion: records.VertexMotion, name: s
     # a bone-parented rigid mesh moves through its own world matrix, which the generic path below handles
     rig = armature_to_rig(arm, mesh_obj) if (kind == "MODIFIER" and mode == "add") else None
 
-    # offsets in mesh-local rest space, one frame at a time on Blender's own evaluated pose
-    offsets = np.empty((T, V, 3), np.float32)
-    saved_frame = (scene.frame_current, scene.frame_subframe)
-    try:
-        for i, f in enumerate(frames):  # loop over frames
-            scene.frame_set(int(f))
-            dg = bpy.context.evaluated_depsgraph_get()
-            Mw = _mat(mesh_obj.evaluated_get(dg).matrix_world)
-            if rig is not None:
-                # final world position of a deformed vertex: A P inv(B) inv(A) @ Mobj @ x_local = S_v @ x_world
-                S = _posed_skinning(arm, rig, dg)
-                Mobj = Mw
-                Av, deformed = bm.blend_skinning(bm.transform_points(Mobj, basis_local), S, rig.skin_index,
-                                                 rig.skin_weight)
-                un = rig.meta.get("unweighted", np.zeros(0, np.int64))
-                if len(un):
-                    Av[un] = np.eye(3)
-                    deformed[un] = bm.transform_points(Mobj, basis_local[un])
-                d_world = np.linalg.solve(Av, (P[i] - deformed)[..., None])[..., 0]
-                offsets[i] = d_world @ np.linalg.inv(Mobj[:3, :3]).T
-            else:
-                offsets[i] = bm.transform_points(np.linalg.inv(Mw), P[i]) - basis_local
-    finally:
-        scene.frame_set(saved_frame[0], subframe=saved_frame[1])
+    offsets = _shape_offsets(mesh_obj, P, frames, basis_local, arm, rig, scene)
     if not np.isfinite(offsets).all():
         raise InputError("vertex motion", "cannot be expressed on this armature (singular skinning)")
 
@@ -785,19 +830,7 @@ def vertex_motion_to_shape_keys(mesh_obj, vmotion: records.VertexMotion, name: s
         if added_basis and me.shape_keys is not None:
             mesh_obj.shape_key_clear()
         raise
-    # commit: drop the previous cache, rename the new keys (the fcurve paths follow the rename)
-    prefix = f"{name}_"
-    for kb in list(key.key_blocks):
-        if kb.name.startswith(prefix) and kb not in new_blocks:
-            mesh_obj.shape_key_remove(kb)
-    out = []
-    for i, kb in enumerate(new_blocks):
-        kb.name = f"{prefix}{i:04d}"
-        out.append(kb.name)
-    if mode == "replace":
-        for m in mesh_obj.modifiers:
-            if m.type == "ARMATURE":
-                m.show_viewport = m.show_render = False
+    out = _commit_shape_keys(mesh_obj, key, new_blocks, name, mode)
     _update()
     return out
 
