@@ -116,3 +116,53 @@ def test_nothing_outside_bench_imports_bench():
         if any(_names_bench(n) for n in _imports(path, name)):
             offenders.append(name)
     assert offenders == []
+
+
+# -- function length: a long function is a pipeline that has not been named step by step ----------------------------
+MAX_FUNCTION_LINES = 100
+# the longest functions allowed over the limit (at most two); each named "module:qualified name"
+LONG_FUNCTIONS_ALLOWED = {"animamimic_addon.fit.stage1:fit_motion"}
+
+
+def _is_gpu_kernel(fn) -> bool:
+    """A Warp kernel or function (``@wp.kernel``, ``@wp.func``): one GPU program, not a pipeline step."""
+    return any(ast.unparse(d).split("(")[0].rsplit(".", 1)[-1] in ("kernel", "func") for d in fn.decorator_list)
+
+
+def function_lengths(source: str, module: str = "m") -> dict:
+    """{"module:qualified name": lines from ``def`` (decorators excluded) to the function's last line}; nested
+    functions are counted inside their parent and not listed on their own; GPU kernels are left out."""
+    out = {}
+
+    def visit(node, prefix):
+        for child in ast.iter_child_nodes(node):
+            if isinstance(child, (ast.FunctionDef, ast.AsyncFunctionDef)):
+                if not _is_gpu_kernel(child):
+                    out[f"{module}:{prefix}{child.name}"] = child.end_lineno - child.lineno + 1
+            elif isinstance(child, ast.ClassDef):
+                visit(child, f"{prefix}{child.name}.")
+
+    visit(ast.parse(source), "")
+    return out
+
+
+def _production_files():
+    return list(ENGINE.rglob("*.py")) + list(ROOT.glob("*.py")) + list((ROOT / "ops").rglob("*.py")) \
+        + list((ROOT / "panels").rglob("*.py"))
+
+
+def test_function_length_counter():
+    src = ("import warp as wp\n\n"
+           "def outer():\n    def inner():\n        return 1\n    return inner\n\n"
+           "class K:\n    def method(self):\n        x = 1\n        return x\n\n"
+           "@wp.kernel\ndef kern(a: int):\n    pass\n")
+    assert function_lengths(src) == {"m:outer": 4, "m:K.method": 3}
+
+
+def test_no_function_over_100_lines_but_two():
+    lengths = {}
+    for path in _production_files():
+        lengths.update(function_lengths(path.read_text(), _module_name(path)))
+    long = {name for name, n in lengths.items() if n > MAX_FUNCTION_LINES}
+    assert long <= LONG_FUNCTIONS_ALLOWED, sorted((lengths[n], n) for n in long - LONG_FUNCTIONS_ALLOWED)
+    assert len(LONG_FUNCTIONS_ALLOWED) <= 2
