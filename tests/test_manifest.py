@@ -20,21 +20,7 @@ from animamimic_addon import manifest as mf  # noqa: E402
 from animamimic_addon.errors import InputError  # noqa: E402
 
 OPTIONS = mf.job_options(batch.build_parser())
-TINY = """seed = 3
-threads = 1
-device = "cpu"
-[render]
-resolution = 64
-[perceive]
-n_tracks = 60
-grabcut_iters = 0
-[stage1]
-iterations = 6
-pre_iterations = 4
-warmup = 2
-[stage2]
-enabled = false
-"""
+TINY = (ROOT / "tests" / "tiny.toml").read_text()  # the tiny run of the robustness suite
 
 
 def have(mod: str) -> bool:

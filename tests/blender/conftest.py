@@ -50,6 +50,17 @@ if bpy is not None:
 sys.modules.setdefault("animamimic_blender_testkit", sys.modules[__name__])
 
 
+def ops_support():
+    """test_ops_support.py as one module shared by the operator and panel tests (its scene helpers and state)."""
+    name = "animamimic_tests_ops_support"
+    if name not in sys.modules:
+        spec = importlib.util.spec_from_file_location(name, Path(__file__).with_name("test_ops_support.py"))
+        m = importlib.util.module_from_spec(spec)
+        sys.modules[name] = m
+        spec.loader.exec_module(m)
+    return sys.modules[name]
+
+
 @pytest.fixture(scope="session")
 def am():
     """The extension package loaded as ``animamimic``."""

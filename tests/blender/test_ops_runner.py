@@ -1,10 +1,7 @@
 """Operator machinery in the bpy module: registration, settings -> config, the job runner
 (synchronous headless path, modal polling, cancel, errors, rollback), undo, motion edits."""
-import importlib.util
-import sys
 import threading
 import time
-from pathlib import Path
 from types import SimpleNamespace
 
 import numpy as np
@@ -12,18 +9,9 @@ import pytest
 
 bpy = pytest.importorskip("bpy")
 
+from animamimic_blender_testkit import ops_support
 
-def _support():
-    name = "animamimic_tests_ops_support"
-    if name not in sys.modules:
-        spec = importlib.util.spec_from_file_location(name, Path(__file__).with_name("test_ops_support.py"))
-        m = importlib.util.module_from_spec(spec)
-        sys.modules[name] = m
-        spec.loader.exec_module(m)
-    return sys.modules[name]
-
-
-S = _support()
+S = ops_support()
 
 
 @pytest.fixture(autouse=True)

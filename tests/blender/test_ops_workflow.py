@@ -1,9 +1,7 @@
 """Every AnimaMimic operator run from a script in the bpy module, on small real scenes:
 Render canonical view, Rig, Animate (two clips -> two Actions, loop, in place), Refine
 physics, Write preview, Export glTF (validated) / FBX, and undo / cancel leaving the scene as before."""
-import importlib.util
 import json
-import sys
 import threading
 import time
 from pathlib import Path
@@ -13,18 +11,9 @@ import pytest
 
 bpy = pytest.importorskip("bpy")
 
+from animamimic_blender_testkit import ops_support
 
-def _support():
-    name = "animamimic_tests_ops_support"
-    if name not in sys.modules:
-        spec = importlib.util.spec_from_file_location(name, Path(__file__).with_name("test_ops_support.py"))
-        m = importlib.util.module_from_spec(spec)
-        sys.modules[name] = m
-        spec.loader.exec_module(m)
-    return sys.modules[name]
-
-
-S = _support()
+S = ops_support()
 
 
 def need_engine(module, *names):

@@ -1,29 +1,17 @@
 """The N-panel's draw() with a recording stand-in for ``self.layout``: which buttons appear,
 which are enabled and which reason is shown, in each workflow state."""
-import importlib.util
-import sys
 import tempfile
 import threading
 import time
-from pathlib import Path
 from types import SimpleNamespace
 
 import pytest
 
 bpy = pytest.importorskip("bpy")
 
+from animamimic_blender_testkit import ops_support
 
-def _support():
-    name = "animamimic_tests_ops_support"
-    if name not in sys.modules:
-        spec = importlib.util.spec_from_file_location(name, Path(__file__).with_name("test_ops_support.py"))
-        m = importlib.util.module_from_spec(spec)
-        sys.modules[name] = m
-        spec.loader.exec_module(m)
-    return sys.modules[name]
-
-
-S = _support()
+S = ops_support()
 
 
 ICONS = {i.identifier for i in bpy.types.UILayout.bl_rna.functions["prop"].parameters["icon"].enum_items}

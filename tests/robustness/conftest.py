@@ -13,24 +13,12 @@ import pytest
 
 ROOT = Path(__file__).resolve().parents[2]
 DEMO = ROOT / "demo"
+DEMO_GLB = (DEMO / "horse.glb").read_bytes()
+sys.path.insert(0, str(ROOT / "tests" / "io"))
+from io_builder import join_glb, split_glb  # noqa: E402,F401 (GLB chunks for the glTF cases)
 
 # a tiny but complete run: 64 px, few tracks and iterations, one torch thread
-TINY_TOML = """
-seed = 3
-threads = 1
-device = "cpu"
-[render]
-resolution = 64
-[perceive]
-n_tracks = 60
-grabcut_iters = 0
-[stage1]
-iterations = 6
-pre_iterations = 4
-warmup = 2
-[stage2]
-enabled = false
-"""
+TINY_TOML = (ROOT / "tests" / "tiny.toml").read_text()
 
 sys.modules.setdefault("robustness_kit", sys.modules[__name__])
 

@@ -4,11 +4,11 @@ operators are covered in test_batch_inputs.py / test_blender_inputs.py.)"""
 from __future__ import annotations
 
 import json
-import struct
 
 import numpy as np
 import pytest
-from robustness_kit import DEMO, one_line, tiny_config, write_png
+from robustness_kit import DEMO_GLB as GLB
+from robustness_kit import join_glb, one_line, split_glb, tiny_config, write_png
 
 from animamimic_addon import config as cfgmod
 from animamimic_addon.errors import InputError
@@ -16,25 +16,7 @@ from animamimic_addon.io import frames as frames_io
 from animamimic_addon.io import gltf, meshfile
 from animamimic_addon.records import Frames, Rig
 
-GLB = (DEMO / "horse.glb").read_bytes()
-
-
 # ----------------------------------------------------------------------------- helpers
-
-def split_glb(data: bytes):
-    """(json dict, bin bytes) of a GLB."""
-    n = struct.unpack_from("<I", data, 12)[0]
-    j = json.loads(data[20:20 + n])
-    bn_len = struct.unpack_from("<I", data, 20 + n)[0]
-    return j, data[28 + n:28 + n + bn_len]
-
-
-def join_glb(j: dict, bn: bytes) -> bytes:
-    js = json.dumps(j).encode()
-    js += b" " * (-len(js) % 4)
-    bn += b"\0" * (-len(bn) % 4)
-    body = struct.pack("<I4s", len(js), b"JSON") + js + struct.pack("<I4s", len(bn), b"BIN\0") + bn
-    return struct.pack("<4sII", b"glTF", 2, 12 + len(body)) + body
 
 
 def as_gltf(tmp_path, mutate, name="m.gltf"):

@@ -5,31 +5,14 @@ from __future__ import annotations
 
 import json
 import os
-import struct
 
 import numpy as np
 import pytest
-from robustness_kit import DEMO, have_bpy, one_line, run_batch, write_png
+from robustness_kit import DEMO, have_bpy, join_glb, one_line, run_batch, split_glb, write_png
+from robustness_kit import DEMO_GLB as GLB
 
 from animamimic_addon.errors import InputError
 from animamimic_addon.io import gltf, meshfile
-
-GLB = (DEMO / "horse.glb").read_bytes()
-
-
-def split_glb(data: bytes):
-    n = struct.unpack_from("<I", data, 12)[0]
-    j = json.loads(data[20:20 + n])
-    bn_len = struct.unpack_from("<I", data, 20 + n)[0]
-    return j, data[28 + n:28 + n + bn_len]
-
-
-def join_glb(j: dict, bn: bytes) -> bytes:
-    js = json.dumps(j).encode()
-    js += b" " * (-len(js) % 4)
-    bn += b"\0" * (-len(bn) % 4)
-    body = struct.pack("<I4s", len(js), b"JSON") + js + struct.pack("<I4s", len(bn), b"BIN\0") + bn
-    return struct.pack("<4sII", b"glTF", 2, 12 + len(body)) + body
 
 
 @pytest.fixture()
