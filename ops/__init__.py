@@ -28,7 +28,10 @@ def _modules(package: str, folder: Path, names):
 
 
 def register_modules(package: str, folder: Path, names, extra_classes, registered: list):
-    """Register CLASSES and hooks of each module (then extra_classes); roll back on failure."""
+    """Register CLASSES and hooks of each module (then extra_classes); roll back on failure.  Nothing to do
+    when ``registered`` already holds a registration (a second call is safe)."""
+    if registered:
+        return
     try:
         for mod in _modules(package, folder, names) + [None]:
             classes = list(getattr(mod, "CLASSES", ())) if mod is not None else list(extra_classes)
@@ -61,8 +64,6 @@ def unregister_modules(registered: list):
 
 
 def register():
-    if _registered:
-        return
     register_modules(__package__, Path(__file__).parent, MODULES, CLASSES, _registered)
 
 

@@ -43,14 +43,10 @@ class AMM_OT_animate(JobOperator, bpy.types.Operator):
 
     bl_idname = "animamimic.animate"
     bl_label = "Animate"
+    needs_rig = True
 
     @classmethod
-    def reason(cls, context):
-        mesh_obj = state.active_mesh(context)
-        if mesh_obj is None:
-            return "select a mesh object"
-        if state.find_armature(mesh_obj) is None:
-            return "no rig yet: press Rig first"
+    def reason_for(cls, context, mesh_obj):
         props = state.settings(context)
         clips = state.enabled_clips(props)
         if not clips:

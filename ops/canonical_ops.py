@@ -29,12 +29,6 @@ class AMM_OT_render_canonical(JobOperator, bpy.types.Operator):
     bl_label = "Render canonical view"
 
     @classmethod
-    def reason(cls, context):
-        if state.active_mesh(context) is None:
-            return "select a mesh object"
-        return None
-
-    @classmethod
     def build_plan(cls, context) -> Plan:
         from . import bridge
 

@@ -71,10 +71,7 @@ class AMM_OT_refine_physics(JobOperator, bpy.types.Operator):
     bl_label = "Refine physics"
 
     @classmethod
-    def reason(cls, context):
-        mesh_obj = state.active_mesh(context)
-        if mesh_obj is None:
-            return "select a mesh object"
+    def reason_for(cls, context, mesh_obj):
         props = state.settings(context)
         if not props.stage2_enabled:
             return "physics refinement is switched off"

@@ -217,20 +217,15 @@ class AMM_OT_write_preview(JobOperator, bpy.types.Operator):
 
     bl_idname = "animamimic.write_preview"
     bl_label = "Write preview"
+    needs_rig = True
 
     max_frames: bpy.props.IntProperty(name="Max frames", default=0, min=0,
                                       description="Stop after this many frames (0 = the whole Action)")
     height: bpy.props.IntProperty(name="Height", default=256, min=32, max=2048)
 
     @classmethod
-    def reason(cls, context):
-        mesh_obj = state.active_mesh(context)
-        if mesh_obj is None:
-            return "select a mesh object"
-        arm = state.find_armature(mesh_obj)
-        if arm is None:
-            return "no rig yet: press Rig first"
-        if state.active_action(arm) is None:
+    def reason_for(cls, context, mesh_obj):
+        if state.active_action(state.find_armature(mesh_obj)) is None:
             return "not animated yet: press Animate first"
         if state.camera_for(context, mesh_obj) is None:
             return "no camera: render the canonical view first (or pick a camera)"

@@ -66,10 +66,7 @@ class AMM_OT_rig(JobOperator, bpy.types.Operator):
                                      description="Rig source for this run (empty: the panel's Rig source)")
 
     @classmethod
-    def reason(cls, context):
-        mesh_obj = state.active_mesh(context)
-        if mesh_obj is None:
-            return "select a mesh object"
+    def reason_for(cls, context, mesh_obj):
         props = state.settings(context)
         if props.rig_source == "armature" and state.find_armature(mesh_obj) is None:
             return "rig source 'Existing Armature': the mesh has no Armature modifier or parent"

@@ -279,12 +279,27 @@ class Run:
 
 
 class JobOperator:
-    """Mixin for long operators: subclasses define ``reason(context)`` and ``build_plan(context)``."""
+    """Mixin for long operators: subclasses define ``reason_for(context, mesh_obj)`` and ``build_plan(context)``."""
 
     bl_options = {'REGISTER', 'UNDO'}
+    needs_rig = False  # the selected mesh must have its Armature already (press Rig first)
 
     @classmethod
-    def reason(cls, context) -> Optional[str]:  # pragma: no cover - overridden
+    def reason(cls, context) -> Optional[str]:
+        """Why the operator cannot run now, or None: a mesh is selected (and rigged where ``needs_rig``), then
+        the operator's own ``reason_for``."""
+        from . import state
+
+        mesh_obj = state.active_mesh(context)
+        if mesh_obj is None:
+            return "select a mesh object"
+        if cls.needs_rig and state.find_armature(mesh_obj) is None:
+            return "no rig yet: press Rig first"
+        return cls.reason_for(context, mesh_obj)
+
+    @classmethod
+    def reason_for(cls, context, mesh_obj) -> Optional[str]:
+        """The operator's own reason not to run on the selected ``mesh_obj``, or None."""
         return None
 
     @classmethod

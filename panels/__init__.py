@@ -12,8 +12,6 @@ _registered: list = []
 
 
 def register():
-    if _registered:
-        return
     register_modules(__package__, Path(__file__).parent, MODULES, CLASSES, _registered)
 
 

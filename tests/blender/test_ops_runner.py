@@ -16,10 +16,7 @@ S = ops_support()
 
 @pytest.fixture(autouse=True)
 def scene():
-    S.ensure_registered()
-    S.clean_scene()
-    yield bpy.context.scene
-    S.ops("runner").cancel_current()
+    yield from S.operator_scene()
 
 
 def _worker_threads():

@@ -233,3 +233,18 @@ def is_registered() -> bool:
 def ensure_registered():
     if not is_registered():
         register()
+
+
+def operator_scene(output_dir=None):
+    """Body of the operator tests' scene fixture: registered, a clean scene (results in ``output_dir`` on the
+    CPU when given), and any job still running cancelled afterwards."""
+    import bpy
+
+    ensure_registered()
+    clean_scene()
+    if output_dir is not None:
+        props = bpy.context.scene.animamimic
+        props.output_dir = str(output_dir)
+        props.device = "cpu"
+    yield bpy.context.scene
+    ops("runner").cancel_current()

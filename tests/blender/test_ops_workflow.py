@@ -28,13 +28,7 @@ def need_bridge(*names):
 
 @pytest.fixture(autouse=True)
 def scene(tmp_path):
-    S.ensure_registered()
-    S.clean_scene()
-    props = bpy.context.scene.animamimic
-    props.output_dir = str(tmp_path / "out")
-    props.device = "cpu"
-    yield bpy.context.scene
-    S.ops("runner").cancel_current()
+    yield from S.operator_scene(tmp_path / "out")
 
 
 def _threads():

@@ -134,10 +134,7 @@ def labels(log):
 
 @pytest.fixture(autouse=True)
 def scene():
-    S.ensure_registered()
-    S.clean_scene()
-    yield bpy.context.scene
-    S.ops("runner").cancel_current()
+    yield from S.operator_scene()
 
 
 JOB_BUTTONS = ("animamimic.render_canonical", "animamimic.rig", "animamimic.animate", "animamimic.refine_physics",
