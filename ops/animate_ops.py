@@ -43,7 +43,7 @@ class AMM_OT_animate(JobOperator, bpy.types.Operator):
 
     bl_idname = "animamimic.animate"
     bl_label = "Animate"
-    needs_rig = True
+    needs_rig = needs_camera = True
 
     @classmethod
     def reason_for(cls, context, mesh_obj):
@@ -55,17 +55,13 @@ class AMM_OT_animate(JobOperator, bpy.types.Operator):
             why = state.clip_problem(clip)
             if why:
                 return why
-        if state.camera_for(context, mesh_obj) is None:
-            return "no camera: render the canonical view first (or pick a camera)"
         return None
 
     @classmethod
     def build_plan(cls, context) -> Plan:
         from . import bridge
 
-        scene = context.scene
-        props = state.settings(context)
-        mesh_obj = state.active_mesh(context)
+        scene, props, mesh_obj = state.selection(context)
         arm = state.find_armature(mesh_obj)
         cam_obj = state.camera_for(context, mesh_obj)
         cfg = config_from_props(props)

@@ -32,9 +32,7 @@ class AMM_OT_render_canonical(JobOperator, bpy.types.Operator):
     def build_plan(cls, context) -> Plan:
         from . import bridge
 
-        scene = context.scene
-        props = state.settings(context)
-        mesh_obj = state.active_mesh(context)
+        scene, props, mesh_obj = state.selection(context)
         mesh = state.rest_mesh(mesh_obj)
         cam_obj = props.camera or scene.camera
         size = int(props.canonical_size)

@@ -69,6 +69,7 @@ class AMM_OT_refine_physics(JobOperator, bpy.types.Operator):
 
     bl_idname = "animamimic.refine_physics"
     bl_label = "Refine physics"
+    needs_camera = True
 
     @classmethod
     def reason_for(cls, context, mesh_obj):
@@ -86,17 +87,13 @@ class AMM_OT_refine_physics(JobOperator, bpy.types.Operator):
             return f"Action {action.name!r} has no reference frames: animate it from a clip"
         if not os.path.exists(path):
             return f"frames not found: {path}"
-        if state.camera_for(context, mesh_obj) is None:
-            return "no camera: render the canonical view first (or pick a camera)"
         return None
 
     @classmethod
     def build_plan(cls, context) -> Plan:
         from . import bridge
 
-        scene = context.scene
-        props = state.settings(context)
-        mesh_obj = state.active_mesh(context)
+        scene, props, mesh_obj = state.selection(context)
         arm = state.find_armature(mesh_obj)
         action = state.active_action(arm)
         cfg = config_from_props(props)

@@ -217,7 +217,7 @@ class AMM_OT_write_preview(JobOperator, bpy.types.Operator):
 
     bl_idname = "animamimic.write_preview"
     bl_label = "Write preview"
-    needs_rig = True
+    needs_rig = needs_camera = True
 
     max_frames: bpy.props.IntProperty(name="Max frames", default=0, min=0,
                                       description="Stop after this many frames (0 = the whole Action)")
@@ -227,8 +227,6 @@ class AMM_OT_write_preview(JobOperator, bpy.types.Operator):
     def reason_for(cls, context, mesh_obj):
         if state.active_action(state.find_armature(mesh_obj)) is None:
             return "not animated yet: press Animate first"
-        if state.camera_for(context, mesh_obj) is None:
-            return "no camera: render the canonical view first (or pick a camera)"
         return None
 
     @classmethod

@@ -283,11 +283,12 @@ class JobOperator:
 
     bl_options = {'REGISTER', 'UNDO'}
     needs_rig = False  # the selected mesh must have its Armature already (press Rig first)
+    needs_camera = False  # and a camera to see it through (asked after the operator's own reasons)
 
     @classmethod
     def reason(cls, context) -> Optional[str]:
-        """Why the operator cannot run now, or None: a mesh is selected (and rigged where ``needs_rig``), then
-        the operator's own ``reason_for``."""
+        """Why the operator cannot run now, or None: a mesh is selected (and rigged where ``needs_rig``), the
+        operator's own ``reason_for``, then a camera where ``needs_camera``."""
         from . import state
 
         mesh_obj = state.active_mesh(context)
@@ -295,7 +296,10 @@ class JobOperator:
             return "select a mesh object"
         if cls.needs_rig and state.find_armature(mesh_obj) is None:
             return "no rig yet: press Rig first"
-        return cls.reason_for(context, mesh_obj)
+        why = cls.reason_for(context, mesh_obj)
+        if why is None and cls.needs_camera and state.camera_for(context, mesh_obj) is None:
+            return "no camera: render the canonical view first (or pick a camera)"
+        return why
 
     @classmethod
     def reason_for(cls, context, mesh_obj) -> Optional[str]:

@@ -43,6 +43,11 @@ def settings(context):
     return context.scene.animamimic
 
 
+def selection(context):
+    """(scene, its AnimaMimic settings, the selected mesh object): what an operator's plan starts from."""
+    return context.scene, settings(context), active_mesh(context)
+
+
 def active_mesh(context):
     """The active object when it is a mesh (also when an armature of it is active: its mesh)."""
     obj = getattr(context, "active_object", None)
