@@ -147,14 +147,19 @@ def test_time_budget_and_bad_input(scene):
 needs_render = pytest.mark.skipif(not _have_render(), reason="renderer not available")
 
 
+def _mask_rgb_only_fit(n_frames: int, size: int, n_tracks: int, iterations: int):
+    """Stage 1 with the mask and colour terms only, on a rendered cylinder: (report, error, the rest pose's error)."""
+    mesh, rig, motion, verts, ref = syn.cylinder_scene(n_frames, 3, size, n_tracks=n_tracks, render=True,
+                                                       amplitude_deg=25)
+    cfg = _cfg(iterations, track=0.0, rgb=1.0, mask=1.0)
+    cfg.render.resolution = size
+    m, rep = S.fit_motion(mesh, rig, ref, cfg)
+    return rep, _err(mesh, rig, m, verts), _err(mesh, rig, type(motion).rest_pose(n_frames, 3), verts)
+
+
 @needs_render
 def test_mask_rgb_only_improves_fast():
-    mesh, rig, motion, verts, ref = syn.cylinder_scene(4, 3, 40, n_tracks=30, render=True, amplitude_deg=25)
-    cfg = _cfg(40, track=0.0, rgb=1.0, mask=1.0)
-    cfg.render.resolution = 40
-    m, rep = S.fit_motion(mesh, rig, ref, cfg)
-    rest_err = _err(mesh, rig, type(motion).rest_pose(4, 3), verts)
-    err = _err(mesh, rig, m, verts)
+    rep, err, rest_err = _mask_rgb_only_fit(4, 40, 30, 40)
     assert rep["pre_iterations"] == 0 and "track" not in rep["final"]
     assert err < 0.6 * rest_err, (err, rest_err)
     assert rep["final"]["mask"] < 0.5 * rep["loss_curve"][0]
@@ -174,12 +179,7 @@ def test_rendered_terms_zero_at_truth():
 
 @needs_render
 def test_mask_rgb_only_recovers_motion():
-    mesh, rig, motion, verts, ref = syn.cylinder_scene(6, 3, 48, n_tracks=50, render=True, amplitude_deg=25)
-    cfg = _cfg(150, track=0.0, rgb=1.0, mask=1.0)
-    cfg.render.resolution = 48
-    m, rep = S.fit_motion(mesh, rig, ref, cfg)
-    rest_err = _err(mesh, rig, type(motion).rest_pose(6, 3), verts)
-    err = _err(mesh, rig, m, verts)
+    rep, err, rest_err = _mask_rgb_only_fit(6, 48, 50, 150)
     assert err < 0.04 and err < 0.35 * rest_err, (err, rest_err)
     assert rep["final"]["mask"] < 0.05
 

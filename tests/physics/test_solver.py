@@ -10,11 +10,15 @@ def _bar(shape=(2, 2, 6)):
     return tetmod.box_tets(shape, (0, 0, 0), (0.1, 0.1, 0.3))
 
 
+def _system(v, t, boundary, youngs: float):
+    """The System of the tets (density 1000, Poisson ratio 0.4) and a uniform float64 Young's modulus per tet."""
+    return S.System(v, t, boundary, 1000.0, 0.4), torch.full((len(t),), youngs, dtype=torch.float64)
+
+
 def test_static_equilibrium_at_rest_stays_at_rest():
     v, t = _bar()
     b = np.nonzero(v[:, 2] < 1e-9)[0]
-    sysm = S.System(v, t, b, 1000.0, 0.4)
-    E = torch.full((len(t),), 2e4, dtype=torch.float64)
+    sysm, E = _system(v, t, b, 2e4)
     x0 = torch.tensor(v)
     res = S.simulate(sysm, (x0, torch.zeros_like(x0)), np.repeat(v[b][None], 6, 0), E, S.SolverOptions(), 1 / 24)
     assert (res.frames - x0).abs().max() < 1e-12
@@ -23,8 +27,7 @@ def test_static_equilibrium_at_rest_stays_at_rest():
 
 def test_stretched_bar_relaxes_and_conserves_momentum_without_boundary():
     v, t = _bar()
-    sysm = S.System(v, t, np.zeros(0, np.int64), 1000.0, 0.4)
-    E = torch.full((len(t),), 2e4, dtype=torch.float64)
+    sysm, E = _system(v, t, np.zeros(0, np.int64), 2e4)
     x0 = torch.tensor(v * np.array([1.0, 1.0, 1.3]))
     v0 = torch.zeros_like(x0)
     v0[:, 0] = 0.2  # a uniform drift: momentum to conserve
@@ -45,8 +48,7 @@ def test_stretched_bar_relaxes_and_conserves_momentum_without_boundary():
 def test_newton_converges_below_tolerance():
     v, t = _bar()
     b = np.nonzero(v[:, 2] < 1e-9)[0]
-    sysm = S.System(v, t, b, 1000.0, 0.4)
-    E = torch.full((len(t),), 1e4, dtype=torch.float64)
+    sysm, E = _system(v, t, b, 1e4)
     x = torch.tensor(v)
     a = 0.4  # boundary jumps by a rotation: a large first step
     R = torch.tensor([[1, 0, 0], [0, np.cos(a), -np.sin(a)], [0, np.sin(a), np.cos(a)]])
@@ -63,8 +65,7 @@ def test_newton_converges_below_tolerance():
 def test_gravity_makes_a_cantilever_sag():
     v, t = tetmod.box_tets((6, 2, 2), (0, 0, 0), (0.3, 0.1, 0.1))
     b = np.nonzero(v[:, 0] < 1e-9)[0]
-    sysm = S.System(v, t, b, 1000.0, 0.4)
-    E = torch.full((len(t),), 5e4, dtype=torch.float64)
+    sysm, E = _system(v, t, b, 5e4)
     x0 = torch.tensor(v)
     B = np.repeat(v[b][None], 8, 0)
     off = S.simulate(sysm, (x0, torch.zeros_like(x0)), B, E, S.SolverOptions(gravity=False), 1 / 24)
@@ -77,8 +78,7 @@ def test_gravity_makes_a_cantilever_sag():
 def test_csr_matrix_matches_dense_assembly():
     v, t = _bar((1, 1, 2))
     b = np.array([0, 1])
-    sysm = S.System(v, t, b, 1000.0, 0.4)
-    E = torch.full((len(t),), 2e4, dtype=torch.float64)
+    sysm, E = _system(v, t, b, 2e4)
     x = torch.tensor(v + 0.01 * np.random.default_rng(0).standard_normal(v.shape))
     He = sysm.el.evaluate(x, E, fem.HESS_EXACT)[2].clone()
     A, Dinv = sysm.matrix(He, 0.1)
@@ -105,8 +105,7 @@ def test_graph_pcg_blocks_stop_where_the_host_checked_loop_stops():
     by rounding; the stopping rules (tolerance, max_iter, negative curvature) must match.
     """
     v, t = tetmod.box_tets((4, 2, 2), (0, 0, 0), (0.4, 0.1, 0.1))
-    sysm = S.System(v, t, np.nonzero(v[:, 0] < 1e-9)[0], 1000.0, 0.4)
-    E = torch.full((len(t),), 2e4, dtype=torch.float64)
+    sysm, E = _system(v, t, np.nonzero(v[:, 0] < 1e-9)[0], 2e4)
     x = torch.tensor(v + 0.01 * np.random.default_rng(1).standard_normal(v.shape))
     rhs = torch.randn(sysm.n_free, 3, dtype=torch.float64, generator=torch.Generator().manual_seed(0))
     b = rhs.reshape(-1)

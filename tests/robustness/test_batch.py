@@ -55,18 +55,13 @@ def _bad_cases(tmp: Path, frames: Path):
     (tmp / "x.bin").write_bytes(glb[28 + n:])
     j["buffers"][0]["uri"] = "../x.bin"
     outside.write_text(json.dumps(j))
-    nofaces = tmp / "nofaces.obj"
-    nofaces.write_text("v 0 0 0\nv 1 0 0\nv 0 1 0\n")
-    nan = tmp / "nan.obj"
-    nan.write_text("v nan 0 0\nv 1 0 0\nv 0 1 0\nv 0 0 1\nf 1 2 3\nf 1 2 4\nf 1 3 4\nf 2 3 4\n")
-    odd = tmp / "m.stl3"
-    odd.write_text("solid\n")
-    typo = tmp / "typo.toml"
-    typo.write_text("[render]\nresolutoin = 64\n")
-    badtoml = tmp / "bad.toml"
-    badtoml.write_text("[render\n")
-    badcam = tmp / "camera.json"
-    badcam.write_text('{"K": 1}')
+    texts = {"nofaces.obj": "v 0 0 0\nv 1 0 0\nv 0 1 0\n",
+             "nan.obj": "v nan 0 0\nv 1 0 0\nv 0 1 0\nv 0 0 1\nf 1 2 3\nf 1 2 4\nf 1 3 4\nf 2 3 4\n",
+             "m.stl3": "solid\n", "typo.toml": "[render]\nresolutoin = 64\n", "bad.toml": "[render\n",
+             "camera.json": '{"K": 1}'}
+    for name, text in texts.items():
+        (tmp / name).write_text(text)
+    nofaces, nan, odd, typo, badtoml, badcam = (tmp / name for name in texts)
     empty = tmp / "empty_frames"
     empty.mkdir()
     mixed = tmp / "mixed"
