@@ -18,6 +18,17 @@ def _export_glb(path, **kw):
                               export_morph=True, **kw)
 
 
+def _animated_cylinder(scene, seed: int, n_frames: int):
+    """(mesh object, rig, motion, Armature) of a cylinder rigged and keyed from a seeded random motion."""
+    rng = np.random.default_rng(seed)
+    obj = cylinder(scene)
+    rig = cylinder_rig(obj, rng)
+    motion = random_motion(rng, n_frames, 3)
+    arm = bridge.rig_to_armature(rig, obj, "CylRig")
+    bridge.motion_to_action(rig, motion, arm, "CylAct", frame_start=1)
+    return obj, rig, motion, arm
+
+
 def _nearest(src: np.ndarray, dst: np.ndarray) -> np.ndarray:
     """Index into dst of each src point's nearest neighbour (exporters reorder and split vertices)."""
     out = np.empty(len(src), np.int64)
@@ -110,12 +121,7 @@ def test_asset_rig_gltf_round_trip(empty_scene, tmp_path, gltf_validator, assets
 
 def test_cylinder_rig_fbx_round_trip(empty_scene, tmp_path):
     """Blender's FBX exporter + importer: same bones (names, parents, heads) and frame range."""
-    rng = np.random.default_rng(11)
-    obj = cylinder(empty_scene)
-    rig = cylinder_rig(obj, rng)
-    motion = random_motion(rng, 6, 3)
-    arm = bridge.rig_to_armature(rig, obj, "CylRig")
-    bridge.motion_to_action(rig, motion, arm, "CylAct", frame_start=1)
+    obj, rig, motion, arm = _animated_cylinder(empty_scene, 11, 6)
     heads0 = {b.name: np.array(arm.matrix_world @ b.head_local) for b in arm.data.bones}
     parents0 = {b.name: b.parent.name if b.parent else None for b in arm.data.bones}
     empty_scene.frame_start, empty_scene.frame_end = 1, 6  # the FBX exporter bakes the scene's range
@@ -136,12 +142,7 @@ def test_cylinder_rig_fbx_round_trip(empty_scene, tmp_path):
 
 
 def test_shape_key_cache_gltf_has_morph_targets(empty_scene, tmp_path, gltf_validator):
-    rng = np.random.default_rng(12)
-    obj = cylinder(empty_scene)
-    rig = cylinder_rig(obj, rng)
-    motion = random_motion(rng, 4, 3)
-    arm = bridge.rig_to_armature(rig, obj, "CylRig")
-    bridge.motion_to_action(rig, motion, arm, "CylAct", frame_start=1)
+    obj, rig, motion, arm = _animated_cylinder(empty_scene, 12, 4)
     rest = bridge.mesh_from_object(obj, rest=True).vertices
     target = lbs(rig, motion, rest) + 0.03 * np.sin(rest * 4.0)[None]
     bridge.vertex_motion_to_shape_keys(obj, records.VertexMotion(24.0, target), "Cache", frame_start=1)

@@ -476,27 +476,11 @@ DEMO = S.ROOT / "demo"
 
 
 def _import_static_mesh(path):
-    """Import a glTF and strip its rig and animation, as an artist's static mesh would come in."""
+    """Import a glTF and strip its rig and animation, as an artist's static mesh would come in (as batch.py does)."""
+    import batch
+
     bpy.ops.import_scene.gltf(filepath=str(path))
-    meshes = [o for o in bpy.context.scene.objects if o.type == 'MESH']
-    for o in meshes:
-        mw = o.matrix_world.copy()
-        for m in [m for m in o.modifiers if m.type == 'ARMATURE']:
-            o.modifiers.remove(m)
-        o.parent = None
-        o.matrix_world = mw
-        o.vertex_groups.clear()
-        if o.data.shape_keys is not None:
-            o.shape_key_clear()
-    for o in [o for o in bpy.context.scene.objects if o.type != 'MESH']:
-        bpy.data.objects.remove(o, do_unlink=True)
-    for a in list(bpy.data.actions):
-        bpy.data.actions.remove(a)
-    if len(meshes) > 1:
-        with bpy.context.temp_override(active_object=meshes[0], selected_editable_objects=meshes,
-                                       selected_objects=meshes, object=meshes[0]):
-            bpy.ops.object.join()
-    obj = [o for o in bpy.context.scene.objects if o.type == 'MESH'][0]
+    obj, _ = batch.prepare_imported(bpy, keep_armature=False)
     S.select_only(obj)
     return obj
 
