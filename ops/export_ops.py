@@ -329,7 +329,7 @@ def _reason(context):
 
 
 class _ExportOperator:
-    """Shared poll (with its reason) and file-browser invoke of the two export operators."""
+    """Shared poll (with its reason), file-browser invoke and writing of the two export operators."""
 
     extension = ".glb"
 
@@ -352,6 +352,23 @@ class _ExportOperator:
         context.window_manager.fileselect_add(self)
         return {'RUNNING_MODAL'}
 
+    def export_to_file(self, context, suffixes: tuple, writer, what: str):
+        """Write the mesh and its rig with ``writer(path)`` to the chosen path (``suffixes[0]`` added when it ends
+        in none of ``suffixes``); returns (path, "exported NAME (N KiB)"), or None when the exporter failed
+        (reported)."""
+        path = bpy.path.abspath(self.filepath or _default_path(context, suffixes[0]))
+        if not path.lower().endswith(suffixes):
+            path += suffixes[0]
+        os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
+        objs = _export_objects(context)
+        try:
+            with _Selection(context, objs):
+                writer(path)
+        except RuntimeError as e:
+            self.report({'ERROR'}, f"{what} export failed: {str(e).strip().splitlines()[-1]}")
+            return None
+        return path, f"exported {os.path.basename(path)} ({os.path.getsize(path) // 1024} KiB)"
+
 
 class AMM_OT_export_gltf(_ExportOperator, bpy.types.Operator):
     """Export the mesh, its Armature, every Action and the shape keys to glTF (.glb), then validate the file"""
@@ -364,20 +381,11 @@ class AMM_OT_export_gltf(_ExportOperator, bpy.types.Operator):
     filter_glob: bpy.props.StringProperty(default="*.glb;*.gltf", options={'HIDDEN'})
     validate: bpy.props.BoolProperty(name="Validate", default=True)
 
-
     def execute(self, context):
-        path = bpy.path.abspath(self.filepath or _default_path(context, ".glb"))
-        if not path.lower().endswith((".glb", ".gltf")):
-            path += ".glb"
-        os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
-        objs = _export_objects(context)
-        try:
-            with _Selection(context, objs):
-                write_gltf(path)
-        except RuntimeError as e:
-            self.report({'ERROR'}, f"glTF export failed: {str(e).strip().splitlines()[-1]}")
+        written = self.export_to_file(context, (".glb", ".gltf"), write_gltf, "glTF")
+        if written is None:
             return {'CANCELLED'}
-        msg = f"exported {os.path.basename(path)} ({os.path.getsize(path) // 1024} KiB)"
+        path, msg = written
         props = state.settings(context)
         if self.validate:
             ok, vmsg = validate_gltf(path)
@@ -402,21 +410,12 @@ class AMM_OT_export_fbx(_ExportOperator, bpy.types.Operator):
     filepath: bpy.props.StringProperty(subtype='FILE_PATH', default="")
     filter_glob: bpy.props.StringProperty(default="*.fbx", options={'HIDDEN'})
 
-
     def execute(self, context):
-        path = bpy.path.abspath(self.filepath or _default_path(context, ".fbx"))
-        if not path.lower().endswith(".fbx"):
-            path += ".fbx"
-        os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
-        objs = _export_objects(context)
-        try:
-            with _Selection(context, objs):
-                write_fbx(path)
-        except RuntimeError as e:
-            self.report({'ERROR'}, f"FBX export failed: {str(e).strip().splitlines()[-1]}")
+        written = self.export_to_file(context, (".fbx",), write_fbx, "FBX")
+        if written is None:
             return {'CANCELLED'}
         props = state.settings(context)
-        props.last_result = f"Export FBX: exported {os.path.basename(path)} ({os.path.getsize(path) // 1024} KiB)"
+        props.last_result = f"Export FBX: {written[1]}"
         self.report({'INFO'}, props.last_result)
         return {'FINISHED'}
 
