@@ -146,9 +146,10 @@ def function_lengths(source: str, module: str = "m") -> dict:
     return out
 
 
-def _production_files():
-    return list(ENGINE.rglob("*.py")) + list(ROOT.glob("*.py")) + list((ROOT / "ops").rglob("*.py")) \
-        + list((ROOT / "panels").rglob("*.py"))
+def _source_files():
+    """Every Python file of the add-on, its scripts and the benchmarks (tests aside)."""
+    return [p for folder in (ENGINE, ROOT / "ops", ROOT / "panels", ROOT / "benchmarks", ROOT / "demo")
+            for p in folder.rglob("*.py")] + list(ROOT.glob("*.py"))
 
 
 def test_function_length_counter():
@@ -161,7 +162,7 @@ def test_function_length_counter():
 
 def test_no_function_over_100_lines_but_two():
     lengths = {}
-    for path in _production_files():
+    for path in _source_files():
         lengths.update(function_lengths(path.read_text(), _module_name(path)))
     long = {name for name, n in lengths.items() if n > MAX_FUNCTION_LINES}
     assert long <= LONG_FUNCTIONS_ALLOWED, sorted((lengths[n], n) for n in long - LONG_FUNCTIONS_ALLOWED)
