@@ -106,7 +106,7 @@ def parse_args(argv):
 
 
 def build_config(am, args):
-    cfgmod = am.animamimic_addon.config
+    from animamimic.animamimic_addon import config as cfgmod
     if args.config:
         cfg = cfgmod.load_toml(args.config)
     else:
@@ -330,8 +330,9 @@ def write_back(am, bpy, args, cfg, tmp, mesh_obj, arm_obj, result):
     return exports, t_export
 
 
-def write_report(am, args, cfg, tmp, result, exports, t_export, t_start):
+def write_report(args, cfg, tmp, result, exports, t_export, t_start):
     """report.json: what ran, its seconds, reports, warnings, exports and the whole config."""
+    from animamimic.animamimic_addon import config as cfgmod
     from animamimic.animamimic_addon.io.atomic import jsonable
 
     report = {"version": 1, "status": "ok", "mesh": args.mesh or args.object, "frames": args.frames,
@@ -339,7 +340,7 @@ def write_report(am, args, cfg, tmp, result, exports, t_export, t_start):
               "joints": result.rig.n_joints, "stage2_used": result.vertex_motion is not None,
               "seconds": dict(result.seconds, export=t_export, wall=time.time() - t_start),
               "reports": jsonable(result.reports), "warnings": result.warnings, "exports": exports,
-              "config": am.animamimic_addon.config.to_dict(cfg)}
+              "config": cfgmod.to_dict(cfg)}
     (tmp / "report.json").write_text(json.dumps(report, indent=2))
 
 
@@ -370,7 +371,7 @@ def run(args) -> int:
         result = run_job(args, cfg, od, job_ref, mesh, frames, cam, rig)
         # --- write back on the main thread, then the report ----------------------------------------
         exports, t_export = write_back(am, bpy, args, cfg, tmp, mesh_obj, arm_obj, result)
-        write_report(am, args, cfg, tmp, result, exports, t_export, t_start)
+        write_report(args, cfg, tmp, result, exports, t_export, t_start)
         od.finish()
         for w in result.warnings:
             print(f"warning: {w}")
