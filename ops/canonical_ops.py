@@ -29,18 +29,10 @@ class AMM_OT_render_canonical(JobOperator, bpy.types.Operator):
     bl_label = "Render canonical view"
 
     @classmethod
-    def reason(cls, context):
-        if state.active_mesh(context) is None:
-            return "select a mesh object"
-        return None
-
-    @classmethod
     def build_plan(cls, context) -> Plan:
         from . import bridge
 
-        scene = context.scene
-        props = state.settings(context)
-        mesh_obj = state.active_mesh(context)
+        scene, props, mesh_obj = state.selection(context)
         mesh = state.rest_mesh(mesh_obj)
         cam_obj = props.camera or scene.camera
         size = int(props.canonical_size)

@@ -1,9 +1,7 @@
 """Every AnimaMimic operator run from a script in the bpy module, on small real scenes:
 Render canonical view, Rig, Animate (two clips -> two Actions, loop, in place), Refine
 physics, Write preview, Export glTF (validated) / FBX, and undo / cancel leaving the scene as before."""
-import importlib.util
 import json
-import sys
 import threading
 import time
 from pathlib import Path
@@ -13,18 +11,9 @@ import pytest
 
 bpy = pytest.importorskip("bpy")
 
+from animamimic_blender_testkit import ops_support
 
-def _support():
-    name = "animamimic_tests_ops_support"
-    if name not in sys.modules:
-        spec = importlib.util.spec_from_file_location(name, Path(__file__).with_name("test_ops_support.py"))
-        m = importlib.util.module_from_spec(spec)
-        sys.modules[name] = m
-        spec.loader.exec_module(m)
-    return sys.modules[name]
-
-
-S = _support()
+S = ops_support()
 
 
 def need_engine(module, *names):
@@ -39,13 +28,7 @@ def need_bridge(*names):
 
 @pytest.fixture(autouse=True)
 def scene(tmp_path):
-    S.ensure_registered()
-    S.clean_scene()
-    props = bpy.context.scene.animamimic
-    props.output_dir = str(tmp_path / "out")
-    props.device = "cpu"
-    yield bpy.context.scene
-    S.ops("runner").cancel_current()
+    yield from S.operator_scene(tmp_path / "out")
 
 
 def _threads():
@@ -493,27 +476,11 @@ DEMO = S.ROOT / "demo"
 
 
 def _import_static_mesh(path):
-    """Import a glTF and strip its rig and animation, as an artist's static mesh would come in."""
+    """Import a glTF and strip its rig and animation, as an artist's static mesh would come in (as batch.py does)."""
+    import batch
+
     bpy.ops.import_scene.gltf(filepath=str(path))
-    meshes = [o for o in bpy.context.scene.objects if o.type == 'MESH']
-    for o in meshes:
-        mw = o.matrix_world.copy()
-        for m in [m for m in o.modifiers if m.type == 'ARMATURE']:
-            o.modifiers.remove(m)
-        o.parent = None
-        o.matrix_world = mw
-        o.vertex_groups.clear()
-        if o.data.shape_keys is not None:
-            o.shape_key_clear()
-    for o in [o for o in bpy.context.scene.objects if o.type != 'MESH']:
-        bpy.data.objects.remove(o, do_unlink=True)
-    for a in list(bpy.data.actions):
-        bpy.data.actions.remove(a)
-    if len(meshes) > 1:
-        with bpy.context.temp_override(active_object=meshes[0], selected_editable_objects=meshes,
-                                       selected_objects=meshes, object=meshes[0]):
-            bpy.ops.object.join()
-    obj = [o for o in bpy.context.scene.objects if o.type == 'MESH'][0]
+    obj, _ = batch.prepare_imported(bpy, keep_armature=False)
     S.select_only(obj)
     return obj
 
