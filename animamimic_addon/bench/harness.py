@@ -24,10 +24,11 @@ from ..render.clips import ClipNotFound, ease_in_from_rest, pick_clip, render_de
 from . import metrics as M
 
 VARIANTS = ("rest", "full", "no_track", "no_mask", "no_rgb", "no_depth", "stage1", "stage1+2", "oracle_depth",
-            "oracle_perception", "oracle_3d", "no_articulation", "no_ground", "plain", "ground")
-# stage-1 ablations of the anatomy priors (stage 2 off): plain = articulation and ground both off; ground = the
-# ground and contact priors on (off by default)
-ABLATIONS = {"no_articulation": ("articulation",), "no_ground": ("ground",), "plain": ("articulation", "ground")}
+            "oracle_perception", "oracle_3d", "no_articulation", "no_ground", "no_body_init", "plain", "ground")
+# stage-1 ablations of the anatomy priors and the whole-body initialisation (stage 2 off): plain = all of them off;
+# ground = the ground and contact priors on (off by default)
+ABLATIONS = {"no_articulation": ("articulation",), "no_ground": ("ground",), "no_body_init": ("body_init",),
+             "plain": ("articulation", "ground", "body_init")}
 
 
 class TrueVertexLoss:

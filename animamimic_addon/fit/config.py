@@ -76,6 +76,29 @@ class GroundConfig:
 
 
 @dataclass
+class BodyInitConfig:
+    """Whole-body motion initialisation (fit/body_init.py): before the fit, the root follows the frames' 2D motion.
+
+    Per frame, the best 2D similarity (rotation, scale, shift) taking the rest pose's projected track points to the
+    frame's visible tracks, or where too few are visible the mask's moments against the rendered rest mesh's (the
+    principal axis, unless the silhouette is near round: axis ratio below ``min_axis_ratio``), becomes a root motion:
+    the rotation about the viewing ray through the body's centroid, the shift and the scale (depth, pinhole) a
+    translation.  Then ``iterations`` root-only iterations of the mask + track loss refine it.  The result starts the
+    fit only where its energy is lower than the rest pose's.  Off where the caller gives an initial motion.
+    """
+
+    RANGES: ClassVar[dict] = {"iterations": (0, 10000), "min_tracks": (3, 100000), "min_axis_ratio": (1.0, 100.0),
+                              "min_area": (0.0, 1.0), "max_scale": (1.0, 10.0)}
+
+    enabled: bool = True
+    iterations: int = 30  # root-only iterations of the rendered mask + track loss (0 = the 2D estimate alone)
+    min_tracks: int = 8  # visible tracks a frame needs for its similarity from tracks (else the mask's moments)
+    min_axis_ratio: float = 1.3  # principal axes this unequal (sqrt of the eigenvalue ratio) give a mask rotation
+    min_area: float = 0.1  # a mask smaller than this x the rest silhouette's area keeps its neighbour's estimate
+    max_scale: float = 2.0  # the 2D scale change (depth change) is clipped to [1 / this, this]
+
+
+@dataclass
 class Stage1Config:
     """Joint-motion fit (Adam on per-frame 6D rotations and translations)."""
 
@@ -130,3 +153,4 @@ class Stage1Config:
     checkpoint_every: int = 25  # with a cache folder: save the fit's state every N iterations (0 = off), resume there
     articulation: ArticulationConfig = field(default_factory=ArticulationConfig)
     ground: GroundConfig = field(default_factory=GroundConfig)
+    body_init: BodyInitConfig = field(default_factory=BodyInitConfig)

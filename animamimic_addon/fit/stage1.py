@@ -432,6 +432,15 @@ def fit_motion(mesh: Mesh, rig: Rig, reference: Reference, cfg=None, ctx=None, i
     diag = max(mesh.diagonal(), 1e-9)
     mirror_axis, mirror_note = single_mirror_plane(mesh.vertices, s1, diag)
     art = articulation_of(rig, mesh, s1, mirror_axis)
+    cam = reference.camera
+    batches = frame_batches(T, frames_per_batch(s1.batch_frames, T, device, cam.width * cam.height))
+    body = {"kept": False,
+            "note": "off (stage1.body_init.enabled = false)" if init is None else "off: an initial motion given"}
+    # the root follows the frames' 2D motion first (fit/body_init.py); a resumed fit continues from its checkpoint
+    if init is None and s1.body_init.enabled and (resume is None or resume.load() is None):
+        from .body_init import body_init
+
+        init, body = body_init(model, rig, mesh, reference, loss_fn, cfg, batches, device, ctx)
     if init is not None:
         params = params_from_motion(init, device, rig=rig, n_frames=T, articulation=art)
     else:
@@ -439,8 +448,6 @@ def fit_motion(mesh: Mesh, rig: Rig, reference: Reference, cfg=None, ctx=None, i
 
     root = torch.as_tensor(rig.parents < 0, device=device)
     child_scale = torch.where(root, 1.0, float(s1.child_trans_scale)).to(params.trans.dtype)[None, :, None]
-    cam = reference.camera
-    batches = frame_batches(T, frames_per_batch(s1.batch_frames, T, device, cam.width * cam.height))
     theta_hat = math.radians(s1.theta_hat_deg)
     w_reg = float(s1.weights.reg)
     n_main = max(0, int(s1.iterations))
@@ -576,6 +583,7 @@ def fit_motion(mesh: Mesh, rig: Rig, reference: Reference, cfg=None, ctx=None, i
         "articulation": art.counts() if art is not None else None,
         "articulation_note": art.note if art is not None else "off (stage1.articulation.enabled = false)",
         "ground_note": ground_note,
+        "body_init": body,
         "objective": objective_terms(loss_fn, s1, priors, clip_priors, params.bounded is not None),
         "warnings": warnings,
     }

@@ -162,6 +162,9 @@ def test_clip_words_ablation_variants_and_grouped_means():
     assert not plain.stage1.articulation.enabled and not plain.stage1.ground.enabled
     assert no_ground.stage1.articulation.enabled and not no_ground.stage1.ground.enabled
     assert ground.stage1.ground.enabled and not base.stage1.ground.enabled and base.stage1.articulation.enabled
+    no_body = harness.variant_config(base, "no_body_init")
+    assert not no_body.stage1.body_init.enabled and not plain.stage1.body_init.enabled and base.stage1.body_init.enabled
+    assert no_body.stage1.articulation.enabled and no_ground.stage1.body_init.enabled
     m = {"vertex_err_pct_diag": 1.0, "input_mask_iou": 0.9, "novel_mask_iou": 0.8, "input_ssim": 0.95}
     runs = [dict(asset=a, clip="Run", clip_request="run", azimuth=az, variant="stage1", status="ok", error=None,
                  metrics=dict(m, vertex_err_pct_diag=e), seconds={"stage1": 2.0, "total": 3.0})

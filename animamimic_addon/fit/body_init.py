@@ -1,0 +1,344 @@
+"""Whole-body motion initialisation: the root follows the frames' 2D motion before stage 1 starts.
+
+A fit that starts at the rest pose does not find a large whole-body rotation (a rearing jump pitching the body up,
+a turn): the per-joint gradients bend the limbs instead.  So, coarse to fine, the root is set first:
+
+1. Per frame a 2D similarity (rotation ``angle``, ``scale``, ``shift``: ``x' = scale R(angle) x + shift`` in pixels)
+   from the rest pose to the frame: from the tracks where at least ``min_tracks`` are visible (weighted
+   Umeyama / Procrustes of the rest pose's projected track points onto the frame's, :func:`similarity_2d`,
+   reweighted so that swinging limbs count less), else from the mask's moments against the rendered rest
+   mesh's (:func:`mask_moments`: centroid, principal axis, area; the axis only where the silhouette is not near
+   round).  The video starts from the canonical view, but frame 0 need not be the rest pose, so everything is
+   relative to the rest pose in the reference camera, not to frame 0.  A frame with a tiny or empty mask and too
+   few tracks keeps its neighbour's estimate; angles are unwrapped over time (2 pi for tracks, pi for mask axes).
+2. :func:`root_transforms` turns each similarity into a rigid world motion: the rotation about the viewing ray
+   through the rest centroid, the centroid moved to the pixel the similarity sends it to, at the depth its scale
+   change gives under the pinhole camera (depth / scale).  :func:`root_motion` writes it on the root joint(s).
+3. A coarse fit (:func:`coarse_fit`): ``iterations`` steps of the stage-1 data + smoothness loss (mask, tracks,
+   rgb) on the root alone, every other joint at rest.
+
+The result starts the fit only where its energy (the same loss) is lower than the rest pose's (:func:`body_init`),
+so a clip with little root motion is left as it was.
+"""
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from .. import kinematics as kin
+from ..records import Motion
+
+
+@dataclass
+class MaskMoments:
+    """Per frame: mask area (pixels), centroid (x, y), principal-axis angle (radians, image x toward y, in
+    (-pi/2, pi/2]) and the square roots of the second-moment eigenvalues (major, minor)."""
+
+    area: torch.Tensor  # (T,)
+    centroid: torch.Tensor  # (T, 2)
+    angle: torch.Tensor  # (T,)
+    axes: torch.Tensor  # (T, 2)
+
+    @property
+    def ratio(self) -> torch.Tensor:
+        """Major over minor axis (1 for a round silhouette)."""
+        return self.axes[:, 0] / self.axes[:, 1].clamp_min(1e-9)
+
+
+def mask_moments(masks: torch.Tensor) -> MaskMoments:
+    """Moments of soft masks (T, H, W) in [0, 1]; pixel centres at integer + 0.5 (the camera convention)."""
+    m = masks.to(torch.float64) if masks.device.type == "cpu" else masks.float()
+    T, H, W = m.shape
+    ys = torch.arange(H, device=m.device, dtype=m.dtype) + 0.5
+    xs = torch.arange(W, device=m.device, dtype=m.dtype) + 0.5
+    area = m.sum((1, 2))
+    a = area.clamp_min(1e-9)
+    row, col = m.sum(2), m.sum(1)  # (T, H), (T, W)
+    cx, cy = (col * xs).sum(1) / a, (row * ys).sum(1) / a
+    dx, dy = xs[None] - cx[:, None], ys[None] - cy[:, None]
+    mxx = (col * dx ** 2).sum(1) / a
+    myy = (row * dy ** 2).sum(1) / a
+    mxy = torch.einsum("thw,th,tw->t", m, dy, dx) / a
+    angle = 0.5 * torch.atan2(2 * mxy, mxx - myy)
+    half = 0.5 * (mxx + myy)
+    root = torch.sqrt(((mxx - myy) * 0.5) ** 2 + mxy ** 2)
+    axes = torch.stack([(half + root).clamp_min(0).sqrt(), (half - root).clamp_min(0).sqrt()], 1)
+    f = masks.dtype if masks.is_floating_point() else torch.float32
+    return MaskMoments(area.to(f), torch.stack([cx, cy], 1).to(f), angle.to(f), axes.to(f))
+
+
+def similarity_2d(src: torch.Tensor, dst: torch.Tensor, w: torch.Tensor, eps: float = 1e-12):
+    """Weighted least-squares 2D similarity per frame (Umeyama): ``dst[t] ~ scale[t] R(angle[t]) src + shift[t]``.
+
+    src (N, 2) or (T, N, 2), dst (T, N, 2), weights w (T, N) >= 0.  Returns angle (T,) in (-pi, pi], scale (T,),
+    shift (T, 2).  A frame with no weight gets the identity.
+    """
+    src = src.expand_as(dst) if src.dim() == 2 else src
+    ws = w.sum(1, keepdim=True)  # (T, 1)
+    wn = w / ws.clamp_min(eps)
+    ms, md = (wn[..., None] * src).sum(1), (wn[..., None] * dst).sum(1)  # (T, 2)
+    a, b = src - ms[:, None], dst - md[:, None]
+    # sum w (a . b) and sum w (a x b): the rotation angle's cosine and sine parts
+    c = (wn * (a * b).sum(-1)).sum(1)
+    s = (wn * (a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0])).sum(1)
+    var = (wn * (a ** 2).sum(-1)).sum(1)
+    angle = torch.atan2(s, c)
+    scale = torch.sqrt(c ** 2 + s ** 2) / var.clamp_min(eps)
+    ok = (ws[:, 0] > eps) & (var > eps)
+    angle = torch.where(ok, angle, torch.zeros_like(angle))
+    scale = torch.where(ok, scale, torch.ones_like(scale))
+    cos, sin = torch.cos(angle), torch.sin(angle)
+    rot_ms = torch.stack([cos * ms[:, 0] - sin * ms[:, 1], sin * ms[:, 0] + cos * ms[:, 1]], 1)
+    shift = torch.where(ok[:, None], md - scale[:, None] * rot_ms, md - ms)
+    return angle, scale, shift
+
+
+def apply_similarity(angle, scale, shift, pts):
+    """``scale R(angle) pts + shift`` for per-frame parameters (T,) and points (T, N, 2) or (N, 2)."""
+    cos, sin = torch.cos(angle)[:, None], torch.sin(angle)[:, None]
+    x, y = pts[..., 0], pts[..., 1]
+    out = torch.stack([cos * x - sin * y, sin * x + cos * y], -1)
+    return scale[:, None, None] * out + shift[:, None]
+
+
+def robust_similarity(src, dst, w, passes: int = 3):
+    """:func:`similarity_2d` reweighted ``passes`` times (Cauchy weights at the median residual), so that the points
+    moving with the body dominate the ones on swinging limbs."""
+    angle, scale, shift = similarity_2d(src, dst, w)
+    for _ in range(passes):
+        r = (apply_similarity(angle, scale, shift, src) - dst).norm(dim=-1)  # (T, N)
+        big = torch.where(w > 0, r, torch.full_like(r, float("nan")))
+        med = torch.nanmedian(big, dim=1).values.nan_to_num(1.0).clamp_min(1e-3)
+        angle, scale, shift = similarity_2d(src, dst, w / (1 + (r / med[:, None]) ** 2))
+    return angle, scale, shift
+
+
+def wrap(a, period: float):
+    """``a`` wrapped into (-period / 2, period / 2]."""
+    return a - period * np.ceil(a / period - 0.5)
+
+
+def frame_similarities(angle_t, scale_t, shift_t, use_tracks, mom, rest_mom, valid_mask, axis_ok):
+    """(angle, scale, shift, source) per frame, numpy, from the tracks' similarities where ``use_tracks`` and the
+    mask moments elsewhere; angles unwrapped over time, invalid frames filled from the nearest valid one.
+
+    ``source``: "tracks", "mask" (axis rotation), "mask-round" (no rotation: a near-round silhouette) or "filled".
+    """
+    T = len(use_tracks)
+    angle, scale, shift = np.zeros(T), np.ones(T), np.zeros((T, 2))
+    source = ["filled"] * T
+    prev = 0.0
+    c0 = rest_mom["centroid"]
+    for t in range(T):
+        if use_tracks[t]:
+            a = prev + wrap(angle_t[t] - prev, 2 * math.pi)
+            angle[t], scale[t], shift[t], source[t] = a, scale_t[t], shift_t[t], "tracks"
+        elif valid_mask[t]:
+            if axis_ok[t]:
+                a = prev + wrap(wrap(mom["angle"][t] - rest_mom["angle"], math.pi) - prev, math.pi)
+                source[t] = "mask"
+            else:
+                a, source[t] = prev, "mask-round"
+            s = math.sqrt(mom["area"][t] / max(rest_mom["area"], 1e-9))
+            cos, sin = math.cos(a), math.sin(a)
+            angle[t], scale[t] = a, s
+            shift[t] = mom["centroid"][t] - s * np.array([cos * c0[0] - sin * c0[1], sin * c0[0] + cos * c0[1]])
+        else:
+            continue
+        prev = angle[t]
+    good = np.array([s != "filled" for s in source])
+    if not good.any():
+        return None
+    idx = np.arange(T)
+    near = np.array([idx[good][np.argmin(np.abs(idx[good] - t))] for t in range(T)])
+    return angle[near], scale[near], shift[near], source
+
+
+def rodrigues(axis: np.ndarray, angle: np.ndarray) -> np.ndarray:
+    """(T, 3, 3) rotations by ``angle`` (T,) about one unit ``axis`` (3,)."""
+    k = np.asarray(axis, np.float64) / max(np.linalg.norm(axis), 1e-12)
+    K = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
+    a = np.asarray(angle, np.float64)[:, None, None]
+    return np.eye(3) + np.sin(a) * K + (1 - np.cos(a)) * (K @ K)
+
+
+def root_transforms(angle, scale, shift, centroid, cam) -> np.ndarray:
+    """(T, 4, 4) rigid world motions of the body for per-frame 2D similarities of its image (pinhole ``cam``).
+
+    The rotation is about the viewing ray through ``centroid`` (3,) (a camera-axis rotation by ``angle`` turns the
+    image by ``angle``); the centroid moves to the pixel the similarity sends its rest projection to, at its rest
+    depth / ``scale``.
+    """
+    M = np.asarray(cam.world_to_cam, np.float64)
+    K = np.asarray(cam.K, np.float64)
+    Rc, tc = M[:3, :3], M[:3, 3]
+    c = np.asarray(centroid, np.float64)
+    xc = Rc @ c + tc
+    z0 = xc[2]
+    p0 = (K @ (xc / z0))[:2]
+    cos, sin = np.cos(angle), np.sin(angle)
+    p = scale[:, None] * np.stack([cos * p0[0] - sin * p0[1], sin * p0[0] + cos * p0[1]], 1) + shift  # (T, 2)
+    z = z0 / np.asarray(scale, np.float64)
+    ray = np.linalg.solve(K, np.concatenate([p, np.ones((len(p), 1))], 1).T).T  # (T, 3), z = 1
+    x_new = (ray * z[:, None] - tc) @ Rc  # world
+    Rw = Rc.T @ rodrigues(xc / np.linalg.norm(xc), angle) @ Rc
+    S = np.tile(np.eye(4), (len(angle), 1, 1))
+    S[:, :3, :3] = Rw
+    S[:, :3, 3] = x_new - Rw @ c
+    return S
+
+
+def root_motion(S: np.ndarray, rig, fps: float) -> Motion:
+    """The Motion that moves the whole rig by the world transforms S (T, 4, 4) through its root joint(s); every
+    other joint at rest (records.py: a root's skinning matrix is ``rest @ [R | T] @ inv(rest)``)."""
+    T = len(S)
+    m = Motion.rest_pose(T, rig.n_joints, fps, names=list(rig.names), name="body_init")
+    for j in np.nonzero(np.asarray(rig.parents) < 0)[0]:
+        rest = np.asarray(rig.rest[j], np.float64)
+        B = np.linalg.inv(rest) @ S @ rest
+        m.rotations[:, j], m.translations[:, j] = B[:, :3, :3], B[:, :3, 3]
+    return m
+
+
+def rest_silhouette(mesh, cam, render_cfg, device) -> torch.Tensor:
+    """(H, W) the rest mesh's rendered alpha in ``cam``."""
+    from ..render import render
+
+    v = torch.as_tensor(mesh.vertices, device=device, dtype=torch.float32)[None]
+    f = torch.as_tensor(mesh.faces, device=device)
+    with torch.no_grad():
+        return render(v, f, cam, outputs=("alpha",), cfg=render_cfg)["alpha"][0]
+
+
+def rest_track_pixels(mesh, reference) -> np.ndarray:
+    """(N, 2) the tracked surface points of the rest mesh projected into the reference camera."""
+    tri = np.asarray(mesh.vertices, np.float64)[np.asarray(mesh.faces)[np.asarray(reference.track_face)]]
+    pts = (np.asarray(reference.track_bary, np.float64)[..., None] * tri).sum(1)
+    return reference.camera.project(pts)[0]
+
+
+def _moments_np(m: MaskMoments) -> dict:
+    return {"area": m.area.double().cpu().numpy(), "centroid": m.centroid.double().cpu().numpy(),
+            "angle": m.angle.double().cpu().numpy(), "ratio": m.ratio.double().cpu().numpy()}
+
+
+def estimate(mesh, rig, reference, bcfg, render_cfg, device, fps: float):
+    """(Motion or None, report) of the 2D estimate alone (steps 1 and 2 of the module docstring)."""
+    dev = torch.device(device)
+    cam = reference.camera
+    masks = torch.as_tensor(np.nan_to_num(np.asarray(reference.masks, np.float32)), device=dev).clamp(0, 1)
+    T = int(masks.shape[0])
+    if tuple(masks.shape[1:]) != (cam.height, cam.width):  # moments in the camera's pixels, as the tracks are
+        masks = torch.nn.functional.interpolate(masks[:, None], size=(cam.height, cam.width), mode="bilinear",
+                                                align_corners=False)[:, 0]
+    rest_alpha = rest_silhouette(mesh, cam, render_cfg, dev)
+    rest = _moments_np(mask_moments(rest_alpha[None]))
+    rest = {k: v[0] for k, v in rest.items()}
+    mom = _moments_np(mask_moments(masks))
+    valid_mask = mom["area"] >= bcfg.min_area * max(rest["area"], 1e-9)
+    axis_ok = (np.minimum(mom["ratio"], rest["ratio"]) >= bcfg.min_axis_ratio) & valid_mask
+    use_tracks = np.zeros(T, bool)
+    ang_t, sc_t, sh_t = np.zeros(T), np.ones(T), np.zeros((T, 2))
+    tracks = np.asarray(reference.tracks, np.float32)
+    if tracks.size and tracks.shape[:1] == (T,):
+        vis = np.nan_to_num(np.clip(np.asarray(reference.track_vis, np.float32), 0, 1))
+        good = np.isfinite(tracks).all(-1)
+        vis = np.where(good, vis, 0.0)
+        src = torch.as_tensor(rest_track_pixels(mesh, reference), device=dev, dtype=torch.float32)
+        dst = torch.as_tensor(np.where(good[..., None], tracks, 0.0), device=dev)
+        w = torch.as_tensor(vis, device=dev)
+        a, s, sh = (x.double().cpu().numpy() for x in robust_similarity(src, dst, w))
+        use_tracks = (vis > 0.5).sum(1) >= bcfg.min_tracks
+        ang_t, sc_t, sh_t = a, s, sh
+    out = frame_similarities(ang_t, sc_t, sh_t, use_tracks, mom, rest, valid_mask, axis_ok)
+    if out is None:
+        return None, {"note": "no frame has enough tracks or a mask"}
+    angle, scale, shift, source = out
+    scale = np.clip(scale, 1.0 / bcfg.max_scale, bcfg.max_scale)
+    S = root_transforms(angle, scale, shift, np.asarray(mesh.vertices, np.float64).mean(0), cam)
+    counts = {k: int(sum(1 for s in source if s == k)) for k in ("tracks", "mask", "mask-round", "filled")}
+    return root_motion(S, rig, fps), {"sources": counts,
+                                      "estimate_rotation_deg": float(np.degrees(np.abs(angle)).mean())}
+
+
+def root_rotation_deg(R: torch.Tensor, roots) -> float:
+    """Mean over frames and roots of the root rotations' angles (degrees); R (T, J, 3, 3)."""
+    return float(torch.rad2deg(kin.rotation_angle(R[:, roots])).mean())
+
+
+def coarse_fit(model, params, loss_fn, s1, batches, n_frames: int, roots, iterations: int, ctx=None):
+    """``iterations`` Adam steps of the stage-1 loss on the root joints' rotations and translations only.
+
+    Returns the best (total, terms) seen; ``params`` hold the best parameters."""
+    from .stage1 import evaluate, lr_factor
+
+    render = bool(getattr(loss_fn, "needs_render", False))
+    diag = float(getattr(loss_fn, "diag", 1.0))
+    keep = torch.zeros(params.n_joints, device=params.rot6d.device, dtype=params.rot6d.dtype)
+    keep[roots] = 1.0
+    keep = keep[None, :, None]
+    groups = [{"params": [params.rot6d], "base": float(s1.lr)},
+              {"params": [params.trans], "base": float(s1.lr) * s1.trans_lr_scale * diag}]
+    opt = torch.optim.Adam(groups, lr=float(s1.lr), betas=(0.9, 0.99))
+    best = (math.inf, params.state(), {})
+    for i in range(iterations + 1):
+        opt.zero_grad(set_to_none=True)
+        last = i == iterations
+        total, terms = evaluate(model, params, loss_fn, model.parents, 0.0, 0.0, batches, n_frames, not last, ctx,
+                                render)
+        if math.isfinite(total) and total < best[0]:
+            best = (total, params.state(), terms)
+        if last or not math.isfinite(total):
+            break
+        for p in (params.rot6d, params.trans):
+            if p.grad is not None:
+                p.grad.mul_(keep)
+        f = lr_factor(i, iterations, 0, s1.lr_decay)
+        for g in opt.param_groups:
+            g["lr"] = g["base"] * f
+        opt.step()
+        if ctx is not None:
+            ctx.progress("stage1", 0, 0, loss=total, message=f"body init {i + 1}/{iterations}")
+    if best[1] is not None:
+        params.load_state(best[1])
+    return best[0], best[2]
+
+
+def body_init(model, rig, mesh, reference, loss_fn, cfg, batches, device, ctx=None):
+    """(Motion to start stage 1 from, or None to start at rest; report ``body_init``).
+
+    Report keys: kept (the init starts the fit), note, sources (frames per estimate source), estimate_rotation_deg
+    (mean |2D rotation|), root_rotation_deg (mean |root rotation| of the init), energy_rest, energy_init (the stage-1
+    data + smoothness loss of the rest pose and of the init), iterations, seconds.
+    """
+    from .params import init_params, motion_from_params, params_from_motion
+    from .stage1 import evaluate
+
+    s1, bcfg = cfg.stage1, cfg.stage1.body_init
+    t0 = time.perf_counter()
+    fps = reference.frames.fps or cfg.fps or 24.0
+    if not (getattr(loss_fn, "use_track", False) or getattr(loss_fn, "use_mask", False)):
+        return None, {"kept": False, "note": "off: the loss has no mask or track term"}
+    motion, rep = estimate(mesh, rig, reference, bcfg, cfg.render, device, fps)
+    if motion is None:
+        return None, dict(rep, kept=False)
+    T = motion.n_frames
+    render = bool(getattr(loss_fn, "needs_render", False))
+    roots = torch.as_tensor(np.nonzero(np.asarray(rig.parents) < 0)[0], device=device)
+    rest_p = init_params(T, rig.n_joints, device)
+    e_rest = evaluate(model, rest_p, loss_fn, model.parents, 0.0, 0.0, batches, T, False, ctx, render)[0]
+    params = params_from_motion(motion, device, rig=rig, n_frames=T)
+    n_it = max(0, int(bcfg.iterations))
+    e_init = coarse_fit(model, params, loss_fn, s1, batches, T, roots, n_it, ctx)[0]
+    with torch.no_grad():
+        rot = root_rotation_deg(params.rotations(), roots)
+
+    kept = bool(math.isfinite(e_init) and e_init < e_rest)
+    rep.update(kept=kept, energy_rest=float(e_rest), energy_init=float(e_init), root_rotation_deg=rot,
+               iterations=n_it, seconds=time.perf_counter() - t0,
+               note="kept: lower energy than the rest pose" if kept else "not kept: no lower energy than the rest pose")
+    return (motion_from_params(params, fps, names=rig.names, name="body_init") if kept else None), rep
