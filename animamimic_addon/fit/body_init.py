@@ -71,6 +71,19 @@ def mask_moments(masks: torch.Tensor) -> MaskMoments:
     return MaskMoments(area.to(f), torch.stack([cx, cy], 1).to(f), angle.to(f), axes.to(f))
 
 
+def clip_moments(masks: np.ndarray, cam, device, chunk: int = 64) -> MaskMoments:
+    """:func:`mask_moments` of a clip's masks (T, H, W) in ``cam``'s pixels (resized to its size if they differ, as
+    the tracks are in its pixels), ``chunk`` frames at a time on ``device`` (bounded memory on long clips)."""
+    parts = []
+    for a in range(0, len(masks), chunk):
+        m = torch.as_tensor(np.nan_to_num(np.asarray(masks[a:a + chunk], np.float32)), device=device).clamp(0, 1)
+        if tuple(m.shape[1:]) != (cam.height, cam.width):
+            m = torch.nn.functional.interpolate(m[:, None], size=(cam.height, cam.width), mode="bilinear",
+                                                align_corners=False)[:, 0]
+        parts.append(mask_moments(m))
+    return MaskMoments(*(torch.cat([getattr(p, k) for p in parts]) for k in ("area", "centroid", "angle", "axes")))
+
+
 def similarity_2d(src: torch.Tensor, dst: torch.Tensor, w: torch.Tensor, eps: float = 1e-12):
     """Weighted least-squares 2D similarity per frame (Umeyama): ``dst[t] ~ scale[t] R(angle[t]) src + shift[t]``.
 
@@ -196,7 +209,8 @@ def root_motion(S: np.ndarray, rig, fps: float) -> Motion:
     """The Motion that moves the whole rig by the world transforms S (T, 4, 4) through its root joint(s); every
     other joint at rest (records.py: a root's skinning matrix is ``rest @ [R | T] @ inv(rest)``)."""
     T = len(S)
-    m = Motion.rest_pose(T, rig.n_joints, fps, names=list(rig.names), name="body_init")
+    m = Motion.rest_pose(T, rig.n_joints, fps, names=list(rig.names))
+    m.name = "body_init"
     for j in np.nonzero(np.asarray(rig.parents) < 0)[0]:
         rest = np.asarray(rig.rest[j], np.float64)
         B = np.linalg.inv(rest) @ S @ rest
@@ -230,15 +244,10 @@ def estimate(mesh, rig, reference, bcfg, render_cfg, device, fps: float):
     """(Motion or None, report) of the 2D estimate alone (steps 1 and 2 of the module docstring)."""
     dev = torch.device(device)
     cam = reference.camera
-    masks = torch.as_tensor(np.nan_to_num(np.asarray(reference.masks, np.float32)), device=dev).clamp(0, 1)
-    T = int(masks.shape[0])
-    if tuple(masks.shape[1:]) != (cam.height, cam.width):  # moments in the camera's pixels, as the tracks are
-        masks = torch.nn.functional.interpolate(masks[:, None], size=(cam.height, cam.width), mode="bilinear",
-                                                align_corners=False)[:, 0]
+    T = int(reference.masks.shape[0])
     rest_alpha = rest_silhouette(mesh, cam, render_cfg, dev)
-    rest = _moments_np(mask_moments(rest_alpha[None]))
-    rest = {k: v[0] for k, v in rest.items()}
-    mom = _moments_np(mask_moments(masks))
+    rest = {k: v[0] for k, v in _moments_np(mask_moments(rest_alpha[None])).items()}
+    mom = _moments_np(clip_moments(reference.masks, cam, dev))
     valid_mask = mom["area"] >= bcfg.min_area * max(rest["area"], 1e-9)
     axis_ok = (np.minimum(mom["ratio"], rest["ratio"]) >= bcfg.min_axis_ratio) & valid_mask
     use_tracks = np.zeros(T, bool)

@@ -17,6 +17,10 @@ per batch: the centroid comes from the rig's per-joint moments without posing th
 
 Schedule (Stage1Config, tuned on the shared assets, see benchmarks/RESULTS.md):
 
+0. Whole-body initialisation (``stage1.body_init``, fit/body_init.py) when no initial motion is given: the root
+   follows each frame's 2D similarity from the rest pose (tracks, else mask moments), refined by
+   ``body_init.iterations`` root-only iterations; it starts the fit only where its loss is below the rest pose's
+   (the report's ``body_init``).
 1. ``pre_iterations`` (100) cheap iterations without rendering (track + smooth + reg),
    when the reference has tracks and the loss renders: a few ms each instead of a
    render per frame, and a better start for phase 2.
