@@ -15,7 +15,8 @@ a turn): the per-joint gradients bend the limbs instead.  So, coarse to fine, th
    through the rest centroid, the centroid moved to the pixel the similarity sends it to, at the depth its scale
    change gives under the pinhole camera (depth / scale).  :func:`root_motion` writes it on the root joint(s).
 3. A coarse fit (:func:`coarse_fit`): ``iterations`` steps of the stage-1 data + smoothness loss (mask, tracks,
-   rgb) on the root alone, every other joint at rest.
+   rgb) on the body's rigid motion alone (:class:`RigidBody`: one per frame, shared by every root joint), every
+   other joint at rest.
 
 The result starts the fit only where its energy (the same loss) is lower than the rest pose's (:func:`body_init`),
 so a clip with little root motion is left as it was.
@@ -179,6 +180,12 @@ def rodrigues(axis: np.ndarray, angle: np.ndarray) -> np.ndarray:
     return np.eye(3) + np.sin(a) * K + (1 - np.cos(a)) * (K @ K)
 
 
+def viewing_ray(cam, point) -> np.ndarray:
+    """(3,) unit world direction from the camera centre to ``point``."""
+    d = np.asarray(point, np.float64) - cam.position
+    return d / max(np.linalg.norm(d), 1e-12)
+
+
 def root_transforms(angle, scale, shift, centroid, cam) -> np.ndarray:
     """(T, 4, 4) rigid world motions of the body for per-frame 2D similarities of its image (pinhole ``cam``).
 
@@ -242,6 +249,12 @@ def _moments_np(m: MaskMoments) -> dict:
 
 def estimate(mesh, rig, reference, bcfg, render_cfg, device, fps: float):
     """(Motion or None, report) of the 2D estimate alone (steps 1 and 2 of the module docstring)."""
+    S, rep = estimate_world(mesh, reference, bcfg, render_cfg, device)
+    return (None if S is None else root_motion(S, rig, fps)), rep
+
+
+def estimate_world(mesh, reference, bcfg, render_cfg, device):
+    """(the body's world motions (T, 4, 4) from the frames' 2D similarities, or None; report)."""
     dev = torch.device(device)
     cam = reference.camera
     T = int(reference.masks.shape[0])
@@ -270,50 +283,96 @@ def estimate(mesh, rig, reference, bcfg, render_cfg, device, fps: float):
     scale = np.clip(scale, 1.0 / bcfg.max_scale, bcfg.max_scale)
     S = root_transforms(angle, scale, shift, np.asarray(mesh.vertices, np.float64).mean(0), cam)
     counts = {k: int(sum(1 for s in source if s == k)) for k in ("tracks", "mask", "mask-round", "filled")}
-    return root_motion(S, rig, fps), {"sources": counts,
-                                      "estimate_rotation_deg": float(np.degrees(np.abs(angle)).mean())}
+    return S, {"sources": counts, "estimate_rotation_deg": float(np.degrees(np.abs(angle)).mean())}
 
 
-def root_rotation_deg(R: torch.Tensor, roots) -> float:
-    """Mean over frames and roots of the root rotations' angles (degrees); R (T, J, 3, 3)."""
-    return float(torch.rad2deg(kin.rotation_angle(R[:, roots])).mean())
+class RigidBody:
+    """The whole rig moved rigidly per frame through its root joint(s), every other joint at rest: world motions
+    ``S = [dR R0 | dR (t0 - c1) + c1 + d]`` (S0 = [R0 | t0] the starting estimate, c1 = S0's image of the rest
+    centroid ``c``) with dR a turn by a free angle (T, 1) about ``axis`` (the viewing ray: what the image shows of a
+    rotation; the out-of-image ones, which a silhouette barely constrains, are left to the fit) through the body's
+    centroid, and free shifts d (T, 3).  Quacks like fit/params.py JointParams for stage 1's ``evaluate``."""
+
+    def __init__(self, S0: np.ndarray, rig, centroid, axis, device, dtype=torch.float32):
+        t = lambda a: torch.as_tensor(np.asarray(a, np.float64), device=device, dtype=dtype)  # noqa: E731
+        self.S0, self.c = t(S0), t(centroid)
+        self.axis = t(np.asarray(axis, np.float64) / max(np.linalg.norm(axis), 1e-12))
+        self.roots = np.nonzero(np.asarray(rig.parents) < 0)[0]
+        self.root_idx = torch.as_tensor(self.roots, device=device)
+        rest = np.asarray(rig.rest, np.float64)[self.roots]
+        self.rest, self.rest_inv = t(rest), t(np.linalg.inv(rest))
+        self.n_joints, T = rig.n_joints, len(S0)
+        self.angle = torch.nn.Parameter(torch.zeros(T, 1, device=device, dtype=dtype))
+        self.shift = torch.nn.Parameter(torch.zeros(T, 3, device=device, dtype=dtype))
+
+    def world(self, frames=None) -> torch.Tensor:
+        """(T', 4, 4) the body's world motions."""
+        sl = slice(None) if frames is None else frames
+        S0, a, d = self.S0[sl], self.angle[sl], self.shift[sl]
+        dR = kin.axis_angle_to_matrix(a * self.axis)
+        c1 = S0[:, :3, :3] @ self.c + S0[:, :3, 3]
+        R = dR @ S0[:, :3, :3]
+        tr = (dR @ (S0[:, :3, 3] - c1)[..., None])[..., 0] + c1 + d
+        bottom = torch.zeros_like(S0[:, 3:]).index_fill(-1, torch.tensor([3], device=S0.device), 1.0)
+        return torch.cat([torch.cat([R, tr[..., None]], -1), bottom], 1)
+
+    def _local(self, frames=None) -> torch.Tensor:
+        return self.rest_inv @ self.world(frames)[:, None] @ self.rest  # (T', roots, 4, 4)
+
+    def rotations(self, frames=None) -> torch.Tensor:
+        L = self._local(frames)
+        R = torch.eye(3, device=L.device, dtype=L.dtype).expand(L.shape[0], self.n_joints, 3, 3)
+        return R.index_copy(1, self.root_idx, L[..., :3, :3])
+
+    def translations(self, frames=None) -> torch.Tensor:
+        L = self._local(frames)
+        t = L.new_zeros(L.shape[0], self.n_joints, 3)
+        return t.index_copy(1, self.root_idx, L[..., :3, 3])
+
+    def parameters(self) -> list:
+        return [self.angle, self.shift]
+
+    def state(self) -> tuple:
+        return tuple(p.detach().clone() for p in self.parameters())
+
+    def load_state(self, state) -> None:
+        with torch.no_grad():
+            for p, s in zip(self.parameters(), state):
+                p.copy_(s)
 
 
-def coarse_fit(model, params, loss_fn, s1, batches, n_frames: int, roots, iterations: int, ctx=None):
-    """``iterations`` Adam steps of the stage-1 loss on the root joints' rotations and translations only.
+def rotation_deg(S) -> float:
+    """Mean over frames of the angle (degrees) of the rotations of world motions S (T, 4, 4)."""
+    return float(torch.rad2deg(kin.rotation_angle(torch.as_tensor(S)[:, :3, :3])).mean())
 
-    Returns the best (total, terms) seen; ``params`` hold the best parameters."""
+
+def coarse_fit(model, body: RigidBody, loss_fn, s1, batches, n_frames: int, iterations: int, ctx=None):
+    """``iterations`` Adam steps of the stage-1 loss on the body's rigid motion only (fit/stage1.py ``evaluate``:
+    data + smoothness, no priors).  Returns the best (total, terms) seen; ``body`` holds the best parameters."""
     from .stage1 import evaluate, lr_factor
 
     render = bool(getattr(loss_fn, "needs_render", False))
     diag = float(getattr(loss_fn, "diag", 1.0))
-    keep = torch.zeros(params.n_joints, device=params.rot6d.device, dtype=params.rot6d.dtype)
-    keep[roots] = 1.0
-    keep = keep[None, :, None]
-    groups = [{"params": [params.rot6d], "base": float(s1.lr)},
-              {"params": [params.trans], "base": float(s1.lr) * s1.trans_lr_scale * diag}]
+    groups = [{"params": [body.angle], "base": float(s1.lr)},
+              {"params": [body.shift], "base": float(s1.lr) * s1.trans_lr_scale * diag}]
     opt = torch.optim.Adam(groups, lr=float(s1.lr), betas=(0.9, 0.99))
-    best = (math.inf, params.state(), {})
+    best = (math.inf, body.state(), {})
     for i in range(iterations + 1):
         opt.zero_grad(set_to_none=True)
         last = i == iterations
-        total, terms = evaluate(model, params, loss_fn, model.parents, 0.0, 0.0, batches, n_frames, not last, ctx,
+        total, terms = evaluate(model, body, loss_fn, model.parents, 0.0, 0.0, batches, n_frames, not last, ctx,
                                 render)
         if math.isfinite(total) and total < best[0]:
-            best = (total, params.state(), terms)
+            best = (total, body.state(), terms)
         if last or not math.isfinite(total):
             break
-        for p in (params.rot6d, params.trans):
-            if p.grad is not None:
-                p.grad.mul_(keep)
         f = lr_factor(i, iterations, 0, s1.lr_decay)
         for g in opt.param_groups:
             g["lr"] = g["base"] * f
         opt.step()
         if ctx is not None:
             ctx.progress("stage1", 0, 0, loss=total, message=f"body init {i + 1}/{iterations}")
-    if best[1] is not None:
-        params.load_state(best[1])
+    body.load_state(best[1])
     return best[0], best[2]
 
 
@@ -321,10 +380,10 @@ def body_init(model, rig, mesh, reference, loss_fn, cfg, batches, device, ctx=No
     """(Motion to start stage 1 from, or None to start at rest; report ``body_init``).
 
     Report keys: kept (the init starts the fit), note, sources (frames per estimate source), estimate_rotation_deg
-    (mean |2D rotation|), root_rotation_deg (mean |root rotation| of the init), energy_rest, energy_init (the stage-1
-    data + smoothness loss of the rest pose and of the init), iterations, seconds.
+    (mean |2D rotation|), root_rotation_deg (mean |rotation| of the body's motion in the init), energy_rest,
+    energy_init (the stage-1 data + smoothness loss of the rest pose and of the init), iterations, seconds.
     """
-    from .params import init_params, motion_from_params, params_from_motion
+    from .params import init_params
     from .stage1 import evaluate
 
     s1, bcfg = cfg.stage1, cfg.stage1.body_init
@@ -332,22 +391,21 @@ def body_init(model, rig, mesh, reference, loss_fn, cfg, batches, device, ctx=No
     fps = reference.frames.fps or cfg.fps or 24.0
     if not (getattr(loss_fn, "use_track", False) or getattr(loss_fn, "use_mask", False)):
         return None, {"kept": False, "note": "off: the loss has no mask or track term"}
-    motion, rep = estimate(mesh, rig, reference, bcfg, cfg.render, device, fps)
-    if motion is None:
+    S0, rep = estimate_world(mesh, reference, bcfg, cfg.render, device)
+    if S0 is None:
         return None, dict(rep, kept=False)
-    T = motion.n_frames
+    T = len(S0)
     render = bool(getattr(loss_fn, "needs_render", False))
-    roots = torch.as_tensor(np.nonzero(np.asarray(rig.parents) < 0)[0], device=device)
-    rest_p = init_params(T, rig.n_joints, device)
-    e_rest = evaluate(model, rest_p, loss_fn, model.parents, 0.0, 0.0, batches, T, False, ctx, render)[0]
-    params = params_from_motion(motion, device, rig=rig, n_frames=T)
+    e_rest = evaluate(model, init_params(T, rig.n_joints, device), loss_fn, model.parents, 0.0, 0.0, batches, T,
+                      False, ctx, render)[0]
+    c = np.asarray(mesh.vertices, np.float64).mean(0)
+    body = RigidBody(S0, rig, c, viewing_ray(reference.camera, c), device)
     n_it = max(0, int(bcfg.iterations))
-    e_init = coarse_fit(model, params, loss_fn, s1, batches, T, roots, n_it, ctx)[0]
+    e_init = coarse_fit(model, body, loss_fn, s1, batches, T, n_it, ctx)[0]
     with torch.no_grad():
-        rot = root_rotation_deg(params.rotations(), roots)
-
+        S = body.world().double().cpu().numpy()
     kept = bool(math.isfinite(e_init) and e_init < e_rest)
-    rep.update(kept=kept, energy_rest=float(e_rest), energy_init=float(e_init), root_rotation_deg=rot,
+    rep.update(kept=kept, energy_rest=float(e_rest), energy_init=float(e_init), root_rotation_deg=rotation_deg(S),
                iterations=n_it, seconds=time.perf_counter() - t0,
                note="kept: lower energy than the rest pose" if kept else "not kept: no lower energy than the rest pose")
-    return (motion_from_params(params, fps, names=rig.names, name="body_init") if kept else None), rep
+    return (root_motion(S, rig, fps) if kept else None), rep

@@ -194,7 +194,7 @@ def test_body_init_estimate_from_masks_alone_follows_the_rear():
 
 @pytest.mark.skipif(not (DEMO / "horse.glb").is_file(), reason="no demo asset")
 def test_walk_in_place_gets_a_near_zero_root_rotation():
-    from animamimic_addon.fit.body_init import body_init, estimate
+    from animamimic_addon.fit.body_init import body_init
     from animamimic_addon.fit.losses import VertexLoss
     from animamimic_addon.fit.params import RigModel
     from animamimic_addon.fit.stage1 import frame_batches
@@ -202,11 +202,8 @@ def test_walk_in_place_gets_a_near_zero_root_rotation():
     mesh, rig, truth, verts, ref = syn.asset_scene(DEMO / "horse.glb", "AnimalArmature|Walk", n_frames=6, size=64,
                                                   n_tracks=200, azimuth_deg=60.0)
     cfg = Config()
-    cfg.stage1.body_init.iterations = 10
-    m, rep = estimate(mesh, rig, ref, cfg.stage1.body_init, cfg.render, "cpu", 24.0)
-    roots = np.nonzero(rig.parents < 0)[0]
-    assert rep["estimate_rotation_deg"] < 3.0, rep
-    assert B.root_rotation_deg(torch.as_tensor(m.rotations), roots) < 3.0
+    S, rep = B.estimate_world(mesh, ref, cfg.stage1.body_init, cfg.render, "cpu")
+    assert rep["estimate_rotation_deg"] < 3.0 and B.rotation_deg(S) < 3.0, rep
     loss = VertexLoss(mesh, ref, ref.camera, cfg)
     init, rep = body_init(RigModel(rig, mesh.vertices), rig, mesh, ref, loss, cfg, frame_batches(6, 0), "cpu")
     assert rep["root_rotation_deg"] < 3.0, rep
