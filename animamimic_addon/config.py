@@ -76,7 +76,8 @@ def _coerce(value, typ, where: str):
     if origin in (list, tuple):
         if not isinstance(value, (list, tuple)):
             raise InputError(where, f"expected a list, got {value!r}")
-        return list(value)
+        args = [a for a in typing.get_args(typ) if a is not Ellipsis]
+        return [_coerce(v, args[0], where) for v in value] if len(args) == 1 else list(value)
     return value
 
 
@@ -116,6 +117,11 @@ def key_range(cls, key: str):
 
 
 def _check_range(cls, key: str, value, path: str) -> None:
+    """``value`` (or each item of a list) within the key's range."""
+    if isinstance(value, (list, tuple)):
+        for v in value:
+            _check_range(cls, key, v, path)
+        return
     rng = key_range(cls, key)
     if rng is None or isinstance(value, bool) or not isinstance(value, (int, float)):
         return

@@ -34,6 +34,27 @@ def axis_angle_to_matrix(aa: torch.Tensor) -> torch.Tensor:
     return eye + s * K + (1 - c) * (K @ K)
 
 
+def matrix_to_axis_angle(R: torch.Tensor) -> torch.Tensor:
+    """(..., 3, 3) rotations -> (..., 3) axis * angle, angle in [0, pi], through the unit quaternion (Shepperd's
+    branch choice: stable near the identity and near a half turn, unlike the sine vector)."""
+    m = R
+    m00, m11, m22 = m[..., 0, 0], m[..., 1, 1], m[..., 2, 2]
+    q_abs = torch.sqrt(torch.stack([1 + m00 + m11 + m22, 1 + m00 - m11 - m22, 1 - m00 + m11 - m22,
+                                    1 - m00 - m11 + m22], -1).clamp_min(0))  # 2 |q_w|, 2 |q_x|, 2 |q_y|, 2 |q_z|
+    a, b, c = m[..., 2, 1] - m[..., 1, 2], m[..., 0, 2] - m[..., 2, 0], m[..., 1, 0] - m[..., 0, 1]
+    d, e, f = m[..., 1, 0] + m[..., 0, 1], m[..., 0, 2] + m[..., 2, 0], m[..., 2, 1] + m[..., 1, 2]
+    cand = torch.stack([torch.stack([q_abs[..., 0] ** 2, a, b, c], -1), torch.stack([a, q_abs[..., 1] ** 2, d, e], -1),
+                        torch.stack([b, d, q_abs[..., 2] ** 2, f], -1), torch.stack([c, e, f, q_abs[..., 3] ** 2], -1)],
+                       -2) / (2 * q_abs.clamp_min(0.1))[..., None]  # (..., 4 branches, 4): each branch's quaternion
+    pick = q_abs.argmax(-1)[..., None, None].expand(q_abs.shape[:-1] + (1, 4))
+    q = torch.gather(cand, -2, pick)[..., 0, :]
+    q = q * torch.where(q[..., :1] < 0, -1.0, 1.0)  # w >= 0: the angle is at most a half turn
+    q = q / q.norm(dim=-1, keepdim=True)
+    s = q[..., 1:].norm(dim=-1, keepdim=True)
+    angle = 2 * torch.atan2(s, q[..., :1])
+    return q[..., 1:] * torch.where(s > 1e-7, angle / s.clamp_min(1e-12), 2.0 / q[..., :1].clamp_min(1e-12))
+
+
 def skew(v: torch.Tensor) -> torch.Tensor:
     """(..., 3) -> (..., 3, 3) cross-product matrix."""
     z = torch.zeros_like(v[..., 0])

@@ -76,6 +76,22 @@ class GroundConfig:
 
 
 @dataclass
+class FlipConfig:
+    """Depth-flip search (fit/flip.py): per limb chain and frame, the mirror image of its swing across the image
+    plane is tried and kept where the objective is lower.  On for rigs with limbs (legs, lateral limbs), off by itself
+    for limbless bodies and for losses with no per-frame energy.
+    """
+
+    RANGES: ClassVar[dict] = {"at": (0.0, 1.0), "margin": (0.0, 1.0), "min_out_deg": (0.0, 90.0)}
+
+    enabled: bool = True
+    # when: fractions of the rendered phase (0 = its start, after the tracks-only pre-iterations; 0.5 = its middle)
+    at: list[float] = field(default_factory=lambda: [0.0, 0.5])
+    margin: float = 1e-3  # a chain flips only where that lowers its frames' energy by more than this x the total
+    min_out_deg: float = 5.0  # chains whose axis never leaves the image plane by this much are not tried
+
+
+@dataclass
 class Stage1Config:
     """Joint-motion fit (Adam on per-frame 6D rotations and translations)."""
 
@@ -130,3 +146,4 @@ class Stage1Config:
     checkpoint_every: int = 25  # with a cache folder: save the fit's state every N iterations (0 = off), resume there
     articulation: ArticulationConfig = field(default_factory=ArticulationConfig)
     ground: GroundConfig = field(default_factory=GroundConfig)
+    flip: FlipConfig = field(default_factory=FlipConfig)

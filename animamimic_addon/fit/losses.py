@@ -677,6 +677,33 @@ class VertexLoss:
                                       self.render_size, float(self.cfg.stage1.cover_margin_px), reduction="none"))
         return torch.stack(rows, 0)
 
+    def frame_energy(self, vertices: torch.Tensor, frame_index, occlusion_tol: float | None = None,
+                     render_terms: bool = True) -> torch.Tensor:
+        """(T',) each frame's weighted data terms (tracks and the rendered terms; no smoothness) for vertices
+        (T', V, 3) of any frames ``frame_index`` (T',), e.g. several hypotheses of one frame; summed over the clip
+        and divided by its length they are the data part of :meth:`__call__`.
+
+        ``occlusion_tol`` (x the bbox diagonal): the tracks hidden by these vertices' own z-buffer are dropped (as
+        :meth:`update_track_visibility` does for the fit), else the current ``track_vis`` is used."""
+        w = self.weights
+        idx = torch.as_tensor(frame_index, device=self.device, dtype=torch.long).reshape(-1)
+        out = vertices.new_zeros(int(idx.numel()))
+        if self.use_track:
+            pts = self.track_points(vertices)
+            vis = self.track_vis[idx]
+            if occlusion_tol is not None:
+                hidden = occluded_points(vertices, self.faces, pts, self.render_cam, occlusion_tol * self.diag,
+                                         self.cfg.render)
+                vis = torch.where(hidden, torch.zeros_like(vis), self.track_vis_ref[idx])
+            xy, _ = self.project(pts)
+            out = out + w.track * track_loss(xy, self.tracks[idx], vis, self.image_size, reduction="none",
+                                             robust=float(self.cfg.stage1.track_robust))
+        if self.needs_render and render_terms:
+            per = self.image_terms(vertices, idx)
+            for r, name in enumerate(self.image_term_names()):
+                out = out + getattr(w, name) * per[r]
+        return out
+
     def __call__(self, vertices: torch.Tensor, frame_index, context: int = 0, n_total: int | None = None,
                  render_terms: bool = True):
         """(total, terms) for vertices (T', V, 3) of consecutive frames ``frame_index`` (T',)."""

@@ -44,6 +44,16 @@ def unbounded_angles(a: np.ndarray, limits: np.ndarray, knee: float = KNEE) -> n
     return np.where(limits > 0, np.sign(a) * (np.minimum(m, k) + over), 0.0)
 
 
+def unbounded_angles_t(a: torch.Tensor, limits: torch.Tensor, knee: float = KNEE) -> torch.Tensor:
+    """:func:`unbounded_angles` on torch tensors (any device): the free parameters giving bounded angles ``a``."""
+    lim = limits.clamp_min(1e-12)
+    k = knee * lim
+    m = torch.minimum(a.abs(), 0.999 * lim)
+    r = ((m - k) / (lim - k).clamp_min(1e-12)).clamp(0, 0.999)
+    over = torch.where(m > k, (lim - k) * torch.atanh(r), torch.zeros_like(m))
+    return torch.where(limits > 0, torch.sign(a) * (torch.minimum(m, k) + over), torch.zeros_like(a))
+
+
 @dataclass
 class BoundedJoints:
     """The bounded joints' free angles ``u`` (T, Jb, 3), their indices (Jb,), bases (Jb, 3, 3), limits (Jb, 3)."""
@@ -53,9 +63,16 @@ class BoundedJoints:
     basis: torch.Tensor
     limits: torch.Tensor
 
-    def rotations(self, frames=None) -> torch.Tensor:
-        u = self.u if frames is None else self.u[frames]
+    def rotations(self, frames=None, u=None) -> torch.Tensor:
+        """(T', Jb, 3, 3) rotations of the bounded joints (of angles ``u`` in place of the parameters when given)."""
+        u = (self.u if frames is None else self.u[frames]) if u is None else u
         return kin.axis_angle_to_matrix(torch.einsum("jab,tjb->tja", self.basis, bounded_angles(u, self.limits)))
+
+    def angles_of(self, R: torch.Tensor, slot: int) -> torch.Tensor:
+        """(T, 3) free parameters of bounded joint ``slot`` nearest rotations (T, 3, 3): the rotation's axis-angle in
+        the joint's basis, its locked axes dropped and its angles clipped just inside their limits."""
+        a = torch.einsum("ba,tb->ta", self.basis[slot], kin.matrix_to_axis_angle(R))
+        return unbounded_angles_t(a, self.limits[slot])
 
 
 def bounded_joints(articulation, n_frames: int, device="cpu", dtype=torch.float32, R=None) -> BoundedJoints | None:
@@ -97,10 +114,23 @@ class JointParams:
     def rotations(self, frames=None) -> torch.Tensor:
         """(T', J, 3, 3) rotation matrices, optionally for a slice/index of frames."""
         d6 = self.rot6d if frames is None else self.rot6d[frames]
+        return self.rotations_of(d6, None if self.bounded is None else (
+            self.bounded.u if frames is None else self.bounded.u[frames]))
+
+    def rotations_of(self, d6: torch.Tensor, u: torch.Tensor | None) -> torch.Tensor:
+        """(..., J, 3, 3) rotations of parameter values ``d6`` (..., J, 6) and bounded angles ``u`` (..., Jb, 3)."""
         R = kin.rotation_6d_to_matrix(d6)
         if self.bounded is None:
             return R
-        return R.index_copy(-3, self.bounded.joints, self.bounded.rotations(frames))
+        return R.index_copy(-3, self.bounded.joints, self.bounded.rotations(u=u))
+
+    def slot(self, joint: int) -> tuple[torch.nn.Parameter, int]:
+        """(the parameter holding ``joint``'s rotation, its column): the bounded angles or the 6D rotations."""
+        if self.bounded is not None:
+            hit = torch.nonzero(self.bounded.joints == int(joint)).flatten().tolist()
+            if hit:
+                return self.bounded.u, int(hit[0])
+        return self.rot6d, int(joint)
 
     def translations(self, frames=None) -> torch.Tensor:
         """(T', J, 3) translations, optionally for a slice/index of frames."""

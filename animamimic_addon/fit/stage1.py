@@ -128,10 +128,13 @@ class DepthAnchor:
 
     def __call__(self, verts: torch.Tensor, mats: torch.Tensor, context: int) -> torch.Tensor:
         """Summed anchor over the data frames of posed vertices (T', V, 3) and skinning matrices (T', J, 4, 4)."""
-        verts, mats = verts[context:], mats[context:]
+        return self.frames(verts[context:], mats[context:]).sum()
+
+    def frames(self, verts: torch.Tensor, mats: torch.Tensor) -> torch.Tensor:
+        """(T',) the anchor of each frame."""
         pts = verts if self.root is None else \
             (mats[:, self.root, :3, :3] @ self.centroid + mats[:, self.root, :3, 3])[:, None]
-        return depth_anchor_loss(pts, self.world_to_cam, self.rest_z, self.scale, "sum", self.free)
+        return depth_anchor_loss(pts, self.world_to_cam, self.rest_z, self.scale, "none", self.free)
 
 
 @dataclass
@@ -405,13 +408,315 @@ def articulation_of(rig: Rig, mesh: Mesh, s1, lateral):
     return art
 
 
+@dataclass
+class Objective:
+    """The stage-1 objective's constants (rig model, loss, batches, regulariser, priors): ``obj(params, backward,
+    render_terms)`` is :func:`evaluate`; :meth:`frame_energies` its per-frame part for any set of poses."""
+
+    model: RigModel
+    loss_fn: object
+    parents: np.ndarray
+    theta_hat: float
+    w_reg: float
+    batches: list
+    n_frames: int
+    priors: list
+    clip_priors: list
+    ctx: object = None
+
+    def __call__(self, params, backward: bool, render_terms: bool = True):
+        return evaluate(self.model, params, self.loss_fn, self.parents, self.theta_hat, self.w_reg, self.batches,
+                        self.n_frames, backward, self.ctx, render_terms, self.priors, self.clip_priors)
+
+    def frame_energies(self, R: torch.Tensor, t: torch.Tensor, frames: torch.Tensor, chunk: int,
+                       render_terms: bool = True, occlusion_tol: float | None = None) -> torch.Tensor:
+        """(N,) each pose's share of the objective's per-frame part (data terms, joint-angle regulariser, per-frame
+        priors: summed over a clip's frames they are those terms' total) for rotations (N, J, 3, 3), translations
+        (N, J, 3) of reference frames ``frames`` (N,), ``chunk`` poses per forward, no grad."""
+        out = []
+        with torch.no_grad():
+            for a in range(0, int(R.shape[0]), max(1, int(chunk))):
+                if self.ctx is not None and hasattr(self.ctx, "check_cancel"):
+                    self.ctx.check_cancel()
+                Rb, tb, fb = R[a:a + chunk], t[a:a + chunk], frames[a:a + chunk]
+                M = self.model.skinning(Rb, tb)
+                verts = self.model.vertices(Rb, tb, M)
+                e = self.loss_fn.frame_energy(verts, fb, occlusion_tol, render_terms)
+                if self.w_reg > 0:
+                    e = e + self.w_reg * reg_from_rotations(Rb, self.theta_hat, self.parents, reduction="none")
+                for prior in self.priors:
+                    if hasattr(prior, "frames"):
+                        e = e + prior.weight * prior.frames(verts, M)
+                out.append(e)
+        return torch.cat(out) / self.n_frames
+
+
+def _prepare_priors(mesh: Mesh, rig: Rig, reference: Reference, s1, model: RigModel, diag: float, mirror,
+                    art, device, warnings: list) -> tuple[list, list, dict]:
+    """(per-batch priors, clip priors, notes for the report) of the objective: the depth prior (anchor and/or
+    no-sidestep, ``stage1.depth_prior``), the hinge prior and the ground priors; ``mirror``: (axis or None, note)."""
+    mirror_axis, mirror_note = mirror
+    lateral, lateral_note = _lateral_prior(mesh, rig, model, reference.camera, s1, diag, mirror_axis, mirror_note)
+    use = _depth_priors(s1.depth_prior, lateral is not None, float(s1.depth_anchor) > 0)
+    if s1.depth_prior in ("lateral", "both") and lateral is None and s1.lateral_prior > 0:
+        warnings.append(f"stage 1: {lateral_note}, so the no-sidestep prior is off"
+                        + (" and the depth anchor holds the depth instead" if "anchor" in use else ""))
+    priors, anchor_mode = [], None
+    if "anchor" in use:
+        w2c = torch.as_tensor(reference.camera.world_to_cam, device=device, dtype=torch.float32)
+        rest_v = torch.as_tensor(mesh.vertices, device=device, dtype=torch.float32)
+        rest_z = mean_camera_depth(rest_v, w2c)
+        anchor_mode = _anchor_mode(s1.depth_anchor_mode, mirror_axis is not None)
+        root_j = int(np.nonzero(rig.parents < 0)[0][0]) if anchor_mode == "rigid" else None
+        priors.append(DepthAnchor(float(s1.depth_anchor), w2c, rest_z, diag, root_j, rest_v.mean(0),
+                                  float(s1.depth_anchor_free)))
+    clip_priors = [HingePrior(float(s1.weights.hinge), rig.parents)] if s1.weights.hinge > 0 else []
+    if "lateral" in use:
+        clip_priors.append(lateral)
+    ground, ground_note = ground_priors(art, reference.camera, s1.ground, diag, device)
+    clip_priors += ground
+    notes = {"depth_prior": sorted(use) if use else ["none"], "depth_prior_note": lateral_note,
+             "depth_anchor_mode": anchor_mode, "ground_note": ground_note}
+    return priors, clip_priors, notes
+
+
+def flip_chains(rig: Rig, mesh: Mesh, s1, art, mirror_axis, loss_fn) -> tuple[list, str]:
+    """(the limb chains the depth-flip search tries, a note): none when ``stage1.flip`` is off, the loss has no
+    per-frame energy (an oracle) or the rig has no limbs."""
+    from .flip import limb_chains
+
+    if not s1.flip.enabled:
+        return [], "off (stage1.flip.enabled = false)"
+    if not hasattr(loss_fn, "frame_energy"):
+        return [], "off: the loss has no per-frame energy"
+    if art is None:  # the ground and the articulation are off: the limbs still come from the rig's geometry
+        from ..rig.articulation import classify
+
+        art = classify(rig, mesh.vertices, mirror_axis, s1.articulation)
+    chains = limb_chains(art, rig.parents)
+    if not chains:
+        return [], "off: the rig has no limbs" + ("" if mirror_axis is not None else " (no mirror plane)")
+    return chains, f"{len(chains)} limb chains, at {', '.join(f'{a:g}' for a in s1.flip.at)} of the rendered phase"
+
+
+class _Phases:
+    """fit_motion's optimisation: Adam phases over every frame, the occlusion updates of the track term, periodic
+    checkpoints, the non-finite step guard and the depth-flip searches (fit/flip.py)."""
+
+    def __init__(self, obj: Objective, params, s1, diag: float, rig: Rig, device, t_start: float, n_pre: int,
+                 resume=None, chains=(), eye=None, warnings=None):
+        self.obj, self.params, self.s1, self.diag, self.names = obj, params, s1, diag, list(rig.names)
+        self.resume, self.t_start, self.n_pre = resume, t_start, n_pre
+        self.n_all = n_pre + max(0, int(s1.iterations))
+        self.chains, self.eye = list(chains), eye
+        self.warnings = warnings if warnings is not None else []
+        self.curve: list = []
+        self.state = {"rejects": 0, "lr_scale": 1.0, "stop": False}
+        if self.chains:
+            self.state["flip"] = []
+        loss_fn = obj.loss_fn
+        self.occ_every = (int(s1.track_occlusion_every)
+                          if loss_fn.use_track and hasattr(loss_fn, "update_track_visibility") else 0)
+        root = torch.as_tensor(rig.parents < 0, device=device)
+        self.child_scale = torch.where(root, 1.0, float(s1.child_trans_scale)).to(params.trans.dtype)[None, :, None]
+
+    def update_occlusion(self) -> float:
+        frac, params = 0.0, self.params
+        with torch.no_grad():
+            for s, e, _ in self.obj.batches:
+                verts = self.obj.model.vertices(params.rotations(slice(s, e)), params.translations(slice(s, e)))
+                frac = self.obj.loss_fn.update_track_visibility(verts, float(self.s1.track_occlusion_tol), start=s)
+        return frac
+
+    def _optimizer(self):
+        s1, params = self.s1, self.params
+        lr = float(s1.lr)
+        tlr = lr * s1.trans_lr_scale * self.diag
+        groups = [{"params": [params.rot6d], "base": lr}, {"params": [params.trans], "base": tlr}]
+        if params.bounded is not None:  # an Adam step turns a 6D rotation about twice as far as an angle
+            groups.append({"params": [params.bounded.u], "base": lr * s1.articulation.lr_scale})
+        return torch.optim.Adam(groups, lr=lr, betas=(0.9, 0.99))
+
+    def flip_iterations(self, n_it: int) -> set:
+        """The iterations of a rendered phase of ``n_it`` at which the depth-flip search runs."""
+        if not self.chains or n_it <= 0:
+            return set()
+        return {min(n_it - 1, int(round(float(a) * n_it))) for a in self.s1.flip.at}
+
+    def run(self, n_it: int, offset: int, render_terms: bool, start: int = 0, restored=None):
+        """One phase of ``n_it`` iterations (from ``start``, with ``restored`` Adam state and best-so-far): the
+        (total, terms, iteration) of the parameters it leaves, the best seen."""
+        s1, params, state, resume = self.s1, self.params, self.state, self.resume
+        opt = self._optimizer()
+        best = (math.inf, params.state(), offset - 1, {})
+        if restored is not None:
+            opt.load_state_dict(restored["adam"])
+            best = restored["best"]
+        flips = self.flip_iterations(n_it) if render_terms else set()
+        for i in range(start, n_it):
+            it = offset + i
+            if resume is not None and render_terms and resume.due(i, start, self.occ_every):
+                resume.save(i=i, params=params.state(), adam=opt.state_dict(), best=best, curve=self.curve,
+                            state=state, warnings=self.warnings)
+            if s1.time_budget_s > 0 and time.perf_counter() - self.t_start > s1.time_budget_s:
+                self.warnings.append(f"stage 1 stopped at iteration {it}/{self.n_all}: time budget of "
+                                     f"{s1.time_budget_s:g} s spent")
+                state["stop"] = True
+                break
+            f = lr_factor(i, n_it, s1.warmup, s1.lr_decay) * state["lr_scale"]
+            for g in opt.param_groups:
+                g["lr"] = g["base"] * f
+            if i in flips and self.flip_search(it, opt, render_terms):
+                best = (math.inf,) + best[1:]  # the parameters jumped: compare only from here on
+            if self.occ_every > 0 and i % self.occ_every == 0:
+                self.update_occlusion()
+                best = (math.inf,) + best[1:]  # the track loss changed: compare only from here on
+            best, stopped = self._step(opt, best, it, render_terms)
+            if stopped:
+                break
+        # the parameters after the last step have not been evaluated yet
+        final = self.obj(params, False, render_terms)
+        if not (math.isfinite(final[0]) and final[0] <= best[0]) and math.isfinite(best[0]):
+            params.load_state(best[1])
+            return best[0], best[3], best[2]
+        return final[0], final[1], offset + n_it
+
+    def _step(self, opt, best: tuple, it: int, render_terms: bool) -> tuple:
+        """One Adam step over every frame (or a rejected one): (the best-so-far after it, whether the fit stops)."""
+        params, state, s1 = self.params, self.state, self.s1
+        opt.zero_grad(set_to_none=True)
+        total, terms = self.obj(params, True, render_terms)
+        if params.trans.grad is not None:
+            params.trans.grad.mul_(self.child_scale)
+        if math.isfinite(total) and _grads_finite(params.parameters()):
+            if total < best[0]:
+                best = (total, params.state(), it, terms)
+            opt.step()
+        else:
+            state["rejects"] += 1
+            state["lr_scale"] *= 0.5
+            self.warnings.append(f"stage 1 iteration {it}: non-finite loss or gradient, step rejected, lr halved")
+            opt.zero_grad(set_to_none=True)
+            params.load_state(best[1])  # back to the last good parameters
+            if state["rejects"] >= s1.max_rejects:
+                self.warnings.append(f"stage 1 stopped after {state['rejects']} rejected steps")
+                state["stop"] = True
+                return best, True
+        self.curve.append(total if math.isfinite(total) else None)
+        ctx = self.obj.ctx
+        if ctx is not None:
+            ctx.progress("stage1", it + 1, self.n_all, loss=total if math.isfinite(total) else None,
+                         message="tracks pre-fit" if not render_terms and self.n_pre else "",
+                         losses={k: float(v) for k, v in terms.items()})
+        return best, False
+
+    def flip_search(self, it: int, opt, render_terms: bool) -> bool:
+        """The depth-flip search at iteration ``it`` (fit/flip.py): the proposed flips of every chain applied at
+        once and kept if the full objective is lower (Adam's first moments of the flipped entries cleared); the run
+        is recorded in ``state["flip"]``.  True when flips were kept."""
+        from . import flip as F
+
+        params, obj, fc = self.params, self.obj, self.s1.flip
+        hyp = F.build_hypotheses(params, obj.model, self.chains, self.eye, math.radians(fc.min_out_deg))
+        run = {"iteration": int(it), "tried": [self.names[c.root] for c in hyp.chains], "flipped": {},
+               "energy_before": None, "energy_after": None, "kept": False}
+        self.state["flip"].append(run)
+        if not hyp.chains:
+            return False
+        T, tol = params.n_frames, float(self.s1.track_occlusion_tol) if self.occ_every > 0 else None
+        d6, u = hyp.d6.flatten(0, 1), None if hyp.u is None else hyp.u.flatten(0, 1)
+        with torch.no_grad():
+            R = params.rotations_of(d6, u)
+            t = params.translations().detach().repeat(hyp.n, 1, 1)
+            cam = obj.loss_fn.cam
+            chunk = frames_per_batch(self.s1.batch_frames, int(R.shape[0]), R.device, cam.width * cam.height)
+            frames = torch.arange(T, device=R.device).repeat(hyp.n)
+            energy = obj.frame_energies(R, t, frames, chunk, render_terms, tol).reshape(hyp.n, T)
+            mats = obj.model.skinning(R, t).reshape((hyp.n, T) + R.shape[1:-2] + (4, 4))
+            pair = F.chain_pair_costs(obj.model, mats, hyp.chains, float(self.s1.weights.smooth1), T, self.diag)
+        labels, _ = F.best_labels(energy.double().cpu().numpy(), pair.double().cpu().numpy(), float(fc.margin))
+        picked = [(c, lab) for c, lab in enumerate(labels) if lab.any()]
+        run["flipped"] = {self.names[hyp.chains[c].root]: int(lab.sum()) for c, lab in picked}
+        if not picked:
+            return False
+        return self._apply_flips(hyp, picked, opt, render_terms, run)
+
+    def _apply_flips(self, hyp, picked: list, opt, render_terms: bool, run: dict) -> bool:
+        """Apply the picked (chain, frame labels) flips; keep them only if the full objective (its track term with
+        the visibility each pose's z-buffer gives) is lower."""
+        params, loss_fn = self.params, self.obj.loss_fn
+        vis = None
+        if self.occ_every > 0:
+            vis = (loss_fn.track_vis, loss_fn.track_vis.clone(), loss_fn.track_occluded_fraction)
+            self.update_occlusion()
+        before = self.obj(params, False, render_terms)[0]
+        saved = params.state()
+        masks = []
+        with torch.no_grad():
+            for c, lab in picked:
+                p, col = hyp.slots[c]
+                m = torch.as_tensor(lab, device=p.device)
+                p[m, col] = hyp.values[c][m].to(p.dtype)
+                masks.append((p, col, m))
+        if self.occ_every > 0:
+            self.update_occlusion()
+        after = self.obj(params, False, render_terms)[0]
+        run.update(energy_before=float(before), energy_after=float(after), kept=bool(after < before))
+        if not run["kept"]:
+            params.load_state(saved)
+            if vis is not None:  # the visibility as it was (the same object where it was the tracker's own)
+                loss_fn.track_vis = vis[0] if vis[0] is loss_fn.track_vis_ref else vis[1]
+                loss_fn.track_occluded_fraction = vis[2]
+            return False
+        for p, col, m in masks:  # momentum of the old pose would pull the flipped joints back
+            st = opt.state.get(p, {})
+            if "exp_avg" in st:
+                st["exp_avg"][m, col] = 0.0
+        return True
+
+
+def _finish_report(phases: _Phases, obj: Objective, params, art, notes: dict, flip_note: str, final: tuple,
+                   device, seconds: float, saved) -> dict:
+    """The stage-1 report (see :func:`fit_motion`)."""
+    final_total, final_terms, best_it = final
+    iterations = len(phases.curve)
+    flip_runs = phases.state.get("flip", [])
+    report = {
+        "iterations": iterations,
+        "seconds": seconds,
+        "seconds_per_iteration": seconds / max(1, iterations + 1),
+        "device": str(device),
+        "n_frames": obj.n_frames,
+        "batches": len(obj.batches),
+        "loss": float(final_total),
+        "final": {k: float(v) for k, v in final_terms.items()},
+        "loss_curve": phases.curve,
+        "best_iteration": int(best_it),
+        "pre_iterations": phases.n_pre,
+        "rejected_steps": phases.state["rejects"],
+        "track_occluded_fraction": float(getattr(obj.loss_fn, "track_occluded_fraction", 0.0)),
+        **notes,
+        "articulation": art.counts() if art is not None else None,
+        "articulation_note": art.note if art is not None else "off (stage1.articulation.enabled = false)",
+        "flip": {"enabled": bool(phases.chains), "note": flip_note,
+                 "chains": [phases.names[c.root] for c in phases.chains], "runs": flip_runs,
+                 "flips_kept": sum(len(r["flipped"]) for r in flip_runs if r["kept"])},
+        "objective": objective_terms(obj.loss_fn, phases.s1, obj.priors, obj.clip_priors, params.bounded is not None),
+        "warnings": phases.warnings,
+    }
+    if saved is not None:
+        report["resumed_from"] = int(saved["i"]) + phases.n_pre
+    return report
+
+
 def fit_motion(mesh: Mesh, rig: Rig, reference: Reference, cfg=None, ctx=None, init: Motion | None = None,
                loss_fn: VertexLoss | None = None, resume=None):
     """Fit a records.Motion driving ``rig`` so the skinned ``mesh`` matches ``reference`` in its camera.
 
     Returns (motion, report) with report keys: iterations, seconds, seconds_per_iteration,
     device, final (unweighted terms of the returned motion), loss (its total), loss_curve,
-    best_iteration, batches, warnings (and resumed_from when ``resume`` restored a run).
+    best_iteration, batches, flip (the depth-flip search: chains, and per run the chains tried, the
+    flips kept and the objective before and after), warnings (and resumed_from when ``resume`` restored a run).
     ``resume``: a checkpoint.Stage1Progress; the rendered phase saves its full state there every
     ``resume.every`` iterations and a later call with the same inputs continues from the last one.
     """
@@ -437,150 +742,34 @@ def fit_motion(mesh: Mesh, rig: Rig, reference: Reference, cfg=None, ctx=None, i
     else:
         params = init_params(T, rig.n_joints, device, articulation=art)
 
-    root = torch.as_tensor(rig.parents < 0, device=device)
-    child_scale = torch.where(root, 1.0, float(s1.child_trans_scale)).to(params.trans.dtype)[None, :, None]
     cam = reference.camera
     batches = frame_batches(T, frames_per_batch(s1.batch_frames, T, device, cam.width * cam.height))
-    theta_hat = math.radians(s1.theta_hat_deg)
-    w_reg = float(s1.weights.reg)
-    n_main = max(0, int(s1.iterations))
-    lateral, lateral_note = _lateral_prior(mesh, rig, model, reference.camera, s1, diag, mirror_axis, mirror_note)
-    use = _depth_priors(s1.depth_prior, lateral is not None, float(s1.depth_anchor) > 0)
-    if s1.depth_prior in ("lateral", "both") and lateral is None and s1.lateral_prior > 0:
-        warnings.append(f"stage 1: {lateral_note}, so the no-sidestep prior is off"
-                        + (" and the depth anchor holds the depth instead" if "anchor" in use else ""))
-    priors, anchor_mode = [], None
-    if "anchor" in use:
-        w2c = torch.as_tensor(reference.camera.world_to_cam, device=device, dtype=torch.float32)
-        rest_v = torch.as_tensor(mesh.vertices, device=device, dtype=torch.float32)
-        rest_z = mean_camera_depth(rest_v, w2c)
-        anchor_mode = _anchor_mode(s1.depth_anchor_mode, mirror_axis is not None)
-        root_j = int(np.nonzero(rig.parents < 0)[0][0]) if anchor_mode == "rigid" else None
-        priors.append(DepthAnchor(float(s1.depth_anchor), w2c, rest_z, diag, root_j, rest_v.mean(0),
-                                  float(s1.depth_anchor_free)))
-    clip_priors = [HingePrior(float(s1.weights.hinge), rig.parents)] if s1.weights.hinge > 0 else []
-    if "lateral" in use:
-        clip_priors.append(lateral)
-    ground, ground_note = ground_priors(art, reference.camera, s1.ground, diag, device)
-    clip_priors += ground
+    priors, clip_priors, notes = _prepare_priors(mesh, rig, reference, s1, model, diag, (mirror_axis, mirror_note),
+                                                 art, device, warnings)
+    obj = Objective(model, loss_fn, rig.parents, math.radians(s1.theta_hat_deg), float(s1.weights.reg), batches, T,
+                    priors, clip_priors, ctx)
+    chains, flip_note = flip_chains(rig, mesh, s1, art, mirror_axis, loss_fn)
+    w2c = np.asarray(cam.world_to_cam, np.float64)
+    eye = torch.as_tensor(-w2c[:3, :3].T @ w2c[:3, 3], device=device, dtype=torch.float32)
     # phase 1 (cheap, no rendering): tracks + smoothness + reg, only when the main loss renders
     n_pre = max(0, int(s1.pre_iterations)) if (loss_fn.use_track and loss_fn.needs_render) else 0
-    n_all = n_pre + n_main
-    curve: list = []
-    occ_every = (int(s1.track_occlusion_every) if loss_fn.use_track and hasattr(loss_fn, "update_track_visibility")
-                 else 0)
-
-    def update_occlusion() -> float:
-        frac = 0.0
-        with torch.no_grad():
-            for s, e, _ in batches:
-                verts = model.vertices(params.rotations(slice(s, e)), params.translations(slice(s, e)))
-                frac = loss_fn.update_track_visibility(verts, float(s1.track_occlusion_tol), start=s)
-        return frac
-
-    state = {"rejects": 0, "lr_scale": 1.0, "stop": False}
+    n_main = max(0, int(s1.iterations))
+    phases = _Phases(obj, params, s1, diag, rig, device, t_start, n_pre, resume, chains, eye, warnings)
     saved = resume.load() if resume is not None else None
-
-    def run_phase(n_it: int, offset: int, render_terms: bool, start: int = 0, restored=None):
-        lr = float(s1.lr)
-        tlr = lr * s1.trans_lr_scale * diag
-        groups = [{"params": [params.rot6d], "base": lr}, {"params": [params.trans], "base": tlr}]
-        if params.bounded is not None:  # an Adam step turns a 6D rotation about twice as far as an angle
-            groups.append({"params": [params.bounded.u], "base": lr * s1.articulation.lr_scale})
-        opt = torch.optim.Adam(groups,
-                               lr=lr, betas=(0.9, 0.99))
-        best = (math.inf, params.state(), offset - 1, {})
-        if restored is not None:
-            opt.load_state_dict(restored["adam"])
-            best = restored["best"]
-        for i in range(start, n_it):
-            it = offset + i
-            if resume is not None and render_terms and resume.due(i, start, occ_every):
-                resume.save(i=i, params=params.state(), adam=opt.state_dict(), best=best, curve=curve,
-                            state=state, warnings=warnings)
-            if s1.time_budget_s > 0 and time.perf_counter() - t_start > s1.time_budget_s:
-                warnings.append(f"stage 1 stopped at iteration {it}/{n_all}: time budget of "
-                                f"{s1.time_budget_s:g} s spent")
-                state["stop"] = True
-                break
-            f = lr_factor(i, n_it, s1.warmup, s1.lr_decay) * state["lr_scale"]
-            for g in opt.param_groups:
-                g["lr"] = g["base"] * f
-            if occ_every > 0 and i % occ_every == 0:
-                update_occlusion()
-                best = (math.inf,) + best[1:]  # the track loss changed: compare only from here on
-            opt.zero_grad(set_to_none=True)
-            total, terms = evaluate(model, params, loss_fn, rig.parents, theta_hat, w_reg, batches, T, True, ctx,
-                                    render_terms, priors, clip_priors)
-            if params.trans.grad is not None:
-                params.trans.grad.mul_(child_scale)
-            if math.isfinite(total) and _grads_finite(params.parameters()):
-                if total < best[0]:
-                    best = (total, params.state(), it, terms)
-                opt.step()
-            else:
-                state["rejects"] += 1
-                state["lr_scale"] *= 0.5
-                warnings.append(f"stage 1 iteration {it}: non-finite loss or gradient, step rejected, lr halved")
-                opt.zero_grad(set_to_none=True)
-                params.load_state(best[1])  # back to the last good parameters
-                if state["rejects"] >= s1.max_rejects:
-                    warnings.append(f"stage 1 stopped after {state['rejects']} rejected steps")
-                    state["stop"] = True
-                    break
-            curve.append(total if math.isfinite(total) else None)
-            if ctx is not None:
-                ctx.progress("stage1", it + 1, n_all, loss=total if math.isfinite(total) else None,
-                             message="tracks pre-fit" if not render_terms and n_pre else "",
-                             losses={k: float(v) for k, v in terms.items()})
-        # the parameters after the last step have not been evaluated yet
-        final = evaluate(model, params, loss_fn, rig.parents, theta_hat, w_reg, batches, T, False, ctx, render_terms,
-                         priors, clip_priors)
-        if not (math.isfinite(final[0]) and final[0] <= best[0]) and math.isfinite(best[0]):
-            params.load_state(best[1])
-            return best[0], best[3], best[2]
-        return final[0], final[1], offset + n_it
-
-    final_total, final_terms, best_it = math.nan, {}, -1
+    final = (math.nan, {}, -1)
     if saved is not None:  # continue the rendered phase where a killed run last saved it
         params.load_state(saved["params"])
-        curve[:], warnings[:] = saved["curve"], saved["warnings"]
-        state.update(saved["state"])
-        final_total, final_terms, best_it = run_phase(n_main, n_pre, True, saved["i"], saved)
+        phases.curve[:], phases.warnings[:] = saved["curve"], saved["warnings"]
+        phases.state.update(saved["state"])
+        final = phases.run(n_main, n_pre, True, saved["i"], saved)
     else:
         if n_pre:
-            final_total, final_terms, best_it = run_phase(n_pre, 0, False)
-        if not state["stop"] or not n_pre:
-            final_total, final_terms, best_it = run_phase(n_main, n_pre, True)
-    rejects = state["rejects"]
-    iterations = len(curve)
+            final = phases.run(n_pre, 0, False)
+        if not phases.state["stop"] or not n_pre:
+            final = phases.run(n_main, n_pre, True)
     motion = motion_from_params(params, reference.frames.fps or cfg.fps or 24.0, names=rig.names)
-    seconds = time.perf_counter() - t_start
-    report = {
-        "iterations": iterations,
-        "seconds": seconds,
-        "seconds_per_iteration": seconds / max(1, iterations + 1),
-        "device": str(device),
-        "n_frames": T,
-        "batches": len(batches),
-        "loss": float(final_total),
-        "final": {k: float(v) for k, v in final_terms.items()},
-        "loss_curve": curve,
-        "best_iteration": int(best_it),
-        "pre_iterations": n_pre,
-        "rejected_steps": rejects,
-        "track_occluded_fraction": float(getattr(loss_fn, "track_occluded_fraction", 0.0)),
-        "depth_prior": sorted(use) if use else ["none"],
-        "depth_prior_note": lateral_note,
-        "depth_anchor_mode": anchor_mode,
-        "articulation": art.counts() if art is not None else None,
-        "articulation_note": art.note if art is not None else "off (stage1.articulation.enabled = false)",
-        "ground_note": ground_note,
-        "objective": objective_terms(loss_fn, s1, priors, clip_priors, params.bounded is not None),
-        "warnings": warnings,
-    }
-    if saved is not None:
-        report["resumed_from"] = int(saved["i"]) + n_pre
+    report = _finish_report(phases, obj, params, art, notes, flip_note, final, device,
+                            time.perf_counter() - t_start, saved)
     return motion, report
 
 
