@@ -2,8 +2,9 @@
 # Run the benchmarks on the GPU machine (Python 3.12 + torch there; no bpy, no network).
 # The tree that travels is capped at 64 MiB, so the cp312 wheels travel in three ignored folders, one per
 # consecutive call while the machine stays warm (each is installed under /root, outside the repo copy):
-#   A: .whlA (opencv-contrib-python-headless, trimesh, fast-simplification, robust-laplacian) + .assets
-#   C: .whlC (libigl + the first part of Warp: warp/ + dist-info without warp-clang.so, tar | xz -9, split)
+#   A: .whlA (opencv-contrib-python-headless, trimesh, fast-simplification, robust-laplacian)
+#   C: .whlC (libigl + the first part of Warp: warp/ + dist-info without warp-clang.so, tar | xz -9, split) + .assets
+#      (the glTF assets, ../shared/assets/*.glb; A or C copies them wherever they travel)
 #   B: .whlB (the rest of Warp, and tets/: fTetWild meshes of the assets from this machine's content-hashed tet
 #      cache with pytetwild's dist-info, because pytetwild needs pyvista + vtk, too large to carry: stage 2 reads
 #      the cache, ANIMAMIMIC_TET_CACHE); unpacks Warp, then runs what follows "B" as a command (e.g. "perf")
@@ -30,9 +31,10 @@ job() { name=$1; shift; s=$(date +%s.%N)
           > $R/$name.log 2>&1; rc=$?
         echo "$name rc=$rc wall=$(python -c "print(round($(date +%s.%N)-$s,1))")" >> $R/rc.txt; }
 case $step in
-A) cp .assets/* "$A"/ && python -m pip install -q --no-index --no-deps --no-compile --target "$SITE" .whlA/*.whl &&
+A) { [ ! -d .assets ] || cp .assets/* "$A"/; } && python -m pip install -q --no-index --no-deps --no-compile --target "$SITE" .whlA/*.whl &&
    python -c "import cv2, trimesh, robust_laplacian, fast_simplification; print('A ok', cv2.__version__)" ;;
-C) python -m pip install -q --no-index --no-deps --no-compile --target "$SITE" .whlC/*.whl &&
+C) { [ ! -d .assets ] || cp .assets/* "$A"/; } &&
+   python -m pip install -q --no-index --no-deps --no-compile --target "$SITE" .whlC/*.whl &&
    cp .whlC/warpxz.part* /root/ && python -c "import igl; print('C ok')" ;;
 B) cat /root/warpxz.part* .whlB/warpxz.part* | xz -d | tar xf - -C "$SITE" && rm -f /root/warpxz.part* &&
    mkdir -p /root/tets && cp .whlB/tets/* /root/tets/ && cp -r .whlB/pytetwild-*.dist-info "$SITE"/ &&

@@ -24,11 +24,12 @@ from ..render.clips import ClipNotFound, ease_in_from_rest, pick_clip, render_de
 from . import metrics as M
 
 VARIANTS = ("rest", "full", "no_track", "no_mask", "no_rgb", "no_depth", "stage1", "stage1+2", "oracle_depth",
-            "oracle_perception", "oracle_3d", "no_articulation", "no_ground", "no_body_init", "plain", "ground")
-# stage-1 ablations of the anatomy priors and the whole-body initialisation (stage 2 off): plain = all of them off;
-# ground = the ground and contact priors on (off by default)
+            "oracle_perception", "oracle_3d", "no_articulation", "no_ground", "no_body_init", "no_flip", "plain",
+            "ground")
+# stage-1 ablations of the anatomy priors, the whole-body initialisation and the depth-flip search (stage 2 off):
+# plain = all of them off; ground = the ground and contact priors on (off by default)
 ABLATIONS = {"no_articulation": ("articulation",), "no_ground": ("ground",), "no_body_init": ("body_init",),
-             "plain": ("articulation", "ground", "body_init")}
+             "no_flip": ("flip",), "plain": ("articulation", "ground", "body_init", "flip")}
 
 
 class TrueVertexLoss:
@@ -364,6 +365,10 @@ def run_asset(path: Path, out_dir: Path, cfg: Config, args, clip_request: str | 
         row["seconds"] = secs
         row["peak_mem_mb"] = _peak_mem_mb(device)
         rows.append(row)
+        m = row.get("metrics") or {}
+        print(f"[bench] {path.stem}{case} {variant}: " + (", ".join(
+            f"{k} {m[k]:.4f}" for k in ("vertex_err_pct_diag", "input_mask_iou", "novel_mask_iou") if k in m)
+            or row["error"]) + f", stage 1 {secs['stage1']:.1f} s, stage 2 {secs['stage2']:.1f} s", flush=True)
         torch.cuda.empty_cache() if torch.cuda.is_available() else None
     print(f"[bench] {path.stem}{case}: {time.perf_counter() - t_all:.1f} s", flush=True)
     return rows

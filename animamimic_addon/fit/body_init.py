@@ -371,7 +371,8 @@ def coarse_fit(model, body: RigidBody, loss_fn, s1, batches, n_frames: int, iter
             g["lr"] = g["base"] * f
         opt.step()
         if ctx is not None:
-            ctx.progress("stage1", 0, 0, loss=total, message=f"body init {i + 1}/{iterations}")
+            ctx.progress("stage1", i + 1, iterations, loss=total, message=f"body init {i + 1}/{iterations}",
+                         fraction=0.0, losses={k: float(v) for k, v in terms.items()})
     body.load_state(best[1])
     return best[0], best[2]
 

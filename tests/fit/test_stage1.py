@@ -106,7 +106,9 @@ def test_nan_guard_rejects_step(scene, monkeypatch):
         return total, terms
 
     monkeypatch.setattr(VertexLoss, "__call__", poisoned)
-    m, rep = S.fit_motion(mesh, rig, ref, _cfg(8))
+    cfg = _cfg(8)
+    cfg.stage1.body_init.enabled = False  # its root-only fit would take the poisoned calls
+    m, rep = S.fit_motion(mesh, rig, ref, cfg)
     assert rep["rejected_steps"] == 2
     assert any("non-finite" in w for w in rep["warnings"])
     assert np.isfinite(m.rotations).all() and np.isfinite(m.translations).all()
@@ -117,7 +119,7 @@ def test_cancel_is_prompt(scene):
     mesh, rig, motion, verts, ref = scene
     job = Job(S.fit_job, mesh, rig, ref, _cfg(100000), name="stage1")
     seen = threading.Event()
-    job.on_progress = lambda p: seen.set()
+    job.on_progress = lambda p: p.total == 100000 and seen.set()  # the main phase (after the body init's)
     job.start()
     assert seen.wait(30)
     t0 = time.time()
