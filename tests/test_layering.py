@@ -121,7 +121,7 @@ def test_nothing_outside_bench_imports_bench():
 # -- function length: a long function is a pipeline that has not been named step by step ----------------------------
 MAX_FUNCTION_LINES = 100
 # the longest functions allowed over the limit (at most two); each named "module:qualified name"
-LONG_FUNCTIONS_ALLOWED = {"animamimic_addon.fit.stage1:fit_motion"}
+LONG_FUNCTIONS_ALLOWED: set = set()
 
 
 def _is_gpu_kernel(fn) -> bool:

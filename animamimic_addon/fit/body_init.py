@@ -349,7 +349,7 @@ def rotation_deg(S) -> float:
 def coarse_fit(model, body: RigidBody, loss_fn, s1, batches, n_frames: int, iterations: int, ctx=None):
     """``iterations`` Adam steps of the stage-1 loss on the body's rigid motion only (fit/stage1.py ``evaluate``:
     data + smoothness, no priors).  Returns the best (total, terms) seen; ``body`` holds the best parameters."""
-    from .stage1 import evaluate, lr_factor
+    from .objective import evaluate, lr_factor
 
     render = bool(getattr(loss_fn, "needs_render", False))
     diag = float(getattr(loss_fn, "diag", 1.0))
@@ -384,8 +384,8 @@ def body_init(model, rig, mesh, reference, loss_fn, cfg, batches, device, ctx=No
     (mean |2D rotation|), root_rotation_deg (mean |rotation| of the body's motion in the init), energy_rest,
     energy_init (the stage-1 data + smoothness loss of the rest pose and of the init), iterations, seconds.
     """
+    from .objective import evaluate
     from .params import init_params
-    from .stage1 import evaluate
 
     s1, bcfg = cfg.stage1, cfg.stage1.body_init
     t0 = time.perf_counter()
