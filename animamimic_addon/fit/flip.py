@@ -25,6 +25,10 @@ hypotheses and the one of lowest energy; here they are per limb chain and per fr
   the current per-frame energy.  Where the mirrored axis passes through the image plane the flip is the identity, so
   a chain switches there for free.  The caller (fit/stage1.py) applies all kept flips at once and keeps them only
   where the full objective, clip priors and second differences included, is lower.
+* **When**: at fractions ``stage1.flip.at`` of the rendered phase and, where they hold 0, at the start of the
+  tracks-only pre-fit too (its energies are the tracks').  The pre-fit adapts the rest of a limb and the body to
+  the side the limb starts on; a rigid flip of the root joint of that settled pose (3D nearer the truth, 2D no
+  longer as well fitted) rarely beats it, so a limb that starts on the wrong side is turned before then.
 """
 from __future__ import annotations
 

@@ -476,6 +476,13 @@ class _Phases:
             return set()
         return {min(n_it - 1, int(round(float(a) * n_it))) for a in self.s1.flip.at}
 
+    def pre_flip_iterations(self, n_it: int) -> set:
+        """The iterations of a tracks-only phase of ``n_it`` at which the search runs: its first where ``flip.at``
+        holds 0 (the pre-fit settles each limb on one side, after which a rigid flip rarely beats it)."""
+        if not self.chains or n_it <= 0 or not any(float(a) <= 0 for a in self.s1.flip.at):
+            return set()
+        return {0}
+
     def run(self, n_it: int, offset: int, render_terms: bool, start: int = 0, restored=None):
         """One phase of ``n_it`` iterations (from ``start``, with ``restored`` Adam state and best-so-far): the
         (total, terms, iteration) of the parameters it leaves, the best seen."""
@@ -485,7 +492,7 @@ class _Phases:
         if restored is not None:
             opt.load_state_dict(restored["adam"])
             best = restored["best"]
-        flips = self.flip_iterations(n_it) if render_terms else set()
+        flips = self.flip_iterations(n_it) if render_terms else self.pre_flip_iterations(n_it)
         for i in range(start, n_it):
             it = offset + i
             if resume is not None and render_terms and resume.due(i, start, self.occ_every):

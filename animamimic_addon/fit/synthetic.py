@@ -182,3 +182,68 @@ def asset_scene(path, clip=None, n_frames=16, fps=12.0, size=96, n_tracks=300, r
     cam = frame_camera(np.concatenate([verts.reshape(-1, 3), mesh.vertices]), size, size, azimuth_deg)
     ref = reference_from_vertices(mesh, verts, cam, n_tracks, fps, render, render_cfg, seed, with_depth)
     return mesh, rig, motion, verts, ref
+
+
+def segment_cylinder(a, b, radius: float, rings: int = 9, segments: int = 12) -> Mesh:
+    """:func:`cylinder_mesh` from point ``a`` to point ``b`` (its colours kept)."""
+    a, b = np.asarray(a, np.float64), np.asarray(b, np.float64)
+    L = float(np.linalg.norm(b - a))
+    m = cylinder_mesh(L, radius, rings, segments)
+    z = (b - a) / L
+    x = np.cross([0.0, 1.0, 0.0], z) if abs(z[1]) < 0.9 else np.cross(z, [1.0, 0.0, 0.0])
+    x /= np.linalg.norm(x)
+    R = np.stack([x, np.cross(z, x), z], 1)
+    return Mesh((m.vertices @ R.T + a).astype(np.float32), m.faces, color=m.color, name="segment")
+
+
+LEG_FEET = ((0.3, -0.12), (0.3, 0.12), (-0.3, -0.12), (-0.3, 0.12))  # (x, y) of the four legs: front first
+
+
+def quadruped_mesh_rig() -> tuple[Mesh, Rig]:
+    """A cylinder quadruped (body along +X at height 0.6, a neck and head toward +X, four legs of two joints) and
+    its rig with rigid weights: root (body), neck, and per leg a hip (at 0.55) and a knee (at 0.3)."""
+    parts = [((-0.42, 0.0, 0.6), (0.42, 0.0, 0.6), 0.13), ((0.38, 0.0, 0.66), (0.62, 0.0, 0.9), 0.07)]
+    parts += [((x, y, 0.55), (x, y, 0.03), 0.05) for x, y in LEG_FEET]
+    meshes = [segment_cylinder(a, b, r) for a, b, r in parts]
+    heads = [(0.0, 0.0, 0.6), (0.38, 0.0, 0.66)]
+    tails = [(0.42, 0.0, 0.6), (0.62, 0.0, 0.9)]
+    parents = [-1, 0]
+    for x, y in LEG_FEET:
+        heads += [(x, y, 0.55), (x, y, 0.3)]
+        tails += [(x, y, 0.3), (x, y, 0.03)]
+        parents += [0, len(heads) - 2]
+    owner = []
+    for k, m in enumerate(meshes):  # body -> root, neck -> neck, a leg's upper half -> hip, lower -> knee
+        own = np.full(m.n_vertices, k)
+        if k >= 2:
+            own = np.where(m.vertices[:, 2] > 0.3, 2 + 2 * (k - 2), 3 + 2 * (k - 2))
+        owner.append(own)
+    offs = np.cumsum([0] + [m.n_vertices for m in meshes])
+    mesh = Mesh(np.concatenate([m.vertices for m in meshes]).astype(np.float32),
+                np.concatenate([m.faces + o for m, o in zip(meshes, offs)]),
+                color=np.concatenate([m.color for m in meshes]), name="quadruped")
+    J = len(heads)
+    rest = np.tile(np.eye(4, dtype=np.float32), (J, 1, 1))
+    rest[:, :3, 3] = heads
+    rig = Rig([f"j{j}" for j in range(J)], np.asarray(parents), rest, np.concatenate(owner)[:, None],
+              np.ones((mesh.n_vertices, 1), np.float32), tails=np.asarray(tails, np.float32),
+              meta={"source": "synthetic"})
+    return mesh, rig
+
+
+def limb_toward_camera_scene(n_frames=10, size=64, n_tracks=300, swing_deg=50.0, render=True, seed=0):
+    """(mesh, rig, true motion, true vertices, reference) of :func:`quadruped_mesh_rig` seen from the front (+X,
+    a little to its right and above), its near front leg swinging toward the camera (about the left-right axis,
+    the foot forward) from rest to ``swing_deg``, the other joints still: the swing runs along the viewing ray."""
+    mesh, rig = quadruped_mesh_rig()
+    t = np.linspace(0.0, 1.0, n_frames)
+    ease = 0.5 - 0.5 * np.cos(np.pi * t)
+    R = np.broadcast_to(np.eye(3, dtype=np.float32), (n_frames, rig.n_joints, 3, 3)).copy()
+    aa = np.zeros((n_frames, 3), np.float32)
+    aa[:, 1] = -np.radians(swing_deg) * ease  # about +Y, negative: the foot swings toward +X
+    R[:, 2] = kin.axis_angle_to_matrix(torch.as_tensor(aa)).numpy()
+    motion = Motion(24.0, R, np.zeros((n_frames, rig.n_joints, 3), np.float32), names=list(rig.names), name="truth")
+    verts = kin.motion_vertices(rig, motion, mesh.vertices)
+    cam = look_at((3.2, -0.45, 1.0), (0.05, 0.0, 0.45), size, size, fov_deg=32.0)
+    ref = reference_from_vertices(mesh, verts, cam, n_tracks, motion.fps, render, None, seed)
+    return mesh, rig, motion, verts, ref
