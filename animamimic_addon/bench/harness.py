@@ -301,6 +301,10 @@ def predict_variant(variant: str, vcfg: Config, case: BenchCase, device: str, st
         m, rep = stage1_mod.fit_motion(mesh, case.rig, ref_v, vcfg, loss_fn=oracle)
         stage1_cache[key] = (m, rep, time.perf_counter() - t0)
     m, rep, secs["stage1"] = stage1_cache[key]
+    bi, fl = rep.get("body_init") or {}, rep.get("flip") or {}
+    row["stage1"] = {"body_init": {k: bi.get(k) for k in ("kept", "turn_deg", "root_rotation_deg", "energy_rest",
+                                                          "energy_init")},
+                     "flips_kept": fl.get("flips_kept"), "loss": rep.get("loss")}
     pred = kinematics.motion_vertices(case.rig, m, mesh.vertices)
     if vcfg.stage2.enabled and variant in ("full", "stage1+2"):
         from ..fit.losses import VertexLoss

@@ -18,8 +18,12 @@ a turn): the per-joint gradients bend the limbs instead.  So, coarse to fine, th
    rgb) on the body's rigid motion alone (:class:`RigidBody`: one per frame, shared by every root joint), every
    other joint at rest.
 
-The result starts the fit only where its energy (the same loss) is lower than the rest pose's (:func:`body_init`),
-so a clip with little root motion is left as it was.
+It runs only where the body turns in the image (:func:`turn_deg` of the 2D estimate, its most-turned quarter of
+frames, at least ``min_turn_deg``): a rear, a roll, a turn.  A walk or a slither turns the 2D similarity a few
+degrees through its limbs and its bending, not through the body, and there a root set from it starts the fit
+somewhere worse than the rest pose (the ablation in benchmarks/RESULTS.md); the per-joint fit from rest finds a
+small root motion by itself.  The result starts the fit only where its energy (the same loss) is lower than the rest
+pose's (:func:`body_init`).
 """
 from __future__ import annotations
 
@@ -346,6 +350,14 @@ def rotation_deg(S) -> float:
     return float(torch.rad2deg(kin.rotation_angle(torch.as_tensor(S)[:, :3, :3])).mean())
 
 
+def turn_deg(S) -> float:
+    """How far the body turns: the mean rotation angle (degrees) of world motions S (T, 4, 4) over their most-turned
+    quarter of frames (a rear late in the clip counts as much as one throughout it)."""
+    a = torch.rad2deg(kin.rotation_angle(torch.as_tensor(S)[:, :3, :3])).flatten()
+    k = max(1, int(math.ceil(a.numel() / 4)))
+    return float(a.topk(k).values.mean())
+
+
 def coarse_fit(model, body: RigidBody, loss_fn, s1, batches, n_frames: int, iterations: int, ctx=None):
     """``iterations`` Adam steps of the stage-1 loss on the body's rigid motion only (fit/stage1.py ``evaluate``:
     data + smoothness, no priors).  Returns the best (total, terms) seen; ``body`` holds the best parameters."""
@@ -395,6 +407,11 @@ def body_init(model, rig, mesh, reference, loss_fn, cfg, batches, device, ctx=No
     S0, rep = estimate_world(mesh, reference, bcfg, cfg.render, device)
     if S0 is None:
         return None, dict(rep, kept=False)
+    rep["turn_deg"] = turn_deg(S0)
+    if rep["turn_deg"] < bcfg.min_turn_deg:  # a walk, a slither: the rest-started fit finds the root itself
+        return None, dict(rep, kept=False, seconds=time.perf_counter() - t0,
+                          note=f"not needed: the body turns {rep['turn_deg']:.1f} deg in the image "
+                               f"(< stage1.body_init.min_turn_deg)")
     T = len(S0)
     render = bool(getattr(loss_fn, "needs_render", False))
     e_rest = evaluate(model, init_params(T, rig.n_joints, device), loss_fn, model.parents, 0.0, 0.0, batches, T,

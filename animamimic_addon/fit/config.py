@@ -83,12 +83,13 @@ class BodyInitConfig:
     frame's visible tracks, or where too few are visible the mask's moments against the rendered rest mesh's (the
     principal axis, unless the silhouette is near round: axis ratio below ``min_axis_ratio``), becomes a root motion:
     the rotation about the viewing ray through the body's centroid, the shift and the scale (depth, pinhole) a
-    translation.  Then ``iterations`` root-only iterations of the mask + track loss refine it.  The result starts the
-    fit only where its energy is lower than the rest pose's.  Off where the caller gives an initial motion.
+    translation.  Then ``iterations`` root-only iterations of the mask + track loss refine it.  It runs only where the
+    estimate turns the body at least ``min_turn_deg`` (a rear, a turn), and the result starts the fit only where its
+    energy is lower than the rest pose's.  Off where the caller gives an initial motion.
     """
 
     RANGES: ClassVar[dict] = {"iterations": (0, 10000), "min_tracks": (3, 100000), "min_axis_ratio": (1.0, 100.0),
-                              "min_area": (0.0, 1.0), "max_scale": (1.0, 10.0)}
+                              "min_area": (0.0, 1.0), "max_scale": (1.0, 10.0), "min_turn_deg": (0.0, 180.0)}
 
     enabled: bool = True
     iterations: int = 30  # root-only iterations of the rendered mask + track loss (0 = the 2D estimate alone)
@@ -96,6 +97,9 @@ class BodyInitConfig:
     min_axis_ratio: float = 1.3  # principal axes this unequal (sqrt of the eigenvalue ratio) give a mask rotation
     min_area: float = 0.1  # a mask smaller than this x the rest silhouette's area keeps its neighbour's estimate
     max_scale: float = 2.0  # the 2D scale change (depth change) is clipped to [1 / this, this]
+    # runs only where the 2D estimate turns the body this far (degrees, its most-turned quarter of frames): a rear or
+    # a turn, not a walk or a slither (whose limbs and bending turn the estimate a few degrees)
+    min_turn_deg: float = 20.0
 
 
 @dataclass

@@ -171,6 +171,7 @@ def test_rearing_clip_is_followed_with_the_body_init_and_not_without():
     iou_plain, iou_body = out[False][0], out[True][0]
     rep = out[True][1]["body_init"]
     assert rep["kept"] and rep["energy_init"] < rep["energy_rest"]
+    assert rep["turn_deg"] >= Config().stage1.body_init.min_turn_deg  # a rear turns the body: the init runs
     assert 25.0 < rep["root_rotation_deg"] < 50.0  # the truth's mean pitch is 25 degrees of a 50-degree rear
     assert out[False][1]["body_init"]["kept"] is False
     assert iou_body > iou_plain + 0.1, (iou_plain, iou_body)
@@ -205,6 +206,11 @@ def test_walk_in_place_gets_a_near_zero_root_rotation():
     S, rep = B.estimate_world(mesh, ref, cfg.stage1.body_init, cfg.render, "cpu")
     assert rep["estimate_rotation_deg"] < 3.0 and B.rotation_deg(S) < 3.0, rep
     loss = VertexLoss(mesh, ref, ref.camera, cfg)
+    init, rep = body_init(RigModel(rig, mesh.vertices), rig, mesh, ref, loss, cfg, frame_batches(6, 0), "cpu")
+    # a walk does not turn the body: the fit starts at rest, without the coarse fit
+    assert init is None and not rep["kept"] and rep["turn_deg"] < cfg.stage1.body_init.min_turn_deg, rep
+    assert "not needed" in rep["note"] and "energy_init" not in rep
+    cfg.stage1.body_init.min_turn_deg = 0.0  # without the rule the coarse fit runs; its root stays near zero
     init, rep = body_init(RigModel(rig, mesh.vertices), rig, mesh, ref, loss, cfg, frame_batches(6, 0), "cpu")
     assert rep["root_rotation_deg"] < 3.0, rep
     if init is not None:  # kept only with an energy no higher than the rest pose's
