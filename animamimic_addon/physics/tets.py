@@ -9,7 +9,11 @@ non-deterministic (tet counts vary run to run, even single-threaded and without 
 Repeatability: ``tetrahedralize`` caches its result under a content hash of the input surface and
 every setting (``tet_cache_dir()``: ``$ANIMAMIMIC_TET_CACHE``, else ``$XDG_CACHE_HOME/animamimic/tets``
 or ``~/.cache/animamimic/tets``; ``ANIMAMIMIC_TET_CACHE=off`` disables it), so identical input gives
-the identical tet mesh on this machine, and stage 2 the identical result and keep decision.
+the identical tet mesh, and stage 2 the identical result and keep decision.  The same asset loaded on
+another machine can differ in the last bit of a few coordinates (node transforms multiplied by another
+CPU's SIMD kernels), so an entry is named by the faces and settings (exact) and a coarse rounding of the
+vertices, and holds the vertices it was made from: a surface within ``CACHE_TOLERANCE`` x its bounding
+box diagonal of an entry's uses that entry (a cache filled on one machine serves another).
 """
 from __future__ import annotations
 
@@ -25,7 +29,8 @@ from ..errors import InputError
 
 MAX_FACES = 20000  # surfaces above this are decimated before tetrahedralisation
 _CWD_LOCK = threading.Lock()
-TET_CACHE_VERSION = 1
+TET_CACHE_VERSION = 2
+CACHE_TOLERANCE = 1e-6  # x bbox diagonal: surfaces this close share a cache entry
 
 
 def tet_cache_dir() -> str:
@@ -37,11 +42,38 @@ def tet_cache_dir() -> str:
     return os.path.join(base, "animamimic", "tets")
 
 
-def _cache_load(path: str):
+def _cache_paths(cache: str, V: np.ndarray, Fc: np.ndarray, settings: tuple) -> tuple[str, str]:
+    """(the entry's path, a glob of every entry with the same faces and settings) for surface ``V``, ``Fc``."""
+    from ..checkpoint import content_key
+
+    topo = content_key(f"tets-v{TET_CACHE_VERSION}", V.shape, Fc, *settings)
+    diag = float(np.linalg.norm(V.max(0) - V.min(0))) or 1.0
+    coarse = content_key(np.round(V / (1e-3 * diag)).astype(np.int64))
+    return os.path.join(cache, f"tets-{topo}-{coarse}.npz"), os.path.join(cache, f"tets-{topo}-*.npz")
+
+
+def _cache_find(path: str, pattern: str, V: np.ndarray):
+    """The cached (tet_verts, tets) of the entry at ``path`` or else of any entry matching ``pattern``, made from
+    vertices within ``CACHE_TOLERANCE`` x diagonal of ``V``; None if there is none."""
+    import glob
+
+    tol = CACHE_TOLERANCE * (float(np.linalg.norm(V.max(0) - V.min(0))) or 1.0)
+    for p in [path] + sorted(set(glob.glob(pattern)) - {path}):
+        if os.path.isfile(p):
+            hit = _cache_load(p, V, tol)
+            if hit is not None:
+                return hit
+    return None
+
+
+def _cache_load(path: str, source: np.ndarray | None = None, tol: float = 0.0):
     try:
         with np.load(path, allow_pickle=False) as z:
             tv, tt = np.asarray(z["verts"], np.float64), np.asarray(z["tets"], np.int64)
+            made_from = np.asarray(z["source"], np.float64) if source is not None else None
     except (OSError, KeyError, ValueError, EOFError):
+        return None
+    if made_from is not None and (made_from.shape != source.shape or np.abs(made_from - source).max() > tol):
         return None
     if tv.ndim != 2 or tv.shape[1] != 3 or tt.ndim != 2 or tt.shape[1] != 4 or not len(tt):
         return None
@@ -50,12 +82,12 @@ def _cache_load(path: str):
     return tv, tt
 
 
-def _cache_save(path: str, tv: np.ndarray, tt: np.ndarray) -> None:
+def _cache_save(path: str, tv: np.ndarray, tt: np.ndarray, source: np.ndarray) -> None:
     try:
         os.makedirs(os.path.dirname(path), exist_ok=True)
         tmp = f"{path}.{os.getpid()}.{threading.get_ident()}.tmp"
         with open(tmp, "wb") as fh:
-            np.savez(fh, verts=tv, tets=tt)
+            np.savez(fh, verts=tv, tets=tt, source=source)
         os.replace(tmp, path)
     except OSError:
         pass  # a cache that cannot be written only costs repeatability
@@ -103,18 +135,15 @@ def tetrahedralize(mesh, edge_length_fac: float = 0.08, *, max_faces: int = MAX_
         raise InputError("stage2.edge_length_fac", f"must be in (0, 1), got {edge_length_fac}")
     if not (0.0 < envelope < 0.1):
         raise InputError("stage2.envelope", f"must be in (0, 0.1), got {envelope}")
-    from ..checkpoint import content_key
-
     cache = tet_cache_dir()
-    key = content_key(f"tets-v{TET_CACHE_VERSION}", V, Fc, float(edge_length_fac), float(envelope), bool(optimize),
-                      int(max_faces), _pytetwild_version())
-    path = os.path.join(cache, f"tets-{key}.npz") if cache else ""
-    hit = _cache_load(path) if path and os.path.isfile(path) else None
+    settings = (float(edge_length_fac), float(envelope), bool(optimize), int(max_faces), _pytetwild_version())
+    path, pattern = _cache_paths(cache, V, Fc, settings) if cache else ("", "")
+    hit = _cache_find(path, pattern, V) if path else None
     if hit is not None:
         return hit
     tv, tt = _tetrahedralize(V, Fc, name, edge_length_fac, max_faces, threads, optimize, envelope)
     if path:
-        _cache_save(path, tv, tt)
+        _cache_save(path, tv, tt, V)
     return tv, tt
 
 

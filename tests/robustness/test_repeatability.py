@@ -31,12 +31,28 @@ def test_tet_mesh_is_identical_for_identical_input(tmp_path, monkeypatch):
     assert len(list((tmp_path / "tets").glob("tets-*.npz"))) == 2
 
 
+def test_a_surface_a_rounding_away_uses_the_same_entry_and_a_moved_one_does_not(tmp_path, monkeypatch):
+    """A cache filled on one machine serves another, whose loader rounds a few coordinates differently."""
+    monkeypatch.setenv("ANIMAMIMIC_TET_CACHE", str(tmp_path))
+    mesh = _bar_surface()
+    a = tets.tetrahedralize(mesh, 0.2, threads=1)
+    V = mesh.vertices.copy()
+    V[::3] = np.nextafter(V[::3], np.float32(np.inf))  # a last-bit difference in a third of the vertices
+    b = tets.tetrahedralize(Mesh(V, mesh.faces, name="bar"), 0.2, threads=1)
+    np.testing.assert_array_equal(a[0], b[0])
+    np.testing.assert_array_equal(a[1], b[1])
+    assert len(list(tmp_path.glob("tets-*.npz"))) == 1
+    moved = mesh.vertices + np.float32(0.01)  # another surface: its own entry
+    tets.tetrahedralize(Mesh(moved, mesh.faces, name="bar"), 0.2, threads=1)
+    assert len(list(tmp_path.glob("tets-*.npz"))) == 2
+
+
 def test_damaged_cache_entry_is_recomputed(tmp_path, monkeypatch):
     monkeypatch.setenv("ANIMAMIMIC_TET_CACHE", str(tmp_path))
     mesh = _bar_surface()
     tv, tt = tets.tetrahedralize(mesh, 0.2, threads=1)
     (entry,) = tmp_path.glob("tets-*.npz")
-    np.savez(entry, verts=tv, tets=tt[:, ::-1])  # inverted tets: must not be used
+    np.savez(entry, verts=tv, tets=tt[:, ::-1], source=mesh.vertices)  # inverted tets: must not be used
     tv2, tt2 = tets.tetrahedralize(mesh, 0.2, threads=1)
     assert np.all(tets.tet_volumes(tv2, tt2) > 0)
 
