@@ -97,9 +97,9 @@ class BodyInitConfig:
     min_axis_ratio: float = 1.3  # principal axes this unequal (sqrt of the eigenvalue ratio) give a mask rotation
     min_area: float = 0.1  # a mask smaller than this x the rest silhouette's area keeps its neighbour's estimate
     max_scale: float = 2.0  # the 2D scale change (depth change) is clipped to [1 / this, this]
-    # runs only where the 2D estimate turns the body this far (degrees, its most-turned quarter of frames): a rear or
-    # a turn, not a walk or a slither (whose limbs and bending turn the estimate a few degrees)
-    min_turn_deg: float = 20.0
+    # runs only where the 2D estimate turns the body this far (degrees, its most-turned quarter of frames): a rear, a
+    # fall or a turn, not a walk, a gallop or a slither, whose limbs and bending turn the estimate up to ~18 degrees
+    min_turn_deg: float = 30.0
 
 
 @dataclass
