@@ -304,7 +304,8 @@ def predict_variant(variant: str, vcfg: Config, case: BenchCase, device: str, st
         stage1_cache[key] = (m, rep, time.perf_counter() - t0)
     m, rep, secs["stage1"] = stage1_cache[key]
     bi, fl = rep.get("body_init") or {}, rep.get("flip") or {}
-    row["stage1"] = {"body_init": {k: bi.get(k) for k in ("kept", "turn_deg", "root_rotation_deg", "energy_rest",
+    row["stage1"] = {"body_init": {k: bi.get(k) for k in ("kept", "turn_deg", "out_of_image_frames",
+                                                          "out_of_image_gain", "root_rotation_deg", "energy_rest",
                                                           "energy_init")},
                      "flips_kept": fl.get("flips_kept"), "loss": rep.get("loss")}
     pred = kinematics.motion_vertices(case.rig, m, mesh.vertices)

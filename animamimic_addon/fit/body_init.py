@@ -14,12 +14,17 @@ a turn): the per-joint gradients bend the limbs instead.  So, coarse to fine, th
 2. :func:`root_transforms` turns each similarity into a rigid world motion: the rotation about the viewing ray
    through the rest centroid, the centroid moved to the pixel the similarity sends it to, at the depth its scale
    change gives under the pinhole camera (depth / scale).  :func:`root_motion` writes it on the root joint(s).
+2b. Turns out of the image plane (:func:`orientation_search`, ``orientations``): a fall on the side, a rear seen
+   from the front or a turn toward the camera shows in a silhouette as a narrower shape, not as a rotation.  Per
+   frame the whole body is also tried rolled, pitched or yawed (:func:`orientation_hypotheses`, about the rest
+   pose's forward, lateral and up axes, :func:`body_axes`), each scored by the data terms; a path over frames with
+   a cost for switching keeps them where it lowers the clip's energy by more than ``min_orientation_gain``.
 3. A coarse fit (:func:`coarse_fit`): ``iterations`` steps of the stage-1 data + smoothness loss (mask, tracks,
    rgb) on the body's rigid motion alone (:class:`RigidBody`: one per frame, shared by every root joint), every
    other joint at rest.
 
 It runs only where the body turns in the image (:func:`turn_deg` of the 2D estimate, its most-turned quarter of
-frames, at least ``min_turn_deg``): a rear, a roll, a turn.  A walk or a slither turns the 2D similarity a few
+frames, at least ``min_turn_deg``) or out of it (step 2b).  A walk or a slither turns the 2D similarity a few
 degrees through its limbs and its bending, not through the body, and there a root set from it starts the fit
 somewhere worse than the rest pose (the ablation in benchmarks/RESULTS.md); the per-joint fit from rest finds a
 small root motion by itself.  The result starts the fit only where its energy (the same loss) is lower than the rest
@@ -389,12 +394,78 @@ def coarse_fit(model, body: RigidBody, loss_fn, s1, batches, n_frames: int, iter
     return best[0], best[2]
 
 
-def body_init(model, rig, mesh, reference, loss_fn, cfg, batches, device, ctx=None):
+def body_axes(vertices: np.ndarray, lateral=None) -> np.ndarray:
+    """(3, 3) rows forward, lateral, up of a body at rest (up = +Z; lateral = the mirror plane's normal, else the
+    horizontal direction across which the rest vertices spread least)."""
+    up = np.array([0.0, 0.0, 1.0])
+    if lateral is None:
+        xy = np.asarray(vertices, np.float64)[:, :2] - np.mean(vertices, 0)[:2]
+        w, v = np.linalg.eigh(xy.T @ xy)
+        lateral = np.array([v[0, 0], v[1, 0], 0.0])
+    lat = np.asarray(lateral, np.float64) - np.dot(lateral, up) * up
+    lat /= max(np.linalg.norm(lat), 1e-12)
+    return np.stack([np.cross(lat, up), lat, up])
+
+
+def orientation_hypotheses(axes: np.ndarray, degrees=(45.0, 90.0)) -> np.ndarray:
+    """(K, 3, 3) whole-body turns to try: none, then a roll (about forward: falling on the side), a pitch (about
+    lateral: rearing, diving) by +-``degrees``, and a yaw (about up: turning) by +-``degrees`` and 180."""
+    out = [np.eye(3)]
+    for axis, extra in ((axes[0], ()), (axes[1], ()), (axes[2], (180.0,))):
+        for a in [s * d for d in degrees for s in (1, -1)] + list(extra):
+            out.append(kin.axis_angle_to_matrix(torch.as_tensor(axis * math.radians(a))).numpy())
+    return np.stack(out)
+
+
+def about_centroid(R: np.ndarray, c: np.ndarray) -> np.ndarray:
+    """(K, 4, 4) world motions turning by rotations R (K, 3, 3) about the point c."""
+    M = np.tile(np.eye(4), (len(R), 1, 1))
+    M[:, :3, :3], M[:, :3, 3] = R, c - R @ c
+    return M
+
+
+def orientation_search(mesh, loss_fn, S0: np.ndarray, turns: np.ndarray, ray: np.ndarray, switch: float, device,
+                       chunk: int = 16):
+    """(the body's world motions (T, 4, 4), frames turned out of the image, energy gain as a fraction).
+
+    Hypotheses per frame: the 2D estimate ``S0[t]`` itself, and each turn of ``turns`` (K, 4, 4; the first the
+    identity) about the rest centroid followed by S0's move of the centroid across the viewing ray ``ray`` (3,),
+    without S0's rotation and depth change: a roll or a pitch shows in the image as an in-plane turn and a smaller
+    silhouette too, which the 2D estimate reads as a turn and a step away.  Each is scored by
+    the loss's per-frame data energy (tracks, mask, colour); a path over frames minimises that energy plus
+    ``switch`` x the median frame energy x the angle (radians) between consecutive frames' rotations (fit/flip.py
+    ``label_path``).  The gain is that path's energy below the best path over the first two hypotheses (no turn)."""
+    from .flip import label_path
+
+    c = np.asarray(mesh.vertices, np.float64).mean(0)
+    shift = np.tile(np.eye(4), (len(S0), 1, 1))
+    move = S0[:, :3, :3] @ c + S0[:, :3, 3] - c
+    shift[:, :3, 3] = move - np.outer(move @ ray, ray)
+    H = np.concatenate([S0[None], shift[None] @ turns[:, None]])  # (1 + K, T, 4, 4)
+    V = torch.as_tensor(np.asarray(mesh.vertices, np.float64), device=device)
+    E = np.zeros(H.shape[:2])
+    with torch.no_grad():
+        for k, Sk in enumerate(torch.as_tensor(H, device=device)):
+            for a in range(0, Sk.shape[0], chunk):
+                M = Sk[a:a + chunk]
+                verts = (V @ M[:, :3, :3].transpose(1, 2) + M[:, None, :3, 3]).to(torch.float32)
+                E[k, a:a + len(M)] = loss_fn.frame_energy(verts, torch.arange(a, a + len(M))).cpu().numpy()
+    R = torch.as_tensor(H[:, :, :3, :3])  # per frame the rotations differ between S0 and the turns
+    angle = kin.rotation_angle(R[:, None, 1:].transpose(-1, -2) @ R[None, :, 1:]).numpy()  # (1+K, 1+K, T-1)
+    pair = switch * float(np.median(E[:2].min(0))) * np.moveaxis(angle, -1, 0)
+    labels, e = label_path(E.T, pair)
+    _, e_flat = label_path(E[:2].T, pair[:, :2, :2])
+    turned = labels > 1
+    return H[labels, np.arange(len(S0))], int(turned.sum()), float(e_flat - e) / max(float(E[:2].min(0).sum()), 1e-12)
+
+
+def body_init(model, rig, mesh, reference, loss_fn, cfg, batches, device, ctx=None, lateral=None):
     """(Motion to start stage 1 from, or None to start at rest; report ``body_init``).
 
     Report keys: kept (the init starts the fit), note, sources (frames per estimate source), estimate_rotation_deg
-    (mean |2D rotation|), root_rotation_deg (mean |rotation| of the body's motion in the init), energy_rest,
-    energy_init (the stage-1 data + smoothness loss of the rest pose and of the init), iterations, seconds.
+    (mean |2D rotation|), turn_deg, out_of_image_frames and out_of_image_gain (step 2b), root_rotation_deg (mean
+    |rotation| of the body's motion in the init), energy_rest, energy_init (the stage-1 data + smoothness loss of
+    the rest pose and of the init), iterations, seconds.  ``lateral``: the mirror plane's normal, if known.
     """
     from .objective import evaluate
     from .params import init_params
@@ -407,16 +478,24 @@ def body_init(model, rig, mesh, reference, loss_fn, cfg, batches, device, ctx=No
     S0, rep = estimate_world(mesh, reference, bcfg, cfg.render, device)
     if S0 is None:
         return None, dict(rep, kept=False)
+    c = np.asarray(mesh.vertices, np.float64).mean(0)
     rep["turn_deg"] = turn_deg(S0)
-    if rep["turn_deg"] < bcfg.min_turn_deg:  # a walk, a slither: the rest-started fit finds the root itself
+    rep["out_of_image_frames"], rep["out_of_image_gain"] = 0, 0.0
+    if bcfg.orientations:  # the turns a silhouette's 2D similarity cannot show: rolls, pitches, yaws
+        turns = about_centroid(orientation_hypotheses(body_axes(mesh.vertices, lateral)), c)
+        S, n_turned, gain = orientation_search(mesh, loss_fn, S0, turns, viewing_ray(reference.camera, c),
+                                               bcfg.orientation_switch, device)
+        if n_turned and gain > bcfg.min_orientation_gain:
+            S0 = S
+            rep["out_of_image_frames"], rep["out_of_image_gain"] = n_turned, gain
+    if rep["turn_deg"] < bcfg.min_turn_deg and not rep["out_of_image_frames"]:  # a walk: the fit finds the root
         return None, dict(rep, kept=False, seconds=time.perf_counter() - t0,
                           note=f"not needed: the body turns {rep['turn_deg']:.1f} deg in the image "
-                               f"(< stage1.body_init.min_turn_deg)")
+                               f"(< stage1.body_init.min_turn_deg) and no turn out of it lowers the energy")
     T = len(S0)
     render = bool(getattr(loss_fn, "needs_render", False))
     e_rest = evaluate(model, init_params(T, rig.n_joints, device), loss_fn, model.parents, 0.0, 0.0, batches, T,
                       False, ctx, render)[0]
-    c = np.asarray(mesh.vertices, np.float64).mean(0)
     body = RigidBody(S0, rig, c, viewing_ray(reference.camera, c), device)
     n_it = max(0, int(bcfg.iterations))
     e_init = coarse_fit(model, body, loss_fn, s1, batches, T, n_it, ctx)[0]

@@ -84,12 +84,14 @@ class BodyInitConfig:
     principal axis, unless the silhouette is near round: axis ratio below ``min_axis_ratio``), becomes a root motion:
     the rotation about the viewing ray through the body's centroid, the shift and the scale (depth, pinhole) a
     translation.  Then ``iterations`` root-only iterations of the mask + track loss refine it.  It runs only where the
-    estimate turns the body at least ``min_turn_deg`` (a rear, a turn), and the result starts the fit only where its
-    energy is lower than the rest pose's.  Off where the caller gives an initial motion.
+    estimate turns the body at least ``min_turn_deg`` (a rear, a turn) or a turn out of the image plane (a roll, a
+    pitch or a yaw of the whole body, ``orientations``) lowers the data energy, and the result starts the fit only
+    where its energy is lower than the rest pose's.  Off where the caller gives an initial motion.
     """
 
     RANGES: ClassVar[dict] = {"iterations": (0, 10000), "min_tracks": (3, 100000), "min_axis_ratio": (1.0, 100.0),
-                              "min_area": (0.0, 1.0), "max_scale": (1.0, 10.0), "min_turn_deg": (0.0, 180.0)}
+                              "min_area": (0.0, 1.0), "max_scale": (1.0, 10.0), "min_turn_deg": (0.0, 180.0),
+                              "orientation_switch": (0.0, 100.0), "min_orientation_gain": (0.0, 1.0)}
 
     enabled: bool = True
     iterations: int = 30  # root-only iterations of the rendered mask + track loss (0 = the 2D estimate alone)
@@ -100,6 +102,13 @@ class BodyInitConfig:
     # runs only where the 2D estimate turns the body this far (degrees, its most-turned quarter of frames): a rear, a
     # fall or a turn, not a walk, a gallop or a slither, whose limbs and bending turn the estimate up to ~18 degrees
     min_turn_deg: float = 30.0
+    # out-of-image turns (fit/body_init.py orientation_search): the whole body rolled, pitched by +-45/90 degrees or
+    # yawed by +-45/90/180, scored per frame by the data terms; used where the best path over frames lowers the
+    # clip's data energy by more than min_orientation_gain (a fraction), switching costing orientation_switch x the
+    # median frame energy per radian
+    orientations: bool = True
+    orientation_switch: float = 0.5
+    min_orientation_gain: float = 0.1
 
 
 @dataclass

@@ -190,21 +190,28 @@ def chain_pair_costs(model, mats: torch.Tensor, chains: list, weight: float, n_f
     return out
 
 
-def two_label_path(unary: np.ndarray, pair: np.ndarray) -> tuple[np.ndarray, float]:
-    """(labels (T,) bool, energy) minimising sum_t unary[t, l_t] + sum_t pair[t-1, l_(t-1), l_t] (Viterbi);
-    unary (T, 2), pair (T-1, 2, 2)."""
-    T = unary.shape[0]
+def label_path(unary: np.ndarray, pair: np.ndarray) -> tuple[np.ndarray, float]:
+    """(labels (T,) int, energy) minimising sum_t unary[t, l_t] + sum_t pair[t-1, l_(t-1), l_t] (Viterbi);
+    unary (T, K), pair (T-1, K, K) or one (K, K) for every step."""
+    T, K = unary.shape
+    pair = np.broadcast_to(pair, (max(0, T - 1), K, K))
     cost = unary[0].astype(np.float64).copy()
-    back = np.zeros((T, 2), np.int64)
+    back = np.zeros((T, K), np.int64)
     for t in range(1, T):
         step = cost[:, None] + pair[t - 1]  # (from, to)
         back[t] = np.argmin(step, 0)
-        cost = step[back[t], [0, 1]] + unary[t]
+        cost = step[back[t], np.arange(K)] + unary[t]
     labels = np.zeros(T, np.int64)
     labels[-1] = int(np.argmin(cost))
     for t in range(T - 1, 0, -1):
         labels[t - 1] = back[t, labels[t]]
-    return labels.astype(bool), float(cost.min())
+    return labels, float(cost.min())
+
+
+def two_label_path(unary: np.ndarray, pair: np.ndarray) -> tuple[np.ndarray, float]:
+    """:func:`label_path` of keep (0) / flip (1): (labels (T,) bool, energy); unary (T, 2), pair (T-1, 2, 2)."""
+    labels, e = label_path(unary, pair)
+    return labels.astype(bool), e
 
 
 def best_labels(energy: np.ndarray, pair: np.ndarray, margin: float) -> tuple[list, list]:

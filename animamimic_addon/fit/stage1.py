@@ -685,7 +685,7 @@ def fit_motion(mesh: Mesh, rig: Rig, reference: Reference, cfg=None, ctx=None, i
     if init is None and s1.body_init.enabled and (resume is None or resume.load() is None):
         from .body_init import body_init
 
-        init, body = body_init(model, rig, mesh, reference, loss_fn, cfg, batches, device, ctx)
+        init, body = body_init(model, rig, mesh, reference, loss_fn, cfg, batches, device, ctx, mirror_axis)
     if init is not None:
         params = params_from_motion(init, device, rig=rig, n_frames=T, articulation=art)
     else:

@@ -215,3 +215,47 @@ def test_walk_in_place_gets_a_near_zero_root_rotation():
     assert rep["root_rotation_deg"] < 3.0, rep
     if init is not None:  # kept only with an energy no higher than the rest pose's
         assert rep["energy_init"] < rep["energy_rest"]
+
+
+def falling_scene(n_frames=10, size=64, roll_deg=90.0, seed=0):
+    """The synthetic quadruped (body along +X) falling on its side: rolled ``roll_deg`` about its forward axis
+    through its centroid, eased in from rest, seen from its front-right (a turn the image plane does not hold)."""
+    mesh, rig = syn.quadruped_mesh_rig()
+    t = np.linspace(0.0, 1.0, n_frames)
+    roll = np.radians(roll_deg) * (0.5 - 0.5 * np.cos(np.pi * t))
+    c = mesh.vertices.mean(0).astype(np.float64)
+    S = np.tile(np.eye(4), (n_frames, 1, 1))
+    S[:, :3, :3] = Rotation.from_rotvec(np.outer(roll, [1.0, 0.0, 0.0])).as_matrix()
+    S[:, :3, 3] = c - S[:, :3, :3] @ c
+    motion = B.root_motion(S, rig, 24.0)
+    verts = kin.motion_vertices(rig, motion, mesh.vertices)
+    cam = syn.frame_camera(np.concatenate([verts.reshape(-1, 3), mesh.vertices]), size, size, azimuth_deg=50.0)
+    ref = syn.reference_from_vertices(mesh, verts, cam, 200, 24.0, True, seed=seed)
+    return mesh, rig, motion, verts, ref
+
+
+def test_hypotheses_are_rolls_pitches_and_yaws_of_the_body():
+    axes = B.body_axes(np.array([[-1.0, 0, 0], [1.0, 0, 0], [0, 0.2, 0], [0, -0.2, 0]]))  # long along X
+    np.testing.assert_allclose(np.abs(axes), np.eye(3), atol=1e-9)  # forward X, lateral Y, up Z
+    H = B.orientation_hypotheses(axes)
+    assert H.shape == (14, 3, 3) and np.allclose(H[0], np.eye(3))
+    ang = np.degrees(kin.rotation_angle(torch.as_tensor(H)).numpy())
+    assert sorted(np.round(ang).astype(int).tolist()) == [0] + [45] * 6 + [90] * 6 + [180]
+    np.testing.assert_allclose(np.linalg.det(H), 1.0, atol=1e-9)
+
+
+def test_a_fall_on_the_side_is_followed_with_the_orientation_search_and_not_without():
+    from animamimic_addon.fit.stage1 import fit_motion
+
+    mesh, rig, truth, verts, ref = falling_scene()
+    out = {}
+    for search in (False, True):
+        cfg = small_config(True)
+        cfg.stage1.body_init.orientations = search
+        m, rep = fit_motion(mesh, rig, ref, cfg)
+        pred = kin.motion_vertices(rig, m, mesh.vertices)
+        err = float(np.linalg.norm(pred - verts, axis=-1).mean() / mesh.diagonal())
+        out[search] = (input_iou(mesh, ref, cfg, pred), err, rep["body_init"])
+    assert out[True][2]["out_of_image_frames"] > 0 and out[True][2]["kept"], out[True][2]
+    assert out[False][2]["out_of_image_frames"] == 0
+    assert out[True][0] > out[False][0] + 0.05 and out[True][1] < 0.5 * out[False][1], out
