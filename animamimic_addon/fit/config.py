@@ -105,10 +105,11 @@ class BodyInitConfig:
     # out-of-image turns (fit/body_init.py orientation_search): the whole body rolled, pitched by +-45/90 degrees or
     # yawed by +-45/90/180, scored per frame by the data terms; used where the best path over frames lowers the
     # clip's data energy by more than min_orientation_gain (a fraction), switching costing orientation_switch x the
-    # median frame energy per radian
-    orientations: bool = True
+    # median frame energy per radian.  Off by default: on the Horse's fall (benchmarks/RESULTS.md) it lowered the
+    # loss and raised the 3D error
+    orientations: bool = False
     orientation_switch: float = 0.5
-    min_orientation_gain: float = 0.1
+    min_orientation_gain: float = 0.05
 
 
 @dataclass

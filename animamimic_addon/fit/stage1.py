@@ -19,8 +19,8 @@ Schedule (Stage1Config, tuned on the shared assets, see benchmarks/RESULTS.md):
 
 0. Whole-body initialisation (``stage1.body_init``, fit/body_init.py) when no initial motion is given: the root
    follows each frame's 2D similarity from the rest pose (tracks, else mask moments), refined by
-   ``body_init.iterations`` root-only iterations; it starts the fit only where its loss is below the rest pose's
-   (the report's ``body_init``).
+   ``body_init.iterations`` root-only iterations; where its loss is below the rest pose's, the fit runs from it
+   and from the rest pose and keeps the lower final loss (multiple hypotheses; the report's ``body_init``).
 1. ``pre_iterations`` (100) cheap iterations without rendering (track + smooth + reg),
    when the reference has tracks and the loss renders: a few ms each instead of a
    render per frame, and a better start for phase 2.
@@ -649,6 +649,22 @@ def _finish_report(phases: _Phases, obj: Objective, params, art, notes: dict, fl
     return report
 
 
+def _run_phases(phases: _Phases, params, n_pre: int, n_main: int, saved) -> tuple:
+    """Run the tracks-only and the rendered phase (or continue a saved run's rendered phase); the last phase's
+    (total, terms, best iteration)."""
+    final = (math.nan, {}, -1)
+    if saved is not None:  # continue the rendered phase where a killed run last saved it
+        params.load_state(saved["params"])
+        phases.curve[:], phases.warnings[:] = saved["curve"], saved["warnings"]
+        phases.state.update(saved["state"])
+        return phases.run(n_main, n_pre, True, saved["i"], saved)
+    if n_pre:
+        final = phases.run(n_pre, 0, False)
+    if not phases.state["stop"] or not n_pre:
+        final = phases.run(n_main, n_pre, True)
+    return final
+
+
 def fit_motion(mesh: Mesh, rig: Rig, reference: Reference, cfg=None, ctx=None, init: Motion | None = None,
                loss_fn: VertexLoss | None = None, resume=None):
     """Fit a records.Motion driving ``rig`` so the skinned ``mesh`` matches ``reference`` in its camera.
@@ -686,10 +702,6 @@ def fit_motion(mesh: Mesh, rig: Rig, reference: Reference, cfg=None, ctx=None, i
         from .body_init import body_init
 
         init, body = body_init(model, rig, mesh, reference, loss_fn, cfg, batches, device, ctx, mirror_axis)
-    if init is not None:
-        params = params_from_motion(init, device, rig=rig, n_frames=T, articulation=art)
-    else:
-        params = init_params(T, rig.n_joints, device, articulation=art)
     priors, clip_priors, notes = _prepare_priors(mesh, rig, reference, s1, model, diag, (mirror_axis, mirror_note),
                                                  art, device, warnings)
     obj = Objective(model, loss_fn, rig.parents, math.radians(s1.theta_hat_deg), float(s1.weights.reg), batches, T,
@@ -700,19 +712,21 @@ def fit_motion(mesh: Mesh, rig: Rig, reference: Reference, cfg=None, ctx=None, i
     # phase 1 (cheap, no rendering): tracks + smoothness + reg, only when the main loss renders
     n_pre = max(0, int(s1.pre_iterations)) if (loss_fn.use_track and loss_fn.needs_render) else 0
     n_main = max(0, int(s1.iterations))
-    phases = _Phases(obj, params, s1, diag, rig, device, t_start, n_pre, resume, chains, eye, warnings)
     saved = resume.load() if resume is not None else None
-    final = (math.nan, {}, -1)
-    if saved is not None:  # continue the rendered phase where a killed run last saved it
-        params.load_state(saved["params"])
-        phases.curve[:], phases.warnings[:] = saved["curve"], saved["warnings"]
-        phases.state.update(saved["state"])
-        final = phases.run(n_main, n_pre, True, saved["i"], saved)
-    else:
-        if n_pre:
-            final = phases.run(n_pre, 0, False)
-        if not phases.state["stop"] or not n_pre:
-            final = phases.run(n_main, n_pre, True)
+    # a kept body init is one hypothesis: the fit also runs from the rest pose and the lower final loss wins
+    starts = [init, None] if body["kept"] else [init]
+    runs = []
+    for start in starts:
+        params = (params_from_motion(start, device, rig=rig, n_frames=T, articulation=art) if start is not None
+                  else init_params(T, rig.n_joints, device, articulation=art))
+        phases = _Phases(obj, params, s1, diag, rig, device, t_start, n_pre, resume, chains, eye, list(warnings))
+        runs.append((params, phases, _run_phases(phases, params, n_pre, n_main, saved)))
+    params, phases, final = min(runs, key=lambda r: r[2][0] if math.isfinite(r[2][0]) else math.inf)
+    if body["kept"]:
+        body.update(start_losses={"body_init": float(runs[0][2][0]), "rest": float(runs[1][2][0])},
+                    kept=params is runs[0][0])
+        body["note"] += "; the fit from it ends lower than from the rest pose" if body["kept"] else \
+            "; the fit from the rest pose ends lower: kept that"
     motion = motion_from_params(params, reference.frames.fps or cfg.fps or 24.0, names=rig.names)
     report = _finish_report(phases, obj, params, art, dict(notes, body_init=body), flip_note, final, device,
                             time.perf_counter() - t_start, saved)

@@ -244,18 +244,33 @@ def test_hypotheses_are_rolls_pitches_and_yaws_of_the_body():
     np.testing.assert_allclose(np.linalg.det(H), 1.0, atol=1e-9)
 
 
-def test_a_fall_on_the_side_is_followed_with_the_orientation_search_and_not_without():
-    from animamimic_addon.fit.stage1 import fit_motion
+def test_a_fall_on_the_side_starts_turned_with_the_orientation_search_and_not_without():
+    from animamimic_addon.fit.losses import VertexLoss
+    from animamimic_addon.fit.params import RigModel
+    from animamimic_addon.fit.stage1 import frame_batches
 
     mesh, rig, truth, verts, ref = falling_scene()
     out = {}
     for search in (False, True):
         cfg = small_config(True)
-        cfg.stage1.body_init.orientations = search
-        m, rep = fit_motion(mesh, rig, ref, cfg)
-        pred = kin.motion_vertices(rig, m, mesh.vertices)
-        err = float(np.linalg.norm(pred - verts, axis=-1).mean() / mesh.diagonal())
-        out[search] = (input_iou(mesh, ref, cfg, pred), err, rep["body_init"])
-    assert out[True][2]["out_of_image_frames"] > 0 and out[True][2]["kept"], out[True][2]
-    assert out[False][2]["out_of_image_frames"] == 0
-    assert out[True][0] > out[False][0] + 0.05 and out[True][1] < 0.5 * out[False][1], out
+        cfg.stage1.body_init.orientations, cfg.stage1.body_init.iterations = search, 0
+        loss = VertexLoss(mesh, ref, ref.camera, cfg)
+        init, rep = B.body_init(RigModel(rig, mesh.vertices), rig, mesh, ref, loss, cfg, frame_batches(10, 0), "cpu")
+        pred = kin.motion_vertices(rig, init, mesh.vertices)
+        out[search] = (float(np.linalg.norm(pred - verts, axis=-1).mean() / mesh.diagonal()), rep)
+    assert out[True][1]["out_of_image_frames"] > 0 and out[False][1]["out_of_image_frames"] == 0
+    # the 2D estimate reads the roll as an in-plane turn and a step away; the search turns the body instead
+    assert out[True][0] < 0.5 * out[False][0], (out[True][0], out[False][0])
+
+
+def test_a_kept_body_init_is_one_start_and_the_lower_final_loss_wins():
+    from animamimic_addon.fit.stage1 import fit_motion
+
+    # the rear ends lower from the init, the fall (its roll read as an in-plane turn) from the rest pose
+    for scene, from_init in ((lying_scene, True), (falling_scene, False)):
+        mesh, rig, truth, verts, ref = scene()
+        m, rep = fit_motion(mesh, rig, ref, small_config(True))
+        b = rep["body_init"]
+        assert rep["loss"] == pytest.approx(min(b["start_losses"].values())), b
+        assert b["kept"] is from_init and (b["start_losses"]["body_init"] < b["start_losses"]["rest"]) is from_init
+        assert ("ends lower than from the rest pose" if from_init else "the rest pose ends lower") in b["note"]
