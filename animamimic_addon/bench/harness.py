@@ -25,11 +25,13 @@ from . import metrics as M
 
 VARIANTS = ("rest", "full", "no_track", "no_mask", "no_rgb", "no_depth", "stage1", "stage1+2", "oracle_depth",
             "oracle_perception", "oracle_3d", "no_articulation", "no_ground", "no_body_init", "no_flip", "plain",
-            "ground")
-# stage-1 ablations of the anatomy priors, the whole-body initialisation and the depth-flip search (stage 2 off):
+            "ground", "no_gait")
+# stage-1 ablations of the anatomy priors, the whole-body initialisation, the depth-flip search and the paired-limb
+# (gait) prior (stage 2 off):
 # plain = all of them off; ground = the ground and contact priors on (off by default)
 ABLATIONS = {"no_articulation": ("articulation",), "no_ground": ("ground",), "no_body_init": ("body_init",),
-             "no_flip": ("flip",), "plain": ("articulation", "ground", "body_init", "flip")}
+             "no_flip": ("flip",), "no_gait": ("gait",),
+             "plain": ("articulation", "ground", "body_init", "flip", "gait")}
 
 
 class TrueVertexLoss:

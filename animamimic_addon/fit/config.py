@@ -120,6 +120,26 @@ class FlipConfig:
 
 
 @dataclass
+class GaitConfig:
+    """Coupling of paired limbs (fit/gait.py): a walking or running animal's mirror-twin limbs move as mirror images
+    of each other half a gait period apart.  Each limb chain's rotations are pulled toward its twin's, mirrored across
+    the rig's mirror plane and shifted by half the period (from the tracks' velocity autocorrelation), weighted per
+    frame by how hidden the limb is (its share of unseen track points), so limbs the camera sees keep their data.
+    On by default; off by itself where the rig has no mirror pairs of limbs or the clip shows no clear period.
+    """
+
+    RANGES: ClassVar[dict] = {"weight": (0.0, 1e4), "min_correlation": (-1.0, 1.0), "min_periods": (0.0, 100.0),
+                              "pair_tol": (0.0, 1.0), "min_lag": (1, 100000)}
+
+    enabled: bool = True
+    weight: float = 0.1  # x mean hidden-weighted |R_a(t) - M R_b(t +- P/2) M^T|_F^2 over pairs, frames and joints
+    min_correlation: float = 0.3  # the velocity autocorrelation's peak at the period must reach this
+    min_periods: float = 1.5  # ...and the clip must hold this many periods
+    pair_tol: float = 0.05  # twins: a chain's mirrored rest joints within this x the diagonal of the other's
+    min_lag: int = 2  # shortest period considered (frames)
+
+
+@dataclass
 class Stage1Config:
     """Joint-motion fit (Adam on per-frame 6D rotations and translations)."""
 
@@ -176,3 +196,4 @@ class Stage1Config:
     ground: GroundConfig = field(default_factory=GroundConfig)
     body_init: BodyInitConfig = field(default_factory=BodyInitConfig)
     flip: FlipConfig = field(default_factory=FlipConfig)
+    gait: GaitConfig = field(default_factory=GaitConfig)

@@ -312,7 +312,7 @@ def objective_terms(loss_fn, s1, priors, clip_priors, bounded: bool) -> list:
       + w_smooth1 E_smooth1 + w_smooth2 E_smooth2 + w_reg E_reg                            (motion regularity)
       + w_anchor E_anchor | w_lateral E_lateral                                             (depth from one view)
       + w_floor E_floor + w_stance E_stance                                                 (ground and contact)
-      + w_hinge E_hinge
+      + w_hinge E_hinge + w_gait E_gait                                                  (paired limbs, fit/gait.py)
     subject to the articulation model (bounded joint angles, fit/params.py: a reparametrisation, weight "hard").
     """
     w = s1.weights
@@ -387,7 +387,8 @@ class Objective:
 def _prepare_priors(mesh: Mesh, rig: Rig, reference: Reference, s1, model: RigModel, diag: float, mirror,
                     art, device, warnings: list) -> tuple[list, list, dict]:
     """(per-batch priors, clip priors, notes for the report) of the objective: the depth prior (anchor and/or
-    no-sidestep, ``stage1.depth_prior``), the hinge prior and the ground priors; ``mirror``: (axis or None, note)."""
+    no-sidestep, ``stage1.depth_prior``), the hinge prior, the ground priors and the paired-limb (gait) prior;
+    ``mirror``: (axis or None, note)."""
     mirror_axis, mirror_note = mirror
     lateral, lateral_note = _lateral_prior(mesh, rig, model, reference.camera, s1, diag, mirror_axis, mirror_note)
     use = _depth_priors(s1.depth_prior, lateral is not None, float(s1.depth_anchor) > 0)
@@ -408,25 +409,42 @@ def _prepare_priors(mesh: Mesh, rig: Rig, reference: Reference, s1, model: RigMo
         clip_priors.append(lateral)
     ground, ground_note = ground_priors(art, reference.camera, s1.ground, diag, device)
     clip_priors += ground
+    gait, gait_note = _gait_prior(mesh, rig, reference, s1, art, mirror_axis, diag, device)
+    if gait is not None:
+        clip_priors.append(gait)
     notes = {"depth_prior": sorted(use) if use else ["none"], "depth_prior_note": lateral_note,
-             "depth_anchor_mode": anchor_mode, "ground_note": ground_note}
+             "depth_anchor_mode": anchor_mode, "ground_note": ground_note, "gait": gait_note}
     return priors, clip_priors, notes
+
+
+def _limbs(rig: Rig, mesh: Mesh, s1, art, mirror_axis) -> list:
+    """The rig's limb chains (fit/flip.py), from the articulation model (its geometry where that is off)."""
+    from .flip import limb_chains
+
+    if art is None:
+        from ..rig.articulation import classify
+
+        art = classify(rig, mesh.vertices, mirror_axis, s1.articulation)
+    return limb_chains(art, rig.parents)
+
+
+def _gait_prior(mesh: Mesh, rig: Rig, reference: Reference, s1, art, mirror_axis, diag: float, device):
+    """(the paired-limb prior or None, its report note; fit/gait.py, ``stage1.gait``)."""
+    from .gait import gait_prior
+
+    chains = _limbs(rig, mesh, s1, art, mirror_axis) if s1.gait.enabled and mirror_axis is not None else []
+    return gait_prior(rig, mesh, reference, chains, mirror_axis, s1.gait, diag, device)
 
 
 def flip_chains(rig: Rig, mesh: Mesh, s1, art, mirror_axis, loss_fn) -> tuple[list, str]:
     """(the limb chains the depth-flip search tries, a note): none when ``stage1.flip`` is off, the loss has no
     per-frame energy (an oracle) or the rig has no limbs."""
-    from .flip import limb_chains
-
     if not s1.flip.enabled:
         return [], "off (stage1.flip.enabled = false)"
     if not hasattr(loss_fn, "frame_energy"):
         return [], "off: the loss has no per-frame energy"
-    if art is None:  # the ground and the articulation are off: the limbs still come from the rig's geometry
-        from ..rig.articulation import classify
-
-        art = classify(rig, mesh.vertices, mirror_axis, s1.articulation)
-    chains = limb_chains(art, rig.parents)
+    # the ground and the articulation off: the limbs still come from the rig's geometry
+    chains = _limbs(rig, mesh, s1, art, mirror_axis)
     if not chains:
         return [], "off: the rig has no limbs" + ("" if mirror_axis is not None else " (no mirror plane)")
     return chains, f"{len(chains)} limb chains, at {', '.join(f'{a:g}' for a in s1.flip.at)} of the rendered phase"

@@ -1,0 +1,235 @@
+"""Gait prior: paired limbs move as mirror twins half a gait period apart (``stage1.gait``).
+
+From one view the limbs on the far side are hidden or poorly tracked, so their motion is not observed.  A walking or
+running animal's left and right limbs of a pair move as mirror images of each other, shifted by half the gait period.
+
+* **Pairs** (:func:`chain_pairs`): the limb chains of the articulation model (fit/flip.py ``limb_chains``); a chain's
+  twin is the chain whose joints' rest positions, in the same order down the chain, lie nearest its own reflected
+  across the mesh's mirror plane (same joint count, mean mismatch within ``pair_tol`` x the diagonal).
+* **Period** (:func:`gait_period`): the lag of the highest clear peak of the autocorrelation of the visible tracks'
+  per-frame velocities (each frame's mean velocity removed: the body's travel), refined to a fraction of a frame; none
+  where the peak is below ``min_correlation`` or the clip holds fewer than ``min_periods`` periods (a jump, an idle).
+* **Hiddenness** (:func:`chain_hiddenness`): per chain and frame, 1 - the fraction of its track points (a track's face
+  belongs to the joint with the most skin weight over its corners) that the tracker sees, relative to the best-seen
+  chain's typical fraction (about half a limb's surface faces the camera), clipped to [0, 1]; 1 without points.
+* **Term** (:class:`GaitPrior`): for each pair (a, b), both ways, each frame t and shift s = +P/2, -P/2 (the same
+  phase of a periodic gait) with t + s inside the clip, ``hidden(a, t) |R_a(t) - M R_b(t + s) M^T|_F^2`` per joint,
+  R the joint's local rest-relative rotation, R_b linearly interpolated between frames and M = Q_a^T N Q_b the
+  reflection N across the mirror plane taken from b's rest frame Q_b to a's (the twin's rotation mirrored); the mean
+  over all of them, times ``weight``.  A clip prior: evaluated once per iteration on every frame's rotations.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+
+def reflection_matrix(axis) -> np.ndarray:
+    """(3, 3) reflection across the plane normal to ``axis``."""
+    n = np.asarray(axis, np.float64)
+    n = n / max(float(np.linalg.norm(n)), 1e-12)
+    return np.eye(3) - 2 * np.outer(n, n)
+
+
+def chain_pairs(chains: list, heads: np.ndarray, axis, centre, diag: float, tol: float) -> list:
+    """[(i, j, mismatch / diag)] with i < j indices into ``chains`` (fit/flip.py LimbChain) of mirror twins: chain j's
+    joints in order lie nearest chain i's rest ``heads`` reflected across the plane through ``centre`` normal to
+    ``axis`` (and the other way round), mean distance within ``tol`` x ``diag``."""
+    if axis is None:
+        return []
+    n = np.asarray(axis, np.float64) / max(float(np.linalg.norm(axis)), 1e-12)
+    H = np.asarray(heads, np.float64)
+    c = np.asarray(centre, np.float64)
+
+    def mismatch(a, b):
+        pa, pb = H[chains[a].joints], H[chains[b].joints]
+        if len(pa) != len(pb):
+            return math.inf
+        return float(np.linalg.norm(pa - 2 * ((pa - c) @ n)[:, None] * n - pb, axis=1).mean())
+
+    best = {}
+    for a in range(len(chains)):
+        cands = [(mismatch(a, b), b) for b in range(len(chains)) if b != a]
+        if cands:
+            best[a] = min(cands)
+    out = []
+    for a, (err, b) in best.items():
+        if a < b and best.get(b, (math.inf, -1))[1] == a and err <= tol * diag:
+            out.append((a, b, err / max(diag, 1e-12)))
+    return out
+
+
+def velocity_autocorrelation(tracks: np.ndarray, vis: np.ndarray, max_lag: int) -> np.ndarray:
+    """(max_lag + 1,) normalised autocorrelation of the visible tracks' per-frame velocities (each frame's mean
+    visible velocity removed) at lags 0..max_lag (nan where no pair of velocities overlaps)."""
+    x = np.asarray(tracks, np.float64)
+    seen = np.asarray(vis, np.float64) > 0.5
+    v = x[1:] - x[:-1]  # (T-1, N, 2)
+    ok = seen[1:] & seen[:-1]
+    cnt = ok.sum(1, keepdims=True)
+    mean = (v * ok[..., None]).sum(1, keepdims=True) / np.maximum(cnt, 1)[..., None]
+    v = np.where(ok[..., None], v - mean, 0.0)
+    L = v.shape[0]
+    out = np.full(max_lag + 1, np.nan)
+    for k in range(min(max_lag, L - 1) + 1):
+        a, b = v[:L - k], v[k:]
+        both = (ok[:L - k] & ok[k:])[..., None]
+        num = float((a * b * both).sum())
+        den = math.sqrt(float((a * a * both).sum()) * float((b * b * both).sum()))
+        if den > 1e-12:
+            out[k] = num / den
+    return out
+
+
+def gait_period(tracks, vis, min_correlation: float, min_periods: float, min_lag: int = 2) -> tuple:
+    """(period in frames or None, the autocorrelation at it, a note): the highest local maximum of
+    :func:`velocity_autocorrelation` at lags ``min_lag``..T / ``min_periods`` (the shortest lag within 0.9 of it:
+    a multiple of the period correlates as well), refined by a parabola through its neighbours."""
+    if tracks is None or vis is None or np.asarray(tracks).ndim != 3 or np.asarray(tracks).shape[1] == 0:
+        return None, None, "no tracks"
+    T = int(np.asarray(tracks).shape[0])
+    max_lag = int(math.floor(T / max(min_periods, 1e-9)))
+    if max_lag < min_lag + 1 or T < 4:
+        return None, None, f"the clip is too short for {min_periods:g} periods of at least {min_lag} frames"
+    c = velocity_autocorrelation(tracks, vis, max_lag + 1)
+    peaks = [k for k in range(max(1, min_lag), len(c) - 1)
+             if np.isfinite(c[k - 1:k + 2]).all() and c[k] > c[k - 1] and c[k] >= c[k + 1] and k <= max_lag]
+    if not peaks:
+        return None, None, "the tracks' velocities show no periodic peak"
+    top = max(float(c[k]) for k in peaks)
+    k = min(k for k in peaks if c[k] >= 0.9 * top)
+    den = c[k - 1] - 2 * c[k] + c[k + 1]
+    P = float(k + (0.5 * (c[k - 1] - c[k + 1]) / den if abs(den) > 1e-12 else 0.0))
+    corr = float(c[k])
+    if corr < min_correlation:
+        return None, corr, (f"no clear gait period: the velocity autocorrelation peaks at {corr:.2f} < "
+                            f"{min_correlation:g} (lag {P:.1f} frames)")
+    if T < min_periods * P:
+        return None, corr, f"the clip holds {T / P:.1f} < {min_periods:g} periods of {P:.1f} frames"
+    return P, corr, f"period {P:.2f} frames (autocorrelation {corr:.2f}, {T / P:.1f} periods)"
+
+
+def track_joints(rig, faces: np.ndarray, n_vertices: int, track_face: np.ndarray) -> np.ndarray:
+    """(N,) the joint owning each track: the joint with the most skin weight over its face's corners."""
+    W = rig.dense_weights(n_vertices)
+    owner = W[np.asarray(faces)].sum(1).argmax(1)
+    return owner[np.asarray(track_face, np.int64)]
+
+
+def chain_hiddenness(chains: list, owner: np.ndarray, vis: np.ndarray) -> np.ndarray:
+    """(C, T) how hidden each chain is per frame: 1 - its seen fraction of track points over the best-seen chain's
+    median fraction, clipped to [0, 1] (1 for a chain without points)."""
+    vis = np.asarray(vis, np.float64)
+    T = vis.shape[0]
+    frac = np.full((len(chains), T), np.nan)
+    for c, ch in enumerate(chains):
+        pts = np.isin(owner, ch.joints)
+        if pts.any():
+            frac[c] = (vis[:, pts] > 0.5).mean(1)
+    meds = [float(np.median(f)) for f in frac if np.isfinite(f).all()]
+    full = max(meds) if meds else 0.0
+    if full <= 0:
+        return np.ones((len(chains), T))
+    return np.clip(1.0 - np.nan_to_num(frac, nan=0.0) / full, 0.0, 1.0)
+
+
+def _rotation_part(M: np.ndarray) -> np.ndarray:
+    u, _, vt = np.linalg.svd(np.asarray(M, np.float64)[:3, :3])
+    if np.linalg.det(u @ vt) < 0:
+        u[:, -1] *= -1
+    return u @ vt
+
+
+@dataclass
+class GaitPrior:
+    """The paired-limb term (module docstring).  ``links``: per pair and direction (joints a (K,), joints b (K,),
+    mirror maps M (K, 3, 3), hiddenness of a (T,)); ``half``: half the gait period in frames."""
+
+    weight: float
+    links: list
+    half: float
+
+    name = "gait"
+
+    def __call__(self, model, R: torch.Tensor, mats: torch.Tensor) -> torch.Tensor:
+        return gait_energy(R, self.links, self.half)
+
+
+def _shift_index(T: int, s: float, device):
+    """(frames t, floor frame, next frame, fraction) for t + s inside [0, T - 1]."""
+    t = np.arange(T)
+    ts = t + s
+    keep = (ts >= 0) & (ts <= T - 1)
+    t, ts = t[keep], ts[keep]
+    i0 = np.floor(ts).astype(np.int64)
+    f = ts - i0
+    i1 = np.minimum(i0 + 1, T - 1)
+    as_t = lambda a: torch.as_tensor(a, device=device)  # noqa: E731
+    return as_t(t), as_t(i0), as_t(i1), as_t(f)
+
+
+def gait_energy(R: torch.Tensor, links: list, half: float) -> torch.Tensor:
+    """Mean over links, shifts +-``half``, frames and joints of hidden(a, t) |R_a(t) - M R_b(t + s) M^T|_F^2 for
+    rotations ``R`` (T, J, 3, 3)."""
+    T = int(R.shape[0])
+    total, count = R.new_zeros(()), 0
+    for s in (half, -half):
+        t, i0, i1, f = _shift_index(T, s, R.device)
+        if not len(t):
+            continue
+        f = f.to(R.dtype)[:, None, None, None]
+        for ja, jb, M, hidden in links:
+            Rb = (1 - f) * R[i0][:, jb] + f * R[i1][:, jb]  # (T', K, 3, 3)
+            target = M @ Rb @ M.transpose(-1, -2)
+            d = ((R[t][:, ja] - target) ** 2).sum((-1, -2))  # (T', K)
+            total = total + (hidden[t][:, None] * d).sum()
+            count += int(d.numel())
+    return total / max(count, 1)
+
+
+def build_links(rig, chains: list, pairs: list, hidden: np.ndarray, axis, device, dtype=torch.float32) -> list:
+    """:class:`GaitPrior` links: per pair both directions, the mirror map of each joint pair."""
+    N = reflection_matrix(axis)
+    Q = np.stack([_rotation_part(r) for r in np.asarray(rig.rest)])
+    t = lambda a: torch.as_tensor(a, device=device, dtype=dtype)  # noqa: E731
+    links = []
+    for i, j, _ in pairs:
+        for a, b in ((i, j), (j, i)):
+            ja, jb = chains[a].joints, chains[b].joints
+            M = np.einsum("kba,bc,kcd->kad", Q[ja], N, Q[jb])  # Q_a^T N Q_b
+            links.append((torch.as_tensor(ja, device=device), torch.as_tensor(jb, device=device), t(M),
+                          t(hidden[a])))
+    return links
+
+
+def gait_prior(rig, mesh, reference, chains: list, axis, gcfg, diag: float, device) -> tuple:
+    """(GaitPrior or None, report note {enabled, note, pairs, period, correlation})."""
+    note = {"enabled": False, "note": "", "pairs": [], "period": None, "correlation": None}
+    if not gcfg.enabled or gcfg.weight <= 0:
+        note["note"] = "off (stage1.gait.enabled = false)" if not gcfg.enabled else "off: its weight is 0"
+        return None, note
+    if axis is None:
+        note["note"] = "off: the mesh has no single mirror plane"
+        return None, note
+    pairs = chain_pairs(chains, rig.heads, axis, np.asarray(mesh.vertices, np.float64).mean(0), diag,
+                        float(gcfg.pair_tol))
+    names = list(rig.names)
+    note["pairs"] = [[names[chains[i].root], names[chains[j].root]] for i, j, _ in pairs]
+    if not pairs:
+        note["note"] = "off: no mirror pairs of limb chains" + ("" if chains else " (the rig has no limbs)")
+        return None, note
+    P, corr, why = gait_period(reference.tracks, reference.track_vis, float(gcfg.min_correlation),
+                               float(gcfg.min_periods), int(gcfg.min_lag))
+    note["period"], note["correlation"] = P, corr
+    if P is None:
+        note["note"] = f"off: {why}"
+        return None, note
+    owner = track_joints(rig, mesh.faces, mesh.n_vertices, reference.track_face)
+    hidden = chain_hiddenness(chains, owner, reference.track_vis)
+    links = build_links(rig, chains, pairs, hidden, axis, device)
+    note.update(enabled=True, note=f"{len(pairs)} limb pairs, {why}",
+                hidden={names[c.root]: round(float(hidden[k].mean()), 3) for k, c in enumerate(chains)})
+    return GaitPrior(float(gcfg.weight), links, 0.5 * P), note
