@@ -100,7 +100,7 @@ def gait_period(tracks, vis, min_correlation: float, min_periods: float, min_lag
     if not peaks:
         return None, None, "the tracks' velocities show no periodic peak"
     top = max(float(c[k]) for k in peaks)
-    k = min(k for k in peaks if c[k] >= 0.9 * top)
+    k = min(k for k in peaks if c[k] >= top - 0.1 * abs(top))
     den = c[k - 1] - 2 * c[k] + c[k + 1]
     P = float(k + (0.5 * (c[k - 1] - c[k + 1]) / den if abs(den) > 1e-12 else 0.0))
     corr = float(c[k])

@@ -247,3 +247,28 @@ def limb_toward_camera_scene(n_frames=10, size=64, n_tracks=300, swing_deg=50.0,
     cam = look_at((3.2, -0.45, 1.0), (0.05, 0.0, 0.45), size, size, fov_deg=32.0)
     ref = reference_from_vertices(mesh, verts, cam, n_tracks, motion.fps, render, None, seed)
     return mesh, rig, motion, verts, ref
+
+
+def quadruped_walk_scene(n_frames=24, period=12.0, swing_deg=30.0, size=48, n_tracks=300, elevation_deg=5.0,
+                         render=True, seed=0):
+    """(mesh, rig, true motion, true vertices, reference) of :func:`quadruped_mesh_rig` walking on the spot, seen
+    from its side (-Y, the near legs at y < 0): each hip swings about the left-right axis (+Y) by ``swing_deg``
+    x sin(2 pi t / ``period`` + phase) and its knee bends by up to ``swing_deg`` a quarter period ahead; phases 0
+    and pi for the front legs (near, far), pi / 2 and 3 pi / 2 for the hind legs: mirror twins half a period
+    apart."""
+    mesh, rig = quadruped_mesh_rig()
+    t = np.arange(n_frames)
+    R = np.broadcast_to(np.eye(3, dtype=np.float32), (n_frames, rig.n_joints, 3, 3)).copy()
+    for k, phase in enumerate((0.0, np.pi, 0.5 * np.pi, 1.5 * np.pi)):  # LEG_FEET order
+        a = 2 * np.pi * t / period + phase
+        hip = np.radians(swing_deg) * np.sin(a)
+        knee = np.radians(swing_deg) * (0.5 + 0.5 * np.sin(a + 0.5 * np.pi))
+        for j, angle in ((2 + 2 * k, hip), (3 + 2 * k, knee)):
+            aa = np.zeros((n_frames, 3), np.float32)
+            aa[:, 1] = angle
+            R[:, j] = kin.axis_angle_to_matrix(torch.as_tensor(aa)).numpy()
+    motion = Motion(24.0, R, np.zeros((n_frames, rig.n_joints, 3), np.float32), names=list(rig.names), name="walk")
+    verts = kin.motion_vertices(rig, motion, mesh.vertices)
+    cam = frame_camera(np.concatenate([verts.reshape(-1, 3), mesh.vertices]), size, size, 0.0, elevation_deg)
+    ref = reference_from_vertices(mesh, verts, cam, n_tracks, motion.fps, render, None, seed)
+    return mesh, rig, motion, verts, ref
