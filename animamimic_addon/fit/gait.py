@@ -145,11 +145,11 @@ def _rotation_part(M: np.ndarray) -> np.ndarray:
 
 @dataclass
 class GaitPrior:
-    """The paired-limb term (module docstring).  ``links``: per pair and direction (joints a (K,), joints b (K,),
-    mirror maps M (K, 3, 3), hiddenness of a (T,)); ``half``: half the gait period in frames."""
+    """The paired-limb term (module docstring) over ``links`` (:func:`build_links`); ``half``: half the gait period in
+    frames."""
 
     weight: float
-    links: list
+    links: tuple
     half: float
 
     name = "gait"
@@ -171,9 +171,11 @@ def _shift_index(T: int, s: float, device):
     return as_t(t), as_t(i0), as_t(i1), as_t(f)
 
 
-def gait_energy(R: torch.Tensor, links: list, half: float) -> torch.Tensor:
-    """Mean over links, shifts +-``half``, frames and joints of hidden(a, t) |R_a(t) - M R_b(t + s) M^T|_F^2 for
-    rotations ``R`` (T, J, 3, 3)."""
+def gait_energy(R: torch.Tensor, links: tuple, half: float) -> torch.Tensor:
+    """Mean over joint links, shifts +-``half`` and frames of hidden(a, t) |R_a(t) - M R_b(t + s) M^T|_F^2 for
+    rotations ``R`` (T, J, 3, 3); ``links``: (joints a (E,), their twins b (E,), mirror maps M (E, 3, 3), hiddenness
+    of a's chain (T, E))."""
+    ja, jb, M, hidden = links
     T = int(R.shape[0])
     total, count = R.new_zeros(()), 0
     for s in (half, -half):
@@ -181,28 +183,30 @@ def gait_energy(R: torch.Tensor, links: list, half: float) -> torch.Tensor:
         if not len(t):
             continue
         f = f.to(R.dtype)[:, None, None, None]
-        for ja, jb, M, hidden in links:
-            Rb = (1 - f) * R[i0][:, jb] + f * R[i1][:, jb]  # (T', K, 3, 3)
-            target = M @ Rb @ M.transpose(-1, -2)
-            d = ((R[t][:, ja] - target) ** 2).sum((-1, -2))  # (T', K)
-            total = total + (hidden[t][:, None] * d).sum()
-            count += int(d.numel())
+        Rb = (1 - f) * R[i0][:, jb] + f * R[i1][:, jb]  # (T', E, 3, 3)
+        d = ((R[t][:, ja] - M @ Rb @ M.transpose(-1, -2)) ** 2).sum((-1, -2))  # (T', E)
+        total = total + (hidden[t] * d).sum()
+        count += int(d.numel())
     return total / max(count, 1)
 
 
-def build_links(rig, chains: list, pairs: list, hidden: np.ndarray, axis, device, dtype=torch.float32) -> list:
-    """:class:`GaitPrior` links: per pair both directions, the mirror map of each joint pair."""
+def build_links(rig, chains: list, pairs: list, hidden: np.ndarray, axis, device, dtype=torch.float32) -> tuple:
+    """The term's joint links, every pair both ways: (joints a (E,), twins b (E,), mirror maps M = Q_a^T N Q_b
+    (E, 3, 3), hiddenness of a's chain (T, E)) from the chains' ``hidden`` (C, T)."""
     N = reflection_matrix(axis)
     Q = np.stack([_rotation_part(r) for r in np.asarray(rig.rest)])
-    t = lambda a: torch.as_tensor(a, device=device, dtype=dtype)  # noqa: E731
-    links = []
+    ja, jb, hid = [], [], []
     for i, j, _ in pairs:
         for a, b in ((i, j), (j, i)):
-            ja, jb = chains[a].joints, chains[b].joints
-            M = np.einsum("kba,bc,kcd->kad", Q[ja], N, Q[jb])  # Q_a^T N Q_b
-            links.append((torch.as_tensor(ja, device=device), torch.as_tensor(jb, device=device), t(M),
-                          t(hidden[a])))
-    return links
+            ja += list(chains[a].joints)
+            jb += list(chains[b].joints)
+            hid += [hidden[a]] * len(chains[a].joints)
+    ja, jb = np.asarray(ja, np.int64), np.asarray(jb, np.int64)
+    M = np.einsum("kba,bc,kcd->kad", Q[ja], N, Q[jb])
+    T = int(np.asarray(hidden).shape[1])
+    H = np.stack(hid, 1) if hid else np.zeros((T, 0))
+    t = lambda a: torch.as_tensor(a, device=device, dtype=dtype)  # noqa: E731
+    return torch.as_tensor(ja, device=device), torch.as_tensor(jb, device=device), t(M), t(H)
 
 
 def gait_prior(rig, mesh, reference, chains: list, axis, gcfg, diag: float, device) -> tuple:

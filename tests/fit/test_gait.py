@@ -79,12 +79,12 @@ def test_mirror_map_gives_the_mirrored_pose_in_rotated_rest_frames():
     rng = np.random.default_rng(0)
     Q = kin.axis_angle_to_matrix(torch.as_tensor(rng.normal(0, 1.0, (rig.n_joints, 3)))).numpy()
     rig.rest[:, :3, :3] = Q
-    links = G.build_links(rig, chains, pairs, np.ones((len(chains), 1)), axis, "cpu", torch.float64)
+    ja, jb, M, H = G.build_links(rig, chains, pairs, np.ones((len(chains), 1)), axis, "cpu", torch.float64)
+    assert ja.tolist() == [2, 3, 4, 5, 6, 7, 8, 9] and jb.tolist() == [4, 5, 2, 3, 8, 9, 6, 7] and H.shape == (1, 8)
+    link = (ja[2:4], jb[2:4], M[2:4], H[:, 2:4])  # the far front leg (a) from the near one (b)
     R = np.broadcast_to(np.eye(3), (1, rig.n_joints, 3, 3)).copy()
-    ja, jb, _, _ = links[1]  # the far front leg (a) from the near one (b)
-    assert ja.tolist() == [4, 5] and jb.tolist() == [2, 3]
-    R[0, jb] = kin.axis_angle_to_matrix(torch.as_tensor(rng.normal(0, 0.6, (2, 3)))).numpy()
-    R[0, ja] = (links[1][2] @ torch.as_tensor(R[0, jb]) @ links[1][2].transpose(-1, -2)).numpy()
+    R[0, [2, 3]] = kin.axis_angle_to_matrix(torch.as_tensor(rng.normal(0, 0.6, (2, 3)))).numpy()
+    R[0, [4, 5]] = (link[2] @ torch.as_tensor(R[0, [2, 3]]) @ link[2].transpose(-1, -2)).numpy()
     motion = syn.Motion(24.0, R.astype(np.float32), np.zeros((1, rig.n_joints, 3), np.float32),
                         names=list(rig.names))
     v = kin.motion_vertices(rig, motion, mesh.vertices)[0].astype(np.float64)
@@ -94,7 +94,7 @@ def test_mirror_map_gives_the_mirrored_pose_in_rotated_rest_frames():
     mirrored = near - 2 * ((near - c) @ axis)[:, None] * axis
     gap = np.linalg.norm(mirrored[:, None] - far[None], axis=-1).min(1).max()
     assert gap < 1e-4 * mesh.diagonal(), gap
-    assert float(G.gait_energy(torch.as_tensor(R), links[1:2], 0.0)) < 1e-10
+    assert float(G.gait_energy(torch.as_tensor(R), link, 0.0)) < 1e-10
 
 
 @pytest.fixture(scope="module")
