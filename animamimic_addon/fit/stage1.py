@@ -15,6 +15,10 @@ the depth of the rest centroid moved by the root alone, ``depth_anchor_mode = "a
 (no-sidestep, hinge) are evaluated once per iteration on every frame's skinning matrices, not
 per batch: the centroid comes from the rig's per-joint moments without posing the vertices.
 
+Paired limbs (``stage1.gait``, fit/gait.py): where the rig has mirror pairs of limb chains and the tracks show a clear
+gait period P, each limb's rotations are pulled toward its twin's mirrored half a period away, weighted by how hidden
+the limb is per frame (the far legs a single view barely sees); the report's ``gait`` says whether it ran and why.
+
 Schedule (Stage1Config, tuned on the shared assets, see benchmarks/RESULTS.md):
 
 0. Whole-body initialisation (``stage1.body_init``, fit/body_init.py) when no initial motion is given: the root
