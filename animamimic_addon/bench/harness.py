@@ -306,7 +306,8 @@ def predict_variant(variant: str, vcfg: Config, case: BenchCase, device: str, st
     bi, fl = rep.get("body_init") or {}, rep.get("flip") or {}
     row["stage1"] = {"body_init": {k: bi.get(k) for k in ("kept", "turn_deg", "root_rotation_deg", "energy_rest",
                                                           "energy_init")},
-                     "flips_kept": fl.get("flips_kept"), "loss": rep.get("loss")}
+                     "flips_kept": fl.get("flips_kept"), "loss": rep.get("loss"),
+                     "gait": {k: (rep.get("gait") or {}).get(k) for k in ("enabled", "note", "pairs", "period")}}
     pred = kinematics.motion_vertices(case.rig, m, mesh.vertices)
     if vcfg.stage2.enabled and variant in ("full", "stage1+2"):
         from ..fit.losses import VertexLoss

@@ -5,7 +5,8 @@ running animal's left and right limbs of a pair move as mirror images of each ot
 
 * **Pairs** (:func:`chain_pairs`): the limb chains of the articulation model (fit/flip.py ``limb_chains``); a chain's
   twin is the chain whose joints' rest positions, in the same order down the chain, lie nearest its own reflected
-  across the mesh's mirror plane (same joint count, mean mismatch within ``pair_tol`` x the diagonal).
+  across the mesh's mirror plane (same joint count, mean mismatch within ``pair_tol`` x the diagonal); chains of
+  different counts (a generated rig whose sides differ by a joint) match each joint to its nearest mirrored one.
 * **Period** (:func:`gait_period`): the lag of the highest clear peak of the autocorrelation of the visible tracks'
   per-frame velocities (each frame's mean velocity removed: the body's travel), refined to a fraction of a frame; none
   where the peak is below ``min_correlation`` or the clip holds fewer than ``min_periods`` periods (a jump, an idle).
@@ -34,31 +35,64 @@ def reflection_matrix(axis) -> np.ndarray:
     return np.eye(3) - 2 * np.outer(n, n)
 
 
+@dataclass
+class LimbPair:
+    """Two mirror-twin limb chains (indices into the chain list), their mean mismatch (x the diagonal) and each joint's
+    twin: ``twin_a[k]`` the joint of chain b matching chain a's k-th joint, ``twin_b`` the other way round."""
+
+    a: int
+    b: int
+    mismatch: float
+    twin_a: np.ndarray
+    twin_b: np.ndarray
+    ordered: bool  # joints matched in order down the chains (same count), else each to its nearest mirrored joint
+
+
+def _match(pa: np.ndarray, pb: np.ndarray, ordered: bool) -> tuple:
+    """(mean distance, (K_a,) index into pb of each mirrored point of pa): in order, or each to its nearest."""
+    if ordered:
+        return float(np.linalg.norm(pa - pb, axis=1).mean()), np.arange(len(pa))
+    d = np.linalg.norm(pa[:, None] - pb[None], axis=-1)
+    k = d.argmin(1)
+    return float(d[np.arange(len(pa)), k].mean()), k
+
+
 def chain_pairs(chains: list, heads: np.ndarray, axis, centre, diag: float, tol: float) -> list:
-    """[(i, j, mismatch / diag)] with i < j indices into ``chains`` (fit/flip.py LimbChain) of mirror twins: chain j's
-    joints in order lie nearest chain i's rest ``heads`` reflected across the plane through ``centre`` normal to
-    ``axis`` (and the other way round), mean distance within ``tol`` x ``diag``."""
+    """:class:`LimbPair` of mirror twins among ``chains`` (fit/flip.py LimbChain): chain b's joints lie nearest chain
+    a's rest ``heads`` reflected across the plane through ``centre`` normal to ``axis``, and the other way round, a
+    mean distance within ``tol`` x ``diag``.  Joints match in order down the chains where they have the same count
+    and that fits within ``tol``; else (a rig whose sides differ by a joint) each joint matches its nearest mirrored
+    one."""
     if axis is None:
         return []
     n = np.asarray(axis, np.float64) / max(float(np.linalg.norm(axis)), 1e-12)
     H = np.asarray(heads, np.float64)
     c = np.asarray(centre, np.float64)
+    lim = tol * diag
 
-    def mismatch(a, b):
+    def mirror(p):
+        return p - 2 * ((p - c) @ n)[:, None] * n
+
+    def cost(a, b):
         pa, pb = H[chains[a].joints], H[chains[b].joints]
-        if len(pa) != len(pb):
-            return math.inf
-        return float(np.linalg.norm(pa - 2 * ((pa - c) @ n)[:, None] * n - pb, axis=1).mean())
+        if len(pa) == len(pb):
+            e, k = _match(mirror(pa), pb, True)
+            if e <= lim:
+                return e, k, np.arange(len(pb)), True
+        e_ab, k_ab = _match(mirror(pa), pb, False)
+        e_ba, k_ba = _match(mirror(pb), pa, False)
+        return max(e_ab, e_ba), k_ab, k_ba, False
 
     best = {}
     for a in range(len(chains)):
-        cands = [(mismatch(a, b), b) for b in range(len(chains)) if b != a]
+        cands = [(cost(a, b), b) for b in range(len(chains)) if b != a]
         if cands:
-            best[a] = min(cands)
+            best[a] = min(cands, key=lambda x: x[0][0])
     out = []
-    for a, (err, b) in best.items():
-        if a < b and best.get(b, (math.inf, -1))[1] == a and err <= tol * diag:
-            out.append((a, b, err / max(diag, 1e-12)))
+    for a, ((err, k_ab, k_ba, ordered), b) in best.items():
+        if a < b and b in best and best[b][1] == a and err <= lim:
+            out.append(LimbPair(a, b, err / max(diag, 1e-12), np.asarray(chains[b].joints)[k_ab],
+                                np.asarray(chains[a].joints)[k_ba], ordered))
     return out
 
 
@@ -196,10 +230,10 @@ def build_links(rig, chains: list, pairs: list, hidden: np.ndarray, axis, device
     N = reflection_matrix(axis)
     Q = np.stack([_rotation_part(r) for r in np.asarray(rig.rest)])
     ja, jb, hid = [], [], []
-    for i, j, _ in pairs:
-        for a, b in ((i, j), (j, i)):
+    for p in pairs:
+        for a, twins in ((p.a, p.twin_a), (p.b, p.twin_b)):
             ja += list(chains[a].joints)
-            jb += list(chains[b].joints)
+            jb += list(twins)
             hid += [hidden[a]] * len(chains[a].joints)
     ja, jb = np.asarray(ja, np.int64), np.asarray(jb, np.int64)
     M = np.einsum("kba,bc,kcd->kad", Q[ja], N, Q[jb])
@@ -221,7 +255,7 @@ def gait_prior(rig, mesh, reference, chains: list, axis, gcfg, diag: float, devi
     pairs = chain_pairs(chains, rig.heads, axis, np.asarray(mesh.vertices, np.float64).mean(0), diag,
                         float(gcfg.pair_tol))
     names = list(rig.names)
-    note["pairs"] = [[names[chains[i].root], names[chains[j].root]] for i, j, _ in pairs]
+    note["pairs"] = [[names[chains[p.a].root], names[chains[p.b].root]] for p in pairs]
     if not pairs:
         note["note"] = "off: no mirror pairs of limb chains" + ("" if chains else " (the rig has no limbs)")
         return None, note

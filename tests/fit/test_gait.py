@@ -6,6 +6,7 @@ import torch
 
 from animamimic_addon import kinematics as kin
 from animamimic_addon.config import Config
+from animamimic_addon.fit import flip as F
 from animamimic_addon.fit import gait as G
 from animamimic_addon.fit import stage1 as S
 from animamimic_addon.fit import synthetic as syn
@@ -61,13 +62,21 @@ def test_pairs_of_the_quadruped_are_left_and_right_legs():
     mesh, rig, axis, chains = _quadruped()
     centre, diag = mesh.vertices.mean(0), mesh.diagonal()
     pairs = G.chain_pairs(chains, rig.heads, axis, centre, diag, 0.05)
-    assert sorted((chains[i].root, chains[j].root) for i, j, _ in pairs) == [(2, 4), (6, 8)]
-    assert all(err < 1e-6 for _, _, err in pairs)
+    assert sorted((chains[p.a].root, chains[p.b].root) for p in pairs) == [(2, 4), (6, 8)]
+    assert all(p.mismatch < 1e-6 and p.ordered for p in pairs)
+    assert [p.twin_a.tolist() for p in pairs] == [[4, 5], [8, 9]]
+    assert [p.twin_b.tolist() for p in pairs] == [[2, 3], [6, 7]]
     # a far front leg moved out of mirror position (0.2 x the diagonal back) pairs with nothing
     heads = rig.heads.copy()
     heads[[4, 5], 0] -= 0.2 * diag
     pairs = G.chain_pairs(chains, heads, axis, centre, diag, 0.05)
-    assert sorted((chains[i].root, chains[j].root) for i, j, _ in pairs) == [(6, 8)]
+    assert sorted((chains[p.a].root, chains[p.b].root) for p in pairs) == [(6, 8)]
+    # a chain one joint longer (its knee doubled) still pairs, each joint with its nearest mirrored one
+    longer = [F.LimbChain(c.root, np.append(c.joints, c.joints[-1]) if c.root == 4 else c.joints, c.kind)
+              for c in chains]
+    pairs = G.chain_pairs(longer, rig.heads, axis, centre, diag, 0.05)
+    front = [p for p in pairs if longer[p.a].root == 2][0]
+    assert not front.ordered and front.twin_a.tolist() == [4, 5] and front.twin_b.tolist() == [2, 3, 3]
     assert G.chain_pairs(chains, rig.heads, None, centre, diag, 0.05) == []
 
 
