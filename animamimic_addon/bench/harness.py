@@ -242,7 +242,7 @@ def make_case(path: Path, asset_dir: Path, cfg: Config, args, clip_request: str,
     except ClipNotFound:
         return None
     base["clip"] = clip
-    motion = gltf.sample_clip(asset, clip, args.fps, args.frames)
+    motion = gltf.sample_clip(asset, clip, args.fps, args.frames, loop=bool(getattr(args, "loop", False)))
     motion = ease_in_from_rest(motion, max(2, min(8, motion.n_frames // 4)))
     mesh = asset.mesh
     true_T = kinematics.motion_vertices(asset.rig, motion, mesh.vertices)
@@ -435,6 +435,9 @@ def main(argv=None) -> int:
                         "assets without a match skip it")
     p.add_argument("--frames", type=int, default=49)
     p.add_argument("--fps", type=float, default=24.0)
+    p.add_argument("--loop", action="store_true",
+                   help="play the clip again from its start past its end (several cycles of a walk: the gait prior "
+                        "needs 1.5 periods)")
     p.add_argument("--res", type=int, default=256, help="the fit's and the metrics' image size (px)")
     p.add_argument("--frame-res", type=int, default=None,
                    help="the input frames' size (px; default: --res); the camera is the same, scaled")

@@ -669,8 +669,9 @@ def clip_index(asset: Asset, clip) -> int:
     raise InputError(asset.source, f"no clip {clip!r}; clips: {', '.join(names) or 'none'}")
 
 
-def _clip_times(asset: Asset, clip, fps: float, n_frames: Optional[int], start_s: float):
-    """(_Clip, (T,) sample times in seconds) for a clip given by name or index."""
+def _clip_times(asset: Asset, clip, fps: float, n_frames: Optional[int], start_s: float, loop: bool = False):
+    """(_Clip, (T,) sample times in seconds) for a clip given by name or index; ``loop``: times past the clip's end
+    wrap around to its start (a cycle played again)."""
     if not fps or not math.isfinite(fps) or fps <= 0:
         raise InputError("fps", f"must be a positive number, got {fps!r}")
     if asset._scene is None:
@@ -685,14 +686,20 @@ def _clip_times(asset: Asset, clip, fps: float, n_frames: Optional[int], start_s
     n_frames = int(n_frames)
     if not 1 <= n_frames <= MAX_CLIP_FRAMES:
         raise InputError("n_frames", f"must be in 1..{MAX_CLIP_FRAMES}, got {n_frames}")
-    return c, c.start + float(start_s) + np.arange(n_frames) / float(fps)
+    t = float(start_s) + np.arange(n_frames) / float(fps)
+    span = c.end - c.start
+    if loop and span > 0:
+        t = np.mod(t, span)
+    return c, c.start + t
 
 
-def sample_clip(asset: Asset, clip, fps: float, n_frames: Optional[int] = None, start_s: float = 0.0) -> Motion:
-    """records.Motion of a clip (name or index) sampled at fps from start_s (seconds into the clip)."""
+def sample_clip(asset: Asset, clip, fps: float, n_frames: Optional[int] = None, start_s: float = 0.0,
+                loop: bool = False) -> Motion:
+    """records.Motion of a clip (name or index) sampled at fps from start_s (seconds into the clip); ``loop``: frames
+    past the clip's end play it again from its start (an in-place cycle repeated; root motion jumps back)."""
     if asset.rig is None or asset._scene is None:
         raise InputError(asset.source, "has no rig (nothing skinned or animated), so no clip to sample")
-    c, t = _clip_times(asset, clip, fps, n_frames, start_s)
+    c, t = _clip_times(asset, clip, fps, n_frames, start_s, loop)
     with np.errstate(all="ignore"):
         R, T, warn = _joint_deltas(asset._scene, c, t)
     if not (np.isfinite(R).all() and np.isfinite(T).all() and np.abs(T).max(initial=0) < MAX_COORDINATE):

@@ -152,6 +152,19 @@ def test_animated_node_above_skeleton_folded_into_root(tmp_path):
     assert np.abs(mo.translations[:, 0]).max() > 0.3  # Mover's translation shows up on the root
 
 
+def test_looped_clip_plays_again_from_its_start(tmp_path):
+    a = gltf.load_asset(build_chain(tmp_path))
+    once = gltf.sample_clip(a, "Move", 10.0)
+    n = once.n_frames
+    twice = gltf.sample_clip(a, "Move", 10.0, 2 * n, loop=True)
+    assert twice.n_frames == 2 * n
+    c = next(c for c in a.clips if c.name == "Move")
+    k = int(round(c.duration_s * 10.0))  # frames per cycle: frame k is the start again
+    assert np.allclose(twice.translations[k:k + n - 1], once.translations[:n - 1], atol=1e-5)
+    held = gltf.sample_clip(a, "Move", 10.0, 2 * n)
+    assert np.allclose(held.translations[-1], once.translations[-1], atol=1e-5)  # without loop: the end held
+
+
 def test_unanimated_joints_identity_delta(tmp_path):
     a = gltf.load_asset(build_chain(tmp_path))
     mo = gltf.sample_clip(a, "Bend", 10.0)
