@@ -137,6 +137,7 @@ class GaitConfig:
     min_periods: float = 1.5  # ...and the clip must hold this many periods
     pair_tol: float = 0.05  # twins: a chain's mirrored rest joints within this x the diagonal of the other's
     min_lag: int = 2  # shortest period considered (frames)
+    hold_twin: bool = True  # the twin's mirrored rotations are a fixed target: only the hidden limb of a term moves
 
 
 @dataclass

@@ -17,7 +17,9 @@ running animal's left and right limbs of a pair move as mirror images of each ot
   phase of a periodic gait) with t + s inside the clip, ``hidden(a, t) |R_a(t) - M R_b(t + s) M^T|_F^2`` per joint,
   R the joint's local rest-relative rotation, R_b linearly interpolated between frames and M = Q_a^T N Q_b the
   reflection N across the mirror plane taken from b's rest frame Q_b to a's (the twin's rotation mirrored); the mean
-  over all of them, times ``weight``.  A clip prior: evaluated once per iteration on every frame's rotations.
+  over all of them, times ``weight``.  A clip prior: evaluated once per iteration on every frame's rotations.  With
+  ``hold_twin`` (default) the twin's side is a target without gradient, so only the hidden limb of each term moves:
+  a seen limb is not pulled toward its hidden twin's estimate (which cost the near legs accuracy on the Fox).
 """
 from __future__ import annotations
 
@@ -185,11 +187,12 @@ class GaitPrior:
     weight: float
     links: tuple
     half: float
+    hold_twin: bool = True  # the twin's mirrored rotations are a target (no gradient): only the hidden limb moves
 
     name = "gait"
 
     def __call__(self, model, R: torch.Tensor, mats: torch.Tensor) -> torch.Tensor:
-        return gait_energy(R, self.links, self.half)
+        return gait_energy(R, self.links, self.half, self.hold_twin)
 
 
 def _shift_index(T: int, s: float, device):
@@ -205,19 +208,20 @@ def _shift_index(T: int, s: float, device):
     return as_t(t), as_t(i0), as_t(i1), as_t(f)
 
 
-def gait_energy(R: torch.Tensor, links: tuple, half: float) -> torch.Tensor:
+def gait_energy(R: torch.Tensor, links: tuple, half: float, hold_twin: bool = False) -> torch.Tensor:
     """Mean over joint links, shifts +-``half`` and frames of hidden(a, t) |R_a(t) - M R_b(t + s) M^T|_F^2 for
     rotations ``R`` (T, J, 3, 3); ``links``: (joints a (E,), their twins b (E,), mirror maps M (E, 3, 3), hiddenness
-    of a's chain (T, E))."""
+    of a's chain (T, E)); ``hold_twin``: no gradient through the twin's side (the same value)."""
     ja, jb, M, hidden = links
     T = int(R.shape[0])
+    Rt = R.detach() if hold_twin else R
     total, count = R.new_zeros(()), 0
     for s in (half, -half):
         t, i0, i1, f = _shift_index(T, s, R.device)
         if not len(t):
             continue
         f = f.to(R.dtype)[:, None, None, None]
-        Rb = (1 - f) * R[i0][:, jb] + f * R[i1][:, jb]  # (T', E, 3, 3)
+        Rb = (1 - f) * Rt[i0][:, jb] + f * Rt[i1][:, jb]  # (T', E, 3, 3)
         d = ((R[t][:, ja] - M @ Rb @ M.transpose(-1, -2)) ** 2).sum((-1, -2))  # (T', E)
         total = total + (hidden[t] * d).sum()
         count += int(d.numel())
@@ -270,4 +274,4 @@ def gait_prior(rig, mesh, reference, chains: list, axis, gcfg, diag: float, devi
     links = build_links(rig, chains, pairs, hidden, axis, device)
     note.update(enabled=True, note=f"{len(pairs)} limb pairs, {why}",
                 hidden={names[c.root]: round(float(hidden[k].mean()), 3) for k, c in enumerate(chains)})
-    return GaitPrior(float(gcfg.weight), links, 0.5 * P), note
+    return GaitPrior(float(gcfg.weight), links, 0.5 * P, bool(gcfg.hold_twin)), note

@@ -130,6 +130,23 @@ def test_term_is_zero_for_a_mirrored_half_period_shifted_walk(walk):
         assert float(e.detach()) > 1e-3 and float(R2.grad.abs().sum()) > 0
 
 
+def test_a_seen_twin_is_held_and_only_the_hidden_limb_is_pulled(walk):
+    mesh, rig, motion, verts, ref = walk
+    _, _, axis, chains = _quadruped()
+    pairs = G.chain_pairs(chains, rig.heads, axis, mesh.vertices.mean(0), mesh.diagonal(), 0.05)
+    hidden = np.array([[0.0] * 24 if c.root in (2, 6) else [1.0] * 24 for c in chains])  # the far legs unseen
+    links = G.build_links(rig, chains, pairs, hidden, axis, "cpu")
+    R = torch.as_tensor(motion.rotations).clone()
+    R[:, 4] = R[:, 2]  # the far front leg in step with its twin: wrong
+    for hold, near_moves in ((True, False), (False, True)):
+        Rg = R.clone().requires_grad_(True)
+        e = G.gait_energy(Rg, links, 6.0, hold)
+        e.backward()
+        g = Rg.grad.abs().sum((-1, -2))
+        assert float(e.detach()) > 1e-3 and float(g[:, 4].sum()) > 0
+        assert (float(g[:, 2].sum()) > 0) == near_moves
+
+
 def test_hiddenness_follows_the_tracks_seen(walk):
     mesh, rig, motion, verts, ref = walk
     _, _, axis, chains = _quadruped()
