@@ -132,7 +132,9 @@ class GaitConfig:
                               "pair_tol": (0.0, 1.0), "min_lag": (1, 100000)}
 
     enabled: bool = True
-    weight: float = 0.1  # x mean hidden-weighted |R_a(t) - M R_b(t +- P/2) M^T|_F^2 over pairs, frames and joints
+    # x mean hidden-weighted |R_a(t) - M R_b(t +- P/2) M^T|_F^2 over pairs, frames and joints; looped walks (CPU, 120
+    # iterations, azimuth 60): Fox vertex error 3.17 % off -> 2.53 (weight 1), 2.35 (3), 2.49 (10); Horse 2.55 -> 2.30
+    weight: float = 1.0
     min_correlation: float = 0.3  # the velocity autocorrelation's peak at the period must reach this
     min_periods: float = 1.5  # ...and the clip must hold this many periods
     pair_tol: float = 0.05  # twins: a chain's mirrored rest joints within this x the diagonal of the other's

@@ -204,7 +204,8 @@ def test_stage1_recovers_the_far_legs_from_their_twins(walk):
         v = kin.motion_vertices(rig, m, mesh.vertices)
         e = np.linalg.norm(v - verts, axis=-1) / mesh.diagonal()
         errs[on] = (float(e[:, far].mean()), float(e[:, ~far].mean()))
-    assert reps[True]["gait"]["enabled"] and ("gait", 0.1) in [tuple(x) for x in reps[True]["objective"]]
+    w = Config().stage1.gait.weight
+    assert reps[True]["gait"]["enabled"] and ("gait", w) in [tuple(x) for x in reps[True]["objective"]]
     assert not reps[False]["gait"]["enabled"]
     (far_on, near_on), (far_off, near_off) = errs[True], errs[False]
     assert far_on < 0.015 and far_on < 0.3 * far_off, errs
