@@ -25,11 +25,13 @@ from . import metrics as M
 
 VARIANTS = ("rest", "full", "no_track", "no_mask", "no_rgb", "no_depth", "stage1", "stage1+2", "oracle_depth",
             "oracle_perception", "oracle_3d", "no_articulation", "no_ground", "no_body_init", "no_flip", "plain",
-            "ground")
-# stage-1 ablations of the anatomy priors, the whole-body initialisation and the depth-flip search (stage 2 off):
+            "ground", "no_gait")
+# stage-1 ablations of the anatomy priors, the whole-body initialisation, the depth-flip search and the paired-limb
+# (gait) prior (stage 2 off):
 # plain = all of them off; ground = the ground and contact priors on (off by default)
 ABLATIONS = {"no_articulation": ("articulation",), "no_ground": ("ground",), "no_body_init": ("body_init",),
-             "no_flip": ("flip",), "plain": ("articulation", "ground", "body_init", "flip")}
+             "no_flip": ("flip",), "no_gait": ("gait",),
+             "plain": ("articulation", "ground", "body_init", "flip", "gait")}
 
 
 class TrueVertexLoss:
@@ -242,7 +244,7 @@ def make_case(path: Path, asset_dir: Path, cfg: Config, args, clip_request: str,
     except ClipNotFound:
         return None
     base["clip"] = clip
-    motion = gltf.sample_clip(asset, clip, args.fps, args.frames)
+    motion = gltf.sample_clip(asset, clip, args.fps, args.frames, loop=bool(getattr(args, "loop", False)))
     motion = ease_in_from_rest(motion, max(2, min(8, motion.n_frames // 4)))
     mesh = asset.mesh
     true_T = kinematics.motion_vertices(asset.rig, motion, mesh.vertices)
@@ -307,7 +309,8 @@ def predict_variant(variant: str, vcfg: Config, case: BenchCase, device: str, st
     row["stage1"] = {"body_init": {k: bi.get(k) for k in ("kept", "turn_deg", "out_of_image_frames",
                                                           "out_of_image_gain", "root_rotation_deg", "energy_rest",
                                                           "energy_init")},
-                     "flips_kept": fl.get("flips_kept"), "loss": rep.get("loss")}
+                     "flips_kept": fl.get("flips_kept"), "loss": rep.get("loss"),
+                     "gait": {k: (rep.get("gait") or {}).get(k) for k in ("enabled", "note", "pairs", "period")}}
     pred = kinematics.motion_vertices(case.rig, m, mesh.vertices)
     if vcfg.stage2.enabled and variant in ("full", "stage1+2"):
         from ..fit.losses import VertexLoss
@@ -435,6 +438,9 @@ def main(argv=None) -> int:
                         "assets without a match skip it")
     p.add_argument("--frames", type=int, default=49)
     p.add_argument("--fps", type=float, default=24.0)
+    p.add_argument("--loop", action="store_true",
+                   help="play the clip again from its start past its end (several cycles of a walk: the gait prior "
+                        "needs 1.5 periods)")
     p.add_argument("--res", type=int, default=256, help="the fit's and the metrics' image size (px)")
     p.add_argument("--frame-res", type=int, default=None,
                    help="the input frames' size (px; default: --res); the camera is the same, scaled")

@@ -130,6 +130,29 @@ class FlipConfig:
 
 
 @dataclass
+class GaitConfig:
+    """Coupling of paired limbs (fit/gait.py): a walking or running animal's mirror-twin limbs move as mirror images
+    of each other half a gait period apart.  Each limb chain's rotations are pulled toward its twin's, mirrored across
+    the rig's mirror plane and shifted by half the period (from the tracks' velocity autocorrelation), weighted per
+    frame by how hidden the limb is (its share of unseen track points), so limbs the camera sees keep their data.
+    On by default; off by itself where the rig has no mirror pairs of limbs or the clip shows no clear period.
+    """
+
+    RANGES: ClassVar[dict] = {"weight": (0.0, 1e4), "min_correlation": (-1.0, 1.0), "min_periods": (0.0, 100.0),
+                              "pair_tol": (0.0, 1.0), "min_lag": (1, 100000)}
+
+    enabled: bool = True
+    # x mean hidden-weighted |R_a(t) - M R_b(t +- P/2) M^T|_F^2 over pairs, frames and joints; looped walks (CPU, 120
+    # iterations, azimuth 60): Fox vertex error 3.17 % off -> 2.53 (weight 1), 2.35 (3), 2.49 (10); Horse 2.55 -> 2.30
+    weight: float = 1.0
+    min_correlation: float = 0.3  # the velocity autocorrelation's peak at the period must reach this
+    min_periods: float = 1.5  # ...and the clip must hold this many periods
+    pair_tol: float = 0.05  # twins: a chain's mirrored rest joints within this x the diagonal of the other's
+    min_lag: int = 2  # shortest period considered (frames)
+    hold_twin: bool = True  # the twin's mirrored rotations are a fixed target: only the hidden limb of a term moves
+
+
+@dataclass
 class Stage1Config:
     """Joint-motion fit (Adam on per-frame 6D rotations and translations)."""
 
@@ -186,3 +209,4 @@ class Stage1Config:
     ground: GroundConfig = field(default_factory=GroundConfig)
     body_init: BodyInitConfig = field(default_factory=BodyInitConfig)
     flip: FlipConfig = field(default_factory=FlipConfig)
+    gait: GaitConfig = field(default_factory=GaitConfig)
