@@ -108,6 +108,8 @@ class BodyInitConfig:
     # median frame energy per radian.  Off by default: on the Horse's fall (benchmarks/RESULTS.md) it lowered the
     # loss and raised the 3D error
     orientations: bool = False
+    # a kept init is one start: the fit also runs from the rest pose and keeps the lower final loss (twice the time)
+    two_starts: bool = True
     orientation_switch: float = 0.5
     min_orientation_gain: float = 0.05
 

@@ -736,7 +736,7 @@ def fit_motion(mesh: Mesh, rig: Rig, reference: Reference, cfg=None, ctx=None, i
     n_main = max(0, int(s1.iterations))
     saved = resume.load() if resume is not None else None
     # a kept body init is one hypothesis: the fit also runs from the rest pose and the lower final loss wins
-    starts = [init, None] if body["kept"] else [init]
+    starts = [init, None] if body["kept"] and s1.body_init.two_starts else [init]
     runs = []
     for start in starts:
         params = (params_from_motion(start, device, rig=rig, n_frames=T, articulation=art) if start is not None
@@ -744,7 +744,7 @@ def fit_motion(mesh: Mesh, rig: Rig, reference: Reference, cfg=None, ctx=None, i
         phases = _Phases(obj, params, s1, diag, rig, device, t_start, n_pre, resume, chains, eye, list(warnings))
         runs.append((params, phases, _run_phases(phases, params, n_pre, n_main, saved)))
     params, phases, final = min(runs, key=lambda r: r[2][0] if math.isfinite(r[2][0]) else math.inf)
-    if body["kept"]:
+    if len(runs) == 2:
         body.update(start_losses={"body_init": float(runs[0][2][0]), "rest": float(runs[1][2][0])},
                     kept=params is runs[0][0])
         body["note"] += "; the fit from it ends lower than from the rest pose" if body["kept"] else \
