@@ -144,8 +144,7 @@ class GaitConfig:
                               "pair_tol": (0.0, 1.0), "min_lag": (1, 100000)}
 
     enabled: bool = True
-    # x mean hidden-weighted |R_a(t) - M R_b(t +- P/2) M^T|_F^2 over pairs, frames and joints; looped walks (CPU, 120
-    # iterations, azimuth 60): Fox vertex error 3.17 % off -> 2.53 (weight 1), 2.35 (3), 2.49 (10); Horse 2.55 -> 2.30
+    # x mean hidden-weighted |R_a(t) - M R_b(t +- P/2) M^T|_F^2 over pairs, frames and joints (benchmarks/RESULTS.md)
     weight: float = 1.0
     min_correlation: float = 0.3  # the velocity autocorrelation's peak at the period must reach this
     min_periods: float = 1.5  # ...and the clip must hold this many periods
