@@ -126,7 +126,7 @@ class FlipConfig:
     enabled: bool = True
     # when: fractions of the rendered phase (0 = its start, after the tracks-only pre-iterations; 0.5 = its middle);
     # a 0 also runs one at the start of the tracks-only phase, before it settles each limb on one side
-    at: list[float] = field(default_factory=lambda: [0.0, 0.5])
+    at: list[float] = field(default_factory=lambda: [0.0])
     margin: float = 1e-3  # a chain flips only where that lowers its frames' energy by more than this x the total
     min_out_deg: float = 5.0  # chains whose axis never leaves the image plane by this much are not tried
 
