@@ -181,14 +181,6 @@ def frame_similarities(angle_t, scale_t, shift_t, use_tracks, mom, rest_mom, val
     return angle[near], scale[near], shift[near], source
 
 
-def rodrigues(axis: np.ndarray, angle: np.ndarray) -> np.ndarray:
-    """(T, 3, 3) rotations by ``angle`` (T,) about one unit ``axis`` (3,)."""
-    k = np.asarray(axis, np.float64) / max(np.linalg.norm(axis), 1e-12)
-    K = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
-    a = np.asarray(angle, np.float64)[:, None, None]
-    return np.eye(3) + np.sin(a) * K + (1 - np.cos(a)) * (K @ K)
-
-
 def viewing_ray(cam, point) -> np.ndarray:
     """(3,) unit world direction from the camera centre to ``point``."""
     d = np.asarray(point, np.float64) - cam.position
@@ -214,7 +206,8 @@ def root_transforms(angle, scale, shift, centroid, cam) -> np.ndarray:
     z = z0 / np.asarray(scale, np.float64)
     ray = np.linalg.solve(K, np.concatenate([p, np.ones((len(p), 1))], 1).T).T  # (T, 3), z = 1
     x_new = (ray * z[:, None] - tc) @ Rc  # world
-    Rw = Rc.T @ rodrigues(xc / np.linalg.norm(xc), angle) @ Rc
+    turn = kin.axis_angle_to_matrix(torch.as_tensor(np.outer(angle, xc / np.linalg.norm(xc)))).numpy()
+    Rw = Rc.T @ turn @ Rc
     S = np.tile(np.eye(4), (len(angle), 1, 1))
     S[:, :3, :3] = Rw
     S[:, :3, 3] = x_new - Rw @ c

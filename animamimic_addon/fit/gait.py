@@ -29,6 +29,8 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
+from ..rig.articulation import rotation_part
+
 
 def reflection_matrix(axis) -> np.ndarray:
     """(3, 3) reflection across the plane normal to ``axis``."""
@@ -172,13 +174,6 @@ def chain_hiddenness(chains: list, owner: np.ndarray, vis: np.ndarray) -> np.nda
     return np.clip(1.0 - np.nan_to_num(frac, nan=0.0) / full, 0.0, 1.0)
 
 
-def _rotation_part(M: np.ndarray) -> np.ndarray:
-    u, _, vt = np.linalg.svd(np.asarray(M, np.float64)[:3, :3])
-    if np.linalg.det(u @ vt) < 0:
-        u[:, -1] *= -1
-    return u @ vt
-
-
 @dataclass
 class GaitPrior:
     """The paired-limb term (module docstring) over ``links`` (:func:`build_links`); ``half``: half the gait period in
@@ -232,7 +227,7 @@ def build_links(rig, chains: list, pairs: list, hidden: np.ndarray, axis, device
     """The term's joint links, every pair both ways: (joints a (E,), twins b (E,), mirror maps M = Q_a^T N Q_b
     (E, 3, 3), hiddenness of a's chain (T, E)) from the chains' ``hidden`` (C, T)."""
     N = reflection_matrix(axis)
-    Q = np.stack([_rotation_part(r) for r in np.asarray(rig.rest)])
+    Q = np.stack([rotation_part(r) for r in np.asarray(rig.rest)])
     ja, jb, hid = [], [], []
     for p in pairs:
         for a, twins in ((p.a, p.twin_a), (p.b, p.twin_b)):

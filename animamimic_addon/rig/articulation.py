@@ -82,7 +82,7 @@ def _unit(v: np.ndarray, fallback=None) -> np.ndarray:
     return v / n
 
 
-def _rotation_part(M: np.ndarray) -> np.ndarray:
+def rotation_part(M: np.ndarray) -> np.ndarray:
     """Nearest rotation to a rest frame's 3x3 (scale and shear removed)."""
     u, _, vt = np.linalg.svd(np.asarray(M, np.float64)[:3, :3])
     R = u @ vt
@@ -181,7 +181,7 @@ def classify(rig, vertices: np.ndarray, lateral: np.ndarray | None, cfg) -> Arti
         elif k == "body":
             limits[j] = [rad(cfg.body_bend_deg), rad(cfg.body_twist_deg), rad(cfg.body_bend_deg)]
         if np.isfinite(limits[j]).all():
-            basis[j] = _rotation_part(rig.rest[j]).T @ joint_basis(bones[j], lat)
+            basis[j] = rotation_part(rig.rest[j]).T @ joint_basis(bones[j], lat)
     art = Articulation(kinds, basis, limits, [(ch, k) for ch, k, _ in chains], lateral=lat, ground=float(V[:, 2].min()))
     art.feet = find_feet(rig, V, chains, cfg.foot_tol * diag)
     art.twins = mirror_twins(heads, chains, lat, centre, 0.1 * diag)
