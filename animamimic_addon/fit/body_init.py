@@ -41,6 +41,7 @@ import torch
 
 from .. import kinematics as kin
 from ..records import Motion
+from .params import restore, snapshot
 
 
 @dataclass
@@ -335,12 +336,10 @@ class RigidBody:
         return [self.angle, self.shift]
 
     def state(self) -> tuple:
-        return tuple(p.detach().clone() for p in self.parameters())
+        return snapshot(self.parameters())
 
     def load_state(self, state) -> None:
-        with torch.no_grad():
-            for p, s in zip(self.parameters(), state):
-                p.copy_(s)
+        restore(self.parameters(), state)
 
 
 def rotation_deg(S) -> float:

@@ -35,17 +35,9 @@ def bounded_angles(u: torch.Tensor, limits: torch.Tensor, knee: float = KNEE) ->
     return torch.where(limits > 0, a, torch.zeros_like(u))
 
 
-def unbounded_angles(a: np.ndarray, limits: np.ndarray, knee: float = KNEE) -> np.ndarray:
-    """The inverse of :func:`bounded_angles` (numpy; angles clipped just inside their limits)."""
-    lim = np.maximum(limits, 1e-12)
-    k = knee * lim
-    m = np.minimum(np.abs(a), 0.999 * lim)
-    over = np.where(m > k, (lim - k) * np.arctanh(np.clip((m - k) / np.maximum(lim - k, 1e-12), 0, 0.999)), 0.0)
-    return np.where(limits > 0, np.sign(a) * (np.minimum(m, k) + over), 0.0)
-
-
-def unbounded_angles_t(a: torch.Tensor, limits: torch.Tensor, knee: float = KNEE) -> torch.Tensor:
-    """:func:`unbounded_angles` on torch tensors (any device): the free parameters giving bounded angles ``a``."""
+def unbounded_angles(a: torch.Tensor, limits: torch.Tensor, knee: float = KNEE) -> torch.Tensor:
+    """The inverse of :func:`bounded_angles`: the free parameters giving bounded angles ``a`` (angles clipped just
+    inside their limits)."""
     lim = limits.clamp_min(1e-12)
     k = knee * lim
     m = torch.minimum(a.abs(), 0.999 * lim)
@@ -72,7 +64,7 @@ class BoundedJoints:
         """(T, 3) free parameters of bounded joint ``slot`` nearest rotations (T, 3, 3): the rotation's axis-angle in
         the joint's basis, its locked axes dropped and its angles clipped just inside their limits."""
         a = torch.einsum("ba,tb->ta", self.basis[slot], kin.matrix_to_axis_angle(R))
-        return unbounded_angles_t(a, self.limits[slot])
+        return unbounded_angles(a, self.limits[slot])
 
 
 def bounded_joints(articulation, n_frames: int, device="cpu", dtype=torch.float32, R=None) -> BoundedJoints | None:
@@ -89,7 +81,7 @@ def bounded_joints(articulation, n_frames: int, device="cpu", dtype=torch.float3
 
         rv = Rotation.from_matrix(np.asarray(R, np.float64)[:, idx].reshape(-1, 3, 3)).as_rotvec()
         a = np.einsum("jba,tjb->tja", B, rv.reshape(n_frames, len(idx), 3))  # angles about the basis axes
-        u = unbounded_angles(a, L)
+        u = unbounded_angles(torch.as_tensor(a), torch.as_tensor(L)).numpy()
     t = lambda a: torch.as_tensor(a, dtype=dtype, device=device)  # noqa: E731
     return BoundedJoints(torch.nn.Parameter(t(u)), torch.as_tensor(idx, device=device), t(B), t(L))
 
@@ -147,12 +139,22 @@ class JointParams:
 
     def state(self) -> tuple:
         """Detached copies (for best-so-far snapshots): (rot6d, trans) and, with bounded joints, their angles."""
-        return tuple(p.detach().clone() for p in self._state_tensors())
+        return snapshot(self._state_tensors())
 
     def load_state(self, state) -> None:
-        with torch.no_grad():
-            for p, s in zip(self._state_tensors(), state):
-                p.copy_(s)
+        restore(self._state_tensors(), state)
+
+
+def snapshot(tensors) -> tuple:
+    """Detached copies of parameter tensors (a best-so-far state)."""
+    return tuple(p.detach().clone() for p in tensors)
+
+
+def restore(tensors, state) -> None:
+    """Copy a :func:`snapshot` back into the same tensors, in place."""
+    with torch.no_grad():
+        for p, s in zip(tensors, state):
+            p.copy_(s)
 
 
 def init_params(n_frames: int, n_joints: int, device="cpu", dtype=torch.float32, articulation=None) -> JointParams:
