@@ -389,10 +389,10 @@ class Objective:
 
 
 def _prepare_priors(mesh: Mesh, rig: Rig, reference: Reference, s1, model: RigModel, diag: float, mirror,
-                    art, device, warnings: list) -> tuple[list, list, dict]:
+                    art, limbs: list, device, warnings: list) -> tuple[list, list, dict]:
     """(per-batch priors, clip priors, notes for the report) of the objective: the depth prior (anchor and/or
-    no-sidestep, ``stage1.depth_prior``), the hinge prior, the ground priors and the paired-limb (gait) prior;
-    ``mirror``: (axis or None, note)."""
+    no-sidestep, ``stage1.depth_prior``), the hinge prior, the ground priors and the paired-limb (gait) prior over
+    the rig's ``limbs``; ``mirror``: (axis or None, note)."""
     mirror_axis, mirror_note = mirror
     lateral, lateral_note = _lateral_prior(mesh, rig, model, reference.camera, s1, diag, mirror_axis, mirror_note)
     use = _depth_priors(s1.depth_prior, lateral is not None, float(s1.depth_anchor) > 0)
@@ -413,7 +413,7 @@ def _prepare_priors(mesh: Mesh, rig: Rig, reference: Reference, s1, model: RigMo
         clip_priors.append(lateral)
     ground, ground_note = ground_priors(art, reference.camera, s1.ground, diag, device)
     clip_priors += ground
-    gait, gait_note = _gait_prior(mesh, rig, reference, s1, art, mirror_axis, diag, device)
+    gait, gait_note = _gait_prior(mesh, rig, reference, s1, limbs, mirror_axis, diag, device)
     if gait is not None:
         clip_priors.append(gait)
     notes = {"depth_prior": sorted(use) if use else ["none"], "depth_prior_note": lateral_note,
@@ -432,23 +432,22 @@ def _limbs(rig: Rig, mesh: Mesh, s1, art, mirror_axis) -> list:
     return limb_chains(art, rig.parents)
 
 
-def _gait_prior(mesh: Mesh, rig: Rig, reference: Reference, s1, art, mirror_axis, diag: float, device):
-    """(the paired-limb prior or None, its report note; fit/gait.py, ``stage1.gait``)."""
+def _gait_prior(mesh: Mesh, rig: Rig, reference: Reference, s1, limbs: list, mirror_axis, diag: float, device):
+    """(the paired-limb prior or None, its report note; fit/gait.py, ``stage1.gait``) over the rig's ``limbs``."""
     from .gait import gait_prior
 
-    chains = _limbs(rig, mesh, s1, art, mirror_axis) if s1.gait.enabled and mirror_axis is not None else []
+    chains = limbs if s1.gait.enabled and mirror_axis is not None else []
     return gait_prior(rig, mesh, reference, chains, mirror_axis, s1.gait, diag, device)
 
 
-def flip_chains(rig: Rig, mesh: Mesh, s1, art, mirror_axis, loss_fn) -> tuple[list, str]:
+def flip_chains(s1, limbs: list, mirror_axis, loss_fn) -> tuple[list, str]:
     """(the limb chains the depth-flip search tries, a note): none when ``stage1.flip`` is off, the loss has no
     per-frame energy (an oracle) or the rig has no limbs."""
     if not s1.flip.enabled:
         return [], "off (stage1.flip.enabled = false)"
     if not hasattr(loss_fn, "frame_energy"):
         return [], "off: the loss has no per-frame energy"
-    # the ground and the articulation off: the limbs still come from the rig's geometry
-    chains = _limbs(rig, mesh, s1, art, mirror_axis)
+    chains = limbs
     if not chains:
         return [], "off: the rig has no limbs" + ("" if mirror_axis is not None else " (no mirror plane)")
     return chains, f"{len(chains)} limb chains, at {', '.join(f'{a:g}' for a in s1.flip.at)} of the rendered phase"
@@ -717,24 +716,26 @@ def fit_motion(mesh: Mesh, rig: Rig, reference: Reference, cfg=None, ctx=None, i
     art = articulation_of(rig, mesh, s1, mirror_axis)
     cam = reference.camera
     batches = frame_batches(T, frames_per_batch(s1.batch_frames, T, device, cam.width * cam.height))
+    saved = resume.load() if resume is not None else None
     body = {"kept": False,
             "note": "off (stage1.body_init.enabled = false)" if init is None else "off: an initial motion given"}
     # the root follows the frames' 2D motion first (fit/body_init.py); a resumed fit continues from its checkpoint
-    if init is None and s1.body_init.enabled and (resume is None or resume.load() is None):
+    if init is None and s1.body_init.enabled and saved is None:
         from .body_init import body_init
 
         init, body = body_init(model, rig, mesh, reference, loss_fn, cfg, batches, device, ctx, mirror_axis)
+    # the limb chains (the articulation model's, its geometry where it is off) serve the gait prior and the flips
+    limbs = _limbs(rig, mesh, s1, art, mirror_axis) if s1.flip.enabled or s1.gait.enabled else []
     priors, clip_priors, notes = _prepare_priors(mesh, rig, reference, s1, model, diag, (mirror_axis, mirror_note),
-                                                 art, device, warnings)
+                                                 art, limbs, device, warnings)
     obj = Objective(model, loss_fn, rig.parents, math.radians(s1.theta_hat_deg), float(s1.weights.reg), batches, T,
                     priors, clip_priors, ctx)
-    chains, flip_note = flip_chains(rig, mesh, s1, art, mirror_axis, loss_fn)
+    chains, flip_note = flip_chains(s1, limbs, mirror_axis, loss_fn)
     w2c = np.asarray(cam.world_to_cam, np.float64)
     eye = torch.as_tensor(-w2c[:3, :3].T @ w2c[:3, 3], device=device, dtype=torch.float32)
     # phase 1 (cheap, no rendering): tracks + smoothness + reg, only when the main loss renders
     n_pre = max(0, int(s1.pre_iterations)) if (loss_fn.use_track and loss_fn.needs_render) else 0
     n_main = max(0, int(s1.iterations))
-    saved = resume.load() if resume is not None else None
     # a kept body init is one hypothesis: the fit also runs from the rest pose and the lower final loss wins
     starts = [init, None] if body["kept"] and s1.body_init.two_starts else [init]
     runs = []

@@ -42,22 +42,22 @@ def tet_cache_dir() -> str:
     return os.path.join(base, "animamimic", "tets")
 
 
-def _cache_paths(cache: str, V: np.ndarray, Fc: np.ndarray, settings: tuple) -> tuple[str, str]:
-    """(the entry's path, a glob of every entry with the same faces and settings) for surface ``V``, ``Fc``."""
+def _cache_paths(cache: str, V: np.ndarray, Fc: np.ndarray, settings: tuple, diag: float) -> tuple[str, str]:
+    """(the entry's path, a glob of every entry with the same faces and settings) for surface ``V``, ``Fc`` of
+    bounding-box diagonal ``diag``."""
     from ..checkpoint import content_key
 
     topo = content_key(f"tets-v{TET_CACHE_VERSION}", V.shape, Fc, *settings)
-    diag = float(np.linalg.norm(V.max(0) - V.min(0))) or 1.0
     coarse = content_key(np.round(V / (1e-3 * diag)).astype(np.int64))
     return os.path.join(cache, f"tets-{topo}-{coarse}.npz"), os.path.join(cache, f"tets-{topo}-*.npz")
 
 
-def _cache_find(path: str, pattern: str, V: np.ndarray):
+def _cache_find(path: str, pattern: str, V: np.ndarray, diag: float):
     """The cached (tet_verts, tets) of the entry at ``path`` or else of any entry matching ``pattern``, made from
-    vertices within ``CACHE_TOLERANCE`` x diagonal of ``V``; None if there is none."""
+    vertices within ``CACHE_TOLERANCE`` x ``diag`` of ``V``; None if there is none."""
     import glob
 
-    tol = CACHE_TOLERANCE * (float(np.linalg.norm(V.max(0) - V.min(0))) or 1.0)
+    tol = CACHE_TOLERANCE * diag
     for p in [path] + sorted(set(glob.glob(pattern)) - {path}):
         if os.path.isfile(p):
             hit = _cache_load(p, V, tol)
@@ -137,8 +137,9 @@ def tetrahedralize(mesh, edge_length_fac: float = 0.08, *, max_faces: int = MAX_
         raise InputError("stage2.envelope", f"must be in (0, 0.1), got {envelope}")
     cache = tet_cache_dir()
     settings = (float(edge_length_fac), float(envelope), bool(optimize), int(max_faces), _pytetwild_version())
-    path, pattern = _cache_paths(cache, V, Fc, settings) if cache else ("", "")
-    hit = _cache_find(path, pattern, V) if path else None
+    diag = float(np.linalg.norm(V.max(0) - V.min(0))) or 1.0
+    path, pattern = _cache_paths(cache, V, Fc, settings, diag) if cache else ("", "")
+    hit = _cache_find(path, pattern, V, diag) if path else None
     if hit is not None:
         return hit
     tv, tt = _tetrahedralize(V, Fc, name, edge_length_fac, max_faces, threads, optimize, envelope)
