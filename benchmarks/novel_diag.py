@@ -27,7 +27,9 @@ degrees about the vertical) re-measured after each correction:
   non-limb vertices onto the truth's (the true root pose, the fit's articulation), its rotation about the torso's
   centroid alone, its translation alone;
 - ``vertex_depth``: every vertex moved along its own viewing ray to its true depth (the image unchanged: the most
-  any depth prior could recover), ``limb_depth`` / ``body_depth``: the same for the limb / the other vertices only.
+  any depth prior could recover), ``limb_depth`` / ``body_depth``: the same for the limb / the other vertices
+  only; ``limb_image``: the limb vertices moved to their true image positions at the fit's depths (the image error
+  of the limbs alone).
 
 Writes one JSON (``--out``) with per-asset rows and per-correction means, and the fitted and true vertices as npz
 beside it (``--save``) so that corrections can be re-run without fitting again (``--from-npz``).
@@ -158,6 +160,11 @@ def corrections(P: np.ndarray, Q: np.ndarray, w2c: np.ndarray, parts: dict) -> d
             x = Pc.copy()
             x[:, idx] = ray[:, idx]
             out[name] = to_world(x, w2c)
+        x = Qc.copy()  # the limbs' true image positions at the fit's depths
+        x[:, limb_idx] = Qc[:, limb_idx] * (Pc[:, limb_idx, 2] / Qc[:, limb_idx, 2])[..., None]
+        y = Pc.copy()
+        y[:, limb_idx] = x[:, limb_idx]
+        out["limb_image"] = to_world(y, w2c)
         Rt, tt = rigid_onto(P, Q, body_idx)  # the fit carried by its torso's best rigid motion onto the truth's
         out["torso_rigid"] = apply(Rt, tt, P)
         cb = P[:, body_idx].mean(1, keepdims=True)
@@ -236,6 +243,21 @@ def means(rows: list) -> dict:
     return out
 
 
+TABLE = ("fitted", "depth_ray", "depth_ray_drift", "translation", "rotation", "torso_rigid", "vertex_depth",
+         "limb_depth", "limb_image", "all_limbs", "body")
+
+
+def table(rows: list, key: str = "novel_mask_iou") -> str:
+    """Markdown: one row per asset, one column per correction of ``TABLE`` (``key`` of each; - where absent)."""
+    ok = [r for r in rows if r.get("status") == "ok"]
+    lines = ["| asset | clip | " + " | ".join(TABLE) + " |", "|---|---|" + "---|" * len(TABLE)]
+    for r in ok:
+        c = r["corrections"]
+        lines.append(f"| {r['asset']} | {r['clip']} | " + " | ".join(
+            f"{c[n][key]:.3f}" if n in c else "-" for n in TABLE) + " |")
+    return "\n".join(lines)
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--assets", required=True)
@@ -274,6 +296,7 @@ def main(argv=None) -> int:
                   f"{m['novel_mask_iou']:.3f}", flush=True)
         Path(args.out).write_text(json.dumps({"command": " ".join(sys.argv), "rows": rows, "means": means(rows)},
                                              indent=1))
+    print(table(rows))
     return 0
 
 
