@@ -214,9 +214,11 @@ def rotation_about(degrees: float, axis=(0.0, 0.0, 1.0), center=(0.0, 0.0, 0.0))
     if n < 1e-12:
         raise InputError("axis", "must be non-zero")
     k = k / n
-    a = math.radians(degrees)
-    Kx = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
-    R = np.eye(3) + math.sin(a) * Kx + (1 - math.cos(a)) * Kx @ Kx
+    import torch
+
+    from .kinematics import axis_angle_to_matrix
+
+    R = axis_angle_to_matrix(torch.from_numpy(k * math.radians(degrees))).numpy()
     c = np.asarray(center, np.float64).reshape(3)
     T = np.eye(4)
     T[:3, :3] = R

@@ -1,5 +1,5 @@
 """Rotations, forward kinematics and linear blend skinning: pure batched torch functions, and the numpy
-quaternion conversions (the one home of rotation helpers).
+quaternion conversions, interpolation and nearest-rotation projection (the one home of rotation helpers).
 
 Conventions match :mod:`animamimic_addon.records`: a pose is, per joint, a rotation R and
 translation t in the joint's rest-local frame, ``local = rest_local @ [R | t]``.
@@ -108,6 +108,41 @@ def quaternion_to_matrix(q: np.ndarray) -> np.ndarray:
         np.stack([2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)], -1),
         np.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], -1),
     ], -2)
+
+
+def slerp(q0: np.ndarray, q1: np.ndarray, u) -> np.ndarray:
+    """(..., 4) x2, (...) -> (..., 4) shortest-arc spherical interpolation of quaternions (either order), normalised."""
+    q0 = q0 / np.maximum(np.linalg.norm(q0, axis=-1, keepdims=True), 1e-12)
+    q1 = q1 / np.maximum(np.linalg.norm(q1, axis=-1, keepdims=True), 1e-12)
+    u = np.asarray(u, np.float64)
+    d = (q0 * q1).sum(-1)
+    q1 = np.where(d[..., None] < 0, -q1, q1)
+    theta = np.arccos(np.abs(d).clip(0, 1))
+    s = np.sin(theta)
+    small = s < 1e-6
+    s_safe = np.where(small, 1.0, s)
+    a = np.where(small, 1 - u, np.sin((1 - u) * theta) / s_safe)
+    b = np.where(small, u, np.sin(u * theta) / s_safe)
+    q = a[..., None] * q0 + b[..., None] * q1
+    return q / np.maximum(np.linalg.norm(q, axis=-1, keepdims=True), 1e-12)
+
+
+def quaternion_continuity(q: np.ndarray) -> np.ndarray:
+    """(T, ..., 4) -> the same rotations with signs flipped so consecutive frames stay in one hemisphere."""
+    q = np.array(q, np.float64)
+    for t in range(1, q.shape[0]):  # loop over frames
+        flip = (q[t] * q[t - 1]).sum(-1) < 0
+        q[t][flip] *= -1
+    return q
+
+
+def nearest_rotation(M: np.ndarray) -> np.ndarray:
+    """(..., 3, 3) (or the 3x3 block of a 4x4) -> the nearest rotation (polar decomposition by SVD, det +1): scale,
+    shear and a mirroring removed (a mirrored frame flips its least significant axis)."""
+    U, _, Vt = np.linalg.svd(np.asarray(M, np.float64)[..., :3, :3])
+    d = np.sign(np.linalg.det(U @ Vt))
+    U[..., :, 2] *= np.where(d == 0, 1.0, d)[..., None]
+    return U @ Vt
 
 
 def compose(R: torch.Tensor, t: torch.Tensor) -> torch.Tensor:

@@ -13,6 +13,7 @@ from __future__ import annotations
 import bpy
 import numpy as np
 
+from ..animamimic_addon import kinematics as kin
 from ..animamimic_addon import records
 from ..animamimic_addon.errors import InputError
 from ..animamimic_addon.io import blender_math as bm
@@ -589,7 +590,7 @@ def motion_to_action(rig: records.Rig, motion: records.Motion, arm_obj, name: st
     D = bm.rest_offset(W, rig.rest.astype(np.float64))
     X = bm.basis_from_motion(R, t, D)
     loc, quat, scale = bm.decompose(X)
-    quat = bm.quaternion_continuity(quat)
+    quat = kin.quaternion_continuity(quat)
     T = motion.n_frames
     step = 1.0 if fps is None else float(fps) / float(motion.fps)
     frames = frame_start + np.arange(T) * step

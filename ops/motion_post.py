@@ -10,22 +10,6 @@ from dataclasses import replace
 import numpy as np
 
 
-def slerp(q0: np.ndarray, q1: np.ndarray, t) -> np.ndarray:
-    """Spherical interpolation of (..., 4) unit quaternions by t in [0, 1] (shortest arc)."""
-    q0, q1 = np.asarray(q0, np.float64), np.asarray(q1, np.float64)
-    t = np.asarray(t, np.float64)[..., None]
-    d = (q0 * q1).sum(-1, keepdims=True)
-    q1 = np.where(d < 0, -q1, q1)
-    d = np.abs(d).clip(-1, 1)
-    theta = np.arccos(d)
-    s = np.sin(theta)
-    small = s < 1e-6
-    a = np.where(small, 1 - t, np.sin((1 - t) * theta) / np.where(small, 1, s))
-    b = np.where(small, t, np.sin(t * theta) / np.where(small, 1, s))
-    out = a * q0 + b * q1
-    return out / np.linalg.norm(out, axis=-1, keepdims=True)
-
-
 def loop_weights(n_frames: int, blend: int) -> np.ndarray:
     """(T,) weight towards the first frame: 0 before the last ``blend`` frames, smoothstep up to 1 at the end."""
     w = np.zeros(n_frames)
@@ -43,7 +27,7 @@ def make_loop(motion, blend: int):
     w = loop_weights(T, blend)
     if T < 2 or not (w > 0).any():
         return motion
-    from ..animamimic_addon.kinematics import matrix_to_quaternion, quaternion_to_matrix
+    from ..animamimic_addon.kinematics import matrix_to_quaternion, quaternion_to_matrix, slerp
 
     q = matrix_to_quaternion(motion.rotations)  # (T, J, 4)
     q_first = np.broadcast_to(q[:1], q.shape)

@@ -52,3 +52,43 @@ def test_depth_levels_and_bad_parents():
     assert levels[1][1].tolist() == [0, 0, 4]
     with pytest.raises(ValueError):
         kin.depth_levels([-1, 2, 0])
+
+
+def test_numpy_rotation_helpers_match_scipy():
+    """Quaternion conversions, slerp (either quaternion sign) and the nearest rotation, against scipy."""
+    from scipy.spatial.transform import Rotation, Slerp
+
+    rots = Rotation.random(40, random_state=3)
+    R = rots.as_matrix()
+    q = kin.matrix_to_quaternion(R)
+    np.testing.assert_allclose(kin.quaternion_to_matrix(q), R, atol=1e-12)
+    np.testing.assert_allclose(np.abs(q[:, [1, 2, 3, 0]]), np.abs(rots.as_quat()), atol=1e-12)  # scipy: xyzw
+    ref = Slerp([0, 1], Rotation.concatenate([rots[0], rots[1]]))([0.3]).as_matrix()[0]
+    for sign in (1.0, -1.0):
+        got = kin.quaternion_to_matrix(kin.slerp(q[0], sign * q[1], 0.3))
+        np.testing.assert_allclose(got, ref, atol=1e-12)
+    S = R * np.array([2.0, 0.5, 3.0])  # scaled columns: the polar rotation is R
+    np.testing.assert_allclose(kin.nearest_rotation(S), R, atol=1e-12)
+    mirrored = R * np.array([1.0, 1.0, -1.0])
+    assert np.allclose(np.linalg.det(kin.nearest_rotation(mirrored)), 1.0)
+    flips = kin.quaternion_continuity(q[:, None] * np.where(np.arange(40) % 2, -1.0, 1.0)[:, None, None])
+    assert ((flips[1:, 0] * flips[:-1, 0]).sum(-1) >= 0).all()
+
+
+def test_rotation_helpers_live_in_kinematics_only():
+    """No other engine, operator or panel module defines a quaternion, slerp, Rodrigues or polar-rotation helper."""
+    import ast
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+    names = {"slerp", "quat_to_matrix", "quaternion_to_matrix", "matrix_to_quaternion", "polar_rotation",
+             "rotation_part", "nearest_rotation", "axis_angle_matrix", "axis_angle_to_matrix", "quaternion_continuity"}
+    found = []
+    for d in ("animamimic_addon", "ops", "panels"):
+        for f in (root / d).rglob("*.py"):
+            if f.name == "kinematics.py" and f.parent.name == "animamimic_addon":
+                continue
+            for node in ast.walk(ast.parse(f.read_text())):
+                if isinstance(node, ast.FunctionDef) and node.name in names:
+                    found.append(f"{f.relative_to(root)}:{node.name}")
+    assert found == []

@@ -29,7 +29,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from ..rig.articulation import rotation_part
+from .. import kinematics as kin
 
 
 def reflection_matrix(axis) -> np.ndarray:
@@ -227,7 +227,7 @@ def build_links(rig, chains: list, pairs: list, hidden: np.ndarray, axis, device
     """The term's joint links, every pair both ways: (joints a (E,), twins b (E,), mirror maps M = Q_a^T N Q_b
     (E, 3, 3), hiddenness of a's chain (T, E)) from the chains' ``hidden`` (C, T)."""
     N = reflection_matrix(axis)
-    Q = np.stack([rotation_part(r) for r in np.asarray(rig.rest)])
+    Q = kin.nearest_rotation(np.asarray(rig.rest))
     ja, jb, hid = [], [], []
     for p in pairs:
         for a, twins in ((p.a, p.twin_a), (p.b, p.twin_b)):

@@ -13,20 +13,16 @@ Camera conversion lives in ``animamimic_addon.render.camera`` (from_blender / to
 from __future__ import annotations
 
 import numpy as np
+import torch
+
+from ..kinematics import axis_angle_to_matrix, matrix_to_quaternion, nearest_rotation, quaternion_to_matrix
 
 
 def orthonormalize(M: np.ndarray) -> np.ndarray:
     """(..., 4, 4) -> the nearest rigid transform (polar rotation, same translation)."""
     M = np.asarray(M, np.float64)
-    U, _, Vt = np.linalg.svd(M[..., :3, :3])
-    R = U @ Vt
-    det = np.linalg.det(R)
-    if np.any(det < 0):  # mirrored frame: flip the least significant axis
-        fix = np.ones(R.shape[:-2] + (3,))
-        fix[..., 2] = np.where(det < 0, -1.0, 1.0)
-        R = (U * fix[..., None, :]) @ Vt
     out = np.zeros(M.shape[:-2] + (4, 4))
-    out[..., :3, :3] = R
+    out[..., :3, :3] = nearest_rotation(M)
     out[..., :3, 3] = M[..., :3, 3]
     out[..., 3, 3] = 1.0
     return out
@@ -64,23 +60,13 @@ def rotation_y_to(direction: np.ndarray) -> np.ndarray:
     return R
 
 
-def axis_angle_matrix(axis: np.ndarray, angle: np.ndarray) -> np.ndarray:
-    """(J, 3) unit axes and (J,) angles -> (J, 3, 3) rotations (Rodrigues)."""
-    k = np.asarray(axis, np.float64)
-    a = np.asarray(angle, np.float64)
-    K = np.zeros((k.shape[0], 3, 3))
-    K[:, 0, 1], K[:, 0, 2], K[:, 1, 2] = -k[:, 2], k[:, 1], -k[:, 0]
-    K = K - K.transpose(0, 2, 1)
-    s, c = np.sin(a)[:, None, None], np.cos(a)[:, None, None]
-    return np.eye(3) + s * K + (1 - c) * (K @ K)
-
-
 def bone_matrix(head: np.ndarray, tail: np.ndarray, roll: np.ndarray) -> np.ndarray:
     """(J, 4, 4) bone rest matrices from heads, tails and rolls, as Blender builds Bone.matrix_local."""
     head, tail = np.asarray(head, np.float64), np.asarray(tail, np.float64)
     d = tail - head
     d = d / np.maximum(np.linalg.norm(d, axis=1, keepdims=True), 1e-12)
-    R = axis_angle_matrix(d, roll) @ rotation_y_to(d)
+    roll = np.asarray(roll, np.float64)[:, None]
+    R = axis_angle_to_matrix(torch.from_numpy(d * roll)).numpy() @ rotation_y_to(d)
     M = np.zeros((head.shape[0], 4, 4))
     M[:, :3, :3], M[:, :3, 3], M[:, 3, 3] = R, head, 1.0
     return M
@@ -160,15 +146,6 @@ def motion_from_basis(X: np.ndarray, D: np.ndarray) -> tuple[np.ndarray, np.ndar
     return M[..., :3, :3], M[..., :3, 3]
 
 
-def quaternion_continuity(q: np.ndarray) -> np.ndarray:
-    """(T, ..., 4) -> the same rotations with signs flipped so consecutive frames stay in one hemisphere."""
-    q = np.array(q, np.float64)
-    for t in range(1, q.shape[0]):  # loop over frames
-        flip = (q[t] * q[t - 1]).sum(-1) < 0
-        q[t][flip] *= -1
-    return q
-
-
 def decompose(X: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(..., 4, 4) -> location (..., 3), quaternion (..., 4) and scale (..., 3), as Blender's loc/rot/scale."""
     X = np.asarray(X, np.float64)
@@ -178,15 +155,11 @@ def decompose(X: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     scale[..., 0] *= np.where(det < 0, -1.0, 1.0)
     R = L / np.maximum(np.abs(scale), 1e-12)[..., None, :] * np.sign(scale + (scale == 0))[..., None, :]
     R = orthonormalize(rigid(R, np.zeros(R.shape[:-1])))[..., :3, :3]
-    from ..kinematics import matrix_to_quaternion
-
     return X[..., :3, 3].copy(), matrix_to_quaternion(R), scale
 
 
 def compose_loc_quat_scale(loc: np.ndarray, quat: np.ndarray, scale: np.ndarray) -> np.ndarray:
     """Inverse of :func:`decompose`: (..., 4, 4) = T(loc) @ R(quat) @ S(scale)."""
-    from ..kinematics import quaternion_to_matrix
-
     R = quaternion_to_matrix(quat) * np.asarray(scale, np.float64)[..., None, :]
     return rigid(R, loc)
 

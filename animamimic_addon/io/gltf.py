@@ -66,6 +66,7 @@ from typing import Optional
 import numpy as np
 
 from ..errors import InputError
+from ..kinematics import nearest_rotation, quaternion_to_matrix, slerp
 from ..records import Mesh, Motion, Rig, VertexMotion
 from . import confine, imagesize
 
@@ -155,54 +156,15 @@ class Asset:
 # small math
 # ----------------------------------------------------------------------------------------------
 
-def quat_to_matrix(q: np.ndarray) -> np.ndarray:
-    """(..., 4) xyzw quaternions (normalised here) -> (..., 3, 3) rotation matrices."""
-    q = np.asarray(q, np.float64)
-    n = np.linalg.norm(q, axis=-1, keepdims=True)
-    q = np.where(n > 1e-12, q / np.maximum(n, 1e-12), np.array([0, 0, 0, 1.0]))
-    x, y, z, w = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
-    return np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w),
-                     2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w),
-                     2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
-                    axis=-1).reshape(q.shape[:-1] + (3, 3))
-
-
 def trs_matrix(t: np.ndarray, q: np.ndarray, s: np.ndarray) -> np.ndarray:
-    """(..., 3), (..., 4), (..., 3) -> (..., 4, 4) = T @ R @ S."""
-    R = quat_to_matrix(q)
+    """(..., 3), (..., 4) glTF xyzw quaternions, (..., 3) -> (..., 4, 4) = T @ R @ S."""
+    R = quaternion_to_matrix(np.asarray(q, np.float64)[..., [3, 0, 1, 2]])
     shape = R.shape[:-2]
     M = np.zeros(shape + (4, 4))
     M[..., :3, :3] = R * np.asarray(s, np.float64)[..., None, :]
     M[..., :3, 3] = t
     M[..., 3, 3] = 1
     return M
-
-
-def slerp(q0: np.ndarray, q1: np.ndarray, u: np.ndarray) -> np.ndarray:
-    """(..., 4) x2, (...) -> (..., 4) shortest-path spherical interpolation, normalised."""
-    q0 = q0 / np.maximum(np.linalg.norm(q0, axis=-1, keepdims=True), 1e-12)
-    q1 = q1 / np.maximum(np.linalg.norm(q1, axis=-1, keepdims=True), 1e-12)
-    d = (q0 * q1).sum(-1)
-    q1 = np.where(d[..., None] < 0, -q1, q1)
-    d = np.abs(d).clip(0, 1)
-    theta = np.arccos(d)
-    s = np.sin(theta)
-    small = s < 1e-6
-    s_safe = np.where(small, 1.0, s)
-    a = np.where(small, 1 - u, np.sin((1 - u) * theta) / s_safe)
-    b = np.where(small, u, np.sin(u * theta) / s_safe)
-    q = a[..., None] * q0 + b[..., None] * q1
-    return q / np.maximum(np.linalg.norm(q, axis=-1, keepdims=True), 1e-12)
-
-
-def polar_rotation(M: np.ndarray) -> np.ndarray:
-    """(..., 3, 3) -> nearest rotation (..., 3, 3) (polar decomposition by SVD, det +1)."""
-    U, _, Vt = np.linalg.svd(M)
-    d = np.sign(np.linalg.det(U @ Vt))
-    d = np.where(d == 0, 1.0, d)
-    U = U.copy()
-    U[..., :, 2] *= d[..., None]
-    return U @ Vt
 
 
 def rigid_inverse(M: np.ndarray) -> np.ndarray:
@@ -782,7 +744,7 @@ def _joint_globals(sc: _Scene, c: Optional[_Clip], t: np.ndarray):
         warn.append(f"clip {cname!r}: animated scale on {bad.size} joint(s) (e.g. joint {int(bad[0])}, "
                     f"max deviation {dev.max():.3g}) cannot be represented and was dropped")
         A = A.copy()
-        A[..., :3, :3] = polar_rotation(A[..., :3, :3])
+        A[..., :3, :3] = nearest_rotation(A[..., :3, :3])
     return A, warn
 
 
@@ -800,7 +762,7 @@ def _joint_deltas(sc: _Scene, c: Optional[_Clip], t: np.ndarray):
             D[:, j] = rigid_inverse(rl) @ (rigid_inverse(A[:, p]) @ A[:, j])
     Rm = D[..., :3, :3]
     if np.abs(np.swapaxes(Rm, -1, -2) @ Rm - np.eye(3)).max() > 1e-9:
-        Rm = polar_rotation(Rm)  # only round-off is left here: clean it
+        Rm = nearest_rotation(Rm)  # only round-off is left here: clean it
     return Rm.astype(np.float32), D[..., :3, 3].astype(np.float32), warn
 
 
@@ -1111,7 +1073,7 @@ def _joint_tree(r: _Reader, order, parents, bind_of_node: dict):
     M3 = Bfull[:, :3, :3]
     if has_rig and np.any(np.abs(np.linalg.det(M3)) < 1e-30):
         r.fail("a joint's bind frame is singular (zero scale)")
-    Rb = polar_rotation(M3) if has_rig else M3
+    Rb = nearest_rotation(M3) if has_rig else M3
     if has_rig and np.any(np.linalg.det(M3) < 0):
         r.warnings.append("a joint's bind frame is mirrored (negative scale); its rest frame is not exact")
     S = np.swapaxes(Rb, -1, -2) @ M3  # B = [Rb S | t]

@@ -30,6 +30,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from ..kinematics import nearest_rotation
+
 KINDS = ("root", "limb_upper", "limb_hinge", "body", "free")
 
 
@@ -80,16 +82,6 @@ def _unit(v: np.ndarray, fallback=None) -> np.ndarray:
     if n < 1e-12:
         return np.asarray(fallback if fallback is not None else v, np.float64)
     return v / n
-
-
-def rotation_part(M: np.ndarray) -> np.ndarray:
-    """Nearest rotation to a rest frame's 3x3 (scale and shear removed)."""
-    u, _, vt = np.linalg.svd(np.asarray(M, np.float64)[:3, :3])
-    R = u @ vt
-    if np.linalg.det(R) < 0:
-        u[:, -1] *= -1
-        R = u @ vt
-    return R
 
 
 def bone_directions(heads: np.ndarray, parents: np.ndarray, tails: np.ndarray | None) -> np.ndarray:
@@ -181,7 +173,7 @@ def classify(rig, vertices: np.ndarray, lateral: np.ndarray | None, cfg) -> Arti
         elif k == "body":
             limits[j] = [rad(cfg.body_bend_deg), rad(cfg.body_twist_deg), rad(cfg.body_bend_deg)]
         if np.isfinite(limits[j]).all():
-            basis[j] = rotation_part(rig.rest[j]).T @ joint_basis(bones[j], lat)
+            basis[j] = nearest_rotation(rig.rest[j]).T @ joint_basis(bones[j], lat)
     art = Articulation(kinds, basis, limits, [(ch, k) for ch, k, _ in chains], lateral=lat, ground=float(V[:, 2].min()))
     art.feet = find_feet(rig, V, chains, cfg.foot_tol * diag)
     art.twins = mirror_twins(heads, chains, lat, centre, 0.1 * diag)

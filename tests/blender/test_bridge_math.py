@@ -70,7 +70,7 @@ def test_quaternions_decompose_and_continuity():
     assert np.allclose(bm.compose_loc_quat_scale(loc, quat, scale), X)
     qs = np.tile(q[:1], (5, 1))
     qs[1::2] *= -1
-    c = bm.quaternion_continuity(qs[:, None])[:, 0]
+    c = kin.quaternion_continuity(qs[:, None])[:, 0]
     assert ((c * c[:1]).sum(1) > 0).all() and np.allclose(np.abs(c), np.abs(qs))
 
 

@@ -284,21 +284,6 @@ def _random_motion(T=20, J=3, seed=0):
     return Motion(24.0, R, t)
 
 
-def test_quaternion_helpers_match_scipy():
-    from scipy.spatial.transform import Rotation, Slerp
-
-    from animamimic_addon.kinematics import matrix_to_quaternion, quaternion_to_matrix
-
-    M = S.ops("motion_post")
-    m = _random_motion()
-    q = matrix_to_quaternion(m.rotations)
-    np.testing.assert_allclose(quaternion_to_matrix(q), m.rotations, atol=1e-5)
-    a, b = Rotation.from_matrix(m.rotations[0, 0]), Rotation.from_matrix(m.rotations[5, 1])
-    ref = Slerp([0, 1], Rotation.concatenate([a, b]))([0.3]).as_matrix()[0]
-    got = quaternion_to_matrix(M.slerp(matrix_to_quaternion(a.as_matrix()), matrix_to_quaternion(b.as_matrix()), 0.3))
-    np.testing.assert_allclose(got, ref, atol=1e-5)
-
-
 def test_loop_blends_end_into_start():
     M = S.ops("motion_post")
     m = _random_motion()
