@@ -17,7 +17,8 @@
 #   bench NAME [ARGS]: the ground-truth harness on the copied assets, results_NAME.json/.md to $OUT
 #   jobs [VARIANTS]: the default-settings benchmark of all 8 assets as parallel processes on one card (jobs per
 #      hour; variants default "plain stage1", e.g. "no_flip stage1 stage1+2" after step B); JOBS_NAME and
-#      JOBS_ARGS name and add harness options, e.g. JOBS_NAME=jump JOBS_ARGS="--clip jump"
+#      JOBS_ARGS name and add harness options, e.g. JOBS_NAME=jump JOBS_ARGS="--clip jump"; JOBS_ONLY lists the
+#      assets (stems) to run, one process each (default: all 8)
 #   clips: the same with --clip run jump attack and --azimuth 30 90 (one process per asset and choice)
 set -uo pipefail
 step=$1; shift
@@ -48,8 +49,9 @@ bench) name=$1; shift; job "$name" "$@"; tail -5 $R/$name.log
    cp $R/$name/results.json "$OUT/results_$name.json"; cp $R/$name/results.md "$OUT/results_$name.md" ;;
 jobs) s=$(date +%s); V=${*:-plain stage1}; N=${JOBS_NAME:-default}
    # shellcheck disable=SC2086  # JOBS_ARGS: more harness options, e.g. "--clip jump" (with JOBS_NAME=jump)
-   for a in $(cd "$A" && ls *.glb | sed 's/\.glb$//'); do job ${N}_$a --only $a --variants $V ${JOBS_ARGS:-} & done
-   wait; echo "$N: 8 jobs wall $(( $(date +%s) - s )) s" >> $R/rc.txt; cat $R/rc.txt
+   for a in ${JOBS_ONLY:-$(cd "$A" && ls *.glb | sed 's/\.glb$//')}; do
+     job ${N}_$a --only $a --variants $V ${JOBS_ARGS:-} & done
+   wait; echo "$N: $(ls -d $R/${N}_*/ | wc -l) jobs wall $(( $(date +%s) - s )) s" >> $R/rc.txt; cat $R/rc.txt
    (cd $R && tar czf "$OUT/results_jobs_$N.tar.gz" ${N}_*/results.json ${N}_*.log rc.txt) ;;
 clips) n=0
    for a in $(cd "$A" && ls *.glb | sed 's/\.glb$//'); do

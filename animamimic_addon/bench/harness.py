@@ -211,6 +211,7 @@ class BenchCase:
     blend_mask: np.ndarray
     t_rig: float
     t_perc: float
+    label: str = ""  # asset and case, for log lines
 
 
 _STAGE2_KEYS = ("improved", "loss_skinning", "loss_final", "n_tets", "artifact_skinning", "artifact_stage2",
@@ -280,6 +281,25 @@ def make_case(path: Path, asset_dir: Path, cfg: Config, args, clip_request: str,
                      t_rig, t_perc)
 
 
+class StageLog:
+    """A job context that prints a stage's progress at most every ``every`` seconds (and at each new message), so
+    a run stopped by a time limit still shows how far it got."""
+
+    def __init__(self, label: str, every: float = 30.0):
+        self.label, self.every, self.t0, self.last = label, every, time.perf_counter(), ("", -1e9)
+
+    def progress(self, stage, iteration=0, total=0, loss=None, message="", fraction=None, losses=None) -> None:
+        now = time.perf_counter()
+        if message != self.last[0] or now - self.last[1] >= self.every:
+            self.last = (message, now)
+            loss_s = f" loss {loss:.5g}" if loss is not None else ""
+            print(f"[bench] {self.label} {stage} {iteration}/{total}{loss_s} {message} "
+                  f"({now - self.t0:.0f} s)", flush=True)
+
+    def check_cancel(self) -> None:
+        pass
+
+
 def predict_variant(variant: str, vcfg: Config, case: BenchCase, device: str, stage1_cache: dict,
                     stage2_cache: dict, secs: dict, row: dict) -> np.ndarray:
     """(T, V, 3) vertices the variant predicts; fits shared between variants with the same stage-1 inputs are
@@ -304,6 +324,7 @@ def predict_variant(variant: str, vcfg: Config, case: BenchCase, device: str, st
         oracle = TrueVertexLoss(true_T, mesh.diagonal(), device) if variant == "oracle_3d" else None
         m, rep = stage1_mod.fit_motion(mesh, case.rig, ref_v, vcfg, loss_fn=oracle)
         stage1_cache[key] = (m, rep, time.perf_counter() - t0)
+        print(f"[bench] {case.label} {variant}: stage 1 {stage1_cache[key][2]:.1f} s", flush=True)
     m, rep, secs["stage1"] = stage1_cache[key]
     bi, fl = rep.get("body_init") or {}, rep.get("flip") or {}
     row["stage1"] = {"body_init": {k: bi.get(k) for k in ("kept", "turn_deg", "out_of_image_frames",
@@ -319,7 +340,7 @@ def predict_variant(variant: str, vcfg: Config, case: BenchCase, device: str, st
         if key not in stage2_cache:
             t0 = time.perf_counter()
             loss_fn = VertexLoss(mesh, reference, reference.camera, vcfg)
-            vm, rep2 = stage2_mod.refine(mesh, case.rig, m, loss_fn, vcfg.stage2, None, device)
+            vm, rep2 = stage2_mod.refine(mesh, case.rig, m, loss_fn, vcfg.stage2, StageLog(case.label), device)
             stage2_cache[key] = (vm, rep2, time.perf_counter() - t0)
         vm, rep2, secs["stage2"] = stage2_cache[key]
         row["stage2"] = {k: rep2.get(k) for k in _STAGE2_KEYS}
@@ -348,6 +369,7 @@ def run_asset(path: Path, out_dir: Path, cfg: Config, args, clip_request: str | 
         bc = make_case(path, out_dir / (path.stem + case), cfg, args, clip_request, azimuth, base, device)
         if bc is None:
             return []
+        bc.label = path.stem + case
     except Exception as e:  # noqa: BLE001 - a failing asset is a row, the run goes on
         msg = f"{type(e).__name__}: {e}"
         if args.debug:
