@@ -26,10 +26,11 @@ from .solver import SimResult, SolverOptions, System, pcg, simulate
 
 class _Rollout(torch.autograd.Function):
     @staticmethod
-    def forward(ctx, log_youngs, x0, v0, system, boundary_traj, opt, dt, substeps, guess_traj, stats, job_ctx):
+    def forward(ctx, log_youngs, x0, v0, system, boundary_traj, opt, dt, substeps, guess_traj, stats, job_ctx,
+                warm_traj):
         E = torch.exp(log_youngs.detach().to(system.device, torch.float64))
         res: SimResult = simulate(system, (x0.detach(), v0.detach()), boundary_traj, E, opt, dt, substeps,
-                                  guess_traj, keep_steps=True, ctx=job_ctx)
+                                  guess_traj, keep_steps=True, ctx=job_ctx, warm_traj=warm_traj)
         stats.update(res.stats)
         ctx.system, ctx.opt, ctx.h, ctx.E = system, opt, res.h, E
         ctx.steps, ctx.step_frame, ctx.stats, ctx.job_ctx = res.steps, res.step_frame, stats, job_ctx
@@ -49,9 +50,9 @@ class _Rollout(torch.autograd.Function):
         if not bool(torch.isfinite(gX).all()):  # non-finite in, non-finite out: never masked to a zero gradient
             nan = torch.full((N, 3), float("nan"), dtype=torch.float64, device=sysm.device)
             dt_E, dt_x, dt_v = ctx.in_dtypes
-            return (torch.full_like(gE, float("nan")).to(dt_E), nan.to(dt_x), nan.clone().to(dt_v)) + (None,) * 8
+            return (torch.full_like(gE, float("nan")).to(dt_E), nan.to(dt_x), nan.clone().to(dt_v)) + (None,) * 9
         mh = (sysm.mass[free] / (h * h))[:, None]
-        cg_total, projected = 0, 0
+        cg_total, projected, solved = 0, 0, 0
         check = getattr(ctx.job_ctx, "check_cancel", None)
         tol = min(opt.cg_tol, 1e-8)
         max_iter = max(opt.cg_max_iter, 1000)
@@ -69,6 +70,7 @@ class _Rollout(torch.autograd.Function):
                 A, Dinv = sysm.matrix(He, h)
                 lam, it, rel, ok = pcg(A, Dinv, a, tol, max_iter, opt.cg_graph)
                 cg_total += it
+                solved += 1
                 if not ok or rel > 1e-4:
                     _, ge, He = sysm.el.evaluate(xs, E, fem.HESS_PROJECTED)
                     A, Dinv = sysm.matrix(He, h)
@@ -90,17 +92,20 @@ class _Rollout(torch.autograd.Function):
         gx0[sysm.boundary] = 0  # frame 0 takes the prescribed boundary positions
         ctx.stats["adjoint_cg_iters"] = cg_total
         ctx.stats["adjoint_projected_steps"] = projected
+        ctx.stats["adjoint_steps"] = solved
         dt_E, dt_x, dt_v = ctx.in_dtypes
-        return (gE.to(dt_E), gx0.to(dt_x), av.to(dt_v)) + (None,) * 8
+        return (gE.to(dt_E), gx0.to(dt_x), av.to(dt_v)) + (None,) * 9
 
 
 def rollout(system: System, log_youngs: torch.Tensor, x0: torch.Tensor, v0: torch.Tensor, boundary_traj,
             opt: SolverOptions, dt: float, substeps: int = 1, guess_traj=None, stats: dict | None = None,
-            ctx=None) -> torch.Tensor:
+            ctx=None, warm_traj=None) -> torch.Tensor:
     """Differentiable (T, N, 3) trajectory w.r.t. per-tet log E (M,), x0 (N, 3) and v0 (N, 3).
 
-    ``stats`` (a dict) receives the forward solver statistics and, after backward, the
-    adjoint CG iteration count.  ``ctx`` (a JobContext) is checked for cancel every frame.
+    ``guess_traj`` and ``warm_traj`` are Newton starts (solver.simulate).  ``stats`` (a dict) receives the
+    forward solver statistics and, after backward, the adjoint CG iteration count and the number of steps
+    whose adjoint system was solved.  ``ctx`` (a JobContext) is checked for cancel every frame.
     """
     stats = {} if stats is None else stats
-    return _Rollout.apply(log_youngs, x0, v0, system, boundary_traj, opt, dt, substeps, guess_traj, stats, ctx)
+    return _Rollout.apply(log_youngs, x0, v0, system, boundary_traj, opt, dt, substeps, guess_traj, stats, ctx,
+                          warm_traj)

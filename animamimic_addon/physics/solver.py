@@ -44,6 +44,9 @@ class SolverOptions:
     exact_retry: float = 0.9  # after a fallback, retry the exact Hessian once the residual fell by this factor
     projection: str = "abs"  # SPD projection of element Hessians: 'abs' (|eigenvalue|) or 'clamp' (max(eig, 0))
     cg_graph: bool = True  # on CUDA, run PCG as CUDA-graph blocks of iterations (GraphPCG); same iterates
+    # inexact Newton: each PCG solve stops at the Eisenstat-Walker forcing term (at most this, at least cg_tol)
+    # instead of cg_tol; 0 = every solve to cg_tol
+    cg_forcing: float = 0.1
 
     @staticmethod
     def from_config(cfg) -> "SolverOptions":
@@ -56,7 +59,8 @@ class SolverOptions:
                              exact_first=bool(getattr(cfg, "exact_hessian_first", d.exact_first)),
                              exact_retry=float(getattr(cfg, "exact_retry", d.exact_retry)),
                              projection=str(getattr(cfg, "hessian_projection", d.projection)),
-                             cg_graph=bool(getattr(cfg, "cg_cuda_graph", d.cg_graph)))
+                             cg_graph=bool(getattr(cfg, "cg_cuda_graph", d.cg_graph)),
+                             cg_forcing=float(getattr(cfg, "cg_forcing", d.cg_forcing)))
 
 
 class System:
@@ -369,6 +373,26 @@ class GraphPCG:
         return self.x.clone(), int(self.steps) + (0 if ok else 1), float(self.rel), ok
 
 
+def forcing_term(opt: SolverOptions, residual: float, prev_residual: float | None, prev_eta: float | None) -> float:
+    """Relative PCG tolerance of a Newton iteration (Eisenstat & Walker 1996 choice 2, Kelley's safeguards).
+
+    ``eta = 0.9 (r_k / r_{k-1})^2`` follows the Newton convergence rate (loose while far from the solution, tight
+    as it converges quadratically), kept above 0.9 eta_{k-1}^2 where that is > 0.1, and above
+    ``0.5 newton_tol / r_k``: no solve is more accurate than reaching the Newton tolerance needs.  Clamped to
+    [cg_tol, cg_forcing]; ``cg_forcing`` <= 0 gives cg_tol.
+    """
+    if opt.cg_forcing <= 0:
+        return opt.cg_tol
+    if prev_residual is None or prev_eta is None or not prev_residual > 0:
+        eta = opt.cg_forcing
+    else:
+        eta = 0.9 * (residual / prev_residual) ** 2
+        if 0.9 * prev_eta * prev_eta > 0.1:
+            eta = max(eta, 0.9 * prev_eta * prev_eta)
+    eta = max(eta, 0.5 * opt.newton_tol / max(residual, 1e-300))
+    return float(min(opt.cg_forcing, max(opt.cg_tol, eta)))
+
+
 @dataclass
 class StepInfo:
     newton_iters: int = 0
@@ -407,6 +431,7 @@ def newton_step(sys: System, x_n, v_n, b_next, youngs, h: float, opt: SolverOpti
         return x, info
     exact, fallback_at = opt.exact_first, 0.0
     proj = fem.HESS_ABS if opt.projection == "abs" else fem.HESS_PROJECTED
+    prev_res = eta = None
     for it in range(opt.newton_iters + 1):
         mode = (fem.HESS_EXACT if exact else proj) if it < opt.newton_iters else fem.HESS_NONE
         phi, g, _, He = sys.potential(x, xt, youngs, h, mode)
@@ -424,14 +449,16 @@ def newton_step(sys: System, x_n, v_n, b_next, youngs, h: float, opt: SolverOpti
         if it == opt.newton_iters:
             break
         A, Dinv = sys.matrix(He, h)
-        dx, cg_it, _, ok = pcg(A, Dinv, -gf, opt.cg_tol, opt.cg_max_iter, opt.cg_graph)
+        eta = forcing_term(opt, info.residual, prev_res, eta)
+        prev_res = info.residual
+        dx, cg_it, _, ok = pcg(A, Dinv, -gf, eta, opt.cg_max_iter, opt.cg_graph)
         info.cg_iters += cg_it
         slope = float((gf * dx).sum())
         if exact and (not ok or not slope < 0):  # indefinite: projected Hessian for the rest of the step
             exact, fallback_at = False, info.residual
             He = sys.el.evaluate(x, youngs, proj)[2]
             A, Dinv = sys.matrix(He, h)
-            dx, cg_it, _, _ = pcg(A, Dinv, -gf, opt.cg_tol, opt.cg_max_iter, opt.cg_graph)
+            dx, cg_it, _, _ = pcg(A, Dinv, -gf, eta, opt.cg_max_iter, opt.cg_graph)
             info.cg_iters += cg_it
             info.projected += 1
             slope = float((gf * dx).sum())
@@ -464,11 +491,13 @@ class SimResult:
 
 
 def simulate(sys: System, state0, boundary_traj, youngs, opt: SolverOptions, dt: float, substeps: int = 1,
-             guess_traj=None, keep_steps: bool = False, ctx=None) -> SimResult:
+             guess_traj=None, keep_steps: bool = False, ctx=None, warm_traj=None) -> SimResult:
     """Roll out frames from state0 = (x0 (N,3), v0 (N,3)) with boundary_traj (T, Nb, 3) per frame.
 
     Frame 0 is x0; substep boundaries interpolate linearly between frames, as do guesses
-    from ``guess_traj`` (T, N, 3, e.g. the skinned tet vertices).  Returns SimResult.
+    from ``guess_traj`` (T, N, 3, e.g. the skinned tet vertices) and ``warm_traj`` (T, N, 3, e.g. a
+    simulation of the same clip with other Young's moduli: each step then also tries its state at that
+    time plus the current offset from it, which roughly halves the Newton iterations).  Returns SimResult.
     """
     t0 = time.perf_counter()
     dev = sys.device
@@ -476,6 +505,7 @@ def simulate(sys: System, state0, boundary_traj, youngs, opt: SolverOptions, dt:
     v = torch.as_tensor(state0[1], dtype=torch.float64, device=dev).clone()
     B = torch.as_tensor(boundary_traj, dtype=torch.float64, device=dev)
     G = None if guess_traj is None else torch.as_tensor(guess_traj, dtype=torch.float64, device=dev)
+    W = None if warm_traj is None else torch.as_tensor(warm_traj, dtype=torch.float64, device=dev)
     E = torch.as_tensor(youngs, dtype=torch.float64, device=dev)
     T = int(B.shape[0])
     S = max(1, int(substeps))
@@ -491,14 +521,15 @@ def simulate(sys: System, state0, boundary_traj, youngs, opt: SolverOptions, dt:
         for s in range(1, S + 1):
             a = s / S
             b = (1 - a) * B[f - 1] + a * B[f]
-            guess = None
-            if G is not None:
-                # the target itself, and the target plus the current offset from the previous target
-                a0 = (s - 1) / S
-                g_prev = (1 - a0) * G[f - 1] + a0 * G[f]
-                g_next = (1 - a) * G[f - 1] + a * G[f]
-                guess = [g_next, g_next + (x - g_prev)]
-            xn, info = newton_step(sys, x, v, b, E, h, opt, guess)
+            guess = []
+            a0 = (s - 1) / S
+            for g, both in ((G, True), (W, False)):
+                if g is not None:
+                    # (the target itself and) the target plus the current offset from the previous target
+                    g_prev = (1 - a0) * g[f - 1] + a0 * g[f]
+                    g_next = (1 - a) * g[f - 1] + a * g[f]
+                    guess += [g_next, g_next + (x - g_prev)] if both else [g_next + (x - g_prev)]
+            xn, info = newton_step(sys, x, v, b, E, h, opt, guess or None)
             v = (xn - x) / h
             x = xn
             newton += info.newton_iters

@@ -204,10 +204,11 @@ class Scene:
         d = tetmod.embedded_positions(X - self.x_skin.to(X.dtype), self._emb_tets, self._emb_index, self._emb_bary)
         return self.y_skin.to(X.dtype) + d / self.scale
 
-    def simulate(self, log_youngs_tet: torch.Tensor, opt: SolverOptions, substeps=1, stats=None, ctx=None):
-        """(T, N, 3) differentiable tet trajectory for per-tet log E."""
+    def simulate(self, log_youngs_tet: torch.Tensor, opt: SolverOptions, substeps=1, stats=None, ctx=None,
+                 warm=None):
+        """(T, N, 3) differentiable tet trajectory for per-tet log E; ``warm``: an earlier one, Newton's start."""
         return rollout(self.system, log_youngs_tet, self.x0, self.v0, self.b_traj, opt, self.dt, substeps,
-                       self.x_skin, stats, ctx)
+                       self.x_skin, stats, ctx, warm)
 
 
 def plateaued(losses: list, patience: int, min_gain: float) -> bool:
@@ -262,10 +263,11 @@ class _Refinement:
         self.cent = self.scene.tet_verts[self.scene.tets].mean(1)
         self.lo, self.hi = math.log(cfg.youngs_min), math.log(cfg.youngs_max)
         self.logc = torch.full((self.labels.max() + 1,), math.log(cfg.youngs), dtype=torch.float64, device=self.dev)
-        self.history, self.rejected, self.plateau_stops = [], 0, []
+        self.history, self.rejected, self.plateau_stops, self.level_starts = [], 0, [], []
         self.best = {"loss": math.inf, "Y": None, "logc": None, "labels": None}
         self.sim_stats = {"newton_iters": 0, "steps": 0, "max_residual": 0.0, "unconverged_steps": 0,
-                          "adjoint_cg_iters": 0, "sim_seconds": 0.0, "adjoint_projected_steps": 0}
+                          "adjoint_cg_iters": 0, "sim_seconds": 0.0, "adjoint_projected_steps": 0, "cg_iters": 0,
+                          "forward_simulations": 0, "adjoint_solves": 0, "adjoint_steps": 0}
         self.total = cfg.global_search + cfg.levels * cfg.fit_iterations + 1
         self.it_global = self.it_search = 0
         self.level = 0
@@ -275,6 +277,7 @@ class _Refinement:
         self.last_seconds = {False: 0.0, True: 0.0}  # duration of the last evaluation without / with gradient
         self.search = {"evaluations": 0, "youngs": float(cfg.youngs), "loss": None}
         self.hold = self.guard = None
+        self.warm = None  # the last simulation's tet trajectory (cfg.warm_start)
 
     def progress(self, it, loss, message, losses=None):
         if self.ctx is not None:
@@ -294,7 +297,9 @@ class _Refinement:
         st = {}
         t0 = time.perf_counter()
         try:
-            X = self.scene.simulate(logc[lab], self.opt, self.cfg.substeps, st, self.ctx)
+            X = self.scene.simulate(logc[lab], self.opt, self.cfg.substeps, st, self.ctx, self.warm)
+            if self.cfg.warm_start and bool(torch.isfinite(X).all()):
+                self.warm = X.detach()  # the next simulation's Newton solves start from this one's states
             Y = self.scene.surface(X).to(torch.float32)
             L = loss_value(self.loss_fn, Y, self.frame_index)
             if with_grad and torch.isfinite(L):
@@ -303,8 +308,11 @@ class _Refinement:
             self.warnings.append(f"stage 2 solve failed ({e}); step rejected")
             return None, None
         ss = self.sim_stats
-        for k in ("newton_iters", "steps", "unconverged_steps", "adjoint_cg_iters", "adjoint_projected_steps"):
+        for k in ("newton_iters", "steps", "unconverged_steps", "adjoint_cg_iters", "adjoint_projected_steps",
+                  "cg_iters", "adjoint_steps"):
             ss[k] += st.get(k, 0)
+        ss["forward_simulations"] += 1
+        ss["adjoint_solves"] += int("adjoint_cg_iters" in st)
         ss["max_residual"] = max(ss["max_residual"], st.get("max_residual", 0.0))
         self.last_seconds[with_grad] = time.perf_counter() - t0
         ss["sim_seconds"] += self.last_seconds[with_grad]
@@ -354,6 +362,7 @@ class _Refinement:
             param = self.logc.clone().requires_grad_(True)
             adam = None  # made at the first step: its first construction imports torch._dynamo (seconds, cold)
             start = len(self.history)
+            self.level_starts.append(start)
             for _ in range(cfg.fit_iterations):
                 if self.over_budget(True):
                     self.budget_hit = True
@@ -539,6 +548,7 @@ class _Refinement:
             "levels_run": self.level + 1,
             "iterations": self.it_global - self.it_search,
             "plateau_stops": self.plateau_stops,  # per level that stopped early: its Adam iterations
+            "level_starts": self.level_starts,  # index in loss_per_iteration of each level's first Adam iteration
             "search_evaluations": self.search["evaluations"],
             "search_youngs": self.search["youngs"],
             "search_loss": self.search["loss"],
@@ -552,6 +562,11 @@ class _Refinement:
             "sim_scale": float(scene.scale),
             "newton_iters": int(ss["newton_iters"]),
             "newton_per_step": ss["newton_iters"] / steps,
+            "forward_simulations": int(ss["forward_simulations"]),  # search, Adam and final evaluations
+            "adjoint_solves": int(ss["adjoint_solves"]),  # backward passes (one per Adam iteration)
+            "cg_iters": int(ss["cg_iters"]),  # forward PCG iterations, all Newton steps
+            "cg_per_newton": ss["cg_iters"] / max(1, ss["newton_iters"]),
+            "adjoint_cg_per_step": ss["adjoint_cg_iters"] / max(1, ss["adjoint_steps"]),
             "max_residual": ss["max_residual"],
             "unconverged_steps": int(ss["unconverged_steps"]),
             "adjoint_cg_iters": int(ss["adjoint_cg_iters"]),
