@@ -54,7 +54,7 @@ class _Rollout(torch.autograd.Function):
         mh = (sysm.mass[free] / (h * h))[:, None]
         cg_total, projected, solved = 0, 0, 0
         check = getattr(ctx.job_ctx, "check_cancel", None)
-        tol = min(opt.cg_tol, 1e-8)
+        tol = min(opt.cg_tol, opt.adjoint_tol)  # 1e-6: gradients within 1e-7 of 1e-8's, ~16 % fewer iterations
         max_iter = max(opt.cg_max_iter, 1000)
         for n in range(len(ctx.steps) - 1, -1, -1):
             if check is not None and n % 8 == 0:

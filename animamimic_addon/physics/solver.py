@@ -47,6 +47,7 @@ class SolverOptions:
     # inexact Newton: each PCG solve stops at the Eisenstat-Walker forcing term (at most this, at least cg_tol)
     # instead of cg_tol; 0 = every solve to cg_tol
     cg_forcing: float = 0.1
+    adjoint_tol: float = 1e-6  # relative PCG residual of the adjoint solves (at most cg_tol)
 
     @staticmethod
     def from_config(cfg) -> "SolverOptions":
@@ -60,7 +61,8 @@ class SolverOptions:
                              exact_retry=float(getattr(cfg, "exact_retry", d.exact_retry)),
                              projection=str(getattr(cfg, "hessian_projection", d.projection)),
                              cg_graph=bool(getattr(cfg, "cg_cuda_graph", d.cg_graph)),
-                             cg_forcing=float(getattr(cfg, "cg_forcing", d.cg_forcing)))
+                             cg_forcing=float(getattr(cfg, "cg_forcing", d.cg_forcing)),
+                             adjoint_tol=float(getattr(cfg, "adjoint_tol", d.adjoint_tol)))
 
 
 class System:
