@@ -1,4 +1,5 @@
 import numpy as np
+import pytest
 import torch
 
 from animamimic_addon.physics import fem
@@ -145,3 +146,57 @@ def test_graph_pcg_blocks_stop_where_the_host_checked_loop_stops():
     assert ref[1:] == got[1:] == (1, 1.0, False)
     assert torch.allclose(got[0], (Dinv @ rhs[..., None]).reshape(-1), rtol=1e-12, atol=0)
     assert loop.solve(A.vals, Dinv, torch.zeros_like(b), 1e-8, 500)[1:] == (0, 0.0, True)
+
+
+def _bent_bar_clip(frames: int = 10):
+    """(System at 2e4 Pa, boundary trajectory (T, Nb, 3), skinning-like guesses (T, N, 3)) of a bar whose top bends."""
+    v, t = tetmod.box_tets((2, 2, 8), (0, 0, 0), (0.1, 0.1, 0.4))
+    L = v[:, 2].max()
+    bottom, top = np.nonzero(v[:, 2] < 1e-9)[0], np.nonzero(v[:, 2] > L - 1e-9)[0]
+    sysm, E = _system(v, t, np.concatenate([bottom, top]), 2e4)
+    B, G = [], []
+    w = (v[:, 2] / L)[:, None]
+    for f in range(frames):
+        a = 0.6 * np.sin(np.pi * f / (frames - 1))
+        R = np.array([[1, 0, 0], [0, np.cos(a), -np.sin(a)], [0, np.sin(a), np.cos(a)]])
+        moved = (v - [0.05, 0.05, L]) @ R.T + [0.05, 0.05, L] + [0.03 * a, 0, 0]
+        B.append(np.concatenate([v[bottom], moved[top]]))
+        G.append((1 - w) * v + w * moved)
+    return sysm, E, torch.tensor(v), np.array(B), np.array(G)
+
+
+def test_inexact_newton_needs_far_fewer_pcg_iterations_for_the_same_trajectory():
+    sysm, E, x0, B, G = _bent_bar_clip()
+    runs = {}
+    for forcing in (0.0, 0.1):
+        opt = S.SolverOptions(cg_forcing=forcing)
+        runs[forcing] = S.simulate(sysm, (x0, torch.zeros_like(x0)), B, E, opt, 1 / 24, guess_traj=G)
+    exact, inexact = runs[0.0], runs[0.1]
+    assert exact.stats["unconverged_steps"] == inexact.stats["unconverged_steps"] == 0
+    assert inexact.stats["cg_iters"] < 0.6 * exact.stats["cg_iters"], (inexact.stats, exact.stats)
+    assert inexact.stats["newton_iters"] <= 1.5 * exact.stats["newton_iters"]
+    moved = float((exact.frames - x0).abs().max())
+    assert float((inexact.frames - exact.frames).abs().max()) < 1e-3 * moved
+
+
+def test_forcing_term_is_loose_far_from_the_solution_and_tight_near_it():
+    opt = S.SolverOptions(cg_tol=1e-6, newton_tol=1e-4, cg_forcing=0.1)
+    assert S.forcing_term(opt, 10.0, None, None) == 0.1  # first iteration
+    assert S.forcing_term(opt, 1.0, 10.0, 0.1) == pytest.approx(0.009)  # 0.9 (1/10)^2
+    assert S.forcing_term(opt, 1e-3, 1.0, 0.009) == pytest.approx(0.05)  # 0.5 newton_tol / r: no more is needed
+    assert S.forcing_term(S.SolverOptions(cg_forcing=0.0, cg_tol=1e-6), 1.0, 10.0, 0.1) == 1e-6  # off: cg_tol
+
+
+def test_warm_start_from_another_stiffness_saves_newton_iterations_for_the_same_trajectory():
+    sysm, E, x0, B, G = _bent_bar_clip(16)
+    opt = S.SolverOptions()
+    state = (x0, torch.zeros_like(x0))
+    first = S.simulate(sysm, state, B, E, opt, 1 / 24, guess_traj=G)
+    cold = S.simulate(sysm, state, B, 1.5 * E, opt, 1 / 24, guess_traj=G)
+    warm = S.simulate(sysm, state, B, 1.5 * E, opt, 1 / 24, guess_traj=G, warm_traj=first.frames)
+    assert warm.stats["unconverged_steps"] == cold.stats["unconverged_steps"] == 0
+    # 30 vs 43 here; about half on the demo horse (its skinned guess is further off)
+    assert warm.stats["newton_iters"] < 0.85 * cold.stats["newton_iters"], (warm.stats, cold.stats)
+    assert warm.stats["cg_iters"] < cold.stats["cg_iters"]
+    moved = float((cold.frames - x0).abs().max())
+    assert float((warm.frames - cold.frames).abs().max()) < 1e-3 * moved

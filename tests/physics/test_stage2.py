@@ -1,3 +1,4 @@
+import dataclasses
 import math
 
 import numpy as np
@@ -75,6 +76,26 @@ def test_common_stiffness_search_recovers_a_uniform_modulus():
     off = stage2.refine(mesh, rig, motion, loss, Stage2Config(levels=1, fit_iterations=0, youngs=8e4,
                                                                reference_size=0.0, global_search=0), tet_mesh=tet)[1]
     assert off["search_evaluations"] == 0 and off["loss_final"] > 10 * rep["loss_final"]
+
+
+def test_report_counts_the_work_and_warm_starts_save_newton_iterations():
+    mesh, rig, motion, tet = bar_scene(shape=(2, 2, 8), n_frames=10, bend=1.0)
+    cfg = Stage2Config(levels=2, fit_iterations=2, youngs=1e4, reference_size=0.0, global_search=3, fit_patience=0)
+    Y = _target(mesh, rig, motion, tet, cfg, [5e3, 2e4])
+
+    def loss(verts, fi):
+        return 1e4 * ((verts - Y[fi]) ** 2).sum(-1).mean()
+
+    reps = {w: stage2.refine(mesh, rig, motion, loss, dataclasses.replace(cfg, warm_start=w), tet_mesh=tet)[1]
+            for w in (False, True)}
+    rep = reps[True]
+    assert rep["forward_simulations"] == rep["search_evaluations"] + rep["iterations"] + 1 == 3 + 4 + 1
+    assert rep["adjoint_solves"] == rep["iterations"] == 4 and rep["level_starts"] == [0, 2]
+    assert rep["cg_iters"] > 0 and rep["cg_per_newton"] == rep["cg_iters"] / rep["newton_iters"]
+    assert rep["adjoint_cg_per_step"] > 0
+    # every simulation after the first starts from the one before: fewer Newton iterations, the same fit
+    assert rep["newton_iters"] < 0.9 * reps[False]["newton_iters"], (rep["newton_iters"], reps[False]["newton_iters"])
+    assert rep["loss_final"] == pytest.approx(reps[False]["loss_final"], rel=1e-3)
 
 
 def test_report_flags_when_physics_is_worse_than_skinning():
