@@ -39,6 +39,8 @@ class Stage2Config:
     # best before them (0 = run every iteration): the material fit moves the loss by tenths of a percent
     fit_patience: int = 3
     fit_min_gain: float = 1e-3
+    # ... and stops at once when fit_patience steps at its gradient's first-order rate could not gain that much
+    fit_gradient_stop: bool = True
     global_search: int = 5  # forward simulations of a 1-D search for one common E before the per-cluster fit (0 = off)
     global_search_factor: float = 4.0  # that search steps E by this factor
     levels: int = 2  # coarse-to-fine levels: 1 = one cluster per bone, each further level halves clusters

@@ -264,6 +264,7 @@ class _Refinement:
         self.lo, self.hi = math.log(cfg.youngs_min), math.log(cfg.youngs_max)
         self.logc = torch.full((self.labels.max() + 1,), math.log(cfg.youngs), dtype=torch.float64, device=self.dev)
         self.history, self.rejected, self.plateau_stops, self.level_starts = [], 0, [], []
+        self.first_order_gain, self.gradient_stops = [], []
         self.best = {"loss": math.inf, "Y": None, "logc": None, "labels": None}
         self.sim_stats = {"newton_iters": 0, "steps": 0, "max_residual": 0.0, "unconverged_steps": 0,
                           "adjoint_cg_iters": 0, "sim_seconds": 0.0, "adjoint_projected_steps": 0, "cg_iters": 0,
@@ -372,10 +373,22 @@ class _Refinement:
                 if plateaued(self.history[start:], cfg.fit_patience, cfg.fit_min_gain):
                     self.plateau_stops.append(len(self.history) - start)
                     break
+                if self.gradient_tiny():
+                    self.gradient_stops.append(len(self.history) - start)
+                    break
             self.logc = param.detach().clone()
             if self.budget_hit:
                 self.warnings.append(self.budget_warning)
                 break
+
+    def gradient_tiny(self) -> bool:
+        """True (``fit_gradient_stop``) when even ``fit_patience`` steps at the last gradient's first-order rate
+        (lr |grad|_1, an Adam sign step) would not lower the loss by ``fit_min_gain``: the plateau rule's verdict,
+        ahead of the iterations it would spend finding it."""
+        cfg, last = self.cfg, self.history[-1] if self.history else None
+        if not (cfg.fit_gradient_stop and cfg.fit_patience > 0 and cfg.fit_min_gain > 0 and last is not None):
+            return False
+        return cfg.fit_patience * self.first_order_gain[-1] < cfg.fit_min_gain * abs(last)
 
     def adam_step(self, adam, param, level: int) -> None:
         """One evaluation with gradient and Adam step; a non-finite loss or gradient is rejected and halves lr."""
@@ -399,6 +412,7 @@ class _Refinement:
             return
         lv = float(L.detach())
         self.history.append(lv)
+        self.first_order_gain.append(self.lr * float(param.grad.abs().sum()))  # of Adam's first (sign) step
         self.offer(lv, Y, prev, self.labels)
         self.progress(self.it_global, lv, f"level {level + 1}/{self.cfg.levels}, {len(prev)} clusters",
                       {"stage2": lv, "skinning": self.loss_skin})
@@ -548,6 +562,8 @@ class _Refinement:
             "levels_run": self.level + 1,
             "iterations": self.it_global - self.it_search,
             "plateau_stops": self.plateau_stops,  # per level that stopped early: its Adam iterations
+            "gradient_stops": self.gradient_stops,  # per level stopped for a tiny gradient: its Adam iterations
+            "first_order_gain_per_iteration": self.first_order_gain,  # lr |grad|_1 of each accepted Adam iteration
             "level_starts": self.level_starts,  # index in loss_per_iteration of each level's first Adam iteration
             "search_evaluations": self.search["evaluations"],
             "search_youngs": self.search["youngs"],

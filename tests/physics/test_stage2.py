@@ -98,6 +98,20 @@ def test_report_counts_the_work_and_warm_starts_save_newton_iterations():
     assert rep["loss_final"] == pytest.approx(reps[False]["loss_final"], rel=1e-3)
 
 
+def test_a_level_stops_at_once_when_its_gradient_cannot_buy_the_minimum_gain():
+    mesh, rig, motion, tet = bar_scene(n_frames=4)
+    cfg = Stage2Config(levels=2, fit_iterations=6, global_search=0, fit_patience=2, fit_min_gain=1e-3)
+
+    def flat(verts, fi):  # a loss that stiffness barely moves
+        return 1.0 + 1e-6 * (verts ** 2).mean()
+
+    rep = stage2.refine(mesh, rig, motion, flat, cfg, tet_mesh=tet)[1]
+    assert rep["gradient_stops"] == [1, 1] and rep["iterations"] == 2 and rep["plateau_stops"] == []
+    assert all(g * 2 < 1e-3 for g in rep["first_order_gain_per_iteration"])
+    off = stage2.refine(mesh, rig, motion, flat, dataclasses.replace(cfg, fit_gradient_stop=False), tet_mesh=tet)[1]
+    assert off["gradient_stops"] == [] and off["plateau_stops"] == [3, 3] and off["iterations"] == 6
+
+
 def test_report_flags_when_physics_is_worse_than_skinning():
     mesh, rig, motion, tet = bar_scene(n_frames=6)
     cfg = Stage2Config(levels=1, fit_iterations=1)
