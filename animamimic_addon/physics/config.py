@@ -14,7 +14,7 @@ class Stage2Config:
         "fit_patience": (0, 10000), "fit_min_gain": (0.0, 1.0),
         "global_search_factor": (1.0, 1000.0), "levels": (1, 20), "boundary_frac": (0.0, 1.0),
         "boundary_min_weight": (0.0, 1.0), "cg_tol": (1e-15, 1.0), "cg_max_iter": (1, 100000),
-        "cg_forcing": (0.0, 0.99), "line_search_max": (0, 100), "youngs_min": (0.001, 1e12),
+        "cg_forcing": (0.0, 0.99), "adjoint_tol": (1e-15, 1.0), "line_search_max": (0, 100), "youngs_min": (0.001, 1e12),
         "youngs_max": (0.001, 1e12),
         "max_faces": (4, 10000000), "min_cluster_tets": (1, 10000000), "reference_size": (0.0, 1e6),
         "keep_loss_tolerance": (0.0, 10.0), "keep_loss_gain": (0.0, 1.0), "keep_iou_drop": (-1.0, 1.0),
@@ -51,6 +51,7 @@ class Stage2Config:
     cg_max_iter: int = 400
     # inexact Newton: each Newton step's PCG stops at the Eisenstat-Walker forcing term, at most this (0 = at cg_tol)
     cg_forcing: float = 0.1
+    adjoint_tol: float = 1e-6  # relative PCG residual of the adjoint solves (at most cg_tol)
     # each simulation of the fit starts its Newton solves from the previous simulation's state at the same frame
     warm_start: bool = True
     cg_cuda_graph: bool = True  # on CUDA, PCG iterations replay as CUDA graphs (no host sync per iteration)
