@@ -216,8 +216,8 @@ class BenchCase:
 _STAGE2_KEYS = ("improved", "loss_skinning", "loss_final", "n_tets", "artifact_skinning", "artifact_stage2",
                 "self_intersections_skinning", "self_intersections_stage2", "silhouette_iou_skinning",
                 "silhouette_iou_stage2", "search_youngs", "youngs_per_cluster", "silhouette_hold", "crossing_guard",
-                "levels_run", "iterations", "plateau_stops", "search_evaluations", "newton_per_step",
-                "adjoint_cg_iters")
+                "levels_run", "iterations", "plateau_stops", "gradient_stops", "search_evaluations", "newton_per_step",
+                "adjoint_cg_iters", "forward_simulations", "adjoint_solves", "cg_per_newton", "adjoint_cg_per_step")
 
 
 def make_case(path: Path, asset_dir: Path, cfg: Config, args, clip_request: str, azimuth: float, base: dict,
