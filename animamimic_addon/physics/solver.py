@@ -13,7 +13,9 @@ negative curvature it switches to the per-element SPD projection (|eigenvalue| b
 dropped (``exact_retry``).  The linear solves are block-Jacobi PCG on a CSR matrix assembled
 from zero-copy Warp buffers (scipy matvecs on CPU, torch sparse CSR on CUDA, where blocks of
 PCG iterations replay as CUDA graphs, GraphPCG; warp.optim.linear.cg is avoided, it is ~30x
-slow on CPU), and Armijo backtracking on Phi
+slow on CPU), each stopped at the Eisenstat-Walker forcing term (inexact Newton, ``cg_forcing``: loose far from
+the solution, tight near it; about a quarter of the PCG iterations of solving every step to ``cg_tol``, for the
+same converged states), and Armijo backtracking on Phi
 globalises each step.  Initial guess: the lowest-Phi of x_tilde and the caller's guesses.  Convergence: the relative
 residual
 ``||grad Phi||_inf / f_ref`` falls below ``newton_tol``, with ``f_ref = mean(m) L / h^2``

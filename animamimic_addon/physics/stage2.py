@@ -9,7 +9,11 @@ simulations in steps of ``global_search_factor`` (Adam's steps of ``fit_lr`` in 
 would take tens of iterations to move E by that much); then level 0 has one cluster per
 bone; every further level splits each
 cluster in two by the plane through its centroid normal to its principal axis
-(clusters under ``2 * min_cluster_tets`` tets stay whole), children inheriting log E.
+(clusters under ``2 * min_cluster_tets`` tets stay whole), children inheriting log E.  A level stops at a plateau
+(``fit_patience``, ``fit_min_gain``) or, sooner, when its gradient is too small to reach one
+(``fit_gradient_stop``).  Each simulation after the first starts its Newton solves from the one before
+(``warm_start``: about a third fewer Newton iterations); the report counts the work (forward simulations, adjoint
+solves, Newton iterations per step, PCG iterations per Newton step and per adjoint step).
 
 The loss is any callable ``loss(vertices (T, V, 3) torch, frame_index (T,) long)``
 returning a scalar tensor or a tuple whose first item is that scalar (fit.losses.VertexLoss).
