@@ -9,7 +9,11 @@ simulations in steps of ``global_search_factor`` (Adam's steps of ``fit_lr`` in 
 would take tens of iterations to move E by that much); then level 0 has one cluster per
 bone; every further level splits each
 cluster in two by the plane through its centroid normal to its principal axis
-(clusters under ``2 * min_cluster_tets`` tets stay whole), children inheriting log E.
+(clusters under ``2 * min_cluster_tets`` tets stay whole), children inheriting log E.  A level stops at a plateau
+(``fit_patience``, ``fit_min_gain``) or, sooner, when its gradient is too small to reach one
+(``fit_gradient_stop``).  Each simulation after the first starts its Newton solves from the one before
+(``warm_start``: about a third fewer Newton iterations); the report counts the work (forward simulations, adjoint
+solves, Newton iterations per step, PCG iterations per Newton step and per adjoint step).
 
 The loss is any callable ``loss(vertices (T, V, 3) torch, frame_index (T,) long)``
 returning a scalar tensor or a tuple whose first item is that scalar (fit.losses.VertexLoss).
@@ -204,10 +208,11 @@ class Scene:
         d = tetmod.embedded_positions(X - self.x_skin.to(X.dtype), self._emb_tets, self._emb_index, self._emb_bary)
         return self.y_skin.to(X.dtype) + d / self.scale
 
-    def simulate(self, log_youngs_tet: torch.Tensor, opt: SolverOptions, substeps=1, stats=None, ctx=None):
-        """(T, N, 3) differentiable tet trajectory for per-tet log E."""
+    def simulate(self, log_youngs_tet: torch.Tensor, opt: SolverOptions, substeps=1, stats=None, ctx=None,
+                 warm=None):
+        """(T, N, 3) differentiable tet trajectory for per-tet log E; ``warm``: an earlier one, Newton's start."""
         return rollout(self.system, log_youngs_tet, self.x0, self.v0, self.b_traj, opt, self.dt, substeps,
-                       self.x_skin, stats, ctx)
+                       self.x_skin, stats, ctx, warm)
 
 
 def plateaued(losses: list, patience: int, min_gain: float) -> bool:
@@ -262,10 +267,12 @@ class _Refinement:
         self.cent = self.scene.tet_verts[self.scene.tets].mean(1)
         self.lo, self.hi = math.log(cfg.youngs_min), math.log(cfg.youngs_max)
         self.logc = torch.full((self.labels.max() + 1,), math.log(cfg.youngs), dtype=torch.float64, device=self.dev)
-        self.history, self.rejected, self.plateau_stops = [], 0, []
+        self.history, self.rejected, self.plateau_stops, self.level_starts = [], 0, [], []
+        self.first_order_gain, self.gradient_stops = [], []
         self.best = {"loss": math.inf, "Y": None, "logc": None, "labels": None}
         self.sim_stats = {"newton_iters": 0, "steps": 0, "max_residual": 0.0, "unconverged_steps": 0,
-                          "adjoint_cg_iters": 0, "sim_seconds": 0.0, "adjoint_projected_steps": 0}
+                          "adjoint_cg_iters": 0, "sim_seconds": 0.0, "adjoint_projected_steps": 0, "cg_iters": 0,
+                          "forward_simulations": 0, "adjoint_solves": 0, "adjoint_steps": 0}
         self.total = cfg.global_search + cfg.levels * cfg.fit_iterations + 1
         self.it_global = self.it_search = 0
         self.level = 0
@@ -275,6 +282,7 @@ class _Refinement:
         self.last_seconds = {False: 0.0, True: 0.0}  # duration of the last evaluation without / with gradient
         self.search = {"evaluations": 0, "youngs": float(cfg.youngs), "loss": None}
         self.hold = self.guard = None
+        self.warm = None  # the last simulation's tet trajectory (cfg.warm_start)
 
     def progress(self, it, loss, message, losses=None):
         if self.ctx is not None:
@@ -294,7 +302,9 @@ class _Refinement:
         st = {}
         t0 = time.perf_counter()
         try:
-            X = self.scene.simulate(logc[lab], self.opt, self.cfg.substeps, st, self.ctx)
+            X = self.scene.simulate(logc[lab], self.opt, self.cfg.substeps, st, self.ctx, self.warm)
+            if self.cfg.warm_start and bool(torch.isfinite(X).all()):
+                self.warm = X.detach()  # the next simulation's Newton solves start from this one's states
             Y = self.scene.surface(X).to(torch.float32)
             L = loss_value(self.loss_fn, Y, self.frame_index)
             if with_grad and torch.isfinite(L):
@@ -303,8 +313,11 @@ class _Refinement:
             self.warnings.append(f"stage 2 solve failed ({e}); step rejected")
             return None, None
         ss = self.sim_stats
-        for k in ("newton_iters", "steps", "unconverged_steps", "adjoint_cg_iters", "adjoint_projected_steps"):
+        for k in ("newton_iters", "steps", "unconverged_steps", "adjoint_cg_iters", "adjoint_projected_steps",
+                  "cg_iters", "adjoint_steps"):
             ss[k] += st.get(k, 0)
+        ss["forward_simulations"] += 1
+        ss["adjoint_solves"] += int("adjoint_cg_iters" in st)
         ss["max_residual"] = max(ss["max_residual"], st.get("max_residual", 0.0))
         self.last_seconds[with_grad] = time.perf_counter() - t0
         ss["sim_seconds"] += self.last_seconds[with_grad]
@@ -354,6 +367,7 @@ class _Refinement:
             param = self.logc.clone().requires_grad_(True)
             adam = None  # made at the first step: its first construction imports torch._dynamo (seconds, cold)
             start = len(self.history)
+            self.level_starts.append(start)
             for _ in range(cfg.fit_iterations):
                 if self.over_budget(True):
                     self.budget_hit = True
@@ -363,10 +377,22 @@ class _Refinement:
                 if plateaued(self.history[start:], cfg.fit_patience, cfg.fit_min_gain):
                     self.plateau_stops.append(len(self.history) - start)
                     break
+                if self.gradient_tiny():
+                    self.gradient_stops.append(len(self.history) - start)
+                    break
             self.logc = param.detach().clone()
             if self.budget_hit:
                 self.warnings.append(self.budget_warning)
                 break
+
+    def gradient_tiny(self) -> bool:
+        """True (``fit_gradient_stop``) when even ``fit_patience`` steps at the last gradient's first-order rate
+        (lr |grad|_1, an Adam sign step) would not lower the loss by ``fit_min_gain``: the plateau rule's verdict,
+        ahead of the iterations it would spend finding it."""
+        cfg, last = self.cfg, self.history[-1] if self.history else None
+        if not (cfg.fit_gradient_stop and cfg.fit_patience > 0 and cfg.fit_min_gain > 0 and last is not None):
+            return False
+        return cfg.fit_patience * self.first_order_gain[-1] < cfg.fit_min_gain * abs(last)
 
     def adam_step(self, adam, param, level: int) -> None:
         """One evaluation with gradient and Adam step; a non-finite loss or gradient is rejected and halves lr."""
@@ -390,6 +416,7 @@ class _Refinement:
             return
         lv = float(L.detach())
         self.history.append(lv)
+        self.first_order_gain.append(self.lr * float(param.grad.abs().sum()))  # of Adam's first (sign) step
         self.offer(lv, Y, prev, self.labels)
         self.progress(self.it_global, lv, f"level {level + 1}/{self.cfg.levels}, {len(prev)} clusters",
                       {"stage2": lv, "skinning": self.loss_skin})
@@ -539,6 +566,9 @@ class _Refinement:
             "levels_run": self.level + 1,
             "iterations": self.it_global - self.it_search,
             "plateau_stops": self.plateau_stops,  # per level that stopped early: its Adam iterations
+            "gradient_stops": self.gradient_stops,  # per level stopped for a tiny gradient: its Adam iterations
+            "first_order_gain_per_iteration": self.first_order_gain,  # lr |grad|_1 of each accepted Adam iteration
+            "level_starts": self.level_starts,  # index in loss_per_iteration of each level's first Adam iteration
             "search_evaluations": self.search["evaluations"],
             "search_youngs": self.search["youngs"],
             "search_loss": self.search["loss"],
@@ -552,6 +582,11 @@ class _Refinement:
             "sim_scale": float(scene.scale),
             "newton_iters": int(ss["newton_iters"]),
             "newton_per_step": ss["newton_iters"] / steps,
+            "forward_simulations": int(ss["forward_simulations"]),  # search, Adam and final evaluations
+            "adjoint_solves": int(ss["adjoint_solves"]),  # backward passes (one per Adam iteration)
+            "cg_iters": int(ss["cg_iters"]),  # forward PCG iterations, all Newton steps
+            "cg_per_newton": ss["cg_iters"] / max(1, ss["newton_iters"]),
+            "adjoint_cg_per_step": ss["adjoint_cg_iters"] / max(1, ss["adjoint_steps"]),
             "max_residual": ss["max_residual"],
             "unconverged_steps": int(ss["unconverged_steps"]),
             "adjoint_cg_iters": int(ss["adjoint_cg_iters"]),
