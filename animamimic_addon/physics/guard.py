@@ -157,17 +157,38 @@ def revert_where(traj: np.ndarray, ref: np.ndarray, rest: np.ndarray, faces: np.
 
 
 def new_crossings(ref: np.ndarray, faces: np.ndarray):
-    """Fault check for ``revert_where``: the faces of crossing pairs that ``ref`` (T, V, 3) does not have in frame t."""
+    """Fault check for ``revert_where``: the faces of crossing pairs that ``ref`` (T, V, 3) does not have in frame t.
+
+    A frame checked again keeps the verdict on the pairs of faces that have not moved since (the
+    same pairs as a full check: a pair's test reads only its two faces, and the contact depth is
+    compared), so the later rounds test only around what the guard changed."""
     faces = np.asarray(faces, np.int64)
-    base = {}
+    base, last = {}, {}
 
     def faults(t, pose):
         if t not in base:  # skinning's own crossings
             base[t] = PM.pair_keys(PM.crossing_pairs(np.asarray(ref[t], np.float64), faces), len(faces))
-        p = PM.crossing_pairs(pose, faces)
+        pose = np.asarray(pose, np.float64)
+        p = crossing_pairs_since(pose, faces, last.get(t))
+        last[t] = (pose, p)
         return p[~np.isin(PM.pair_keys(p, len(faces)), base[t])].reshape(-1)
 
     return faults
+
+
+def crossing_pairs_since(pose: np.ndarray, faces: np.ndarray, before=None) -> np.ndarray:
+    """``metrics.crossing_pairs(pose, faces)``, given ``before`` = (an earlier pose, its crossing pairs) or None:
+    only pairs with a face that moved since are tested again (all of them if the contact depth changed)."""
+    if before is None or before[0].shape != pose.shape:
+        return PM.crossing_pairs(pose, faces)
+    old, pairs = before
+    if np.linalg.norm(pose.max(0) - pose.min(0)) != np.linalg.norm(old.max(0) - old.min(0)):
+        return PM.crossing_pairs(pose, faces)  # the contact depth follows the bounding box
+    moved = (pose != old).any(1)[faces].any(1)
+    if not moved.any():
+        return pairs
+    still = pairs[~(moved[pairs[:, 0]] | moved[pairs[:, 1]])]
+    return np.concatenate([still, PM.crossing_pairs(pose, faces, only=moved)], 0)
 
 
 def _pixel_check(render, ref: np.ndarray, at_fault, reach: int = 0):

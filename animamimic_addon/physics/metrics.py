@@ -78,12 +78,14 @@ def one_side(P: np.ndarray, Q: np.ndarray, rel: float = 1e-9) -> np.ndarray:
     return (d > m[:, None]).all(1) | (d < -m[:, None]).all(1)
 
 
-def candidate_pairs(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
-    """(P, 2) face pairs i < j with overlapping bounding spheres and no shared vertex.
+def candidate_pairs(vertices: np.ndarray, faces: np.ndarray, only: np.ndarray | None = None) -> np.ndarray:
+    """(P, 2) face pairs i < j with overlapping bounding spheres and no shared vertex (with ``only`` (F,) bool: just
+    the pairs with at least one of those faces).
 
     Pairs of ordinary faces (sphere radius up to the 99th percentile r99) come from one
     KD-tree self-join within 2 r99; pairs with one of the few larger faces from a ball query
     around each of those, so one huge face does not widen the search for all the others.
+    With ``only``, ball queries around those faces find the same pairs.
     """
     from scipy.spatial import cKDTree
 
@@ -94,12 +96,17 @@ def candidate_pairs(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
         return np.zeros((0, 2), np.int64)
     tree = cKDTree(c)
     r99 = float(np.percentile(r, 99))
-    parts = [tree.query_pairs(2.0 * r99, output_type="ndarray").astype(np.int64).reshape(-1, 2)]
-    big = np.nonzero(r > r99)[0]
+    if only is not None:
+        parts, big = [], np.nonzero(np.asarray(only, bool))[0]  # every pair of a chosen face: around each
+    else:
+        parts, big = [tree.query_pairs(2.0 * r99, output_type="ndarray").astype(np.int64).reshape(-1, 2)], \
+            np.nonzero(r > r99)[0]
     if len(big):
         lists = tree.query_ball_point(c[big], r[big] + r.max())
         counts = np.fromiter((len(x) for x in lists), np.int64, len(lists))
         parts.append(np.stack([np.repeat(big, counts), np.concatenate([np.asarray(x, np.int64) for x in lists])], 1))
+    if not parts:
+        return np.zeros((0, 2), np.int64)
     ij = np.concatenate(parts, 0)
     i, j = ij.min(1), ij.max(1)
     keep = (i < j) & (np.linalg.norm(c[i] - c[j], axis=-1) <= r[i] + r[j])
@@ -113,9 +120,9 @@ CONTACT_DEPTH = 1e-5  # of the bounding-box diagonal: shallower "crossings" are 
 
 
 def crossing_pairs(vertices: np.ndarray, faces: np.ndarray, chunk: int = 200000,
-                   contact: float = CONTACT_DEPTH) -> np.ndarray:
+                   contact: float = CONTACT_DEPTH, only: np.ndarray | None = None) -> np.ndarray:
     """(P, 2) face pairs i < j (sharing no vertex) that cross deeper than ``contact`` x the diagonal, of one mesh
-    (V, 3).
+    (V, 3); with ``only`` (F,) bool, just the pairs with at least one of those faces.
 
     An edge counts as crossing a triangle when it passes through it with both ends farther than
     that from its plane: coplanar overlapping pieces (common in generated and low-poly meshes)
@@ -125,12 +132,13 @@ def crossing_pairs(vertices: np.ndarray, faces: np.ndarray, chunk: int = 200000,
     v = np.asarray(vertices, np.float64)
     f = np.asarray(faces, np.int64)
     depth = contact * float(np.linalg.norm(v.max(0) - v.min(0))) if len(v) else 0.0
-    pairs = candidate_pairs(v, f)
+    pairs = candidate_pairs(v, f, only)
     out = []
     for s in range(0, len(pairs), chunk):
         pc = pairs[s:s + chunk]
         A, B = v[f[pc[:, 0]]], v[f[pc[:, 1]]]
-        near = ~(one_side(A, B) | one_side(B, A))  # the rest cannot cross
+        near = ((A.min(1) <= B.max(1)) & (B.min(1) <= A.max(1))).all(1)  # bounding boxes overlap
+        near[near] = ~(one_side(A[near], B[near]) | one_side(B[near], A[near]))  # the rest cannot cross
         pc, A, B = pc[near], A[near], B[near]
         hit = np.zeros(len(pc), bool)
         for a, b in ((0, 1), (1, 2), (2, 0)):

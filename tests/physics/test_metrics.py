@@ -105,3 +105,28 @@ def test_crossings_ignore_rounding_of_seams_and_coplanar_overlaps():
         R = np.array([[1.0, 0, 0], [0, np.cos(angle), -np.sin(angle)], [0, np.sin(angle), np.cos(angle)]])
         tilted = np.concatenate([sheet, (copy - c) @ R.T + c], 0)
         assert (metrics.self_intersections(tilted, faces) > 0) == crosses
+
+
+def test_crossings_of_chosen_faces_and_since_an_earlier_pose_equal_the_full_check():
+    """``only`` keeps exactly the full check's pairs with a chosen face; a re-check after some faces moved (the crossing
+    guard's later rounds) equals a full check of the new pose."""
+    from animamimic_addon.physics.guard import crossing_pairs_since
+
+    a = trimesh.creation.icosphere(3)
+    b = a.copy()
+    b.apply_translation([0.9, 0.1, 0.05])
+    m = trimesh.util.concatenate([a, b])
+    v, f = np.asarray(m.vertices), np.asarray(m.faces)
+    rng = np.random.default_rng(1)
+    full = {tuple(p) for p in metrics.crossing_pairs(v, f)}
+    only = rng.random(len(f)) < 0.1
+    got = {tuple(p) for p in metrics.crossing_pairs(v, f, only=only)}
+    assert got == {p for p in full if only[p[0]] or only[p[1]]} and 0 < len(got) < len(full)
+    before = (v, metrics.crossing_pairs(v, f))
+    inner = np.nonzero(np.abs(v[:, 0] - 0.45) < 0.3)[0]  # move the crossing zone (not the bounding box)
+    w = v.copy()
+    w[inner] += 0.03 * rng.standard_normal((len(inner), 3))
+    assert np.array_equal(w.max(0), v.max(0)) and np.array_equal(w.min(0), v.min(0))
+    again = {tuple(p) for p in crossing_pairs_since(w, f, before)}
+    assert again == {tuple(p) for p in metrics.crossing_pairs(w, f)} and again != full
+    assert crossing_pairs_since(v, f, before) is before[1]  # nothing moved: the earlier verdict
