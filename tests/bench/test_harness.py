@@ -171,3 +171,16 @@ def test_clip_words_ablation_variants_and_grouped_means():
             for a, az, e in (("A", 30.0, 1.0), ("B", 30.0, 3.0), ("A", 90.0, 5.0))]
     md = harness.results_markdown(runs, {"date": "d", "machine": "m"})
     assert "| run | 30.0 | stage1 | 2 | 2.00 |" in md and "| run | 90.0 | stage1 | 1 | 5.00 |" in md
+
+
+def test_stage_log_prints_each_new_message_and_otherwise_at_most_every_interval(capsys):
+    from animamimic_addon.bench.harness import StageLog
+
+    log = StageLog("asset", every=3600.0)
+    log.progress("stage2", 1, 10, 0.5, "level 1/2")
+    log.progress("stage2", 2, 10, 0.4, "level 1/2")  # same message, within the interval: quiet
+    log.progress("stage2", 3, 10, None, "level 2/2")
+    log.check_cancel()
+    lines = capsys.readouterr().out.splitlines()
+    assert len(lines) == 2 and lines[0].startswith("[bench] asset stage2 1/10 loss 0.5 level 1/2")
+    assert "3/10 level 2/2" in lines[1]
