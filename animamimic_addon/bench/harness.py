@@ -25,12 +25,12 @@ from . import metrics as M
 
 VARIANTS = ("rest", "full", "no_track", "no_mask", "no_rgb", "no_depth", "stage1", "stage1+2", "oracle_depth",
             "oracle_perception", "oracle_3d", "no_articulation", "no_ground", "no_body_init", "no_flip", "plain",
-            "ground", "no_gait")
+            "ground", "no_gait", "no_medial", "medial")
 # stage-1 ablations of the anatomy priors, the whole-body initialisation, the depth-flip search and the paired-limb
 # (gait) prior (stage 2 off):
 # plain = all of them off; ground = the ground and contact priors on (off by default)
 ABLATIONS = {"no_articulation": ("articulation",), "no_ground": ("ground",), "no_body_init": ("body_init",),
-             "no_flip": ("flip",), "no_gait": ("gait",),
+             "no_flip": ("flip",), "no_gait": ("gait",), "no_medial": ("medial",),
              "plain": ("articulation", "ground", "body_init", "flip", "gait")}
 
 
@@ -127,6 +127,8 @@ def variant_config(base: Config, variant: str) -> Config:
         setattr(cfg.stage1, part, dataclasses.replace(getattr(cfg.stage1, part), enabled=False))
     if variant == "ground":
         cfg.stage1.ground = dataclasses.replace(cfg.stage1.ground, enabled=True)
+    if variant == "medial":  # the medial-axis limb term on (fit/medial.py)
+        cfg.stage1.medial = dataclasses.replace(cfg.stage1.medial, enabled=True)
     if variant not in ("full", "stage1+2"):  # stage 2 runs in these two only
         cfg.stage2.enabled = False
     if variant == "oracle_perception":  # every point is seen: no visibility from the fitted mesh's z-buffer
@@ -317,7 +319,7 @@ def predict_variant(variant: str, vcfg: Config, case: BenchCase, device: str, st
         ref_v = perfect_perception(reference, true_T, mesh, device)
     key = (vcfg.stage1.weights.rgb, vcfg.stage1.weights.mask, vcfg.stage1.weights.track,
            vcfg.stage1.weights.depth, ref_v.depth is not None,
-           variant if variant in ("oracle_perception", "oracle_3d", "ground") or variant in ABLATIONS
+           variant if variant in ("oracle_perception", "oracle_3d", "ground", "medial") or variant in ABLATIONS
            else "")
     if key not in stage1_cache:
         t0 = time.perf_counter()

@@ -154,6 +154,30 @@ class GaitConfig:
 
 
 @dataclass
+class MedialConfig:
+    """Limb bones on the mask's medial axis (fit/medial.py): sample points along each limb bone, projected, are pulled
+    toward the nearest pixel of the reference mask's skeleton, where the fit's z-buffer shows that limb, the mask is
+    thin there (half-width <= ``thin`` x the limb's projected radius) and the skeleton pixel is within ``cap`` x that
+    radius (at least ``min_cap_px``).  Off by itself without limb chains, masks or thin mask parts.
+    """
+
+    RANGES: ClassVar[dict] = {"weight": (0.0, 1e4), "samples": (1, 64), "thin": (0.0, 100.0), "cap": (0.0, 1000.0),
+                              "min_cap_px": (0.0, 1000.0), "margin_px": (0.0, 1000.0),
+                              "min_thin": (0.0, 1.0), "refresh_every": (1, 100000)}
+
+    enabled: bool = False
+    weight: float = 1.0  # x mean over bone samples of the distance to the skeleton / image size (as the track term)
+    samples: int = 4  # points per bone
+    thin: float = 1.5  # the mask counts as thin where its half-width is at most this x the limb's projected radius
+    cap: float = 4.0  # no pull from skeleton pixels farther than this x the projected radius (px)...
+    min_cap_px: float = 3.0  # ...or than this many pixels, whichever is more
+    margin_px: float = 1.0  # no pull within this distance (px) of the skeleton (its pixel grid)
+    min_thin: float = 0.05  # off where fewer of the masks' skeleton pixels are thin for the limbs' rest radius
+    refresh_every: int = 10  # re-derive the samples' visibility from the fit's z-buffer every N iterations
+    body_leaves: bool = False  # also the body chains ending in a leaf (a tail, a neck and head), not only limbs
+
+
+@dataclass
 class Stage1Config:
     """Joint-motion fit (Adam on per-frame 6D rotations and translations)."""
 
@@ -211,3 +235,4 @@ class Stage1Config:
     body_init: BodyInitConfig = field(default_factory=BodyInitConfig)
     flip: FlipConfig = field(default_factory=FlipConfig)
     gait: GaitConfig = field(default_factory=GaitConfig)
+    medial: MedialConfig = field(default_factory=MedialConfig)

@@ -725,9 +725,14 @@ def fit_motion(mesh: Mesh, rig: Rig, reference: Reference, cfg=None, ctx=None, i
 
         init, body = body_init(model, rig, mesh, reference, loss_fn, cfg, batches, device, ctx, mirror_axis)
     # the limb chains (the articulation model's, its geometry where it is off) serve the gait prior and the flips
-    limbs = _limbs(rig, mesh, s1, art, mirror_axis) if s1.flip.enabled or s1.gait.enabled else []
+    limbs = _limbs(rig, mesh, s1, art, mirror_axis) if s1.flip.enabled or s1.gait.enabled or s1.medial.enabled \
+        else []
     priors, clip_priors, notes = _prepare_priors(mesh, rig, reference, s1, model, diag, (mirror_axis, mirror_note),
                                                  art, limbs, device, warnings)
+    from .medial import medial_prior  # limb bones on the masks' medial axis (fit/medial.py, ``stage1.medial``)
+
+    medial, notes["medial"] = medial_prior(rig, mesh, loss_fn, art, limbs, s1.medial, device)
+    priors += [medial] if medial is not None else []
     obj = Objective(model, loss_fn, rig.parents, math.radians(s1.theta_hat_deg), float(s1.weights.reg), batches, T,
                     priors, clip_priors, ctx)
     chains, flip_note = flip_chains(s1, limbs, mirror_axis, loss_fn)
