@@ -174,6 +174,9 @@ class MedialConfig:
     margin_px: float = 1.0  # no pull within this distance (px) of the skeleton (its pixel grid)
     min_thin: float = 0.05  # off where fewer of the masks' skeleton pixels are thin for the limbs' rest radius
     refresh_every: int = 10  # re-derive the samples' visibility from the fit's z-buffer every N iterations
+    # also in the tracks-only phase: from the rest pose the nearest skeleton branch is often the wrong one (the
+    # twin leg's), which cost the synthetic walk at weight 1
+    pre_phase: bool = False
     body_leaves: bool = False  # also the body chains ending in a leaf (a tail, a neck and head), not only limbs
 
 

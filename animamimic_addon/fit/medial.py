@@ -124,7 +124,7 @@ def medial_chains(art, limbs: list, parents, body_leaves: bool) -> list:
 
 class MedialPrior:
     """The medial-axis term over bone samples (see the module docstring): ``prior(verts, mats, context, frames)`` is
-    the sum over the data frames of :meth:`per_frame`; the visibility of each frame's samples is refreshed from the
+    the sum over the data frames of :meth:`per_frame` (zero in the tracks-only phase unless ``pre_phase``); the visibility of each frame's samples is refreshed from the
     fit's z-buffer every ``refresh_every`` gradient evaluations of that frame."""
 
     name = "medial"
@@ -141,7 +141,7 @@ class MedialPrior:
         self.near = torch.as_tensor(maps[0], device=device)
         self.half = torch.as_tensor(maps[1], device=device)
         self.thin, self.cap, self.min_cap = float(mcfg.thin), float(mcfg.cap), float(mcfg.min_cap_px)
-        self.margin = float(mcfg.margin_px)
+        self.margin, self.pre_phase = float(mcfg.margin_px), bool(mcfg.pre_phase)
         self.every = int(mcfg.refresh_every)
         T, S = int(self.near.shape[0]), int(self.joint.numel())
         self.vis = torch.zeros(T, S, dtype=torch.bool, device=device)
@@ -155,7 +155,10 @@ class MedialPrior:
         M = mats[:, self.joint]
         return (M[..., :3, :3] @ self.rest[:, :, None])[..., 0] + M[..., :3, 3]
 
-    def __call__(self, verts: torch.Tensor, mats: torch.Tensor, context: int, frames) -> torch.Tensor:
+    def __call__(self, verts: torch.Tensor, mats: torch.Tensor, context: int, frames,
+                 render_terms: bool = True) -> torch.Tensor:
+        if not (render_terms or self.pre_phase):
+            return mats.new_zeros(())
         f = torch.as_tensor(frames, device=self.near.device).reshape(-1)[context:]
         mats = mats[context:]
         vis = self.visibility(verts[context:], mats, f)

@@ -52,8 +52,8 @@ def evaluate(model: RigModel, params: JointParams, loss_fn: VertexLoss, parents,
                 reg = reg_from_rotations(R[c:], theta_hat, parents, reduction="sum") / n_frames
                 bt["reg"] = reg.detach()
                 loss = loss + w_reg * reg
-            for prior in priors:  # an ``indexed`` prior (fit/medial.py) also takes the frame indices
-                pv = (prior(verts, M, c, torch.arange(s - c, e)) if getattr(prior, "indexed", False)
+            for prior in priors:  # an ``indexed`` prior (fit/medial.py) also takes the frame indices and the phase
+                pv = (prior(verts, M, c, torch.arange(s - c, e), render_terms) if getattr(prior, "indexed", False)
                       else prior(verts, M, c)) / n_frames
                 bt[prior.name] = pv.detach()
                 loss = loss + prior.weight * pv
