@@ -123,9 +123,10 @@ def medial_chains(art, limbs: list, parents, body_leaves: bool) -> list:
 
 
 class MedialPrior:
-    """The medial-axis term over bone samples (see the module docstring): ``prior(verts, mats, context, frames)`` is
-    the sum over the data frames of :meth:`per_frame` (zero in the tracks-only phase unless ``pre_phase``); the visibility of each frame's samples is refreshed from the
-    fit's z-buffer every ``refresh_every`` gradient evaluations of that frame."""
+    """The medial-axis term over bone samples (see the module docstring): ``prior(verts, mats, context, frames,
+    render_terms)`` is the sum over the data frames of :meth:`per_frame` (zero in the tracks-only phase unless
+    ``pre_phase``); the visibility of each frame's samples is refreshed from the fit's z-buffer every
+    ``refresh_every`` gradient evaluations of that frame."""
 
     name = "medial"
     indexed = True  # fit/objective.py passes the frame indices
