@@ -28,7 +28,8 @@ VARIANTS = ("rest", "full", "no_track", "no_mask", "no_rgb", "no_depth", "stage1
             "ground", "no_gait", "no_medial", "medial")
 # stage-1 ablations of the anatomy priors, the whole-body initialisation, the depth-flip search and the paired-limb
 # (gait) prior (stage 2 off):
-# plain = all of them off; ground = the ground and contact priors on (off by default)
+# plain = all of them off; ground = the ground and contact priors on (off by default); no_medial / medial = the
+# medial-axis limb term (fit/medial.py) off / on
 ABLATIONS = {"no_articulation": ("articulation",), "no_ground": ("ground",), "no_body_init": ("body_init",),
              "no_flip": ("flip",), "no_gait": ("gait",), "no_medial": ("medial",),
              "plain": ("articulation", "ground", "body_init", "flip", "gait")}

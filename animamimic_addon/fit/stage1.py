@@ -19,6 +19,10 @@ Paired limbs (``stage1.gait``, fit/gait.py): where the rig has mirror pairs of l
 gait period P, each limb's rotations are pulled toward its twin's mirrored half a period away, weighted by how hidden
 the limb is per frame (the far legs a single view barely sees); the report's ``gait`` says whether it ran and why.
 
+Limb bones on the mask's medial axis (``stage1.medial``, fit/medial.py, off by default): sample points along each
+limb bone are pulled toward the nearest pixel of the reference mask's skeleton where the fit shows that limb, the mask
+is thin there and the skeleton is near (a capped pull); the report's ``medial`` says whether it ran and why.
+
 Schedule (Stage1Config, tuned on the shared assets, see benchmarks/RESULTS.md):
 
 0. Whole-body initialisation (``stage1.body_init``, fit/body_init.py) when no initial motion is given: the root
@@ -317,6 +321,7 @@ def objective_terms(loss_fn, s1, priors, clip_priors, bounded: bool) -> list:
       + w_anchor E_anchor | w_lateral E_lateral                                             (depth from one view)
       + w_floor E_floor + w_stance E_stance                                                 (ground and contact)
       + w_hinge E_hinge + w_gait E_gait                                                  (paired limbs, fit/gait.py)
+      + w_medial E_medial                                           (limb bones on the masks' skeleton, fit/medial.py)
     subject to the articulation model (bounded joint angles, fit/params.py: a reparametrisation, weight "hard").
     """
     w = s1.weights
