@@ -334,7 +334,8 @@ def predict_variant(variant: str, vcfg: Config, case: BenchCase, device: str, st
                                                           "out_of_image_gain", "root_rotation_deg", "energy_rest",
                                                           "energy_init")},
                      "flips_kept": fl.get("flips_kept"), "loss": rep.get("loss"),
-                     "gait": {k: (rep.get("gait") or {}).get(k) for k in ("enabled", "note", "pairs", "period")}}
+                     "gait": {k: (rep.get("gait") or {}).get(k) for k in ("enabled", "note", "pairs", "period")},
+                     "medial": {k: (rep.get("medial") or {}).get(k) for k in ("enabled", "note", "final")}}
     pred = kinematics.motion_vertices(case.rig, m, mesh.vertices)
     if vcfg.stage2.enabled and variant in ("full", "stage1+2"):
         from ..fit.losses import VertexLoss

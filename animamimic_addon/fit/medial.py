@@ -175,6 +175,19 @@ class MedialPrior:
     def per_frame(self, mats: torch.Tensor, frames: torch.Tensor, vis: torch.Tensor) -> torch.Tensor:
         """(T',) each frame's mean over samples of (the distance to the nearest skeleton pixel where it counts) /
         the image size."""
+        return self.distances(mats, frames, vis)[0]
+
+    def counted_fraction(self, model, params) -> dict:
+        """{visible, counted}: the share of all frames' bone samples the fit's z-buffer last showed, and of those the
+        term counts (thin mask, skeleton within the cap) for ``params``' motion."""
+        with torch.no_grad():
+            mats = model.skinning(params.rotations(), params.translations())
+            frames = torch.arange(int(mats.shape[0]), device=self.vis.device)
+            ok = self.distances(mats, frames, self.vis)[1]
+        return {"visible": round(float(self.vis.float().mean()), 4), "counted": round(float(ok.float().mean()), 4)}
+
+    def distances(self, mats: torch.Tensor, frames: torch.Tensor, vis: torch.Tensor) -> tuple:
+        """((T',) :meth:`per_frame`, (T', S) bool: the samples it counts)."""
         from ..render import project
 
         xy, z = project(self.points(mats), self.loss_fn.render_cam)
@@ -191,7 +204,7 @@ class MedialPrior:
         # a pixel and linear beyond
         d = torch.relu(torch.sqrt(((xy - q) ** 2).sum(-1) + 1e-12) - self.margin)
         d = torch.sqrt(d ** 2 + 0.25) - 0.5
-        return (ok.to(d.dtype) * d).sum(1) / (max(1, int(d.shape[1])) * self.size)
+        return (ok.to(d.dtype) * d).sum(1) / (max(1, int(d.shape[1])) * self.size), ok
 
     def visibility(self, verts: torch.Tensor, mats: torch.Tensor, frames: torch.Tensor) -> torch.Tensor:
         """(T', S) bool: the fit's z-buffer shows the sample's own limb at its pixel; frames never computed, and

@@ -763,6 +763,8 @@ def fit_motion(mesh: Mesh, rig: Rig, reference: Reference, cfg=None, ctx=None, i
     motion = motion_from_params(params, reference.frames.fps or cfg.fps or 24.0, names=rig.names)
     report = _finish_report(phases, obj, params, art, dict(notes, body_init=body), flip_note, final, device,
                             time.perf_counter() - t_start, saved)
+    if medial is not None:  # the share of bone samples the term counts in the returned motion (fit/medial.py)
+        report["medial"]["final"] = medial.counted_fraction(obj.model, params)
     return motion, report
 
 

@@ -66,8 +66,8 @@ def test_stage1_puts_an_untracked_leg_back_on_the_mask(swing):
         v = kin.motion_vertices(rig, m, mesh.vertices)
         errs[on] = float((np.linalg.norm(v - verts, axis=-1)[-3:, near] / mesh.diagonal()).mean())
     assert reps[True]["medial"]["enabled"] and ("medial", 1.0) in [tuple(x) for x in reps[True]["objective"]]
+    assert 0 < reps[True]["medial"]["final"]["counted"] <= reps[True]["medial"]["final"]["visible"] <= 1
     assert not reps[False]["medial"]["enabled"]
-    print(errs)
     assert errs[True] < 0.5 * errs[False], errs
 
 
