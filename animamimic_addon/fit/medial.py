@@ -25,7 +25,10 @@ geometry, no learned weights:
   perspective, its curl at the bone ends), and within that the soft silhouette places the limb better.
 
 Off by itself where the rig has no limb chains, the loss has no masks, or the masks have no thin parts (fewer than
-``min_thin`` of the skeleton pixels are thin for the limbs' rest projected radius).
+``min_thin`` of the skeleton pixels are thin for the limbs' rest projected radius).  Not in the tracks-only phase
+(``pre_phase``): from the rest pose a leg's nearest skeleton branch is often its twin's.  The maps hold 6 bytes per
+pixel and frame.  Off by default: on the benchmark at --quick it moved the vertex error by -0.18 to +0.06 % of the
+diagonal and the novel-view IoU by under 0.01 (fit/config.py MedialConfig).
 """
 from __future__ import annotations
 
