@@ -19,6 +19,10 @@ Paired limbs (``stage1.gait``, fit/gait.py): where the rig has mirror pairs of l
 gait period P, each limb's rotations are pulled toward its twin's mirrored half a period away, weighted by how hidden
 the limb is per frame (the far legs a single view barely sees); the report's ``gait`` says whether it ran and why.
 
+Limb bones on the mask's medial axis (``stage1.medial``, fit/medial.py, off by default): sample points along each
+limb bone are pulled toward the nearest pixel of the reference mask's skeleton where the fit shows that limb, the mask
+is thin there and the skeleton is near (a capped pull); the report's ``medial`` says whether it ran and why.
+
 Schedule (Stage1Config, tuned on the shared assets, see benchmarks/RESULTS.md):
 
 0. Whole-body initialisation (``stage1.body_init``, fit/body_init.py) when no initial motion is given: the root
@@ -317,6 +321,7 @@ def objective_terms(loss_fn, s1, priors, clip_priors, bounded: bool) -> list:
       + w_anchor E_anchor | w_lateral E_lateral                                             (depth from one view)
       + w_floor E_floor + w_stance E_stance                                                 (ground and contact)
       + w_hinge E_hinge + w_gait E_gait                                                  (paired limbs, fit/gait.py)
+      + w_medial E_medial                                           (limb bones on the masks' skeleton, fit/medial.py)
     subject to the articulation model (bounded joint angles, fit/params.py: a reparametrisation, weight "hard").
     """
     w = s1.weights
@@ -725,9 +730,14 @@ def fit_motion(mesh: Mesh, rig: Rig, reference: Reference, cfg=None, ctx=None, i
 
         init, body = body_init(model, rig, mesh, reference, loss_fn, cfg, batches, device, ctx, mirror_axis)
     # the limb chains (the articulation model's, its geometry where it is off) serve the gait prior and the flips
-    limbs = _limbs(rig, mesh, s1, art, mirror_axis) if s1.flip.enabled or s1.gait.enabled else []
+    limbs = _limbs(rig, mesh, s1, art, mirror_axis) if s1.flip.enabled or s1.gait.enabled or s1.medial.enabled \
+        else []
     priors, clip_priors, notes = _prepare_priors(mesh, rig, reference, s1, model, diag, (mirror_axis, mirror_note),
                                                  art, limbs, device, warnings)
+    from .medial import medial_prior  # limb bones on the masks' medial axis (fit/medial.py, ``stage1.medial``)
+
+    medial, notes["medial"] = medial_prior(rig, mesh, loss_fn, art, limbs, s1.medial, device)
+    priors += [medial] if medial is not None else []
     obj = Objective(model, loss_fn, rig.parents, math.radians(s1.theta_hat_deg), float(s1.weights.reg), batches, T,
                     priors, clip_priors, ctx)
     chains, flip_note = flip_chains(s1, limbs, mirror_axis, loss_fn)
@@ -753,6 +763,8 @@ def fit_motion(mesh: Mesh, rig: Rig, reference: Reference, cfg=None, ctx=None, i
     motion = motion_from_params(params, reference.frames.fps or cfg.fps or 24.0, names=rig.names)
     report = _finish_report(phases, obj, params, art, dict(notes, body_init=body), flip_note, final, device,
                             time.perf_counter() - t_start, saved)
+    if medial is not None:  # the share of bone samples the term counts in the returned motion (fit/medial.py)
+        report["medial"]["final"] = medial.counted_fraction(obj.model, params)
     return motion, report
 
 
