@@ -165,11 +165,7 @@ class MedialConfig:
                               "min_cap_px": (0.0, 1000.0), "margin_px": (0.0, 1000.0),
                               "min_thin": (0.0, 1.0), "refresh_every": (1, 100000)}
 
-    # off by default: at --quick on 7 held-out cases (Trex, RobotExpressive at azimuth 60 and 30, Fox and Horse at 30,
-    # RobotExpressive's run) weight 1 moved the mean vertex error 3.77 -> 3.74 %, input IoU 0.900 -> 0.903, novel IoU
-    # 0.749 -> 0.750: 5 better, 2 worse (Horse at 30: +0.06 %, novel -0.007); the Fox gains most (-0.1 to -0.18 %);
-    # weight 3 hurt the Horse at 30 (+0.25 %), weight 10 the Horse and CesiumMan (benchmarks/results/
-    # bench_cpu_quick_medial.json)
+    # off by default: it did not help on clips it was not tuned on (figures in benchmarks/RESULTS.md)
     enabled: bool = False
     weight: float = 1.0  # x mean over bone samples of the distance to the skeleton / image size (as the track term)
     samples: int = 4  # points per bone
