@@ -113,6 +113,10 @@ class Rig:
         np.add.at(W, (np.arange(V)[:, None].repeat(self.skin_index.shape[1], 1), self.skin_index), self.skin_weight)
         return W
 
+    def face_joints(self, faces: np.ndarray, n_vertices: Optional[int] = None) -> np.ndarray:
+        """(F,) per triangle the joint with the most skin weight summed over its corners (the joint that carries it)."""
+        return self.dense_weights(n_vertices)[np.asarray(faces)].sum(1).argmax(1)
+
     def validate(self, n_vertices: Optional[int] = None) -> None:
         """Raise ValueError when the rig breaks an invariant."""
         J = self.n_joints

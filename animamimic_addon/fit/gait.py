@@ -152,9 +152,7 @@ def gait_period(tracks, vis, min_correlation: float, min_periods: float, min_lag
 
 def track_joints(rig, faces: np.ndarray, n_vertices: int, track_face: np.ndarray) -> np.ndarray:
     """(N,) the joint owning each track: the joint with the most skin weight over its face's corners."""
-    W = rig.dense_weights(n_vertices)
-    owner = W[np.asarray(faces)].sum(1).argmax(1)
-    return owner[np.asarray(track_face, np.int64)]
+    return rig.face_joints(faces, n_vertices)[np.asarray(track_face, np.int64)]
 
 
 def chain_hiddenness(chains: list, owner: np.ndarray, vis: np.ndarray) -> np.ndarray:

@@ -35,6 +35,8 @@ from __future__ import annotations
 import numpy as np
 import torch
 
+from ..rig.articulation import children
+
 
 def skeleton_maps(masks: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(T, H, W) masks -> ((T, H, W, 2) int16 the nearest skeleton pixel (x, y) of every pixel, -1 where the frame
@@ -87,10 +89,7 @@ def bone_samples(rig, vertices: np.ndarray, chains: list, per_bone: int) -> dict
     joints), carried by their joint, with the limb's rest radius about the bone; None without any."""
     parents = np.asarray(rig.parents)
     heads = np.asarray(rig.rest, np.float64)[:, :3, 3]
-    kids = [[] for _ in parents]
-    for j, p in enumerate(parents):
-        if p >= 0:
-            kids[int(p)].append(j)
+    kids = children(parents)
     V = np.asarray(vertices, np.float64)
     owner = rig.dense_weights(len(V)).argmax(1)
     frac = (np.arange(per_bone) + 0.5) / per_bone
@@ -237,8 +236,7 @@ class MedialPrior:
 def _face_chains(rig, mesh, chains: list) -> np.ndarray:
     """(F,) the index into ``chains`` of the chain owning each face (the joint with the most skin weight over its
     corners), -1 for the rest of the body."""
-    W = rig.dense_weights(mesh.n_vertices)
-    owner = W[np.asarray(mesh.faces)].sum(1).argmax(1)
+    owner = rig.face_joints(mesh.faces, mesh.n_vertices)
     joint_chain = np.full(rig.n_joints, -1, np.int64)
     for c, joints in enumerate(chains):
         joint_chain[np.asarray(joints, np.int64)] = c

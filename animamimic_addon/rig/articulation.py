@@ -58,15 +58,21 @@ class Articulation:
         return {k: int(sum(1 for x in self.kinds if x == k)) for k in KINDS}
 
 
+def children(parents) -> list:
+    """Per joint, the list of its child joints (``parents[j]`` < 0 for roots)."""
+    kids = [[] for _ in range(len(parents))]
+    for j, p in enumerate(parents):
+        if p >= 0:
+            kids[int(p)].append(j)
+    return kids
+
+
 def chains_of(parents: np.ndarray) -> list:
     """Joint chains of a tree (parents[j] < j): lists of joints from a child of the root or of a branching joint
     through single-child joints to a leaf or to the next branching joint."""
     parents = np.asarray(parents)
     J = len(parents)
-    kids = [[] for _ in range(J)]
-    for j in range(J):
-        if parents[j] >= 0:
-            kids[int(parents[j])].append(j)
+    kids = children(parents)
     starts = [j for j in range(J) if parents[j] >= 0 and (parents[parents[j]] < 0 or len(kids[parents[j]]) != 1)]
     out = []
     for s in starts:
@@ -88,10 +94,7 @@ def bone_directions(heads: np.ndarray, parents: np.ndarray, tails: np.ndarray | 
     """(J, 3) unit direction of each joint's bone: toward its tail, else its only child, else away from its parent."""
     J = len(heads)
     out = np.zeros((J, 3))
-    kids = [[] for _ in range(J)]
-    for j in range(J):
-        if parents[j] >= 0:
-            kids[int(parents[j])].append(j)
+    kids = children(parents)
     for j in range(J):
         d = np.zeros(3)
         if tails is not None:
