@@ -30,13 +30,7 @@ import numpy as np
 import torch
 
 from .. import kinematics as kin
-
-
-def reflection_matrix(axis) -> np.ndarray:
-    """(3, 3) reflection across the plane normal to ``axis``."""
-    n = np.asarray(axis, np.float64)
-    n = n / max(float(np.linalg.norm(n)), 1e-12)
-    return np.eye(3) - 2 * np.outer(n, n)
+from .flip import reflection
 
 
 @dataclass
@@ -224,7 +218,8 @@ def gait_energy(R: torch.Tensor, links: tuple, half: float, hold_twin: bool = Fa
 def build_links(rig, chains: list, pairs: list, hidden: np.ndarray, axis, device, dtype=torch.float32) -> tuple:
     """The term's joint links, every pair both ways: (joints a (E,), twins b (E,), mirror maps M = Q_a^T N Q_b
     (E, 3, 3), hiddenness of a's chain (T, E)) from the chains' ``hidden`` (C, T)."""
-    N = reflection_matrix(axis)
+    n = np.asarray(axis, np.float64)
+    N = reflection(torch.as_tensor(n / max(float(np.linalg.norm(n)), 1e-12))).numpy()
     Q = kin.nearest_rotation(np.asarray(rig.rest))
     ja, jb, hid = [], [], []
     for p in pairs:

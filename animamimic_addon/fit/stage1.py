@@ -418,7 +418,9 @@ def _prepare_priors(mesh: Mesh, rig: Rig, reference: Reference, s1, model: RigMo
         clip_priors.append(lateral)
     ground, ground_note = ground_priors(art, reference.camera, s1.ground, diag, device)
     clip_priors += ground
-    gait, gait_note = _gait_prior(mesh, rig, reference, s1, limbs, mirror_axis, diag, device)
+    from .gait import gait_prior  # paired limbs (fit/gait.py, ``stage1.gait``): off by itself without pairs or period
+
+    gait, gait_note = gait_prior(rig, mesh, reference, limbs, mirror_axis, s1.gait, diag, device)
     if gait is not None:
         clip_priors.append(gait)
     notes = {"depth_prior": sorted(use) if use else ["none"], "depth_prior_note": lateral_note,
@@ -437,14 +439,6 @@ def _limbs(rig: Rig, mesh: Mesh, s1, art, mirror_axis) -> list:
     return limb_chains(art, rig.parents)
 
 
-def _gait_prior(mesh: Mesh, rig: Rig, reference: Reference, s1, limbs: list, mirror_axis, diag: float, device):
-    """(the paired-limb prior or None, its report note; fit/gait.py, ``stage1.gait``) over the rig's ``limbs``."""
-    from .gait import gait_prior
-
-    chains = limbs if s1.gait.enabled and mirror_axis is not None else []
-    return gait_prior(rig, mesh, reference, chains, mirror_axis, s1.gait, diag, device)
-
-
 def flip_chains(s1, limbs: list, mirror_axis, loss_fn) -> tuple[list, str]:
     """(the limb chains the depth-flip search tries, a note): none when ``stage1.flip`` is off, the loss has no
     per-frame energy (an oracle) or the rig has no limbs."""
@@ -452,10 +446,9 @@ def flip_chains(s1, limbs: list, mirror_axis, loss_fn) -> tuple[list, str]:
         return [], "off (stage1.flip.enabled = false)"
     if not hasattr(loss_fn, "frame_energy"):
         return [], "off: the loss has no per-frame energy"
-    chains = limbs
-    if not chains:
+    if not limbs:
         return [], "off: the rig has no limbs" + ("" if mirror_axis is not None else " (no mirror plane)")
-    return chains, f"{len(chains)} limb chains, at {', '.join(f'{a:g}' for a in s1.flip.at)} of the rendered phase"
+    return limbs, f"{len(limbs)} limb chains, at {', '.join(f'{a:g}' for a in s1.flip.at)} of the rendered phase"
 
 
 class _Phases:
