@@ -24,6 +24,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from animamimic_addon.bench.report import emit, machine  # noqa: E402
+from animamimic_addon.io.atomic import atomic_write_text  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 COUNTS = ("forward_simulations", "adjoint_solves", "search_evaluations", "iterations", "levels_run", "level_starts",
@@ -71,6 +72,7 @@ def run_variant(mesh, frames, cam, cfg, cache: Path) -> dict:
     hist, starts = rep["loss_per_iteration"], rep.get("level_starts") or []
     ends = starts[1:] + [len(hist)]
     out["loss_per_level"] = [min([x for x in hist[a:b] if x is not None], default=None) for a, b in zip(starts, ends)]
+    out["seconds_guard"] = (rep.get("crossing_guard") or {}).get("seconds")
     out["seconds_pipeline"] = time.perf_counter() - t0
     return out
 
@@ -87,6 +89,7 @@ def main(argv=None) -> dict:
     ap.add_argument("--frames", type=int, default=49)
     ap.add_argument("--fps", type=float, default=24.0)
     ap.add_argument("--res", type=int, default=256)
+    ap.add_argument("--device", default="cpu", help="cpu, cuda (the whole pipeline runs there)")
     ap.add_argument("--out", default="")
     a = ap.parse_args(argv)
     from animamimic_addon.config import preset, with_settings
@@ -104,10 +107,10 @@ def main(argv=None) -> dict:
         mesh, fdir, cam = asset_inputs(a.asset, work, a.frames, a.fps, a.res)
         base = preset(a.preset or "default")
         base.render.resolution = a.res
-    base.device = "cpu"
+    base.device = a.device
     base = with_settings(base, a.set)
     frames = frames_io.load_frames(fdir, fps=None if a.demo else a.fps)
-    res = {"benchmark": "stage2_fit", "machine": machine("cpu"), "config": vars(a), "variants": {}}
+    res = {"benchmark": "stage2_fit", "machine": machine(a.device), "config": vars(a), "variants": {}}
     for spec in a.variant or ["default:"]:
         name, _, kv = spec.partition(":")
         cfg = with_settings(base, [s for s in kv.split(",") if s.strip()])
@@ -117,6 +120,8 @@ def main(argv=None) -> dict:
               f"{r['newton_per_step']:.2f} Newton/step, {r['cg_per_newton']:.1f} PCG/Newton, "
               f"{r['adjoint_cg_per_step']:.1f} PCG/adjoint step, loss {r['loss_initial']} -> {r['loss_final']}, "
               f"sim {r['seconds_sim']:.1f} s", file=sys.stderr, flush=True)
+        if a.out:  # each finished variant is on disk (a run stopped by a time limit keeps them)
+            atomic_write_text(a.out, json.dumps(res, indent=2) + "\n")
     return emit(res, a.out)
 
 

@@ -33,8 +33,10 @@ class Stage2Config:
     newton_iters: int = 20  # per step; converged steps stop early
     newton_tol: float = 1e-4  # relative residual |grad|_inf / (mean mass * edge / h^2)
     gravity: bool = False
-    fit_iterations: int = 20  # Adam iterations per level
-    fit_lr: float = 0.1  # Adam lr on log E
+    # Adam on log E, per level: at lr 0.1 the loss fell by the same step each iteration for 40 iterations (step-
+    # bound); at 0.3, 8 a level reach as low a loss with 21 forward simulations instead of 45 (Fox, stage2_fit.py)
+    fit_iterations: int = 8
+    fit_lr: float = 0.3
     # a level stops when its best loss of the last fit_patience iterations is not fit_min_gain (relative) below the
     # best before them (0 = run every iteration): the material fit moves the loss by tenths of a percent
     fit_patience: int = 3

@@ -80,7 +80,8 @@ def test_common_stiffness_search_recovers_a_uniform_modulus():
 
 def test_report_counts_the_work_and_warm_starts_save_newton_iterations():
     mesh, rig, motion, tet = bar_scene(shape=(2, 2, 8), n_frames=10, bend=1.0)
-    cfg = Stage2Config(levels=2, fit_iterations=2, youngs=1e4, reference_size=0.0, global_search=3, fit_patience=0)
+    cfg = Stage2Config(levels=2, fit_iterations=2, youngs=1e4, reference_size=0.0, global_search=3, fit_patience=0,
+                      fit_lr=0.1)  # successive simulations close together: what a warm start is for
     Y = _target(mesh, rig, motion, tet, cfg, [5e3, 2e4])
 
     def loss(verts, fi):
