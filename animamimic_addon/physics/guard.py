@@ -97,12 +97,13 @@ def silhouette_hold(traj: np.ndarray, ref: np.ndarray, move_px: np.ndarray, cont
 
 
 def revert_where(traj: np.ndarray, ref: np.ndarray, rest: np.ndarray, faces: np.ndarray, faults: dict,
-                 rings: int = 2, frames: int = 2, rounds: int = 4, check=None):
+                 rings: int = 2, frames: int = 2, rounds: int = 4, check=None, batch: int = 8):
     """((T, V, 3) trajectory, info): ``traj``'s displacement from ``ref`` removed on the faces ``faults`` blame, faded.
 
-    ``faults``: {name: f(t, pose (V, 3)) -> face indices at fault in frame t}; a frame where ``ref``
-    itself is at fault must name nothing there (compare with ``ref``, as the checks below do).
-    ``check`` (optional) is called before each frame's test (e.g. a job's cancel check)."""
+    ``faults``: {name: f(frames (K,) int array, poses (K, V, 3)) -> K arrays, the face indices at fault in each of
+    those frames}, called with at most ``batch`` frames at a time (a check that renders renders them together); a
+    frame where ``ref`` itself is at fault must name nothing there (compare with ``ref``, as the checks below do).
+    ``check`` (optional) is called before each batch (e.g. a job's cancel check)."""
     traj, ref = np.asarray(traj, np.float64), np.asarray(ref, np.float64)
     faces = np.asarray(faces, np.int64)
     T = traj.shape[0]
@@ -110,25 +111,31 @@ def revert_where(traj: np.ndarray, ref: np.ndarray, rest: np.ndarray, faces: np.
     disp = traj - ref
     keep = np.ones((T, n))
 
-    def blamed(t, count=None):
-        if check is not None:
-            check()
-        pose = ref[t] + keep[t][wid][:, None] * disp[t]
+    def blamed(ts, count=None) -> list:
+        """The blamed faces of each frame in ``ts`` at the current ``keep``."""
         out = []
-        for name, f in faults.items():
-            fi = np.asarray(f(t, pose), np.int64).reshape(-1)
-            if count is not None:
-                count[name] += len(fi)
-            out.append(fi)
-        return np.concatenate(out) if out else np.zeros(0, np.int64)
+        for s in range(0, len(ts), max(1, batch)):
+            if check is not None:
+                check()
+            tb = np.asarray(ts[s:s + max(1, batch)], np.int64)
+            poses = ref[tb] + keep[tb][:, wid][..., None] * disp[tb]
+            per = [[] for _ in tb]
+            for name, f in faults.items():
+                for k, fi in enumerate(f(tb, poses)):
+                    fi = np.asarray(fi, np.int64).reshape(-1)
+                    if count is not None:
+                        count[name] += len(fi)
+                    per[k].append(fi)
+            out += [np.concatenate(x) if x else np.zeros(0, np.int64) for x in per]
+        return out
 
     todo = [t for t in range(T) if np.abs(disp[t]).max() > 0]
     found, rounds_run, hit, futile = [], 0, np.zeros((T, n), bool), set()
     for _ in range(max(1, rounds)):
         hit[:] = False
         found.append(dict.fromkeys(faults, 0))
-        for t in todo:
-            hit[t, wid[faces[blamed(t, found[-1])]].reshape(-1)] = True
+        for t, fi in zip(todo, blamed(todo, found[-1])):
+            hit[t, wid[faces[fi]].reshape(-1)] = True
         if not hit.any():
             todo = []
             break
@@ -140,14 +147,15 @@ def revert_where(traj: np.ndarray, ref: np.ndarray, rest: np.ndarray, faces: np.
         keep = new_keep
     # a frame still at fault (rounds used up, or its blamed faces already at skinning) becomes skinning's,
     # faded in over its neighbours too; a neighbour at fault after that fade is reverted outright
-    stuck = [t for t in sorted(futile.union(todo)) if len(blamed(t))]
+    left = sorted(futile.union(todo))
+    stuck = [t for t, fi in zip(left, blamed(left)) if len(fi)]
     if stuck:
         hit[:] = False
         hit[stuck] = True
         new_keep = np.minimum(keep, 1.0 - fade(hit, A, 0, frames))
-        changed = np.nonzero((new_keep < keep).any(1))[0]
+        changed = [int(t) for t in np.nonzero((new_keep < keep).any(1))[0] if t not in stuck]
         keep = new_keep
-        stuck += [int(t) for t in changed if t not in stuck and len(blamed(t))]
+        stuck += [t for t, fi in zip(changed, blamed(changed)) if len(fi)]
         keep[stuck] = 0.0
     kept = keep[:, wid]  # (T, V)
     out = ref + kept[..., None] * disp
@@ -159,76 +167,96 @@ def revert_where(traj: np.ndarray, ref: np.ndarray, rest: np.ndarray, faces: np.
 def new_crossings(ref: np.ndarray, faces: np.ndarray):
     """Fault check for ``revert_where``: the faces of crossing pairs that ``ref`` (T, V, 3) does not have in frame t.
 
-    A frame checked again keeps the verdict on the pairs of faces that have not moved since (the
-    same pairs as a full check: a pair's test reads only its two faces, and the contact depth is
+    One broad phase per frame serves skinning's check and every later one: ``ref``'s bounding spheres grown by
+    their faces' displacement in the first pose checked (the guard only ever shrinks it; a pose that moves farther
+    gets a new broad phase).  A frame checked again keeps the verdict on the pairs of faces that have not moved
+    since (the same pairs as a full check: a pair's test reads only its two faces, and the contact depth is
     compared), so the later rounds test only around what the guard changed."""
     faces = np.asarray(faces, np.int64)
-    base, last = {}, {}
+    base, last, near = {}, {}, {}
 
-    def faults(t, pose):
-        if t not in base:  # skinning's own crossings
-            base[t] = PM.pair_keys(PM.crossing_pairs(np.asarray(ref[t], np.float64), faces), len(faces))
+    def frame(t, pose):
         pose = np.asarray(pose, np.float64)
-        p = crossing_pairs_since(pose, faces, last.get(t))
+        moved = np.linalg.norm(pose - ref[t], axis=1)
+        if t not in near or (moved > near[t][0]).any():
+            pad = moved[faces].max(1) * (1.0 + 1e-9) + 1e-300  # rounding: a sphere a hair larger
+            near[t] = (moved, PM.candidate_pairs(np.asarray(ref[t], np.float64), faces, pad=pad))
+        cand = near[t][1]
+        if t not in base:  # skinning's own crossings
+            base[t] = PM.pair_keys(PM.crossing_pairs(np.asarray(ref[t], np.float64), faces, candidates=cand),
+                                   len(faces))
+        p = crossing_pairs_since(pose, faces, last.get(t), cand)
         last[t] = (pose, p)
         return p[~np.isin(PM.pair_keys(p, len(faces)), base[t])].reshape(-1)
+
+    def faults(ts, poses):
+        return [frame(int(t), pose) for t, pose in zip(ts, poses)]
 
     return faults
 
 
-def crossing_pairs_since(pose: np.ndarray, faces: np.ndarray, before=None) -> np.ndarray:
+def crossing_pairs_since(pose: np.ndarray, faces: np.ndarray, before=None, candidates=None) -> np.ndarray:
     """``metrics.crossing_pairs(pose, faces)``, given ``before`` = (an earlier pose, its crossing pairs) or None:
-    only pairs with a face that moved since are tested again (all of them if the contact depth changed)."""
+    only pairs with a face that moved since are tested again (all of them if the contact depth changed);
+    ``candidates``: the broad phase's pairs, if known (``metrics.crossing_pairs``)."""
     if before is None or before[0].shape != pose.shape:
-        return PM.crossing_pairs(pose, faces)
+        return PM.crossing_pairs(pose, faces, candidates=candidates)
     old, pairs = before
     if np.linalg.norm(pose.max(0) - pose.min(0)) != np.linalg.norm(old.max(0) - old.min(0)):
-        return PM.crossing_pairs(pose, faces)  # the contact depth follows the bounding box
+        return PM.crossing_pairs(pose, faces, candidates=candidates)  # the contact depth follows the bounding box
     moved = (pose != old).any(1)[faces].any(1)
     if not moved.any():
         return pairs
     still = pairs[~(moved[pairs[:, 0]] | moved[pairs[:, 1]])]
-    return np.concatenate([still, PM.crossing_pairs(pose, faces, only=moved)], 0)
+    return np.concatenate([still, PM.crossing_pairs(pose, faces, only=moved, candidates=candidates)], 0)
 
 
 def _pixel_check(render, ref: np.ndarray, at_fault, reach: int = 0):
-    """Fault check on a per-pixel image of frame t: ``render(t, pose (V, 3))`` -> ((H, W) values, (H, W) face id, -1
-    where none); ``at_fault(values, ref's values)`` -> (H, W) bool; both renders' faces on (and within ``reach`` px
-    of) a pixel at fault are blamed (the one there now and the one there in ``ref``)."""
+    """Fault check on per-pixel images: ``render(frames (K,), poses (K, V, 3))`` -> ((K, H, W) values, (K, H, W) face
+    id, -1 where none); ``at_fault(values, ref's values)`` -> (H, W) bool for one frame; both renders' faces on (and
+    within ``reach`` px of) a pixel at fault are blamed (the one there now and the one there in ``ref``)."""
     from scipy.ndimage import binary_dilation
 
     base = {}
 
-    def faults(t, pose):
-        if t not in base:
-            base[t] = render(t, np.asarray(ref[t], np.float64))
-        v0, f0 = base[t]
-        v, f = render(t, pose)
-        d = at_fault(v, v0)
-        if not d.any():
-            return np.zeros(0, np.int64)
-        if reach > 0:
-            d = binary_dilation(d, iterations=reach)
-        fi = np.concatenate([f[d], f0[d]])
-        return np.unique(fi[fi >= 0])
+    def faults(ts, poses):
+        ts = [int(t) for t in ts]
+        new = [t for t in ts if t not in base]
+        if new:
+            v0, f0 = render(np.asarray(new, np.int64), np.asarray(ref[new], np.float64))
+            base.update({t: (v0[k], f0[k]) for k, t in enumerate(new)})
+        vals, fids = render(np.asarray(ts, np.int64), poses)
+        out = []
+        for k, t in enumerate(ts):
+            v0, f0 = base[t]
+            d = at_fault(vals[k], v0)
+            if not d.any():
+                out.append(np.zeros(0, np.int64))
+                continue
+            if reach > 0:
+                d = binary_dilation(d, iterations=reach)
+            fi = np.concatenate([fids[k][d], f0[d]])
+            out.append(np.unique(fi[fi >= 0]))
+        return out
 
     return faults
 
 
 def changed_silhouette(coverage, ref: np.ndarray, reach: int = 2):
-    """Fault check for ``revert_where``: the faces on the pixels where frame t's silhouette differs from ``ref``'s.
+    """Fault check for ``revert_where``: the faces on the pixels where a frame's silhouette differs from ``ref``'s.
 
-    ``coverage(t, pose (V, 3))`` -> ((H, W) bool silhouette, (H, W) face id) in the input view; the
-    faces within ``reach`` px are blamed too (their soft edges shade the pixel)."""
+    ``coverage(frames (K,), poses (K, V, 3))`` -> ((K, H, W) bool silhouettes, (K, H, W) face ids) in the input
+    view; the faces within ``reach`` px are blamed too (their soft edges shade the pixel)."""
     return _pixel_check(coverage, ref, lambda m, m0: m != m0, reach)
 
 
 def worse_shading(shading, ref: np.ndarray, tolerance: float = 0.0):
-    """Fault check for ``revert_where``: frame t's colour error against its frame may not grow (by more than
+    """Fault check for ``revert_where``: a frame's colour error against its video frame may not grow (by more than
     ``tolerance``, relative); where it does, the faces at the pixels whose error grew most, enough to cover the
     excess, are blamed.
 
-    ``shading(t, pose (V, 3))`` -> ((H, W) squared colour error against reference frame t, (H, W) face id)."""
+    ``shading(frames (K,), poses (K, V, 3))`` -> ((K, H, W) squared colour errors against those video frames,
+    (K, H, W) face ids)."""
 
     def at_fault(e, e0):
         grown = e - e0

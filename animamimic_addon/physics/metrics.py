@@ -41,25 +41,42 @@ def area_distortion(vertices: np.ndarray, rest: np.ndarray, faces: np.ndarray, f
     return float(np.abs(np.log(r)).mean())
 
 
+def _dot(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """(...) dot products over the last axis of length 3 (component arithmetic: numpy's reductions over an axis of
+    three are several times slower, in the same order of summation)."""
+    return a[..., 0] * b[..., 0] + a[..., 1] * b[..., 1] + a[..., 2] * b[..., 2]
+
+
+def _norm(a: np.ndarray) -> np.ndarray:
+    """(...) Euclidean norms over the last axis of length 3."""
+    return np.sqrt(_dot(a, a))
+
+
+def _corner_bounds(tri: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """((K, 3) min, (K, 3) max) of triangles' (K, 3, 3) corners."""
+    return (np.minimum(np.minimum(tri[:, 0], tri[:, 1]), tri[:, 2]),
+            np.maximum(np.maximum(tri[:, 0], tri[:, 1]), tri[:, 2]))
+
+
 def _segment_hits(p0, p1, tri, depth: float = 0.0, eps=1e-12):
     """(K,) bool: segments p0 -> p1 (K, 3) cross triangles tri (K, 3, 3), both ends beyond ``depth`` of its plane."""
     d = p1 - p0
     e1, e2 = tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]
     pv = np.cross(d, e2)
-    det = (e1 * pv).sum(-1)
-    good = np.abs(det) > eps * np.linalg.norm(e1, axis=-1) * np.linalg.norm(e2, axis=-1) * np.linalg.norm(d, axis=-1)
+    det = _dot(e1, pv)
+    good = np.abs(det) > eps * _norm(e1) * _norm(e2) * _norm(d)
     inv = 1.0 / np.where(good, det, 1.0)
     tv = p0 - tri[:, 0]
-    u = (tv * pv).sum(-1) * inv
+    u = _dot(tv, pv) * inv
     q = np.cross(tv, e1)
-    v = (d * q).sum(-1) * inv
-    t = (e2 * q).sum(-1) * inv
+    v = _dot(d, q) * inv
+    t = _dot(e2, q) * inv
     tol = 1e-9  # strict: touching at a vertex / along an edge is not a crossing
     hit = good & (u > tol) & (v > tol) & (u + v < 1 - tol) & (t > tol) & (t < 1 - tol)
     if depth > 0:  # (near-)coplanar overlaps flip with rounding: a crossing must go deeper than that
         n = np.cross(e1, e2)
-        n /= np.maximum(np.linalg.norm(n, axis=-1, keepdims=True), 1e-300)
-        h0, h1 = (tv * n).sum(-1), ((p1 - tri[:, 0]) * n).sum(-1)
+        n /= np.maximum(_norm(n)[:, None], 1e-300)
+        h0, h1 = _dot(tv, n), _dot(p1 - tri[:, 0], n)
         hit &= np.minimum(np.abs(h0), np.abs(h1)) > depth
     return hit
 
@@ -73,14 +90,19 @@ def one_side(P: np.ndarray, Q: np.ndarray, rel: float = 1e-9) -> np.ndarray:
     """(K,) bool: all three corners of triangles Q (K, 3, 3) lie strictly on one side of P's plane (beyond a margin)."""
     n = np.cross(P[:, 1] - P[:, 0], P[:, 2] - P[:, 0])
     dq = Q - P[:, None, 0]
-    d = np.einsum("kij,kj->ki", dq, n)
-    m = rel * np.linalg.norm(n, axis=-1) * np.linalg.norm(dq, axis=-1).max(1)
-    return (d > m[:, None]).all(1) | (d < -m[:, None]).all(1)
+    d = _dot(dq, n[:, None])  # (K, 3)
+    ld = _norm(dq)
+    m = rel * _norm(n) * np.maximum(np.maximum(ld[:, 0], ld[:, 1]), ld[:, 2])
+    above = (d[:, 0] > m) & (d[:, 1] > m) & (d[:, 2] > m)
+    below = (d[:, 0] < -m) & (d[:, 1] < -m) & (d[:, 2] < -m)
+    return above | below
 
 
-def candidate_pairs(vertices: np.ndarray, faces: np.ndarray, only: np.ndarray | None = None) -> np.ndarray:
+def candidate_pairs(vertices: np.ndarray, faces: np.ndarray, only: np.ndarray | None = None,
+                    pad: np.ndarray | None = None) -> np.ndarray:
     """(P, 2) face pairs i < j with overlapping bounding spheres and no shared vertex (with ``only`` (F,) bool: just
-    the pairs with at least one of those faces).
+    the pairs with at least one of those faces; with ``pad`` (F,): each sphere's radius grown by that much, so the
+    pairs cover every pose whose vertices lie within their faces' pad of these).
 
     Pairs of ordinary faces (sphere radius up to the 99th percentile r99) come from one
     KD-tree self-join within 2 r99; pairs with one of the few larger faces from a ball query
@@ -90,8 +112,11 @@ def candidate_pairs(vertices: np.ndarray, faces: np.ndarray, only: np.ndarray | 
     from scipy.spatial import cKDTree
 
     tri = vertices[faces]
-    c = tri.mean(1)
-    r = np.linalg.norm(tri - c[:, None], axis=-1).max(1)
+    c = (tri[:, 0] + tri[:, 1] + tri[:, 2]) / 3.0
+    rc = _norm(tri - c[:, None])
+    r = np.maximum(np.maximum(rc[:, 0], rc[:, 1]), rc[:, 2])
+    if pad is not None:
+        r = r + pad
     if len(faces) < 2:
         return np.zeros((0, 2), np.int64)
     tree = cKDTree(c)
@@ -108,11 +133,15 @@ def candidate_pairs(vertices: np.ndarray, faces: np.ndarray, only: np.ndarray | 
     if not parts:
         return np.zeros((0, 2), np.int64)
     ij = np.concatenate(parts, 0)
-    i, j = ij.min(1), ij.max(1)
-    keep = (i < j) & (np.linalg.norm(c[i] - c[j], axis=-1) <= r[i] + r[j])
-    key = np.unique(pair_keys(np.stack([i[keep], j[keep]], 1), len(faces)))
+    i, j = np.minimum(ij[:, 0], ij[:, 1]), np.maximum(ij[:, 0], ij[:, 1])
+    keep = (i < j) & (_norm(c[i] - c[j]) <= r[i] + r[j])
+    key = np.unique(i[keep] * len(faces) + j[keep])
     i, j = np.divmod(key, len(faces))
-    shared = (faces[i][:, :, None] == faces[j][:, None, :]).any((1, 2))
+    fi, fj = faces[i], faces[j]
+    shared = np.zeros(len(i), bool)
+    for a in range(3):
+        for b in range(3):
+            shared |= fi[:, a] == fj[:, b]
     return np.stack([i[~shared], j[~shared]], 1)
 
 
@@ -120,9 +149,12 @@ CONTACT_DEPTH = 1e-5  # of the bounding-box diagonal: shallower "crossings" are 
 
 
 def crossing_pairs(vertices: np.ndarray, faces: np.ndarray, chunk: int = 200000,
-                   contact: float = CONTACT_DEPTH, only: np.ndarray | None = None) -> np.ndarray:
+                   contact: float = CONTACT_DEPTH, only: np.ndarray | None = None,
+                   candidates: np.ndarray | None = None) -> np.ndarray:
     """(P, 2) face pairs i < j (sharing no vertex) that cross deeper than ``contact`` x the diagonal, of one mesh
-    (V, 3); with ``only`` (F,) bool, just the pairs with at least one of those faces.
+    (V, 3); with ``only`` (F,) bool, just the pairs with at least one of those faces.  ``candidates`` (sorted by
+    :func:`pair_keys`, e.g. ``candidate_pairs`` of a nearby pose with a ``pad``) replaces the broad phase; any
+    superset of the crossing pairs gives the same result.
 
     An edge counts as crossing a triangle when it passes through it with both ends farther than
     that from its plane: coplanar overlapping pieces (common in generated and low-poly meshes)
@@ -132,12 +164,20 @@ def crossing_pairs(vertices: np.ndarray, faces: np.ndarray, chunk: int = 200000,
     v = np.asarray(vertices, np.float64)
     f = np.asarray(faces, np.int64)
     depth = contact * float(np.linalg.norm(v.max(0) - v.min(0))) if len(v) else 0.0
-    pairs = candidate_pairs(v, f, only)
+    if candidates is None:
+        pairs = candidate_pairs(v, f, only)
+    else:
+        pairs = np.asarray(candidates, np.int64).reshape(-1, 2)
+        if only is not None:
+            only = np.asarray(only, bool)
+            pairs = pairs[only[pairs[:, 0]] | only[pairs[:, 1]]]
     out = []
     for s in range(0, len(pairs), chunk):
         pc = pairs[s:s + chunk]
         A, B = v[f[pc[:, 0]]], v[f[pc[:, 1]]]
-        near = ((A.min(1) <= B.max(1)) & (B.min(1) <= A.max(1))).all(1)  # bounding boxes overlap
+        (amin, amax), (bmin, bmax) = _corner_bounds(A), _corner_bounds(B)
+        box = (amin <= bmax) & (bmin <= amax)
+        near = box[:, 0] & box[:, 1] & box[:, 2]  # bounding boxes overlap
         near[near] = ~(one_side(A[near], B[near]) | one_side(B[near], A[near]))  # the rest cannot cross
         pc, A, B = pc[near], A[near], B[near]
         hit = np.zeros(len(pc), bool)

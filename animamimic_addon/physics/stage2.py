@@ -474,10 +474,8 @@ class _Refinement:
         cfg, loss_fn, y_skin = self.cfg, self.loss_fn, self.y_skin
         faults = {}
 
-        def first_frame(images, pose, *args):
-            """A loss method's per-frame images of one (V, 3) numpy pose, as its single frame's."""
-            pose_t = torch.as_tensor(pose[None], dtype=y_skin.dtype, device=y_skin.device)
-            return tuple(x[0] for x in images(pose_t, *args))
+        def on_device(poses):
+            return torch.as_tensor(poses, dtype=y_skin.dtype, device=y_skin.device)
 
         if cfg.crossing_guard:
             from .guard import new_crossings
@@ -486,12 +484,12 @@ class _Refinement:
         if cfg.silhouette_hold and hasattr(loss_fn, "coverage"):
             from .guard import changed_silhouette
 
-            faults["silhouette"] = changed_silhouette(lambda t, pose: first_frame(loss_fn.coverage, pose), y_ref)
+            faults["silhouette"] = changed_silhouette(lambda ts, poses: loss_fn.coverage(on_device(poses)), y_ref)
         if cfg.shading_hold and getattr(loss_fn, "use_rgb", False) and hasattr(loss_fn, "shading_error"):
             from .guard import worse_shading
 
-            def shading(t, pose):
-                return first_frame(loss_fn.shading_error, pose, self.frame_index[t:t + 1])
+            def shading(ts, poses):
+                return loss_fn.shading_error(on_device(poses), self.frame_index[torch.as_tensor(ts, device=self.dev)])
 
             faults["shading"] = worse_shading(shading, y_ref, cfg.shading_tolerance)
         if not faults:

@@ -131,9 +131,9 @@ def test_changed_silhouette_pixels_are_reverted_until_the_outline_is_skinnings()
     v, f = v[: len(v) // 2], f[: len(f) // 2]  # one sheet, z = 0, seen from above
     cam = Camera(intrinsics(64, 64, 40), look_at((0, 0, 4), (0, 0, 0), up=(0, 1, 0)), 64, 64)
 
-    def coverage(t, pose):
-        out = render(torch.as_tensor(pose[None]), torch.as_tensor(f), cam, outputs=("alpha", "face_id"))
-        return (out["alpha"][0] > 0.5).numpy(), out["face_id"][0].numpy()
+    def coverage(ts, poses):  # the frames of a batch rendered together
+        out = render(torch.as_tensor(poses), torch.as_tensor(f), cam, outputs=("alpha", "face_id"))
+        return (out["alpha"] > 0.5).numpy(), out["face_id"].numpy()
 
     T = 5
     ref = np.repeat(v[None], T, 0)
@@ -143,11 +143,12 @@ def test_changed_silhouette_pixels_are_reverted_until_the_outline_is_skinnings()
     edge = v[:, 0] > 0.95
     traj[2:4, edge, 0] += 0.15  # and the right edge pushes out of the outline in frames 2-3
     check = G.changed_silhouette(coverage, ref)
-    assert len(check(2, traj[2])) > 0 and len(check(0, traj[0])) == 0  # the bulge alone leaves the outline be
-    out, info = G.revert_where(traj, ref, v, f, {"silhouette": check})
+    first = check(np.arange(T), traj)
+    assert len(first[2]) > 0 and len(first[0]) == 0  # the bulge alone leaves the outline be
+    assert [len(x) for x in check(np.array([2, 0]), traj[[2, 0]])] == [len(first[2]), 0]  # any frames, any order
+    out, info = G.revert_where(traj, ref, v, f, {"silhouette": check}, batch=2)
     assert info["found"]["silhouette"] > 0 and info["frames_reverted"] == 0
-    for t in range(T):
-        assert len(check(t, out[t])) == 0  # every outline is skinning's again
+    assert all(len(x) == 0 for x in check(np.arange(T), out))  # every outline is skinning's again
     middle = np.abs(v[:, :2]).max(1) < 0.3  # beyond the fade's two rings from the blamed faces
     assert np.allclose(out[:, middle], traj[:, middle])  # the bulge there is all kept
     assert np.allclose(out[[0, 1, 4]][:, edge], ref[[0, 1, 4]][:, edge])
@@ -159,12 +160,13 @@ def test_a_frame_whose_blamed_faces_are_already_skinnings_is_reverted_not_forgot
     ref = np.repeat(v[None], 8, 0)
     traj = ref + np.array([0.01, 0.0, 0.0])
 
-    def faults(t, pose):  # frame 2 stays at fault while anything in it moved, but only ever blames face 0
-        return np.array([0]) if t == 2 and np.abs(pose - ref[t]).max() > 0 else np.zeros(0, np.int64)
+    def faults(ts, poses):  # frame 2 stays at fault while anything in it moved, but only ever blames face 0
+        return [np.array([0]) if t == 2 and np.abs(p - ref[t]).max() > 0 else np.zeros(0, np.int64)
+                for t, p in zip(ts, poses)]
 
     out, info = G.revert_where(traj, ref, v, f, {"stuck": faults})
     assert info["frames_reverted"] == 1 and np.allclose(out[2], ref[2])
-    assert all(len(faults(t, out[t])) == 0 for t in range(8))
+    assert all(len(x) == 0 for x in faults(np.arange(8), out))
     assert np.allclose(out[5:], traj[5:]) and not np.allclose(out[3], ref[3])  # faded over 2 frames, not popped
 
 
@@ -174,12 +176,34 @@ def test_shading_check_blames_only_enough_of_the_worst_pixels_to_cover_the_frame
     grown = np.zeros((4, 4))
     grown[0, 0], grown[1, 1], grown[2, 2], grown[3, 3] = 0.5, 0.3, -0.6, 0.2  # net +0.4 over the frame
 
-    def shading(t, pose):
-        return (grown if np.abs(pose).max() > 0 else np.zeros((4, 4))), fid
+    def shading(ts, poses):
+        return np.stack([grown if np.abs(p).max() > 0 else np.zeros((4, 4)) for p in poses]), np.stack([fid] * len(ts))
 
     check = G.worse_shading(shading, ref)
-    assert check(0, np.ones((3, 3))).tolist() == [0]  # the worst pixel covers the excess alone
+    moved = np.ones((1, 3, 3))
+    assert check([0], moved)[0].tolist() == [0]  # the worst pixel covers the excess alone
     grown[2, 2] = -0.1  # net +0.9: the two worst, then the third, are needed
-    assert check(0, np.ones((3, 3))).tolist() == [0, 5, 15]
+    assert check([0], moved)[0].tolist() == [0, 5, 15]
     grown[2, 2] = -1.5  # net gain: no fault, though pixels grew
-    assert len(check(0, np.ones((3, 3)))) == 0 and len(check(0, ref[0])) == 0
+    assert len(check([0], moved)[0]) == 0 and len(check([0], ref)[0]) == 0
+
+
+def test_new_crossings_with_one_broad_phase_a_frame_equal_the_plain_check_as_the_pose_shrinks_and_grows():
+    """The check's broad phase (skinning's spheres grown by the first pose's displacement) serves later poses of the
+    frame exactly: the faces it blames are those of the pairs a full check finds that skinning does not have."""
+    v, f = _sheets()
+    ref = np.repeat(v[None], 2, 0)
+    traj = _push(v, T=2, dip_frame=1)
+    rng = np.random.default_rng(3)
+    check = G.new_crossings(ref, f)
+
+    def plain(pose):
+        skin = {tuple(p) for p in PM.crossing_pairs(ref[1], f)}
+        return sorted(int(i) for p in PM.crossing_pairs(pose, f) if tuple(p) not in skin for i in p)
+
+    disp = traj[1] - ref[1]
+    for scale in (1.0, 0.6, 0.6 * rng.random((len(v), 1)), 1.5):  # the guard shrinks it; a larger one re-plans
+        pose = ref[1] + scale * disp
+        got = check(np.array([1]), pose[None])[0]
+        assert sorted(got.tolist()) == plain(pose)
+    assert len(plain(ref[1] + 1.5 * disp)) > 0
