@@ -221,7 +221,8 @@ _STAGE2_KEYS = ("improved", "loss_skinning", "loss_final", "n_tets", "artifact_s
                 "self_intersections_skinning", "self_intersections_stage2", "silhouette_iou_skinning",
                 "silhouette_iou_stage2", "search_youngs", "youngs_per_cluster", "silhouette_hold", "crossing_guard",
                 "levels_run", "iterations", "plateau_stops", "gradient_stops", "search_evaluations", "newton_per_step",
-                "adjoint_cg_iters", "forward_simulations", "adjoint_solves", "cg_per_newton", "adjoint_cg_per_step")
+                "adjoint_cg_iters", "forward_simulations", "adjoint_solves", "cg_per_newton", "adjoint_cg_per_step",
+                "seconds_setup", "seconds_sim", "seconds")
 
 
 def make_case(path: Path, asset_dir: Path, cfg: Config, args, clip_request: str, azimuth: float, base: dict,
@@ -334,6 +335,7 @@ def predict_variant(variant: str, vcfg: Config, case: BenchCase, device: str, st
                                                           "out_of_image_gain", "root_rotation_deg", "energy_rest",
                                                           "energy_init")},
                      "flips_kept": fl.get("flips_kept"), "loss": rep.get("loss"),
+                     "iterations": rep.get("iterations"), "phase_seconds": rep.get("phase_seconds"),
                      "gait": {k: (rep.get("gait") or {}).get(k) for k in ("enabled", "note", "pairs", "period")},
                      "medial": {k: (rep.get("medial") or {}).get(k) for k in ("enabled", "note", "final")}}
     pred = kinematics.motion_vertices(case.rig, m, mesh.vertices)

@@ -464,6 +464,8 @@ class _Phases:
         self.warnings = warnings if warnings is not None else []
         self.curve: list = []
         self.state = {"rejects": 0, "lr_scale": 1.0, "stop": False}
+        # wall seconds of each part of the phases (the report's phase_seconds; a part's host syncs bound it)
+        self.seconds = {"pre": 0.0, "main": 0.0, "flip": 0.0, "visibility": 0.0}
         if self.chains:
             self.state["flip"] = []
         loss_fn = obj.loss_fn
@@ -473,11 +475,12 @@ class _Phases:
         self.child_scale = torch.where(root, 1.0, float(s1.child_trans_scale)).to(params.trans.dtype)[None, :, None]
 
     def update_occlusion(self) -> float:
-        frac, params = 0.0, self.params
+        frac, params, t0 = 0.0, self.params, time.perf_counter()
         with torch.no_grad():
             for s, e, _ in self.obj.batches:
                 verts = self.obj.model.vertices(params.rotations(slice(s, e)), params.translations(slice(s, e)))
                 frac = self.obj.loss_fn.update_track_visibility(verts, float(self.s1.track_occlusion_tol), start=s)
+        self.seconds["visibility"] += time.perf_counter() - t0
         return frac
 
     def _optimizer(self):
@@ -512,6 +515,7 @@ class _Phases:
             opt.load_state_dict(restored["adam"])
             best = restored["best"]
         flips = self.flip_iterations(n_it) if render_terms else self.pre_flip_iterations(n_it)
+        t_phase = time.perf_counter()
         for i in range(start, n_it):
             it = offset + i
             if resume is not None and render_terms and resume.due(i, start, self.occ_every):
@@ -525,8 +529,11 @@ class _Phases:
             f = lr_factor(i, n_it, s1.warmup, s1.lr_decay) * state["lr_scale"]
             for g in opt.param_groups:
                 g["lr"] = g["base"] * f
-            if i in flips and self.flip_search(it, opt, render_terms):
-                best = (math.inf,) + best[1:]  # the parameters jumped: compare only from here on
+            if i in flips:
+                t0 = time.perf_counter()
+                if self.flip_search(it, opt, render_terms):
+                    best = (math.inf,) + best[1:]  # the parameters jumped: compare only from here on
+                self.seconds["flip"] += time.perf_counter() - t0
             if self.occ_every > 0 and i % self.occ_every == 0:
                 self.update_occlusion()
                 best = (math.inf,) + best[1:]  # the track loss changed: compare only from here on
@@ -535,6 +542,7 @@ class _Phases:
                 break
         # the parameters after the last step have not been evaluated yet
         final = self.obj(params, False, render_terms)
+        self.seconds["main" if render_terms else "pre"] += time.perf_counter() - t_phase
         if not (math.isfinite(final[0]) and final[0] <= best[0]) and math.isfinite(best[0]):
             params.load_state(best[1])
             return best[0], best[3], best[2]
@@ -635,7 +643,7 @@ class _Phases:
 
 
 def _finish_report(phases: _Phases, obj: Objective, params, art, notes: dict, flip_note: str, final: tuple,
-                   device, seconds: float, saved) -> dict:
+                   device, seconds: float, saved, phase_seconds: dict | None = None) -> dict:
     """The stage-1 report (see :func:`fit_motion`)."""
     final_total, final_terms, best_it = final
     iterations = len(phases.curve)
@@ -653,6 +661,9 @@ def _finish_report(phases: _Phases, obj: Objective, params, art, notes: dict, fl
         "best_iteration": int(best_it),
         "pre_iterations": phases.n_pre,
         "rejected_steps": phases.state["rejects"],
+        # main and pre include their flip and visibility seconds; setup = before the phases (loss, priors, body
+        # init); summed over the starts (two where a body init was kept)
+        "phase_seconds": phase_seconds,
         "track_occluded_fraction": float(getattr(obj.loss_fn, "track_occluded_fraction", 0.0)),
         **notes,
         "articulation": art.counts() if art is not None else None,
@@ -741,7 +752,7 @@ def fit_motion(mesh: Mesh, rig: Rig, reference: Reference, cfg=None, ctx=None, i
     n_main = max(0, int(s1.iterations))
     # a kept body init is one hypothesis: the fit also runs from the rest pose and the lower final loss wins
     starts = [init, None] if body["kept"] and s1.body_init.two_starts else [init]
-    runs = []
+    runs, setup_seconds = [], time.perf_counter() - t_start
     for start in starts:
         params = (params_from_motion(start, device, rig=rig, n_frames=T, articulation=art) if start is not None
                   else init_params(T, rig.n_joints, device, articulation=art))
@@ -755,7 +766,8 @@ def fit_motion(mesh: Mesh, rig: Rig, reference: Reference, cfg=None, ctx=None, i
             "; the fit from the rest pose ends lower: kept that"
     motion = motion_from_params(params, reference.frames.fps or cfg.fps or 24.0, names=rig.names)
     report = _finish_report(phases, obj, params, art, dict(notes, body_init=body), flip_note, final, device,
-                            time.perf_counter() - t_start, saved)
+                            time.perf_counter() - t_start, saved,
+                            {k: sum(r[1].seconds[k] for r in runs) for k in phases.seconds} | {"setup": setup_seconds})
     if medial is not None:  # the share of bone samples the term counts in the returned motion (fit/medial.py)
         report["medial"]["final"] = medial.counted_fraction(obj.model, params)
     return motion, report
