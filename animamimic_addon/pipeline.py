@@ -47,7 +47,29 @@ def setup_torch(cfg: Config) -> str:
     threads.apply(cfg.threads)
     torch.manual_seed(cfg.seed)
     np.random.seed(cfg.seed % (2 ** 32))
+    warm_optimizer_import()
     return resolve_device(cfg.device)
+
+
+_WARM: list = []  # the one import thread of this process
+
+
+def warm_optimizer_import():
+    """The thread importing what torch.optim's first call imports (``torch._dynamo``, 1-6 s: torch.optim's methods
+    are wrapped by ``torch._disable_dynamo``, which imports it lazily), started once per process so the import runs
+    beside the rig and perception stages instead of inside stage 1's first optimiser; None when already imported.
+    A later import of the module waits for this one (Python's per-module import lock)."""
+    import sys
+    import threading
+
+    if not _WARM and "torch._dynamo" not in sys.modules:
+        import importlib
+
+        t = threading.Thread(target=importlib.import_module, args=("torch._dynamo",), daemon=True,
+                             name="animamimic-warm-import")
+        t.start()
+        _WARM.append(t)
+    return _WARM[0] if _WARM else None
 
 
 def default_camera(mesh: Mesh, cfg: Config, frames: Frames | None = None) -> Camera:
@@ -284,6 +306,9 @@ def run_pipeline(mesh: Mesh, frames: Frames, cfg: Config, *, camera: Camera | No
                                 step)
         seconds["stage2"] = time.perf_counter() - t0
     seconds["total"] = sum(seconds.values())
+    warm = warm_optimizer_import()
+    if warm is not None:
+        warm.join()  # done long before, unless no stage optimised anything
     return PipelineResult(full_rig, reference, motion, vmotion, reference.camera, reports, seconds, warnings)
 
 

@@ -1,4 +1,6 @@
 """The engine pipeline end to end on a real asset, as batch and the benchmark drive it."""
+from pathlib import Path
+
 import numpy as np
 
 from animamimic_addon import camera as C
@@ -87,3 +89,26 @@ def test_span_context_maps_a_part_into_its_span():
     assert got == [("Walk: stage1", 0.4), ("Walk: stage1", None), ("Walk: stage1", 0.4), ("Walk: rig", 0.6)]
     spans = stage_spans(["rig", "stage1"], {"rig": 1.0, "stage1": 3.0, "stage2": 4.0})
     assert spans == {"rig": (0.0, 0.25), "stage1": (0.25, 1.0)}
+
+
+def test_setup_starts_the_optimizer_import_on_a_thread_once():
+    """torch.optim's first call imports torch._dynamo (seconds); setup_torch starts that import beside the rig and
+    perception stages, once per process (a fresh interpreter, so the import is not already done)."""
+    import subprocess
+    import sys
+
+    code = ("import sys, threading\n"
+            "from animamimic_addon import pipeline\n"
+            "from animamimic_addon.config import Config\n"
+            "assert 'torch._dynamo' not in sys.modules\n"
+            "pipeline.setup_torch(Config())\n"
+            "t = pipeline.warm_optimizer_import()\n"
+            "assert isinstance(t, threading.Thread) and t.name == 'animamimic-warm-import'\n"
+            "pipeline.setup_torch(Config())\n"
+            "assert pipeline.warm_optimizer_import() is t\n"
+            "t.join(120)\n"
+            "assert 'torch._dynamo' in sys.modules\n"
+            "print('ok')\n")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300,
+                         cwd=str(Path(__file__).resolve().parents[1]))
+    assert out.returncode == 0 and out.stdout.strip().endswith("ok"), out.stderr[-2000:]

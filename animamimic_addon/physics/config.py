@@ -31,12 +31,13 @@ class Stage2Config:
     density: float = 1000.0
     substeps: int = 1
     newton_iters: int = 20  # per step; converged steps stop early
-    newton_tol: float = 1e-4  # relative residual |grad|_inf / (mean mass * edge / h^2)
+    # relative residual |grad|_inf / (mean mass * edge / h^2); 1e-4 gives the same loss to 5 digits, 11 % slower
+    newton_tol: float = 1e-3
     gravity: bool = False
     # Adam on log E, per level: at lr 0.1 the loss fell by the same step each iteration for 40 iterations (step-
-    # bound); at 0.3, 8 a level reach as low a loss with 21 forward simulations instead of 45 (Fox, stage2_fit.py)
-    fit_iterations: int = 8
-    fit_lr: float = 0.3
+    # bound); at 0.5, 5 a level reach as low a loss with 15 forward simulations instead of 45 (Fox, Horse; RESULTS.md)
+    fit_iterations: int = 5
+    fit_lr: float = 0.5
     # a level stops when its best loss of the last fit_patience iterations is not fit_min_gain (relative) below the
     # best before them (0 = run every iteration): the material fit moves the loss by tenths of a percent
     fit_patience: int = 3
