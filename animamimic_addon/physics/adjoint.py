@@ -54,7 +54,7 @@ class _Rollout(torch.autograd.Function):
         mh = (sysm.mass[free] / (h * h))[:, None]
         cg_total, projected, solved = 0, 0, 0
         check = getattr(ctx.job_ctx, "check_cancel", None)
-        tol = min(opt.cg_tol, opt.adjoint_tol)  # 1e-6: gradients within 1e-7 of 1e-8's, ~16 % fewer iterations
+        tol = opt.adjoint_tol  # relative PCG residual of each adjoint solve (physics/config.py)
         max_iter = max(opt.cg_max_iter, 1000)
         for n in range(len(ctx.steps) - 1, -1, -1):
             if check is not None and n % 8 == 0:
@@ -71,7 +71,7 @@ class _Rollout(torch.autograd.Function):
                 lam, it, rel, ok = pcg(A, Dinv, a, tol, max_iter, opt.cg_graph)
                 cg_total += it
                 solved += 1
-                if not ok or rel > 1e-4:
+                if not ok or rel > max(1e-4, tol):  # unconverged (negative curvature on the exact Hessian)
                     _, ge, He = sysm.el.evaluate(xs, E, fem.HESS_PROJECTED)
                     A, Dinv = sysm.matrix(He, h)
                     lam, it, rel, ok = pcg(A, Dinv, a, tol, max_iter, opt.cg_graph)

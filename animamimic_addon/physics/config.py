@@ -54,7 +54,9 @@ class Stage2Config:
     cg_max_iter: int = 400
     # inexact Newton: each Newton step's PCG stops at the Eisenstat-Walker forcing term, at most this (0 = at cg_tol)
     cg_forcing: float = 0.1
-    adjoint_tol: float = 1e-6  # relative PCG residual of the adjoint solves (at most cg_tol)
+    # relative PCG residual of the adjoint solves: 1e-3 takes 36 % fewer PCG iterations than 1e-6 at a loss per Adam
+    # iteration within 2e-5 (relative) of it (Horse, quick preset, stage2_fit.py)
+    adjoint_tol: float = 1e-3
     # each simulation of the fit starts its Newton solves from the previous simulation's state at the same frame
     warm_start: bool = True
     cg_cuda_graph: bool = True  # on CUDA, PCG iterations replay as CUDA graphs (no host sync per iteration)

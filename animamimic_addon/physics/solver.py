@@ -49,7 +49,7 @@ class SolverOptions:
     # inexact Newton: each PCG solve stops at the Eisenstat-Walker forcing term (at most this, at least cg_tol)
     # instead of cg_tol; 0 = every solve to cg_tol
     cg_forcing: float = 0.1
-    adjoint_tol: float = 1e-6  # relative PCG residual of the adjoint solves (at most cg_tol)
+    adjoint_tol: float = 1e-3  # relative PCG residual of the adjoint solves (physics/config.py)
 
     @staticmethod
     def from_config(cfg) -> "SolverOptions":

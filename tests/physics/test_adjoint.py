@@ -6,7 +6,7 @@ from animamimic_addon.physics import solver as S
 from animamimic_addon.physics import tets as tetmod
 
 
-def _problem():
+def _problem(adjoint_tol=1e-12):
     v, t = tetmod.box_tets((1, 1, 3), (0, 0, 0), (0.1, 0.1, 0.3))
     b = np.nonzero(v[:, 2] < 1e-9)[0]
     sysm = S.System(v, t, b, 1000.0, 0.4)
@@ -20,12 +20,15 @@ def _problem():
     x0 = torch.tensor(v) + 0.01 * torch.tensor(rng.standard_normal(v.shape))
     x0[b] = torch.tensor(v[b])
     v0 = 0.1 * torch.tensor(rng.standard_normal(v.shape))
-    opt = S.SolverOptions(newton_iters=30, newton_tol=1e-11, cg_tol=1e-12, cg_max_iter=2000)
+    opt = S.SolverOptions(newton_iters=30, newton_tol=1e-11, cg_tol=1e-12, cg_max_iter=2000,
+                          adjoint_tol=adjoint_tol)  # 1e-12: exact gradients to compare with finite differences
+    stats = {}
 
     def loss(logc, x0, v0):
-        X = adjoint.rollout(sysm, logc[cluster], x0, v0, np.array(B), opt, 1 / 24, substeps=2)
+        X = adjoint.rollout(sysm, logc[cluster], x0, v0, np.array(B), opt, 1 / 24, substeps=2, stats=stats)
         return (W * X).sum() + (X[-1] ** 2).sum()
 
+    loss.stats = stats
     return sysm, loss, x0, v0
 
 
@@ -49,3 +52,18 @@ def test_adjoint_gradients_match_finite_differences():
             assert abs(fdx - x0r.grad[i, c]) < 1e-5 * abs(fdx) + 1e-7
             assert abs(fdv - v0r.grad[i, c]) < 1e-5 * abs(fdv) + 1e-7
         assert float(x0r.grad[sysm.boundary].abs().max()) == 0.0
+
+
+def test_the_adjoint_tolerance_alone_sets_the_adjoint_solves_precision():
+    """``adjoint_tol`` is the adjoint PCG's own tolerance (the forward solves stay at ``cg_tol``): the default 1e-3
+    takes fewer iterations and keeps the gradient's direction (cosine > 0.999 with the exact one)."""
+    grads, iters = [], []
+    for tol in (1e-12, 1e-3):
+        _, loss, x0, v0 = _problem(tol)
+        logc = torch.tensor([np.log(2e4), np.log(5e4)], requires_grad=True)
+        loss(logc, x0, v0).backward()
+        grads.append(logc.grad.clone())
+        iters.append(loss.stats["adjoint_cg_iters"])
+    assert iters[1] < iters[0]
+    assert float(torch.nn.functional.cosine_similarity(grads[0], grads[1], dim=0)) > 0.999
+    assert S.SolverOptions().adjoint_tol == 1e-3
