@@ -154,6 +154,21 @@ class GaitConfig:
 
 
 @dataclass
+class AbductionConfig:
+    """Paired limbs abduct alike (fit/abduction.py): mirror-twin limb chains leave the body's sagittal plane by the
+    same angle (each measured in the frame of the joint the limb hangs from, as a change from the rest pose), whatever
+    the phase of their forward and back swing.  Resolves the sideways slide along the viewing ray that one view leaves
+    free for a limb seen against the body.  Off by itself without a mirror plane, mirror pairs of limbs or legs.
+    """
+
+    RANGES: ClassVar[dict] = {"weight": (0.0, 1e4), "pair_tol": (0.0, 1.0)}
+
+    enabled: bool = False
+    weight: float = 1.0  # x mean over pairs and frames of the squared difference of the twins' abduction changes (rad)
+    pair_tol: float = 0.05  # twins: a chain's mirrored rest joints within this x the diagonal of the other's
+
+
+@dataclass
 class MedialConfig:
     """Limb bones on the mask's medial axis (fit/medial.py): sample points along each limb bone, projected, are pulled
     toward the nearest pixel of the reference mask's skeleton, where the fit's z-buffer shows that limb, the mask is
@@ -240,3 +255,4 @@ class Stage1Config:
     flip: FlipConfig = field(default_factory=FlipConfig)
     gait: GaitConfig = field(default_factory=GaitConfig)
     medial: MedialConfig = field(default_factory=MedialConfig)
+    abduction: AbductionConfig = field(default_factory=AbductionConfig)

@@ -423,8 +423,14 @@ def _prepare_priors(mesh: Mesh, rig: Rig, reference: Reference, s1, model: RigMo
     gait, gait_note = gait_prior(rig, mesh, reference, limbs, mirror_axis, s1.gait, diag, device)
     if gait is not None:
         clip_priors.append(gait)
+    from .abduction import abduction_prior  # twins abduct alike (fit/abduction.py, ``stage1.abduction``)
+
+    abduction, abduction_note = abduction_prior(rig, mesh, model, limbs, mirror_axis, s1.abduction, diag, device)
+    if abduction is not None:
+        clip_priors.append(abduction)
     notes = {"depth_prior": sorted(use) if use else ["none"], "depth_prior_note": lateral_note,
-             "depth_anchor_mode": anchor_mode, "ground_note": ground_note, "gait": gait_note}
+             "depth_anchor_mode": anchor_mode, "ground_note": ground_note, "gait": gait_note,
+             "abduction": abduction_note}
     return priors, clip_priors, notes
 
 
@@ -723,8 +729,8 @@ def fit_motion(mesh: Mesh, rig: Rig, reference: Reference, cfg=None, ctx=None, i
 
         init, body = body_init(model, rig, mesh, reference, loss_fn, cfg, batches, device, ctx, mirror_axis)
     # the limb chains (the articulation model's, its geometry where it is off) serve the gait prior and the flips
-    limbs = _limbs(rig, mesh, s1, art, mirror_axis) if s1.flip.enabled or s1.gait.enabled or s1.medial.enabled \
-        else []
+    limbs = _limbs(rig, mesh, s1, art, mirror_axis) \
+        if s1.flip.enabled or s1.gait.enabled or s1.medial.enabled or s1.abduction.enabled else []
     priors, clip_priors, notes = _prepare_priors(mesh, rig, reference, s1, model, diag, (mirror_axis, mirror_note),
                                                  art, limbs, device, warnings)
     from .medial import medial_prior  # limb bones on the masks' medial axis (fit/medial.py, ``stage1.medial``)
