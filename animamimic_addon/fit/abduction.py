@@ -107,9 +107,10 @@ def abduction_prior(rig, mesh, model, chains: list, axis, acfg, diag: float, dev
     side = np.array([np.sign(float(np.mean((heads[ch.joints] - centre) @ n))) or 1.0 for ch in sub])
     t = lambda a, dt=torch.float32: torch.as_tensor(np.asarray(a), dtype=dt, device=device)  # noqa: E731
     roots = [int(ch.root) for ch in sub]
-    prior = AbductionPrior(float(acfg.weight), t(roots, torch.long), t([int(rig.parents[r]) for r in roots], torch.long),
-                           t(heads[roots]), t(chain_members(rig, sub, len(V))), t(side[:, None] * n[None]),
-                           t(np.zeros(len(sub))), t([[slot[p.a], slot[p.b]] for p in pairs], torch.long))
+    trunks = [int(rig.parents[r]) for r in roots]
+    prior = AbductionPrior(float(acfg.weight), t(roots, torch.long), t(trunks, torch.long), t(heads[roots]),
+                           t(chain_members(rig, sub, len(V))), t(side[:, None] * n[None]), t(np.zeros(len(sub))),
+                           t([[slot[p.a], slot[p.b]] for p in pairs], torch.long))
     eye = torch.eye(4, dtype=torch.float32, device=device).expand(1, rig.n_joints, 4, 4)
     with torch.no_grad():
         prior.rest = prior.abduction(model, eye)[0]

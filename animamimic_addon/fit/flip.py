@@ -25,6 +25,10 @@ hypotheses and the one of lowest energy; here they are per limb chain and per fr
   the current per-frame energy.  Where the mirrored axis passes through the image plane the flip is the identity, so
   a chain switches there for free.  The caller (fit/stage1.py) applies all kept flips at once and keeps them only
   where the full objective, clip priors and second differences included, is lower.
+* **Refitted hypotheses** (``stage1.flip_refit``, fit/stage1.py): every chain mirrored in every frame, the whole fit
+  continued from there, then per chain and frame the refitted chain (:func:`chain_mixes`, :func:`take_frames`) or
+  the first fit's chosen by the same per-frame energies and dynamic programming: the mirrored side judged once the
+  rest of the limb and the body have adapted to it.
 * **When**: at fractions ``stage1.flip.at`` of the rendered phase and, where they hold 0, at the start of the
   tracks-only pre-fit too (its energies are the tracks').  The pre-fit adapts the rest of a limb and the body to
   the side the limb starts on; a rigid flip of the root joint of that settled pose (3D nearer the truth, 2D no
@@ -166,6 +170,44 @@ def build_hypotheses(params, model, chains: list, eye: torch.Tensor, min_out: fl
         alpha = torch.stack(alphas) if alphas else d6.new_zeros((0, d6.shape[0]))
         return Hypotheses(tried, slots, values, alpha, torch.stack(hyp_d6),
                           None if u is None else torch.stack(hyp_u))
+
+
+def chain_columns(params, chain: LimbChain) -> tuple:
+    """(the chain's joints (K,), the columns of its bounded joints in ``params.bounded.u`` (K',) or None) as
+    tensors."""
+    j = torch.as_tensor(np.asarray(chain.joints), device=params.rot6d.device)
+    if params.bounded is None:
+        return j, None
+    return j, torch.nonzero(torch.isin(params.bounded.joints, j)).flatten()
+
+
+def chain_mixes(params, chains: list, other: tuple) -> tuple:
+    """(d6 (1 + C, T, J, 6), bounded angles (1 + C, T, Jb, 3) or None): the current parameters and, per chain, the
+    current parameters with that chain's joints taken from ``other`` (a ``JointParams.state()`` of the same
+    parameters: rot6d, trans[, bounded angles])."""
+    d6 = params.rot6d.detach()
+    u = None if params.bounded is None else params.bounded.u.detach()
+    hd, hu = [d6], [u]
+    for ch in chains:
+        j, cols = chain_columns(params, ch)
+        x = d6.clone()
+        x[:, j] = other[0][:, j]
+        hd.append(x)
+        if u is not None:
+            y = u.clone()
+            y[:, cols] = other[2][:, cols]
+            hu.append(y)
+    return torch.stack(hd), None if u is None else torch.stack(hu)
+
+
+def take_frames(params, chain: LimbChain, other: tuple, frames: np.ndarray) -> None:
+    """In place: the chain's joints' rotations in ``frames`` (T,) bool taken from ``other`` (as :func:`chain_mixes`)."""
+    j, cols = chain_columns(params, chain)
+    t = torch.nonzero(torch.as_tensor(np.asarray(frames), device=params.rot6d.device)).flatten()[:, None]
+    with torch.no_grad():
+        params.rot6d[t, j[None]] = other[0][t, j[None]]
+        if cols is not None and len(cols):
+            params.bounded.u[t, cols[None]] = other[2][t, cols[None]]
 
 
 def chain_pair_costs(model, mats: torch.Tensor, chains: list, weight: float, n_frames: int,
