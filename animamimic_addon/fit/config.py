@@ -176,17 +176,20 @@ class GaitConfig:
 
 @dataclass
 class AbductionConfig:
-    """Paired limbs abduct alike (fit/abduction.py): mirror-twin limb chains leave the body's sagittal plane by the
-    same angle (each measured in the frame of the joint the limb hangs from, as a change from the rest pose), whatever
-    the phase of their forward and back swing.  Resolves the sideways slide along the viewing ray that one view leaves
-    free for a limb seen against the body.  Off by itself without a mirror plane, mirror pairs of limbs or legs.
+    """Paired limbs abduct alike (fit/abduction.py): a limb seen against the body (its visible track points deep
+    inside the mask) or hidden is pulled toward its mirror twin's sideways lift out of the sagittal plane (measured in
+    the frame of the joint the limb hangs from, as a change from the rest pose) where the twin is seen along an
+    outline, whatever the phase of their forward and back swing.  Resolves the sideways slide along the viewing ray
+    that one view leaves free where the mask cannot place the limb.  Off by itself without a mirror plane, mirror
+    pairs of limbs, legs, tracks or masks.
     """
 
-    RANGES: ClassVar[dict] = {"weight": (0.0, 1e4), "pair_tol": (0.0, 1.0)}
+    RANGES: ClassVar[dict] = {"weight": (0.0, 1e4), "pair_tol": (0.0, 1.0), "interior": (0.0, 1.0)}
 
     enabled: bool = False
-    weight: float = 1.0  # x mean over pairs and frames of the squared difference of the twins' abduction changes (rad)
+    weight: float = 1.0  # x mean over pairs, frames of blind x seen x the squared gap of the abduction changes (rad)
     pair_tol: float = 0.05  # twins: a chain's mirrored rest joints within this x the diagonal of the other's
+    interior: float = 0.03  # a track point deeper inside the mask than this x its bounding-box diagonal is off-outline
 
 
 @dataclass

@@ -26,7 +26,7 @@ hypotheses and the one of lowest energy; here they are per limb chain and per fr
   a chain switches there for free.  The caller (fit/stage1.py) applies all kept flips at once and keeps them only
   where the full objective, clip priors and second differences included, is lower.
 * **Refitted hypotheses** (``stage1.flip_refit``, fit/stage1.py): every chain mirrored in every frame, the whole fit
-  continued from there, then per chain and frame the refitted chain (:func:`chain_mixes`, :func:`take_frames`) or
+  continued from there, then per chain and frame the refitted chain (:func:`chain_mixes`, :func:`take_mix`) or
   the first fit's chosen by the same per-frame energies and dynamic programming: the mirrored side judged once the
   rest of the limb and the body have adapted to it.
 * **When**: at fractions ``stage1.flip.at`` of the rendered phase and, where they hold 0, at the start of the
@@ -181,33 +181,53 @@ def chain_columns(params, chain: LimbChain) -> tuple:
     return j, torch.nonzero(torch.isin(params.bounded.joints, j)).flatten()
 
 
-def chain_mixes(params, chains: list, other: tuple) -> tuple:
+def chain_mixes(params, chains: list, other: tuple, model=None) -> tuple:
     """(d6 (1 + C, T, J, 6), bounded angles (1 + C, T, Jb, 3) or None): the current parameters and, per chain, the
     current parameters with that chain's joints taken from ``other`` (a ``JointParams.state()`` of the same
-    parameters: rot6d, trans[, bounded angles])."""
+    parameters: rot6d, trans[, bounded angles]).  With the rig ``model`` (fit/params.py RigModel) the chain's root
+    joint keeps its world rotation in ``other`` (its local rotation turned by the parents' difference), so a chain
+    taken from a fit whose body stands a little differently points where it pointed there."""
     d6 = params.rot6d.detach()
     u = None if params.bounded is None else params.bounded.u.detach()
+    root_rot = {}
+    if model is not None:
+        with torch.no_grad():
+            R_b, R_o = params.rotations(), params.rotations_of(other[0], None if u is None else other[2])
+            G_b, G_o = model.globals(R_b, params.trans.detach()), model.globals(R_o, other[1])
+            L = model.rest_local[:, :3, :3]
+            for ch in chains:
+                r, par = int(ch.root), int(model.parents[int(ch.root)])
+                X = L[r].T @ G_b[:, par, :3, :3].transpose(-1, -2) @ G_o[:, par, :3, :3] @ L[r]
+                root_rot[r] = X @ R_o[:, r]
     hd, hu = [d6], [u]
     for ch in chains:
         j, cols = chain_columns(params, ch)
         x = d6.clone()
         x[:, j] = other[0][:, j]
-        hd.append(x)
-        if u is not None:
-            y = u.clone()
+        y = None if u is None else u.clone()
+        if y is not None:
             y[:, cols] = other[2][:, cols]
-            hu.append(y)
+        if root_rot:
+            p, col = params.slot(int(ch.root))
+            val = root_rot[int(ch.root)]
+            if p is params.rot6d:
+                x[:, col] = kin.matrix_to_rotation_6d(val).to(x.dtype)
+            else:
+                y[:, col] = params.bounded.angles_of(val, col).to(y.dtype)
+        hd.append(x)
+        hu.append(y)
     return torch.stack(hd), None if u is None else torch.stack(hu)
 
 
-def take_frames(params, chain: LimbChain, other: tuple, frames: np.ndarray) -> None:
-    """In place: the chain's joints' rotations in ``frames`` (T,) bool taken from ``other`` (as :func:`chain_mixes`)."""
+def take_mix(params, mix: tuple, c: int, chain: LimbChain, frames: np.ndarray) -> None:
+    """In place: the chain's joints' parameters in ``frames`` (T,) bool taken from hypothesis ``1 + c`` of
+    :func:`chain_mixes` (``mix``: its d6 and bounded angles)."""
     j, cols = chain_columns(params, chain)
     t = torch.nonzero(torch.as_tensor(np.asarray(frames), device=params.rot6d.device)).flatten()[:, None]
     with torch.no_grad():
-        params.rot6d[t, j[None]] = other[0][t, j[None]]
+        params.rot6d[t, j[None]] = mix[0][1 + c][t, j[None]]
         if cols is not None and len(cols):
-            params.bounded.u[t, cols[None]] = other[2][t, cols[None]]
+            params.bounded.u[t, cols[None]] = mix[1][1 + c][t, cols[None]]
 
 
 def chain_pair_costs(model, mats: torch.Tensor, chains: list, weight: float, n_frames: int,

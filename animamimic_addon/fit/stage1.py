@@ -425,7 +425,8 @@ def _prepare_priors(mesh: Mesh, rig: Rig, reference: Reference, s1, model: RigMo
         clip_priors.append(gait)
     from .abduction import abduction_prior  # twins abduct alike (fit/abduction.py, ``stage1.abduction``)
 
-    abduction, abduction_note = abduction_prior(rig, mesh, model, limbs, mirror_axis, s1.abduction, diag, device)
+    abduction, abduction_note = abduction_prior(rig, mesh, reference, model, limbs, mirror_axis, s1.abduction, diag,
+                                                device)
     if abduction is not None:
         clip_priors.append(abduction)
     notes = {"depth_prior": sorted(use) if use else ["none"], "depth_prior_note": lateral_note,
@@ -643,13 +644,13 @@ class _Phases:
         if self.occ_every > 0:
             self.update_occlusion()
         before = self.obj(params, False, True)
-        d6, u = F.chain_mixes(params, hyp.chains, other)
+        d6, u = F.chain_mixes(params, hyp.chains, other, obj.model)
         labels = self.hypothesis_labels(d6, u, hyp.chains, float(fc.margin), True)
         picked = [(c, lab) for c, lab in enumerate(labels) if lab.any()]
         run.update(energy_before=float(before[0]), taken={self.names[hyp.chains[c].root]: int(lab.sum())
                                                           for c, lab in picked})
         for c, lab in picked:
-            F.take_frames(params, hyp.chains[c], other, lab)
+            F.take_mix(params, (d6, u), c, hyp.chains[c], lab)
         if self.occ_every > 0 and picked:
             self.update_occlusion()
         after = self.obj(params, False, True) if picked else before

@@ -171,3 +171,69 @@ def test_stage1_flips_a_leg_swung_to_the_wrong_side(toward_camera):
     off_on = np.linalg.norm(kin.motion_vertices(rig, m_on, mesh.vertices)[-1, foot] - verts[-1, foot])
     off_off = np.linalg.norm(kin.motion_vertices(rig, m_off, mesh.vertices)[-1, foot] - verts[-1, foot])
     assert off_on < 0.05 and off_off > 0.2, (off_on, off_off)
+
+
+def test_chain_mixes_take_one_chains_joints_and_take_mix_only_the_labelled_frames():
+    mesh, rig = syn.quadruped_mesh_rig()
+    s1 = Config().stage1
+    axis, _ = S.single_mirror_plane(mesh.vertices, s1, mesh.diagonal())
+    art = S.articulation_of(rig, mesh, s1, axis)
+    chains = F.limb_chains(art, rig.parents)
+    from animamimic_addon.fit.params import init_params
+
+    params = init_params(5, rig.n_joints, articulation=art)
+    other = tuple(x + torch.randn_like(x) for x in params.state())
+    d6, u = F.chain_mixes(params, chains, other)
+    assert d6.shape[0] == u.shape[0] == 1 + len(chains) and torch.equal(d6[0], params.rot6d.detach())
+    bj = params.bounded.joints.tolist()
+    for c, ch in enumerate(chains):
+        mine = np.isin(np.arange(rig.n_joints), ch.joints)
+        assert torch.equal(d6[1 + c][:, mine], other[0][:, mine]) and torch.equal(d6[1 + c][:, ~mine], d6[0][:, ~mine])
+        cols = np.isin(bj, ch.joints)
+        assert cols.any() and torch.equal(u[1 + c][:, cols], other[2][:, cols])
+        assert torch.equal(u[1 + c][:, ~cols], u[0][:, ~cols])
+    frames = np.array([False, True, False, True, False])
+    F.take_mix(params, (d6, u), 0, chains[0], frames)
+    cols = np.isin(bj, chains[0].joints)
+    assert torch.equal(params.bounded.u[frames][:, cols], other[2][frames][:, cols])
+    assert torch.equal(params.bounded.u[~frames], torch.zeros_like(params.bounded.u[~frames]))
+    assert torch.equal(params.bounded.u[frames][:, ~cols], torch.zeros_like(params.bounded.u[frames][:, ~cols]))
+    # with the rig model the root joint keeps its world rotation: the body turned in ``other`` turns it back
+    from animamimic_addon.fit.params import RigModel
+
+    model = RigModel(rig, mesh.vertices)
+    params = init_params(5, rig.n_joints, articulation=art)
+    other = list(params.state())
+    turn = kin.axis_angle_to_matrix(torch.tensor([0.0, 0.4, 0.0]))  # about the hinge axis: within the limits
+    other[0] = params.rot6d.detach().clone()
+    other[0][:, 0] = kin.matrix_to_rotation_6d(turn).expand(5, 6)  # the root (body) turned
+    other[2] = params.bounded.u.detach().clone()
+    d6, u = F.chain_mixes(params, chains, tuple(other), model)
+    R = params.rotations_of(d6[1], u[1])
+    G = model.globals(R, params.trans.detach())
+    G_o = model.globals(params.rotations_of(other[0], other[2]), params.trans.detach())
+    r = chains[0].root
+    assert torch.allclose(G[:, r, :3, :3], G_o[:, r, :3, :3], atol=1e-5)
+
+
+def _refit_cfg(enabled: bool):
+    cfg = _flip_cfg(False)  # no rigid flip search: the refitted hypotheses alone
+    cfg.stage1.iterations = 10  # a fit that ends with the leg still on the wrong side
+    cfg.stage1.flip_refit.enabled = enabled
+    cfg.stage1.flip_refit.iterations, cfg.stage1.flip_refit.polish = 30, 10
+    return cfg
+
+
+def test_stage1_refit_turns_a_leg_swung_to_the_wrong_side(toward_camera):
+    """A fit ending with the leg on the wrong side of the image plane: mirrored and refitted, the leg settles on the
+    truth's side, and the per-frame choice takes it."""
+    mesh, rig, motion, verts, ref, mirrored = toward_camera
+    m_on, rep_on = S.fit_motion(mesh, rig, ref, _refit_cfg(True), init=mirrored)
+    m_off, rep_off = S.fit_motion(mesh, rig, ref, _refit_cfg(False), init=mirrored)
+    err_on, err_off = _err(mesh, rig, m_on, verts), _err(mesh, rig, m_off, verts)
+    run = rep_on["flip_refit"]
+    assert run["kept"] and run["taken"].get("j2", 0) > 0 and run["energy_after"] < run["energy_before"], run
+    assert run["tried"] == ["j2", "j4", "j6", "j8"]
+    assert not rep_off["flip_refit"]["kept"] and rep_off["flip_refit"]["note"].startswith("off (")
+    assert rep_on["iterations"] == rep_off["iterations"] + 40
+    assert err_on < 0.006 and err_off > 2.5 * err_on, (err_on, err_off)
