@@ -342,7 +342,8 @@ def predict_variant(variant: str, vcfg: Config, case: BenchCase, device: str, st
                      "flips_kept": fl.get("flips_kept"), "loss": rep.get("loss"),
                      "gait": {k: (rep.get("gait") or {}).get(k) for k in ("enabled", "note", "pairs", "period")},
                      "medial": {k: (rep.get("medial") or {}).get(k) for k in ("enabled", "note", "final")},
-                     "abduction": {k: (rep.get("abduction") or {}).get(k) for k in ("enabled", "note", "pairs")},
+                     "abduction": {k: (rep.get("abduction") or {}).get(k)
+                                   for k in ("enabled", "note", "pairs", "blind")},
                      "flip_refit": rep.get("flip_refit")}
     pred = kinematics.motion_vertices(case.rig, m, mesh.vertices)
     if vcfg.stage2.enabled and variant in ("full", "stage1+2"):
