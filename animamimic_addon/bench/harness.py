@@ -25,13 +25,12 @@ from . import metrics as M
 
 VARIANTS = ("rest", "full", "no_track", "no_mask", "no_rgb", "no_depth", "stage1", "stage1+2", "oracle_depth",
             "oracle_perception", "oracle_3d", "no_articulation", "no_ground", "no_body_init", "no_flip", "plain",
-            "ground", "no_gait", "no_medial", "medial", "no_abduction", "abduction",
-            "flip_refit")
+            "ground", "no_gait", "no_medial", "medial", "no_abduction", "abduction")
 # stage-1 ablations of the anatomy priors, the whole-body initialisation, the depth-flip search and the paired-limb
 # (gait) prior (stage 2 off):
 # plain = all of them off; ground = the ground and contact priors on (off by default); no_medial / medial = the
 # medial-axis limb term (fit/medial.py) off / on; no_abduction / abduction = the twins' abduction term
-# (fit/abduction.py) off / on; flip_refit = refitted depth-flip hypotheses on (stage1.flip_refit)
+# (fit/abduction.py) off / on
 ABLATIONS = {"no_articulation": ("articulation",), "no_ground": ("ground",), "no_body_init": ("body_init",),
              "no_flip": ("flip",), "no_gait": ("gait",), "no_medial": ("medial",), "no_abduction": ("abduction",),
              "plain": ("articulation", "ground", "body_init", "flip", "gait")}
@@ -134,8 +133,6 @@ def variant_config(base: Config, variant: str) -> Config:
         cfg.stage1.medial = dataclasses.replace(cfg.stage1.medial, enabled=True)
     if variant == "abduction":  # the twins' abduction term on (fit/abduction.py)
         cfg.stage1.abduction = dataclasses.replace(cfg.stage1.abduction, enabled=True)
-    if variant == "flip_refit":  # refitted depth-flip hypotheses on (fit/flip.py, stage1.flip_refit)
-        cfg.stage1.flip_refit = dataclasses.replace(cfg.stage1.flip_refit, enabled=True)
     if variant not in ("full", "stage1+2"):  # stage 2 runs in these two only
         cfg.stage2.enabled = False
     if variant == "oracle_perception":  # every point is seen: no visibility from the fitted mesh's z-buffer
@@ -326,7 +323,7 @@ def predict_variant(variant: str, vcfg: Config, case: BenchCase, device: str, st
         ref_v = perfect_perception(reference, true_T, mesh, device)
     key = (vcfg.stage1.weights.rgb, vcfg.stage1.weights.mask, vcfg.stage1.weights.track,
            vcfg.stage1.weights.depth, ref_v.depth is not None,
-           variant if variant in ("oracle_perception", "oracle_3d", "ground", "medial", "abduction", "flip_refit")
+           variant if variant in ("oracle_perception", "oracle_3d", "ground", "medial", "abduction")
            or variant in ABLATIONS else "")
     if key not in stage1_cache:
         t0 = time.perf_counter()
@@ -343,8 +340,7 @@ def predict_variant(variant: str, vcfg: Config, case: BenchCase, device: str, st
                      "gait": {k: (rep.get("gait") or {}).get(k) for k in ("enabled", "note", "pairs", "period")},
                      "medial": {k: (rep.get("medial") or {}).get(k) for k in ("enabled", "note", "final")},
                      "abduction": {k: (rep.get("abduction") or {}).get(k)
-                                   for k in ("enabled", "note", "pairs", "blind")},
-                     "flip_refit": rep.get("flip_refit")}
+                                   for k in ("enabled", "note", "pairs", "blind")}}
     pred = kinematics.motion_vertices(case.rig, m, mesh.vertices)
     if vcfg.stage2.enabled and variant in ("full", "stage1+2"):
         from ..fit.losses import VertexLoss

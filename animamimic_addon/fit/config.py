@@ -132,27 +132,6 @@ class FlipConfig:
 
 
 @dataclass
-class FlipRefitConfig:
-    """Refitted depth-flip hypotheses (fit/flip.py, fit/stage1.py ``_Phases.flip_refit``): after the rendered phase,
-    every limb chain's swing is mirrored across the image plane in every frame and the whole fit continues from there
-    for ``iterations``; then per chain and frame the refitted chain or the one first fitted is chosen by the
-    objective's per-frame energy and the smoothness between frames (the flip search's dynamic programming), the mix
-    is kept where the full objective is lower, and ``polish`` iterations follow.  A rigid mirror of a fitted limb
-    (the flip search) leaves it where the rest of the fit no longer suits it; refitted, the mirrored side is judged
-    at its own best.  Off by itself for rigs without limb chains and for losses with no per-frame energy.
-    """
-
-    RANGES: ClassVar[dict] = {"iterations": (1, 100000), "polish": (0, 100000), "margin": (0.0, 1.0),
-                              "min_out_deg": (0.0, 90.0)}
-
-    enabled: bool = False
-    iterations: int = 60  # rendered iterations of the mirrored hypothesis
-    polish: int = 30  # rendered iterations after a kept mix
-    margin: float = 1e-3  # a chain takes refitted frames only where that lowers its energy by more than this x total
-    min_out_deg: float = 5.0  # chains whose axis never leaves the image plane by this much are not mirrored
-
-
-@dataclass
 class GaitConfig:
     """Coupling of paired limbs (fit/gait.py): a walking or running animal's mirror-twin limbs move as mirror images
     of each other half a gait period apart.  Each limb chain's rotations are pulled toward its twin's, mirrored across
@@ -277,7 +256,6 @@ class Stage1Config:
     ground: GroundConfig = field(default_factory=GroundConfig)
     body_init: BodyInitConfig = field(default_factory=BodyInitConfig)
     flip: FlipConfig = field(default_factory=FlipConfig)
-    flip_refit: FlipRefitConfig = field(default_factory=FlipRefitConfig)
     gait: GaitConfig = field(default_factory=GaitConfig)
     medial: MedialConfig = field(default_factory=MedialConfig)
     abduction: AbductionConfig = field(default_factory=AbductionConfig)

@@ -25,10 +25,6 @@ hypotheses and the one of lowest energy; here they are per limb chain and per fr
   the current per-frame energy.  Where the mirrored axis passes through the image plane the flip is the identity, so
   a chain switches there for free.  The caller (fit/stage1.py) applies all kept flips at once and keeps them only
   where the full objective, clip priors and second differences included, is lower.
-* **Refitted hypotheses** (``stage1.flip_refit``, fit/stage1.py): every chain mirrored in every frame, the whole fit
-  continued from there, then per chain and frame the refitted chain (:func:`chain_mixes`, :func:`take_mix`) or
-  the first fit's chosen by the same per-frame energies and dynamic programming: the mirrored side judged once the
-  rest of the limb and the body have adapted to it.
 * **When**: at fractions ``stage1.flip.at`` of the rendered phase and, where they hold 0, at the start of the
   tracks-only pre-fit too (its energies are the tracks').  The pre-fit adapts the rest of a limb and the body to
   the side the limb starts on; a rigid flip of the root joint of that settled pose (3D nearer the truth, 2D no
@@ -170,64 +166,6 @@ def build_hypotheses(params, model, chains: list, eye: torch.Tensor, min_out: fl
         alpha = torch.stack(alphas) if alphas else d6.new_zeros((0, d6.shape[0]))
         return Hypotheses(tried, slots, values, alpha, torch.stack(hyp_d6),
                           None if u is None else torch.stack(hyp_u))
-
-
-def chain_columns(params, chain: LimbChain) -> tuple:
-    """(the chain's joints (K,), the columns of its bounded joints in ``params.bounded.u`` (K',) or None) as
-    tensors."""
-    j = torch.as_tensor(np.asarray(chain.joints), device=params.rot6d.device)
-    if params.bounded is None:
-        return j, None
-    return j, torch.nonzero(torch.isin(params.bounded.joints, j)).flatten()
-
-
-def chain_mixes(params, chains: list, other: tuple, model=None) -> tuple:
-    """(d6 (1 + C, T, J, 6), bounded angles (1 + C, T, Jb, 3) or None): the current parameters and, per chain, the
-    current parameters with that chain's joints taken from ``other`` (a ``JointParams.state()`` of the same
-    parameters: rot6d, trans[, bounded angles]).  With the rig ``model`` (fit/params.py RigModel) the chain's root
-    joint keeps its world rotation in ``other`` (its local rotation turned by the parents' difference), so a chain
-    taken from a fit whose body stands a little differently points where it pointed there."""
-    d6 = params.rot6d.detach()
-    u = None if params.bounded is None else params.bounded.u.detach()
-    root_rot = {}
-    if model is not None:
-        with torch.no_grad():
-            R_b, R_o = params.rotations(), params.rotations_of(other[0], None if u is None else other[2])
-            G_b, G_o = model.globals(R_b, params.trans.detach()), model.globals(R_o, other[1])
-            L = model.rest_local[:, :3, :3]
-            for ch in chains:
-                r, par = int(ch.root), int(model.parents[int(ch.root)])
-                X = L[r].T @ G_b[:, par, :3, :3].transpose(-1, -2) @ G_o[:, par, :3, :3] @ L[r]
-                root_rot[r] = X @ R_o[:, r]
-    hd, hu = [d6], [u]
-    for ch in chains:
-        j, cols = chain_columns(params, ch)
-        x = d6.clone()
-        x[:, j] = other[0][:, j]
-        y = None if u is None else u.clone()
-        if y is not None:
-            y[:, cols] = other[2][:, cols]
-        if root_rot:
-            p, col = params.slot(int(ch.root))
-            val = root_rot[int(ch.root)]
-            if p is params.rot6d:
-                x[:, col] = kin.matrix_to_rotation_6d(val).to(x.dtype)
-            else:
-                y[:, col] = params.bounded.angles_of(val, col).to(y.dtype)
-        hd.append(x)
-        hu.append(y)
-    return torch.stack(hd), None if u is None else torch.stack(hu)
-
-
-def take_mix(params, mix: tuple, c: int, chain: LimbChain, frames: np.ndarray) -> None:
-    """In place: the chain's joints' parameters in ``frames`` (T,) bool taken from hypothesis ``1 + c`` of
-    :func:`chain_mixes` (``mix``: its d6 and bounded angles)."""
-    j, cols = chain_columns(params, chain)
-    t = torch.nonzero(torch.as_tensor(np.asarray(frames), device=params.rot6d.device)).flatten()[:, None]
-    with torch.no_grad():
-        params.rot6d[t, j[None]] = mix[0][1 + c][t, j[None]]
-        if cols is not None and len(cols):
-            params.bounded.u[t, cols[None]] = mix[1][1 + c][t, cols[None]]
 
 
 def chain_pair_costs(model, mats: torch.Tensor, chains: list, weight: float, n_frames: int,

@@ -19,6 +19,10 @@ Paired limbs (``stage1.gait``, fit/gait.py): where the rig has mirror pairs of l
 gait period P, each limb's rotations are pulled toward its twin's mirrored half a period away, weighted by how hidden
 the limb is per frame (the far legs a single view barely sees); the report's ``gait`` says whether it ran and why.
 
+Twins' abduction (``stage1.abduction``, fit/abduction.py): a limb chain seen against the body (its visible tracks deep
+inside the mask) or hidden is pulled toward its mirror twin's sideways lift out of the sagittal plane where the twin
+is seen along an outline; the report's ``abduction`` says whether it ran and why.
+
 Limb bones on the mask's medial axis (``stage1.medial``, fit/medial.py, off by default): sample points along each
 limb bone are pulled toward the nearest pixel of the reference mask's skeleton where the fit shows that limb, the mask
 is thin there and the skeleton is near (a capped pull); the report's ``medial`` says whether it ran and why.
@@ -320,7 +324,7 @@ def objective_terms(loss_fn, s1, priors, clip_priors, bounded: bool) -> list:
       + w_smooth1 E_smooth1 + w_smooth2 E_smooth2 + w_reg E_reg                            (motion regularity)
       + w_anchor E_anchor | w_lateral E_lateral                                             (depth from one view)
       + w_floor E_floor + w_stance E_stance                                                 (ground and contact)
-      + w_hinge E_hinge + w_gait E_gait                                                  (paired limbs, fit/gait.py)
+      + w_hinge E_hinge + w_gait E_gait + w_abduction E_abduction       (paired limbs, fit/gait.py, fit/abduction.py)
       + w_medial E_medial                                           (limb bones on the masks' skeleton, fit/medial.py)
     subject to the articulation model (bounded joint angles, fit/params.py: a reparametrisation, weight "hard").
     """
@@ -423,7 +427,7 @@ def _prepare_priors(mesh: Mesh, rig: Rig, reference: Reference, s1, model: RigMo
     gait, gait_note = gait_prior(rig, mesh, reference, limbs, mirror_axis, s1.gait, diag, device)
     if gait is not None:
         clip_priors.append(gait)
-    from .abduction import abduction_prior  # twins abduct alike (fit/abduction.py, ``stage1.abduction``)
+    from .abduction import abduction_prior  # a blind limb follows its twin's lift (fit/abduction.py)
 
     abduction, abduction_note = abduction_prior(rig, mesh, reference, model, limbs, mirror_axis, s1.abduction, diag,
                                                 device)
@@ -463,13 +467,11 @@ class _Phases:
     checkpoints, the non-finite step guard and the depth-flip searches (fit/flip.py)."""
 
     def __init__(self, obj: Objective, params, s1, diag: float, rig: Rig, device, t_start: float, n_pre: int,
-                 resume=None, chains=(), eye=None, warnings=None, refit_chains=()):
+                 resume=None, chains=(), eye=None, warnings=None):
         self.obj, self.params, self.s1, self.diag, self.names = obj, params, s1, diag, list(rig.names)
         self.resume, self.t_start, self.n_pre = resume, t_start, n_pre
+        self.n_all = n_pre + max(0, int(s1.iterations))
         self.chains, self.eye = list(chains), eye
-        self.refit_chains = list(refit_chains)
-        fr = s1.flip_refit
-        self.n_all = n_pre + max(0, int(s1.iterations)) + (int(fr.iterations) + int(fr.polish) if refit_chains else 0)
         self.warnings = warnings if warnings is not None else []
         self.curve: list = []
         self.state = {"rejects": 0, "lr_scale": 1.0, "stop": False}
@@ -511,20 +513,19 @@ class _Phases:
             return set()
         return {0}
 
-    def run(self, n_it: int, offset: int, render_terms: bool, start: int = 0, restored=None, searches: bool = True):
+    def run(self, n_it: int, offset: int, render_terms: bool, start: int = 0, restored=None):
         """One phase of ``n_it`` iterations (from ``start``, with ``restored`` Adam state and best-so-far): the
-        (total, terms, iteration) of the parameters it leaves, the best seen.  ``searches`` False: no depth-flip
-        search and no checkpoints (a refit of fit/flip.py hypotheses after the rendered phase)."""
+        (total, terms, iteration) of the parameters it leaves, the best seen."""
         s1, params, state, resume = self.s1, self.params, self.state, self.resume
         opt = self._optimizer()
         best = (math.inf, params.state(), offset - 1, {})
         if restored is not None:
             opt.load_state_dict(restored["adam"])
             best = restored["best"]
-        flips = (self.flip_iterations(n_it) if render_terms else self.pre_flip_iterations(n_it)) if searches else set()
+        flips = self.flip_iterations(n_it) if render_terms else self.pre_flip_iterations(n_it)
         for i in range(start, n_it):
             it = offset + i
-            if resume is not None and render_terms and searches and resume.due(i, start, self.occ_every):
+            if resume is not None and render_terms and resume.due(i, start, self.occ_every):
                 resume.save(i=i, params=params.state(), adam=opt.state_dict(), best=best, curve=self.curve,
                             state=state, warnings=self.warnings)
             if s1.time_budget_s > 0 and time.perf_counter() - self.t_start > s1.time_budget_s:
@@ -592,77 +593,23 @@ class _Phases:
         self.state["flip"].append(run)
         if not hyp.chains:
             return False
-        labels = self.hypothesis_labels(hyp.d6, hyp.u, hyp.chains, float(fc.margin), render_terms)
+        T, tol = params.n_frames, float(self.s1.track_occlusion_tol) if self.occ_every > 0 else None
+        d6, u = hyp.d6.flatten(0, 1), None if hyp.u is None else hyp.u.flatten(0, 1)
+        with torch.no_grad():
+            R = params.rotations_of(d6, u)
+            t = params.translations().detach().repeat(hyp.n, 1, 1)
+            cam = obj.loss_fn.cam
+            chunk = frames_per_batch(self.s1.batch_frames, int(R.shape[0]), R.device, cam.width * cam.height)
+            frames = torch.arange(T, device=R.device).repeat(hyp.n)
+            energy = obj.frame_energies(R, t, frames, chunk, render_terms, tol).reshape(hyp.n, T)
+            mats = obj.model.skinning(R, t).reshape((hyp.n, T) + R.shape[1:-2] + (4, 4))
+            pair = F.chain_pair_costs(obj.model, mats, hyp.chains, float(self.s1.weights.smooth1), T, self.diag)
+        labels, _ = F.best_labels(energy.double().cpu().numpy(), pair.double().cpu().numpy(), float(fc.margin))
         picked = [(c, lab) for c, lab in enumerate(labels) if lab.any()]
         run["flipped"] = {self.names[hyp.chains[c].root]: int(lab.sum()) for c, lab in picked}
         if not picked:
             return False
         return self._apply_flips(hyp, picked, opt, render_terms, run)
-
-    def hypothesis_labels(self, d6: torch.Tensor, u, chains: list, margin: float, render_terms: bool) -> list:
-        """Per chain, the frames (T,) bool where its hypothesis beats the current fit (fit/flip.py best_labels):
-        ``d6`` (1 + C, T, J, 6) and bounded angles ``u`` (1 + C, T, Jb, 3) or None, the current fit first, scored by
-        the objective's per-frame energies (track visibility from each pose's z-buffer) and the smoothness between
-        frames on the chain's vertices."""
-        from . import flip as F
-
-        params, obj = self.params, self.obj
-        n, T = int(d6.shape[0]), params.n_frames
-        tol = float(self.s1.track_occlusion_tol) if self.occ_every > 0 else None
-        with torch.no_grad():
-            R = params.rotations_of(d6.flatten(0, 1), None if u is None else u.flatten(0, 1))
-            t = params.translations().detach().repeat(n, 1, 1)
-            cam = obj.loss_fn.cam
-            chunk = frames_per_batch(self.s1.batch_frames, int(R.shape[0]), R.device, cam.width * cam.height)
-            frames = torch.arange(T, device=R.device).repeat(n)
-            energy = obj.frame_energies(R, t, frames, chunk, render_terms, tol).reshape(n, T)
-            mats = obj.model.skinning(R, t).reshape((n, T) + R.shape[1:-2] + (4, 4))
-            pair = F.chain_pair_costs(obj.model, mats, chains, float(self.s1.weights.smooth1), T, self.diag)
-        return F.best_labels(energy.double().cpu().numpy(), pair.double().cpu().numpy(), margin)[0]
-
-    def flip_refit(self, offset: int, final: tuple) -> tuple:
-        """Refitted depth-flip hypotheses (``stage1.flip_refit``, fit/flip.py): every limb chain mirrored in every
-        frame and the whole fit continued from there; then per chain and frame the refitted chain or the first fit's
-        (:meth:`hypothesis_labels`), kept where the full objective is lower and polished.  The (total, terms,
-        iteration) of the parameters it leaves; the run is recorded in ``state["flip_refit"]``."""
-        from . import flip as F
-
-        params, obj, fc = self.params, self.obj, self.s1.flip_refit
-        hyp = F.build_hypotheses(params, obj.model, self.refit_chains, self.eye, math.radians(fc.min_out_deg))
-        run = {"tried": [self.names[c.root] for c in hyp.chains], "taken": {}, "energy_before": None,
-               "energy_after": None, "kept": False}
-        self.state["flip_refit"] = run
-        if not hyp.chains:
-            return final
-        base = params.state()
-        with torch.no_grad():
-            for (p, col), val in zip(hyp.slots, hyp.values):
-                p[:, col] = val.to(p.dtype)
-        self.run(int(fc.iterations), offset, True, searches=False)
-        other = params.state()
-        params.load_state(base)
-        if self.occ_every > 0:
-            self.update_occlusion()
-        before = self.obj(params, False, True)
-        d6, u = F.chain_mixes(params, hyp.chains, other, obj.model)
-        labels = self.hypothesis_labels(d6, u, hyp.chains, float(fc.margin), True)
-        picked = [(c, lab) for c, lab in enumerate(labels) if lab.any()]
-        run.update(energy_before=float(before[0]), taken={self.names[hyp.chains[c].root]: int(lab.sum())
-                                                          for c, lab in picked})
-        for c, lab in picked:
-            F.take_mix(params, (d6, u), c, hyp.chains[c], lab)
-        if self.occ_every > 0 and picked:
-            self.update_occlusion()
-        after = self.obj(params, False, True) if picked else before
-        run.update(energy_after=float(after[0]), kept=bool(picked) and after[0] < before[0])
-        if not run["kept"]:
-            params.load_state(base)
-            if self.occ_every > 0 and picked:
-                self.update_occlusion()
-            return before[0], before[1], final[2]
-        n_pol = int(fc.polish)
-        return self.run(n_pol, offset + int(fc.iterations), True, searches=False) if n_pol else \
-            (after[0], after[1], offset + int(fc.iterations))
 
     def _apply_flips(self, hyp, picked: list, opt, render_terms: bool, run: dict) -> bool:
         """Apply the picked (chain, frame labels) flips; keep them only if the full objective (its track term with
@@ -698,15 +645,6 @@ class _Phases:
         return True
 
 
-def _refit_note(phases: _Phases) -> str:
-    """Why the refitted flip hypotheses did not run."""
-    if not phases.s1.flip_refit.enabled:
-        return "off (stage1.flip_refit.enabled = false)"
-    if not phases.refit_chains:
-        return "off: no limb chains, or a loss with no per-frame energy"
-    return "off: the fit stopped early or has no rendered phase"
-
-
 def _finish_report(phases: _Phases, obj: Objective, params, art, notes: dict, flip_note: str, final: tuple,
                    device, seconds: float, saved) -> dict:
     """The stage-1 report (see :func:`fit_motion`)."""
@@ -733,7 +671,6 @@ def _finish_report(phases: _Phases, obj: Objective, params, art, notes: dict, fl
         "flip": {"enabled": bool(phases.chains), "note": flip_note,
                  "chains": [phases.names[c.root] for c in phases.chains], "runs": flip_runs,
                  "flips_kept": sum(len(r["flipped"]) for r in flip_runs if r["kept"])},
-        "flip_refit": phases.state.get("flip_refit") or {"kept": False, "note": _refit_note(phases)},
         "objective": objective_terms(obj.loss_fn, phases.s1, obj.priors, obj.clip_priors, params.bounded is not None),
         "warnings": phases.warnings,
     }
@@ -750,14 +687,11 @@ def _run_phases(phases: _Phases, params, n_pre: int, n_main: int, saved) -> tupl
         params.load_state(saved["params"])
         phases.curve[:], phases.warnings[:] = saved["curve"], saved["warnings"]
         phases.state.update(saved["state"])
-        final = phases.run(n_main, n_pre, True, saved["i"], saved)
-    else:
-        if n_pre:
-            final = phases.run(n_pre, 0, False)
-        if not phases.state["stop"] or not n_pre:
-            final = phases.run(n_main, n_pre, True)
-    if phases.refit_chains and n_main and not phases.state["stop"]:  # refitted flip hypotheses (stage1.flip_refit)
-        final = phases.flip_refit(n_pre + n_main, final)
+        return phases.run(n_main, n_pre, True, saved["i"], saved)
+    if n_pre:
+        final = phases.run(n_pre, 0, False)
+    if not phases.state["stop"] or not n_pre:
+        final = phases.run(n_main, n_pre, True)
     return final
 
 
@@ -800,8 +734,8 @@ def fit_motion(mesh: Mesh, rig: Rig, reference: Reference, cfg=None, ctx=None, i
 
         init, body = body_init(model, rig, mesh, reference, loss_fn, cfg, batches, device, ctx, mirror_axis)
     # the limb chains (the articulation model's, its geometry where it is off) serve the gait prior and the flips
-    limbs = _limbs(rig, mesh, s1, art, mirror_axis) if s1.flip.enabled or s1.flip_refit.enabled or s1.gait.enabled \
-        or s1.medial.enabled or s1.abduction.enabled else []
+    limbs = _limbs(rig, mesh, s1, art, mirror_axis) \
+        if s1.flip.enabled or s1.gait.enabled or s1.medial.enabled or s1.abduction.enabled else []
     priors, clip_priors, notes = _prepare_priors(mesh, rig, reference, s1, model, diag, (mirror_axis, mirror_note),
                                                  art, limbs, device, warnings)
     from .medial import medial_prior  # limb bones on the masks' medial axis (fit/medial.py, ``stage1.medial``)
@@ -811,7 +745,6 @@ def fit_motion(mesh: Mesh, rig: Rig, reference: Reference, cfg=None, ctx=None, i
     obj = Objective(model, loss_fn, rig.parents, math.radians(s1.theta_hat_deg), float(s1.weights.reg), batches, T,
                     priors, clip_priors, ctx)
     chains, flip_note = flip_chains(s1, limbs, mirror_axis, loss_fn)
-    refit = limbs if s1.flip_refit.enabled and hasattr(loss_fn, "frame_energy") else []
     w2c = np.asarray(cam.world_to_cam, np.float64)
     eye = torch.as_tensor(-w2c[:3, :3].T @ w2c[:3, 3], device=device, dtype=torch.float32)
     # phase 1 (cheap, no rendering): tracks + smoothness + reg, only when the main loss renders
@@ -823,8 +756,7 @@ def fit_motion(mesh: Mesh, rig: Rig, reference: Reference, cfg=None, ctx=None, i
     for start in starts:
         params = (params_from_motion(start, device, rig=rig, n_frames=T, articulation=art) if start is not None
                   else init_params(T, rig.n_joints, device, articulation=art))
-        phases = _Phases(obj, params, s1, diag, rig, device, t_start, n_pre, resume, chains, eye, list(warnings),
-                         refit)
+        phases = _Phases(obj, params, s1, diag, rig, device, t_start, n_pre, resume, chains, eye, list(warnings))
         runs.append((params, phases, _run_phases(phases, params, n_pre, n_main, saved)))
     params, phases, final = min(runs, key=lambda r: r[2][0] if math.isfinite(r[2][0]) else math.inf)
     if len(runs) == 2:
