@@ -165,6 +165,9 @@ class AbductionConfig:
 
     RANGES: ClassVar[dict] = {"weight": (0.0, 1e4), "pair_tol": (0.0, 1.0), "interior": (0.0, 1.0)}
 
+    # off by default: better on the tuning cases and on RobotExpressive at azimuth 30 and running, but CesiumMan at
+    # azimuth 30 went 1.79 -> 2.33 % (its near arm pulled toward a far arm the fit had over-abducted), CPU --quick,
+    # benchmarks/results/bench_cpu_quick_twin_abduction.json (variants stage1 vs abduction)
     enabled: bool = False
     weight: float = 1.0  # x mean over pairs, frames of blind x seen x the squared gap of the abduction changes (rad)
     pair_tol: float = 0.05  # twins: a chain's mirrored rest joints within this x the diagonal of the other's
