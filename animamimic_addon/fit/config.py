@@ -154,6 +154,27 @@ class GaitConfig:
 
 
 @dataclass
+class AbductionConfig:
+    """Paired limbs abduct alike (fit/abduction.py): a limb seen against the body (its visible track points deep
+    inside the mask) or hidden is pulled toward its mirror twin's sideways lift out of the sagittal plane (measured in
+    the frame of the joint the limb hangs from, as a change from the rest pose) where the twin is seen along an
+    outline, whatever the phase of their forward and back swing.  Resolves the sideways slide along the viewing ray
+    that one view leaves free where the mask cannot place the limb.  Off by itself without a mirror plane, mirror
+    pairs of limbs, legs, tracks or masks.
+    """
+
+    RANGES: ClassVar[dict] = {"weight": (0.0, 1e4), "pair_tol": (0.0, 1.0), "interior": (0.0, 1.0)}
+
+    # off by default: better on the tuning cases and on RobotExpressive at azimuth 30 and running, but CesiumMan at
+    # azimuth 30 went 1.79 -> 2.33 % (its near arm pulled toward a far arm the fit had over-abducted), CPU --quick,
+    # benchmarks/results/bench_cpu_quick_twin_abduction.json (variants stage1 vs abduction)
+    enabled: bool = False
+    weight: float = 1.0  # x mean over pairs, frames of blind x seen x the squared gap of the abduction changes (rad)
+    pair_tol: float = 0.05  # twins: a chain's mirrored rest joints within this x the diagonal of the other's
+    interior: float = 0.03  # a track point deeper inside the mask than this x its bounding-box diagonal is off-outline
+
+
+@dataclass
 class MedialConfig:
     """Limb bones on the mask's medial axis (fit/medial.py): sample points along each limb bone, projected, are pulled
     toward the nearest pixel of the reference mask's skeleton, where the fit's z-buffer shows that limb, the mask is
@@ -240,3 +261,4 @@ class Stage1Config:
     flip: FlipConfig = field(default_factory=FlipConfig)
     gait: GaitConfig = field(default_factory=GaitConfig)
     medial: MedialConfig = field(default_factory=MedialConfig)
+    abduction: AbductionConfig = field(default_factory=AbductionConfig)

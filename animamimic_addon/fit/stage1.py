@@ -19,6 +19,10 @@ Paired limbs (``stage1.gait``, fit/gait.py): where the rig has mirror pairs of l
 gait period P, each limb's rotations are pulled toward its twin's mirrored half a period away, weighted by how hidden
 the limb is per frame (the far legs a single view barely sees); the report's ``gait`` says whether it ran and why.
 
+Twins' abduction (``stage1.abduction``, fit/abduction.py): a limb chain seen against the body (its visible tracks deep
+inside the mask) or hidden is pulled toward its mirror twin's sideways lift out of the sagittal plane where the twin
+is seen along an outline; the report's ``abduction`` says whether it ran and why.
+
 Limb bones on the mask's medial axis (``stage1.medial``, fit/medial.py, off by default): sample points along each
 limb bone are pulled toward the nearest pixel of the reference mask's skeleton where the fit shows that limb, the mask
 is thin there and the skeleton is near (a capped pull); the report's ``medial`` says whether it ran and why.
@@ -320,7 +324,7 @@ def objective_terms(loss_fn, s1, priors, clip_priors, bounded: bool) -> list:
       + w_smooth1 E_smooth1 + w_smooth2 E_smooth2 + w_reg E_reg                            (motion regularity)
       + w_anchor E_anchor | w_lateral E_lateral                                             (depth from one view)
       + w_floor E_floor + w_stance E_stance                                                 (ground and contact)
-      + w_hinge E_hinge + w_gait E_gait                                                  (paired limbs, fit/gait.py)
+      + w_hinge E_hinge + w_gait E_gait + w_abduction E_abduction       (paired limbs, fit/gait.py, fit/abduction.py)
       + w_medial E_medial                                           (limb bones on the masks' skeleton, fit/medial.py)
     subject to the articulation model (bounded joint angles, fit/params.py: a reparametrisation, weight "hard").
     """
@@ -423,8 +427,15 @@ def _prepare_priors(mesh: Mesh, rig: Rig, reference: Reference, s1, model: RigMo
     gait, gait_note = gait_prior(rig, mesh, reference, limbs, mirror_axis, s1.gait, diag, device)
     if gait is not None:
         clip_priors.append(gait)
+    from .abduction import abduction_prior  # a blind limb follows its twin's lift (fit/abduction.py)
+
+    abduction, abduction_note = abduction_prior(rig, mesh, reference, model, limbs, mirror_axis, s1.abduction, diag,
+                                                device)
+    if abduction is not None:
+        clip_priors.append(abduction)
     notes = {"depth_prior": sorted(use) if use else ["none"], "depth_prior_note": lateral_note,
-             "depth_anchor_mode": anchor_mode, "ground_note": ground_note, "gait": gait_note}
+             "depth_anchor_mode": anchor_mode, "ground_note": ground_note, "gait": gait_note,
+             "abduction": abduction_note}
     return priors, clip_priors, notes
 
 
@@ -734,8 +745,8 @@ def fit_motion(mesh: Mesh, rig: Rig, reference: Reference, cfg=None, ctx=None, i
 
         init, body = body_init(model, rig, mesh, reference, loss_fn, cfg, batches, device, ctx, mirror_axis)
     # the limb chains (the articulation model's, its geometry where it is off) serve the gait prior and the flips
-    limbs = _limbs(rig, mesh, s1, art, mirror_axis) if s1.flip.enabled or s1.gait.enabled or s1.medial.enabled \
-        else []
+    limbs = _limbs(rig, mesh, s1, art, mirror_axis) \
+        if s1.flip.enabled or s1.gait.enabled or s1.medial.enabled or s1.abduction.enabled else []
     priors, clip_priors, notes = _prepare_priors(mesh, rig, reference, s1, model, diag, (mirror_axis, mirror_note),
                                                  art, limbs, device, warnings)
     from .medial import medial_prior  # limb bones on the masks' medial axis (fit/medial.py, ``stage1.medial``)
