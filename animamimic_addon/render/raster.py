@@ -228,39 +228,30 @@ def _scatter_amax_sorted_(buf: torch.Tensor, idx: torch.Tensor, key: torch.Tenso
     buf[i3] = torch.maximum(buf[i3], k3)
 
 
-def _chunks(cnt: torch.Tensor, max_pairs: int):
-    """Face ranges [a, b) whose pair counts sum to about max_pairs (a single face may exceed it)."""
+def _chunks(cnt: torch.Tensor, max_pairs: int, total: int | None = None):
+    """Face ranges (a, b, pairs, pairs before a) of [a, b) whose pair counts sum to about max_pairs (a single
+    face may exceed it).  ``total``: the sum of ``cnt`` when the caller has read it already (no host read then,
+    unless there is more than one chunk)."""
     n = cnt.numel()
-    if n == 0:
+    if n == 0 or total == 0:
         return []
-    cum = torch.cumsum(cnt, 0)
-    total = int(cum[-1].item())
+    if total is None or total > max_pairs:
+        cum = torch.cumsum(cnt, 0)
+        total = int(cum[-1].item()) if total is None else total
     if total == 0:
         return []
     if total <= max_pairs:
-        return [(0, n, total)]
+        return [(0, n, total, 0)]
     cuts = torch.searchsorted(cum, torch.arange(max_pairs, total, max_pairs, device=cnt.device), right=True)
     bounds = torch.unique(torch.cat([torch.tensor([0, n], device=cnt.device), cuts.clamp(0, n)]))
     ends = cum[bounds[1:] - 1]
     starts = torch.cat([torch.zeros(1, dtype=cum.dtype, device=cum.device), cum[bounds[1:-1] - 1]])
     out = []
-    for a, b, c in zip(bounds[:-1].tolist(), bounds[1:].tolist(), (ends - starts).tolist()):  # few chunks: small lists
+    for a, b, c, s in zip(bounds[:-1].tolist(), bounds[1:].tolist(), (ends - starts).tolist(),
+                          starts.tolist()):  # few chunks: small lists
         if c > 0:
-            out.append((a, b, c))
+            out.append((a, b, c, s))
     return out
-
-
-def _enumerate(itab: torch.Tensor, a: int, b: int, n_pairs: int, W: int):
-    """Pairs of faces a..b: local face index, pixel x, pixel y (batch-stacked rows) for each (pixel, face)."""
-    dev = itab.device
-    cnt = itab[a:b, 1] * itab[a:b, 2]
-    pf = torch.repeat_interleave(torch.arange(a, b, device=dev), cnt, output_size=n_pairs)
-    t = itab[pf]  # (N, 5): excl, nx, ny, i0, row0
-    off = torch.arange(n_pairs, device=dev) + itab[a, 0] - t[:, 0]
-    ly = torch.div(off, t[:, 1], rounding_mode="floor")
-    x = t[:, 3] + off - ly * t[:, 1]
-    y = t[:, 4] + ly
-    return pf, x, y
 
 
 class _Setup:
@@ -337,13 +328,30 @@ class _Setup:
         return shade
 
 
-def _coverage(S: _Setup, cfg: RenderConfig, need_z: bool, finite: torch.Tensor | None = None):
+def _read_sizes(S: _Setup, finite: torch.Tensor | None, edges: _EdgeTable | None):
+    """The one host read before the scanline pass: (row count of the coverage pass, pixel pairs of the
+    silhouette edges or 0).  ``finite`` (a 0-d bool: all vertices finite) comes back in the same read;
+    InputError when it is false."""
+    with torch.no_grad():
+        ny = S.ny.reshape(-1)
+        parts = [ny.sum()]
+        if finite is not None:
+            parts.append(finite.to(ny.dtype))
+        if edges is not None:
+            parts.append(edges.total)
+        got = torch.stack(parts).tolist()
+    if finite is not None and not got[1]:
+        raise InputError("verts", "contains NaN or inf")
+    return got[0], (got[-1] if edges is not None else 0)
+
+
+def _coverage(S: _Setup, cfg: RenderConfig, need_z: bool, nrow: int):
     """No-grad scanline pass over drawn faces: (B*H*W,) packed z-buffer key (-1 = empty; or None) and coverage.
 
     Per (face, pixel row) the triangle's span at the row centre is intersected with its three
     edges, then only the pixel centres inside the span are enumerated (inclusive, +-1e-5 px,
-    so shared edges never leave gaps).  ``finite`` (a 0-d bool: all vertices finite) is read
-    back with the row count, in the same host sync; InputError when it is false.
+    so shared edges never leave gaps).  ``nrow``: the total row count (``S.ny`` summed, read by
+    :func:`_read_sizes`).
     """
     B, F, W, H = S.B, S.F, S.W, S.H
     dev = S.P.device
@@ -352,10 +360,6 @@ def _coverage(S: _Setup, cfg: RenderConfig, need_z: bool, finite: torch.Tensor |
     covered = torch.zeros(n_pix, dtype=torch.bool, device=dev)
     with torch.no_grad():
         ny = S.ny.reshape(-1)  # rows per face (0: not drawn); faces with none enumerate nothing
-        ok = torch.ones((), dtype=torch.bool, device=dev) if finite is None else finite
-        nrow, fin = torch.stack([ny.sum(), ok.to(ny.dtype)]).tolist()
-        if not fin:
-            raise InputError("verts", "contains NaN or inf")
         if nrow == 0:
             return zbuf, covered
         pf = torch.repeat_interleave(torch.arange(ny.numel(), device=dev), ny, output_size=nrow)  # global bf
@@ -383,9 +387,9 @@ def _coverage(S: _Setup, cfg: RenderConfig, need_z: bool, finite: torch.Tensor |
         if need_z:
             pl = S.plane.reshape(-1, 3).index_select(0, bf_row)
             ztab = torch.stack([pl[:, 0], pl[:, 1] * yc + pl[:, 2]], 1)  # iz = a * (col + 0.5) + zrow
-        for a, b, n in _chunks(nx, cfg.max_pairs):
+        for a, b, n, s0 in _chunks(nx, cfg.max_pairs):
             pr = torch.repeat_interleave(torch.arange(a, b, device=dev), nx[a:b], output_size=n)
-            k = torch.arange(n, device=dev) + int(excl[a]) if a else torch.arange(n, device=dev)
+            k = torch.arange(s0, s0 + n, device=dev)
             t = itab.index_select(0, pr)
             pix = k + t[:, 0]
             if need_z:
@@ -399,124 +403,178 @@ def _coverage(S: _Setup, cfg: RenderConfig, need_z: bool, finite: torch.Tensor |
     return zbuf, covered
 
 
-def _seg_d2(ax, ay, bx, by, fx, fy):
-    """Squared distance from points (fx, fy) to segments a-b, and the closest points."""
-    ex, ey = bx - ax, by - ay
+_CONST_CACHE: dict = {}
+
+
+def _const(key: tuple, make):
+    """Small constant tensor ``make()`` memoised on ``key`` (which names its dtype / device): made once, not per
+    render."""
+    hit = _CONST_CACHE.get(key)
+    if hit is None:
+        if len(_CONST_CACHE) > 64:
+            _CONST_CACHE.clear()
+        hit = _CONST_CACHE[key] = make()
+    return hit
+
+
+@dataclass
+class _EdgeTable:
+    """No-grad table of every face edge of a batch, id (b F + f) 3 + k (corner k -> k + 1): fixed shape.
+
+    cnt (E,): pixel centres in the edge's bbox grown by the soft radius, 0 unless it is a contour
+    edge; ints (4, E): pairs before the edge, bbox width, pixel index of the bbox's first pixel,
+    index of the frame's pixel (0, 0) in the padded mask; flts (9, E): the first pixel's centre
+    (x, y), corner a (x, y), e = b - a (x, y), |e|^2 + 1e-20, unit normal pointing away from the
+    face (x, y)."""
+
+    cnt: torch.Tensor
+    ints: torch.Tensor
+    flts: torch.Tensor
+    total: torch.Tensor  # 0-d: cnt summed (read back by _read_sizes)
+    pad: int  # mask padding (px): every probe of a pair within the soft radius lies inside it
+
+
+def _edge_table(S: _Setup) -> _EdgeTable | None:
+    """The silhouette edges' table (None without faces or soft radius); non-contour edges enumerate no pixel."""
+    B, F, W, H, r = S.B, S.F, S.W, S.H, S.r
+    if F == 0 or r <= 0:
+        return None
+    dev = S.P.device
+    pad = int(math.ceil(2 * r + 1.75)) + 2  # |probe - pixel centre| < 2 r + 1.75, + the bilinear corner
+    with torch.no_grad():
+        Pa = S.P  # (B, F, 3, 2) corner k
+        Pb = Pa.roll(-1, 2)
+        e, c = Pb - Pa, Pa.roll(-2, 2) - Pa
+        ex, ey = e.unbind(-1)
+        l2 = ex * ex + ey * ey
+        ln = torch.sqrt(l2).clamp_min(1e-12)
+        nxo, nyo = ey / ln, -ex / ln
+        flip = (nxo * c[..., 0] + nyo * c[..., 1]) > 0  # make the normal point away from the face
+        nxo = torch.where(flip, -nxo, nxo)
+        nyo = torch.where(flip, -nyo, nyo)
+        lim = float(max(W, H) + 2)
+        c0 = torch.ceil((torch.minimum(Pa, Pb) - r).clamp(-2, lim) - 0.5).long().clamp_min(0)  # (x, y) first
+        last = _const(("last", W, H, dev), lambda: torch.tensor([W - 1, H - 1], device=dev))
+        c1 = torch.minimum(torch.floor((torch.maximum(Pa, Pb) + r).clamp(-2, lim) - 0.5).long(), last)
+        ext = (c1 - c0 + 1).clamp_min(0)
+        cnt = (ext.prod(-1) * S.contour).reshape(-1)
+        cum = torch.cumsum(cnt, 0)
+        rows = _const(("rows", B, F, W, H, pad, dev), lambda: _frame_rows(B, F, W, H, pad, dev))
+        first = (c0[..., 1] * W + c0[..., 0]).reshape(-1) + rows[0]
+        ints = torch.stack([cum - cnt, ext[..., 0].reshape(-1), first, rows[1]])
+        c0f = c0.to(Pa.dtype) + 0.5
+        flts = torch.stack([c0f[..., 0], c0f[..., 1], Pa[..., 0], Pa[..., 1], ex, ey, l2 + 1e-20, nxo,
+                            nyo]).reshape(9, -1)
+    return _EdgeTable(cnt, ints, flts, cum[-1], pad)
+
+
+def _frame_rows(B: int, F: int, W: int, H: int, pad: int, dev):
+    """(2, B*F*3) per face edge: its frame's first pixel index b H W and the index of the frame's pixel (0, 0)
+    in the (B, H + 2 pad, W + 2 pad) padded mask."""
+    b = torch.arange(B, device=dev).repeat_interleave(F * 3)
+    Wp, Hp = W + 2 * pad, H + 2 * pad
+    return torch.stack([b * (H * W), (b * Hp + pad) * Wp + pad])
+
+
+def _closest(ax, ay, ex, ey, den, fx, fy):
+    """Squared distance from points (fx, fy) to segments a -> a + e (den = |e|^2 + 1e-20), and the closest
+    points."""
     qx, qy = fx - ax, fy - ay
-    tt = ((qx * ex + qy * ey) / (ex * ex + ey * ey + 1e-20)).clamp(0, 1)
+    tt = ((qx * ex + qy * ey) / den).clamp(0, 1)
     cx, cy = ax + tt * ex, ay + tt * ey
     dx, dy = fx - cx, fy - cy
     return dx * dx + dy * dy, cx, cy
 
 
-def _silhouette_edges(S: _Setup, covered: torch.Tensor, cfg: RenderConfig):
-    """No-grad: per pixel the nearest visible silhouette edge within the soft radius ((B*H*W,) edge id or -1), edge
-    list."""
-    B, F, W, H = S.B, S.F, S.W, S.H
-    dev = S.P.device
+def _seg_d2(ax, ay, bx, by, fx, fy):
+    """Squared distance from points (fx, fy) to segments a-b, and the closest points."""
+    ex, ey = bx - ax, by - ay
+    return _closest(ax, ay, ex, ey, ex * ex + ey * ey + 1e-20, fx, fy)
+
+
+def _edge_pairs(T: _EdgeTable, a: int, b: int, n: int, s0: int, W: int, r2: float):
+    """(pixel centre, edge) pairs of edges a..b (pairs s0 .. s0 + n) within the soft radius: edge id, pixel index,
+    squared distance, closest point (x, y), outward normal (x, y), padded-mask index of the frame's pixel (0, 0)."""
+    dev = T.cnt.device
+    pe = torch.repeat_interleave(torch.arange(a, b, device=dev), T.cnt[a:b], output_size=n)
+    excl, nx, first, pbase = T.ints.index_select(1, pe).unbind(0)
+    fx0, fy0, ax, ay, ex, ey, den, ox, oy = T.flts.index_select(1, pe).unbind(0)
+    off = torch.arange(s0, s0 + n, device=dev) - excl
+    ly = torch.div(off, nx, rounding_mode="floor")
+    lx = off - ly * nx
+    d2, cx, cy = _closest(ax, ay, ex, ey, den, fx0 + lx.to(fx0.dtype), fy0 + ly.to(fy0.dtype))
+    sel = (d2 < r2).nonzero().squeeze(1)
+    return tuple(t.index_select(0, sel) for t in (pe, first + ly * W + lx, d2, cx, cy, ox, oy, pbase))
+
+
+def _probe_bg(bg: torch.Tensor, Wp: int, ro, cx, cy, ox, oy, pbase):
+    """Background fraction (bilinear in the hard mask) summed over the probe points cx + ro_i (ox, oy) beyond
+    the edge, in the order probe, corner (00, 10, 01, 11); bg the flat (B, H + 2 pad, W + 2 pad) background
+    mask, padded with background (Wp = W + 2 pad)."""
+    sx = cx + ox * ro - 0.5  # (probes, N)
+    sy = cy + oy * ro - 0.5
+    x0f, y0f = torch.floor(sx), torch.floor(sy)
+    tx, ty = sx - x0f, sy - y0f
+    ux, uy = 1 - tx, 1 - ty
+    wt = torch.stack([ux, tx, ux, tx], 1) * torch.stack([uy, uy, ty, ty], 1)  # (probes, 4, N)
+    dev = bg.device
+    corner = _const(("corner", Wp, dev), lambda: torch.tensor([0, 1, Wp, Wp + 1], device=dev)[None, :, None])
+    idx = (pbase + y0f.long() * Wp + x0f.long())[:, None] + corner  # (probes, 4, N)
+    w, *terms = (wt * bg.index_select(0, idx.reshape(-1)).reshape(wt.shape)).reshape(-1, cx.shape[0]).unbind(0)
+    for t in terms:
+        w = w + t
+    return w
+
+
+def _silhouette_edges(S: _Setup, covered: torch.Tensor, T: _EdgeTable | None, total: int, cfg: RenderConfig):
+    """No-grad: per pixel the silhouette edge with the largest effect within the soft radius, as a (B*H*W,) packed
+    key (effect's float32 bits << 32 | face-edge id (b F + f) 3 + k; -1: none), and its probe weight w ((B*H*W,)
+    background fraction, 1 on background pixels); (all -1, None) without edges.  ``total``: the table's pair
+    count (read by :func:`_read_sizes`)."""
+    B, W, H = S.B, S.W, S.H
+    dev, dt = S.P.device, S.P.dtype
     n_pix = B * H * W
-    r = S.r
-    sigma = cfg.sigma
+    if T is None or total == 0:
+        return torch.full((n_pix,), -1, dtype=torch.long, device=dev), None
+    sigma, pad = cfg.sigma, T.pad
     ebuf = torch.full((n_pix,), -1, dtype=torch.long, device=dev)  # amax of (~d2 bits, edge): nearest edge
     with torch.no_grad():
-        e_bf, e_k = S.contour.reshape(-1, 3).nonzero(as_tuple=True)
-        if e_bf.numel() == 0 or r <= 0:
-            return torch.full((n_pix,), -1, dtype=torch.long, device=dev), None, e_bf, e_k
-        P = S.P.reshape(-1, 3, 2)
-        A = P[e_bf, e_k]
-        Bp = P[e_bf, (e_k + 1) % 3]
-        Cp = P[e_bf, (e_k + 2) % 3]
-        ex, ey = Bp[:, 0] - A[:, 0], Bp[:, 1] - A[:, 1]
-        ln = torch.sqrt(ex * ex + ey * ey).clamp_min(1e-12)
-        nxo, nyo = ey / ln, -ex / ln
-        flip = (nxo * (Cp[:, 0] - A[:, 0]) + nyo * (Cp[:, 1] - A[:, 1])) > 0  # make the normal point away from the face
-        nxo = torch.where(flip, -nxo, nxo)
-        nyo = torch.where(flip, -nyo, nyo)
-        lim = float(max(W, H) + 2)
-        xmin = (torch.minimum(A[:, 0], Bp[:, 0]) - r).clamp(-2, lim)
-        xmax = (torch.maximum(A[:, 0], Bp[:, 0]) + r).clamp(-2, lim)
-        ymin = (torch.minimum(A[:, 1], Bp[:, 1]) - r).clamp(-2, lim)
-        ymax = (torch.maximum(A[:, 1], Bp[:, 1]) + r).clamp(-2, lim)
-        i0 = torch.ceil(xmin - 0.5).long().clamp(0, W)
-        i1 = torch.floor(xmax - 0.5).long().clamp(-1, W - 1)
-        j0 = torch.ceil(ymin - 0.5).long().clamp(0, H)
-        j1 = torch.floor(ymax - 0.5).long().clamp(-1, H - 1)
-        nx = (i1 - i0 + 1).clamp_min(0)
-        ny = (j1 - j0 + 1).clamp_min(0)
-        cnt = nx * ny
-        excl = torch.cumsum(cnt, 0) - cnt
-        row0 = j0 + torch.div(e_bf, F, rounding_mode="floor") * H
-        itab = torch.stack([excl, nx, ny, i0, row0], 1)
-        etab = torch.stack([A[:, 0], A[:, 1], Bp[:, 0], Bp[:, 1], nxo, nyo], 1)
-        ro = [r + 0.75, r + 1.75]  # probe distances outside the edge (bilinear: 4 pixel centres beyond a straight edge)
-        n_probe = len(ro)
-        ro_t = torch.tensor(ro, dtype=etab.dtype, device=dev)[None]  # (1, probes)
-        # bilinear corners (0,0), (1,0), (0,1), (1,1): weight (cx_w + cx_s tx)(cy_w + cy_s ty), offsets c_dx, c_dy
-        cw = torch.tensor([[1.0, 0.0, 1.0, 0.0], [-1.0, 1.0, -1.0, 1.0], [1.0, 1.0, 0.0, 0.0], [-1.0, -1.0, 1.0, 1.0]],
-                          dtype=etab.dtype, device=dev)
-        cx_w, cx_s, cy_w, cy_s = cw.unbind(0)
-        c_dx = torch.tensor([0, 1, 0, 1], device=dev)
-        c_dy = torch.tensor([0, 0, 1, 1], device=dev)
-        r2 = r * r
-        kp_pix, kp_key, kp_w = [], [], []
-        for a, b, n in _chunks(cnt, cfg.max_pairs):
-            pe, px, py = _enumerate(itab, a, b, n, W)
-            fx = px.to(etab.dtype) + 0.5
-            row = py % H
-            fy = row.to(etab.dtype) + 0.5
-            et = etab[pe]
-            d2, qx, qy = _seg_d2(et[:, 0], et[:, 1], et[:, 2], et[:, 3], fx, fy)
-            sel = (d2 < r2).nonzero().squeeze(1)  # pairs within the soft radius
-            pe, d2, qx, qy, et, row, py = pe[sel], d2[sel], qx[sel], qy[sel], et[sel], row[sel], py[sel]
-            pix = py * W + px[sel]
-            cov = covered[pix]
-            base = py - row
+        bg = Fn.pad((~covered).reshape(B, H, W), (pad, pad, pad, pad), value=True).reshape(-1)
+        ro = _const(("ro", S.r, dt, dev), lambda: torch.tensor([[S.r + 0.75], [S.r + 1.75]], dtype=dt, device=dev))
+        kept = []
+        for a, b, n, s0 in _chunks(T.cnt, cfg.max_pairs, total):
+            pe, pix, d2, cx, cy, ox, oy, pbase = _edge_pairs(T, a, b, n, s0, W, S.r * S.r)
+            cov = covered.index_select(0, pix)
             # covered pixels: weight = background fraction (bilinear in the hard mask) at probes beyond the edge
-            # all probes x 4 bilinear corners at once: (N, probes, 4); summed in the order probe, corner
-            sx = qx[:, None] + et[:, 4:5] * ro_t - 0.5
-            sy = qy[:, None] + et[:, 5:6] * ro_t - 0.5
-            x0f, y0f = torch.floor(sx), torch.floor(sy)
-            tx, ty = (sx - x0f)[..., None], (sy - y0f)[..., None]
-            wt = (cx_w + cx_s * tx) * (cy_w + cy_s * ty)  # (1-tx)(1-ty), tx(1-ty), (1-tx)ty, tx ty
-            ox = x0f.long()[..., None] + c_dx
-            oy = y0f.long()[..., None] + c_dy
-            inimg = (ox >= 0) & (ox < W) & (oy >= 0) & (oy < H)
-            opix = (base[:, None, None] + oy.clamp(0, H - 1)) * W + ox.clamp(0, W - 1)
-            terms = (wt * (~inimg | ~covered[opix]).to(wt.dtype)).reshape(len(d2), -1)
-            w = terms[:, 0]
-            for c in range(1, terms.shape[1]):
-                w = w + terms[:, c]
-            w = torch.where(cov, w / n_probe, torch.ones_like(w))
-            sg = torch.sigmoid(d2 / sigma)
-            amount = torch.where(cov, w * (1 - sg), 1 - sg)  # alpha deficit (covered) or alpha (background)
-            key = torch.where(w > 0, (_bits(amount) << 32) | pe, -1)  # -1: no effect (the buffer starts at -1)
+            w = torch.where(cov, _probe_bg(bg, W + 2 * pad, ro, cx, cy, ox, oy, pbase) / ro.shape[0], 1.0)
+            om = 1 - torch.sigmoid(d2 / sigma)
+            amount = torch.where(cov, w * om, om)  # alpha deficit (covered) or alpha (background)
+            key = torch.where(w > 0, (_bits(amount) << 32) | pe, -2)  # -2: no effect (the buffer starts at -1)
             _scatter_amax_(ebuf, pix, key)
-            kp_pix.append(pix)
-            kp_key.append(key)
-            kp_w.append(w)
-    wbuf = torch.zeros(n_pix, dtype=S.P.dtype, device=dev)
-    for pk, kk, wk in zip(kp_pix, kp_key, kp_w):  # the winner's weight: one (pixel, edge) key wins per pixel
-        win_k = (ebuf.index_select(0, pk) == kk) & (kk >= 0)
-        wbuf.index_add_(0, pk, torch.where(win_k, wk, torch.zeros_like(wk)))
-    win = torch.where(ebuf >= 0, ebuf & _LOW32, torch.full_like(ebuf, -1))
-    return win, wbuf, e_bf, e_k
+            kept.append((pix, key, w))
+    wbuf = torch.zeros(n_pix, dtype=dt, device=dev)
+    for pk, kk, wk in kept:  # the winner's weight: one (pixel, edge) key wins per pixel
+        wbuf.index_add_(0, pk, wk * (ebuf.index_select(0, pk) == kk))
+    return ebuf, wbuf
 
 
-def _soft_alpha(S: _Setup, covered, win, wbuf, e_bf, e_k, cfg: RenderConfig):
-    """Differentiable alpha (B*H*W,): soft edge of the winning silhouette edge, else hard coverage.
+def _soft_alpha(S: _Setup, covered, ekey, wbuf, cfg: RenderConfig):
+    """Differentiable alpha (B*H*W,): soft edge of the winning silhouette edge (``ekey``, ``wbuf``: see
+    :func:`_silhouette_edges`), else hard coverage.
 
     Background pixels: sigmoid(-d^2/sigma); covered pixels: 1 - w (1 - sigmoid(d^2/sigma)) with w
     the fraction of probe points beyond the edge that are background (1 on a plain silhouette).
     """
     dt = S.scr.dtype
     alpha = covered.to(dt)
-    pix = (win >= 0).nonzero().squeeze(1)
+    pix = (ekey >= 0).nonzero().squeeze(1)
     if pix.numel() == 0:
         return alpha
-    e = win[pix]
-    k = e_k[e]
+    e = ekey.index_select(0, pix) & _LOW32
+    bf = torch.div(e, 3, rounding_mode="floor")
+    k = e - 3 * bf
     k1 = (k + 1) % 3
-    g = S.corners.index_select(0, e_bf[e])  # (N,6) differentiable
+    g = S.corners.index_select(0, bf)  # (N,6) differentiable
     ab = torch.gather(g, 1, torch.stack([2 * k, 2 * k + 1, 2 * k1, 2 * k1 + 1], 1))
     fx = (pix % S.W).to(dt) + 0.5
     fy = (torch.div(pix, S.W, rounding_mode="floor") % S.H).to(dt) + 0.5
@@ -602,23 +660,21 @@ def _render(verts, faces, cam, color, uv, texture, outputs, cfg, background, lig
     W, H = S.W, S.H
     n_pix = B * H * W
     need_sel = any(o in outputs for o in ("rgb", "depth", "face_id", "bary"))
-    zbuf, covered = _coverage(S, cfg, need_sel, torch.isfinite(verts).all() if verts.numel() else None)
+    edges = _edge_table(S) if soft else None
+    nrow, n_edge_pairs = _read_sizes(S, torch.isfinite(verts).all() if verts.numel() else None, edges)
+    zbuf, covered = _coverage(S, cfg, need_sel, nrow)
     out = {}
-    if soft:
-        win, wbuf, e_bf, e_k = _silhouette_edges(S, covered, cfg)
-        alpha = _soft_alpha(S, covered, win, wbuf, e_bf, e_k, cfg)
-    else:
-        win = None
-        alpha = covered.to(dt)
+    ekey, wbuf = _silhouette_edges(S, covered, edges, n_edge_pairs, cfg) if soft else (None, None)
+    alpha = _soft_alpha(S, covered, ekey, wbuf, cfg) if wbuf is not None else covered.to(dt)
     if "mask" in outputs:
         out["mask"] = covered.reshape(B, H, W)
     if "alpha" in outputs:
         out["alpha"] = alpha.reshape(B, H, W)
     if need_sel:
-        if win is not None and e_bf.numel():  # and the soft band just outside: the face of the nearest silhouette edge
-            pa = (covered | (win >= 0)).nonzero().squeeze(1)
+        if wbuf is not None:  # and the soft band just outside: the face of the nearest silhouette edge
+            pa = (covered | (ekey >= 0)).nonzero().squeeze(1)
             bf = torch.where(covered.index_select(0, pa), zbuf.index_select(0, pa) & _LOW32,
-                             e_bf.index_select(0, win.index_select(0, pa).clamp_min(0)))
+                             torch.div(ekey.index_select(0, pa) & _LOW32, 3, rounding_mode="floor"))
         else:
             pa = covered.nonzero().squeeze(1)
             bf = zbuf.index_select(0, pa) & _LOW32  # amax of (1/z bits, face): the nearest face
