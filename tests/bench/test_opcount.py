@@ -43,8 +43,8 @@ def test_stage1_iteration_syncs_only_in_the_renderer():
     outside = {k: v for k, v in c.sync_where.items() if "render/raster.py" not in k}
     # the loss terms of every batch come back in one read; per-term float() reads would be ~8 a batch
     assert sum(outside.values()) == 1 and all("tolist" in k for k in outside), outside
-    # the renderer: at most 7 per render (sizes of the sparse pixel / edge lists), no scalar read per face check
-    assert c.summary()["syncs"] - 1 <= 7 * n_batches, c.sync_where
+    # the renderer: at most 5 per render (sizes of the sparse pixel / edge lists), no scalar read per face check
+    assert c.summary()["syncs"] - 1 <= 5 * n_batches, c.sync_where
     assert c.syncs["bool_index"] == 0
 
 
