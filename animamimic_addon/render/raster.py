@@ -199,6 +199,23 @@ def _face_adjacency(faces: torch.Tensor):
     return adj.reshape(F, 3), flip.reshape(F, 3)
 
 
+_NEIGHBOUR_CACHE: dict = {}
+
+
+def _neighbour_code(faces: torch.Tensor, verts: torch.Tensor):
+    """Per mesh (cached): (F,3) face across each edge of the welded mesh (0 where none) and (F,3) code c.  With
+    s = drawn (front + 1) per face, edge k of a drawn face f is smooth (not a contour) iff s[neighbour] ==
+    |c - s[f]|: c = 0 for a consistently wound neighbour (same facing), 3 for a flipped one (opposite facing), -10
+    without a neighbour (never equal)."""
+    wf = welded_faces(faces, verts)
+
+    def make():
+        adj, flip = face_adjacency(wf)
+        return adj.clamp_min(0), torch.where(adj >= 0, flip.long() * 3, -10)
+
+    return _faces_cached(_NEIGHBOUR_CACHE, wf, (), make)
+
+
 def _bits(x: torch.Tensor) -> torch.Tensor:
     """Monotonic int64 key of non-negative floats (their float32 bit pattern)."""
     return x.float().clamp_min(0).contiguous().view(torch.int32).long()
@@ -306,15 +323,12 @@ class _Setup:
             self.plane = torch.stack([((ys1 - ys2) * izc).sum(-1) * inv_a, ((xs2 - xs1) * izc).sum(-1) * inv_a,
                                       ((xs1 * ys2 - xs2 * ys1) * izc).sum(-1) * inv_a], -1)  # (B,F,3)
             self.P = P
-            # contour edges: neighbour missing, not drawn or facing the other way
+            # contour edges (B,F,3) (soft renders only): neighbour missing, not drawn or facing the other way
+            self.contour = None
             if soft and F > 0 and self.r > 0:
-                adj, flip = face_adjacency(welded_faces(faces, verts))
-                nb = adj.clamp_min(0)
-                nb_drawn = drawn[:, nb] & (adj >= 0)
-                same = (front[:, nb] ^ flip) == front[..., None]
-                self.contour = drawn[..., None] & ~(nb_drawn & same)
-            else:
-                self.contour = torch.zeros(B, F, 3, dtype=torch.bool, device=dev)
+                nb, code = _neighbour_code(faces, verts)
+                s = drawn * (front + 1)  # 0: not drawn, 1: back, 2: front
+                self.contour = drawn[..., None] & (s[:, nb] != (code - s[..., None]).abs())
 
     def face_shade(self, lights, cfg: RenderConfig):
         """(B*F,) Lambert shade of each face: ambient + sum_i I_i |n . d_i| (two-sided, camera space)."""
@@ -333,10 +347,9 @@ def _read_sizes(S: _Setup, finite: torch.Tensor | None, edges: _EdgeTable | None
     silhouette edges or 0).  ``finite`` (a 0-d bool: all vertices finite) comes back in the same read;
     InputError when it is false."""
     with torch.no_grad():
-        ny = S.ny.reshape(-1)
-        parts = [ny.sum()]
+        parts = [S.ny.sum()]
         if finite is not None:
-            parts.append(finite.to(ny.dtype))
+            parts.append(finite.to(S.ny.dtype))
         if edges is not None:
             parts.append(edges.total)
         got = torch.stack(parts).tolist()
