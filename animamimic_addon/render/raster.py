@@ -489,11 +489,11 @@ def _frame_rows(B: int, F: int, W: int, H: int, pad: int, dev):
     return torch.stack([b * (H * W), (b * Hp + pad) * Wp + pad])
 
 
-def _closest(ax, ay, ex, ey, den, fx, fy):
-    """Squared distance from points (fx, fy) to segments a -> a + e (den = |e|^2 + 1e-20), and the closest
-    points."""
+def _closest(ax, ay, ex, ey, fx, fy, den=None):
+    """Squared distance from points (fx, fy) to segments a -> a + e, and the closest points; den: |e|^2 + 1e-20
+    when known (computed here otherwise, after the numerator: autograd then sums in the same order as ever)."""
     qx, qy = fx - ax, fy - ay
-    tt = ((qx * ex + qy * ey) / den).clamp(0, 1)
+    tt = ((qx * ex + qy * ey) / (ex * ex + ey * ey + 1e-20 if den is None else den)).clamp(0, 1)
     cx, cy = ax + tt * ex, ay + tt * ey
     dx, dy = fx - cx, fy - cy
     return dx * dx + dy * dy, cx, cy
@@ -501,8 +501,7 @@ def _closest(ax, ay, ex, ey, den, fx, fy):
 
 def _seg_d2(ax, ay, bx, by, fx, fy):
     """Squared distance from points (fx, fy) to segments a-b, and the closest points."""
-    ex, ey = bx - ax, by - ay
-    return _closest(ax, ay, ex, ey, ex * ex + ey * ey + 1e-20, fx, fy)
+    return _closest(ax, ay, bx - ax, by - ay, fx, fy)
 
 
 def _edge_pairs(T: _EdgeTable, a: int, b: int, n: int, s0: int, W: int, r2: float):
@@ -515,7 +514,7 @@ def _edge_pairs(T: _EdgeTable, a: int, b: int, n: int, s0: int, W: int, r2: floa
     off = torch.arange(s0, s0 + n, device=dev) - excl
     ly = torch.div(off, nx, rounding_mode="floor")
     lx = off - ly * nx
-    d2, cx, cy = _closest(ax, ay, ex, ey, den, fx0 + lx.to(fx0.dtype), fy0 + ly.to(fy0.dtype))
+    d2, cx, cy = _closest(ax, ay, ex, ey, fx0 + lx.to(fx0.dtype), fy0 + ly.to(fy0.dtype), den)
     sel = (d2 < r2).nonzero().squeeze(1)
     return tuple(t.index_select(0, sel) for t in (pe, first + ly * W + lx, d2, cx, cy, ox, oy, pbase))
 
