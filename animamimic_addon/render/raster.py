@@ -491,7 +491,8 @@ def _frame_rows(B: int, F: int, W: int, H: int, pad: int, dev):
 
 def _closest(ax, ay, ex, ey, fx, fy, den=None):
     """Squared distance from points (fx, fy) to segments a -> a + e, and the closest points; den: |e|^2 + 1e-20
-    when known (computed here otherwise, after the numerator: autograd then sums in the same order as ever)."""
+    when known, else computed here after the numerator (the plain formula's graph, so its gradients sum in the
+    plain formula's order)."""
     qx, qy = fx - ax, fy - ay
     tt = ((qx * ex + qy * ey) / (ex * ex + ey * ey + 1e-20 if den is None else den)).clamp(0, 1)
     cx, cy = ax + tt * ex, ay + tt * ey
