@@ -16,7 +16,9 @@ Method (soft silhouette edges + hard visibility):
   of to every triangle, so the interior is exactly 1 and interior edges leave no seams.
   Silhouette edges are contour edges (neighbour face missing, not drawn, or facing the other
   way; neighbours found on vertices welded by position, so split seams are not contours),
-  enumerated in their bbox grown by ``r = sqrt(sigma ln(1/eps))`` px.  Background
+  enumerated in their bbox grown by ``r = sqrt(sigma ln(1/eps))`` px (a fixed-shape table of
+  every face edge of the batch, in which other edges enumerate nothing; its pair count comes
+  back in the coverage pass's one read of sizes).  Background
   pixels get ``alpha = sigmoid(-d^2/sigma)``; covered pixels ``1 - w (1 - sigmoid(d^2/sigma))``
   where w is the background fraction of the hard mask (bilinear) at two probe points
   ``r + 0.75`` and ``r + 1.75`` px beyond the edge: 1 on a true silhouette, 0 for a contour
@@ -470,23 +472,23 @@ def _edge_table(S: _Setup) -> _EdgeTable | None:
         last = _const(("last", W, H, dev), lambda: torch.tensor([W - 1, H - 1], device=dev))
         c1 = torch.minimum(torch.floor((torch.maximum(Pa, Pb) + r).clamp(-2, lim) - 0.5).long(), last)
         ext = (c1 - c0 + 1).clamp_min(0)
-        cnt = (ext.prod(-1) * S.contour).reshape(-1)
-        cum = torch.cumsum(cnt, 0)
-        rows = _const(("rows", B, F, W, H, pad, dev), lambda: _frame_rows(B, F, W, H, pad, dev))
-        first = (c0[..., 1] * W + c0[..., 0]).reshape(-1) + rows[0]
-        ints = torch.stack([cum - cnt, ext[..., 0].reshape(-1), first, rows[1]])
+        cnt = ext.prod(-1) * S.contour  # (B, F, 3)
+        cum = torch.cumsum(cnt.reshape(-1), 0)
+        rows = _const(("rows", B, W, H, pad, dev), lambda: _frame_rows(B, W, H, pad, dev))
+        first = c0[..., 1] * W + c0[..., 0] + rows[0]
+        ints = torch.stack([cum.view_as(cnt) - cnt, ext[..., 0], first, rows[1].expand_as(cnt)]).reshape(4, -1)
         c0f = c0.to(Pa.dtype) + 0.5
         flts = torch.stack([c0f[..., 0], c0f[..., 1], Pa[..., 0], Pa[..., 1], ex, ey, l2 + 1e-20, nxo,
                             nyo]).reshape(9, -1)
-    return _EdgeTable(cnt, ints, flts, cum[-1], pad)
+    return _EdgeTable(cnt.reshape(-1), ints, flts, cum[-1], pad)
 
 
-def _frame_rows(B: int, F: int, W: int, H: int, pad: int, dev):
-    """(2, B*F*3) per face edge: its frame's first pixel index b H W and the index of the frame's pixel (0, 0)
-    in the (B, H + 2 pad, W + 2 pad) padded mask."""
-    b = torch.arange(B, device=dev).repeat_interleave(F * 3)
+def _frame_rows(B: int, W: int, H: int, pad: int, dev):
+    """(2, B, 1, 1) per frame b: the index of its first pixel, b H W, and of its pixel (0, 0) in the (B, H + 2 pad,
+    W + 2 pad) padded mask."""
+    b = torch.arange(B, device=dev)
     Wp, Hp = W + 2 * pad, H + 2 * pad
-    return torch.stack([b * (H * W), (b * Hp + pad) * Wp + pad])
+    return torch.stack([b * (H * W), (b * Hp + pad) * Wp + pad]).reshape(2, B, 1, 1)
 
 
 def _closest(ax, ay, ex, ey, fx, fy, den=None):
@@ -550,7 +552,7 @@ def _silhouette_edges(S: _Setup, covered: torch.Tensor, T: _EdgeTable | None, to
     if T is None or total == 0:
         return torch.full((n_pix,), -1, dtype=torch.long, device=dev), None
     sigma, pad = cfg.sigma, T.pad
-    ebuf = torch.full((n_pix,), -1, dtype=torch.long, device=dev)  # amax of (~d2 bits, edge): nearest edge
+    ebuf = torch.full((n_pix,), -1, dtype=torch.long, device=dev)  # amax of (effect bits, edge): the winner
     with torch.no_grad():
         bg = Fn.pad((~covered).reshape(B, H, W), (pad, pad, pad, pad), value=True).reshape(-1)
         ro = _const(("ro", S.r, dt, dev), lambda: torch.tensor([[S.r + 0.75], [S.r + 1.75]], dtype=dt, device=dev))
