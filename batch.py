@@ -388,12 +388,14 @@ def run(args) -> int:
 
 
 def prepare_threads() -> dict:
-    """Thread environment (passive OpenMP wait, pool sizes from the load) before torch, numpy and cv2 load.
+    """Thread environment (passive OpenMP wait, pool sizes from the load) before torch, numpy and cv2 load, and
+    malloc's reuse of freed memory (threads.reuse_freed_memory).
 
     Loads animamimic_addon/threads.py on its own: importing the extension package would import bpy first."""
     spec = importlib.util.spec_from_file_location("animamimic_threads_env", ROOT / "animamimic_addon" / "threads.py")
     mod = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(mod)
+    mod.reuse_freed_memory()  # a headless run: freed temporaries stay in the heap for the next iteration
     return mod.prepare_env()
 
 

@@ -14,7 +14,9 @@ with torch's default 2 threads and active wait took 10x as long as with this mod
   sets ``OMP_WAIT_POLICY=PASSIVE`` (threads sleep instead of spinning at barriers) and the
   BLAS / OpenMP pool sizes, each only where the user has not set it;
 * ``apply`` (pipeline.setup_torch, at the start of every run) sets torch's intra-op threads
-  and OpenCV's threads and returns what it chose for the report.
+  and OpenCV's threads and returns what it chose for the report;
+* ``reuse_freed_memory`` (headless runs: batch.py, the benchmark) keeps glibc's freed large blocks for reuse
+  instead of page-faulting fresh ones in every iteration.
 
 Warp's CPU kernels run on the calling thread, so they need no setting here.
 """
@@ -86,6 +88,36 @@ def prepare_env(requested: int = 0, environ=None) -> dict:
             env[k] = v
             done[k] = v
     return done
+
+
+HEAP_MMAP_THRESHOLD = 256 << 20  # blocks up to this size come from the reusable heap, not fresh mmaps
+HEAP_TRIM_THRESHOLD = 1 << 30  # up to this much freed memory stays at the heap's top for the next allocation
+
+
+def reuse_freed_memory() -> bool:
+    """Headless runs (batch.py, the benchmark): let glibc's malloc keep freed blocks for reuse; True when set.
+
+    By default glibc serves large blocks (its threshold adapts, up to 32 MiB) with fresh ``mmap`` pages and returns
+    them on ``free``; each stage-1 iteration allocates and frees tens of MB of temporaries, so every iteration
+    page-faults them in again (a soft render forward and backward took 0.75x the CPU time with this setting on the
+    2-core machine).  Skipped where the user set glibc's own ``MALLOC_MMAP_THRESHOLD_`` / ``MALLOC_TRIM_THRESHOLD_``,
+    where the C library is not glibc, and inside Blender (a long-lived process keeps the memory it freed).
+    """
+    import ctypes
+    import ctypes.util
+
+    if os.environ.get("MALLOC_MMAP_THRESHOLD_") or os.environ.get("MALLOC_TRIM_THRESHOLD_"):
+        return False
+    name = ctypes.util.find_library("c")
+    if not name or not name.startswith("libc.so"):
+        return False
+    try:
+        libc = ctypes.CDLL(name)
+        m_trim_threshold, m_mmap_threshold = -1, -3  # glibc's mallopt parameter numbers (malloc.h)
+        return bool(libc.mallopt(m_mmap_threshold, HEAP_MMAP_THRESHOLD)) and \
+            bool(libc.mallopt(m_trim_threshold, HEAP_TRIM_THRESHOLD))
+    except (OSError, AttributeError):
+        return False
 
 
 def apply(requested: int = 0) -> dict:

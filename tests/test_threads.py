@@ -38,3 +38,12 @@ def test_apply_sets_torch_threads(monkeypatch):
         assert threads.apply(0)["threads"] == 2 and torch.get_num_threads() == 2
     finally:
         torch.set_num_threads(n0)
+
+
+def test_reuse_freed_memory_sets_glibc_malloc_unless_the_user_did(monkeypatch):
+    import ctypes.util
+
+    glibc = (ctypes.util.find_library("c") or "").startswith("libc.so")
+    assert threads.reuse_freed_memory() is glibc  # this Linux machine: set
+    monkeypatch.setenv("MALLOC_MMAP_THRESHOLD_", "131072")
+    assert threads.reuse_freed_memory() is False  # the user's own glibc tunable wins

@@ -3,9 +3,11 @@
 import os
 import sys
 
+from ..threads import reuse_freed_memory
 from .harness import main
 
 if __name__ == "__main__":
+    reuse_freed_memory()  # as batch.py: freed temporaries stay in the heap for the next iteration
     rc = main()
     sys.stdout.flush()
     sys.stderr.flush()

@@ -58,5 +58,5 @@ def test_forward_kinematics_launches_do_not_grow_with_joints_of_one_level():
             kin.forward_kinematics(parents, torch.eye(4).expand(J, 4, 4), R, torch.zeros(2, J, 3))
         return c.summary()["ops"]
 
-    star = lambda n: [-1] + [0] * (n - 1)  # noqa: E731: one root, n - 1 children: two levels
+    star = lambda n: [-1] + [0] * (n - 1)  # noqa: E731 (one root, n - 1 children: two levels)
     assert ops(star(30)) == ops(star(4))
