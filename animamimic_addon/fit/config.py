@@ -230,7 +230,8 @@ class Stage1Config:
     # move mask edges so frame 0 matches the rendered rest mesh (fit/losses.py); no gain with the depth anchor on
     mask_calibration: bool = False
     # mean: posed vertices' mean depth; rigid: rest centroid moved by the root only; auto: mean where the mesh has one
-    # mirror plane (paired limbs), rigid where it has none (a bending column moves its mean depth; RESULTS.md)
+    # mirror plane (paired limbs), rigid where it has none (a bending column moves its mean depth; RESULTS.md);
+    # trunk: the mean depth of the vertices no limb chain carries (a limb's swing out of the image plane is free)
     depth_anchor_mode: str = "auto"
     depth_anchor_free: float = 0.0  # no anchor penalty within this fraction of the diagonal of the rest depth
     # depth from one view: "auto" uses the no-sidestep prior (the centroid moves in the mesh's mirror plane) where

@@ -131,6 +131,7 @@ class DepthAnchor:
     root: int | None
     centroid: torch.Tensor  # (3,) rest centroid
     free: float = 0.0  # no penalty within this fraction of the diagonal
+    subset: torch.Tensor | None = None  # mode "trunk": the vertices no limb chain carries (rest_z is theirs)
 
     name = "anchor"
 
@@ -140,8 +141,10 @@ class DepthAnchor:
 
     def frames(self, verts: torch.Tensor, mats: torch.Tensor) -> torch.Tensor:
         """(T',) the anchor of each frame."""
-        pts = verts if self.root is None else \
-            (mats[:, self.root, :3, :3] @ self.centroid + mats[:, self.root, :3, 3])[:, None]
+        if self.root is not None:
+            pts = (mats[:, self.root, :3, :3] @ self.centroid + mats[:, self.root, :3, 3])[:, None]
+        else:
+            pts = verts if self.subset is None else verts[:, self.subset]
         return depth_anchor_loss(pts, self.world_to_cam, self.rest_z, self.scale, "none", self.free)
 
 
@@ -302,10 +305,25 @@ def _lateral_prior(mesh: Mesh, rig: Rig, model: RigModel, cam, s1, diag: float, 
 def _anchor_mode(mode: str, paired: bool) -> str:
     """``stage1.depth_anchor_mode`` resolved: auto is "mean" for a mesh with one mirror plane (paired limbs swing in
     opposite phases about a steady mean depth) and "rigid" otherwise (one chain, e.g. a bending column, moves its
-    mean)."""
-    if mode not in ("auto", "mean", "rigid"):
-        raise InputError("stage1.depth_anchor_mode", f"unknown mode {mode!r}; use auto, mean or rigid")
+    mean); "trunk" is the mean over the vertices no limb chain carries (see :func:`trunk_vertices`)."""
+    if mode not in ("auto", "mean", "rigid", "trunk"):
+        raise InputError("stage1.depth_anchor_mode", f"unknown mode {mode!r}; use auto, mean, rigid or trunk")
     return mode if mode != "auto" else ("mean" if paired else "rigid")
+
+
+def trunk_vertices(rig: Rig, limbs: list, min_vertices: int = 3) -> np.ndarray | None:
+    """Indices of the vertices whose skin weight is at most half the limb chains' (``limbs``, fit/flip.py), or None
+    when there are no limbs or fewer than ``min_vertices`` such vertices.
+
+    The anchor's mean depth over them does not move when a limb swings out of the image plane: the swing of a limb
+    toward or away from the camera is what one view cannot see, and the whole mesh's mean depth would tie it to the
+    rest pose's (a T-posed arm lowered at the side moves the mean as much as the body stepping back)."""
+    if not limbs:
+        return None
+    joints = np.unique(np.concatenate([np.asarray(c.joints, np.int64) for c in limbs]))
+    share = (np.asarray(rig.skin_weight) * np.isin(np.asarray(rig.skin_index), joints)).sum(1)
+    idx = np.nonzero(share <= 0.5)[0]
+    return idx if len(idx) >= min_vertices else None
 
 
 def _depth_priors(mode: str, lateral_ok: bool, anchor_on: bool) -> set:
@@ -415,8 +433,16 @@ def _prepare_priors(mesh: Mesh, rig: Rig, reference: Reference, s1, model: RigMo
         rest_z = mean_camera_depth(rest_v, w2c)
         anchor_mode = _anchor_mode(s1.depth_anchor_mode, mirror_axis is not None)
         root_j = int(np.nonzero(rig.parents < 0)[0][0]) if anchor_mode == "rigid" else None
+        subset = None
+        if anchor_mode == "trunk":
+            trunk = trunk_vertices(rig, limbs if limbs else _limbs(rig, mesh, s1, art, mirror_axis))
+            if trunk is None:
+                anchor_mode = "mean (trunk: no limbs)"
+            else:
+                subset = torch.as_tensor(trunk, device=device, dtype=torch.long)
+                rest_z = mean_camera_depth(rest_v[subset], w2c)
         priors.append(DepthAnchor(float(s1.depth_anchor), w2c, rest_z, diag, root_j, rest_v.mean(0),
-                                  float(s1.depth_anchor_free)))
+                                  float(s1.depth_anchor_free), subset))
     clip_priors = [HingePrior(float(s1.weights.hinge), rig.parents)] if s1.weights.hinge > 0 else []
     if "lateral" in use:
         clip_priors.append(lateral)

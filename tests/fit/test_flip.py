@@ -171,3 +171,32 @@ def test_stage1_flips_a_leg_swung_to_the_wrong_side(toward_camera):
     off_on = np.linalg.norm(kin.motion_vertices(rig, m_on, mesh.vertices)[-1, foot] - verts[-1, foot])
     off_off = np.linalg.norm(kin.motion_vertices(rig, m_off, mesh.vertices)[-1, foot] - verts[-1, foot])
     assert off_on < 0.05 and off_off > 0.2, (off_on, off_off)
+
+
+def test_trunk_depth_anchor_leaves_a_limbs_swing_out_of_the_image_plane_free(toward_camera):
+    """stage1.depth_anchor_mode = "trunk": the anchor's mean depth is over the vertices no limb chain carries, so a
+    leg swung toward the camera costs nothing (the mean anchor charges it), while the body moved along the viewing
+    ray costs the same in both modes."""
+    mesh, rig, motion, verts, ref, _ = toward_camera
+    cfg = Config(device="cpu", seed=0)
+    cfg.stage1.iterations, cfg.stage1.pre_iterations, cfg.stage1.lr = 1, 0, 1e-9
+    cfg.stage1.flip.enabled = cfg.stage1.body_init.enabled = False
+    cfg.stage1.depth_anchor, cfg.stage1.depth_prior = 1.0, "anchor"
+    w2c = np.asarray(ref.camera.world_to_cam, np.float64)
+    moved = Motion(motion.fps, np.broadcast_to(np.eye(3, dtype=np.float32), motion.rotations.shape).copy(),
+                   motion.translations.copy(), names=list(rig.names), name="moved")
+    moved.translations[:, 0] += (0.2 * w2c[2, :3]).astype(np.float32)  # the rest pose moved 0.2 along the ray
+    out = {}
+    for mode in ("mean", "trunk"):
+        cfg.stage1.depth_anchor_mode = mode
+        out[mode] = []
+        for m in (motion, moved):
+            _, rep = S.fit_motion(mesh, rig, ref, cfg, init=m)
+            out[mode].append(rep["final"]["anchor"])
+        assert rep["depth_anchor_mode"] == mode
+    assert out["mean"][0] > 3e-3 and out["trunk"][0] < 1e-4, out  # only the mean anchor charges the leg's swing
+    assert abs(out["trunk"][1] - 0.2 / mesh.diagonal()) < 2e-3 and abs(out["mean"][1] - out["trunk"][1]) < 2e-3
+    axis, _ = S.single_mirror_plane(mesh.vertices, cfg.stage1, mesh.diagonal())
+    limbs = S._limbs(rig, mesh, cfg.stage1, S.articulation_of(rig, mesh, cfg.stage1, axis), axis)
+    trunk = S.trunk_vertices(rig, limbs)
+    assert trunk is not None and 3 <= len(trunk) < len(mesh.vertices) and S.trunk_vertices(rig, []) is None
