@@ -24,7 +24,6 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
-import math
 import sys
 import time
 from pathlib import Path
@@ -146,8 +145,9 @@ def trunk_anchor(rig, mesh, limbs, obj):
 
 
 def total_of(terms: dict) -> float:
-    return float(sum(np.sum(v) for k, v in terms.items() if not k.startswith("x_") and k not in ("track_selfvis", "track_visible_n",
-                                                                      "track_selfvis_n")))
+    """The objective's total: every term but the diagnostics (the self-visibility track term, counts, x_*)."""
+    skip = ("track_selfvis", "track_visible_n", "track_selfvis_n")
+    return float(sum(np.sum(v) for k, v in terms.items() if not k.startswith("x_") and k not in skip))
 
 
 def run_one(path: Path, cfg: Config, args, device: str) -> dict:
@@ -262,7 +262,7 @@ def main(argv=None) -> int:
             if pose != "fitted":
                 print(table(r, pose), flush=True)
         Path(args.out).write_text(json.dumps({"command": " ".join(sys.argv), "rows": rows}, indent=1))
-    return 0 if not math.isnan(0.0) else 1
+    return 0
 
 
 if __name__ == "__main__":
