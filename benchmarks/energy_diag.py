@@ -144,6 +144,28 @@ def trunk_anchor(rig, mesh, limbs, obj):
                                                        "none") / obj.n_frames
 
 
+def signed_depths(V, bc, limbs, obj) -> dict:
+    """{x_dz_<part>: (T,) signed mean camera depth of a part less its rest value, % of the diagonal (+ = farther)}
+    for the whole mesh, the trunk (vertices no limb chain carries) and each limb chain."""
+    from animamimic_addon.fit.losses import mean_camera_depth
+
+    w2c = next(p for p in obj.priors if p.name == "anchor").world_to_cam
+    rest = torch.as_tensor(bc.mesh.vertices, device=V.device, dtype=V.dtype)
+    rig, scale = bc.rig, 100.0 / bc.mesh.diagonal()
+    parts = {"mesh": np.arange(len(rest))}
+    joints = np.concatenate([np.asarray(c.joints) for c in limbs]) if limbs else np.zeros(0, int)
+    parts["trunk"] = np.nonzero((rig.skin_weight * np.isin(rig.skin_index, joints)).sum(1) <= 0.5)[0]
+    for c in limbs:
+        parts[rig.names[c.root]] = np.nonzero((rig.skin_weight * np.isin(rig.skin_index, c.joints)).sum(1) > 0.5)[0]
+    out = {}
+    for k, idx in parts.items():
+        i = torch.as_tensor(idx, device=V.device)
+        out[f"x_dz_{k}"] = ((mean_camera_depth(V[:, i], w2c) - mean_camera_depth(rest[i], w2c)) * scale
+                            ).cpu().numpy().astype(np.float64)
+        out[f"x_share_{k}"] = float(len(idx) / len(rest))
+    return out
+
+
 def total_of(terms: dict) -> float:
     """The objective's total: every term but the diagnostics (the self-visibility track term, counts, x_*)."""
     skip = ("track_selfvis", "track_visible_n", "track_selfvis_n")
@@ -200,7 +222,9 @@ def run_one(path: Path, cfg: Config, args, device: str) -> dict:
         res[name] = terms_per_frame(obj, R, t, tol)
         res[name]["total"] = total_of(res[name])
         with torch.no_grad():
-            res[name]["x_anchor_trunk"] = trunk(obj.model.vertices(R, t)).cpu().numpy().astype(np.float64)
+            V = obj.model.vertices(R, t)
+            res[name]["x_anchor_trunk"] = trunk(V).cpu().numpy().astype(np.float64)
+            res[name].update(signed_depths(V, bc, limbs, obj))
     row = {"asset": path.stem, "clip": base.get("clip"), "azimuth": float(args.azimuth), "loss_report": rep["loss"],
            "loss_recomputed_as_left": float(check_raw),
            "loss_recomputed": float(check_total), "body_init": rep.get("body_init"), "objective": rep.get("objective"),
@@ -218,7 +242,7 @@ def table(row: dict, pose: str) -> str:
              f"frames where {pose} is higher)",
              f"{'term':<16}{'fitted':>10}{pose[:12]:>14}{'diff':>10}  worse-frames"]
     for k in f:
-        if k.endswith("_n"):
+        if k.endswith("_n") or k.startswith(("x_dz", "x_share")):
             continue
         a, b = np.asarray(f[k]), np.asarray(g[k])
         worse = f"{int((b > a + 1e-12).sum())}/{a.size}" if a.size > 1 else "clip"
