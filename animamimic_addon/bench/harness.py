@@ -26,13 +26,13 @@ from . import metrics as M
 VARIANTS = ("rest", "full", "no_track", "no_mask", "no_rgb", "no_depth", "stage1", "stage1+2", "oracle_depth",
             "oracle_perception", "oracle_3d", "no_articulation", "no_ground", "no_body_init", "no_flip", "plain",
             "ground", "no_gait", "no_medial", "medial", "no_abduction", "abduction",
-            "anchor_trunk")
+            "anchor_trunk", "anchor_mean_trunk")
 # stage-1 ablations of the anatomy priors, the whole-body initialisation, the depth-flip search and the paired-limb
 # (gait) prior (stage 2 off):
 # plain = all of them off; ground = the ground and contact priors on (off by default); no_medial / medial = the
 # medial-axis limb term (fit/medial.py) off / on; no_abduction / abduction = the twins' abduction term
 # (fit/abduction.py) off / on; anchor_trunk = the depth anchor on the mean depth of the vertices no limb chain
-# carries (stage1.depth_anchor_mode = "trunk") instead of the auto mode's
+# carries (stage1.depth_anchor_mode = "trunk") instead of the auto mode's; anchor_mean_trunk = both at half weight
 ABLATIONS = {"no_articulation": ("articulation",), "no_ground": ("ground",), "no_body_init": ("body_init",),
              "no_flip": ("flip",), "no_gait": ("gait",), "no_medial": ("medial",), "no_abduction": ("abduction",),
              "plain": ("articulation", "ground", "body_init", "flip", "gait")}
@@ -137,6 +137,8 @@ def variant_config(base: Config, variant: str) -> Config:
         cfg.stage1.abduction = dataclasses.replace(cfg.stage1.abduction, enabled=True)
     if variant == "anchor_trunk":  # the depth anchor leaves the limbs' depth alone (fit/stage1.py trunk_vertices)
         cfg.stage1.depth_anchor_mode = "trunk"
+    if variant == "anchor_mean_trunk":
+        cfg.stage1.depth_anchor_mode = "mean+trunk"
     if variant not in ("full", "stage1+2"):  # stage 2 runs in these two only
         cfg.stage2.enabled = False
     if variant == "oracle_perception":  # every point is seen: no visibility from the fitted mesh's z-buffer
@@ -328,7 +330,8 @@ def predict_variant(variant: str, vcfg: Config, case: BenchCase, device: str, st
         ref_v = perfect_perception(reference, true_T, mesh, device)
     key = (vcfg.stage1.weights.rgb, vcfg.stage1.weights.mask, vcfg.stage1.weights.track,
            vcfg.stage1.weights.depth, ref_v.depth is not None,
-           variant if variant in ("oracle_perception", "oracle_3d", "ground", "medial", "abduction", "anchor_trunk")
+           variant if variant in ("oracle_perception", "oracle_3d", "ground", "medial", "abduction", "anchor_trunk",
+                          "anchor_mean_trunk")
            or variant in ABLATIONS else "")
     if key not in stage1_cache:
         t0 = time.perf_counter()

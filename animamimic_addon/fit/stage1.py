@@ -305,9 +305,11 @@ def _lateral_prior(mesh: Mesh, rig: Rig, model: RigModel, cam, s1, diag: float, 
 def _anchor_mode(mode: str, paired: bool) -> str:
     """``stage1.depth_anchor_mode`` resolved: auto is "mean" for a mesh with one mirror plane (paired limbs swing in
     opposite phases about a steady mean depth) and "rigid" otherwise (one chain, e.g. a bending column, moves its
-    mean); "trunk" is the mean over the vertices no limb chain carries (see :func:`trunk_vertices`)."""
-    if mode not in ("auto", "mean", "rigid", "trunk"):
-        raise InputError("stage1.depth_anchor_mode", f"unknown mode {mode!r}; use auto, mean, rigid or trunk")
+    mean); "trunk" is the mean over the vertices no limb chain carries (see :func:`trunk_vertices`), "mean+trunk"
+    both at half the weight each."""
+    if mode not in ("auto", "mean", "rigid", "trunk", "mean+trunk"):
+        raise InputError("stage1.depth_anchor_mode",
+                         f"unknown mode {mode!r}; use auto, mean, rigid, trunk or mean+trunk")
     return mode if mode != "auto" else ("mean" if paired else "rigid")
 
 
@@ -433,16 +435,23 @@ def _prepare_priors(mesh: Mesh, rig: Rig, reference: Reference, s1, model: RigMo
         rest_z = mean_camera_depth(rest_v, w2c)
         anchor_mode = _anchor_mode(s1.depth_anchor_mode, mirror_axis is not None)
         root_j = int(np.nonzero(rig.parents < 0)[0][0]) if anchor_mode == "rigid" else None
-        subset = None
-        if anchor_mode == "trunk":
+        subset, weight = None, float(s1.depth_anchor)
+        if anchor_mode in ("trunk", "mean+trunk"):
             trunk = trunk_vertices(rig, limbs if limbs else _limbs(rig, mesh, s1, art, mirror_axis))
             if trunk is None:
                 anchor_mode = "mean (trunk: no limbs)"
-            else:
+            elif anchor_mode == "trunk":
                 subset = torch.as_tensor(trunk, device=device, dtype=torch.long)
                 rest_z = mean_camera_depth(rest_v[subset], w2c)
-        priors.append(DepthAnchor(float(s1.depth_anchor), w2c, rest_z, diag, root_j, rest_v.mean(0),
-                                  float(s1.depth_anchor_free), subset))
+            else:  # the mean anchor at half the weight, and the trunk's beside it
+                weight *= 0.5
+                sub = torch.as_tensor(trunk, device=device, dtype=torch.long)
+                extra = DepthAnchor(weight, w2c, mean_camera_depth(rest_v[sub], w2c), diag, None, rest_v.mean(0),
+                                    float(s1.depth_anchor_free), sub)
+                extra.name = "anchor_trunk"
+                priors.append(extra)
+        priors.insert(0, DepthAnchor(weight, w2c, rest_z, diag, root_j, rest_v.mean(0), float(s1.depth_anchor_free),
+                                     subset))
     clip_priors = [HingePrior(float(s1.weights.hinge), rig.parents)] if s1.weights.hinge > 0 else []
     if "lateral" in use:
         clip_priors.append(lateral)
