@@ -200,3 +200,24 @@ def test_trunk_depth_anchor_leaves_a_limbs_swing_out_of_the_image_plane_free(tow
     limbs = S._limbs(rig, mesh, cfg.stage1, S.articulation_of(rig, mesh, cfg.stage1, axis), axis)
     trunk = S.trunk_vertices(rig, limbs)
     assert trunk is not None and 3 <= len(trunk) < len(mesh.vertices) and S.trunk_vertices(rig, []) is None
+
+
+def test_mean_and_trunk_depth_anchor_charges_a_limbs_swing_half_the_mean_anchors(toward_camera):
+    """stage1.depth_anchor_mode = "mean+trunk": the mean anchor at half weight and the trunk's beside it (term
+    anchor_trunk), so a leg's swing toward the camera costs half of what the mean anchor alone charges."""
+    mesh, rig, motion, verts, ref, _ = toward_camera
+    cfg = Config(device="cpu", seed=0)
+    cfg.stage1.iterations, cfg.stage1.pre_iterations, cfg.stage1.lr = 1, 0, 1e-9
+    cfg.stage1.flip.enabled = cfg.stage1.body_init.enabled = False
+    cfg.stage1.depth_anchor, cfg.stage1.depth_prior = 1.0, "anchor"
+    finals = {}
+    for mode in ("mean", "mean+trunk"):
+        cfg.stage1.depth_anchor_mode = mode
+        _, rep = S.fit_motion(mesh, rig, ref, cfg, init=motion)
+        finals[mode] = rep["final"]
+        assert ("anchor_trunk" in rep["final"]) == (mode == "mean+trunk")
+    assert finals["mean+trunk"]["anchor_trunk"] < 1e-4
+    assert abs(finals["mean+trunk"]["anchor"] - finals["mean"]["anchor"]) < 1e-5  # the unweighted terms
+    cfg.stage1.depth_anchor_mode = "median"
+    with pytest.raises(Exception, match="depth_anchor_mode"):
+        S.fit_motion(mesh, rig, ref, cfg, init=motion)
