@@ -22,7 +22,6 @@ own z-buffer visibility (as the depth-flip search scores hypotheses) instead of 
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 import sys
 import time
@@ -34,7 +33,8 @@ import torch
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 from animamimic_addon.bench import harness as H  # noqa: E402
-from animamimic_addon.config import Config, preset, with_settings  # noqa: E402
+from animamimic_addon.bench.cases import add_case_arguments, case_assets, case_config  # noqa: E402
+from animamimic_addon.config import Config  # noqa: E402
 
 
 class FixedParams:
@@ -253,28 +253,15 @@ def table(row: dict, pose: str) -> str:
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    p.add_argument("--assets", required=True)
+    add_case_arguments(p)
     p.add_argument("--out", required=True, help="JSON file")
-    p.add_argument("--only", nargs="*", default=None)
-    p.add_argument("--clip", default="auto")
-    p.add_argument("--azimuth", type=float, default=60.0)
-    p.add_argument("--quick", action="store_true")
-    p.add_argument("--frames", type=int, default=49)
-    p.add_argument("--fps", type=float, default=24.0)
-    p.add_argument("--res", type=int, default=256)
-    p.add_argument("--set", nargs="*", default=[])
     args = p.parse_args(argv)
     args.loop, args.truth, args.debug, args.frame_res = False, "lbs", False, None
-    cfg = with_settings(preset("quick") if args.quick else Config(), args.set)
-    if args.quick:
-        args.frames, args.res = min(args.frames, 24), min(args.res, 160)
-    cfg.render.resolution = args.res
-    cfg = dataclasses.replace(cfg)
+    cfg = case_config(args)
     from animamimic_addon.pipeline import setup_torch
 
     device = setup_torch(cfg)
-    assets = sorted(Path(args.assets).glob("*.gl[bt]*"))
-    assets = [a for a in assets if not args.only or a.stem in args.only]
+    assets = case_assets(args)
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     rows = []
     for a in assets:

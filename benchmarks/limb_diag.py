@@ -36,7 +36,8 @@ from scipy.spatial.transform import Rotation
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
-from animamimic_addon.config import Config, preset, with_settings  # noqa: E402
+from animamimic_addon.bench.cases import add_case_arguments, case_assets, case_config  # noqa: E402
+from animamimic_addon.config import Config  # noqa: E402
 
 COMPONENTS = ("flex", "twist", "abd")  # the columns of the joint basis: hinge (left-right) axis, bone, third axis
 
@@ -214,23 +215,13 @@ def report(res: dict) -> str:
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    p.add_argument("--assets", required=True)
+    add_case_arguments(p)
     p.add_argument("--npz-dir", required=True, help="folder of novel_diag.py --save's npz files")
     p.add_argument("--out", default=None, help="JSON file")
-    p.add_argument("--only", nargs="*", default=None)
-    p.add_argument("--clip", default="auto")
-    p.add_argument("--azimuth", type=float, default=60.0)
-    p.add_argument("--quick", action="store_true")
-    p.add_argument("--frames", type=int, default=49)
-    p.add_argument("--fps", type=float, default=24.0)
-    p.add_argument("--res", type=int, default=256)
-    p.add_argument("--set", nargs="*", default=[])
     p.add_argument("--tag", default="stage1")
     args = p.parse_args(argv)
-    cfg = with_settings(preset("quick") if args.quick else Config(), args.set)
-    if args.quick:
-        args.frames, args.res = min(args.frames, 24), min(args.res, 160)
-    assets = [a for a in sorted(Path(args.assets).glob("*.gl[bt]*")) if not args.only or a.stem in args.only]
+    cfg = case_config(args)
+    assets = case_assets(args)
     rows = []
     for a in assets:
         if not (Path(args.npz_dir) / f"{a.stem}_{args.tag}.npz").exists():

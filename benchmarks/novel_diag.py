@@ -37,7 +37,6 @@ beside it (``--save``) so that corrections can be re-run without fitting again (
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 import sys
 import time
@@ -49,7 +48,8 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 from animamimic_addon.bench import harness as H  # noqa: E402
 from animamimic_addon.bench import metrics as M  # noqa: E402
-from animamimic_addon.config import Config, preset, with_settings  # noqa: E402
+from animamimic_addon.bench.cases import add_case_arguments, case_assets, case_config  # noqa: E402
+from animamimic_addon.config import Config  # noqa: E402
 from animamimic_addon.render.clips import render_frames  # noqa: E402
 
 
@@ -260,32 +260,19 @@ def table(rows: list, key: str = "novel_mask_iou") -> str:
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    p.add_argument("--assets", required=True)
+    add_case_arguments(p)
     p.add_argument("--out", required=True, help="JSON file")
-    p.add_argument("--only", nargs="*", default=None)
-    p.add_argument("--clip", default="auto")
-    p.add_argument("--azimuth", type=float, default=60.0)
-    p.add_argument("--quick", action="store_true")
-    p.add_argument("--frames", type=int, default=49)
-    p.add_argument("--fps", type=float, default=24.0)
-    p.add_argument("--res", type=int, default=256)
     p.add_argument("--variant", default="stage1", choices=H.VARIANTS)
-    p.add_argument("--set", nargs="*", default=[])
     p.add_argument("--tag", default="stage1", help="name of the npz files of the fits")
     p.add_argument("--save", action="store_true", help="save fitted and true vertices as npz beside --out")
     p.add_argument("--from-npz", action="store_true", help="reuse saved fits instead of fitting")
     args = p.parse_args(argv)
     args.loop, args.truth, args.debug, args.frame_res = False, "lbs", False, None
-    cfg = with_settings(preset("quick") if args.quick else Config(), args.set)
-    if args.quick:
-        args.frames, args.res = min(args.frames, 24), min(args.res, 160)
-    cfg.render.resolution = args.res
-    cfg = dataclasses.replace(cfg)
+    cfg = case_config(args)
     from animamimic_addon.pipeline import setup_torch
 
     device = setup_torch(cfg)
-    assets = sorted(Path(args.assets).glob("*.gl[bt]*"))
-    assets = [a for a in assets if not args.only or a.stem in args.only]
+    assets = case_assets(args)
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     rows = []
     for a in assets:
