@@ -233,7 +233,10 @@ class Stage1Config:
     # mirror plane (paired limbs), rigid where it has none (a bending column moves its mean depth; RESULTS.md);
     # trunk: the mean depth of the vertices no limb chain carries (a limb's swing out of the image plane is free)
     depth_anchor_mode: str = "auto"
-    depth_anchor_free: float = 0.0  # no anchor penalty within this fraction of the diagonal of the rest depth
+    # no anchor penalty within this fraction of the diagonal of the rest depth: a body's mean camera depth drifts
+    # 0.4-1 % of the diagonal as its limbs swing (benchmarks/energy_diag.py); held exactly, the anchor made the fit
+    # swing a limb toward the camera instead (bench_cpu_quick_depth_anchor_band.json)
+    depth_anchor_free: float = 0.01
     # depth from one view: "auto" uses the no-sidestep prior (the centroid moves in the mesh's mirror plane) where
     # the mesh has exactly one upright mirror plane, is not an upright figure and the camera looks across the plane,
     # else the depth anchor

@@ -182,6 +182,7 @@ def test_trunk_depth_anchor_leaves_a_limbs_swing_out_of_the_image_plane_free(tow
     cfg.stage1.iterations, cfg.stage1.pre_iterations, cfg.stage1.lr = 1, 0, 1e-9
     cfg.stage1.flip.enabled = cfg.stage1.body_init.enabled = False
     cfg.stage1.depth_anchor, cfg.stage1.depth_prior = 1.0, "anchor"
+    cfg.stage1.depth_anchor_free = 0.0  # the anchor held exactly: the modes' charges compare
     w2c = np.asarray(ref.camera.world_to_cam, np.float64)
     moved = Motion(motion.fps, np.broadcast_to(np.eye(3, dtype=np.float32), motion.rotations.shape).copy(),
                    motion.translations.copy(), names=list(rig.names), name="moved")
@@ -210,6 +211,7 @@ def test_mean_and_trunk_depth_anchor_charges_a_limbs_swing_half_the_mean_anchors
     cfg.stage1.iterations, cfg.stage1.pre_iterations, cfg.stage1.lr = 1, 0, 1e-9
     cfg.stage1.flip.enabled = cfg.stage1.body_init.enabled = False
     cfg.stage1.depth_anchor, cfg.stage1.depth_prior = 1.0, "anchor"
+    cfg.stage1.depth_anchor_free = 0.0  # the anchor held exactly: the modes' charges compare
     finals = {}
     for mode in ("mean", "mean+trunk"):
         cfg.stage1.depth_anchor_mode = mode

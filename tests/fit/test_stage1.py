@@ -239,13 +239,15 @@ def test_depth_anchor_on_root(scene):
     cfg.stage1.weights.smooth1 = cfg.stage1.weights.smooth2 = 0.0
     _, r0 = S.fit_motion(mesh, rig, ref, cfg, init=type(motion).rest_pose(10, 4))
     _, r1 = S.fit_motion(mesh, rig, ref, cfg, init=moved)
-    assert r0["final"]["anchor"] < 1e-5 and abs(r1["final"]["anchor"] - 0.2 / mesh.diagonal()) < 1e-3
+    # (beyond the band of depth_anchor_free x the diagonal that costs nothing)
+    expect = 0.2 / mesh.diagonal() - cfg.stage1.depth_anchor_free
+    assert r0["final"]["anchor"] < 1e-5 and abs(r1["final"]["anchor"] - expect) < 1e-3
 
 
 def test_rigid_depth_anchor_ignores_articulation(scene):
     mesh, rig, motion, verts, ref = scene
     cfg = _cfg(0, track=0.0, smooth1=0.0, smooth2=0.0)
-    cfg.stage1.depth_anchor = 1.0
+    cfg.stage1.depth_anchor, cfg.stage1.depth_anchor_free = 1.0, 0.0  # held exactly: the modes' charges compare
     fwd = ref.camera.world_to_cam[2, :3].astype(np.float32)
     bent = type(motion).rest_pose(10, 4)
     bent.rotations[:, 2] = kin.axis_angle_to_matrix(torch.tensor([0.9, 0.0, 0.0])).numpy()  # a child joint bends
