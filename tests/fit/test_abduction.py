@@ -10,19 +10,9 @@ from animamimic_addon.config import Config
 from animamimic_addon.fit import abduction as A
 from animamimic_addon.fit import stage1 as S
 from animamimic_addon.fit import synthetic as syn
-from animamimic_addon.fit.flip import limb_chains
 from animamimic_addon.fit.params import RigModel
 
 NEAR_FRONT, FAR_FRONT = 2, 4  # hips of the quadruped's front legs: y < 0 (near the camera at -Y) and y > 0
-
-
-def _quadruped():
-    mesh, rig = syn.quadruped_mesh_rig()
-    s1 = Config().stage1
-    axis, note = S.single_mirror_plane(mesh.vertices, s1, mesh.diagonal())
-    assert axis is not None, note
-    chains = limb_chains(S.articulation_of(rig, mesh, s1, axis), rig.parents)
-    return mesh, rig, axis, chains
 
 
 def _prior(mesh, rig, axis, chains, ref=None, **kw):
@@ -60,8 +50,8 @@ def _energy(prior, rig, mesh, R, pull=None):
     return p, float(p(model, R, mats).detach()), p.abduction(model, mats).detach()
 
 
-def test_abduction_is_the_angle_out_of_the_sagittal_plane_and_phase_free():
-    mesh, rig, axis, chains = _quadruped()
+def test_abduction_is_the_angle_out_of_the_sagittal_plane_and_phase_free(quadruped):
+    mesh, rig, axis, chains = quadruped
     prior, note = _prior(mesh, rig, axis, chains)
     assert prior is not None and note["enabled"] and note["pairs"] == [["j2", "j4"], ["j6", "j8"]], note
     T = 6
@@ -94,9 +84,9 @@ def test_abduction_is_the_angle_out_of_the_sagittal_plane_and_phase_free():
     assert float(g[FAR_FRONT]) > 0 and float(g[NEAR_FRONT]) == 0.0
 
 
-def test_blindness_from_tracks_deep_in_the_mask_or_unseen():
+def test_blindness_from_tracks_deep_in_the_mask_or_unseen(quadruped):
     mesh, rig, motion, verts, ref, lift = _lift_scene()
-    _, _, axis, chains = _quadruped()
+    _, _, axis, chains = quadruped
     roots = [c.root for c in chains]
     b = A.mask_blindness(rig, mesh, ref, chains, 0.03)
     assert b.shape == (ref.masks.shape[0], len(chains)) and ((b >= 0) & (b <= 1)).all()
@@ -115,8 +105,8 @@ def roots_of(prior, slot):
     return prior.roots.tolist()[slot]
 
 
-def test_off_with_a_note_where_it_does_not_apply():
-    mesh, rig, axis, chains = _quadruped()
+def test_off_with_a_note_where_it_does_not_apply(quadruped):
+    mesh, rig, axis, chains = quadruped
     assert _prior(mesh, rig, None, chains)[1]["note"] == "off: the mesh has no single mirror plane"
     assert _prior(mesh, rig, axis, chains, weight=0.0)[0] is None
     lateral = [type(c)(c.root, c.joints, "lateral") for c in chains]  # side chains of a body without legs
@@ -156,11 +146,11 @@ def _lift_scene(T=12, size=96):
     return mesh, rig, motion, verts, ref, lift
 
 
-def test_stage1_lifts_a_hidden_limb_as_its_seen_twin():
+def test_stage1_lifts_a_hidden_limb_as_its_seen_twin(quadruped):
     """Without the term the far front leg, unseen, keeps its rest abduction; with it, it lifts outward as its twin
     does (its forward and back swing is not pulled toward the twin's: the near leg's swing stays fitted)."""
     mesh, rig, motion, verts, ref, lift = _lift_scene()
-    _, _, axis, chains = _quadruped()
+    _, _, axis, chains = quadruped
     prior, _ = _prior(mesh, rig, axis, chains)
     near = np.isin(rig.dense_weights(mesh.n_vertices).argmax(1), [NEAR_FRONT, NEAR_FRONT + 1])
     out, near_err = {}, {}

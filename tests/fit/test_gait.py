@@ -10,7 +10,6 @@ from animamimic_addon.fit import flip as F
 from animamimic_addon.fit import gait as G
 from animamimic_addon.fit import stage1 as S
 from animamimic_addon.fit import synthetic as syn
-from animamimic_addon.fit.flip import limb_chains
 
 FAR = [4, 5, 8, 9]  # the far (y > 0) legs' hip and knee, seen from -Y
 
@@ -49,17 +48,8 @@ def test_no_period_for_a_jump_or_noise():
     assert G.gait_period(None, None, 0.3, 1.5)[0] is None
 
 
-def _quadruped():
-    mesh, rig = syn.quadruped_mesh_rig()
-    s1 = Config().stage1
-    axis, note = S.single_mirror_plane(mesh.vertices, s1, mesh.diagonal())
-    assert axis is not None, note
-    chains = limb_chains(S.articulation_of(rig, mesh, s1, axis), rig.parents)
-    return mesh, rig, axis, chains
-
-
-def test_pairs_of_the_quadruped_are_left_and_right_legs():
-    mesh, rig, axis, chains = _quadruped()
+def test_pairs_of_the_quadruped_are_left_and_right_legs(quadruped):
+    mesh, rig, axis, chains = quadruped
     centre, diag = mesh.vertices.mean(0), mesh.diagonal()
     pairs = G.chain_pairs(chains, rig.heads, axis, centre, diag, 0.05)
     assert sorted((chains[p.a].root, chains[p.b].root) for p in pairs) == [(2, 4), (6, 8)]
@@ -80,10 +70,10 @@ def test_pairs_of_the_quadruped_are_left_and_right_legs():
     assert G.chain_pairs(chains, rig.heads, None, centre, diag, 0.05) == []
 
 
-def test_mirror_map_gives_the_mirrored_pose_in_rotated_rest_frames():
+def test_mirror_map_gives_the_mirrored_pose_in_rotated_rest_frames(quadruped):
     """With every joint's rest frame turned at random, a far leg posed by M R M^T of its near twin's rotations lies
     on the near leg's posed vertices reflected across the mirror plane."""
-    mesh, rig, axis, chains = _quadruped()
+    mesh, rig, axis, chains = quadruped
     pairs = G.chain_pairs(chains, rig.heads, axis, mesh.vertices.mean(0), mesh.diagonal(), 0.05)
     rng = np.random.default_rng(0)
     Q = kin.axis_angle_to_matrix(torch.as_tensor(rng.normal(0, 1.0, (rig.n_joints, 3)))).numpy()
@@ -111,9 +101,9 @@ def walk():
     return syn.quadruped_walk_scene(n_frames=24, period=12.0, size=48)
 
 
-def test_term_is_zero_for_a_mirrored_half_period_shifted_walk(walk):
+def test_term_is_zero_for_a_mirrored_half_period_shifted_walk(walk, quadruped):
     mesh, rig, motion, verts, ref = walk
-    _, _, axis, chains = _quadruped()
+    _, _, axis, chains = quadruped
     cfg = Config().stage1.gait
     prior, note = G.gait_prior(rig, mesh, ref, chains, axis, cfg, mesh.diagonal(), "cpu")
     assert prior is not None and note["enabled"], note
@@ -130,9 +120,9 @@ def test_term_is_zero_for_a_mirrored_half_period_shifted_walk(walk):
         assert float(e.detach()) > 1e-3 and float(R2.grad.abs().sum()) > 0
 
 
-def test_a_seen_twin_is_held_and_only_the_hidden_limb_is_pulled(walk):
+def test_a_seen_twin_is_held_and_only_the_hidden_limb_is_pulled(walk, quadruped):
     mesh, rig, motion, verts, ref = walk
-    _, _, axis, chains = _quadruped()
+    _, _, axis, chains = quadruped
     pairs = G.chain_pairs(chains, rig.heads, axis, mesh.vertices.mean(0), mesh.diagonal(), 0.05)
     hidden = np.array([[0.0] * 24 if c.root in (2, 6) else [1.0] * 24 for c in chains])  # the far legs unseen
     links = G.build_links(rig, chains, pairs, hidden, axis, "cpu")
@@ -147,9 +137,9 @@ def test_a_seen_twin_is_held_and_only_the_hidden_limb_is_pulled(walk):
         assert (float(g[:, 2].sum()) > 0) == near_moves
 
 
-def test_hiddenness_follows_the_tracks_seen(walk):
+def test_hiddenness_follows_the_tracks_seen(walk, quadruped):
     mesh, rig, motion, verts, ref = walk
-    _, _, axis, chains = _quadruped()
+    _, _, axis, chains = quadruped
     owner = G.track_joints(rig, mesh.faces, mesh.n_vertices, ref.track_face)
     vis = ref.track_vis.copy()
     vis[:, np.isin(owner, FAR)] = 0.0
@@ -160,9 +150,9 @@ def test_hiddenness_follows_the_tracks_seen(walk):
     assert ((h >= 0) & (h <= 1)).all()
 
 
-def test_off_with_a_note_where_it_does_not_apply(walk):
+def test_off_with_a_note_where_it_does_not_apply(walk, quadruped):
     mesh, rig, motion, verts, ref = walk
-    _, _, axis, chains = _quadruped()
+    _, _, axis, chains = quadruped
     cfg = Config().stage1.gait
     # a single swing of one leg (no period)
     m2, r2, _, _, ref2 = syn.limb_toward_camera_scene(n_frames=24, size=32, render=False)
