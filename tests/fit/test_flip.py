@@ -173,16 +173,23 @@ def test_stage1_flips_a_leg_swung_to_the_wrong_side(toward_camera):
     assert off_on < 0.05 and off_off > 0.2, (off_on, off_off)
 
 
+def _anchor_only_cfg() -> Config:
+    """A stage 1 that only evaluates (1 step at lr 1e-9, no flips, no body init), with the depth anchor held exactly
+    (no band), so the anchor modes' charges compare."""
+    cfg = Config(device="cpu", seed=0)
+    cfg.stage1.iterations, cfg.stage1.pre_iterations, cfg.stage1.lr = 1, 0, 1e-9
+    cfg.stage1.flip.enabled = cfg.stage1.body_init.enabled = False
+    cfg.stage1.depth_anchor, cfg.stage1.depth_prior = 1.0, "anchor"
+    cfg.stage1.depth_anchor_free = 0.0
+    return cfg
+
+
 def test_trunk_depth_anchor_leaves_a_limbs_swing_out_of_the_image_plane_free(toward_camera):
     """stage1.depth_anchor_mode = "trunk": the anchor's mean depth is over the vertices no limb chain carries, so a
     leg swung toward the camera costs nothing (the mean anchor charges it), while the body moved along the viewing
     ray costs the same in both modes."""
     mesh, rig, motion, verts, ref, _ = toward_camera
-    cfg = Config(device="cpu", seed=0)
-    cfg.stage1.iterations, cfg.stage1.pre_iterations, cfg.stage1.lr = 1, 0, 1e-9
-    cfg.stage1.flip.enabled = cfg.stage1.body_init.enabled = False
-    cfg.stage1.depth_anchor, cfg.stage1.depth_prior = 1.0, "anchor"
-    cfg.stage1.depth_anchor_free = 0.0  # the anchor held exactly: the modes' charges compare
+    cfg = _anchor_only_cfg()
     w2c = np.asarray(ref.camera.world_to_cam, np.float64)
     moved = Motion(motion.fps, np.broadcast_to(np.eye(3, dtype=np.float32), motion.rotations.shape).copy(),
                    motion.translations.copy(), names=list(rig.names), name="moved")
@@ -207,11 +214,7 @@ def test_mean_and_trunk_depth_anchor_charges_a_limbs_swing_half_the_mean_anchors
     """stage1.depth_anchor_mode = "mean+trunk": the mean anchor at half weight and the trunk's beside it (term
     anchor_trunk), so a leg's swing toward the camera costs half of what the mean anchor alone charges."""
     mesh, rig, motion, verts, ref, _ = toward_camera
-    cfg = Config(device="cpu", seed=0)
-    cfg.stage1.iterations, cfg.stage1.pre_iterations, cfg.stage1.lr = 1, 0, 1e-9
-    cfg.stage1.flip.enabled = cfg.stage1.body_init.enabled = False
-    cfg.stage1.depth_anchor, cfg.stage1.depth_prior = 1.0, "anchor"
-    cfg.stage1.depth_anchor_free = 0.0  # the anchor held exactly: the modes' charges compare
+    cfg = _anchor_only_cfg()
     finals = {}
     for mode in ("mean", "mean+trunk"):
         cfg.stage1.depth_anchor_mode = mode
