@@ -33,7 +33,7 @@ import torch
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 from animamimic_addon.bench import harness as H  # noqa: E402
-from animamimic_addon.bench.cases import add_case_arguments, case_assets, case_config  # noqa: E402
+from animamimic_addon.bench.cases import add_case_arguments, case_setup  # noqa: E402
 from animamimic_addon.config import Config  # noqa: E402
 
 
@@ -256,12 +256,7 @@ def main(argv=None) -> int:
     add_case_arguments(p)
     p.add_argument("--out", required=True, help="JSON file")
     args = p.parse_args(argv)
-    args.loop, args.truth, args.debug, args.frame_res = False, "lbs", False, None
-    cfg = case_config(args)
-    from animamimic_addon.pipeline import setup_torch
-
-    device = setup_torch(cfg)
-    assets = case_assets(args)
+    cfg, device, assets = case_setup(args)
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     rows = []
     for a in assets:

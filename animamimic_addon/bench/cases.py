@@ -34,3 +34,14 @@ def case_config(args):
 def case_assets(args) -> list:
     """The glTF assets in ``--assets`` (those named by ``--only``), sorted."""
     return [a for a in sorted(Path(args.assets).glob("*.gl[bt]*")) if not args.only or a.stem in args.only]
+
+
+def case_setup(args) -> tuple:
+    """(config, device, assets) of a diagnosis run over harness cases: :func:`case_config`, torch set up by it
+    (pipeline.setup_torch), :func:`case_assets`; the harness options the diagnoses fix (no loop, skinning truth, no
+    debug output, frames at the fit's size) set on ``args``."""
+    from ..pipeline import setup_torch
+
+    args.loop, args.truth, args.debug, args.frame_res = False, "lbs", False, None
+    cfg = case_config(args)
+    return cfg, setup_torch(cfg), case_assets(args)

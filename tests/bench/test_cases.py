@@ -1,7 +1,7 @@
 """The diagnosis scripts' shared choice of cases (animamimic_addon/bench/cases.py)."""
 import argparse
 
-from animamimic_addon.bench.cases import add_case_arguments, case_assets, case_config
+from animamimic_addon.bench.cases import add_case_arguments, case_assets, case_config, case_setup
 
 
 def test_quick_caps_frames_and_resolution_and_only_picks_assets(tmp_path):
@@ -16,3 +16,7 @@ def test_quick_caps_frames_and_resolution_and_only_picks_assets(tmp_path):
     args = p.parse_args(["--assets", str(tmp_path), "--only", "b_fox", "--res", "200"])
     assert case_config(args).render.resolution == 200 and args.frames == 49
     assert [a.name for a in case_assets(args)] == ["b_fox.glb"]
+    args = p.parse_args(["--assets", str(tmp_path), "--quick", "--set", "device=cpu"])
+    cfg, device, assets = case_setup(args)
+    assert device == "cpu" and cfg.render.resolution == 160 and len(assets) == 2
+    assert (args.loop, args.truth, args.debug, args.frame_res) == (False, "lbs", False, None)
