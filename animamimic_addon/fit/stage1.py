@@ -438,14 +438,13 @@ def _prepare_priors(mesh: Mesh, rig: Rig, reference: Reference, s1, model: RigMo
         subset, weight = None, float(s1.depth_anchor)
         if anchor_mode in ("trunk", "mean+trunk"):
             trunk = trunk_vertices(rig, limbs if limbs else _limbs(rig, mesh, s1, art, mirror_axis))
-            if trunk is None:
+            sub = None if trunk is None else torch.as_tensor(trunk, device=device, dtype=torch.long)
+            if sub is None:
                 anchor_mode = "mean (trunk: no limbs)"
             elif anchor_mode == "trunk":
-                subset = torch.as_tensor(trunk, device=device, dtype=torch.long)
-                rest_z = mean_camera_depth(rest_v[subset], w2c)
+                subset, rest_z = sub, mean_camera_depth(rest_v[sub], w2c)
             else:  # the mean anchor at half the weight, and the trunk's beside it
                 weight *= 0.5
-                sub = torch.as_tensor(trunk, device=device, dtype=torch.long)
                 extra = DepthAnchor(weight, w2c, mean_camera_depth(rest_v[sub], w2c), diag, None, rest_v.mean(0),
                                     float(s1.depth_anchor_free), sub)
                 extra.name = "anchor_trunk"
